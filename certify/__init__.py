@@ -1,0 +1,1 @@
+"""adaptcert certify (to be built; see the issues)."""

@@ -1,0 +1,1 @@
+"""adaptcert reports (to be built; see the issues)."""

@@ -1,0 +1,249 @@
+"""The shared interface of a plant family ``xdot = f(x, u; xi)``.
+
+A plant module builds one :class:`System` from its dynamics (written once, see ``_backend``),
+its :class:`ParamSpace` and its protocol constants (boxes, bounds, dt, horizon). Everything
+else here (Euler and RK4 steps, closed-loop rollouts, linearisation, the summary) is shared.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import torch
+
+from systems._backend import Ops, ops_for
+
+DTYPE = torch.float64
+
+#: Convergence criteria of the protocol: steps until |x| first drops to each radius
+#: (the D-learning authors' public code reports all three; Table II uses 0.3).
+CONVERGENCE_RADII = (2.0, 1.0, 0.3)
+
+Dynamics = Callable[[list, list, list, Ops], list]
+
+
+def _vec(values: Sequence[float]) -> torch.Tensor:
+    return torch.tensor([float(v) for v in values], dtype=DTYPE)
+
+
+@dataclass(frozen=True, eq=False)
+class ParamSpace:
+    """Physical parameters xi of a plant family, in ``names`` order.
+
+    ``low``/``high`` bound the training box, and ``sample`` draws xi ~ p(Xi), uniform on it.
+    ``ood`` holds the paper's out-of-distribution configurations and ``in_range`` its in-range
+    test configurations, each a named xi vector. ``positive`` names parameters that must be
+    > 0 and ``nonnegative`` those that must be >= 0 for the plant to make physical sense.
+    """
+
+    names: tuple[str, ...]
+    nominal: torch.Tensor
+    low: torch.Tensor
+    high: torch.Tensor
+    units: tuple[str, ...]
+    ood: Mapping[str, torch.Tensor] = field(default_factory=dict)
+    in_range: Mapping[str, torch.Tensor] = field(default_factory=dict)
+    positive: frozenset[str] = frozenset()
+    nonnegative: frozenset[str] = frozenset()
+
+    @property
+    def dim(self) -> int:
+        return len(self.names)
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Draw n parameter vectors xi ~ U[low, high], shape (n, dim), float64."""
+        r = torch.rand(n, self.dim, generator=generator, dtype=DTYPE)
+        return self.low + (self.high - self.low) * r
+
+    def vector(self, **values: float) -> torch.Tensor:
+        """xi from named values; names not given take their nominal value."""
+        unknown = sorted(set(values) - set(self.names))
+        if unknown:
+            raise ValueError(
+                f"unknown parameter name(s) {', '.join(unknown)}; valid names: {', '.join(self.names)}"
+            )
+        xi = self.nominal.clone()
+        for i, name in enumerate(self.names):
+            if name in values:
+                xi[i] = float(values[name])
+        self.check(xi)
+        return xi
+
+    def check(self, xi: torch.Tensor) -> None:
+        """Raise ValueError unless every xi (any leading shape) is finite and physical."""
+        xi = torch.as_tensor(xi, dtype=DTYPE)
+        if xi.shape[-1:] != (self.dim,):
+            raise ValueError(f"xi must have {self.dim} components ({', '.join(self.names)}), got shape {tuple(xi.shape)}")
+        for i, name in enumerate(self.names):
+            col = xi[..., i]
+            if not torch.isfinite(col).all():
+                raise ValueError(f"parameter {name} must be finite")
+            if name in self.positive and (col <= 0).any():
+                raise ValueError(f"parameter {name} must be positive, got {col.min().item():g}")
+            if name in self.nonnegative and (col < 0).any():
+                raise ValueError(f"parameter {name} must be non-negative, got {col.min().item():g}")
+
+    def table(self) -> list[tuple[str, str, float, float, float]]:
+        """Rows (name, unit, nominal, low, high)."""
+        return [
+            (n, u, float(a), float(lo), float(hi))
+            for n, u, a, lo, hi in zip(self.names, self.units, self.nominal, self.low, self.high)
+        ]
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """A batch of closed-loop trajectories: ``x`` (T+1, ..., n), ``u`` (T, ..., m)."""
+
+    x: torch.Tensor
+    u: torch.Tensor
+
+
+@dataclass(frozen=True, eq=False)
+class System:
+    """One plant family ``xdot = f(x, u; xi)`` with its protocol constants.
+
+    ``box`` is the state box used for training and certification, ``u_low``/``u_high`` the input
+    bounds, ``x_eq`` the equilibrium (0 in error coordinates) and ``u_eq(xi)`` the trim input with
+    ``f(x_eq, u_eq(xi); xi) = 0``. ``dt`` is the step of the Euler data and of the simulations,
+    ``horizon`` the number of steps a rollout runs by default.
+    """
+
+    name: str
+    description: str
+    state_names: tuple[str, ...]
+    state_units: tuple[str, ...]
+    input_names: tuple[str, ...]
+    input_units: tuple[str, ...]
+    params: ParamSpace
+    box: tuple[torch.Tensor, torch.Tensor]
+    u_low: torch.Tensor
+    u_high: torch.Tensor
+    dt: float
+    horizon: int
+    dynamics: Dynamics = field(repr=False)
+    trim: Callable[[torch.Tensor], torch.Tensor] = field(repr=False)
+    initial_states: torch.Tensor | None = None
+    notes: tuple[str, ...] = ()
+
+    # ---- shape facts -------------------------------------------------------------------------
+    @property
+    def n_x(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def n_u(self) -> int:
+        return len(self.input_names)
+
+    @property
+    def x_eq(self) -> torch.Tensor:
+        return torch.zeros(self.n_x, dtype=DTYPE)
+
+    def xi(self, **values: float) -> torch.Tensor:
+        """Parameter vector from names (missing names nominal); raises ValueError on bad input."""
+        return self.params.vector(**values)
+
+    def u_eq(self, xi: Any = None) -> torch.Tensor:
+        """Trim input u* with f(x_eq, u*; xi) = 0, shape (..., n_u); nominal xi if None."""
+        xi = self.params.nominal if xi is None else torch.as_tensor(xi, dtype=DTYPE)
+        return self.trim(xi)
+
+    # ---- dynamics ----------------------------------------------------------------------------
+    def f(self, x: Any, u: Any, xi: Any) -> Any:
+        """xdot = f(x, u; xi).
+
+        torch: x (..., n_x), u (..., n_u), xi (..., n_params), broadcast against each other;
+        u and xi are cast to x's dtype and device. CasADi: column vectors (xi may be numbers).
+        """
+        ops = ops_for(x)
+        if ops.name == "torch":
+            u = torch.as_tensor(u, dtype=x.dtype, device=x.device)
+            xi = torch.as_tensor(xi, dtype=x.dtype, device=x.device)
+            for what, v, n in (("x", x, self.n_x), ("u", u, self.n_u), ("xi", xi, self.params.dim)):
+                if v.shape[-1:] != (n,):
+                    raise ValueError(f"{self.name}: {what} must have last dimension {n}, got shape {tuple(v.shape)}")
+        parts = self.dynamics(ops.unstack(x), ops.unstack(u), ops.unstack(xi), ops)
+        return ops.stack(parts)
+
+    def saturate(self, u: torch.Tensor) -> torch.Tensor:
+        """Clip u to [u_low, u_high] componentwise."""
+        lo = self.u_low.to(dtype=u.dtype, device=u.device)
+        hi = self.u_high.to(dtype=u.dtype, device=u.device)
+        return torch.clamp(u, lo, hi)
+
+    def step(self, x: torch.Tensor, u: torch.Tensor, xi: Any, dt: float | None = None) -> torch.Tensor:
+        """Explicit Euler step x' = x + dt f(x, u; xi) (the transition the training data sees)."""
+        dt = self.dt if dt is None else dt
+        return x + dt * self.f(x, u, xi)
+
+    def step_rk4(self, x: torch.Tensor, u: torch.Tensor, xi: Any, dt: float | None = None) -> torch.Tensor:
+        """Classical RK4 step with u held constant over the step (zero-order hold)."""
+        dt = self.dt if dt is None else dt
+        k1 = self.f(x, u, xi)
+        k2 = self.f(x + 0.5 * dt * k1, u, xi)
+        k3 = self.f(x + 0.5 * dt * k2, u, xi)
+        k4 = self.f(x + dt * k3, u, xi)
+        return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    def rollout(
+        self,
+        policy: Callable[[torch.Tensor], torch.Tensor],
+        x0: torch.Tensor,
+        xi: Any,
+        horizon: int | None = None,
+        method: str = "rk4",
+        dt: float | None = None,
+    ) -> Rollout:
+        """Simulate the batch of closed loops x_{k+1} = step(x_k, sat(policy(x_k)); xi).
+
+        x0 (..., n_x); xi broadcasts against it. ``method`` is "rk4" (the protocol's simulator)
+        or "euler" (the training transition). Runs without gradient tracking.
+        """
+        if method not in ("rk4", "euler"):
+            raise ValueError(f"method must be 'rk4' or 'euler', got {method!r}")
+        advance = self.step_rk4 if method == "rk4" else self.step
+        horizon = self.horizon if horizon is None else int(horizon)
+        xs, us = [x0], []
+        x = x0
+        with torch.no_grad():
+            for _ in range(horizon):
+                u = self.saturate(torch.as_tensor(policy(x), dtype=x.dtype, device=x.device))
+                x = advance(x, u, xi, dt)
+                xs.append(x)
+                us.append(u)
+        u_shape = (0, *x0.shape[:-1], self.n_u)
+        u_all = torch.stack(us) if us else torch.zeros(u_shape, dtype=x0.dtype)
+        return Rollout(x=torch.stack(xs), u=u_all)
+
+    def linearize(self, xi: Any = None, x: Any = None, u: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """Jacobians A = df/dx, B = df/du at (x, u), by default at (x_eq, u_eq(xi)); float64 arrays."""
+        xi = self.params.nominal if xi is None else torch.as_tensor(xi, dtype=DTYPE)
+        x = self.x_eq if x is None else torch.as_tensor(x, dtype=DTYPE)
+        u = self.u_eq(xi) if u is None else torch.as_tensor(u, dtype=DTYPE)
+        A, B = torch.func.jacrev(lambda a, b: self.f(a, b, xi), argnums=(0, 1))(x, u)
+        return A.numpy(), B.numpy()
+
+    # ---- summary -----------------------------------------------------------------------------
+    def __str__(self) -> str:
+        lo, hi = self.box
+        lines = [f"{self.name}: {self.description}", "", f"state ({self.n_x}), training/certification box:"]
+        for n, unit, a, b in zip(self.state_names, self.state_units, lo, hi):
+            lines.append(f"  {n:<12} [{float(a):9.4g}, {float(b):9.4g}] {unit}")
+        lines.append(f"input ({self.n_u}), bounds (trim at nominal):")
+        for n, unit, a, b, t in zip(self.input_names, self.input_units, self.u_low, self.u_high, self.u_eq()):
+            lines.append(f"  {n:<12} [{float(a):9.4g}, {float(b):9.4g}] {unit}  (trim {float(t):.4g})")
+        lines.append(f"parameters xi ({self.params.dim}), nominal and training box:")
+        for n, unit, nom, a, b in self.params.table():
+            lines.append(f"  {n:<12} {nom:11.5g}  [{a:.5g}, {b:.5g}] {unit}")
+        for title, configs in (("in-range tests", self.params.in_range), ("OOD", self.params.ood)):
+            for key, xi in configs.items():
+                vals = ", ".join(f"{n}={float(v):.5g}" for n, v in zip(self.params.names, xi))
+                lines.append(f"{title} {key}: {vals}")
+        lines.append(f"equilibrium x* = 0, dt = {self.dt} s, horizon = {self.horizon} steps ({self.horizon * self.dt:g} s)")
+        lines.extend(f"note: {n}" for n in self.notes)
+        return "\n".join(lines)
+
+    def __repr__(self) -> str:
+        return f"System({self.name!r}, n_x={self.n_x}, n_u={self.n_u}, params={self.params.names})"

@@ -1,0 +1,22 @@
+import pytest
+import torch
+
+import systems
+
+SYSTEM_NAMES = ("pendulum", "car", "uav")
+
+
+@pytest.fixture(params=SYSTEM_NAMES)
+def system(request):
+    return systems.get(request.param)
+
+
+def random_states(s, n, gen, scale=1.0):
+    """n states uniform in the (scaled) state box, float64."""
+    lo, hi = s.box
+    return scale * (lo + (hi - lo) * torch.rand(n, s.n_x, generator=gen, dtype=torch.float64))
+
+
+def random_inputs(s, n, gen):
+    """n inputs uniform within the input bounds, float64."""
+    return s.u_low + (s.u_high - s.u_low) * torch.rand(n, s.n_u, generator=gen, dtype=torch.float64)

@@ -1,0 +1,1 @@
+"""adaptcert train (to be built; see the issues)."""
