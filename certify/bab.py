@@ -1,0 +1,217 @@
+"""Branch-and-bound: prove or refute g(x) < 0 on {x in domain : rho0 <= level(x) <= rho}.
+
+Boxes are processed in batches. For each box X with sound enclosures level(X), g(X):
+- level(X) > rho or level(X) < rho0 entirely: outside the region, discarded;
+- sup g(X) < -margin: proven;
+- otherwise: bisected along the widest side relative to the domain (a box too small to split
+  stays undecided).
+Each batch also evaluates g at the centres of the undecided boxes and runs a few steps of
+projected sign-gradient ascent inside the most suspicious ones, so a false claim ends with a
+counterexample: a state x in the region with g(x) > 0 in plain float64 evaluation.
+
+"verified" is returned only when every part of the domain was discarded or proven; children of a
+split share the split plane exactly, so the boxes always cover the domain.
+"""
+
+from __future__ import annotations
+
+import math
+from time import perf_counter
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import torch
+
+from certify.decrease import Decrease
+from certify.intervals import DTYPE, Interval
+
+
+class Property(Protocol):
+    domain: Interval
+
+    def bounds(self, box: Interval, method: str) -> tuple[Interval, Interval]: ...
+
+    def evaluate(self, x: torch.Tensor, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]: ...
+
+
+@dataclass(frozen=True)
+class BaBSettings:
+    """Budgets and search effort. ``margin`` >= 0 is required of a proof: sup g(X) < -margin."""
+
+    method: str = "mean_value"
+    margin: float = 0.0
+    batch_size: int = 4096
+    max_boxes: int = 2_000_000
+    time_limit: float = 60.0
+    #: boxes narrower than this fraction of the domain (on every side) are not split further
+    min_width: float = 1e-7
+    seed: int = 0
+    n_samples: int = 4096
+    attack_boxes: int = 64
+    attack_steps: int = 8
+
+
+@dataclass
+class BaBResult:
+    """Outcome. ``counterexample`` is a state (n_x,) with rho0 <= level <= rho and g > 0."""
+
+    status: str  # "verified" | "falsified" | "undecided"
+    counterexample: torch.Tensor | None
+    counterexample_g: float | None
+    n_boxes: int
+    undecided_fraction: float
+    proven_fraction: float
+    wall_time: float
+    margin: float
+    method: str
+    rho: float
+    rho0: float
+    undecided: Interval | None = field(default=None, repr=False)
+
+
+def _volume(lo: torch.Tensor, hi: torch.Tensor, scale: torch.Tensor) -> float:
+    return float(((hi - lo) / scale).prod(-1).sum())
+
+
+class _Search:
+    """Counterexample search: sampling and projected sign-gradient ascent inside boxes."""
+
+    def __init__(self, prop: Property, rho: float, rho0: float, gen: torch.Generator):
+        self.prop, self.rho, self.rho0, self.gen = prop, rho, rho0, gen
+
+    def check(self, x: torch.Tensor) -> tuple[torch.Tensor, float] | None:
+        """A witness among x: in the region and g > 0 (plain float64 evaluation)."""
+        if x.shape[0] == 0:
+            return None
+        with torch.no_grad():
+            level, g = self.prop.evaluate(x)
+        ok = (level >= self.rho0) & (level <= self.rho) & (g > 0)
+        if not bool(ok.any()):
+            return None
+        i = int(torch.where(ok, g, -torch.inf).argmax())
+        return x[i].detach().clone(), float(g[i])
+
+    def ascend(self, lo: torch.Tensor, hi: torch.Tensor, steps: int) -> tuple[torch.Tensor, float] | None:
+        """Sign-gradient ascent on g minus a penalty for leaving the region, projected on [lo, hi]."""
+        x = lo + (hi - lo) * torch.rand(lo.shape, generator=self.gen, dtype=DTYPE)
+        step = 0.25 * (hi - lo)
+        for _ in range(steps):
+            hit = self.check(x)
+            if hit is not None:
+                return hit
+            x = x.detach().requires_grad_(True)
+            level, g = self.prop.evaluate(x, create_graph=True)
+            scale = g.detach().abs().mean() + 1e-12
+            lvl = level.detach().abs().mean() + 1e-12
+            penalty = torch.relu(level - self.rho) + torch.relu(self.rho0 - level)
+            obj = g / scale - 10.0 * penalty / lvl
+            (grad,) = torch.autograd.grad(obj.sum(), x)
+            x = torch.minimum(torch.maximum(x.detach() + step * torch.sign(grad), lo), hi)
+            step = 0.7 * step
+        return self.check(x)
+
+
+def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: BaBSettings = BaBSettings()) -> BaBResult:
+    """Prove or refute g < 0 on {x in prop.domain : rho0 <= level(x) <= rho} (module docstring)."""
+    t0 = perf_counter()
+    gen = torch.Generator().manual_seed(settings.seed)
+    dom = prop.domain
+    dlo, dhi = dom.lo.reshape(-1), dom.hi.reshape(-1)
+    scale = dhi - dlo
+    search = _Search(prop, rho, rho0, gen)
+
+    def result(status: str, hit=None, n=0, undecided=None) -> BaBResult:
+        und = 0.0 if undecided is None else _volume(undecided.lo, undecided.hi, scale)
+        return BaBResult(
+            status=status,
+            counterexample=None if hit is None else hit[0],
+            counterexample_g=None if hit is None else hit[1],
+            n_boxes=n,
+            undecided_fraction=und,
+            proven_fraction=proven_vol,
+            wall_time=perf_counter() - t0,
+            margin=settings.margin,
+            method=settings.method,
+            rho=rho,
+            rho0=rho0,
+            undecided=undecided,
+        )
+
+    proven_vol = 0.0
+    # falsify first: a false claim should fail fast
+    x0 = dlo + scale * torch.rand(settings.n_samples, dlo.numel(), generator=gen, dtype=DTYPE)
+    hit = search.check(x0)
+    if hit is None and settings.attack_steps > 0:
+        n = min(settings.attack_boxes, settings.n_samples)
+        hit = search.ascend(dlo.expand(n, -1), dhi.expand(n, -1), 2 * settings.attack_steps)
+    if hit is not None:
+        return result("falsified", hit)
+
+    lo_stack, hi_stack = dlo.unsqueeze(0), dhi.unsqueeze(0)
+    stuck_lo, stuck_hi = [], []
+    n_boxes = 0
+    while lo_stack.shape[0] > 0:
+        if n_boxes >= settings.max_boxes or perf_counter() - t0 > settings.time_limit:
+            break
+        b = min(settings.batch_size, lo_stack.shape[0])
+        lo, hi = lo_stack[-b:], hi_stack[-b:]
+        lo_stack, hi_stack = lo_stack[:-b], hi_stack[:-b]
+        n_boxes += b
+        level, g = prop.bounds(Interval(lo, hi), settings.method)
+        # written as positive comparisons: a NaN bound never discards or proves a box
+        outside = (level.lo > rho) | (level.hi < rho0)
+        proven = ~outside & (g.hi < -settings.margin)
+        open_ = ~(outside | proven)
+        proven_vol += _volume(lo[proven], hi[proven], scale)
+        lo, hi, g_hi = lo[open_], hi[open_], g.hi[open_]
+        if lo.shape[0] == 0:
+            continue
+        hit = search.check(0.5 * lo + 0.5 * hi)
+        if hit is None and settings.attack_steps > 0:
+            worst = torch.argsort(torch.nan_to_num(g_hi, nan=math.inf), descending=True)[: settings.attack_boxes]
+            hit = search.ascend(lo[worst], hi[worst], settings.attack_steps)
+        if hit is not None:
+            und = Interval(torch.cat([lo_stack, lo]), torch.cat([hi_stack, hi]))
+            return result("falsified", hit, n_boxes, und)
+        # bisect the widest side (relative to the domain)
+        rel = (hi - lo) / scale
+        small = rel.amax(-1) < settings.min_width
+        if bool(small.any()):
+            stuck_lo.append(lo[small])
+            stuck_hi.append(hi[small])
+            lo, hi, rel = lo[~small], hi[~small], rel[~small]
+        d = rel.argmax(-1, keepdim=True)
+        a, z = lo.gather(-1, d), hi.gather(-1, d)
+        m = (0.5 * a + 0.5 * z).clamp(a, z)
+        stuck = ((m <= a) | (m >= z)).squeeze(-1)  # no float strictly between: cannot split
+        if bool(stuck.any()):
+            stuck_lo.append(lo[stuck])
+            stuck_hi.append(hi[stuck])
+            lo, hi, d, m = lo[~stuck], hi[~stuck], d[~stuck], m[~stuck]
+        left_hi = hi.scatter(-1, d, m)
+        right_lo = lo.scatter(-1, d, m)
+        lo_stack = torch.cat([lo_stack, lo, right_lo])
+        hi_stack = torch.cat([hi_stack, left_hi, hi])
+
+    und_lo = torch.cat([lo_stack, *stuck_lo]) if stuck_lo else lo_stack
+    und_hi = torch.cat([hi_stack, *stuck_hi]) if stuck_hi else hi_stack
+    if und_lo.shape[0] == 0:
+        return result("verified", None, n_boxes, None)
+    return result("undecided", None, n_boxes, Interval(und_lo, und_hi))
+
+
+def verify_decrease(
+    system,
+    V,
+    pi,
+    xi: Any,
+    rho: float,
+    rho0: float = 0.0,
+    kappa: float = 0.0,
+    time: str = "continuous",
+    domain: Any = None,
+    settings: BaBSettings = BaBSettings(),
+) -> BaBResult:
+    """Prove or refute the decrease of V on {rho0 <= V <= rho} for the closed loop u = sat(pi(x))."""
+    prop = Decrease(system, V, pi, xi, kappa=kappa, time=time, domain=domain)
+    return branch_and_bound(prop, rho, rho0, settings)

@@ -1,0 +1,74 @@
+"""Sound bounds of networks over boxes: V, pi, D, grad V, and any module BoundGraph can trace.
+
+``method="interval"`` is the natural interval extension; ``method="mean_value"`` intersects it
+with the centred form F(c) + J(X)(X - c) from forward-mode interval AD (:mod:`certify.jets`).
+Boxes are :class:`~certify.intervals.Interval` objects of shape (B..., n): thousands of boxes in one
+call. Modules may be given as ``nn.Module`` (traced on each call) or as a prebuilt
+:class:`~certify.graph.BoundGraph` (traced once; use this in loops).
+"""
+
+from __future__ import annotations
+
+
+import torch
+from torch import nn
+
+from certify.graph import BoundGraph
+from certify.intervals import Interval
+from certify.jets import Jet, NotSmooth, mean_value
+
+METHODS = ("interval", "mean_value")
+
+
+def graph(module: nn.Module | BoundGraph) -> BoundGraph:
+    """The traced form of a module (idempotent)."""
+    return module if isinstance(module, BoundGraph) else BoundGraph(module)
+
+
+def check_method(method: str) -> None:
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+
+
+def interval_bounds(module: nn.Module | BoundGraph, *boxes: Interval) -> Interval:
+    """Natural interval extension: an enclosure of {module(x...) : x in boxes}."""
+    return graph(module)(*boxes)
+
+
+def jet_bounds(module: nn.Module | BoundGraph, *boxes: Interval, order: int = 1) -> Jet:
+    """Value and derivatives (w.r.t. the concatenated inputs) enclosed over the boxes."""
+    return graph(module)(*Jet.seed(list(boxes), order))
+
+
+def bounds(module: nn.Module | BoundGraph, *boxes: Interval, method: str = "mean_value") -> Interval:
+    """Enclosure of module(boxes): interval, or interval intersected with the mean-value form."""
+    check_method(method)
+    g = graph(module)
+    if method == "interval":
+        return g(*boxes)
+    F = g(*Jet.seed(list(boxes), 1))
+    centres = [b.mid for b in boxes]
+    F_c = g(*[Interval.point(c) for c in centres])
+    return mean_value(F, F_c, Interval.cat(list(boxes), -1), torch.cat(centres, -1))
+
+
+def grad_bounds(V: nn.Module | BoundGraph, box: Interval, method: str = "interval") -> Interval:
+    """Enclosure of grad V(x) over x in box, shape (B..., n) for scalar V (B...,).
+
+    "mean_value" intersects with grad V(c) + H(X)(X - c) (second-order Jets); where V is not
+    twice differentiable on a box (a kink inside) it falls back to the interval form.
+    """
+    check_method(method)
+    g = graph(V)
+    if method == "interval":
+        return g(Jet.seed(box, 1)).grad
+    try:
+        J2 = g(Jet.seed(box, 2))
+    except NotSmooth:
+        return g(Jet.seed(box, 1)).grad
+    c = box.mid
+    grad_c = g(Jet.seed(Interval.point(c), 1)).grad
+    return mean_value(Jet(J2.grad, J2.hess), grad_c, box, c)
+
+
+__all__ = ["graph", "interval_bounds", "jet_bounds", "bounds", "grad_bounds", "METHODS"]

@@ -1,0 +1,199 @@
+"""The properties branch-and-bound proves: a claim g(x) < 0 on a region {rho0 <= level(x) <= rho}.
+
+A property exposes ``domain`` (a box), ``bounds(box, method) -> (level, g)`` (sound enclosures
+over each box) and ``evaluate(x) -> (level, g)`` (plain float64 torch, differentiable, used to
+find and to check counterexamples).
+
+:class:`Decrease` is the Lyapunov decrease condition along the saturated closed loop
+u = sat(pi(x)), level = V:
+
+- continuous time: g(x) = Vdot(x) + kappa V(x),  Vdot = grad V(x) . f(x, u; xi);
+- discrete time (explicit Euler, x+ = x + dt f(x, u; xi)):
+  g(x) = max(V(x+) - V(x) + kappa V(x), e(x+)),  e(y) = max_i max(y_i - hi_i, lo_i - y_i),
+  so g < 0 also says that x+ stays inside the domain.
+
+:class:`Positivity` is V(x) > 0 away from the origin: level = |x|_inf, g = -V(x).
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import torch
+from torch import nn
+
+from certify.bounds import check_method, graph
+from certify.intervals import DTYPE, Interval, as_box
+from certify.jets import Jet, NotSmooth, mean_value, outer_self
+from systems import System
+
+TIMES = ("continuous", "discrete")
+
+
+def _amax(iv: Interval) -> Interval:
+    """max over the last dimension (exact)."""
+    return Interval(iv.lo.amax(-1), iv.hi.amax(-1))
+
+
+def _excursion(xp: Interval, domain: Interval) -> Interval:
+    """e(x+) = max_i max(x+_i - hi_i, lo_i - x+_i): <= 0 iff x+ is inside the domain."""
+    return _amax((xp - domain.hi).maximum(domain.lo - xp))
+
+
+def _float64(module: nn.Module) -> nn.Module:
+    m = copy.deepcopy(module).to(DTYPE)
+    m.requires_grad_(False)
+    return m
+
+
+class Decrease:
+    """V decreases along x' = f(x, sat(pi(x)); xi) at rate kappa (continuous or discrete time).
+
+    ``xi`` is a parameter vector (tensor) or an Interval of parameters (then the claim holds for
+    every xi in it; counterexamples are checked at its midpoint). ``domain`` defaults to the
+    system's state box.
+    """
+
+    def __init__(
+        self,
+        system: System,
+        V: nn.Module,
+        pi: nn.Module,
+        xi: Any,
+        kappa: float = 0.0,
+        time: str = "continuous",
+        dt: float | None = None,
+        domain: tuple[torch.Tensor, torch.Tensor] | Interval | None = None,
+    ):
+        if time not in TIMES:
+            raise ValueError(f"time must be one of {TIMES}, got {time!r}")
+        if kappa < 0:
+            raise ValueError("kappa must be >= 0")
+        self.system, self.kappa, self.time = system, float(kappa), time
+        self.dt = float(system.dt if dt is None else dt)
+        self.xi = xi if isinstance(xi, Interval) else torch.as_tensor(xi, dtype=DTYPE)
+        dom = domain if domain is not None else system.box
+        self.domain = dom if isinstance(dom, Interval) else as_box(*dom)
+        self.V, self.pi = graph(V), graph(pi)
+        self.V64, self.pi64 = _float64(V), _float64(pi)
+        self.u_low, self.u_high = system.u_low.to(DTYPE), system.u_high.to(DTYPE)
+
+    @property
+    def n_x(self) -> int:
+        return self.system.n_x
+
+    # ---- the closed loop on bound objects ------------------------------------------------------
+    def _f(self, x: Any) -> Any:
+        u = self.pi(x).clamp(self.u_low, self.u_high)
+        return self.system.f(x, u, self.xi)
+
+    def bounds(self, box: Interval, method: str = "mean_value") -> tuple[Interval, Interval]:
+        """Enclosures (V(X), g(X)) for a batch of boxes X (B, n)."""
+        check_method(method)
+        if self.time == "continuous":
+            return self._continuous(box, method)
+        return self._discrete(box, method)
+
+    def _continuous(self, X: Interval, method: str) -> tuple[Interval, Interval]:
+        k = self.kappa
+        if method == "mean_value":
+            try:
+                V2 = self.V(Jet.seed(X, 2))
+            except NotSmooth:  # grad V has a kink in some box: plain intervals for this batch
+                V2 = None
+            if V2 is not None:
+                fj = self._f(Jet.seed(X, 1))
+                V1 = Jet(V2.val, V2.grad)
+                Fj = (Jet(V2.grad, V2.hess) * fj).sum(-1) + k * V1
+                c = X.mid
+                C = Interval.point(c)
+                Vc = self.V(Jet.seed(C, 1))
+                Fc = (Vc.grad * self._f(C)).sum(-1) + k * Vc.val
+                return mean_value(V1, Vc.val, X, c), mean_value(Fj, Fc, X, c)
+        Vj = self.V(Jet.seed(X, 1))
+        F = (Vj.grad * self._f(X)).sum(-1) + k * Vj.val
+        return Vj.val, F
+
+    def _discrete(self, X: Interval, method: str) -> tuple[Interval, Interval]:
+        k, dt = self.kappa, self.dt
+        if method == "interval":
+            V = self.V(X)
+            Xp = X + dt * self._f(X)
+            F = self.V(Xp) - (1.0 - k) * V
+            return V, F.maximum(_excursion(Xp, self.domain))
+        xj = Jet.seed(X, 1)
+        fj = self._f(xj)
+        xpj = xj + dt * fj
+        Vj = self.V(xj)
+        Fj = self.V(xpj) - (1.0 - k) * Vj
+        c = X.mid
+        C = Interval.point(c)
+        fc = self._f(C)
+        Cp = C + dt * fc
+        Vc = self.V(C)
+        F = mean_value(Fj, self.V(Cp) - (1.0 - k) * Vc, X, c)
+        Xp = mean_value(xpj, Cp, X, c)
+        F = F.intersect(self._taylor(X, Xp, fj, fc, C, c))
+        return mean_value(Vj, Vc, X, c), F.maximum(_excursion(Xp, self.domain))
+
+    def _taylor(self, X, Xp, fj, fc, C, c) -> Interval:
+        """F(x) in [dt grad V(x) . f(x) + kappa V(x)] + dt^2/2 f(x)^T H(xi) f(x), xi in hull(X, X+).
+
+        The bracket is enclosed by its mean-value form; the remainder (Taylor with Lagrange
+        remainder along the segment x -> x+, inside the convex hull box) is O(dt^2), which is why
+        this beats differencing V(x+) - V(x) directly. Unbounded where V is not twice smooth.
+        """
+        k, dt = self.kappa, self.dt
+        try:
+            V2 = self.V(Jet.seed(X, 2))
+            H = self.V(Jet.seed(Interval.hull(X, Xp), 2)).hess
+        except NotSmooth:
+            inf = torch.full(X.shape[:-1], torch.inf, dtype=DTYPE)
+            return Interval(-inf, inf)
+        Gj = dt * (Jet(V2.grad, V2.hess) * fj).sum(-1) + k * Jet(V2.val, V2.grad)
+        Vc = self.V(Jet.seed(C, 1))
+        Gc = dt * (Vc.grad * fc).sum(-1) + k * Vc.val
+        R = (0.5 * dt * dt) * (outer_self(fj.val) * H).sum((-2, -1))
+        return mean_value(Gj, Gc, X, c) + R
+
+    # ---- plain evaluation ----------------------------------------------------------------------
+    def evaluate(self, x: torch.Tensor, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """(V(x), g(x)) in float64 torch; differentiable in x when create_graph."""
+        x = x.to(DTYPE)
+        xi = self.xi.mid if isinstance(self.xi, Interval) else self.xi
+        if self.time == "continuous":
+            with torch.enable_grad():
+                xg = x if x.requires_grad else x.detach().requires_grad_(True)
+                V = self.V64(xg)
+                (gV,) = torch.autograd.grad(V.sum(), xg, create_graph=create_graph)
+            u = self.system.saturate(self.pi64(x))
+            F = (gV * self.system.f(x, u, xi)).sum(-1) + self.kappa * (V if create_graph else V.detach())
+            return V if create_graph else V.detach(), F if create_graph else F.detach()
+        u = self.system.saturate(self.pi64(x))
+        xp = x + self.dt * self.system.f(x, u, xi)
+        V = self.V64(x)
+        F = self.V64(xp) - V + self.kappa * V
+        e = torch.maximum(xp - self.domain.hi, self.domain.lo - xp).amax(-1)
+        return V, torch.maximum(F, e)
+
+
+class Positivity:
+    """V(x) > 0 for x in the domain with |x|_inf >= rho0 (level = |x|_inf, g = -V)."""
+
+    def __init__(self, V: nn.Module, domain: tuple[torch.Tensor, torch.Tensor] | Interval):
+        self.domain = domain if isinstance(domain, Interval) else as_box(*domain)
+        self.V, self.V64 = graph(V), _float64(V)
+
+    @property
+    def n_x(self) -> int:
+        return self.domain.shape[-1]
+
+    def bounds(self, box: Interval, method: str = "mean_value") -> tuple[Interval, Interval]:
+        from certify.bounds import bounds as _bounds
+
+        return _amax(box.abs()), -_bounds(self.V, box, method=method)
+
+    def evaluate(self, x: torch.Tensor, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        x = x.to(DTYPE)
+        return x.abs().amax(-1), -self.V64(x)

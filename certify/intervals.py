@@ -1,0 +1,444 @@
+"""Batched interval arithmetic in float64 with outward rounding: ``Interval(lo, hi)``.
+
+An ``Interval`` is a box ``[lo, hi]`` per element of two float64 tensors of any (equal,
+broadcastable) shape; every operation returns an enclosure of the exact real-valued image of
+its operands. Python floats and plain tensors mix in as exact point values.
+
+Rounding (why results are sound although torch rounds to nearest):
+- ``+ - * /`` and ``sqrt`` are correctly rounded by IEEE 754 (error <= 1/2 ulp), so moving each
+  bound one ulp outward with ``torch.nextafter`` encloses the exact result;
+- ``sin cos tan tanh exp sigmoid`` come from libm/SLEEF, accurate to a few ulps but not correctly
+  rounded, so their bounds move outward by a relative ``2**-44`` (about 256 ulps) plus an
+  absolute ``2**-1000`` and are then clipped to the function's exact range;
+- reductions (``sum``, ``linear``/``matmul``) may add in any order: the classical bound
+  ``|fl(sum a_i) - sum a_i| <= gamma_n sum |a_i|``, ``gamma_n = n u / (1 - n u)``, is applied with
+  ``gamma = (n + 2) 2**-52`` (twice ``n u``, covering the ``1/(1 - n u)`` factors);
+- underflow (subnormal results) is covered by the one-ulp moves and an absolute ``2**-1000``
+  in reductions. torch's default (no flush-to-zero) is assumed.
+
+Division by an interval containing 0 raises :class:`IntervalError` (no unbounded results exist
+in this module, so no ``inf - inf`` can ever appear). Square roots of intervals reaching below 0
+return the image of the non-negative part (the only part where the network is defined).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import torch
+
+DTYPE = torch.float64
+_INF = math.inf
+#: Relative and absolute outward margin for the elementary functions (not correctly rounded).
+FUNC_REL = 2.0**-44
+FUNC_ABS = 2.0**-1000
+_TINY = 2.0**-1000
+
+
+class IntervalError(ArithmeticError):
+    """An operation whose result is not a bounded interval (division by 0, tan across a pole)."""
+
+
+def _t(v: Any) -> torch.Tensor:
+    return torch.as_tensor(v, dtype=DTYPE)
+
+
+def down(a: torch.Tensor) -> torch.Tensor:
+    """The next float below a (encloses a correctly rounded result from below)."""
+    return torch.nextafter(a, torch.full_like(a, -_INF))
+
+
+def up(a: torch.Tensor) -> torch.Tensor:
+    """The next float above a."""
+    return torch.nextafter(a, torch.full_like(a, _INF))
+
+
+def _func_out(lo: torch.Tensor, hi: torch.Tensor, lo_range: float, hi_range: float):
+    """Widen libm results outward and clip to the function's exact range [lo_range, hi_range]."""
+    lo = lo - lo.abs() * FUNC_REL - FUNC_ABS
+    hi = hi + hi.abs() * FUNC_REL + FUNC_ABS
+    return lo.clamp(min=lo_range), hi.clamp(max=hi_range)
+
+
+def gamma(n: int) -> float:
+    """Relative error bound of an n-term float64 sum in any order, doubled for safety."""
+    return (n + 2) * 2.0**-52
+
+
+class Interval:
+    """Elementwise intervals [lo, hi] (float64 tensors of one shape)."""
+
+    __slots__ = ("lo", "hi")
+    __array_ufunc__ = None  # numpy scalars defer to our reflected operators
+
+    def __init__(self, lo: Any, hi: Any | None = None, check: bool = False):
+        lo = _t(lo)
+        hi = lo if hi is None else _t(hi)
+        if lo.shape != hi.shape:
+            lo, hi = torch.broadcast_tensors(lo, hi)
+        if check and not bool((lo <= hi).all()):
+            raise ValueError("Interval needs lo <= hi everywhere (and no NaN)")
+        self.lo, self.hi = lo, hi
+
+    # ---- construction and structure ----------------------------------------------------------
+    @staticmethod
+    def point(v: Any) -> "Interval":
+        """The degenerate interval [v, v] (exact)."""
+        v = _t(v)
+        return Interval(v, v)
+
+    @staticmethod
+    def lift(v: Any) -> "Interval":
+        return v if isinstance(v, Interval) else Interval.point(v)
+
+    @staticmethod
+    def hull(a: "Interval", b: "Interval") -> "Interval":
+        return Interval(torch.minimum(a.lo, b.lo), torch.maximum(a.hi, b.hi))
+
+    @property
+    def shape(self) -> torch.Size:
+        return self.lo.shape
+
+    @property
+    def ndim(self) -> int:
+        return self.lo.dim()
+
+    def dim(self) -> int:
+        return self.lo.dim()
+
+    @property
+    def mid(self) -> torch.Tensor:
+        """A float inside the interval (the rounded midpoint, exactly representable)."""
+        return (0.5 * self.lo + 0.5 * self.hi).clamp(self.lo, self.hi)
+
+    @property
+    def width(self) -> torch.Tensor:
+        return self.hi - self.lo
+
+    def contains(self, x: torch.Tensor) -> torch.Tensor:
+        return (self.lo <= x) & (x <= self.hi)
+
+    def intersect(self, other: "Interval") -> "Interval":
+        """Both are enclosures of the same set, so their intersection is one too."""
+        return Interval(torch.maximum(self.lo, other.lo), torch.minimum(self.hi, other.hi))
+
+    def __getitem__(self, idx) -> "Interval":
+        return Interval(self.lo[idx], self.hi[idx])
+
+    def squeeze(self, dim: int) -> "Interval":
+        return Interval(self.lo.squeeze(dim), self.hi.squeeze(dim))
+
+    def unsqueeze(self, dim: int) -> "Interval":
+        return Interval(self.lo.unsqueeze(dim), self.hi.unsqueeze(dim))
+
+    def reshape(self, *shape) -> "Interval":
+        return Interval(self.lo.reshape(*shape), self.hi.reshape(*shape))
+
+    def expand(self, *shape) -> "Interval":
+        return Interval(self.lo.expand(*shape), self.hi.expand(*shape))
+
+    def transpose(self, a: int, b: int) -> "Interval":
+        return Interval(self.lo.transpose(a, b), self.hi.transpose(a, b))
+
+    def movedim(self, a: int, b: int) -> "Interval":
+        return Interval(self.lo.movedim(a, b), self.hi.movedim(a, b))
+
+    def unbind(self, dim: int = -1) -> list["Interval"]:
+        return [Interval(a, b) for a, b in zip(self.lo.unbind(dim), self.hi.unbind(dim))]
+
+    @staticmethod
+    def cat(parts: Sequence[Any], dim: int = -1) -> "Interval":
+        parts = [Interval.lift(p) for p in parts]
+        return Interval(torch.cat([p.lo for p in parts], dim), torch.cat([p.hi for p in parts], dim))
+
+    @staticmethod
+    def stack(parts: Sequence[Any], dim: int = -1) -> "Interval":
+        parts = [Interval.lift(p) for p in parts]
+        los = torch.broadcast_tensors(*[p.lo for p in parts])
+        his = torch.broadcast_tensors(*[p.hi for p in parts])
+        return Interval(torch.stack(los, dim), torch.stack(his, dim))
+
+    def __repr__(self) -> str:
+        return f"Interval(lo={self.lo}, hi={self.hi})"
+
+    # ---- arithmetic ----------------------------------------------------------------------------
+    @staticmethod
+    def _other(o: Any) -> "Interval | None":
+        if isinstance(o, Interval):
+            return o
+        if isinstance(o, (int, float, torch.Tensor)):
+            return Interval.point(o)
+        return None
+
+    def __neg__(self) -> "Interval":
+        return Interval(-self.hi, -self.lo)
+
+    def __pos__(self) -> "Interval":
+        return self
+
+    def __add__(self, o: Any) -> "Interval":
+        o = self._other(o)
+        if o is None:
+            return NotImplemented
+        return Interval(down(self.lo + o.lo), up(self.hi + o.hi))
+
+    __radd__ = __add__
+
+    def __sub__(self, o: Any) -> "Interval":
+        o = self._other(o)
+        if o is None:
+            return NotImplemented
+        return Interval(down(self.lo - o.hi), up(self.hi - o.lo))
+
+    def __rsub__(self, o: Any) -> "Interval":
+        o = self._other(o)
+        if o is None:
+            return NotImplemented
+        return o - self
+
+    def __mul__(self, o: Any) -> "Interval":
+        if o is self:  # the same variable twice: x * x is a square, >= 0
+            return self.square()
+        o = self._other(o)
+        if o is None:
+            return NotImplemented
+        p = torch.stack(torch.broadcast_tensors(self.lo * o.lo, self.lo * o.hi, self.hi * o.lo, self.hi * o.hi))
+        return Interval(down(p.amin(0)), up(p.amax(0)))
+
+    __rmul__ = __mul__
+
+    def reciprocal(self) -> "Interval":
+        """1 / X for X excluding 0; IntervalError otherwise."""
+        if not bool(((self.lo > 0) | (self.hi < 0)).all()):
+            raise IntervalError("division by an interval that contains 0")
+        return Interval(down(1.0 / self.hi), up(1.0 / self.lo))
+
+    def __truediv__(self, o: Any) -> "Interval":
+        o = self._other(o)
+        if o is None:
+            return NotImplemented
+        return self * o.reciprocal()
+
+    def __rtruediv__(self, o: Any) -> "Interval":
+        o = self._other(o)
+        if o is None:
+            return NotImplemented
+        return o * self.reciprocal()
+
+    def square(self) -> "Interval":
+        """X^2: [min |x|^2, max |x|^2], 0 when X contains 0."""
+        mag_lo = torch.where((self.lo > 0) | (self.hi < 0), torch.minimum(self.lo.abs(), self.hi.abs()), 0.0)
+        mag_hi = torch.maximum(self.lo.abs(), self.hi.abs())
+        return Interval(down(mag_lo * mag_lo).clamp(min=0.0), up(mag_hi * mag_hi))
+
+    def __pow__(self, k: Any) -> "Interval":
+        """X^k for a non-negative integer k (by repeated outward-rounded multiplication)."""
+        if isinstance(k, torch.Tensor) and k.numel() == 1:
+            k = k.item()
+        if not (isinstance(k, int) or (isinstance(k, float) and k.is_integer())) or k < 0:
+            raise IntervalError(f"only non-negative integer powers are supported, got {k!r}")
+        k = int(k)
+        if k == 0:
+            return Interval.point(torch.ones_like(self.lo))
+        if k % 2 == 0:
+            s = self.square()
+            return s._pow_nonneg(k // 2)
+        # odd powers are increasing: x^k = -|x|^k below 0
+        lo = torch.where(self.lo < 0, -_pow_up(self.lo.abs(), k), _pow_down(self.lo.clamp(min=0.0), k))
+        hi = torch.where(self.hi < 0, -_pow_down(self.hi.abs(), k), _pow_up(self.hi.clamp(min=0.0), k))
+        return Interval(lo, hi)
+
+    def _pow_nonneg(self, k: int) -> "Interval":
+        return Interval(_pow_down(self.lo.clamp(min=0.0), k), _pow_up(self.hi, k))
+
+    # ---- piecewise-linear functions (exact: no rounding) ---------------------------------------
+    def relu(self) -> "Interval":
+        return Interval(self.lo.clamp(min=0.0), self.hi.clamp(min=0.0))
+
+    def leaky_relu(self, slope: float = 0.01) -> "Interval":
+        """x for x >= 0, slope x below; the image holds 0 when X straddles 0 (any slope sign)."""
+        a = self._leaky_point(self.lo, slope)
+        b = self._leaky_point(self.hi, slope)
+        straddle = (self.lo < 0) & (self.hi > 0)
+        lo = torch.minimum(a.lo, b.lo)
+        hi = torch.maximum(a.hi, b.hi)
+        return Interval(torch.where(straddle, lo.clamp(max=0.0), lo), torch.where(straddle, hi.clamp(min=0.0), hi))
+
+    @staticmethod
+    def _leaky_point(v: torch.Tensor, slope: float) -> "Interval":
+        s = v * slope
+        return Interval(torch.where(v < 0, down(s), v), torch.where(v < 0, up(s), v))
+
+    def abs(self) -> "Interval":
+        lo = torch.where(self.lo > 0, self.lo, torch.where(self.hi < 0, -self.hi, 0.0))
+        return Interval(lo, torch.maximum(self.lo.abs(), self.hi.abs()))
+
+    def __abs__(self) -> "Interval":
+        return self.abs()
+
+    def clamp(self, min: Any = None, max: Any = None) -> "Interval":
+        """clamp(X, a, b) with constant (point) bounds; monotone and exact."""
+        lo, hi = self.lo, self.hi
+        if min is not None:
+            m = _const(min)
+            lo, hi = torch.maximum(lo, m), torch.maximum(hi, m)
+        if max is not None:
+            m = _const(max)
+            lo, hi = torch.minimum(lo, m), torch.minimum(hi, m)
+        return Interval(lo, hi)
+
+    clip = clamp
+
+    def maximum(self, o: Any) -> "Interval":
+        o = Interval.lift(o)
+        return Interval(torch.maximum(self.lo, o.lo), torch.maximum(self.hi, o.hi))
+
+    def minimum(self, o: Any) -> "Interval":
+        o = Interval.lift(o)
+        return Interval(torch.minimum(self.lo, o.lo), torch.minimum(self.hi, o.hi))
+
+    # ---- monotone elementary functions ---------------------------------------------------------
+    def tanh(self) -> "Interval":
+        return Interval(*_func_out(torch.tanh(self.lo), torch.tanh(self.hi), -1.0, 1.0))
+
+    def sigmoid(self) -> "Interval":
+        return Interval(*_func_out(torch.sigmoid(self.lo), torch.sigmoid(self.hi), 0.0, 1.0))
+
+    def exp(self) -> "Interval":
+        return Interval(*_func_out(torch.exp(self.lo), torch.exp(self.hi), 0.0, _INF))
+
+    def sqrt(self) -> "Interval":
+        """sqrt on the part of X in [0, inf) (IntervalError if X lies below 0)."""
+        if bool((self.hi < 0).any()):
+            raise IntervalError("sqrt of an interval below 0")
+        lo = down(torch.sqrt(self.lo.clamp(min=0.0))).clamp(min=0.0)
+        return Interval(lo, up(torch.sqrt(self.hi)))
+
+    # ---- periodic functions --------------------------------------------------------------------
+    def sin(self) -> "Interval":
+        """sin X: endpoint values, raised to 1 (lowered to -1) where X holds pi/2 (-pi/2) + 2 k pi."""
+        return self._periodic(torch.sin, max_phase=0.5 * math.pi, min_phase=-0.5 * math.pi)
+
+    def cos(self) -> "Interval":
+        """cos X: endpoint values, raised to 1 (lowered to -1) where X holds 2 k pi (pi + 2 k pi)."""
+        return self._periodic(torch.cos, max_phase=0.0, min_phase=math.pi)
+
+    def _periodic(self, fn, max_phase: float, min_phase: float) -> "Interval":
+        a, b = fn(self.lo), fn(self.hi)
+        lo, hi = _func_out(torch.minimum(a, b), torch.maximum(a, b), -1.0, 1.0)
+        hi = torch.where(_holds_phase(self.lo, self.hi, max_phase), 1.0, hi)
+        lo = torch.where(_holds_phase(self.lo, self.hi, min_phase), -1.0, lo)
+        return Interval(lo, hi)
+
+    def tan(self) -> "Interval":
+        """tan X for X strictly inside one branch (-pi/2, pi/2) + k pi; IntervalError otherwise."""
+        k = torch.round(self.mid / math.pi)
+        # 1e-9 of slack keeps the test conservative despite the rounding of k pi and pi/2
+        slack = 1e-9 * (1.0 + self.lo.abs().maximum(self.hi.abs()))
+        inside = (self.lo - k * math.pi > -0.5 * math.pi + slack) & (self.hi - k * math.pi < 0.5 * math.pi - slack)
+        if not bool(inside.all()):
+            raise IntervalError("tan of an interval that reaches a pole pi/2 + k pi")
+        return Interval(*_func_out(torch.tan(self.lo), torch.tan(self.hi), -_INF, _INF))
+
+    # ---- reductions and linear maps ------------------------------------------------------------
+    def sum(self, dim: Any = None, keepdim: bool = False) -> "Interval":
+        """sum over dim, each bound pushed out by gamma_n sum |bound| (any summation order)."""
+        if dim is None:
+            dims = tuple(range(self.ndim))
+        elif isinstance(dim, (tuple, list)):
+            dims = tuple(dim)
+        else:
+            dims = (dim,)
+        n = 1
+        for d in dims:
+            n *= self.shape[d]
+        g = 2.0 * gamma(n)
+        lo = self.lo.sum(dims, keepdim=keepdim)
+        hi = self.hi.sum(dims, keepdim=keepdim)
+        lo = down(lo - g * self.lo.abs().sum(dims, keepdim=keepdim) - _TINY)
+        hi = up(hi + g * self.hi.abs().sum(dims, keepdim=keepdim) + _TINY)
+        return Interval(lo, hi)
+
+    def linear(self, W: torch.Tensor, b: torch.Tensor | None = None) -> "Interval":
+        """X W^T + b for constant W (m, k), b (m,), in centre-radius form.
+
+        With X inside [c - r, c + r]: y = W c + b +- (|W| r + gamma (|W| |c| + |b|)), the second
+        term bounding the rounding of the computed W c + b; the radius is itself rounded up.
+        """
+        W = _t(W)
+        c = self.mid
+        r = up(torch.maximum(self.hi - c, c - self.lo))
+        k = W.shape[-1]
+        g = gamma(k + 1)
+        Wa = W.abs()
+        yc = c @ W.T
+        q = up(r + g * c.abs())
+        if b is not None:
+            b = _t(b)
+            yc = yc + b
+            R = q @ Wa.T + g * b.abs()
+        else:
+            R = q @ Wa.T
+        R = up(R * (1.0 + 2.0 * g) + (k + 1) * _TINY)
+        return Interval(down(yc - R), up(yc + R))
+
+    def matmul(self, M: torch.Tensor) -> "Interval":
+        """X @ M for a constant matrix M (k, m)."""
+        M = _t(M)
+        if M.dim() == 1:
+            return self.linear(M.unsqueeze(0)).squeeze(-1)
+        return self.linear(M.T)
+
+    def __matmul__(self, M: Any) -> "Interval":
+        if isinstance(M, Interval):
+            return (self.unsqueeze(-1) * M).sum(-2)
+        if isinstance(M, torch.Tensor):
+            return self.matmul(M)
+        return NotImplemented
+
+
+def _const(v: Any) -> torch.Tensor:
+    if isinstance(v, Interval):
+        if not bool((v.lo == v.hi).all()):
+            raise IntervalError("clamp bounds must be constants, not intervals")
+        return v.lo
+    return _t(v)
+
+
+def _pow_up(a: torch.Tensor, k: int) -> torch.Tensor:
+    """An upper bound on a^k for a >= 0."""
+    r = a
+    for _ in range(k - 1):
+        r = up(r * a)
+    return r
+
+
+def _pow_down(a: torch.Tensor, k: int) -> torch.Tensor:
+    """A lower bound on a^k for a >= 0 (never below 0)."""
+    r = a
+    for _ in range(k - 1):
+        r = down(r * a).clamp(min=0.0)
+    return r
+
+
+def _holds_phase(lo: torch.Tensor, hi: torch.Tensor, phase: float) -> torch.Tensor:
+    """Whether [lo, hi] may contain phase + 2 k pi for an integer k (errs towards True).
+
+    The number of periods is computed in floats with relative error far below the 1e-9 slack
+    for |x| < 1e6; beyond that (or for intervals wider than 2 pi) the answer is True.
+    """
+    two_pi = 2.0 * math.pi
+    slack = 1e-9
+    k_hi = torch.floor((hi - phase) / two_pi + slack)
+    k_lo = torch.ceil((lo - phase) / two_pi - slack)
+    huge = (lo.abs() > 1e6) | (hi.abs() > 1e6) | (hi - lo >= two_pi)
+    return (k_lo <= k_hi) | huge
+
+
+def as_box(lo: Any, hi: Any) -> Interval:
+    """A box of states from bound tensors, checked (finite, lo <= hi)."""
+    box = Interval(_t(lo), _t(hi), check=True)
+    if not bool(torch.isfinite(box.lo).all() and torch.isfinite(box.hi).all()):
+        raise ValueError("box bounds must be finite")
+    return box

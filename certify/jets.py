@@ -1,0 +1,406 @@
+"""Forward-mode interval automatic differentiation: ``Jet(val, grad, hess)``.
+
+A Jet holds enclosures, over a box X of the n seed inputs, of a value F(X) (``val``, shape S),
+its derivatives dF/dx (``grad``, shape S + (n,)) and optionally its second derivatives
+d2F/dx2 (``hess``, shape S + (n, n)). Each part is an :class:`~certify.intervals.Interval`, so
+the value part is exactly the natural interval extension, and the derivative parts give the
+mean-value (centred) form
+
+    F(X) subset F(c) + J(X) (X - c),        J(X) = grad part over X,
+
+which is why this module exists: for small boxes its width shrinks like |X - c|^2 where plain
+intervals shrink like |X - c| only.
+
+Chain rule on kinks (relu, leaky relu, abs, clamp): the first derivative is the interval hull of
+the one-sided slopes (Clarke's generalised derivative), which keeps the mean-value form sound for
+these Lipschitz functions. A second derivative across a kink does not exist: :class:`NotSmooth`
+is raised, and callers fall back to bounds that need no second derivative.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import torch
+
+from certify.intervals import DTYPE, Interval
+
+
+class NotSmooth(ArithmeticError):
+    """A derivative that does not exist or is unbounded on the box (kink, sqrt at 0)."""
+
+
+def _zeros(shape) -> Interval:
+    return Interval.point(torch.zeros(shape, dtype=DTYPE))
+
+
+def _step(lo_cond: torch.Tensor, hi_cond: torch.Tensor, inside: float, outside: float) -> Interval:
+    """Slope `inside` where lo_cond, `outside` where hi_cond, their hull elsewhere.
+
+    The conditions are strict (the box off the kink), so a box touching the kink gets the hull,
+    which holds any convention for the derivative at the kink itself (torch uses 0 for relu).
+    """
+    a, b = min(inside, outside), max(inside, outside)
+    lo = torch.where(lo_cond, inside, torch.where(hi_cond, outside, a))
+    hi = torch.where(lo_cond, inside, torch.where(hi_cond, outside, b))
+    return Interval(lo.to(DTYPE), hi.to(DTYPE))
+
+
+def outer_self(g: Interval) -> Interval:
+    """g g^T over the last dim, with the diagonal as squares (>= 0)."""
+    p = g.unsqueeze(-1) * g.unsqueeze(-2)
+    sq = g.square()
+    n = g.shape[-1]
+    idx = torch.arange(n)
+    lo, hi = p.lo.clone(), p.hi.clone()
+    lo[..., idx, idx] = sq.lo
+    hi[..., idx, idx] = sq.hi
+    return Interval(lo, hi)
+
+
+def _outer(g: Interval, h: Interval) -> Interval:
+    return g.unsqueeze(-1) * h.unsqueeze(-2)
+
+
+class Jet:
+    """Value and first (optionally second) derivatives, as Intervals, w.r.t. n seed inputs."""
+
+    __slots__ = ("val", "grad", "hess")
+    __array_ufunc__ = None
+
+    def __init__(self, val: Interval, grad: Interval, hess: Interval | None = None):
+        self.val, self.grad, self.hess = val, grad, hess
+
+    # ---- construction ----------------------------------------------------------------------------
+    @staticmethod
+    def seed(boxes: Interval | Sequence[Interval], order: int = 1) -> "Jet | list[Jet]":
+        """Independent inputs: d x_i / d x_j = identity, over the concatenation of all boxes.
+
+        Each box has shape (..., n_k); the derivative dimension is n = sum n_k. A single box gives
+        a single Jet, a list gives a list (e.g. x and u of D(x, u)).
+        """
+        single = isinstance(boxes, Interval)
+        boxes = [boxes] if single else list(boxes)
+        n = sum(b.shape[-1] for b in boxes)
+        jets, offset = [], 0
+        for b in boxes:
+            k = b.shape[-1]
+            eye = torch.zeros(k, n, dtype=DTYPE)
+            eye[:, offset : offset + k] = torch.eye(k, dtype=DTYPE)
+            offset += k
+            grad = Interval.point(eye.expand(*b.shape[:-1], k, n))
+            hess = _zeros((*b.shape, n, n)) if order >= 2 else None
+            jets.append(Jet(b, grad, hess))
+        return jets[0] if single else jets
+
+    @property
+    def n(self) -> int:
+        return self.grad.shape[-1]
+
+    @property
+    def order(self) -> int:
+        return 1 if self.hess is None else 2
+
+    @property
+    def shape(self) -> torch.Size:
+        return self.val.shape
+
+    @property
+    def ndim(self) -> int:
+        return self.val.ndim
+
+    def dim(self) -> int:
+        return self.val.ndim
+
+    def const_like(self, c: Any) -> "Jet":
+        """A constant (zero derivatives) of this Jet's n and order."""
+        c = Interval.lift(c)
+        hess = _zeros((*c.shape, self.n, self.n)) if self.hess is not None else None
+        return Jet(c, _zeros((*c.shape, self.n)), hess)
+
+    def first_order(self) -> "Jet":
+        return Jet(self.val, self.grad)
+
+    def _expand(self, shape: torch.Size) -> "Jet":
+        if self.val.shape == shape:
+            return self
+        n = self.n
+        hess = self.hess.expand(*shape, n, n) if self.hess is not None else None
+        return Jet(self.val.expand(*shape), self.grad.expand(*shape, n), hess)
+
+    # ---- arithmetic --------------------------------------------------------------------------------
+    def __neg__(self) -> "Jet":
+        return Jet(-self.val, -self.grad, -self.hess if self.hess is not None else None)
+
+    def __add__(self, o: Any) -> "Jet":
+        if isinstance(o, Jet):
+            val = self.val + o.val
+            a, b = self._expand(val.shape), o._expand(val.shape)
+            hess = a.hess + b.hess if a.hess is not None and b.hess is not None else None
+            return Jet(val, a.grad + b.grad, hess)
+        if not _is_const(o):
+            return NotImplemented
+        val = self.val + o
+        a = self._expand(val.shape)
+        return Jet(val, a.grad, a.hess)
+
+    __radd__ = __add__
+
+    def __sub__(self, o: Any) -> "Jet":
+        if not (isinstance(o, Jet) or _is_const(o)):
+            return NotImplemented
+        return self + (-o)
+
+    def __rsub__(self, o: Any) -> "Jet":
+        if not _is_const(o):
+            return NotImplemented
+        return (-self) + o
+
+    def __mul__(self, o: Any) -> "Jet":
+        if o is self:
+            return self.square()
+        if isinstance(o, Jet):
+            a, b = self, o
+            val = a.val * b.val
+            grad = a.grad * b.val.unsqueeze(-1) + a.val.unsqueeze(-1) * b.grad
+            hess = None
+            if a.hess is not None and b.hess is not None:
+                hess = (
+                    a.hess * b.val.unsqueeze(-1).unsqueeze(-1)
+                    + a.val.unsqueeze(-1).unsqueeze(-1) * b.hess
+                    + _outer(a.grad, b.grad)
+                    + _outer(b.grad, a.grad)
+                )
+            return Jet(val, grad, hess)
+        if not _is_const(o):
+            return NotImplemented
+        c = Interval.lift(o)
+        hess = self.hess * c.unsqueeze(-1).unsqueeze(-1) if self.hess is not None else None
+        return Jet(self.val * c, self.grad * c.unsqueeze(-1), hess)
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, o: Any) -> "Jet":
+        if isinstance(o, Jet):
+            return self * o.reciprocal()
+        if not _is_const(o):
+            return NotImplemented
+        return self * Interval.lift(o).reciprocal()
+
+    def __rtruediv__(self, o: Any) -> "Jet":
+        if not _is_const(o):
+            return NotImplemented
+        return self.reciprocal() * o
+
+    def __pow__(self, k: Any) -> "Jet":
+        if isinstance(k, torch.Tensor) and k.numel() == 1:
+            k = k.item()
+        if not (isinstance(k, int) or (isinstance(k, float) and k.is_integer())) or k < 0:
+            raise ValueError(f"only non-negative integer powers are supported, got {k!r}")
+        k = int(k)
+        if k == 0:
+            return self.const_like(torch.ones(self.shape, dtype=DTYPE))
+        if k == 1:
+            return self
+        if k == 2:
+            return self.square()
+        v = self.val
+        return self._chain(v**k, lambda: k * v ** (k - 1), lambda: (k * (k - 1)) * v ** (k - 2))
+
+    # ---- chain rule --------------------------------------------------------------------------------
+    def _chain(self, val: Interval, d1, d2) -> "Jet":
+        """phi(x): grad = phi'(x) grad x, hess = phi'(x) hess x + phi''(x) grad x grad x^T.
+
+        d1, d2 are callables returning enclosures of phi', phi'' over the value interval (d2 is
+        only evaluated for second-order Jets, and may raise NotSmooth).
+        """
+        g1 = d1()
+        grad = g1.unsqueeze(-1) * self.grad
+        hess = None
+        if self.hess is not None:
+            g2 = d2()
+            hess = g1.unsqueeze(-1).unsqueeze(-1) * self.hess + g2.unsqueeze(-1).unsqueeze(-1) * outer_self(self.grad)
+        return Jet(val, grad, hess)
+
+    def square(self) -> "Jet":
+        v = self.val
+        return self._chain(v.square(), lambda: 2.0 * v, lambda: Interval.point(torch.full(v.shape, 2.0, dtype=DTYPE)))
+
+    def reciprocal(self) -> "Jet":
+        r = self.val.reciprocal()
+        return self._chain(r, lambda: -r.square(), lambda: 2.0 * r**3)
+
+    def tanh(self) -> "Jet":
+        t = self.val.tanh()
+        d1 = 1.0 - t.square()
+        return self._chain(t, lambda: d1, lambda: -2.0 * t * d1)
+
+    def sigmoid(self) -> "Jet":
+        s = self.val.sigmoid()
+        d1 = s * (1.0 - s)
+        return self._chain(s, lambda: d1, lambda: d1 * (1.0 - 2.0 * s))
+
+    def exp(self) -> "Jet":
+        e = self.val.exp()
+        return self._chain(e, lambda: e, lambda: e)
+
+    def sin(self) -> "Jet":
+        v = self.val
+        s = v.sin()
+        return self._chain(s, lambda: v.cos(), lambda: -s)
+
+    def cos(self) -> "Jet":
+        v = self.val
+        c = v.cos()
+        return self._chain(c, lambda: -v.sin(), lambda: -c)
+
+    def tan(self) -> "Jet":
+        t = self.val.tan()
+        d1 = 1.0 + t.square()
+        return self._chain(t, lambda: d1, lambda: 2.0 * t * d1)
+
+    def sqrt(self) -> "Jet":
+        v = self.val
+        if not bool((v.lo > 0).all()):
+            raise NotSmooth("sqrt is not differentiable at 0 (the box reaches 0)")
+        s = v.sqrt()
+        return self._chain(s, lambda: 0.5 * s.reciprocal(), lambda: -0.25 * (s * v).reciprocal())
+
+    # kinks: first derivative is the hull of the one-sided slopes; no second derivative across one
+    def _kinked(self, val: Interval, slope: Interval, straddle: torch.Tensor, what: str) -> "Jet":
+        def d2():
+            if bool(straddle.any()):
+                raise NotSmooth(f"second derivative of {what} across its kink")
+            return Interval.point(torch.zeros(val.shape, dtype=DTYPE))
+
+        return self._chain(val, lambda: slope, d2)
+
+    def relu(self) -> "Jet":
+        v = self.val
+        slope = _step(v.lo > 0, v.hi < 0, 1.0, 0.0)
+        return self._kinked(v.relu(), slope, (v.lo < 0) & (v.hi > 0), "relu")
+
+    def leaky_relu(self, slope: float = 0.01) -> "Jet":
+        v = self.val
+        s = _step(v.lo > 0, v.hi < 0, 1.0, float(slope))
+        return self._kinked(v.leaky_relu(slope), s, (v.lo < 0) & (v.hi > 0), "leaky_relu")
+
+    def abs(self) -> "Jet":
+        v = self.val
+        s = _step(v.lo > 0, v.hi < 0, 1.0, -1.0)
+        return self._kinked(v.abs(), s, (v.lo < 0) & (v.hi > 0), "abs")
+
+    __abs__ = abs
+
+    def clamp(self, min: Any = None, max: Any = None) -> "Jet":
+        v = self.val
+        free = torch.ones(v.shape, dtype=torch.bool)
+        stuck = torch.zeros(v.shape, dtype=torch.bool)
+        straddle = torch.zeros(v.shape, dtype=torch.bool)
+        for bound, is_min in ((min, True), (max, False)):
+            if bound is None:
+                continue
+            m = Interval.lift(bound).lo
+            if is_min:
+                free = free & (v.lo > m)
+                stuck = stuck | (v.hi < m)
+            else:
+                free = free & (v.hi < m)
+                stuck = stuck | (v.lo > m)
+            straddle = straddle | ((v.lo < m) & (v.hi > m))
+        slope = _step(free & ~stuck, stuck, 1.0, 0.0)
+        return self._kinked(v.clamp(min, max), slope, straddle, "clamp")
+
+    clip = clamp
+
+    # ---- linear maps and structure ---------------------------------------------------------------
+    def linear(self, W: torch.Tensor, b: torch.Tensor | None = None) -> "Jet":
+        """y = x W^T + b on the value; the derivatives map through W alone."""
+        grad = self.grad.transpose(-1, -2).linear(W).transpose(-1, -2)
+        hess = self.hess.movedim(-3, -1).linear(W).movedim(-1, -3) if self.hess is not None else None
+        return Jet(self.val.linear(W, b), grad, hess)
+
+    def matmul(self, M: torch.Tensor) -> "Jet":
+        M = torch.as_tensor(M, dtype=DTYPE)
+        if M.dim() == 1:
+            return self.linear(M.unsqueeze(0)).squeeze(-1)
+        return self.linear(M.T)
+
+    def __matmul__(self, M: Any) -> "Jet":
+        if isinstance(M, torch.Tensor):
+            return self.matmul(M)
+        return NotImplemented
+
+    def _dims(self, dim: Any) -> tuple[int, ...]:
+        if dim is None:
+            return tuple(range(self.ndim))
+        dims = dim if isinstance(dim, (tuple, list)) else (dim,)
+        return tuple(d % self.ndim for d in dims)
+
+    def sum(self, dim: Any = None, keepdim: bool = False) -> "Jet":
+        dims = self._dims(dim)
+        hess = self.hess.sum(dims, keepdim) if self.hess is not None else None
+        return Jet(self.val.sum(dims, keepdim), self.grad.sum(dims, keepdim), hess)
+
+    def __getitem__(self, idx) -> "Jet":
+        idx = idx if isinstance(idx, tuple) else (idx,)
+        if any(i is Ellipsis for i in idx):
+            g_idx, h_idx = idx + (slice(None),), idx + (slice(None),) * 2
+        else:
+            g_idx = h_idx = idx
+        hess = self.hess[h_idx] if self.hess is not None else None
+        return Jet(self.val[idx], self.grad[g_idx], hess)
+
+    def squeeze(self, dim: int) -> "Jet":
+        d = dim % self.ndim
+        hess = self.hess.squeeze(d) if self.hess is not None else None
+        return Jet(self.val.squeeze(d), self.grad.squeeze(d), hess)
+
+    def unsqueeze(self, dim: int) -> "Jet":
+        d = dim % (self.ndim + 1)
+        hess = self.hess.unsqueeze(d) if self.hess is not None else None
+        return Jet(self.val.unsqueeze(d), self.grad.unsqueeze(d), hess)
+
+    def unbind(self, dim: int = -1) -> list["Jet"]:
+        d = dim % self.ndim
+        return [self[(slice(None),) * d + (i,)] for i in range(self.shape[d])]
+
+    @staticmethod
+    def _align(parts: Sequence[Any]) -> list["Jet"]:
+        ref = next(p for p in parts if isinstance(p, Jet))
+        return [p if isinstance(p, Jet) else ref.const_like(p) for p in parts]
+
+    @staticmethod
+    def cat(parts: Sequence[Any], dim: int = -1) -> "Jet":
+        parts = Jet._align(parts)
+        d = dim % parts[0].ndim
+        hess = Interval.cat([p.hess for p in parts], d) if parts[0].hess is not None else None
+        return Jet(Interval.cat([p.val for p in parts], d), Interval.cat([p.grad for p in parts], d), hess)
+
+    @staticmethod
+    def stack(parts: Sequence[Any], dim: int = -1) -> "Jet":
+        parts = Jet._align(parts)
+        shape = torch.broadcast_shapes(*[p.shape for p in parts])
+        parts = [p._expand(shape) for p in parts]
+        d = dim % (len(shape) + 1)
+        hess = Interval.stack([p.hess for p in parts], d) if parts[0].hess is not None else None
+        return Jet(Interval.stack([p.val for p in parts], d), Interval.stack([p.grad for p in parts], d), hess)
+
+    def __repr__(self) -> str:
+        return f"Jet(shape={tuple(self.shape)}, n={self.n}, order={self.order})"
+
+
+def _is_const(o: Any) -> bool:
+    return isinstance(o, (Interval, torch.Tensor, int, float))
+
+
+def mean_value(F: Jet, F_c: Interval, box: Interval, c: torch.Tensor) -> Interval:
+    """F(X) subset F(c) + J(X) (X - c), intersected with the natural extension F.val.
+
+    ``box`` (B..., n) and ``c`` (B..., n) a point inside it; F has shape (B..., rest...); F_c encloses
+    F at c (evaluated on the point box c, so with rounding).
+    """
+    dx = box - c
+    extra = F.ndim - (box.ndim - 1)
+    dx = dx.reshape(*box.shape[:-1], *([1] * extra), box.shape[-1])
+    return (F_c + (F.grad * dx).sum(-1)).intersect(F.val)

@@ -1,0 +1,197 @@
+"""D-learning on N tasks at once: collect -> evaluate (V, then D) -> improve (pi).
+
+Parameters live in plain dicts ``Theta = {"V": {...}, "D": {...}, "pi": {...}}``; a *stacked*
+Theta has a leading task dimension N on every tensor, and the networks are evaluated on it with
+``torch.func.functional_call`` under ``vmap``. Because the tasks' losses are summed and Adam acts
+elementwise, one Adam over the stacked tensors is exactly N independent D-learning runs. Plain
+D-learning is the N = 1 case.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from torch.func import functional_call, vmap
+
+import systems
+from train import losses
+from train.nets import DerivativeNet, LyapunovNet, PolicyNet
+from train.settings import DLearningSettings, NetSettings
+
+Theta = dict[str, dict[str, torch.Tensor]]
+NETS = ("V", "D", "pi")
+
+
+class Family:
+    """The V, D, pi architecture for one plant family (templates for functional calls)."""
+
+    def __init__(self, system: systems.System, nets: NetSettings, seed: int = 0):
+        self.system = system
+        self.settings = nets
+        lo, hi = system.box
+        self.x_scale = (0.5 * (hi - lo)).float()
+        self.u_scale = (0.5 * (system.u_high - system.u_low)).float()
+        self.u_nominal = system.u_eq().float()
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.modules = {
+                "V": LyapunovNet(self.x_scale, nets.v_hidden, nets.v_features, nets.v_eps, nets.v_form),
+                "D": DerivativeNet(self.x_scale, self.u_nominal, self.u_scale, nets.d_hidden, nets.d_form),
+                "pi": PolicyNet(self.x_scale, self.u_nominal, system.u_low.float(), system.u_high.float(), nets.pi_hidden),
+            }
+
+    # ---- parameters ---------------------------------------------------------------------------
+    def initial_theta(self) -> Theta:
+        """The freshly initialised parameters (a copy)."""
+        return {k: {n: p.detach().clone() for n, p in m.named_parameters()} for k, m in self.modules.items()}
+
+    def buffers(self, u_trim: torch.Tensor) -> dict[str, dict[str, torch.Tensor]]:
+        """Buffers for N tasks (u_trim of shape (N, n_u)), stacked along the task dimension."""
+        N = u_trim.shape[0]
+        out = {k: {n: b.expand(N, *b.shape) for n, b in m.named_buffers()} for k, m in self.modules.items()}
+        out["pi"]["u_trim"] = u_trim.float()
+        return out
+
+    def call(self, net: str, params: dict, buffers: dict, *args: torch.Tensor) -> torch.Tensor:
+        """Evaluate network ``net`` for N tasks: params, buffers and args all have leading dim N."""
+        module = self.modules[net]
+        return vmap(lambda p, b, *a: functional_call(module, (p, b), a))(params, buffers, *args)
+
+    def module(self, net: str, params: dict[str, torch.Tensor], u_trim: torch.Tensor | None = None) -> torch.nn.Module:
+        """A standalone copy of network ``net`` with (unstacked) parameters ``params``."""
+        import copy
+
+        m = copy.deepcopy(self.modules[net])
+        m.load_state_dict({**dict(m.named_buffers()), **params}, strict=True)
+        if net == "pi" and u_trim is not None:
+            m.u_trim.copy_(u_trim.float())
+        return m
+
+    def z2(self, x: torch.Tensor) -> torch.Tensor:
+        """|z|^2 with z = x / x_scale."""
+        return ((x / self.x_scale) ** 2).sum(-1)
+
+
+def stack(theta: Theta, n: int) -> Theta:
+    """N independent copies of theta (leaf tensors requiring grad)."""
+    return {k: {p: v.detach().unsqueeze(0).repeat(n, *([1] * v.dim())).requires_grad_(True) for p, v in d.items()} for k, d in theta.items()}
+
+
+def unstack(theta: Theta, j: int) -> Theta:
+    """Task j's parameters from a stacked theta (detached copies)."""
+    return {k: {p: v[j].detach().clone() for p, v in d.items()} for k, d in theta.items()}
+
+
+def sample_states(
+    system: systems.System, n_tasks: int, n: int, gen: torch.Generator, scale: float = 1.0,
+    near_fraction: float = 0.0, near_scale: float = 0.2,
+) -> torch.Tensor:
+    """States uniform in the (scaled) box, shape (N, n, n_x), float32; a fraction ``near_fraction``
+    of them is drawn from the box shrunk by ``near_scale`` instead (more data near the equilibrium)."""
+    lo, hi = (b.float() * scale for b in system.box)
+    u = torch.rand(n_tasks, n, system.n_x, generator=gen)
+    n_near = int(round(near_fraction * n))
+    if n_near:
+        shrink = torch.ones(n, 1)
+        shrink[:n_near] = near_scale
+        return (lo + (hi - lo) * u) * shrink
+    return lo + (hi - lo) * u
+
+
+@dataclass
+class IterationStats:
+    loss_V: float
+    loss_D: float
+    loss_pi: float
+
+
+def _adam_steps(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn: Callable[[], torch.Tensor]) -> float:
+    opt = torch.optim.Adam(list(params.values()), lr=lr)
+    value = torch.zeros(())
+    for _ in range(steps):
+        opt.zero_grad(set_to_none=True)
+        value = loss_fn().sum()
+        value.backward()
+        opt.step()
+    return float(value.detach())
+
+
+def iteration(
+    fam: Family,
+    theta: Theta,
+    xi: torch.Tensor,
+    u_trim: torch.Tensor,
+    s: DLearningSettings,
+    gen: torch.Generator,
+) -> IterationStats:
+    """One D-learning iteration on N tasks, in place on the stacked leaf tensors of ``theta``.
+
+    collect: x_i ~ U(box), a_i = pi(x_i) + noise (saturated), x_i' = x_i + dt f(x_i, a_i; xi);
+    evaluate: Adam on L_V, then on L_D with Vdot_i from the updated V; improve: Adam on L_pi on a
+    separate batch of states, only pi's parameters updated.
+    """
+    sysm, dt = fam.system, fam.system.dt
+    N = xi.shape[0]
+    buf = fam.buffers(u_trim)
+    xi32 = xi.float()[:, None, :]
+
+    x = sample_states(sysm, N, s.samples, gen, 1.0, s.near_fraction, s.near_scale)
+    with torch.no_grad():
+        a = fam.call("pi", theta["pi"], buf["pi"], x)
+        a = a + s.noise * fam.u_scale * torch.randn(a.shape, generator=gen)
+        a = sysm.saturate(a)
+        x_next = sysm.step(x, a, xi32)
+    zero = torch.zeros(N, 1, sysm.n_x)
+    u0 = u_trim.float()[:, None, :]
+    z2 = fam.z2(x)
+
+    def l_V():
+        V_all = fam.call("V", theta["V"], buf["V"], torch.cat([x, x_next, zero], dim=1))
+        M = x.shape[1]
+        return losses.loss_V(V_all[:, :M], V_all[:, M : 2 * M], V_all[:, -1], dt, s.v_loss, s.v_margin, s.v_w0, s.v_wneg, s.v_rate)
+
+    lv = _adam_steps(theta["V"], s.v_lr, s.v_steps, l_V)
+
+    with torch.no_grad():
+        V_all = fam.call("V", theta["V"], buf["V"], torch.cat([x, x_next], dim=1))
+        target = losses.vdot(V_all[:, : x.shape[1]], V_all[:, x.shape[1] :], dt)
+
+    def l_D():
+        D_all = fam.call("D", theta["D"], buf["D"], torch.cat([x, zero], 1), torch.cat([a, u0], 1))
+        return losses.loss_D(D_all[:, :-1], target, D_all[:, -1], z2, s.lam)
+
+    ld = _adam_steps(theta["D"], s.d_lr, s.d_steps, l_D)
+
+    x_pi = sample_states(sysm, N, s.policy_samples, gen, s.policy_box_scale, s.near_fraction, s.near_scale)
+    z2_pi = fam.z2(x_pi)
+    D_frozen = {k: v.detach() for k, v in theta["D"].items()}
+
+    def l_pi():
+        u = fam.call("pi", theta["pi"], buf["pi"], x_pi)
+        return losses.loss_pi(fam.call("D", D_frozen, buf["D"], x_pi, u), z2_pi, s.lam_pi, s.pi_loss)
+
+    lp = _adam_steps(theta["pi"], s.pi_lr, s.pi_steps, l_pi)
+    return IterationStats(lv, ld, lp)
+
+
+def pretrain_policy(fam: Family, theta: Theta, K: torch.Tensor, steps: int, gen: torch.Generator, lr: float = 3e-3) -> float:
+    """Regress pi onto the saturated linear controller u_trim - K x (in place); returns the final loss.
+
+    loss = mean |(pi(x) - sat(u_trim - K x)) / u_scale|^2 over states uniform in the box.
+    """
+    if steps <= 0:
+        return 0.0
+    sysm = fam.system
+    params = {k: v.detach().clone().requires_grad_(True) for k, v in theta["pi"].items()}
+    buf = fam.buffers(fam.u_nominal[None])["pi"]
+    x = sample_states(sysm, 1, 4096, gen)
+    target = sysm.saturate(fam.u_nominal - x @ K.float().T)
+
+    def loss():
+        return (((fam.call("pi", {k: v[None] for k, v in params.items()}, buf, x) - target) / fam.u_scale) ** 2).mean()
+
+    value = _adam_steps(params, lr, steps, loss)
+    theta["pi"] = {k: v.detach() for k, v in params.items()}
+    return value
