@@ -46,7 +46,10 @@ def bounds(module: nn.Module | BoundGraph, *boxes: Interval, method: str = "mean
     g = graph(module)
     if method == "interval":
         return g(*boxes)
-    F = g(*Jet.seed(list(boxes), 1))
+    try:
+        F = g(*Jet.seed(list(boxes), 1))
+    except NotSmooth:  # e.g. a norm at 0: no derivative bound, the interval form stands
+        return g(*boxes)
     centres = [b.mid for b in boxes]
     F_c = g(*[Interval.point(c) for c in centres])
     return mean_value(F, F_c, Interval.cat(list(boxes), -1), torch.cat(centres, -1))

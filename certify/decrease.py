@@ -100,10 +100,10 @@ class Decrease:
         if method == "mean_value":
             try:
                 V2 = self.V(Jet.seed(X, 2))
+                fj = self._f(Jet.seed(X, 1))
             except NotSmooth:  # grad V has a kink in some box: plain intervals for this batch
                 V2 = None
             if V2 is not None:
-                fj = self._f(Jet.seed(X, 1))
                 V1 = Jet(V2.val, V2.grad)
                 Fj = (Jet(V2.grad, V2.hess) * fj).sum(-1) + k * V1
                 c = X.mid
@@ -117,11 +117,18 @@ class Decrease:
 
     def _discrete(self, X: Interval, method: str) -> tuple[Interval, Interval]:
         k, dt = self.kappa, self.dt
-        if method == "interval":
-            V = self.V(X)
-            Xp = X + dt * self._f(X)
-            F = self.V(Xp) - (1.0 - k) * V
-            return V, F.maximum(_excursion(Xp, self.domain))
+        if method == "mean_value":
+            try:
+                return self._discrete_mean_value(X)
+            except NotSmooth:
+                pass
+        V = self.V(X)
+        Xp = X + dt * self._f(X)
+        F = self.V(Xp) - (1.0 - k) * V
+        return V, F.maximum(_excursion(Xp, self.domain))
+
+    def _discrete_mean_value(self, X: Interval) -> tuple[Interval, Interval]:
+        k, dt = self.kappa, self.dt
         xj = Jet.seed(X, 1)
         fj = self._f(xj)
         xpj = xj + dt * fj

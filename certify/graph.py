@@ -292,6 +292,8 @@ class BoundGraph:
             if is_bound(x):
                 raise UnsupportedOperation(f"transpose of a bounded value at {_describe(node)}")
             return x.mT if x.dim() > 2 or args[1] == "mT" else x.T
+        # defaults that torch.fx records explicitly and that do not change the value
+        kwargs = {k: v for k, v in kwargs.items() if not (k in ("out", "dtype", "inplace") and v in (None, False))}
         if not _any_bound(args, kwargs):
             if fn in _STRUCTURAL:
                 return _torch_exact(fn, args, kwargs)

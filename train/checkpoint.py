@@ -1,0 +1,169 @@
+"""Checkpoints: one file with V, D, pi, the system, xi, method, settings, seed and code version.
+
+The file is a ``torch.save`` of plain data (dicts, lists, strings, numbers, tensors) and is read
+with ``torch.load(weights_only=True)``, so loading never unpickles arbitrary objects. Networks are
+stored as (type name, constructor config, state dict) and rebuilt from ``train.nets.REGISTRY``.
+Writes are atomic: a temporary file in the target folder, then a rename.
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import math
+import os
+import pathlib
+import subprocess
+import tempfile
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+import systems
+from train.nets import REGISTRY
+
+SCHEMA_VERSION = 1
+KIND = "adaptcert-checkpoint"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used (reported to the user without a traceback)."""
+
+
+def code_version() -> str:
+    """``git describe --always --dirty`` of the source tree, or the package version."""
+    here = pathlib.Path(__file__).resolve().parent.parent
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(here), "describe", "--always", "--dirty"], capture_output=True, text=True, timeout=5
+        )
+        if out.returncode == 0 and out.stdout.strip():
+            return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    try:
+        from importlib.metadata import version
+
+        return f"adaptcert {version('adaptcert')}"
+    except Exception:  # pragma: no cover - not installed
+        return "unknown"
+
+
+def atomic_write(path: str | os.PathLike, write) -> None:
+    """Call ``write(tmp_path)`` then rename onto ``path``; no partial file is left on failure."""
+    path = pathlib.Path(path)
+    if not path.parent.exists():
+        raise CheckpointError(f"output folder does not exist: {path.parent}")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would differ from a plain open()
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def net_record(module: torch.nn.Module | None) -> dict | None:
+    if module is None:
+        return None
+    return {"type": type(module).__name__, "config": module.config, "state": {k: v.detach().cpu() for k, v in module.state_dict().items()}}
+
+
+def build_net(record: dict | None, what: str) -> torch.nn.Module | None:
+    if record is None:
+        return None
+    try:
+        cls = REGISTRY[record["type"]]
+    except KeyError:
+        raise CheckpointError(f"checkpoint network {what} has unknown type {record.get('type')!r}") from None
+    try:
+        module = cls(**record["config"])
+        module.load_state_dict(record["state"], strict=True)
+    except (TypeError, RuntimeError, ValueError, KeyError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(f"checkpoint network {what} does not match its declared shape: {first}") from None
+    for name, tensor in module.state_dict().items():
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            raise CheckpointError(f"checkpoint network {what} has non-finite values in {name}")
+    return module.eval()
+
+
+@dataclass
+class Checkpoint:
+    """A loaded checkpoint: ``V``, ``D`` (None for LQR), ``pi`` as torch modules, and identity."""
+
+    V: torch.nn.Module
+    D: torch.nn.Module | None
+    pi: torch.nn.Module
+    system: systems.System
+    xi: torch.Tensor | None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write atomically (see module docstring)."""
+        payload = {
+            "kind": KIND,
+            "schema": SCHEMA_VERSION,
+            "system": self.system.name,
+            "xi": None if self.xi is None else [float(v) for v in self.xi],
+            "nets": {"V": net_record(self.V), "D": net_record(self.D), "pi": net_record(self.pi)},
+            **{k: v for k, v in self.meta.items() if k not in ("kind", "schema", "system", "xi", "nets", "sha256")},
+        }
+        payload.setdefault("code_version", code_version())
+        payload.setdefault("created", datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"))
+        atomic_write(path, lambda tmp: torch.save(payload, tmp))
+
+
+def sha256(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def load(path: str | os.PathLike, system: str | None = None) -> Checkpoint:
+    """Read a checkpoint safely; CheckpointError with a one-line reason if it cannot be used.
+
+    ``system``: if given, the checkpoint must belong to that plant family.
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"checkpoint is empty: {path}")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for corrupt or unsafe files
+        reason = "it holds objects that are not plain data (refused)" if "weights_only" in str(err) or "Unsupported global" in str(err) else "it is corrupt or not a checkpoint"
+        raise CheckpointError(f"cannot read checkpoint {path}: {reason}") from None
+    if not isinstance(data, dict) or data.get("kind") != KIND:
+        raise CheckpointError(f"{path} is not an adaptcert checkpoint")
+    schema = data.get("schema")
+    if not isinstance(schema, int) or schema > SCHEMA_VERSION:
+        raise CheckpointError(f"{path} has checkpoint schema {schema!r}; this adaptcert reads up to {SCHEMA_VERSION} (upgrade adaptcert)")
+    name = data.get("system")
+    try:
+        sysm = systems.get(name)
+    except ValueError as err:
+        raise CheckpointError(f"{path}: {err}") from None
+    if system is not None and system != name:
+        raise CheckpointError(f"{path} is a checkpoint for system {name!r}, not {system!r}")
+    xi = data.get("xi")
+    if xi is not None:
+        if len(xi) != sysm.params.dim or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in xi):
+            raise CheckpointError(f"{path}: xi must be {sysm.params.dim} finite numbers")
+        xi = torch.tensor(xi, dtype=torch.float64)
+    nets = data.get("nets") or {}
+    V, D, pi = (build_net(nets.get(k), k) for k in ("V", "D", "pi"))
+    if V is None or pi is None:
+        raise CheckpointError(f"{path}: checkpoint lacks V or pi")
+    meta = {k: v for k, v in data.items() if k not in ("nets",)}
+    meta["sha256"] = sha256(path)
+    return Checkpoint(V=V, D=D, pi=pi, system=sysm, xi=xi, meta=meta)

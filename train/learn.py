@@ -1,0 +1,225 @@
+"""The learning pipelines: Reptile-D-learning meta-training, plain D-learning, adaptation, LQR.
+
+Reptile (DESIGN section 1): each meta-iteration samples N tasks xi_j ~ p(Xi), runs K D-learning
+iterations on copies of Theta = {theta_V, psi_D, phi}, and moves
+``Theta <- Theta + eps * mean_j(Theta_j^K - Theta)`` with separate rates eps_V, eps_D, eps_pi.
+Adaptation runs K' D-learning iterations on one task from a checkpoint's parameters.
+
+Every pipeline is a loop of *units* (meta-iterations, or D-learning iterations) over a
+:class:`RunState` holding the parameters, the random generator and the history, so that a long
+run can be saved every few units and resumed exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+
+import systems
+from train import lqr
+from train.checkpoint import Checkpoint
+from train.dlearning import Family, Theta, iteration, pretrain_policy, stack, unstack
+from train.settings import ReptileSettings, TrainSettings, to_dict
+
+RATES = {"V": "eps_V", "D": "eps_D", "pi": "eps_pi"}
+
+
+@dataclass
+class RunState:
+    """Everything a loop needs to continue: parameters, generator state, units done, history."""
+
+    theta: Theta
+    generator: torch.Generator
+    done: int = 0
+    history: list[dict] = field(default_factory=list)
+
+    def to_payload(self) -> dict:
+        return {"theta": self.theta, "generator": self.generator.get_state(), "done": self.done, "history": self.history}
+
+    @classmethod
+    def from_payload(cls, data: dict) -> "RunState":
+        gen = torch.Generator()
+        gen.set_state(data["generator"])
+        return cls(theta=data["theta"], generator=gen, done=int(data["done"]), history=list(data["history"]))
+
+
+def initial_state(settings: TrainSettings) -> tuple[Family, RunState]:
+    """Fresh networks (seeded), pi regressed onto the nominal LQR controller."""
+    sysm = systems.get(settings.system)
+    fam = Family(sysm, settings.nets, seed=settings.seed)
+    gen = torch.Generator().manual_seed(settings.seed)
+    theta = fam.initial_theta()
+    if settings.pretrain_steps > 0:
+        K, _ = lqr.design(sysm)
+        pretrain_policy(fam, theta, torch.tensor(K), settings.pretrain_steps, gen)
+    return fam, RunState(theta=theta, generator=gen)
+
+
+def reptile_update(theta: Theta, adapted: Theta, rates: ReptileSettings) -> Theta:
+    """Theta + eps * mean_j(Theta_j - Theta), eps per network; ``adapted`` is stacked over j."""
+    out: Theta = {}
+    for net, params in theta.items():
+        eps = getattr(rates, RATES[net])
+        out[net] = {p: v + eps * (adapted[net][p].detach().mean(0) - v) for p, v in params.items()}
+    return out
+
+
+def _inner_loops(fam: Family, theta: Theta, xis: torch.Tensor, settings: TrainSettings, gen: torch.Generator) -> tuple[Theta, list]:
+    """K D-learning iterations from theta on each task of xis; batched or one task at a time."""
+    dl, K = settings.dlearning, settings.reptile.inner
+    u_trim = fam.system.u_eq(xis)
+    if settings.reptile.batched:
+        T = stack(theta, len(xis))
+        stats = [iteration(fam, T, xis, u_trim, dl, gen) for _ in range(K)]
+        return T, stats
+    finals, stats = [], []
+    for j in range(len(xis)):
+        Tj = stack(theta, 1)
+        stats += [iteration(fam, Tj, xis[j : j + 1], u_trim[j : j + 1], dl, gen) for _ in range(K)]
+        finals.append(Tj)
+    T = {net: {p: torch.cat([f[net][p] for f in finals]) for p in theta[net]} for net in theta}
+    return T, stats
+
+
+def meta_step(fam: Family, state: RunState, settings: TrainSettings) -> dict:
+    """One Reptile meta-iteration (in place on ``state``); returns its record."""
+    t0 = time.perf_counter()
+    xis = fam.system.params.sample(settings.reptile.tasks, state.generator)
+    adapted, stats = _inner_loops(fam, state.theta, xis, settings, state.generator)
+    state.theta = reptile_update(state.theta, adapted, settings.reptile)
+    n = len(stats)
+    return {
+        "unit": state.done,
+        "loss_V": sum(s.loss_V for s in stats) / n / len(xis),
+        "loss_D": sum(s.loss_D for s in stats) / n / len(xis),
+        "loss_pi": sum(s.loss_pi for s in stats) / n / len(xis),
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def dlearning_step(fam: Family, state: RunState, xi: torch.Tensor, settings: TrainSettings) -> dict:
+    """One D-learning iteration on the single task xi (in place on ``state``)."""
+    t0 = time.perf_counter()
+    T = stack(state.theta, 1)
+    s = iteration(fam, T, xi[None], fam.system.u_eq(xi)[None], settings.dlearning, state.generator)
+    state.theta = unstack(T, 0)
+    return {"unit": state.done, "loss_V": s.loss_V, "loss_D": s.loss_D, "loss_pi": s.loss_pi, "seconds": time.perf_counter() - t0}
+
+
+def run_units(
+    state: RunState,
+    total: int,
+    step: Callable[[RunState], dict],
+    on_unit: Callable[[RunState, dict], None] | None = None,
+    progress: bool = False,
+    desc: str = "",
+) -> RunState:
+    """Advance ``state`` to ``total`` units, calling ``on_unit`` after each (saving, evaluation)."""
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, initial=state.done, desc=desc, unit="it", dynamic_ncols=True)
+    try:
+        while state.done < total:
+            record = step(state)
+            state.done += 1
+            state.history.append(record)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(L_V=f"{record['loss_V']:.3g}", L_D=f"{record['loss_D']:.3g}", L_pi=f"{record['loss_pi']:.3g}")
+            if on_unit is not None:
+                on_unit(state, record)
+    finally:
+        if bar is not None:
+            bar.close()
+    return state
+
+
+def task_xi(sysm: systems.System, values: dict[str, float]) -> torch.Tensor:
+    return sysm.xi(**values)
+
+
+def to_checkpoint(fam: Family, theta: Theta, settings: TrainSettings, method: str, xi: torch.Tensor | None, history: list, extra: dict | None = None) -> Checkpoint:
+    """A Checkpoint of (unstacked) theta; pi trimmed for xi (nominal for meta checkpoints)."""
+    u_trim = fam.system.u_eq(xi) if xi is not None else fam.u_nominal
+    meta = {"method": method, "settings": to_dict(settings), "seed": settings.seed, "history": history, **(extra or {})}
+    return Checkpoint(
+        V=fam.module("V", theta["V"]),
+        D=fam.module("D", theta["D"]),
+        pi=fam.module("pi", theta["pi"], u_trim),
+        system=fam.system,
+        xi=None if xi is None else xi.clone(),
+        meta=meta,
+    )
+
+
+def theta_of(fam: Family, ckpt: Checkpoint) -> Theta:
+    """The learnable parameters of a checkpoint's networks, as a Theta."""
+    theta = {}
+    for net, module in (("V", ckpt.V), ("D", ckpt.D), ("pi", ckpt.pi)):
+        names = dict(fam.modules[net].named_parameters())
+        theta[net] = {n: p.detach().clone() for n, p in module.named_parameters() if n in names}
+    return theta
+
+
+def family_of(ckpt: Checkpoint) -> tuple[Family, TrainSettings]:
+    """The Family (architecture) and settings a learned checkpoint was made with."""
+    from train.settings import from_dict
+
+    if ckpt.D is None or ckpt.meta.get("method") == "lqr":
+        raise ValueError("an LQR checkpoint has no learned networks to adapt")
+    settings = from_dict(ckpt.meta["settings"])
+    return Family(ckpt.system, settings.nets, seed=settings.seed), settings
+
+
+def meta_train(settings: TrainSettings, state: RunState | None = None, on_unit=None, progress: bool = False) -> Checkpoint:
+    """Reptile-D-learning meta-training over p(Xi) -> meta checkpoint (nominal trim)."""
+    fam, fresh = initial_state(settings)
+    state = state or fresh
+    run_units(state, settings.reptile.meta_iterations, lambda st: meta_step(fam, st, settings), on_unit, progress, "meta-train")
+    return to_checkpoint(fam, state.theta, settings, "reptile", None, state.history)
+
+
+def dlearning(settings: TrainSettings, state: RunState | None = None, on_unit=None, progress: bool = False) -> Checkpoint:
+    """Plain D-learning on the single task settings.xi (nominal if empty)."""
+    fam, fresh = initial_state(settings)
+    state = state or fresh
+    xi = task_xi(fam.system, settings.xi)
+    run_units(state, settings.iterations, lambda st: dlearning_step(fam, st, xi, settings), on_unit, progress, "d-learning")
+    return to_checkpoint(fam, state.theta, settings, "dlearning", xi, state.history)
+
+
+def adapt(
+    ckpt: Checkpoint,
+    xi: torch.Tensor,
+    iterations: int,
+    seed: int = 0,
+    settings: TrainSettings | None = None,
+    on_unit=None,
+    progress: bool = False,
+) -> Checkpoint:
+    """K' D-learning iterations on task xi starting from a checkpoint's V, D, pi.
+
+    Uses the checkpoint's own D-learning settings unless ``settings`` is given; the adapted
+    checkpoint records the source method (``adapted-from``) and its hash.
+    """
+    fam, base = family_of(ckpt)
+    settings = settings or dataclasses.replace(base, seed=seed)
+    state = RunState(theta=theta_of(fam, ckpt), generator=torch.Generator().manual_seed(seed))
+    run_units(state, iterations, lambda st: dlearning_step(fam, st, xi, settings), on_unit, progress, "adapt")
+    extra = {"adapted_from": ckpt.meta.get("method"), "source_sha256": ckpt.meta.get("sha256"), "adapt_iterations": iterations}
+    return to_checkpoint(fam, state.theta, settings, "adapted", xi, ckpt.meta.get("history", []) + state.history, extra)
+
+
+def lqr_checkpoint(settings: TrainSettings) -> Checkpoint:
+    """LQR on the linearisation at the task xi (settings.xi, nominal if empty): V = x^T S x, pi = sat(u* - K x)."""
+    sysm = systems.get(settings.system)
+    xi = task_xi(sysm, settings.xi)
+    pi, V = lqr.controller(sysm, xi, design_xi=xi)
+    meta = {"method": "lqr", "settings": to_dict(settings), "seed": settings.seed, "history": []}
+    return Checkpoint(V=V, D=None, pi=pi, system=sysm, xi=xi, meta=meta)
