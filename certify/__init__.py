@@ -5,7 +5,8 @@ Importing this package registers the bound backend of ``systems`` (``system.f`` 
 
 from certify import backend as _backend  # noqa: F401  (registers the dynamics backend)
 from certify.bab import BaBResult, BaBSettings, branch_and_bound, verify_decrease
-from certify.bounds import bounds, grad_bounds, graph, interval_bounds, jet_bounds
+from certify.bounds import bounds as network_bounds
+from certify.bounds import grad_bounds, graph, interval_bounds, jet_bounds
 from certify.decrease import Decrease, Positivity
 from certify.graph import BoundGraph, UnsupportedOperation
 from certify.intervals import Interval, IntervalError, as_box
@@ -13,6 +14,6 @@ from certify.jets import Jet, NotSmooth, mean_value
 
 __all__ = [
     "Interval", "IntervalError", "as_box", "Jet", "NotSmooth", "mean_value", "BoundGraph",
-    "UnsupportedOperation", "bounds", "interval_bounds", "jet_bounds", "grad_bounds", "graph",
+    "UnsupportedOperation", "network_bounds", "interval_bounds", "jet_bounds", "grad_bounds", "graph",
     "Decrease", "Positivity", "BaBResult", "BaBSettings", "branch_and_bound", "verify_decrease",
 ]

@@ -20,7 +20,8 @@ from torch import nn
 
 import certify  # noqa: F401  (registers the dynamics backend)
 import systems
-from certify import Interval, IntervalError, Jet, UnsupportedOperation, bounds, grad_bounds, interval_bounds
+from certify import Interval, IntervalError, Jet, UnsupportedOperation
+from certify.bounds import bounds, grad_bounds, interval_bounds
 from certify.decrease import Decrease
 from train.nets import DerivativeNet, LyapunovNet, PolicyNet
 

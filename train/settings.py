@@ -65,9 +65,9 @@ class DLearningSettings:
 class ReptileSettings:
     """Meta-training: N tasks per meta-iteration, K inner D-learning iterations each."""
 
-    tasks: int = 8
-    inner: int = 3
-    meta_iterations: int = 40
+    tasks: int = 4
+    inner: int = 2
+    meta_iterations: int = 20
     #: separate meta-rates: V captures the energy shape shared across tasks (less sensitive),
     #: D and pi the task's dynamics (more sensitive); the paper gives no values.
     eps_V: float = 0.3
