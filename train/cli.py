@@ -12,7 +12,7 @@ from typing import Callable
 import torch
 
 from train.checkpoint import CheckpointError, atomic_write, code_version
-from train.settings import SettingsError, TrainSettings, apply_overrides, from_dict, load_toml, parse_assignments, quick
+from train.settings import SettingsError, TrainSettings, merge_into, apply_overrides, for_system, load_toml, parse_assignments, quick
 
 
 def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,7 +25,10 @@ def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def settings_from_args(args: argparse.Namespace, **fixed) -> TrainSettings:
-    settings = from_dict(load_toml(args.config)) if args.config else TrainSettings()
+    """System defaults, then the TOML file, then --system/--method, --seed, --quick, --set."""
+    data = load_toml(args.config) if args.config else {}
+    system = fixed.get("system") or data.get("system") or "pendulum"
+    settings = merge_into(for_system(system), data, "settings")
     for key, value in fixed.items():
         if value is not None:
             setattr(settings, key, value)

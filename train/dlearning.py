@@ -168,9 +168,15 @@ def iteration(
     z2_pi = fam.z2(x_pi)
     D_frozen = {k: v.detach() for k, v in theta["D"].items()}
 
+    with torch.no_grad():
+        u_before = fam.call("pi", theta["pi"], buf["pi"], x_pi)
+
     def l_pi():
         u = fam.call("pi", theta["pi"], buf["pi"], x_pi)
-        return losses.loss_pi(fam.call("D", D_frozen, buf["D"], x_pi, u), z2_pi, s.lam_pi, s.pi_loss)
+        L = losses.loss_pi(fam.call("D", D_frozen, buf["D"], x_pi, u), z2_pi, s.lam_pi, s.pi_loss)
+        if s.pi_prox > 0:
+            L = L + s.pi_prox * (((u - u_before) / fam.u_scale) ** 2).sum(-1).mean(-1)
+        return L
 
     lp = _adam_steps(theta["pi"], s.pi_lr, s.pi_steps, l_pi)
     return IterationStats(lv, ld, lp)

@@ -102,6 +102,73 @@ def ood(seed: int, quick: bool = False, meta=None, grid: int = 11) -> dict:
     }
 
 
+ADAPT_STEPS = {"car": (1, 2, 5, 10, 20), "uav": (1, 2, 5, 10, 20, 50)}
+
+
+def adaptation(system: str, xi_key: str, seed: int, quick: bool = False, meta=None, steps=None) -> dict:
+    """Car / UAV: the evaluation figures (metrics.summary on metrics.evaluation_states) after k
+    adaptation iterations on the test task, for Reptile initialisation, D-learning from scratch
+    and transfer-and-finetune, beside LQR designed at nominal and at the true xi."""
+    from train.settings import for_system, quick as quick_preset
+
+    sysm = systems.get(system)
+    xi = sysm.params.ood[xi_key]
+    steps = steps or ADAPT_STEPS[system]
+    settings = for_system(system, seed=seed)
+    settings = quick_preset(settings) if quick else settings
+    x0 = metrics.evaluation_states(sysm)
+    t0 = time.perf_counter()
+    meta = meta or learn.meta_train(settings)
+    meta_seconds = time.perf_counter() - t0
+    nominal = learn.dlearning(dataclasses.replace(settings, iterations=max(steps)))
+    scratch = learn.dlearning(dataclasses.replace(settings, xi=dict(zip(sysm.params.names, xi.tolist())), iterations=0))
+
+    def curve(start) -> dict:
+        fam, _ = learn.family_of(start)
+        pi0 = fam.module("pi", learn.theta_of(fam, start)["pi"], sysm.u_eq(xi))  # the task's trim, as for every k
+        out = {0: metrics.summary(metrics.evaluate(sysm, pi0, xi, x0))}
+        secs = []
+
+        def record(state, rec):
+            secs.append(rec["seconds"])
+            if state.done in steps:
+                pi = fam.module("pi", state.theta["pi"], sysm.u_eq(xi))
+                out[state.done] = metrics.summary(metrics.evaluate(sysm, pi, xi, x0))
+
+        learn.adapt(start, xi, max(steps), seed=seed, on_unit=record)
+        return {"figures": out, "seconds_per_iteration": statistics.mean(secs)}
+
+    pi_nom, _ = lqr.controller(sysm, xi)
+    pi_true, _ = lqr.controller(sysm, xi, design_xi=xi)
+    res = {"system": system, "xi": xi_key, "seed": seed, "meta_seconds": meta_seconds,
+           "lqr_nominal": metrics.summary(metrics.evaluate(sysm, pi_nom, xi, x0)),
+           "lqr_true": metrics.summary(metrics.evaluate(sysm, pi_true, xi, x0)),
+           "reptile": curve(meta), "dlearning": curve(scratch), "transfer": curve(nominal)}
+    if system == "uav":
+        sched = lqr.GainScheduledLQR(sysm, m=float(xi[0]))
+        res["lqr_scheduled"] = metrics.summary(metrics.evaluate(sysm, sched, xi, x0))
+    return res
+
+
+def summarise_adaptation(results: list[dict]) -> str:
+    r0 = results[0]
+    key = "tracking_error" if r0["system"] == "car" else "success_rate"
+    lines = [f"{r0['system']} {r0['xi']}: {key} (mean +- sd over {len(results)} seeds); mean settle steps in brackets"]
+    for base in ("lqr_nominal", "lqr_true", "lqr_scheduled"):
+        if base in r0:
+            lines.append(f"  {base:<14} {_mean_sd([r[base][key] for r in results])}")
+    steps = sorted(int(k) for k in r0["reptile"]["figures"])
+    lines.append("  iterations " + "  ".join(f"{m:>22}" for m in ("reptile", "dlearning", "transfer")))
+    for k in steps:
+        cells = []
+        for m in ("reptile", "dlearning", "transfer"):
+            figs = [r[m]["figures"].get(k, r[m]["figures"].get(str(k))) for r in results]
+            settle = [f["mean_settle_steps"] for f in figs if f["mean_settle_steps"] is not None]
+            cells.append(f"{_mean_sd([f[key] for f in figs]) + (f' [{statistics.mean(settle):.0f}]' if settle else ''):>22}")
+        lines.append(f"  {k:>10} " + "  ".join(cells))
+    return "\n".join(lines)
+
+
 def _mean_sd(values: list[float]) -> str:
     if not values:
         return "n/a"
@@ -139,12 +206,34 @@ def summarise_ood(results: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m train.experiments", description=__doc__.split("\n")[0].split(": ", 1)[1],
                                 epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("experiment", choices=("table2", "ood", "both"))
+    p.add_argument("experiment", choices=("table2", "ood", "both", "car", "uav"))
+    p.add_argument("--steps", type=int, nargs="+", help="car/uav: adaptation iterations to evaluate at (default per system)")
+    p.add_argument("--xi", help="car/uav: the named test configuration (default: every OOD entry of the system)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--quick", action="store_true", help="tiny sizes (for a smoke test; figures are meaningless)")
     p.add_argument("--out", required=True, help="JSON results file")
     args = p.parse_args(argv)
     torch.set_num_threads(2)
+    if args.experiment in ("car", "uav"):
+        sysm = systems.get(args.experiment)
+        keys = [args.xi] if args.xi else list(sysm.params.ood)
+        out: dict[str, list] = {k: [] for k in keys}
+        for seed in args.seeds:
+            from train.settings import for_system, quick as quick_preset
+
+            st = for_system(args.experiment, seed=seed)
+            t0 = time.perf_counter()
+            meta = learn.meta_train(quick_preset(st) if args.quick else st)
+            meta_seconds = time.perf_counter() - t0
+            for k in keys:
+                r = adaptation(args.experiment, k, seed, args.quick, meta=meta, steps=tuple(args.steps) if args.steps else None)
+                r["meta_seconds"] = meta_seconds
+                out[k].append(r)
+            atomic_write(args.out, lambda tmp: pathlib.Path(tmp).write_text(json.dumps(out, indent=1, default=str)))
+            print(f"seed {seed} done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+        for k in keys:
+            print(summarise_adaptation(out[k]))
+        return 0
     results: dict[str, list] = {"table2": [], "ood": []}
     for seed in args.seeds:
         t0 = time.perf_counter()

@@ -94,6 +94,28 @@ def evaluate(
     )
 
 
+#: Evaluation initial states of the car and UAV experiments: uniform in the half box, this seed.
+EVAL_SEED, EVAL_COUNT, EVAL_BOX_FRACTION = 1234, 64, 0.5
+
+
+def evaluation_states(system: systems.System, n: int = EVAL_COUNT) -> torch.Tensor:
+    """The protocol's fixed initial states: n uniform in EVAL_BOX_FRACTION of the box, (n, n_x) float64."""
+    lo, hi = system.box
+    r = torch.rand(n, system.n_x, generator=torch.Generator().manual_seed(EVAL_SEED), dtype=torch.float64)
+    return EVAL_BOX_FRACTION * (lo + (hi - lo) * r)
+
+
+def summary(ev: "Evaluation") -> dict:
+    """Scalar figures of an evaluation: success rate, mean settle step of the successful runs,
+    and for the car the mean tracking error over all runs (diverging runs included)."""
+    settled = [v for v in ev.settle if v is not None]
+    out = {"success_rate": ev.success_rate, "mean_settle_steps": sum(settled) / len(settled) if settled else None}
+    if ev.tracking_error is not None:
+        finite = [e for e in ev.tracking_error if e == e and e != float("inf")]
+        out["tracking_error"] = sum(finite) / len(finite) if len(finite) == len(ev.tracking_error) else float("inf")
+    return out
+
+
 def grid_states(system: systems.System, half_widths: list[float], n: int) -> torch.Tensor:
     """A regular grid of n points per axis on [-h_i, h_i], shape (n^d, d) (for 2-state plants)."""
     axes = [torch.linspace(-h, h, n, dtype=torch.float64) for h in half_widths]

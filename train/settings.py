@@ -59,6 +59,9 @@ class DLearningSettings:
     #: "paper": mean[D / (|z|^2 + lam') + relu(D)]; "sharp": 10 max D + 50 mean D + 100 sum relu(D).
     pi_loss: str = "paper"
     lam_pi: float = 0.01
+    #: proximal weight: + pi_prox mean |(pi(x) - pi_before(x)) / u_scale|^2 keeps one policy step
+    #: close to the policy that collected the data (0 = the paper's loss alone)
+    pi_prox: float = 0.0
 
 
 @dataclass
@@ -91,10 +94,31 @@ class TrainSettings:
     reptile: ReptileSettings = field(default_factory=ReptileSettings)
 
 
+#: Per-system departures from the defaults above, applied by ``for_system`` before any user file or
+#: override. Measured on the car at -50% (4 D-learning iterations from the LQR-regressed policy):
+#: with the generic D and pi_lr = 1e-3 the tracking error rose from 2.8 m to 18.6 m; with the
+#: control-affine D and pi_lr = 2e-4 it fell to 0.51 m. The 7- and 12-state plants leave the
+#: generic D too few samples to get the action dependence right.
+SYSTEM_DEFAULTS: dict[str, dict] = {
+    "pendulum": {},
+    "car": {"nets": {"d_form": "affine"}, "dlearning": {"pi_lr": 2e-4}},
+    "uav": {"nets": {"d_form": "affine"}, "dlearning": {"pi_lr": 2e-4}},
+}
+
+
+def for_system(name: str, **fields) -> TrainSettings:
+    """Default settings for plant family ``name`` (SYSTEM_DEFAULTS applied), then ``fields``."""
+    settings = from_dict(SYSTEM_DEFAULTS.get(name, {}))
+    settings.system = name
+    for key, value in fields.items():
+        setattr(settings, key, value)
+    return settings
+
+
 def quick(settings: TrainSettings) -> TrainSettings:
     """The --quick preset: tiny sizes, a run finishes in well under a minute."""
     s = dataclasses.replace(settings)
-    s.nets = NetSettings(v_hidden=(16, 16), v_features=8, d_hidden=(16, 16), pi_hidden=(16,), v_form=settings.nets.v_form)
+    s.nets = dataclasses.replace(settings.nets, v_hidden=(16, 16), v_features=8, d_hidden=(16, 16), pi_hidden=(16,))
     s.dlearning = dataclasses.replace(
         settings.dlearning, samples=256, policy_samples=128, v_steps=30, d_steps=30, pi_steps=15
     )
@@ -114,10 +138,10 @@ def to_dict(settings: Any) -> dict:
 
 def from_dict(data: dict, cls: type = TrainSettings) -> Any:
     """Build settings from a (possibly partial) nested dict; unknown keys raise SettingsError."""
-    return _merge(cls(), data, cls.__name__)
+    return merge_into(cls(), data, cls.__name__)
 
 
-def _merge(obj: Any, data: dict, where: str) -> Any:
+def merge_into(obj: Any, data: dict, where: str) -> Any:
     fields = {f.name: f for f in dataclasses.fields(obj)}
     for key, value in data.items():
         if key not in fields:
@@ -126,7 +150,7 @@ def _merge(obj: Any, data: dict, where: str) -> Any:
         if dataclasses.is_dataclass(current):
             if not isinstance(value, dict):
                 raise SettingsError(f"setting {where}.{key} must be a table")
-            setattr(obj, key, _merge(dataclasses.replace(current), value, f"{where}.{key}"))
+            setattr(obj, key, merge_into(dataclasses.replace(current), value, f"{where}.{key}"))
         else:
             setattr(obj, key, _coerce(current, value, f"{where}.{key}"))
     return obj
@@ -188,5 +212,5 @@ def apply_overrides(settings: TrainSettings, overrides: list[str]) -> TrainSetti
         for p in parts[:-1]:
             node = node.setdefault(p, {})
         node[parts[-1]] = value.strip()
-        settings = _merge(settings, nested, "settings")
+        settings = merge_into(settings, nested, "settings")
     return settings
