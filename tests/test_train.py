@@ -247,3 +247,23 @@ def test_cli_quick_run_adapt_and_resume(tmp_path):
     r = _cli("-m", "train.adapt", "--ckpt", str(out), "--xi", "m=3,L=1,b=1", "--iterations", "1", "--no-progress", "--out", str(ad))
     assert r.returncode == 0, r.stderr
     assert load(ad).meta["method"] == "adapted"
+
+
+def test_resume_continues_exactly():
+    """Saving the run state after one meta-iteration and continuing gives the same parameters
+    as an uninterrupted run (fixed seed; Adam state is fresh each iteration by design)."""
+    settings = quick(TrainSettings(system="pendulum", seed=3))
+    settings.reptile = dataclasses.replace(settings.reptile, meta_iterations=2)
+    full = learn.meta_train(settings)
+    fam, state = learn.initial_state(settings)
+    learn.run_units(state, 1, lambda st: learn.meta_step(fam, st, settings))
+    import io
+
+    buffer = io.BytesIO()
+    torch.save(state.to_payload(), buffer)
+    buffer.seek(0)
+    saved = learn.RunState.from_payload(torch.load(buffer, weights_only=True))
+    resumed = learn.meta_train(settings, state=saved)
+    for net in ("V", "D", "pi"):
+        for (name, a), b in zip(getattr(full, net).state_dict().items(), getattr(resumed, net).state_dict().values()):
+            torch.testing.assert_close(a, b, rtol=0, atol=0, msg=f"{net}.{name}")

@@ -63,7 +63,7 @@ def write_record(out: pathlib.Path, record: dict) -> None:
 
 def main_guard(body: Callable[[], int]) -> int:
     """Run a CLI body; user mistakes become one-line errors with exit code 2."""
-    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    torch.set_num_threads(int(os.environ.get("ADAPTCERT_THREADS", "1")))  # small nets: more threads rarely pay
     try:
         return body()
     except (SettingsError, CheckpointError, ValueError) as err:

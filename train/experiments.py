@@ -212,8 +212,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--quick", action="store_true", help="tiny sizes (for a smoke test; figures are meaningless)")
     p.add_argument("--out", required=True, help="JSON results file")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: these small networks gain nothing from more, and oversubscribed threads slow everything)")
     args = p.parse_args(argv)
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     if args.experiment in ("car", "uav"):
         sysm = systems.get(args.experiment)
         keys = [args.xi] if args.xi else list(sysm.params.ood)

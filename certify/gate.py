@@ -1,0 +1,115 @@
+"""python -m certify.gate: fail when a candidate certificate is weaker than the baseline.
+
+Example:
+  python -m certify.gate --baseline configs/ci/baseline.json --candidate cert.json --tolerance 0.02
+A regression is: the certified volume fraction or the certified rho below (1 - tolerance) x the
+baseline's (relative), or any baseline figure whose evidence level dropped in the candidate
+(verified > sampled > undecided > falsified) or that the candidate lacks. Exit 0: no regression;
+1: regression (the table says which); 2: bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import dataclass
+
+from certify.certificate import RANK, Certificate, CertificateError, load_certificate
+
+#: figures whose value must not shrink (larger is better)
+GUARDED = ("roa.volume_fraction", "roa.rho")
+
+
+@dataclass
+class Row:
+    name: str
+    base_value: object
+    cand_value: object
+    base_evidence: str
+    cand_evidence: str | None
+    problem: str  # "" when fine
+
+    def cells(self) -> list[str]:
+        return [self.name, _fmt(self.base_value), _fmt(self.cand_value), _change(self.base_value, self.cand_value),
+                f"{self.base_evidence} -> {self.cand_evidence or 'missing'}", self.problem or "ok"]
+
+
+def _fmt(v: object) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, list):
+        return "[...]"
+    return str(v)
+
+
+def _change(a: object, b: object) -> str:
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool) and a != 0:
+        return f"{(b - a) / abs(a) * 100:+.2f}%"
+    return ""
+
+
+def compare(base: Certificate, cand: Certificate, tolerance: float = 0.02) -> list[Row]:
+    """One row per baseline figure, with the regression it shows ("" if none)."""
+    rows = []
+    for name, bf in base.figures.items():
+        cf = cand.figures.get(name)
+        if cf is None:
+            rows.append(Row(name, bf.get("value"), None, bf["evidence"], None, "missing in candidate"))
+            continue
+        problem = ""
+        if RANK[cf["evidence"]] < RANK[bf["evidence"]]:
+            problem = f"evidence dropped ({bf['evidence']} -> {cf['evidence']})"
+        if name in GUARDED:
+            bv, cv = bf.get("value"), cf.get("value")
+            if isinstance(bv, (int, float)) and bv > 0:
+                if not isinstance(cv, (int, float)) or not math.isfinite(cv):
+                    problem = problem or "no value in candidate"
+                elif cv < (1.0 - tolerance) * bv:
+                    problem = (problem + "; " if problem else "") + f"shrank beyond tolerance {tolerance:g}"
+        rows.append(Row(name, bf.get("value"), cf.get("value"), bf["evidence"], cf["evidence"], problem))
+    return rows
+
+
+def table(rows: list[Row]) -> str:
+    head = ["figure", "baseline", "candidate", "change", "evidence", "status"]
+    data = [head] + [r.cells() for r in rows]
+    widths = [max(len(r[i]) for r in data) for i in range(len(head))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in data)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m certify.gate", description=__doc__.split("\n")[0].split(": ", 1)[1],
+                                epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--baseline", required=True)
+    p.add_argument("--candidate", required=True)
+    p.add_argument("--tolerance", type=float, default=0.02, help="relative shrink allowed (default 0.02)")
+    args = p.parse_args(argv)
+    try:
+        if not (0.0 <= args.tolerance < 1.0):
+            raise CertificateError(f"--tolerance must be in [0, 1), got {args.tolerance}")
+        base, cand = load_certificate(args.baseline), load_certificate(args.candidate)
+        bs, cs = base.identity.get("system"), cand.identity.get("system")
+        if bs != cs:
+            raise CertificateError(f"the certificates are for different systems ({bs} vs {cs})")
+    except CertificateError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    notes = []
+    for key in ("xi", "time", "box"):
+        if base.identity.get(key) != cand.identity.get(key):
+            notes.append(f"note: {key} differs ({base.identity.get(key)} vs {cand.identity.get(key)})")
+    rows = compare(base, cand, args.tolerance)
+    print(table(rows))
+    for n in notes:
+        print(n)
+    bad = [r for r in rows if r.problem]
+    if bad:
+        print(f"gate: FAIL ({len(bad)} regression(s): {', '.join(r.name for r in bad)})")
+        return 1
+    print("gate: pass")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

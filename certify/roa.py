@@ -1,0 +1,492 @@
+"""Region of attraction: a certified level rho of V, its upper limit, volumes. Pipeline:
+
+1. local:    an ellipsoid E = {x^T P x <= c} proven invariant and attractive (:mod:`certify.lmi`);
+2. inner:    rho0 with {x in box : V(x) <= rho0} inside E, proven by branch-and-bound
+             (V(x) > rho0 wherever x^T P x >= c);
+3. upper:    rho_upper = min V over the states (with V >= rho0) where the decrease fails, and over
+             the box boundary, found by sampling and CasADi/IPOPT multistart and re-evaluated: no
+             level at or above it can be certified;
+4. certify:  bisection on rho in [rho0, rho_upper] with two sound checks per level: V > rho on
+             every face of the box (so {V <= rho} is strictly inside it), and V decreasing on
+             {rho0 <= V <= rho} (branch-and-bound of :class:`~certify.decrease.Decrease`);
+5. volumes:  the certified set's volume fraction of the box by Monte Carlo (Clopper-Pearson
+             interval), beside the empirical RoA fraction from RK4 simulations of the true plant.
+
+Only all of 1, 2 and 4 together make rho certified: then every trajectory from {V <= rho} in the
+box stays there, reaches {V <= rho0} (V decreases at a rate bounded away from 0 on the compact
+region), hence E, and converges to 0.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field, replace
+from time import perf_counter
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from scipy import stats
+from torch import nn
+
+from certify import ipopt
+from certify.bab import BaBResult, BaBSettings, branch_and_bound
+from certify.bounds import bounds as net_bounds
+from certify.bounds import graph
+from certify.decrease import Decrease
+from certify.intervals import DTYPE, Interval, as_box
+from certify.lmi import LMISettings, LocalCertificate, local_certificate
+from systems import System
+
+Progress = Callable[[str], None]
+
+
+def _quiet(_msg: str) -> None:
+    pass
+
+
+@dataclass(frozen=True)
+class RoASettings:
+    """Effort of each step; all seeds derive from ``seed``."""
+
+    bab: BaBSettings = BaBSettings(time_limit=10.0, batch_size=4096, n_samples=2048)
+    lmi: LMISettings = LMISettings()
+    kappa: float = 0.0
+    #: upper-limit search: random states, IPOPT starts, IPOPT iterations, states per box face
+    n_samples: int = 8192
+    n_starts: int = 12
+    ipopt_iter: int = 80
+    face_samples: int = 512
+    #: bisection stops when (hi - lo) <= gap_tol * hi, after max_bisections, or past time_budget s
+    gap_tol: float = 0.01
+    max_bisections: int = 12
+    time_budget: float = 45.0
+    #: rho0 starts at rho0_fraction * min V on the ellipsoid's surface, halved on failure
+    rho0_fraction: float = 0.5
+    rho0_tries: int = 6
+    surface_samples: int = 2048
+    #: Monte Carlo volume and empirical RoA; intervals at confidence 1 - beta
+    volume_samples: int = 20000
+    sim_samples: int = 500
+    sim_horizon: int | None = None
+    sim_radius: float = 0.3
+    beta: float = 1e-3
+    seed: int = 0
+
+
+@dataclass
+class Fraction:
+    """A Monte Carlo fraction k / n with its Clopper-Pearson interval at confidence 1 - beta."""
+
+    value: float
+    low: float
+    high: float
+    n: int
+    beta: float
+
+    def to_dict(self) -> dict:
+        return {"value": self.value, "ci": [self.low, self.high], "n": self.n, "confidence": 1.0 - self.beta}
+
+
+def clopper_pearson(k: int, n: int, beta: float) -> Fraction:
+    """Exact binomial interval: P(p outside [low, high]) <= beta."""
+    lo = 0.0 if k == 0 else float(stats.beta.ppf(beta / 2, k, n - k + 1))
+    hi = 1.0 if k == n else float(stats.beta.ppf(1 - beta / 2, k + 1, n - k))
+    return Fraction(k / n, lo, hi, n, beta)
+
+
+def _float64(module: nn.Module) -> nn.Module:
+    m = copy.deepcopy(module).to(DTYPE)
+    m.requires_grad_(False)
+    return m
+
+
+class Quadratic(nn.Module):
+    """W(x) = x^T P x with P in float64 (the LMI ellipsoid's form, kept exact)."""
+
+    def __init__(self, P: Any):
+        super().__init__()
+        self.register_buffer("P", torch.as_tensor(np.asarray(P), dtype=DTYPE))
+
+    def forward(self, x):
+        return ((x @ self.P) * x).sum(-1)
+
+
+# ---- properties for branch-and-bound (g < 0 is the claim) ------------------------------------
+class AboveOnFace:
+    """V(x) > rho on the face x_dim = value of the box (level identically 0, g = rho - V)."""
+
+    def __init__(self, V: nn.Module, lo: torch.Tensor, hi: torch.Tensor, dim: int, value: float, rho: float):
+        keep = [i for i in range(lo.numel()) if i != dim]
+        self.keep, self.dim, self.value, self.rho = keep, dim, float(value), float(rho)
+        self.n = lo.numel()
+        self.domain = as_box(lo[keep], hi[keep])
+        self.V, self.V64 = graph(V), _float64(V)
+
+    @property
+    def n_x(self) -> int:
+        return self.n - 1
+
+    def embed(self, y: torch.Tensor) -> torch.Tensor:
+        x = torch.full((*y.shape[:-1], self.n), self.value, dtype=DTYPE)
+        x = x.clone()
+        x[..., self.keep] = y
+        return x
+
+    def _embed_grad(self, y: torch.Tensor) -> torch.Tensor:
+        parts = []
+        j = 0
+        for i in range(self.n):
+            if i == self.dim:
+                parts.append(torch.full(y.shape[:-1], self.value, dtype=DTYPE))
+            else:
+                parts.append(y[..., j])
+                j += 1
+        return torch.stack(parts, -1)
+
+    def bounds(self, box: Interval, method: str = "mean_value") -> tuple[Interval, Interval]:
+        X = Interval(self.embed(box.lo), self.embed(box.hi))
+        v = net_bounds(self.V, X, method=method)
+        zero = Interval.point(torch.zeros(v.shape, dtype=DTYPE))
+        return zero, self.rho - v
+
+    def evaluate(self, y: torch.Tensor, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self._embed_grad(y.to(DTYPE))
+        v = self.V64(x)
+        return torch.zeros_like(v), self.rho - v
+
+
+class AboveOutside:
+    """V(x) > rho0 wherever W(x) = x^T P x >= c in the box (level W, g = rho0 - V)."""
+
+    def __init__(self, V: nn.Module, P: Any, rho0: float, domain: Interval):
+        self.domain, self.rho0 = domain, float(rho0)
+        self.V, self.V64 = graph(V), _float64(V)
+        self.Wm = Quadratic(P)
+        self.W = graph(self.Wm)
+
+    @property
+    def n_x(self) -> int:
+        return self.domain.shape[-1]
+
+    def bounds(self, box: Interval, method: str = "mean_value") -> tuple[Interval, Interval]:
+        return net_bounds(self.W, box, method=method), self.rho0 - net_bounds(self.V, box, method=method)
+
+    def evaluate(self, x: torch.Tensor, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        x = x.to(DTYPE)
+        return self.Wm(x), self.rho0 - self.V64(x)
+
+
+# ---- results ------------------------------------------------------------------------------------
+def bab_summary(r: BaBResult | None) -> dict | None:
+    """The JSON-able part of a BaB result."""
+    if r is None:
+        return None
+    return {
+        "status": r.status, "n_boxes": r.n_boxes, "undecided_fraction": r.undecided_fraction,
+        "wall_time": r.wall_time, "margin": r.margin, "method": r.method, "rho": r.rho, "rho0": r.rho0,
+        "counterexample": None if r.counterexample is None else r.counterexample.tolist(),
+        "counterexample_g": r.counterexample_g,
+    }
+
+
+@dataclass
+class Witness:
+    """A state refuting a claim, with what it refutes and the value that shows it."""
+
+    claim: str
+    x: list
+    V: float
+    g: float | None = None
+
+    def to_dict(self) -> dict:
+        return {"claim": self.claim, "x": self.x, "V": self.V, "g": self.g}
+
+
+@dataclass
+class BoundaryCheck:
+    status: str  # verified | falsified | undecided
+    rho: float
+    n_boxes: int = 0
+    wall_time: float = 0.0
+    witness: Witness | None = None
+
+
+@dataclass
+class RoAResult:
+    """The certified level rho (None when none), its upper limit, the local step and volumes."""
+
+    status: str  # "verified" | "falsified" | "undecided"
+    reason: str
+    time: str
+    rho: float | None
+    rho0: float | None
+    rho_upper: float | None
+    upper_witness: Witness | None
+    local: LocalCertificate
+    inner: BaBResult | None = None
+    decrease: BaBResult | None = None
+    boundary: BoundaryCheck | None = None
+    bisection: list = field(default_factory=list)
+    witnesses: list = field(default_factory=list)
+    volume: Fraction | None = None
+    empirical: Fraction | None = None
+    wall_time: float = 0.0
+
+    @property
+    def ratio(self) -> float | None:
+        if self.rho is None or not self.rho_upper:
+            return None
+        return self.rho / self.rho_upper
+
+
+# ---- step 2: rho0 ---------------------------------------------------------------------------------
+def _surface_points(P: np.ndarray, c: float, n: int, gen: torch.Generator) -> torch.Tensor:
+    """n points with x^T P x = c (directions uniform on the sphere, mapped by L^-T)."""
+    L = np.linalg.cholesky(P)
+    u = torch.randn(n, P.shape[0], generator=gen, dtype=DTYPE)
+    u = u / u.norm(dim=-1, keepdim=True)
+    return math.sqrt(c) * torch.as_tensor(np.linalg.solve(L.T, u.numpy().T).T, dtype=DTYPE)
+
+
+def inner_level(V: nn.Module, local: LocalCertificate, domain: Interval, settings: RoASettings,
+                gen: torch.Generator) -> tuple[float | None, BaBResult | None, list]:
+    """rho0 with {V <= rho0} in the box inside E, proven; halved after each failed proof."""
+    V64 = _float64(V)
+    with torch.no_grad():
+        vmin = float(V64(_surface_points(local.P, local.c, settings.surface_samples, gen)).min())
+    rho0 = settings.rho0_fraction * vmin
+    witnesses, last = [], None
+    for _ in range(settings.rho0_tries):
+        if not rho0 > 0:
+            break
+        last = branch_and_bound(AboveOutside(V, local.P, rho0, domain), math.inf, local.c, settings.bab)
+        if last.status == "verified":
+            return rho0, last, witnesses
+        if last.counterexample is not None:
+            x = last.counterexample
+            witnesses.append(Witness("V(x) > rho0 outside the LMI ellipsoid", x.tolist(), float(V64(x)), None))
+        rho0 *= 0.5
+    return None, last, witnesses
+
+
+# ---- step 3: the upper limit ----------------------------------------------------------------------
+def _faces(lo: torch.Tensor, hi: torch.Tensor):
+    for d in range(lo.numel()):
+        for value in (float(lo[d]), float(hi[d])):
+            yield d, value
+
+
+def upper_level(prop: Decrease, rho0: float, settings: RoASettings, gen: torch.Generator) -> tuple[float, Witness]:
+    """min V over {x in box: g(x) > 0, V(x) >= rho0} and over the box boundary (a witness each).
+
+    Every candidate is re-evaluated in float64; the result is an upper limit on any level the
+    verifier can certify (at or above it either the decrease fails or {V <= rho} meets the boundary).
+    """
+    lo, hi = prop.domain.lo.reshape(-1), prop.domain.hi.reshape(-1)
+    n = lo.numel()
+    best: Witness | None = None
+
+    def consider(x: torch.Tensor, claim: str) -> None:
+        nonlocal best
+        x = torch.minimum(torch.maximum(x, lo), hi)
+        with torch.no_grad():
+            v, g = prop.evaluate(x)
+        ok = (v >= rho0) & torch.isfinite(v)
+        if claim == "decrease":
+            ok = ok & (g > 0)
+        if not bool(ok.any()):
+            return
+        i = int(torch.where(ok, v, torch.inf).argmin())
+        if best is None or float(v[i]) < best.V:
+            what = "V decreases on {rho0 <= V <= rho}" if claim == "decrease" else "{V <= rho} lies strictly inside the box"
+            best = Witness(what, x[i].tolist(), float(v[i]), float(g[i]) if claim == "decrease" else None)
+
+    # random states, then IPOPT from the lowest failing ones and from random ones
+    x = lo + (hi - lo) * torch.rand(settings.n_samples, n, generator=gen, dtype=DTYPE)
+    consider(x, "decrease")
+    with torch.no_grad():
+        v, g = prop.evaluate(x)
+    bad = torch.where((g > 0) & (v >= rho0), v, torch.inf)
+    order = torch.argsort(bad)
+    n_bad = int(torch.isfinite(bad).sum())
+    k = settings.n_starts // 2
+    starts = torch.cat([x[order[: min(k, n_bad)]], x[torch.randperm(x.shape[0], generator=gen)[: settings.n_starts - min(k, n_bad)]]])
+    scale_g = float(g.abs().mean()) + 1e-12
+
+    def fn(z: torch.Tensor) -> torch.Tensor:
+        vz, gz = prop.evaluate(z.unsqueeze(0), create_graph=True)
+        # g > 0 strictly: ask for a little more than 0 so the re-evaluated point is a witness
+        return torch.stack([vz[0], gz[0] / scale_g - 1e-6, vz[0] - rho0])
+
+    if settings.n_starts > 0:
+        for z in ipopt.minimise(fn, 2, starts.numpy(), lo.numpy(), hi.numpy(), settings.ipopt_iter):
+            consider(torch.as_tensor(z).unsqueeze(0), "decrease")
+
+    # the box boundary: samples on each face, IPOPT from the lowest (the face's coordinate fixed)
+    def vfn(z: torch.Tensor) -> torch.Tensor:
+        return prop.V64(z.unsqueeze(0)).reshape(1)
+
+    for d, value in _faces(lo, hi):
+        y = lo + (hi - lo) * torch.rand(settings.face_samples, n, generator=gen, dtype=DTYPE)
+        y[:, d] = value
+        consider(y, "boundary")
+        with torch.no_grad():
+            start = y[torch.argsort(prop.V64(y))[:2]]
+        flo, fhi = lo.clone(), hi.clone()
+        flo[d] = fhi[d] = value
+        if settings.n_starts > 0:
+            for z in ipopt.minimise(vfn, 0, start.numpy(), flo.numpy(), fhi.numpy(), settings.ipopt_iter):
+                zz = torch.as_tensor(z).unsqueeze(0)
+                zz[:, d] = value
+                consider(zz, "boundary")
+    assert best is not None  # the boundary always yields a candidate
+    return best.V, best
+
+
+# ---- step 4: the certified level ----------------------------------------------------------------
+def boundary_inside(V: nn.Module, domain: Interval, rho: float, settings: BaBSettings) -> BoundaryCheck:
+    """Prove V > rho on every face of the box (so {x in box : V <= rho} avoids the boundary)."""
+    lo, hi = domain.lo.reshape(-1), domain.hi.reshape(-1)
+    t0, n_boxes = perf_counter(), 0
+    V64 = _float64(V)
+    undecided = False
+    for d, value in _faces(lo, hi):
+        prop = AboveOnFace(V, lo, hi, d, value, rho)
+        r = branch_and_bound(prop, 1.0, -1.0, settings)
+        n_boxes += r.n_boxes
+        if r.status == "falsified":
+            x = prop.embed(r.counterexample.unsqueeze(0))[0]
+            w = Witness("{V <= rho} lies strictly inside the box", x.tolist(), float(V64(x)), None)
+            return BoundaryCheck("falsified", rho, n_boxes, perf_counter() - t0, w)
+        undecided = undecided or r.status != "verified"
+    return BoundaryCheck("undecided" if undecided else "verified", rho, n_boxes, perf_counter() - t0)
+
+
+def certified_level(prop: Decrease, V: nn.Module, rho0: float, rho_upper: float, settings: RoASettings,
+                    progress: Progress = _quiet) -> tuple[float, BaBResult | None, BoundaryCheck | None, list, list]:
+    """Bisection: the largest rho in [rho0, rho_upper) found with both checks verified."""
+    t0 = perf_counter()
+    lo, hi = rho0, rho_upper
+    best_dec, best_bnd, log, witnesses = None, None, [], []
+    rho = rho_upper * (1.0 - 0.5 * settings.gap_tol)  # the upper limit is often nearly attained
+    for step in range(settings.max_bisections):
+        if hi - lo <= settings.gap_tol * hi or perf_counter() - t0 > settings.time_budget:
+            break
+        budget = max(1.0, min(settings.bab.time_limit, settings.time_budget - (perf_counter() - t0)))
+        bs = replace(settings.bab, time_limit=budget, seed=settings.bab.seed + step)
+        bnd = boundary_inside(V, prop.domain, rho, bs)
+        dec = branch_and_bound(prop, rho, rho0, bs) if bnd.status == "verified" else None
+        ok = bnd.status == "verified" and dec is not None and dec.status == "verified"
+        entry = {"rho": rho, "boundary": bnd.status, "decrease": None if dec is None else dec.status,
+                 "n_boxes": bnd.n_boxes + (0 if dec is None else dec.n_boxes),
+                 "wall_time": bnd.wall_time + (0.0 if dec is None else dec.wall_time)}
+        log.append(entry)
+        progress(f"  rho = {rho:.6g}: boundary {bnd.status}, decrease {entry['decrease']} ({entry['wall_time']:.1f} s)")
+        if ok:
+            lo, best_dec, best_bnd = rho, dec, bnd
+        else:
+            hi = rho
+            if bnd.witness is not None:
+                witnesses.append(bnd.witness)
+            if dec is not None and dec.counterexample is not None:
+                x = dec.counterexample
+                v, g = prop.evaluate(x.unsqueeze(0))
+                witnesses.append(Witness("V decreases on {rho0 <= V <= rho}", x.tolist(), float(v[0]), float(g[0])))
+        rho = 0.5 * (lo + hi)
+    return lo, best_dec, best_bnd, log, witnesses
+
+
+# ---- step 5: volumes --------------------------------------------------------------------------------
+def volume_fraction(V: nn.Module, rho: float, domain: Interval, n: int, beta: float, gen: torch.Generator) -> Fraction:
+    """Fraction of the box with V(x) <= rho: Monte Carlo on n uniform states, Clopper-Pearson CI."""
+    lo, hi = domain.lo.reshape(-1), domain.hi.reshape(-1)
+    x = lo + (hi - lo) * torch.rand(n, lo.numel(), generator=gen, dtype=DTYPE)
+    with torch.no_grad():
+        k = int((_float64(V)(x) <= rho).sum())
+    return clopper_pearson(k, n, beta)
+
+
+def converges(system: System, pi: nn.Module, xi: Any, x0: torch.Tensor, horizon: int | None = None,
+              radius: float = 0.3, domain: Interval | None = None) -> torch.Tensor:
+    """RK4 closed loop of the true plant from each x0: stays in the box and ends (last 10% of the
+    horizon) within ``radius`` of 0. Returns a bool per state."""
+    pi64 = _float64(pi)
+    horizon = system.horizon if horizon is None else horizon
+    roll = system.rollout(pi64, x0.to(DTYPE), torch.as_tensor(xi, dtype=DTYPE), horizon=horizon, method="rk4")
+    xs = roll.x
+    lo, hi = (system.box if domain is None else (domain.lo.reshape(-1), domain.hi.reshape(-1)))
+    inside = ((xs >= lo) & (xs <= hi)).all(-1).all(0)
+    tail = xs[-max(1, horizon // 10):].norm(dim=-1).amax(0)
+    return inside & (tail <= radius)
+
+
+def empirical_roa(system: System, pi: nn.Module, xi: Any, domain: Interval, settings: RoASettings,
+                  gen: torch.Generator) -> Fraction:
+    """Fraction of uniform box states whose RK4 closed loop converges (:func:`converges`)."""
+    lo, hi = domain.lo.reshape(-1), domain.hi.reshape(-1)
+    x0 = lo + (hi - lo) * torch.rand(settings.sim_samples, lo.numel(), generator=gen, dtype=DTYPE)
+    ok = converges(system, pi, xi, x0, settings.sim_horizon, settings.sim_radius, domain)
+    return clopper_pearson(int(ok.sum()), settings.sim_samples, settings.beta)
+
+
+# ---- the pipeline -------------------------------------------------------------------------------------
+def region_of_attraction(
+    system: System,
+    V: nn.Module,
+    pi: nn.Module,
+    xi: Any,
+    time: str = "continuous",
+    dt: float | None = None,
+    domain: tuple[torch.Tensor, torch.Tensor] | None = None,
+    settings: RoASettings = RoASettings(),
+    progress: Progress = _quiet,
+) -> RoAResult:
+    """Steps 1-5 of the module docstring."""
+    t0 = perf_counter()
+    gen = torch.Generator().manual_seed(settings.seed)
+    dom = as_box(*(domain if domain is not None else system.box))
+    xi = torch.as_tensor(xi, dtype=DTYPE)
+    prop = Decrease(system, V, pi, xi, kappa=settings.kappa, time=time, dt=dt, domain=dom)
+    progress("roa: LMI on the closed-loop linearisation")
+    local = local_certificate(system, pi, xi, time, dt, (dom.lo, dom.hi), settings.lmi)
+    res = RoAResult("undecided", "", time, None, None, None, None, local)
+
+    def finish() -> RoAResult:
+        res.wall_time = perf_counter() - t0
+        return res
+
+    if local.status != "verified":
+        res.reason = f"no local certificate: {local.reason}"
+        res.empirical = empirical_roa(system, pi, xi, dom, settings, gen)
+        return finish()
+    progress(f"roa: ellipsoid c = {local.c:.4g}; proving rho0")
+    rho0, inner, wits = inner_level(V, local, dom, settings, gen)
+    res.inner, res.witnesses = inner, wits
+    if rho0 is None:
+        res.status = "falsified" if wits else "undecided"
+        res.reason = "no level rho0 with {V <= rho0} inside the LMI ellipsoid was proven"
+        res.empirical = empirical_roa(system, pi, xi, dom, settings, gen)
+        return finish()
+    res.rho0 = rho0
+    progress(f"roa: rho0 = {rho0:.4g}; searching the upper limit (IPOPT multistart)")
+    rho_upper, upper_w = upper_level(prop, rho0, settings, gen)
+    res.rho_upper, res.upper_witness = rho_upper, upper_w
+    progress(f"roa: upper rho = {rho_upper:.6g}; bisection with branch-and-bound")
+    if rho_upper <= rho0:
+        # rho0 alone is certified by steps 1-2 ({V <= rho0} inside E, E inside the box)
+        res.rho, res.status, res.reason = rho0, "verified", "certified at rho0 only (the upper limit is at rho0)"
+    else:
+        rho, dec, bnd, log, wits = certified_level(prop, V, rho0, rho_upper, settings, progress)
+        res.bisection, res.decrease, res.boundary = log, dec, bnd
+        res.witnesses += wits
+        for w in wits:  # a failure found by the verifier below the IPOPT one lowers the upper limit
+            if rho0 <= w.V < res.rho_upper:
+                res.rho_upper, res.upper_witness = w.V, w
+        res.rho, res.status = rho, "verified"
+        res.reason = "ok" if dec is not None else "certified at rho0 only (no larger level was proven)"
+    progress(f"roa: certified rho = {res.rho:.6g}; volumes (Monte Carlo, RK4 simulation)")
+    res.volume = volume_fraction(V, res.rho, dom, settings.volume_samples, settings.beta, gen)
+    res.empirical = empirical_roa(system, pi, xi, dom, settings, gen)
+    return finish()

@@ -1,0 +1,163 @@
+"""python -m certify.run: certify a checkpoint's closed loop and write the certificate (JSON).
+
+Examples:
+  python -m certify.run --ckpt adapted.pt --system pendulum --out cert.json
+  python -m certify.run --ckpt meta.pt --system pendulum --xi m=3,L=1,b=1 --time discrete --out cert.json
+  python -m certify.run --ckpt ci.pt --out cert.json --no-time-limits   # deterministic (box budgets only)
+Exit status 0 when the certificate was written (whatever it proves), 2 on bad input (one line on
+stderr, no output file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import pathlib
+import sys
+import time as _time
+
+import torch
+
+import systems
+from certify.api import CertifySettings, certify
+from certify.bab import BaBSettings
+from certify.graph import UnsupportedOperation
+from certify.margins import MarginSettings
+from certify.roa import RoASettings
+
+#: stands in for "no time limit": the box and step budgets alone bound the work (deterministic)
+NO_LIMIT = 1e9
+
+
+class UsageError(ValueError):
+    pass
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m certify.run", description=__doc__.split("\n")[0].split(": ", 1)[1],
+                                epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ckpt", required=True, help="checkpoint (train.run / train.adapt output)")
+    p.add_argument("--system", help="plant family; must match the checkpoint's")
+    p.add_argument("--xi", metavar="NAME=VALUE,...", help="task parameters (required for a meta checkpoint); "
+                   "names not given keep the checkpoint's xi (or the nominal one)")
+    p.add_argument("--time", choices=("continuous", "discrete"), default="continuous", help="Vdot = grad V . f, or the Euler step")
+    p.add_argument("--dt", type=float, help="time step of the discrete setting (default the system's)")
+    p.add_argument("--out", required=True, help="certificate file to write (JSON)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random step (default 0)")
+    p.add_argument("--budget", type=float, default=45.0, help="seconds for the rho bisection (default 45)")
+    p.add_argument("--no-margins", action="store_true", help="skip Proposition 2")
+    p.add_argument("--margins-scale", type=float, default=1.0, metavar="S",
+                   help="Proposition 2 on the box scaled by S about 0 (default 1: the whole box)")
+    p.add_argument("--fast", action="store_true", help="smaller samples and budgets (CI)")
+    p.add_argument("--no-time-limits", action="store_true",
+                   help="bound the work by box and step counts only, so the result does not depend on machine speed")
+    p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
+    return p
+
+
+def settings_from_args(args: argparse.Namespace) -> CertifySettings:
+    bab = BaBSettings(time_limit=10.0, batch_size=4096, n_samples=2048, seed=args.seed)
+    roa = RoASettings(bab=bab, time_budget=args.budget, seed=args.seed)
+    if not (math.isfinite(args.margins_scale) and 0 < args.margins_scale <= 1):
+        raise UsageError(f"--margins-scale must be in (0, 1], got {args.margins_scale}")
+    margins = MarginSettings(seed=args.seed, domain_scale=args.margins_scale)
+    if args.fast:
+        bab = dataclasses.replace(bab, max_boxes=200_000, n_samples=1024)
+        roa = dataclasses.replace(roa, bab=bab, n_samples=2048, n_starts=6, face_samples=128, max_bisections=6,
+                                  gap_tol=0.02, volume_samples=10000, sim_samples=200, surface_samples=512)
+        margins = dataclasses.replace(margins, n_samples=1024, max_boxes=20_000, rel_tol=0.05)
+    if args.no_time_limits:
+        roa = dataclasses.replace(roa, time_budget=NO_LIMIT, bab=dataclasses.replace(roa.bab, time_limit=NO_LIMIT))
+        margins = dataclasses.replace(margins, time_limit=NO_LIMIT)
+    return CertifySettings(roa=roa, margins=None if args.no_margins else margins)
+
+
+def parse_xi_arg(text: str) -> dict[str, float]:
+    from train.settings import parse_assignments
+
+    values = parse_assignments(text)
+    if not values:
+        raise UsageError("--xi is empty; give name=value pairs, e.g. --xi m=3,L=1,b=1")
+    return values
+
+
+def check_output(path: str) -> pathlib.Path:
+    out = pathlib.Path(path)
+    if out.is_dir():
+        raise UsageError(f"output path is a folder: {out}")
+    if not out.parent.exists():
+        raise UsageError(f"output folder does not exist: {out.parent}")
+    if not os.access(out.parent, os.W_OK):
+        raise UsageError(f"output folder is not writable: {out.parent}")
+    return out
+
+
+def _run(args: argparse.Namespace) -> int:
+    from train.checkpoint import load
+
+    out = check_output(args.out)
+    if args.system is not None and args.system not in systems.names():
+        raise UsageError(f"unknown system {args.system!r}; known: {', '.join(systems.names())}")
+    if args.dt is not None and not (math.isfinite(args.dt) and args.dt > 0):
+        raise UsageError(f"--dt must be positive, got {args.dt}")
+    ckpt = load(args.ckpt, system=args.system)
+    sysm = ckpt.system
+    if ckpt.xi is None and not args.xi:
+        raise UsageError(f"{args.ckpt} is a meta checkpoint (no task xi): give --xi, e.g. --xi "
+                         + ",".join(f"{n}={float(v):g}" for n, v in zip(sysm.params.names, sysm.params.nominal)))
+    xi = (ckpt.xi if ckpt.xi is not None else sysm.params.nominal).clone().to(torch.float64)
+    if args.xi:
+        values = parse_xi_arg(args.xi)
+        unknown = sorted(set(values) - set(sysm.params.names))
+        if unknown:
+            raise UsageError(f"unknown parameter name(s) {', '.join(unknown)} for {sysm.name}; valid: {', '.join(sysm.params.names)}")
+        for i, name in enumerate(sysm.params.names):
+            if name in values:
+                xi[i] = values[name]
+    sysm.params.check(xi)
+    settings = settings_from_args(args)
+    t0 = _time.perf_counter()
+
+    def progress(msg: str) -> None:
+        if not args.no_progress:
+            print(f"[{_time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
+
+    ident = {"path": str(args.ckpt), "sha256": ckpt.meta.get("sha256"), "method": ckpt.meta.get("method"),
+             "seed": ckpt.meta.get("seed"), "code_version": ckpt.meta.get("code_version"),
+             "xi": None if ckpt.xi is None else ckpt.xi.tolist()}
+    cert = certify(ckpt.V, ckpt.pi, sysm, xi, time=args.time, dt=args.dt, D=ckpt.D, settings=settings,
+                   checkpoint=ident, progress=progress)
+    cert.save(out)
+    rho = cert.figures["roa.rho"]
+    vol = cert.figures["roa.volume_fraction"]
+    print(f"wrote {out}: rho = {rho['value']} ({rho['evidence']}), certified volume fraction {vol['value']:.4g} "
+          f"({vol['evidence']}), {cert.identity['wall_time']:.1f} s")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from certify.certificate import CertificateError
+    from train.checkpoint import CheckpointError
+    from train.settings import SettingsError
+
+    # the bound propagation and the rollouts run many small tensor operations: one thread is
+    # faster than two, and far faster on a loaded machine
+    torch.set_num_threads(1)
+    args = build_parser().parse_args(argv)
+    try:
+        return _run(args)
+    except (UsageError, SettingsError, CheckpointError, CertificateError, UnsupportedOperation, ValueError) as err:
+        print(f"error: {str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"error: cannot write {args.out}: {err.strerror or err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,164 @@
+"""Proposition 2 margins on a hand case with closed-form answers: sampled <= true <= verified (sups)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+import torch
+from torch import nn
+
+import systems
+from certify.margins import MarginSettings, d_fit, mean_nodes, proposition2
+from systems._base import ParamSpace, System, _vec
+
+D64 = torch.float64
+K = np.array([[6.0, 3.0]])
+A_MEAN, B_MEAN = 2.0, 0.6  # the mean of U[1, 3] and U[0.2, 1.0]
+SETTINGS = MarginSettings(n_samples=2048, time_limit=20.0, max_boxes=100_000, rel_tol=0.01)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def linear_family() -> System:
+    """xdot = (x2, a x1 - b x2 + u), xi = (a, b) ~ U[1, 3] x U[0.2, 1]; f is linear in xi, so the
+    3-node Gauss rule gives fbar exactly: (x2, 2 x1 - 0.6 x2 + u)."""
+
+    def dynamics(x, u, xi, ops):
+        x1, x2 = x
+        (v,) = u
+        a, b = xi
+        return [x2, a * x1 - b * x2 + v]
+
+    params = ParamSpace(names=("a", "b"), units=("1/s^2", "1/s"), nominal=_vec([A_MEAN, B_MEAN]),
+                        low=_vec([1.0, 0.2]), high=_vec([3.0, 1.0]))
+    return System(name="linear2", description="linear test family", state_names=("x1", "x2"), state_units=("", ""),
+                  input_names=("v",), input_units=("",), params=params, box=(_vec([-2.0, -3.0]), _vec([2.0, 3.0])),
+                  u_low=_vec([-1e6]), u_high=_vec([1e6]), dt=0.01, horizon=100, dynamics=dynamics,
+                  trim=lambda xi: torch.zeros(*xi.shape[:-1], 1, dtype=xi.dtype))
+
+
+class Gain(nn.Module):
+    def __init__(self, K):
+        super().__init__()
+        self.register_buffer("minus_KT", -torch.as_tensor(K, dtype=D64).T)
+
+    def forward(self, x):
+        return x @ self.minus_KT
+
+
+class Quadratic(nn.Module):
+    def __init__(self, P):
+        super().__init__()
+        self.register_buffer("P", torch.as_tensor(P, dtype=D64))
+
+    def forward(self, x):
+        return ((x @ self.P) * x).sum(-1)
+
+
+def closed_form(xi_new):
+    """True eta0, c_delta, L_V, eps_delta for V = x^T P x, A_bar_cl^T P + P A_bar_cl = -I."""
+    Abar = np.array([[0.0, 1.0], [A_MEAN - K[0, 0], -B_MEAN - K[0, 1]]])
+    P = sla.solve_continuous_lyapunov(Abar.T, -np.eye(2))
+    Delta = np.array([[0.0, 0.0], [xi_new[0] - A_MEAN, -(xi_new[1] - B_MEAN)]])
+    M = P @ Delta + Delta.T @ P  # grad V . delta = x^T M x, homogeneous: the ball does not matter
+    verts = np.array([[sx * 2.0, sy * 3.0] for sx in (-1, 1) for sy in (-1, 1)])
+    return P, {
+        "eta0": 1.0,
+        "c_delta": float(np.abs(np.linalg.eigvalsh(M)).max()),
+        "L_V": float(np.linalg.norm(2 * verts @ P, axis=1).max()),  # convex: the max is at a vertex
+        "eps_delta": float(np.linalg.norm(verts @ Delta.T, axis=1).max()),
+    }
+
+
+@pytest.mark.parametrize("xi_new", [(2.4, 0.5), (5.5, 0.2)])
+def test_sampled_and_verified_bracket_the_true_margins(xi_new):
+    s = linear_family()
+    P, true = closed_form(xi_new)
+    m = proposition2(s, Quadratic(P), Gain(K), torch.tensor(xi_new, dtype=D64), settings=SETTINGS)
+    f = m.figures
+    tol = 1e-9
+    for name in ("c_delta", "L_V", "eps_delta"):  # suprema
+        sampled, verified = f[name]["sampled"]["value"], f[name]["verified"]["value"]
+        assert f[name]["verified"]["evidence"] == "verified"
+        assert sampled <= true[name] * (1 + tol) + tol, name
+        assert true[name] <= verified * (1 + tol) + tol, name
+        assert verified <= 1.05 * true[name] + 1e-6, name  # and the bound is useful, not just sound
+    e_s, e_v = f["eta0"]["sampled"]["value"], f["eta0"]["verified"]["value"]  # an infimum
+    assert e_v <= true["eta0"] + tol <= e_s + 2 * tol
+    assert e_v >= 0.95 * true["eta0"]
+    # sampled figures carry N and the scenario bound
+    smp = f["c_delta"]["sampled"]
+    assert smp["n"] > 1000 and smp["scenario_bound"] == pytest.approx(math.log(1 / smp["beta"]) / smp["n"])
+    # the verdict agrees with the closed form, at the strongest level the bounds allow
+    v = f["verdict"]
+    if true["c_delta"] < 0.9 * true["eta0"]:
+        assert v["value"] is True and v["evidence"] == "verified"
+    else:
+        assert true["c_delta"] > 1.1 * true["eta0"]
+        assert v["value"] is False and v["evidence"] == "falsified"
+        # the stored states re-check: their ratios show c_delta >= eta0
+        xc = np.array(v["states"]["c_delta"])
+        xe = np.array(v["states"]["eta0"])
+        Abar = np.array([[0.0, 1.0], [A_MEAN - K[0, 0], -B_MEAN - K[0, 1]]])
+        Delta = np.array([[0.0, 0.0], [xi_new[0] - A_MEAN, -(xi_new[1] - B_MEAN)]])
+        c_at = abs(2 * xc @ P @ Delta @ xc) / (xc @ xc)
+        eta_at = -(2 * xe @ P @ Abar @ xe) / (xe @ xe)
+        assert c_at >= eta_at
+    # coarse bound L_V eps_delta / r^2 is an upper bound of c_delta
+    assert f["c_delta_coarse"]["value"] >= true["c_delta"]
+
+
+def test_mean_dynamics_quadrature():
+    s = systems.get("pendulum")
+    xis, w, desc = mean_nodes(s)
+    assert xis.shape == (27, 3) and float(w.sum()) == pytest.approx(1.0, abs=1e-14)
+    assert "Gauss-Legendre" in desc
+    # exact for polynomials of degree <= 5 per parameter: E[m^2] on U[0.5, 2] = (2^3 - 0.5^3) / (3 * 1.5)
+    assert float((w * xis[:, 0] ** 2).sum()) == pytest.approx((8 - 0.125) / 4.5, rel=1e-12)
+    # the pendulum's mean of 1/L (E = log(4) / 1.5) is not polynomial: the rule's error is what
+    # "mean dynamics" carries by definition, and it falls fast with the number of nodes
+    errs = []
+    for nodes in (3, 5):
+        x, wn, _ = mean_nodes(s, MarginSettings(nodes=nodes))
+        errs.append(abs(float((wn / x[:, 1]).sum()) / (math.log(4) / 1.5) - 1.0))
+    assert errs[0] < 2e-3 and errs[1] < 3e-5
+    a, wa, _ = mean_nodes(s, MarginSettings(quadrature="samples", samples=16, seed=3))
+    b, _, _ = mean_nodes(s, MarginSettings(quadrature="samples", samples=16, seed=3))
+    assert torch.equal(a, b) and float(wa.sum()) == pytest.approx(1.0)
+    with pytest.raises(ValueError):
+        mean_nodes(s, MarginSettings(quadrature="simpson"))
+
+
+def test_d_fit_error():
+    s = linear_family()
+    P, _ = closed_form((2.4, 0.5))
+    V, pi = Quadratic(P), Gain(K)
+    xi = torch.tensor([2.4, 0.5], dtype=D64)
+    Pt = torch.as_tensor(P)
+
+    class ExactD(nn.Module):  # D(x, u) = grad V . f(x, u; xi) exactly
+        def forward(self, x, u):
+            f = torch.stack([x[..., 1], 2.4 * x[..., 0] - 0.5 * x[..., 1] + u[..., 0]], -1)
+            return (2 * (x @ Pt) * f).sum(-1)
+
+    class ZeroD(nn.Module):
+        def forward(self, x, u):
+            return torch.zeros(x.shape[:-1], dtype=x.dtype)
+
+    xs = torch.rand(500, 2, generator=torch.Generator().manual_seed(0), dtype=D64) * 4 - 2
+    exact = d_fit(s, V, pi, ExactD(), xi, xs, "continuous", None, 1e-3)
+    assert exact["value"] < 1e-10 and exact["evidence"] == "sampled" and exact["n"] == 500
+    zero = d_fit(s, V, pi, ZeroD(), xi, xs, "continuous", None, 1e-3)
+    x = xs.clone().requires_grad_(True)
+    vdot = (2 * (x @ Pt) * s.f(x, pi(x), xi)).sum(-1)
+    assert zero["value"] == pytest.approx(float(vdot.detach().abs().max()), rel=1e-12)
+    assert zero["relative_rms"] == pytest.approx(1.0, rel=1e-12)

@@ -1,0 +1,180 @@
+"""Region of attraction: verified levels are real (simulation), false claims never come out verified."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+import systems
+from certify import BaBSettings, Decrease, verify_decrease
+from certify.intervals import as_box
+from certify.lmi import LMISettings, _solve_lmi, local_certificate
+from certify.roa import (RoASettings, boundary_inside, clopper_pearson, converges, region_of_attraction,
+                         upper_level, volume_fraction)
+from train import lqr
+
+D64 = torch.float64
+SMALL = RoASettings(
+    bab=BaBSettings(time_limit=20.0, batch_size=2048, n_samples=512, max_boxes=300_000),
+    n_samples=1024, n_starts=4, ipopt_iter=40, face_samples=64, gap_tol=0.05, max_bisections=4,
+    time_budget=60.0, surface_samples=256, volume_samples=4000, sim_samples=64, sim_horizon=600,
+)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Many small tensor operations: one thread is faster (and steady on a loaded machine)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def pendulum():
+    return systems.get("pendulum")
+
+
+def sample_in_sublevel(V, rho, box, n, seed):
+    """n states uniform in {x in box : V(x) <= rho} (rejection sampling)."""
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = box
+    x = lo + (hi - lo) * torch.rand(200 * n, lo.numel(), generator=g, dtype=D64)
+    with torch.no_grad():
+        inside = x[copy.deepcopy(V).to(D64)(x) <= rho]
+    assert inside.shape[0] >= n
+    return inside[:n]
+
+
+@pytest.mark.parametrize("time", ["continuous", "discrete"])
+def test_lqr_roa_is_verified_bounded_by_upper_and_converges(pendulum, time):
+    s = pendulum
+    xi = s.xi(m=3, L=1, b=1)
+    pi, V = lqr.controller(s, xi, design_xi=xi)
+    r = region_of_attraction(s, V, pi, xi, time=time, settings=SMALL)
+    assert r.status == "verified", r.reason
+    assert r.local.status == "verified" and r.inner.status == "verified"
+    assert r.decrease is not None and r.decrease.status == "verified" and r.decrease.undecided_fraction == 0.0
+    assert r.boundary.status == "verified"
+    assert 0 < r.rho0 < r.rho <= r.rho_upper
+    # the upper limit is attained by a stored witness that re-checks
+    prop = Decrease(s, V, pi, xi, time=time)
+    w = torch.tensor(r.upper_witness.x, dtype=D64)
+    v, g = prop.evaluate(w.unsqueeze(0))
+    assert abs(float(v[0]) - r.rho_upper) <= 1e-12 * r.rho_upper
+    if "decrease" in r.upper_witness.claim:
+        assert float(g[0]) > 0 and float(v[0]) >= r.rho0
+    else:
+        assert bool(((w == s.box[0]) | (w == s.box[1])).any())
+    assert r.ratio >= 0.9
+    # states inside the verified RoA converge in RK4 simulations of the true plant (and stay in the box)
+    x0 = sample_in_sublevel(V, r.rho, s.box, 64, seed=1)
+    assert bool(converges(s, pi, xi, x0, horizon=800, radius=0.05).all())
+    # and so do states of the inner level (inside the LMI ellipsoid)
+    half = torch.as_tensor(np.sqrt(r.local.c * np.diag(np.linalg.inv(r.local.P))), dtype=D64)
+    x0 = sample_in_sublevel(V, r.rho0, (-half, half), 32, seed=2)
+    assert bool((r.local.W(x0) <= r.local.c).all())
+    assert bool(converges(s, pi, xi, x0, horizon=800, radius=0.05).all())
+    # volumes: the certified set is a strict subset of what simulation finds
+    assert 0 < r.volume.value < 1 and r.volume.low <= r.volume.value <= r.volume.high
+    assert r.empirical.value >= r.volume.low
+
+
+def test_wrong_sign_gain_is_falsified_with_witness(pendulum):
+    s = pendulum
+    xi = s.params.nominal
+    pi, V = lqr.controller(s, xi)
+    with torch.no_grad():
+        pi.K.mul_(-1.0)  # positive feedback: the upright equilibrium is unstable
+    r = verify_decrease(s, V, pi, xi, rho=0.05, rho0=0.001, settings=BaBSettings(time_limit=20.0))
+    assert r.status == "falsified"
+    v, g = Decrease(s, V, pi, xi).evaluate(r.counterexample.unsqueeze(0))
+    assert float(g[0]) > 0 and 0.001 <= float(v[0]) <= 0.05
+    # the local step refuses it honestly, and so does the whole pipeline
+    loc = local_certificate(s, pi, xi)
+    assert loc.status == "failed" and "not stable" in loc.reason and loc.P is None
+    res = region_of_attraction(s, V, pi, xi, settings=SMALL)
+    assert res.status != "verified" and res.rho is None and res.volume is None
+
+
+def test_lmi_is_infeasible_for_an_unstable_linearisation():
+    A = np.array([[0.0, 1.0], [2.0, -0.5]])  # eigenvalues 1.19 and -1.69
+    for time in ("continuous", "discrete"):
+        P, msg = _solve_lmi(A, time, 0.01, LMISettings().solver)
+        assert P is None and "infeasible" in msg
+
+
+def test_lmi_ellipsoid_is_invariant_on_samples(pendulum):
+    s = pendulum
+    xi = s.params.nominal
+    pi, _ = lqr.controller(s, xi)
+    loc = local_certificate(s, pi, xi)
+    assert loc.status == "verified" and loc.c > 0 and loc.decay > 0
+    # on the ellipsoid's surface, W = x^T P x strictly decreases along the true closed loop
+    g = torch.Generator().manual_seed(0)
+    u = torch.randn(500, 2, generator=g, dtype=D64)
+    L = np.linalg.cholesky(loc.P)
+    x = math.sqrt(loc.c) * torch.as_tensor(np.linalg.solve(L.T, u.numpy().T).T, dtype=D64) / u.norm(dim=-1, keepdim=True)
+    f = s.f(x, s.saturate(pi.to(D64)(x)), xi)
+    P = torch.as_tensor(loc.P, dtype=D64)
+    Wdot = 2.0 * ((x @ P) * f).sum(-1)
+    assert bool((Wdot < 0).all())
+
+
+class Elongated(nn.Module):
+    """V = theta^2 + 1e-4 theta_dot^2: its level sets reach the theta_dot faces of the box early."""
+
+    def forward(self, x):
+        return x[..., 0] ** 2 + 1e-4 * x[..., 1] ** 2
+
+
+def test_level_set_leaving_the_box_is_refused(pendulum):
+    s = pendulum
+    dom = as_box(*s.box)
+    V = Elongated()
+    rho = 0.01  # {V <= 0.01} holds theta_dot up to 10 > 8: it meets the box boundary
+    chk = boundary_inside(V, dom, rho, BaBSettings(time_limit=10.0))
+    assert chk.status == "falsified"
+    w = torch.tensor(chk.witness.x, dtype=D64)
+    assert float(V(w)) <= rho and bool(((w == s.box[0]) | (w == s.box[1])).any())
+    # a level below the boundary minimum (V = 0.0064 at theta = 0, theta_dot = 8) is proven
+    assert boundary_inside(V, dom, 0.006, BaBSettings(time_limit=10.0)).status == "verified"
+    # the upper limit never exceeds the boundary's minimum of V
+    xi = s.params.nominal
+    pi, _ = lqr.controller(s, xi)
+    up, _ = upper_level(Decrease(s, V, pi, xi), 0.0, SMALL, torch.Generator().manual_seed(0))
+    assert up <= 0.0064 + 1e-12
+
+
+def test_volume_fraction_ci_holds_the_ellipse_area():
+    P = np.array([[2.0, 0.5], [0.5, 1.0]])
+
+    class Q(nn.Module):
+        def forward(self, x):
+            return ((x @ torch.as_tensor(P)) * x).sum(-1)
+
+    rho = 0.8
+    dom = as_box(torch.tensor([-1.0, -1.0], dtype=D64), torch.tensor([1.0, 1.0], dtype=D64))
+    # the ellipse fits the box: half-widths sqrt(rho (P^-1)_ii) < 1
+    assert np.all(np.sqrt(rho * np.diag(np.linalg.inv(P))) < 1)
+    truth = math.pi * rho / math.sqrt(np.linalg.det(P)) / 4.0
+    hits = 0
+    for seed in range(20):
+        f = volume_fraction(Q(), rho, dom, 4000, 0.01, torch.Generator().manual_seed(seed))
+        assert f.low <= f.value <= f.high and f.n == 4000
+        hits += f.low <= truth <= f.high
+    assert hits >= 19  # a 99% interval: at most a rare miss in 20 seeded runs
+    big = volume_fraction(Q(), rho, dom, 40000, 1e-3, torch.Generator().manual_seed(99))
+    assert big.low <= truth <= big.high and big.high - big.low < 0.02
+
+
+def test_clopper_pearson_edges():
+    f = clopper_pearson(0, 100, 0.05)
+    assert f.low == 0.0 and f.high == pytest.approx(1 - 0.025 ** (1 / 100), rel=1e-9)
+    f = clopper_pearson(100, 100, 0.05)
+    assert f.high == 1.0 and f.low == pytest.approx(0.025 ** (1 / 100), rel=1e-9)
