@@ -1,7 +1,14 @@
+import os
+
 import pytest
 import torch
 
 import systems
+
+# The networks and batches in tests are small: one thread is as fast and avoids oversubscribing
+# the 2-core machines (subprocesses started by tests inherit this through the environment).
+torch.set_num_threads(1)
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 SYSTEM_NAMES = ("pendulum", "car", "uav")
 
