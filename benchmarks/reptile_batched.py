@@ -22,7 +22,7 @@ def main() -> None:
     p.add_argument("--system", default="pendulum")
     p.add_argument("--tasks", type=int, default=8)
     p.add_argument("--inner", type=int, default=1)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     seconds = {}

@@ -16,7 +16,7 @@ import sys
 
 CHILD = r"""
 import json, resource, sys, time, torch
-torch.set_num_threads(2)
+torch.set_num_threads(1)
 import systems
 from train import maml
 from train.dlearning import Family

@@ -206,15 +206,30 @@ def summarise_ood(results: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m train.experiments", description=__doc__.split("\n")[0].split(": ", 1)[1],
                                 epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("experiment", choices=("table2", "ood", "both", "car", "uav"))
+    p.add_argument("experiment", choices=("table2", "ood", "both", "car", "uav", "summary"),
+                   help="what to run; 'summary' prints the mean and spread over the --inputs result files")
+    p.add_argument("--inputs", nargs="+", help="summary: result files of earlier runs (pendulum table2/ood)")
     p.add_argument("--steps", type=int, nargs="+", help="car/uav: adaptation iterations to evaluate at (default per system)")
     p.add_argument("--xi", help="car/uav: the named test configuration (default: every OOD entry of the system)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--quick", action="store_true", help="tiny sizes (for a smoke test; figures are meaningless)")
-    p.add_argument("--out", required=True, help="JSON results file")
+    p.add_argument("--out", help="JSON results file (required except for summary)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: these small networks gain nothing from more, and oversubscribed threads slow everything)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.experiment == "summary":
+        merged: dict[str, list] = {"table2": [], "ood": []}
+        for path in args.inputs or []:
+            data = json.loads(pathlib.Path(path).read_text())
+            for key in merged:
+                merged[key] += data.get(key, [])
+        if merged["table2"]:
+            print(summarise_table2(merged["table2"]))
+        if merged["ood"]:
+            print(summarise_ood(merged["ood"]))
+        return 0
+    if not args.out:
+        p.error("--out is required")
     if args.experiment in ("car", "uav"):
         sysm = systems.get(args.experiment)
         keys = [args.xi] if args.xi else list(sysm.params.ood)
