@@ -267,3 +267,14 @@ def test_resume_continues_exactly():
     for net in ("V", "D", "pi"):
         for (name, a), b in zip(getattr(full, net).state_dict().items(), getattr(resumed, net).state_dict().values()):
             torch.testing.assert_close(a, b, rtol=0, atol=0, msg=f"{net}.{name}")
+
+
+def test_same_seed_same_checkpoint_different_seed_different():
+    settings = quick(TrainSettings(system="pendulum", seed=11))
+    settings.reptile = dataclasses.replace(settings.reptile, meta_iterations=1)
+    a, b = learn.meta_train(settings), learn.meta_train(settings)
+    c = learn.meta_train(dataclasses.replace(settings, seed=12))
+    for net in ("V", "D", "pi"):
+        for (name, x), y, z in zip(getattr(a, net).state_dict().items(), getattr(b, net).state_dict().values(), getattr(c, net).state_dict().values()):
+            torch.testing.assert_close(x, y, rtol=0, atol=0, msg=f"{net}.{name}")
+    assert any(not torch.equal(x, z) for x, z in zip(a.V.state_dict().values(), c.V.state_dict().values()))
