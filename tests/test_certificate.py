@@ -27,14 +27,6 @@ BOX = ([-2.0, -6.0], [2.0, 6.0])
 U_BOUNDS = ([-40.0], [40.0])
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 class MyV(nn.Module):
     """A bring-your-own Lyapunov candidate: x^T P x + 0.002 sum tanh(x)^2 (not a project class)."""
 

@@ -20,14 +20,6 @@ A_MEAN, B_MEAN = 2.0, 0.6  # the mean of U[1, 3] and U[0.2, 1.0]
 SETTINGS = MarginSettings(n_samples=2048, time_limit=20.0, max_boxes=100_000, rel_tol=0.01)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def linear_family() -> System:
     """xdot = (x2, a x1 - b x2 + u), xi = (a, b) ~ U[1, 3] x U[0.2, 1]; f is linear in xi, so the
     3-node Gauss rule gives fbar exactly: (x2, 2 x1 - 0.6 x2 + u)."""

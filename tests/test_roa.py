@@ -26,15 +26,6 @@ SMALL = RoASettings(
 )
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Many small tensor operations: one thread is faster (and steady on a loaded machine)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def pendulum():
     return systems.get("pendulum")
