@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import pathlib
 import statistics
 import sys
@@ -169,12 +170,18 @@ def summarise_adaptation(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _mean_sd(values: list[float]) -> str:
+def _mean_sd(values: list) -> str:
+    """mean +- sample sd of the finite values; non-finite ones (diverged runs) are counted apart."""
     if not values:
         return "n/a"
-    if len(values) == 1:
-        return f"{values[0]:.3g}"
-    return f"{statistics.mean(values):.3g} +- {statistics.stdev(values):.2g}"
+    finite = [float(v) for v in values if v is not None and math.isfinite(float(v))]
+    bad = len(values) - len(finite)
+    tail = f" ({bad} diverged)" if bad else ""
+    if not finite:
+        return "diverged" if bad else "n/a"
+    if len(finite) == 1:
+        return f"{finite[0]:.3g}{tail}"
+    return f"{statistics.mean(finite):.3g} +- {statistics.stdev(finite):.2g}{tail}"
 
 
 def summarise_table2(results: list[dict]) -> str:
@@ -221,8 +228,11 @@ def main(argv: list[str] | None = None) -> int:
         merged: dict[str, list] = {"table2": [], "ood": []}
         for path in args.inputs or []:
             data = json.loads(pathlib.Path(path).read_text())
-            for key in merged:
-                merged[key] += data.get(key, [])
+            for key, rows in data.items():
+                merged.setdefault(key, []).extend(rows)
+        for key, rows in merged.items():
+            if key not in ("table2", "ood") and rows:
+                print(summarise_adaptation(rows))
         if merged["table2"]:
             print(summarise_table2(merged["table2"]))
         if merged["ood"]:
