@@ -29,7 +29,7 @@ from __future__ import annotations
 import torch
 from vehiclemodels.parameters_vehicle2 import parameters_vehicle2
 
-from systems._base import DTYPE, ParamSpace, System, _vec
+from systems._base import ParamSpace, System, _vec
 
 G = 9.81
 #: Reference speed of the path point (m/s); see README, Protocol.

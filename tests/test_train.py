@@ -2,7 +2,6 @@
 
 import dataclasses
 import os
-import pickle
 import subprocess
 import sys
 
@@ -12,7 +11,7 @@ import torch
 import systems
 from train import learn, losses, lqr, metrics
 from train.checkpoint import CheckpointError, load
-from train.dlearning import Family, iteration, sample_states, stack, unstack
+from train.dlearning import Family, sample_states, stack
 from train.settings import SettingsError, TrainSettings, apply_overrides, from_dict, quick
 
 t = torch.tensor

@@ -14,13 +14,12 @@ import time
 
 from train import learn
 from train.checkpoint import load
-from train.cli import check_output, main_guard, parse_xi, write_record
+from train.cli import make_parser, check_output, main_guard, parse_xi, write_record
 from train.settings import apply_overrides, to_dict
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m train.adapt", description=__doc__.split("\n")[0].split(": ", 1)[1],
-                                epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = make_parser("python -m train.adapt", __doc__)
     p.add_argument("--ckpt", required=True, help="checkpoint to start from (meta or D-learning)")
     p.add_argument("--xi", required=True, metavar="NAME=VALUE,...", help="the new task's parameters (others nominal)")
     p.add_argument("--iterations", type=int, default=5, help="D-learning iterations K' (default 5)")

@@ -15,6 +15,13 @@ from train.checkpoint import CheckpointError, atomic_write, code_version
 from train.settings import SettingsError, TrainSettings, merge_into, apply_overrides, for_system, load_toml, parse_assignments, quick
 
 
+def make_parser(prog: str, doc: str) -> argparse.ArgumentParser:
+    """A parser whose description is the module docstring's first line (after 'prog: ') and
+    whose epilog is the rest of the docstring (examples)."""
+    return argparse.ArgumentParser(prog=prog, description=doc.split("\n")[0].split(": ", 1)[1],
+                                   epilog=doc.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
 def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="TOML", help="settings file (tables [nets], [dlearning], [reptile])")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

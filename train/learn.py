@@ -140,10 +140,6 @@ def run_units(
     return state
 
 
-def task_xi(sysm: systems.System, values: dict[str, float]) -> torch.Tensor:
-    return sysm.xi(**values)
-
-
 def to_checkpoint(fam: Family, theta: Theta, settings: TrainSettings, method: str, xi: torch.Tensor | None, history: list, extra: dict | None = None) -> Checkpoint:
     """A Checkpoint of (unstacked) theta; pi trimmed for xi (nominal for meta checkpoints)."""
     u_trim = fam.system.u_eq(xi) if xi is not None else fam.u_nominal
@@ -189,7 +185,7 @@ def dlearning(settings: TrainSettings, state: RunState | None = None, on_unit=No
     """Plain D-learning on the single task settings.xi (nominal if empty)."""
     fam, fresh = initial_state(settings)
     state = state or fresh
-    xi = task_xi(fam.system, settings.xi)
+    xi = fam.system.xi(**settings.xi)
     run_units(state, settings.iterations, lambda st: dlearning_step(fam, st, xi, settings), on_unit, progress, "d-learning")
     return to_checkpoint(fam, state.theta, settings, "dlearning", xi, state.history)
 
@@ -219,7 +215,7 @@ def adapt(
 def lqr_checkpoint(settings: TrainSettings) -> Checkpoint:
     """LQR on the linearisation at the task xi (settings.xi, nominal if empty): V = x^T S x, pi = sat(u* - K x)."""
     sysm = systems.get(settings.system)
-    xi = task_xi(sysm, settings.xi)
+    xi = sysm.xi(**settings.xi)
     pi, V = lqr.controller(sysm, xi, design_xi=xi)
     meta = {"method": "lqr", "settings": to_dict(settings), "seed": settings.seed, "history": []}
     return Checkpoint(V=V, D=None, pi=pi, system=sysm, xi=xi, meta=meta)

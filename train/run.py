@@ -11,8 +11,6 @@ Long runs save <out>.resume every few iterations; --resume continues from it.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import pathlib
 import sys
 import time
 
@@ -21,15 +19,14 @@ import torch
 import systems
 from train import learn
 from train.checkpoint import atomic_write
-from train.cli import add_settings_arguments, check_output, main_guard, parse_xi, settings_from_args, write_record
+from train.cli import make_parser, add_settings_arguments, check_output, main_guard, parse_xi, settings_from_args, write_record
 from train.settings import SettingsError, from_dict, to_dict
 
 RESUME_KIND = "adaptcert-resume"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m train.run", description=__doc__.split("\n")[0].split(": ", 1)[1],
-                                epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = make_parser("python -m train.run", __doc__)
     p.add_argument("--system", choices=systems.names(), help="plant family (default pendulum)")
     p.add_argument("--method", choices=("reptile", "dlearning", "lqr"), help="what to train (default reptile)")
     p.add_argument("--xi", metavar="NAME=VALUE,...", help="task parameters for dlearning/lqr (others nominal)")
