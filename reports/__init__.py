@@ -1,1 +1,1 @@
-"""adaptcert reports (to be built; see the issues)."""
+"""adaptcert reports: HTML certificate reports (reports.certificate), comparisons (reports.compare) and the paper's experiments (reports.paper)."""
