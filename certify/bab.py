@@ -67,6 +67,9 @@ class BaBResult:
     rho: float
     rho0: float
     undecided: Interval | None = field(default=None, repr=False)
+    #: with ``record=True``: the proven boxes and the sound upper bound sup g over each (for maps)
+    proven: Interval | None = field(default=None, repr=False)
+    proven_g: torch.Tensor | None = field(default=None, repr=False)
 
 
 def _volume(lo: torch.Tensor, hi: torch.Tensor, scale: torch.Tensor) -> float:
@@ -111,8 +114,11 @@ class _Search:
         return self.check(x)
 
 
-def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: BaBSettings = BaBSettings()) -> BaBResult:
-    """Prove or refute g < 0 on {x in prop.domain : rho0 <= level(x) <= rho} (module docstring)."""
+def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: BaBSettings = BaBSettings(),
+                     record: bool = False) -> BaBResult:
+    """Prove or refute g < 0 on {x in prop.domain : rho0 <= level(x) <= rho} (module docstring).
+
+    ``record`` keeps every proven box with its bound sup g(X) (memory grows with the box count)."""
     t0 = perf_counter()
     gen = torch.Generator().manual_seed(settings.seed)
     dom = prop.domain
@@ -135,9 +141,14 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
             rho=rho,
             rho0=rho0,
             undecided=undecided,
+            proven=Interval(torch.cat(kept_lo), torch.cat(kept_hi)) if record and kept_lo else None,
+            proven_g=torch.cat(kept_g) if record and kept_g else None,
         )
 
     proven_vol = 0.0
+    kept_lo: list[torch.Tensor] = []
+    kept_hi: list[torch.Tensor] = []
+    kept_g: list[torch.Tensor] = []
     # falsify first: a false claim should fail fast
     x0 = dlo + scale * torch.rand(settings.n_samples, dlo.numel(), generator=gen, dtype=DTYPE)
     hit = search.check(x0)
@@ -163,6 +174,10 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
         proven = ~outside & (g.hi < -settings.margin)
         open_ = ~(outside | proven)
         proven_vol += _volume(lo[proven], hi[proven], scale)
+        if record:
+            kept_lo.append(lo[proven])
+            kept_hi.append(hi[proven])
+            kept_g.append(g.hi[proven])
         lo, hi, g_hi = lo[open_], hi[open_], g.hi[open_]
         if lo.shape[0] == 0:
             continue

@@ -4,6 +4,7 @@ Examples:
   python -m certify.run --ckpt adapted.pt --system pendulum --out cert.json
   python -m certify.run --ckpt meta.pt --system pendulum --xi m=3,L=1,b=1 --time discrete --out cert.json
   python -m certify.run --ckpt ci.pt --out cert.json --no-time-limits   # deterministic (box budgets only)
+  python -m certify.run --ckpt adapted.pt --out cert.json --html report.html   # and its HTML report
 Exit status 0 when the certificate was written (whatever it proves), 2 on bad input (one line on
 stderr, no output file).
 """
@@ -45,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time", choices=("continuous", "discrete"), default="continuous", help="Vdot = grad V . f, or the Euler step")
     p.add_argument("--dt", type=float, help="time step of the discrete setting (default the system's)")
     p.add_argument("--out", required=True, help="certificate file to write (JSON)")
+    p.add_argument("--html", metavar="PATH", help="also write the certificate's HTML report (self-contained, opens from disk)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random step (default 0)")
     p.add_argument("--budget", type=float, default=45.0, help="seconds for the rho bisection (default 45)")
     p.add_argument("--no-margins", action="store_true", help="skip Proposition 2")
@@ -98,6 +100,9 @@ def _run(args: argparse.Namespace) -> int:
     from train.checkpoint import load
 
     out = check_output(args.out)
+    html = check_output(args.html) if args.html else None
+    if html is not None and html.resolve() == out.resolve():
+        raise UsageError("--html and --out name the same file")
     if args.system is not None and args.system not in systems.names():
         raise UsageError(f"unknown system {args.system!r}; known: {', '.join(systems.names())}")
     if args.dt is not None and not (math.isfinite(args.dt) and args.dt > 0):
@@ -134,6 +139,15 @@ def _run(args: argparse.Namespace) -> int:
     vol = cert.figures["roa.volume_fraction"]
     print(f"wrote {out}: rho = {rho['value']} ({rho['evidence']}), certified volume fraction {vol['value']:.4g} "
           f"({vol['evidence']}), {cert.identity['wall_time']:.1f} s")
+    if html is not None:
+        import json
+
+        from reports.certificate import Model, write_report
+
+        progress("writing the HTML report")
+        model = Model(V=ckpt.V, pi=ckpt.pi, system=sysm, xi=xi)
+        write_report(json.loads(cert.to_json()), html, model)
+        print(f"wrote {html}")
     return 0
 
 

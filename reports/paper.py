@@ -99,10 +99,10 @@ def loaded_sources() -> dict[str, str]:
     return dict(sorted(out.items()))
 
 
-def tree_sources() -> dict[str, str]:
-    """{path: hash} of every source file of systems/, train/, certify/ (for units that run subprocesses)."""
+def tree_sources(dirs: tuple[str, ...] = FINGERPRINT_DIRS) -> dict[str, str]:
+    """{path: hash} of every source file of ``dirs`` (for units whose work runs in subprocesses)."""
     return {str(f.relative_to(ROOT)): _file_hash(str(f.relative_to(ROOT)))
-            for d in FINGERPRINT_DIRS for f in sorted((ROOT / d).rglob("*.py"))}
+            for d in dirs for f in sorted((ROOT / d).rglob("*.py"))}
 
 
 def unit_key(unit: Unit) -> str:
@@ -261,12 +261,13 @@ def _work(unit: Unit, cache: str, key: str, upstream: str | None) -> tuple[str, 
     from train.checkpoint import atomic_write
 
     torch.set_num_threads(1)
-    before = tree_sources()  # the code as this process imports it (one fresh process per unit)
+    before = tree_sources((*FINGERPRINT_DIRS, "benchmarks"))  # the code as this process imports it (one fresh process per unit)
     t0 = time.perf_counter()
     result = RUNNERS[unit.system](unit, pathlib.Path(cache))
     seconds = time.perf_counter() - t0
-    after = tree_sources()
-    used = after if unit.system == "cost" else loaded_sources()
+    after = tree_sources((*FINGERPRINT_DIRS, "benchmarks"))
+    # the cost unit's subprocesses use systems/ and train/ (and benchmarks/reptile_vs_maml.py)
+    used = {**tree_sources(("systems", "train")), "benchmarks/reptile_vs_maml.py": None} if unit.system == "cost" else loaded_sources()
     # a file edited while the unit ran gets no hash, so the entry is never reused
     sources = {f: (before.get(f) if before.get(f) == after.get(f) else None) for f in used}
     entry = {"unit": dataclasses.asdict(unit), "key": key, "upstream": upstream, "sources": sources, "seconds": seconds,
@@ -374,7 +375,7 @@ def _sorted_steps(d: dict) -> list[int]:
     return sorted(int(k) for k in d)
 
 
-def section_pendulum(entries: list[dict], roa_entries: list[dict], plt) -> str:
+def section_pendulum(entries: list[dict], roa_entries: list[dict], plt, cache: pathlib.Path | None = None) -> str:
     from reports.html import esc, figure_png, num, table
 
     res = [e["result"] for e in entries]
@@ -445,6 +446,12 @@ def section_pendulum(entries: list[dict], roa_entries: list[dict], plt) -> str:
                      ms_html([r["roa"][m]["certificate"]["identity"]["wall_time"] for r in res])])
     out.append(table(["method", "certified rho", "evidence", "rho / upper rho", "certified volume fraction (sampled)",
                       "empirical RoA fraction (sampled)", "certify wall time (s)"], rows, [False, True, False, True, True, True, True]))
+    from reports.compare import level_overlay
+
+    if cache is not None:
+        methods = ("reptile", "dlearning", "lqr")
+        docs = [res[0]["roa"][m]["certificate"] for m in methods]
+        out.append(level_overlay(docs, [f"{m} (seed {roa_entries[0]['unit']['seed']})" for m in methods], plt, [cache] * 3))
     out.append("<p class='small'>The paper compares RoA pictures without numbers. Volume fractions are of the state box "
                "[-π, π] × [-8, 8] (Monte Carlo with a Clopper–Pearson interval in each certificate).</p>")
     return "\n".join(out)
@@ -584,7 +591,7 @@ def render(entries: dict[str, dict], args_line: str, wall: float, out: pathlib.P
                 + "<p class='small'>Settings: the defaults of <code>train.settings.for_system</code> (see each checkpoint's record); "
                 "certificates: RoA settings of <code>certify.run</code> without Proposition 2.</p></details>")
     if by_system.get("pendulum"):
-        body.append(section_pendulum(by_system["pendulum"], by_system.get("pendulum_roa", []), plt))
+        body.append(section_pendulum(by_system["pendulum"], by_system.get("pendulum_roa", []), plt, out / "cache"))
     for s in ("car", "uav"):
         if by_system.get(s):
             body.append(section_adaptation(s, by_system[s], plt))

@@ -1,0 +1,409 @@
+"""python -m reports.certificate: one self-contained HTML report of a certificate.
+
+The report shows the verdicts and every figure with its evidence level, the identity block and
+the counterexamples from the JSON alone. With the checkpoint (``--ckpt``, or the path recorded in
+the certificate when its sha256 still matches) it also draws the region of attraction: the
+certified and upper level sets over the state box (2-D slices through 0 for more states) with
+simulated trajectories of the true plant and the empirical RoA, and for 2-state plants the map of
+the sound decrease bound sup Vdot per branch-and-bound box.
+
+Examples:
+  python -m reports.certificate cert.json --out report.html
+  python -m reports.certificate cert.json --ckpt adapted.pt --out report.html
+Exit status 0 when the report was written, 2 on bad input (one line on stderr, no output file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from reports.html import esc, evidence, figure_png, num, page, pyplot, table, write
+
+#: state pairs drawn as slices (others held at 0), per system; unknown systems get (0, 1)
+SLICES = {"pendulum": [(0, 1)], "car": [(1, 4), (4, 5), (0, 3)], "uav": [(0, 4), (1, 3), (2, 8), (5, 11)]}
+#: grid points per axis of the slice pictures, and of the simulated empirical RoA
+GRID = 161
+SIM_GRID = 21
+
+
+class UsageError(ValueError):
+    pass
+
+
+@dataclass
+class Model:
+    """What the pictures need: the certified closed loop (V and pi kept as float64 copies)."""
+
+    V: torch.nn.Module
+    pi: torch.nn.Module
+    system: Any
+    xi: torch.Tensor
+
+    def __post_init__(self) -> None:
+        self.V, self.pi = _float(self.V), _float(self.pi)
+        self.xi = torch.as_tensor(self.xi, dtype=torch.float64)
+
+
+def _f(doc: dict, name: str) -> dict | None:
+    return doc["figures"].get(name)
+
+
+def _value(doc: dict, name: str):
+    f = _f(doc, name)
+    return None if f is None else f.get("value")
+
+
+# ----------------------------------------------------------------------------- sections
+
+
+def verdict_block(doc: dict) -> str:
+    rho, vol = _f(doc, "roa.rho"), _f(doc, "roa.volume_fraction")
+    verdict = _f(doc, "margins.verdict")
+    lines = []
+    good = rho is not None and rho.get("evidence") == "verified" and (rho.get("value") or 0) > 0
+    if good:
+        lines.append(f"Region of attraction <b>proven</b>: every state of the box with V(x) ≤ ρ = {num(rho['value'], 'roa.rho', 6)} "
+                     f"converges to the equilibrium {evidence('verified')}.")
+        if vol:
+            ci = vol.get("ci") or [None, None]
+            lines.append(f"That set fills {num(vol['value'], 'roa.volume_fraction')} of the state box "
+                         f"({100 * (1 - vol.get('beta', 0.001)):.1f}% interval {num(ci[0])}–{num(ci[1])}, n = {vol.get('n')}) {evidence(vol['evidence'])}.")
+    elif rho is not None:
+        lines.append(f"No region of attraction was proven (ρ: {num(rho.get('value'), 'roa.rho')} {evidence(rho.get('evidence'))}).")
+    lmi = _f(doc, "lmi.ellipsoid_c")
+    if lmi is not None:
+        lines.append(f"Local certificate (LMI ellipsoid, c = {num(lmi['value'], 'lmi.ellipsoid_c')}) {evidence(lmi['evidence'])}.")
+    if verdict is not None:
+        word = {True: "holds", False: "fails"}.get(verdict.get("value"), "undecided")
+        lines.append(f"Proposition 2 robustness condition c_δ &lt; η₀ on the margin domain: <b>{word}</b> {evidence(verdict.get('evidence'))}.")
+    klass = "good" if good and (verdict is None or verdict.get("value") is not False) else ("bad" if not good else "mixed")
+    return f'<div class="verdict {klass}">' + "<br>".join(lines) + "</div>"
+
+
+def figures_table(doc: dict) -> str:
+    rows = []
+    for name, f in doc["figures"].items():
+        extra = []
+        if f.get("n") is not None:
+            extra.append(f"n = {f['n']}")
+        if f.get("ci"):
+            extra.append(f"CI [{num(f['ci'][0])}, {num(f['ci'][1])}]")
+        if f.get("scenario_bound") is not None:
+            extra.append(f"P(violation) ≤ {num(f['scenario_bound'], digits=3)} at confidence {1 - f.get('beta', 0):.3g}")
+        if f.get("n_boxes") is not None:
+            extra.append(f"{f['n_boxes']} boxes")
+        if f.get("state") is not None:
+            extra.append(f"at x = {esc(_vec(f['state']))}")
+        if f.get("claim"):
+            extra.append(f"claim: {esc(f['claim'])}")
+        rows.append([f"<code>{esc(name)}</code>", num(f.get("value"), name, 6), evidence(f.get("evidence")),
+                     esc(f.get("method", "")) + (f"<br><span class='small'>{'; '.join(extra)}</span>" if extra else "")])
+    return table(["figure", "value", "evidence", "how it was obtained"], rows, [False, True, False, False])
+
+
+def _vec(x) -> str:
+    return "(" + ", ".join(f"{float(v):.4g}" for v in x) + ")"
+
+
+def identity_block(doc: dict) -> str:
+    ident = doc["identity"]
+    ck = ident.get("checkpoint") or {}
+    xi = ident.get("xi") or {}
+    rows = [["system", esc(ident.get("system"))],
+            ["xi", esc(", ".join(f"{k} = {v:g}" for k, v in xi.items()) if isinstance(xi, dict) else xi)],
+            ["time", esc(f"{ident.get('time')} (dt = {ident.get('dt')})")],
+            ["state box", esc(_box_text(ident.get("box")))],
+            ["input bounds", esc(_box_text(ident.get("u_bounds")))],
+            ["checkpoint", esc(f"{ck.get('path', '–')} (method {ck.get('method', '–')}, seed {ck.get('seed', '–')})")],
+            ["checkpoint sha256", f"<code>{esc(ck.get('sha256') or '–')}</code>"],
+            ["code version", f"<code>{esc(ident.get('code_version'))}</code>"],
+            ["created", esc(ident.get("created"))],
+            ["wall time", num(ident.get("wall_time"), "identity.wall_time", 3) + " s"],
+            ["schema", esc(f"{doc.get('kind')} v{doc.get('schema_version')}")]]
+    import json
+
+    settings = esc(json.dumps(ident.get("settings"), indent=1))
+    return (table(["", ""], rows) + f"<details><summary>Settings</summary><pre class='small'>{settings}</pre></details>")
+
+
+def _box_text(box) -> str:
+    if not box:
+        return "–"
+    lo, hi = box
+    return " × ".join(f"[{a:.4g}, {b:.4g}]" for a, b in zip(lo, hi))
+
+
+def counterexamples_block(doc: dict, names: list[str] | None) -> str:
+    cx = doc.get("counterexamples") or []
+    if not cx:
+        return "<p>None: no claim of this certificate was refuted.</p>"
+    rows = []
+    for c in cx:
+        x = c.get("x") or c.get("state")
+        rows.append([esc(c.get("role", "")), esc(c.get("claim", "")), esc(_vec(x) if x is not None else "–"),
+                     num(c.get("V")), num(c.get("g"))])
+    head = "state" + (f" ({', '.join(names)})" if names else "")
+    return ("<p class='small'>States where a claim fails in plain float64 evaluation (the upper limit of ρ is such a state: "
+            "it marks where a larger level would fail).</p>" + table(["role", "claim", head, "V(x)", "g(x)"], rows))
+
+
+def margins_figure(doc: dict, plt) -> str:
+    names = [("eta0", "η₀ (inf of −V̇ on the ring)"), ("c_delta", "c_δ")]
+    vals = {n: {lvl: _value(doc, f"margins.{n}.{lvl}") for lvl in ("sampled", "verified")} for n, _ in names}
+    if all(v is None for d in vals.values() for v in d.values()):
+        return "<p>Proposition 2 was not computed for this certificate.</p>"
+    fig, ax = plt.subplots(figsize=(6.0, 2.6))
+    ys, labels = [], []
+    for i, (n, lab) in enumerate(names):
+        for j, lvl in enumerate(("sampled", "verified")):
+            v = vals[n][lvl]
+            if v is None:
+                continue
+            y = 2 * i + 0.8 * j
+            ax.barh(y, v, height=0.7, color=("#2b6cb0" if lvl == "sampled" else "#2f855a"), alpha=0.85)
+            ax.text(v, y, f" {v:.3g}", va="center", fontsize=8)
+            ys.append(y)
+            labels.append(f"{lab} [{lvl}]")
+    ax.axvline(0, color="k", lw=0.8)
+    ax.set_yticks(ys, labels, fontsize=8)
+    ax.set_xlabel("value")
+    cap = ("Proposition 2 needs c_δ &lt; η₀: the drift of V̇ under the task's dynamics relative to the mean dynamics must stay "
+           "below the decrease margin. Sampled values are attained at stored states (a sampled η₀ is an upper bound of the "
+           "infimum, a sampled c_δ a lower bound of the supremum); verified ones are sound bounds over the whole domain.")
+    extra = []
+    for n in ("L_V", "eps_delta"):
+        for lvl in ("sampled", "verified"):
+            v = _value(doc, f"margins.{n}.{lvl}")
+            if v is not None:
+                extra.append(f"{n} ({lvl}) = {num(v, f'margins.{n}.{lvl}')}")
+    fit = _f(doc, "margins.D_fit")
+    if fit:
+        extra.append(f"D's fit error max |D − V̇| = {num(fit['value'], 'margins.D_fit')} (mean {num(fit.get('mean'))}, sampled)")
+    return figure_png(fig, cap, "margins") + ("<p>" + "; ".join(extra) + ".</p>" if extra else "")
+
+
+# ----------------------------------------------------------------------------- model pictures
+
+
+def _slice_states(model: Model, i: int, j: int, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    lo, hi = (b.to(torch.float64) for b in model.system.box)
+    a = torch.linspace(float(lo[i]), float(hi[i]), n, dtype=torch.float64)
+    b = torch.linspace(float(lo[j]), float(hi[j]), n, dtype=torch.float64)
+    A, B = torch.meshgrid(a, b, indexing="xy")
+    X = torch.zeros(n * n, model.system.n_x, dtype=torch.float64)
+    X[:, i], X[:, j] = A.reshape(-1), B.reshape(-1)
+    return A, B, X
+
+
+def _V(model: Model, X: torch.Tensor) -> torch.Tensor:
+    with torch.no_grad():
+        return model.V(X).reshape(-1)
+
+
+def roa_figures(doc: dict, model: Model, plt) -> str:
+    from certify.roa import converges
+
+    rho, rho_up = _value(doc, "roa.rho"), _value(doc, "roa.rho_upper")
+    sysm = model.system
+    names = list(sysm.state_names)
+    out = []
+    for i, j in [s for s in SLICES.get(sysm.name, [(0, 1)]) if max(s) < sysm.n_x]:
+        A, B, X = _slice_states(model, i, j, GRID)
+        Vg = _V(model, X).reshape(GRID, GRID)
+        fig, ax = plt.subplots(figsize=(6.4, 4.6))
+        pc = ax.pcolormesh(A.numpy(), B.numpy(), torch.log10(Vg.clamp_min(1e-12)).numpy(), shading="auto", cmap="Greys_r", alpha=0.35)
+        fig.colorbar(pc, ax=ax, label="log10 V(x)")
+        # empirical RoA on a coarse grid of the slice
+        As, Bs, Xs = _slice_states(model, i, j, SIM_GRID)
+        ok = converges(sysm, model.pi, model.xi, Xs)
+        ax.scatter(Xs[ok, i], Xs[ok, j], s=9, c="#2f855a", marker="o", label="simulated: converges")
+        ax.scatter(Xs[~ok, i], Xs[~ok, j], s=9, c="#c53030", marker="x", label="simulated: does not")
+        if rho_up:
+            ax.contour(A.numpy(), B.numpy(), Vg.numpy(), levels=[rho_up], colors=["#dd6b20"], linestyles="dashed", linewidths=1.4)
+            ax.plot([], [], color="#dd6b20", ls="--", label=f"upper level {rho_up:.4g} (falsified beyond)")
+        if rho:
+            ax.contour(A.numpy(), B.numpy(), Vg.numpy(), levels=[rho], colors=["#2b6cb0"], linewidths=2.0)
+            ax.plot([], [], color="#2b6cb0", label=f"certified level {rho:.4g}")
+            # trajectories from states on (or just inside) the certified level in the slice
+            starts = _on_level(model, X, Vg.reshape(-1), rho, 8)
+            if starts is not None:
+                roll = sysm.rollout(model.pi, starts, model.xi, horizon=sysm.horizon, method="rk4")
+                for k in range(starts.shape[0]):
+                    ax.plot(roll.x[:, k, i].numpy(), roll.x[:, k, j].numpy(), color="#553c9a", lw=0.9, alpha=0.8)
+                ax.plot([], [], color="#553c9a", label="trajectories from the certified level")
+        ax.set_xlabel(names[i])
+        ax.set_ylabel(names[j])
+        lo, hi = sysm.box
+        ax.set_xlim(float(lo[i]), float(hi[i]))
+        ax.set_ylim(float(lo[j]), float(hi[j]))
+        ax.legend(fontsize=7, loc="upper right", framealpha=0.9)
+        others = "" if sysm.n_x == 2 else " The other states are held at 0 (a slice, not a projection)."
+        out.append(figure_png(fig, f"Level sets of V over the state box in ({names[i]}, {names[j]}).{others} "
+                                   f"Dots: {SIM_GRID}×{SIM_GRID} RK4 simulations of the true plant (sampled evidence).",
+                              f"roa-{names[i]}-{names[j]}"))
+    return "<div class='grid'>" + "".join(out) + "</div>"
+
+
+def _float(m: torch.nn.Module) -> torch.nn.Module:
+    import copy
+
+    m = copy.deepcopy(m).to(torch.float64)
+    m.requires_grad_(False)
+    return m
+
+
+def _on_level(model: Model, X: torch.Tensor, Vx: torch.Tensor, rho: float, k: int) -> torch.Tensor | None:
+    """k grid states just inside the certified level (0.9 rho < V <= rho), spread by angle."""
+    ring = (Vx <= rho) & (Vx > 0.9 * rho)
+    if not bool(ring.any()):
+        return None
+    P = X[ring]
+    nz = [d for d in range(P.shape[1]) if bool((P[:, d] != 0).any())][:2]
+    ang = torch.atan2(P[:, nz[1]], P[:, nz[0]]) if len(nz) == 2 else torch.zeros(P.shape[0], dtype=torch.float64)
+    order = torch.argsort(ang)
+    idx = order[torch.linspace(0, order.numel() - 1, min(k, order.numel())).round().long()]
+    return P[idx]
+
+
+def margin_map(doc: dict, model: Model, plt) -> str:
+    """2-state plants: sup g per proven box of the decrease proof at the certified level."""
+    from certify.bab import BaBSettings, branch_and_bound
+    from certify.decrease import Decrease
+
+    ident = doc["identity"]
+    rho, rho0 = _value(doc, "roa.rho"), _value(doc, "roa.rho0")
+    if model.system.n_x != 2 or not rho or _f(doc, "roa.rho").get("evidence") != "verified":
+        return ""
+    box = [torch.tensor(b, dtype=torch.float64) for b in ident["box"]]
+    st = ident.get("settings", {}).get("roa", {})
+    prop = Decrease(model.system, model.V, model.pi, model.xi, kappa=st.get("kappa", 0.0), time=ident.get("time", "continuous"),
+                    domain=box)
+    res = branch_and_bound(prop, rho, rho0 or 0.0, BaBSettings(time_limit=60.0, seed=0), record=True)
+    if res.status != "verified" or res.proven is None:
+        return (f"<p>The decrease proof, rerun for this map, ended {esc(res.status)} (the certificate's own run was verified: "
+                "a time limit on this machine can do this).</p>")
+    from matplotlib.collections import PatchCollection
+    from matplotlib.patches import Rectangle
+
+    lo, hi, g = res.proven.lo.numpy(), res.proven.hi.numpy(), res.proven_g.numpy()
+    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    rects = [Rectangle((a[0], a[1]), b[0] - a[0], b[1] - a[1]) for a, b in zip(lo, hi)]
+    gmin = float(g.min())
+    coll = PatchCollection(rects, cmap="viridis", edgecolor="white", linewidths=0.15)
+    coll.set_array(-g)
+    import matplotlib.colors as mcolors
+
+    coll.set_norm(mcolors.LogNorm(vmin=max(1e-6, float((-g).min())), vmax=max(1e-5, -gmin)))
+    ax.add_collection(coll)
+    fig.colorbar(coll, ax=ax, label="proven margin  −sup V̇ over the box")
+    names = list(model.system.state_names)
+    ax.set_xlim(float(box[0][0]), float(box[1][0]))
+    ax.set_ylim(float(box[0][1]), float(box[1][1]))
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    return figure_png(fig, f"The {res.n_boxes} branch-and-bound boxes of the decrease proof on {{ρ₀ ≤ V ≤ ρ}}: "
+                           f"{len(g)} boxes met the region and were proven, coloured by their sound margin −sup g; white space is "
+                           "outside the region (discarded by V's bounds). Recomputed for this picture with the same property.",
+                      "bab-margin-map")
+
+
+# ----------------------------------------------------------------------------- page
+
+
+def render(doc: dict, model: Model | None = None, note: str | None = None) -> str:
+    plt = pyplot()
+    ident = doc["identity"]
+    xi = ident.get("xi") or {}
+    xi_text = ", ".join(f"{k} = {v:g}" for k, v in xi.items()) if isinstance(xi, dict) else str(xi)
+    body = [f"<h1>Certificate: {esc(ident.get('system'))} ({esc(xi_text)})</h1>", verdict_block(doc)]
+    if model is not None:
+        body += ["<h2>Region of attraction</h2>", roa_figures(doc, model, plt), margin_map(doc, model, plt)]
+    else:
+        body.append(f"<p class='small'>{esc(note or 'No checkpoint: the level-set pictures need the checkpoint (--ckpt).')}</p>")
+    body += ["<h2>Proposition 2 margins</h2>", margins_figure(doc, plt),
+             "<h2>Every figure</h2>", figures_table(doc),
+             "<h2>Counterexamples</h2>", counterexamples_block(doc, list(model.system.state_names) if model else None),
+             "<h2>Identity</h2>", identity_block(doc),
+             "<p class='small'>Evidence levels: <b>verified</b> = a sound computation over the whole region; <b>sampled</b> = "
+             "seen on the stated number of samples (with its scenario bound); <b>falsified</b> = refuted by a stored state; "
+             "<b>undecided</b> = neither proven nor refuted within the budget.</p>"]
+    return page(f"adaptcert certificate: {ident.get('system')}", "\n".join(body))
+
+
+def model_from_checkpoint(doc: dict, path: str | None, base: str | pathlib.Path | None = None) -> tuple[Model | None, str | None]:
+    """The Model for the pictures: from ``path`` (must match the certificate's hash), else from the
+    recorded path (as given, or relative to ``base``, the certificate's folder) when it still exists
+    with the same hash; else (None, why)."""
+    from train.checkpoint import load, sha256
+
+    ident = doc["identity"]
+    ck = ident.get("checkpoint") or {}
+    want = ck.get("sha256")
+    if path is None:
+        rec = ck.get("path")
+        if rec and not pathlib.Path(rec).is_file() and base is not None and (pathlib.Path(base) / rec).is_file():
+            rec = str(pathlib.Path(base) / rec)
+        if not rec or not pathlib.Path(rec).is_file():
+            return None, "The checkpoint recorded in the certificate is not here; give --ckpt for the level-set pictures."
+        if want and sha256(rec) != want:
+            return None, f"The file at the recorded checkpoint path {rec} has changed since certification; pictures left out."
+        path = rec
+    elif want and sha256(path) != want:
+        raise UsageError(f"{path} is not the checkpoint this certificate was made from (sha256 differs)")
+    ckpt = load(path, system=ident.get("system"))
+    xi = ident.get("xi")
+    xi_t = torch.tensor([float(xi[n]) for n in ckpt.system.params.names], dtype=torch.float64) if isinstance(xi, dict) else ckpt.xi
+    return Model(V=ckpt.V, pi=ckpt.pi, system=ckpt.system, xi=xi_t), None
+
+
+def write_report(doc: dict, out: str | pathlib.Path, model: Model | None = None, note: str | None = None) -> pathlib.Path:
+    return write(out, render(doc, model, note))
+
+
+def check_output(path: str) -> pathlib.Path:
+    out = pathlib.Path(path)
+    if out.is_dir():
+        raise UsageError(f"output path is a folder: {out}")
+    if not out.parent.exists():
+        raise UsageError(f"output folder does not exist: {out.parent}")
+    import os
+
+    if not os.access(out.parent, os.W_OK):
+        raise UsageError(f"output folder is not writable: {out.parent}")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    from certify.certificate import CertificateError, load_certificate
+    from train.checkpoint import CheckpointError
+
+    p = argparse.ArgumentParser(prog="python -m reports.certificate", description=__doc__.split("\n")[0].split(": ", 1)[1],
+                                epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("certificate", help="certificate JSON (certify.run output)")
+    p.add_argument("--ckpt", help="the checkpoint it certifies (for the pictures; default: the recorded path)")
+    p.add_argument("--out", required=True, help="HTML file to write")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    try:
+        out = check_output(args.out)
+        cert = load_certificate(args.certificate)
+        model, note = model_from_checkpoint(cert.document, args.ckpt, pathlib.Path(args.certificate).parent)
+        path = write_report(cert.document, out, model, note)
+    except (UsageError, CertificateError, CheckpointError, ValueError) as err:
+        print(f"error: {str(err).strip().splitlines()[0]}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"error: cannot write {args.out}: {err.strerror or err}", file=sys.stderr)
+        return 2
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
