@@ -147,7 +147,7 @@ def _run(args: argparse.Namespace) -> int:
         progress("writing the HTML report")
         model = Model(V=ckpt.V, pi=ckpt.pi, system=sysm, xi=xi)
         write_report(json.loads(cert.to_json()), html, model)
-        print(f"wrote {html}")
+        print(f"wrote {html}: open {html.resolve().as_uri()} in a browser")
     return 0
 
 
