@@ -59,7 +59,20 @@ def check_output(path: str) -> pathlib.Path:
         raise SettingsError(f"output folder does not exist: {out.parent}")
     if not os.access(out.parent, os.W_OK):
         raise SettingsError(f"output folder is not writable: {out.parent}")
+    remove_stale_temporaries(out)
     return out
+
+
+def remove_stale_temporaries(out: pathlib.Path) -> None:
+    """A run killed while writing leaves at most a hidden temporary file (atomic_write's
+    ``.<name>.*.tmp``, also of its .resume and .json companions); the next run writing the same
+    output removes them."""
+    for pattern in (f".{out.name}.*.tmp", f".{out.name}.resume.*.tmp", f".{out.name}.json.*.tmp"):
+        for tmp in out.parent.glob(pattern):
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
 
 
 def write_record(out: pathlib.Path, record: dict) -> None:

@@ -51,9 +51,12 @@ def _run(args: argparse.Namespace) -> int:
     sysm.xi(**settings.xi)  # validate names and physical sense before any work
     state = None
     if args.resume and resume_path.exists():
-        data = torch.load(resume_path, map_location="cpu", weights_only=True)
+        try:
+            data = torch.load(resume_path, map_location="cpu", weights_only=True)
+        except Exception:  # corrupt, truncated, or objects that are not plain data (never unpickled)
+            data = None
         if not isinstance(data, dict) or data.get("kind") != RESUME_KIND:
-            raise SettingsError(f"{resume_path} is not a resume file")
+            raise SettingsError(f"{resume_path} is not a resume file (corrupt or from elsewhere); delete it to start afresh")
         settings = from_dict(data["settings"])
         state = learn.RunState.from_payload(data["state"])
         print(f"resuming from {resume_path} at iteration {state.done}", file=sys.stderr)
