@@ -250,9 +250,72 @@ def _surface_points(P: np.ndarray, c: float, n: int, gen: torch.Generator) -> to
     return math.sqrt(c) * torch.as_tensor(np.linalg.solve(L.T, u.numpy().T).T, dtype=DTYPE)
 
 
+#: the quadratic Lyapunov modules whose forward is exactly x^T P x (buffer P): train's LQR V and ours
+QUADRATIC_TYPES = {("train.nets", "QuadraticV"), ("certify.roa", "Quadratic")}
+CLOSED_FORM = "closed_form_quadratic"
+
+
+def quadratic_matrix(V: nn.Module) -> np.ndarray | None:
+    """S with V(x) = x^T S x exactly, for the known quadratic module types (not subclasses); else None."""
+    if (type(V).__module__, type(V).__name__) not in QUADRATIC_TYPES:
+        return None
+    S = getattr(V, "P", None)
+    if not isinstance(S, torch.Tensor) or S.dim() != 2 or S.shape[0] != S.shape[1]:
+        return None
+    return S.detach().to(DTYPE).numpy()
+
+
+def quadratic_inner_level(S: np.ndarray, P: np.ndarray, c: float) -> float | None:
+    """The largest rho0 (to a relative 1e-6) with {x^T S x <= rho0} inside {x^T P x <= c}.
+
+    The inclusion holds iff c S - rho0 P is positive semidefinite. rho0 = c / lambda_max(S^-1 P)
+    shrunk by 1e-6, then checked: the symmetric eigensolver is backward stable (the computed
+    eigenvalues are exact for M + E with |E| <= p(n) eps |M|), so a smallest computed eigenvalue
+    above 1e3 n eps |M|_F proves M positive definite."""
+    S = 0.5 * (S + S.T)
+    P = 0.5 * (P + P.T)
+    try:
+        L = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        return None  # S not positive definite: V is not a Lyapunov candidate
+    Linv = np.linalg.inv(L)
+    lam = float(np.linalg.eigvalsh(Linv @ P @ Linv.T).max())
+    if not lam > 0:
+        return None
+    rho0 = (1 - 1e-6) * c / lam
+    M = c * S - rho0 * P
+    M = 0.5 * (M + M.T)
+    n = M.shape[0]
+    if float(np.linalg.eigvalsh(M).min()) > 1e3 * n * np.finfo(float).eps * float(np.linalg.norm(M)):
+        return rho0
+    return None
+
+
+def quadratic_above_on_hyperplane(S: np.ndarray, d: int, b: float, rho: float) -> bool:
+    """Proves x^T S x > rho wherever x_d = b (b != 0): S - (rho'/b^2) e_d e_d^T is positive definite
+    for rho' = rho (1 + 1e-9), by the eigenvalue check of :func:`quadratic_inner_level`. False when
+    not proven (then branch-and-bound decides)."""
+    if b == 0 or not math.isfinite(rho):
+        return False
+    M = 0.5 * (S + S.T)
+    M[d, d] -= rho * (1 + 1e-9) / (b * b)
+    n = M.shape[0]
+    return float(np.linalg.eigvalsh(M).min()) > 1e3 * n * np.finfo(float).eps * float(np.linalg.norm(M))
+
+
 def inner_level(V: nn.Module, local: LocalCertificate, domain: Interval, settings: RoASettings,
                 gen: torch.Generator) -> tuple[float | None, BaBResult | None, list]:
-    """rho0 with {V <= rho0} in the box inside E, proven; halved after each failed proof."""
+    """rho0 with {V <= rho0} in the box inside E, proven; halved after each failed proof.
+    For a quadratic V the inclusion of ellipsoids is decided in closed form (no boxes)."""
+    S = quadratic_matrix(V)
+    if S is not None:
+        t0 = perf_counter()
+        rho0 = quadratic_inner_level(S, np.asarray(local.P), local.c)
+        if rho0 is not None:
+            res = BaBResult(status="verified", counterexample=None, counterexample_g=None, n_boxes=0, undecided_fraction=0.0,
+                            proven_fraction=1.0, wall_time=perf_counter() - t0, margin=0.0, method=CLOSED_FORM, rho=math.inf,
+                            rho0=local.c)
+            return rho0, res, []
     V64 = _float64(V)
     with torch.no_grad():
         vmin = float(V64(_surface_points(local.P, local.c, settings.surface_samples, gen)).min())
@@ -347,9 +410,15 @@ def upper_level(prop: Decrease, rho0: float, settings: RoASettings, gen: torch.G
 
 # ---- step 4: the certified level ----------------------------------------------------------------
 def boundary_inside(V: nn.Module, domain: Interval, rho: float, settings: BaBSettings) -> BoundaryCheck:
-    """Prove V > rho on every face of the box (so {x in box : V <= rho} avoids the boundary)."""
+    """Prove V > rho on every face of the box (so {x in box : V <= rho} avoids the boundary).
+    For a quadratic V in closed form: on the hyperplane x_d = b, min x^T S x = b^2 / (S^-1)_dd."""
     lo, hi = domain.lo.reshape(-1), domain.hi.reshape(-1)
     t0, n_boxes = perf_counter(), 0
+    S = quadratic_matrix(V)
+    if S is not None:
+        ok = all(quadratic_above_on_hyperplane(S, d, float(value), rho) for d, value in _faces(lo, hi))
+        if ok:
+            return BoundaryCheck("verified", rho, 0, perf_counter() - t0)
     V64 = _float64(V)
     undecided = False
     for d, value in _faces(lo, hi):
@@ -362,6 +431,43 @@ def boundary_inside(V: nn.Module, domain: Interval, rho: float, settings: BaBSet
             return BoundaryCheck("falsified", rho, n_boxes, perf_counter() - t0, w)
         undecided = undecided or r.status != "verified"
     return BoundaryCheck("undecided" if undecided else "verified", rho, n_boxes, perf_counter() - t0)
+
+
+def quadratic_region_box(S: np.ndarray, rho: float, domain: Interval) -> Interval | None:
+    """A box containing {x^T S x <= rho}, intersected with the domain: |x_i| <= h_i with
+    h_i = sqrt(rho (S^-1)_ii), each face proven by :func:`quadratic_above_on_hyperplane` (widened
+    by 1% until proven). None when not proven (then the whole domain is searched)."""
+    try:
+        Sinv = np.linalg.inv(0.5 * (S + S.T))
+    except np.linalg.LinAlgError:
+        return None
+    lo, hi = domain.lo.reshape(-1).clone(), domain.hi.reshape(-1).clone()
+    for i in range(S.shape[0]):
+        if not Sinv[i, i] > 0:
+            return None
+        h = math.sqrt(rho * Sinv[i, i]) * (1 + 1e-6)
+        for _ in range(20):
+            if quadratic_above_on_hyperplane(S, i, h, rho):
+                break
+            h *= 1.01
+        else:
+            return None
+        lo[i], hi[i] = max(float(lo[i]), -h), min(float(hi[i]), h)
+    return Interval(lo.unsqueeze(0) if domain.lo.dim() > 1 else lo, hi.unsqueeze(0) if domain.hi.dim() > 1 else hi)
+
+
+def _restricted(prop: Decrease, V: nn.Module, rho: float) -> Decrease:
+    """The continuous-time decrease property searched only over a proven box around {V <= rho}
+    (quadratic V); the discrete-time one keeps its domain (x+ must stay in the whole box)."""
+    S = quadratic_matrix(V)
+    if S is None or getattr(prop, "time", None) != "continuous":
+        return prop
+    box = quadratic_region_box(S, rho, prop.domain)
+    if box is None:
+        return prop
+    out = copy.copy(prop)
+    out.domain = box
+    return out
 
 
 def certified_level(prop: Decrease, V: nn.Module, rho0: float, rho_upper: float, settings: RoASettings,
@@ -377,7 +483,7 @@ def certified_level(prop: Decrease, V: nn.Module, rho0: float, rho_upper: float,
         budget = max(1.0, min(settings.bab.time_limit, settings.time_budget - (perf_counter() - t0)))
         bs = replace(settings.bab, time_limit=budget, seed=settings.bab.seed + step)
         bnd = boundary_inside(V, prop.domain, rho, bs)
-        dec = branch_and_bound(prop, rho, rho0, bs) if bnd.status == "verified" else None
+        dec = branch_and_bound(_restricted(prop, V, rho), rho, rho0, bs) if bnd.status == "verified" else None
         ok = bnd.status == "verified" and dec is not None and dec.status == "verified"
         entry = {"rho": rho, "boundary": bnd.status, "decrease": None if dec is None else dec.status,
                  "n_boxes": bnd.n_boxes + (0 if dec is None else dec.n_boxes),

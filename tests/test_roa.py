@@ -169,3 +169,90 @@ def test_clopper_pearson_edges():
     assert f.low == 0.0 and f.high == pytest.approx(1 - 0.025 ** (1 / 100), rel=1e-9)
     f = clopper_pearson(100, 100, 0.05)
     assert f.high == 1.0 and f.low == pytest.approx(0.025 ** (1 / 100), rel=1e-9)
+
+
+# ---- closed forms for a quadratic V ----------------------------------------------------------------
+def _random_spd(n, gen, cond=50.0):
+    Q, _ = torch.linalg.qr(torch.randn(n, n, generator=gen, dtype=D64))
+    ev = torch.logspace(0, math.log10(cond), n, dtype=D64)
+    return (Q * ev) @ Q.T
+
+
+def _on_ellipsoid(S, rho, n_pts, gen):
+    """Points with x^T S x = rho (uniform directions mapped by S^-1/2)."""
+    L = torch.linalg.cholesky(S)
+    u = torch.randn(n_pts, S.shape[0], generator=gen, dtype=D64)
+    u = u / u.norm(dim=-1, keepdim=True)
+    return math.sqrt(rho) * torch.linalg.solve_triangular(L.T, u.T, upper=True).T
+
+
+@pytest.mark.parametrize("n", [2, 4, 7])
+def test_quadratic_inner_level_is_an_inclusion_and_nearly_tight(n):
+    from certify.roa import quadratic_inner_level
+
+    gen = torch.Generator().manual_seed(n)
+    S, P = _random_spd(n, gen), _random_spd(n, gen, cond=200.0)
+    c = 0.37
+    rho0 = quadratic_inner_level(S.numpy(), P.numpy(), c)
+    assert rho0 is not None and rho0 > 0
+    x = _on_ellipsoid(S, rho0, 20000, gen)
+    assert float(((x @ P) * x).sum(-1).max()) <= c  # {V <= rho0} inside {x^T P x <= c}
+    # 1% more is not included: the worst direction is the top generalised eigenvector
+    Linv = torch.linalg.inv(torch.linalg.cholesky(S))
+    w, U = torch.linalg.eigh(Linv @ P @ Linv.T)
+    v = Linv.T @ U[:, -1]
+    v = v * math.sqrt(1.01 * rho0 / float(v @ S @ v))
+    assert float(v @ P @ v) > c
+
+
+def test_quadratic_hyperplane_and_region_box():
+    from certify.intervals import as_box
+    from certify.roa import quadratic_above_on_hyperplane, quadratic_region_box
+
+    gen = torch.Generator().manual_seed(3)
+    S = _random_spd(5, gen)
+    Sinv = torch.linalg.inv(S)
+    for d in range(5):
+        b = 0.7
+        exact = b * b / float(Sinv[d, d])  # min of x^T S x on x_d = b
+        assert quadratic_above_on_hyperplane(S.numpy(), d, b, 0.999 * exact)
+        assert not quadratic_above_on_hyperplane(S.numpy(), d, b, 1.001 * exact)
+    dom = as_box(-torch.ones(5, dtype=D64), torch.ones(5, dtype=D64))
+    box = quadratic_region_box(S.numpy(), 0.05, dom)
+    x = _on_ellipsoid(S, 0.05, 20000, gen)
+    assert bool(((x >= box.lo) & (x <= box.hi)).all())
+    h = torch.sqrt(0.05 * torch.diagonal(Sinv))
+    torch.testing.assert_close(box.hi.reshape(-1), torch.minimum(h * 1.0101, torch.ones(5, dtype=D64)), rtol=0.011, atol=0)
+
+
+def test_quadratic_shortcuts_only_for_the_known_modules():
+    from certify.roa import Quadratic, quadratic_matrix
+    from train.nets import QuadraticV
+
+    P = torch.eye(2, dtype=D64)
+    assert quadratic_matrix(QuadraticV(P)) is not None and quadratic_matrix(Quadratic(P)) is not None
+
+    class Tampered(QuadraticV):  # same buffer, another forward: must not be taken for x^T P x
+        def forward(self, x):
+            return super().forward(x) - 1.0
+
+    assert quadratic_matrix(Tampered(P)) is None
+
+
+def test_recorded_bab_boxes_bound_the_decrease():
+    """record=True: every kept box's sup g really bounds g at dense samples inside it."""
+    s = systems.get("pendulum")
+    xi = s.xi(m=3.0, L=1.0, b=1.0)
+    pi, V = lqr.controller(s, xi, design_xi=xi)
+    prop = Decrease(s, V, pi, xi)
+    from certify.bab import branch_and_bound
+
+    r = branch_and_bound(prop, 0.01, 1e-4, BaBSettings(time_limit=60, seed=0), record=True)
+    assert r.status == "verified" and r.proven is not None and r.proven_g.shape[0] == r.proven.lo.shape[0] > 10
+    gen = torch.Generator().manual_seed(0)
+    idx = torch.randperm(r.proven_g.shape[0], generator=gen)[:200]
+    lo, hi = r.proven.lo[idx], r.proven.hi[idx]
+    x = lo[:, None] + (hi - lo)[:, None] * torch.rand(200, 64, 2, generator=gen, dtype=D64)
+    _, g = prop.evaluate(x.reshape(-1, 2))
+    assert bool((g.reshape(200, 64) <= r.proven_g[idx, None]).all())
+    assert bool((r.proven_g < 0).all())
