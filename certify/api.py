@@ -179,6 +179,14 @@ def _roa_figures(r: RoAResult) -> dict:
                                  "method": "sampling and CasADi/IPOPT multistart: the smallest V(x), V >= rho0, where the claim fails; "
                                            "an upper limit on any certifiable rho",
                                  "claim": w.claim, "state": w.x, "g": w.g}
+    if r.rho_sampled is not None:
+        n = r.sampled_n
+        figs["roa.rho_sampled"] = {
+            "value": r.rho_sampled, "evidence": "sampled", "n": n, "beta": beta,
+            "scenario_bound": math.log(1 / beta) / n if n else None,
+            "method": "the largest level below the upper limit at which V decreased at every uniform sample of {rho0 <= V <= rho} "
+                      "(and {V <= rho} stayed inside the box at every IPOPT and sampling start); the scenario bound is the "
+                      "violating fraction of that ring at confidence 1 - beta. Not a proof: the verified figure is roa.rho"}
     if r.empirical is not None:
         figs["roa.empirical_fraction"] = _sampled(r.empirical, "fraction of uniform box states whose RK4 closed loop of the true plant stays "
                                                   "in the box and ends within the convergence radius", beta)

@@ -232,6 +232,9 @@ class RoAResult:
     witnesses: list = field(default_factory=list)
     volume: Fraction | None = None
     empirical: Fraction | None = None
+    #: the largest level the decrease held on every sample below it (sampled evidence), and n
+    rho_sampled: float | None = None
+    sampled_n: int = 0
     wall_time: float = 0.0
 
     @property
@@ -504,6 +507,31 @@ def certified_level(prop: Decrease, V: nn.Module, rho0: float, rho_upper: float,
     return lo, best_dec, best_bnd, log, witnesses
 
 
+def sampled_level(prop: Decrease, V: nn.Module, rho0: float, rho_upper: float, n: int,
+                  gen: torch.Generator) -> tuple[float, int]:
+    """The sampled level: n states uniform in the box (for a quadratic V, uniform in the ellipsoid
+    {V <= rho_upper}, kept if in the box); rho_s = rho_upper, lowered below any sampled state of {rho0 <= V <= rho_s}
+    where the decrease fails. Returns (rho_s, the number of samples in {rho0 <= V <= rho_s}, where
+    all hold); the scenario bound ln(1/beta)/n bounds the violating fraction of that ring."""
+    S = quadratic_matrix(V)
+    lo, hi = prop.domain.lo.reshape(-1), prop.domain.hi.reshape(-1)
+    if S is not None:  # uniform in the ellipsoid {x^T S x <= rho_upper}, then kept if in the box
+        d = lo.numel()
+        u = torch.randn(n, d, generator=gen, dtype=DTYPE)
+        u = u / u.norm(dim=-1, keepdim=True) * torch.rand(n, 1, generator=gen, dtype=DTYPE) ** (1.0 / d)
+        L = torch.linalg.cholesky(torch.as_tensor(0.5 * (S + S.T), dtype=DTYPE))
+        x = math.sqrt(rho_upper) * torch.linalg.solve_triangular(L.T, u.T, upper=True).T
+        x = x[((x >= lo) & (x <= hi)).all(-1)]
+    else:
+        x = lo + (hi - lo) * torch.rand(n, lo.numel(), generator=gen, dtype=DTYPE)
+    with torch.no_grad():
+        v, g = prop.evaluate(x)
+    ring = (v >= rho0) & (v <= rho_upper)
+    bad = ring & ~(g < 0)
+    rho_s = float(v[bad].min()) * (1 - 1e-12) if bool(bad.any()) else rho_upper
+    return rho_s, int(((v >= rho0) & (v <= rho_s)).sum())
+
+
 # ---- step 5: volumes --------------------------------------------------------------------------------
 def volume_fraction(V: nn.Module, rho: float, domain: Interval, n: int, beta: float, gen: torch.Generator) -> Fraction:
     """Fraction of the box with V(x) <= rho: Monte Carlo on n uniform states, Clopper-Pearson CI."""
@@ -592,7 +620,8 @@ def region_of_attraction(
                 res.rho_upper, res.upper_witness = w.V, w
         res.rho, res.status = rho, "verified"
         res.reason = "ok" if dec is not None else "certified at rho0 only (no larger level was proven)"
-    progress(f"roa: certified rho = {res.rho:.6g}; volumes (Monte Carlo, RK4 simulation)")
+    res.rho_sampled, res.sampled_n = sampled_level(prop, V, rho0, res.rho_upper, settings.volume_samples, gen)
+    progress(f"roa: certified rho = {res.rho:.6g} (sampled level {res.rho_sampled:.6g}); volumes (Monte Carlo, RK4 simulation)")
     res.volume = volume_fraction(V, res.rho, dom, settings.volume_samples, settings.beta, gen)
     res.empirical = empirical_roa(system, pi, xi, dom, settings, gen)
     return finish()

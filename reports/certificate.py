@@ -76,6 +76,11 @@ def verdict_block(doc: dict) -> str:
                          f"({100 * (1 - vol.get('beta', 0.001)):.1f}% interval {num(ci[0])}–{num(ci[1])}, n = {vol.get('n')}) {evidence(vol['evidence'])}.")
     elif rho is not None:
         lines.append(f"No region of attraction was proven (ρ: {num(rho.get('value'), 'roa.rho')} {evidence(rho.get('evidence'))}).")
+    samp = _f(doc, "roa.rho_sampled")
+    if samp is not None and samp.get("value") is not None and (not good or samp["value"] > rho["value"] * 1.0001):
+        lines.append(f"Sampled level ρ = {num(samp['value'], 'roa.rho_sampled', 6)}: V decreased at all n = {samp.get('n')} uniform "
+                     f"samples of its ring (violating fraction ≤ {num(samp.get('scenario_bound'), digits=3)} at confidence "
+                     f"{1 - samp.get('beta', 0.001):.3g}) {evidence('sampled')}; not a proof.")
     lmi = _f(doc, "lmi.ellipsoid_c")
     if lmi is not None:
         lines.append(f"Local certificate (LMI ellipsoid, c = {num(lmi['value'], 'lmi.ellipsoid_c')}) {evidence(lmi['evidence'])}.")

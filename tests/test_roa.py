@@ -256,3 +256,20 @@ def test_recorded_bab_boxes_bound_the_decrease():
     _, g = prop.evaluate(x.reshape(-1, 2))
     assert bool((g.reshape(200, 64) <= r.proven_g[idx, None]).all())
     assert bool((r.proven_g < 0).all())
+
+
+def test_sampled_level_lies_between_the_verified_and_the_upper_level(pendulum):
+    from certify.roa import sampled_level
+
+    s = pendulum
+    xi = s.xi(m=3, L=1, b=1)
+    pi, V = lqr.controller(s, xi, design_xi=xi)
+    r = region_of_attraction(s, V, pi, xi, settings=SMALL)
+    assert r.status == "verified" and r.sampled_n > 0
+    assert r.rho <= r.rho_sampled <= r.rho_upper
+    # a planted failure: with a wrong-sign gain the sampled level drops below the first failing sample
+    bad = copy.deepcopy(pi)
+    bad.K.mul_(-1.0)
+    prop = Decrease(s, V, bad, xi)
+    rho_s, n = sampled_level(prop, V, 1e-6, r.rho_upper, 4096, torch.Generator().manual_seed(0))
+    assert rho_s < r.rho_upper
