@@ -156,11 +156,18 @@ def _roa_figures(r: RoAResult) -> dict:
                   " E = {x^T P x <= c} invariant and attractive (P in details.lmi)",
         **({} if lmi.status == "verified" else {"reason": lmi.reason}),
     }
+    if lmi.status == "verified":
+        figs["lmi.ultimate_c"] = {
+            "value": lmi.ultimate_c, "evidence": "verified",
+            "method": "trajectories in E end in {x^T P x <= ultimate_c}: the sound bound delta on |f_cl(0)| (rounding, a float "
+                      "trim) enters Wdot as an offset (details.lmi.offset); 0 means convergence to x = 0 itself",
+        }
     if r.status == "verified":
         bab = r.decrease
         figs["roa.rho"] = {"value": r.rho, "evidence": "verified",
                            "method": "bisection; each level: V > rho on every box face and V decreasing on {rho0 <= V <= rho}, both by "
-                                     "branch-and-bound with sound float64 bounds and zero undecided volume; {V <= rho0} inside the LMI ellipsoid",
+                                     "branch-and-bound with sound float64 bounds and zero undecided volume; {V <= rho0} inside the LMI ellipsoid"
+                                     " (so every state of the box with V <= rho ends in {x^T P x <= lmi.ultimate_c})",
                            "margin": None if bab is None else bab.margin, "bab_method": None if bab is None else bab.method}
         closed = r.inner is not None and r.inner.method == CLOSED_FORM
         figs["roa.rho0"] = {"value": r.rho0, "evidence": "verified",

@@ -13,7 +13,15 @@ different size weigh alike. With the closed loop f_cl(x) = f(x, sat(pi(x)); xi):
 - continuous: W = z^T P z has  Wdot <= -gamma |z|^2 + 2 |P| |r(z)|,  gamma = -lambda_max(N) with
   N = A_z^T P + P A_z (bounded soundly: eigenvalue error bounds added), so
   Wdot <= -(gamma - 2 |P| (a + M R / 2)) |z|^2 < 0 on E, R = sqrt(c / lambda_min(P));
-- discrete: W(z+) - W(z) <= -gamma |z|^2 + 2 dt |A_d^T P| q + dt^2 |P| q^2, q = (a + M R / 2) |z|.
+- discrete: W(z+) - W(z) <= -gamma |z|^2 + 2 dt |A_d^T P| q + dt^2 |P| q^2, q = (a + M R / 2) |z|
+  (with the offset below: q |z| + delta in place of q).
+
+x = 0 is an equilibrium only up to what f_cl(0)'s enclosure shows (rounding in sin, cos, or a
+float trim input): |f_cl,z(0)| <= delta, a sound bound. With delta > 0, continuous time adds
+2 |P| delta |z| to Wdot: Wdot < 0 wherever
+|z| > r_delta = 2 |P| delta / kappa (kappa the rate above), so E is invariant and every trajectory
+in it ends in E_u = {W <= c_u}, c_u = |P| r_delta^2 (``ultimate_c``, in x coordinates x^T P x),
+required far inside E (c_u <= c / 4). For an exact equilibrium c_u = 0.
 
 The largest c found by halving then bisection with these inequalities true, and E inside the box,
 is returned as ``verified``; an unstable linearisation, an infeasible LMI or a remainder that no
@@ -67,6 +75,10 @@ class LocalCertificate:
     decay: float = 0.0  # rate gamma - (remainder terms) at the accepted c, scaled coordinates
     eigenvalues: list = field(default_factory=list)  # of the closed-loop linearisation
     remainder_M: float | None = None
+    #: trajectories in E end in {x^T P x <= ultimate_c} (0: they converge to x = 0 itself)
+    ultimate_c: float = 0.0
+    #: sound bound on |f_cl(0)| in scaled coordinates (0 for an exact equilibrium)
+    offset: float = 0.0
     wall_time: float = 0.0
 
     def W(self, x: torch.Tensor) -> torch.Tensor:
@@ -79,7 +91,8 @@ class LocalCertificate:
             "status": self.status, "reason": self.reason, "time": self.time,
             "P": None if self.P is None else np.asarray(self.P).tolist(), "c": self.c, "decay": self.decay,
             "eigenvalues": [[float(np.real(e)), float(np.imag(e))] for e in self.eigenvalues],
-            "remainder_M": self.remainder_M, "wall_time": self.wall_time,
+            "remainder_M": self.remainder_M, "ultimate_c": self.ultimate_c, "offset": self.offset,
+            "wall_time": self.wall_time,
         }
 
 
@@ -178,11 +191,12 @@ def local_certificate(
         f0 = cl(Interval.point(torch.zeros(1, n, dtype=DTYPE)))[0]
     except NotSmooth as err:
         return fail(f"closed loop not differentiable at 0 ({err})")
-    if not bool(((f0.lo <= 0) & (f0.hi >= 0)).all()):
-        return fail("x = 0 is not an equilibrium of the closed loop (f_cl(0) != 0)")
     A_mid, A_rad = J.mid.numpy(), (0.5 * J.width).numpy()
     s = 0.5 * (hi - lo)
     S, Sinv = np.diag(s), np.diag(1.0 / s)
+    f0_abs = torch.maximum(f0.lo.abs(), f0.hi.abs()).numpy()
+    exact = bool(((f0.lo == 0) & (f0.hi == 0)).all())
+    delta = 0.0 if exact else float(np.linalg.norm(f0_abs / s)) * (1 + _FP_SLACK)
     Az = Sinv @ A_mid @ S
     a_rad = float(np.linalg.norm(Sinv @ A_rad @ S) * (1 + _FP_SLACK))
     eig = np.linalg.eigvals(A_mid if time == "continuous" else np.eye(n) + dt * A_mid)
@@ -199,14 +213,31 @@ def local_certificate(
     eye = np.eye(n)
     if time == "continuous":
         gamma = -_sym_eig_bounds(Az.T @ P + P @ Az, 2 * np.linalg.norm(Az) * np.linalg.norm(P))[1]
-        adp = 0.0
+        adp = ad_norm = 0.0
     else:
         Ad = eye + dt * Az
         gamma = -_sym_eig_bounds(Ad.T @ P @ Ad - P, np.linalg.norm(Ad) ** 2 * np.linalg.norm(P) + np.linalg.norm(P))[1]
         adp = float(np.linalg.norm(Ad.T @ P, 2) * (1 + _FP_SLACK))
+        ad_norm = float(np.linalg.norm(Ad, 2) * (1 + _FP_SLACK))
     if gamma <= 0:
         return fail("LMI solution fails the decrease inequality after rounding", eig)
     Pinv_diag = np.diag(np.linalg.inv(P))
+
+    def ultimate(kappa: float, q: float = 0.0) -> float:
+        """c_u (module docstring). Continuous: r = 2 |P| delta / kappa, c_u = |P| r^2. Discrete:
+        W(z+) - W(z) <= -kappa |z|^2 + b |z| + c0 with b = 2 dt delta (|A_d^T P| + dt |P| q),
+        c0 = dt^2 |P| delta^2, negative for |z| > r (the positive root); a step from |z| <= r
+        lands in |z+| <= |A_d| r + dt (q r + delta); c_u = |P| max(r, that)^2."""
+        if delta == 0:
+            return 0.0
+        if time == "continuous":
+            r = 2.0 * p_max * delta / kappa
+            return p_max * r * r * (1 + _FP_SLACK)
+        b = 2.0 * dt * delta * (adp + dt * p_max * q)
+        c0 = dt * dt * p_max * delta * delta
+        r = (b + math.sqrt(b * b + 4.0 * kappa * c0)) / (2.0 * kappa)
+        reach = ad_norm * r + dt * (q * r + delta)
+        return p_max * max(r, reach) ** 2 * (1 + 1e-6)
     zmax = np.minimum(-lo, hi) / s * settings.box_fraction
 
     def decay(c: float) -> tuple[float, float | None]:
@@ -221,27 +252,37 @@ def local_certificate(
         R = math.sqrt(c / p_min) * (1 + _FP_SLACK)
         q = a_rad + 0.5 * M * R  # |r(z)| <= q |z| on E
         if time == "continuous":
-            return gamma - 2.0 * p_max * q, M
-        return gamma - 2.0 * dt * adp * q - dt * dt * p_max * q * q, M
+            kappa = gamma - 2.0 * p_max * q
+        else:
+            kappa = gamma - 2.0 * dt * adp * q - dt * dt * p_max * q * q
+        if delta > 0 and kappa > 0 and ultimate(kappa, q) > 0.25 * c:
+            return -math.inf, M  # the offset's ball is not far inside E
+        last_q[0] = q
+        return kappa, M
 
+    last_q = [0.0]
     c = float(np.min(zmax**2 / Pinv_diag))
-    good, rate, M_good = None, 0.0, None
+    good, rate, M_good, q_good = None, 0.0, None, 0.0
     for _ in range(settings.max_halvings):
         r, M = decay(c)
         if r > 0:
-            good, rate, M_good = c, r, M
+            good, rate, M_good, q_good = c, r, M, last_q[0]
             break
         c *= 0.5
     if good is None:
+        if delta > 0:
+            return fail(f"x = 0 is not an equilibrium of the closed loop (|f_cl(0)| up to {float(f0_abs.max()):.3g}) and no "
+                        "ellipsoid holds the offset's ultimate bound", eig)
         return fail("the Taylor remainder bound beats the linear decay on every ellipsoid tried", eig)
     hi_c = 2.0 * good if good < float(np.min(zmax**2 / Pinv_diag)) else good
     for _ in range(settings.refine_steps if hi_c > good else 0):
         mid = 0.5 * (good + hi_c)
         r, M = decay(mid)
         if r > 0:
-            good, rate, M_good = mid, r, M
+            good, rate, M_good, q_good = mid, r, M, last_q[0]
         else:
             hi_c = mid
     Px = Sinv @ P @ Sinv
     return LocalCertificate("verified", "ok", time, P=0.5 * (Px + Px.T), c=good, decay=rate, eigenvalues=list(eig),
-                            remainder_M=M_good, wall_time=perf_counter() - t0)
+                            remainder_M=M_good, ultimate_c=ultimate(rate, q_good), offset=delta,
+                            wall_time=perf_counter() - t0)

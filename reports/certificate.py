@@ -68,8 +68,11 @@ def verdict_block(doc: dict) -> str:
     lines = []
     good = rho is not None and rho.get("evidence") == "verified" and (rho.get("value") or 0) > 0
     if good:
+        ult = _value(doc, "lmi.ultimate_c") or 0.0
+        goal = ("converges to the equilibrium" if ult == 0 else
+                f"ends within {{x<sup>T</sup>P x ≤ {num(ult, 'lmi.ultimate_c', 3)}}} of the equilibrium (f(0) is enclosed, not exactly 0)")
         lines.append(f"Region of attraction <b>proven</b>: every state of the box with V(x) ≤ ρ = {num(rho['value'], 'roa.rho', 6)} "
-                     f"converges to the equilibrium {evidence('verified')}.")
+                     f"{goal} {evidence('verified')}.")
         if vol:
             ci = vol.get("ci") or [None, None]
             lines.append(f"That set fills {num(vol['value'], 'roa.volume_fraction')} of the state box "
