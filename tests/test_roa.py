@@ -273,3 +273,25 @@ def test_sampled_level_lies_between_the_verified_and_the_upper_level(pendulum):
     prop = Decrease(s, V, bad, xi)
     rho_s, n = sampled_level(prop, V, 1e-6, r.rho_upper, 4096, torch.Generator().manual_seed(0))
     assert rho_s < r.rho_upper
+
+
+def test_uav_local_certificate_with_a_float32_trim_has_a_sound_ultimate_bound():
+    """The LQR policy stores m g / 4 in float32, so f_cl(0) = -4.5e-7 in v_z: x = 0 is not an
+    equilibrium. The LMI step must not pretend it is: it proves E invariant with an ultimate set
+    {W <= c_u}, and simulation from E's boundary ends inside that set (and stays in E)."""
+    s = systems.get("uav")
+    xi = s.params.nominal.to(D64)
+    pi, _ = lqr.controller(s, xi, design_xi=xi)
+    loc = local_certificate(s, pi, xi)
+    assert loc.status == "verified" and loc.offset > 0 and 0 < loc.ultimate_c <= 0.25 * loc.c
+    gen = torch.Generator().manual_seed(0)
+    L = np.linalg.cholesky(loc.P)
+    u = torch.randn(64, s.n_x, generator=gen, dtype=D64)
+    u = u / u.norm(dim=-1, keepdim=True)
+    x0 = math.sqrt(loc.c) * 0.999 * torch.as_tensor(np.linalg.solve(L.T, u.numpy().T).T, dtype=D64)
+    roll = s.rollout(copy.deepcopy(pi).to(D64), x0, xi, horizon=3000, method="rk4")
+    W = loc.W(roll.x)
+    assert bool((W <= loc.c).all())  # invariant
+    assert bool((W[-1] <= loc.ultimate_c).all())  # and ends in the ultimate set
+    # the equilibrium really is off 0 (so a claim of convergence to 0 itself would be false)
+    assert float(W[-1].min()) > 0
