@@ -14,8 +14,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import os
-import pathlib
 import sys
 import time as _time
 
@@ -85,19 +83,9 @@ def parse_xi_arg(text: str) -> dict[str, float]:
     return values
 
 
-def check_output(path: str) -> pathlib.Path:
-    out = pathlib.Path(path)
-    if out.is_dir():
-        raise UsageError(f"output path is a folder: {out}")
-    if not out.parent.exists():
-        raise UsageError(f"output folder does not exist: {out.parent}")
-    if not os.access(out.parent, os.W_OK):
-        raise UsageError(f"output folder is not writable: {out.parent}")
-    return out
-
-
 def _run(args: argparse.Namespace) -> int:
     from train.checkpoint import load
+    from train.cli import check_output
 
     out = check_output(args.out)
     html = check_output(args.html) if args.html else None

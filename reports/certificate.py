@@ -23,7 +23,7 @@ from typing import Any
 
 import torch
 
-from reports.html import esc, evidence, figure_png, num, page, pyplot, table, write
+from reports.html import esc, evidence, figure_png, num, page, pyplot, run_cli, table, write
 
 #: state pairs drawn as slices (others held at 0), per system; unknown systems get (0, 1)
 SLICES = {"pendulum": [(0, 1)], "car": [(1, 4), (4, 5), (0, 3)], "uav": [(0, 4), (1, 3), (2, 8), (5, 11)]}
@@ -374,22 +374,9 @@ def write_report(doc: dict, out: str | pathlib.Path, model: Model | None = None,
     return write(out, render(doc, model, note))
 
 
-def check_output(path: str) -> pathlib.Path:
-    out = pathlib.Path(path)
-    if out.is_dir():
-        raise UsageError(f"output path is a folder: {out}")
-    if not out.parent.exists():
-        raise UsageError(f"output folder does not exist: {out.parent}")
-    import os
-
-    if not os.access(out.parent, os.W_OK):
-        raise UsageError(f"output folder is not writable: {out.parent}")
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
-    from certify.certificate import CertificateError, load_certificate
-    from train.checkpoint import CheckpointError
+    from certify.certificate import load_certificate
+    from train.cli import check_output
 
     p = argparse.ArgumentParser(prog="python -m reports.certificate", description=__doc__.split("\n")[0].split(": ", 1)[1],
                                 epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -397,20 +384,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ckpt", help="the checkpoint it certifies (for the pictures; default: the recorded path)")
     p.add_argument("--out", required=True, help="HTML file to write")
     args = p.parse_args(argv)
-    torch.set_num_threads(1)
-    try:
+
+    def body() -> pathlib.Path:
         out = check_output(args.out)
         cert = load_certificate(args.certificate)
         model, note = model_from_checkpoint(cert.document, args.ckpt, pathlib.Path(args.certificate).parent)
-        path = write_report(cert.document, out, model, note)
-    except (UsageError, CertificateError, CheckpointError, ValueError) as err:
-        print(f"error: {str(err).strip().splitlines()[0]}", file=sys.stderr)
-        return 2
-    except OSError as err:
-        print(f"error: cannot write {args.out}: {err.strerror or err}", file=sys.stderr)
-        return 2
-    print(f"wrote {path}")
-    return 0
+        return write_report(cert.document, out, model, note)
+
+    return run_cli(body, args.out)
 
 
 if __name__ == "__main__":

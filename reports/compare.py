@@ -20,8 +20,8 @@ import sys
 
 import torch
 
-from reports.certificate import UsageError, check_output, model_from_checkpoint
-from reports.html import esc, evidence, figure_png, num, page, pyplot, table, write
+from reports.certificate import UsageError, model_from_checkpoint
+from reports.html import esc, evidence, figure_png, num, page, pyplot, run_cli, table, write
 
 HEADLINE = ("roa.rho", "roa.rho_upper", "roa.volume_fraction", "roa.empirical_fraction", "lmi.ellipsoid_c", "margins.verdict")
 
@@ -108,8 +108,8 @@ def level_overlay(docs: list[dict], labels: list[str], plt, bases: list | None =
 
 
 def main(argv: list[str] | None = None) -> int:
-    from certify.certificate import CertificateError, load_certificate
-    from train.checkpoint import CheckpointError
+    from certify.certificate import load_certificate
+    from train.cli import check_output
 
     p = argparse.ArgumentParser(prog="python -m reports.compare", description=__doc__.split("\n")[0].split(": ", 1)[1],
                                 epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -117,22 +117,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--labels", nargs="+", help="one label per certificate (default: method and xi from each)")
     p.add_argument("--out", required=True, help="HTML file to write")
     args = p.parse_args(argv)
-    torch.set_num_threads(1)
-    try:
+
+    def body() -> pathlib.Path:
         out = check_output(args.out)
         docs = [load_certificate(c).document for c in args.certificates]
         if args.labels and len(args.labels) != len(docs):
             raise UsageError(f"{len(args.labels)} labels for {len(docs)} certificates")
         labels = args.labels or [_label(d, i) for i, d in enumerate(docs)]
-        path = write(out, render(docs, labels, [pathlib.Path(c).parent for c in args.certificates]))
-    except (UsageError, CertificateError, CheckpointError, ValueError) as err:
-        print(f"error: {str(err).strip().splitlines()[0]}", file=sys.stderr)
-        return 2
-    except OSError as err:
-        print(f"error: cannot write {args.out}: {err.strerror or err}", file=sys.stderr)
-        return 2
-    print(f"wrote {path}")
-    return 0
+        return write(out, render(docs, labels, [pathlib.Path(c).parent for c in args.certificates]))
+
+    return run_cli(body, args.out)
 
 
 def _label(doc: dict, i: int) -> str:

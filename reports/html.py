@@ -115,3 +115,26 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def run_cli(body, out_arg: str) -> int:
+    """Run a report command's body (returns the path written): bad input becomes one line on
+    stderr and exit code 2 (no traceback; the atomic writes leave no partial file)."""
+    import sys
+
+    import torch
+
+    from certify.certificate import CertificateError
+    from train.checkpoint import CheckpointError
+
+    torch.set_num_threads(1)
+    try:
+        path = body()
+    except (CertificateError, CheckpointError, ValueError) as err:
+        print(f"error: {str(err).strip().splitlines()[0]}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"error: cannot write {out_arg}: {err.strerror or err}", file=sys.stderr)
+        return 2
+    print(f"wrote {path}")
+    return 0
