@@ -37,8 +37,8 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 FINGERPRINT_DIRS = ("systems", "train", "certify")
 SYSTEMS = ("pendulum", "car", "uav")
 #: measured seconds per unit at one torch thread on the 2-core project machine (for the ETA)
-EXPECTED = {False: {"pendulum": 800, "pendulum_roa": 150, "car": 900, "uav": 1400, "cost": 90},
-            True: {"pendulum": 30, "pendulum_roa": 10, "car": 40, "uav": 45, "cost": 30}}
+EXPECTED = {False: {"pendulum": 950, "pendulum_roa": 150, "pendulum_growth": 650, "car": 1300, "uav": 1700, "cost": 90},
+            True: {"pendulum": 30, "pendulum_roa": 10, "pendulum_growth": 15, "car": 40, "uav": 45, "cost": 30}}
 UAV_SHIFTS = (0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0)
 UAV_SHIFT_ITERATIONS = 5
 COST_K = (1, 2, 5, 10)
@@ -235,6 +235,31 @@ def uav_shift(meta, seed: int, iterations: int, shifts) -> dict:
     return {"iterations": iterations, "rows": rows}
 
 
+GROWTH_STEPS = (0, 1, 2, 5, 10)
+
+
+def run_growth(unit: Unit, cache: pathlib.Path) -> dict:
+    """The certified RoA as it grows with adaptation: Reptile meta-init adapted k steps to the OOD
+    pendulum, certified after each k (one seed)."""
+    import systems
+    from train import learn
+    from train.checkpoint import load
+
+    sysm = systems.get("pendulum")
+    xi = sysm.params.ood["ood"]
+    meta = learn.meta_train(_settings("pendulum", unit.seed, unit.quick))
+    steps = GROWTH_STEPS[:3] if unit.quick else GROWTH_STEPS
+    rows, done, ck = [], 0, meta
+    for k in steps:
+        ck = learn.adapt(ck, xi, k - done, seed=unit.seed + k) if k > done else learn.adapt(meta, xi, 0, seed=unit.seed)
+        done = k
+        path = cache / f"{unit.name}_k{k}.pt"
+        ck.save(path)
+        ck = load(path)
+        rows.append({"k": k, "checkpoint": path.name, "certificate": _certify(ck, xi, unit.quick, unit.seed, path)})
+    return {"rows": rows}
+
+
 def run_cost(unit: Unit, cache: pathlib.Path) -> dict:
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from reptile_vs_maml import measure
@@ -249,7 +274,8 @@ def run_cost(unit: Unit, cache: pathlib.Path) -> dict:
     return {"samples": samples, "rows": rows}
 
 
-RUNNERS = {"pendulum": run_pendulum, "pendulum_roa": run_pendulum_roa, "car": run_adaptation, "uav": run_adaptation, "cost": run_cost}
+RUNNERS = {"pendulum": run_pendulum, "pendulum_roa": run_pendulum_roa, "pendulum_growth": run_growth, "car": run_adaptation,
+           "uav": run_adaptation, "cost": run_cost}
 #: units that read another unit's outputs, computed after it
 NEEDS = {"pendulum_roa": "pendulum"}
 
@@ -519,6 +545,35 @@ def section_adaptation(system: str, entries: list[dict], plt) -> str:
     return "\n".join(out)
 
 
+def section_growth(entry: dict, cache: pathlib.Path, plt) -> str:
+    from reports.compare import level_overlay
+    from reports.html import esc, figure_png, num, table
+
+    rows = entry["result"]["rows"]
+    figs = [r["certificate"]["figures"] for r in rows]
+    ks = [r["k"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6.0, 3.4))
+    vol = [f["roa.volume_fraction"]["value"] for f in figs]
+    emp = [f["roa.empirical_fraction"]["value"] for f in figs]
+    ax.plot(ks, vol, marker="o", label="certified (V ≤ ρ, verified ρ)")
+    ax.plot(ks, emp, marker="s", ls="--", label="empirical RoA (simulation)")
+    ax.set_xlabel("adaptation iterations on the OOD plant")
+    ax.set_ylabel("fraction of the state box")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=8)
+    trows = [[num(k), num(f["roa.rho"]["value"]), esc(f["roa.rho"]["evidence"]), num(f["roa.volume_fraction"]["value"]),
+              num(f["roa.empirical_fraction"]["value"]), num(r["certificate"]["identity"]["wall_time"], digits=3)]
+             for k, f, r in zip(ks, figs, rows)]
+    out = ["<h3>The certified region of attraction as it grows with adaptation (Reptile, seed "
+           f"{entry['unit']['seed']}, OOD pendulum)</h3>",
+           figure_png(fig, "Certified and empirical RoA fractions of the state box after k adaptation iterations from the "
+                           "meta-initialisation (k = 0: the meta-init at the task's trim). Not a figure of the paper.", "roa-growth"),
+           table(["k", "certified ρ", "evidence", "certified volume fraction", "empirical fraction", "certify (s)"], trows,
+                 [True, True, False, True, True, True])]
+    out.append(level_overlay([r["certificate"] for r in rows], [f"k = {k}" for k in ks], plt, [cache] * len(rows)))
+    return "\n".join(out)
+
+
 def section_ablation(by_system: dict[str, list[dict]], plt) -> str:
     from reports.html import figure_png
 
@@ -592,6 +647,8 @@ def render(entries: dict[str, dict], args_line: str, wall: float, out: pathlib.P
                 "certificates: RoA settings of <code>certify.run</code> without Proposition 2.</p></details>")
     if by_system.get("pendulum"):
         body.append(section_pendulum(by_system["pendulum"], by_system.get("pendulum_roa", []), plt, out / "cache"))
+    if by_system.get("pendulum_growth"):
+        body.append(section_growth(by_system["pendulum_growth"][0], out / "cache", plt))
     for s in ("car", "uav"):
         if by_system.get(s):
             body.append(section_adaptation(s, by_system[s], plt))
@@ -613,6 +670,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=1, help="units computed in parallel (each on one core; default 1)")
     p.add_argument("--force", action="store_true", help="recompute even the cached units")
     p.add_argument("--render-only", action="store_true", help="write the report from whatever is cached; compute nothing")
+    p.add_argument("--units", nargs="+", metavar="NAME", help="only these units (e.g. pendulum_s0 car_s1); the report shows the cached rest")
     p.add_argument("--out", required=True, help="output folder (report.html and cache/)")
     return p
 
@@ -636,6 +694,13 @@ def main(argv: list[str] | None = None) -> int:
         systems_ = SYSTEMS if args.system == "all" else (args.system,)
         units = [Unit(s, seed, args.quick) for s in systems_ for seed in seeds]
         units += [Unit("pendulum_roa", seed, args.quick) for seed in seeds if "pendulum" in systems_]
+        if "pendulum" in systems_:
+            units.append(Unit("pendulum_growth", seeds[0], args.quick))
+        if args.units:
+            unknown = sorted(set(args.units) - {u.name for u in units})
+            if unknown:
+                raise UsageError(f"unknown unit(s) {', '.join(unknown)}; this run has {', '.join(u.name for u in units)}")
+            units = [u for u in units if u.name in args.units]
         if args.system == "all":
             units.append(Unit("cost", None, args.quick))
 
