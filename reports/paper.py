@@ -696,13 +696,13 @@ def main(argv: list[str] | None = None) -> int:
         units += [Unit("pendulum_roa", seed, args.quick) for seed in seeds if "pendulum" in systems_]
         if "pendulum" in systems_:
             units.append(Unit("pendulum_growth", seeds[0], args.quick))
+        if args.system == "all":
+            units.append(Unit("cost", None, args.quick))
         if args.units:
             unknown = sorted(set(args.units) - {u.name for u in units})
             if unknown:
                 raise UsageError(f"unknown unit(s) {', '.join(unknown)}; this run has {', '.join(u.name for u in units)}")
             units = [u for u in units if u.name in args.units]
-        if args.system == "all":
-            units.append(Unit("cost", None, args.quick))
 
         def log(msg: str) -> None:
             print(msg, file=sys.stderr, flush=True)
