@@ -383,10 +383,11 @@ def mean_sd(values) -> tuple[float | None, float | None, int]:
 def ms_html(values, digits: int = 3, bad_word: str = "diverged") -> str:
     from reports.html import fmt
 
+    values = list(values)
     m, s, bad = mean_sd(values)
     if m is None:
         return f"{bad_word} ({bad}/{bad})" if bad else "–"
-    text = f"{fmt(m, digits)} ± {fmt(s, 2)}"
+    text = f"{fmt(m, digits)} ± {fmt(s, 2)}" if len(finite(values)) > 1 else fmt(m, digits)
     return text + (f" <span class='small'>({bad} {bad_word})</span>" if bad else "")
 
 
@@ -488,7 +489,8 @@ def section_adaptation(system: str, entries: list[dict], plt) -> str:
 
     res = [e["result"] for e in entries]
     key = "tracking_error" if system == "car" else "success_rate"
-    label_y = "mean tracking error (m)" if system == "car" else "success rate"
+    label_y = "mean tracking error (m)" if system == "car" else "success rate (%)"
+    scale = 1.0 if system == "car" else 100.0
     title = "Single-track car" if system == "car" else "Crazyflie UAV"
     out = [(f"<h2>{title}</h2><p class='small'>Seeds {esc([e['unit']['seed'] for e in entries])}; mean ± sample sd; "
            f"64 evaluation states (seed 1234, half the box). Paper: {esc(PAPER[system])}</p>")]
@@ -501,19 +503,22 @@ def section_adaptation(system: str, entries: list[dict], plt) -> str:
             vals = [[_at(r[m]["figures"], k)[key] for r in runs] for k in steps]
             ms = [mean_sd(v) for v in vals]
             xs = [k for k, (a, _, _) in zip(steps, ms) if a is not None]
-            ax.errorbar(xs, [a for a, _, _ in ms if a is not None], yerr=[b for a, b, _ in ms if a is not None], marker="o", capsize=3, label=lab)
+            ax.errorbar(xs, [scale * a for a, _, _ in ms if a is not None], yerr=[scale * b for a, b, _ in ms if a is not None],
+                        marker="o", capsize=3, label=lab)
             rows.append([esc(lab)] + [ms_html(v) for v in vals])
         for base in ("lqr_nominal", "lqr_true", "lqr_scheduled"):
             if base in runs[0]:
                 v = mean_sd([r[base][key] for r in runs])[0]
                 if v is not None:
-                    ax.axhline(v, ls="--" if base != "lqr_nominal" else ":", color="gray" if base != "lqr_scheduled" else "k", label=base.replace("_", " "))
+                    ax.axhline(scale * v, ls="--" if base != "lqr_nominal" else ":", color="gray" if base != "lqr_scheduled" else "k", label=base.replace("_", " "))
                 rows.append([esc(base.replace("_", " "))] + [ms_html([r[base][key] for r in runs])] * len(steps))
         ax.set_xscale("symlog", linthresh=1)
         ax.set_xlabel("adaptation iterations")
         ax.set_ylabel(label_y)
         if system == "car":
             ax.set_yscale("log")
+        else:
+            ax.set_ylim(-5, 105)
         ax.legend(fontsize=8)
         out.append(f"<h3>{esc(cfg)}</h3>")
         out.append(figure_png(fig, f"{label_y} vs adaptation iterations ({cfg}); non-finite runs are left out of the mean "
