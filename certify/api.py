@@ -21,7 +21,7 @@ import systems
 from certify.certificate import KIND, SCHEMA_VERSION, Certificate
 from certify.intervals import DTYPE
 from certify.margins import MarginSettings, Margins, proposition2
-from certify.roa import CLOSED_FORM, RoAResult, RoASettings, bab_summary, region_of_attraction
+from certify.roa import CLOSED_FORM, OWN_ELLIPSOID, RoAResult, RoASettings, bab_summary, region_of_attraction
 
 
 @dataclass(frozen=True)
@@ -169,11 +169,13 @@ def _roa_figures(r: RoAResult) -> dict:
                                      "branch-and-bound with sound float64 bounds and zero undecided volume; {V <= rho0} inside the LMI ellipsoid"
                                      " (so every state of the box with V <= rho ends in {x^T P x <= lmi.ultimate_c})",
                            "margin": None if bab is None else bab.margin, "bab_method": None if bab is None else bab.method}
-        closed = r.inner is not None and r.inner.method == CLOSED_FORM
+        how = r.inner.method if r.inner is not None else None
         figs["roa.rho0"] = {"value": r.rho0, "evidence": "verified",
-                            "method": ("closed form for the quadratic V = x^T S x: c S - rho0 P positive definite, checked by "
-                                       "eigenvalues with a backward-error margin" if closed else
-                                       "branch-and-bound: V > rho0 wherever x^T P x >= c in the box")}
+                            "method": {CLOSED_FORM: "closed form for the quadratic V = x^T S x: c S - rho0 P positive definite, "
+                                                    "checked by eigenvalues with a backward-error margin",
+                                       OWN_ELLIPSOID: "the quadratic V's own sublevel set {x^T S x <= rho0} is the LMI ellipsoid "
+                                                      "(the LMI argument run with P = S)"}.get(
+                                how, "branch-and-bound: V > rho0 wherever x^T P x >= c in the box")}
         figs["roa.volume_fraction"] = _sampled(r.volume, "Monte Carlo fraction of the box with V <= rho (the certified set), Clopper-Pearson interval", beta)
     else:
         ev = "falsified" if r.status == "falsified" else "undecided"

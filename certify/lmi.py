@@ -172,8 +172,12 @@ def local_certificate(
     dt: float | None = None,
     box: tuple[torch.Tensor, torch.Tensor] | None = None,
     settings: LMISettings = LMISettings(),
+    P_x: np.ndarray | None = None,
 ) -> LocalCertificate:
-    """Prove an ellipsoid around x = 0 invariant and attractive (module docstring)."""
+    """Prove an ellipsoid around x = 0 invariant and attractive (module docstring).
+
+    ``P_x`` (x coordinates) fixes the quadratic form instead of solving the LMI for it, e.g. a
+    quadratic V's own matrix: then E = {V <= c} is a certified level of V itself."""
     t0 = perf_counter()
     dt = float(system.dt if dt is None else dt)
     lo, hi = box if box is not None else system.box
@@ -203,9 +207,12 @@ def local_certificate(
     unstable = np.max(eig.real) >= 0 if time == "continuous" else np.max(np.abs(eig)) >= 1
     if unstable:
         return fail("the closed-loop linearisation is not stable (eigenvalues " + ", ".join(f"{e:.4g}" for e in eig) + ")", eig)
-    P, msg = _solve_lmi(Az, time, dt, settings.solver)
-    if P is None:
-        return fail(msg, eig)
+    if P_x is None:
+        P, msg = _solve_lmi(Az, time, dt, settings.solver)
+        if P is None:
+            return fail(msg, eig)
+    else:
+        P = S @ (0.5 * (np.asarray(P_x, dtype=np.float64) + np.asarray(P_x, dtype=np.float64).T)) @ S
 
     p_min, p_max = _sym_eig_bounds(P)
     if p_min <= 0:

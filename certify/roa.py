@@ -256,6 +256,8 @@ def _surface_points(P: np.ndarray, c: float, n: int, gen: torch.Generator) -> to
 #: the quadratic Lyapunov modules whose forward is exactly x^T P x (buffer P): train's LQR V and ours
 QUADRATIC_TYPES = {("train.nets", "QuadraticV"), ("certify.roa", "Quadratic")}
 CLOSED_FORM = "closed_form_quadratic"
+#: rho0 is V's own LMI level: {V <= rho0} is the proven ellipsoid itself
+OWN_ELLIPSOID = "own_ellipsoid_quadratic"
 
 
 def quadratic_matrix(V: nn.Module) -> np.ndarray | None:
@@ -597,6 +599,18 @@ def region_of_attraction(
         return finish()
     progress(f"roa: ellipsoid c = {local.c:.4g}; proving rho0")
     rho0, inner, wits = inner_level(V, local, dom, settings, gen)
+    S = quadratic_matrix(V)
+    if S is not None:
+        # a quadratic V's own sublevel sets are ellipsoids: the same LMI argument with P = S
+        # proves {V <= c_S} invariant and attractive directly; keep whichever level is larger
+        own = local_certificate(system, pi, xi, time, dt, (dom.lo, dom.hi), settings.lmi, P_x=S)
+        if own.status == "verified" and own.c > (rho0 or 0.0):
+            progress(f"roa: V's own ellipsoid: c = {own.c:.4g} (LMI argument with P = S) beats rho0 = {rho0 or 0:.4g}")
+            local, rho0 = own, own.c
+            res.local = own
+            inner = BaBResult(status="verified", counterexample=None, counterexample_g=None, n_boxes=0, undecided_fraction=0.0,
+                              proven_fraction=1.0, wall_time=own.wall_time, margin=0.0, method=OWN_ELLIPSOID, rho=math.inf,
+                              rho0=own.c)
     res.inner, res.witnesses = inner, wits
     if rho0 is None:
         res.status = "falsified" if wits else "undecided"

@@ -275,14 +275,17 @@ def test_sampled_level_lies_between_the_verified_and_the_upper_level(pendulum):
     assert rho_s < r.rho_upper
 
 
-def test_uav_local_certificate_with_a_float32_trim_has_a_sound_ultimate_bound():
+@pytest.mark.parametrize("own", [False, True], ids=["lmi-P", "V's-own-S"])
+def test_uav_local_certificate_with_a_float32_trim_has_a_sound_ultimate_bound(own):
     """The LQR policy stores m g / 4 in float32, so f_cl(0) = -4.5e-7 in v_z: x = 0 is not an
     equilibrium. The LMI step must not pretend it is: it proves E invariant with an ultimate set
     {W <= c_u}, and simulation from E's boundary ends inside that set (and stays in E)."""
     s = systems.get("uav")
     xi = s.params.nominal.to(D64)
-    pi, _ = lqr.controller(s, xi, design_xi=xi)
-    loc = local_certificate(s, pi, xi)
+    pi, V = lqr.controller(s, xi, design_xi=xi)
+    from certify.roa import quadratic_matrix
+
+    loc = local_certificate(s, pi, xi, P_x=quadratic_matrix(V) if own else None)
     assert loc.status == "verified" and loc.offset > 0 and 0 < loc.ultimate_c <= 0.25 * loc.c
     gen = torch.Generator().manual_seed(0)
     L = np.linalg.cholesky(loc.P)
