@@ -171,3 +171,17 @@ def test_real_command_lines_have_no_traceback(files, tmp_path):
         assert r.returncode == 2, (argv, r.stderr)
         assert "Traceback" not in r.stderr and "error" in r.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("cli", ["train.run", "certify.run", "reports.certificate"])
+def test_output_folder_without_write_permission(files, tmp_path, capsys, monkeypatch, cli):
+    """(The tests run as root, for whom every folder is writable: the permission check is faked.)"""
+    import train.cli
+
+    real = os.access
+    monkeypatch.setattr(train.cli.os, "access", lambda p, mode: False if mode == os.W_OK else real(p, mode))
+    lead = {"train.run": ["--quick", "--no-progress"],
+            "certify.run": ["--ckpt", str(files / "good.pt"), "--fast", "--no-progress"],
+            "reports.certificate": [str(files / "good.pt")]}[cli]
+    code, err = _call(cli, [*lead, "--out", str(tmp_path / "x")], capsys)
+    _assert_refused(code, err, "not writable", tmp_path)
