@@ -173,7 +173,7 @@ def test_paper_bad_input(tmp_path):
 
 @pytest.fixture(scope="module")
 def paper_quick(tmp_path_factory):
-    """The pendulum part of the paper report at --quick sizes (the RoA unit after the learning unit)."""
+    """The pendulum part of the paper report at --quick sizes (learning, RoA after it, RoA growth)."""
     d = tmp_path_factory.mktemp("paper")
     r = _cli("reports.paper", "--system", "pendulum", "--quick", "--jobs", "2", "--out", str(d))
     assert r.returncode == 0, r.stderr
@@ -182,13 +182,13 @@ def paper_quick(tmp_path_factory):
 
 def test_paper_quick_report_and_rerun_is_cached(paper_quick):
     d, first = paper_quick
-    assert "2 to compute" in first.stderr
+    assert "3 to compute" in first.stderr
     page = parse(d / "report.html")
-    assert page.external == [] and {"pendulum-ood", "level-overlay", "ablation"} <= set(page.figures)
+    assert page.external == [] and {"pendulum-ood", "level-overlay", "ablation", "roa-growth"} <= set(page.figures)
     text = (d / "report.html").read_text()
     assert "115" in text and "58" in text  # the paper's Table II beside ours
     again = _cli("reports.paper", "--system", "pendulum", "--quick", "--out", str(d))
-    assert again.returncode == 0 and "2 cached, 0 to compute" in again.stderr
+    assert again.returncode == 0 and "3 cached, 0 to compute" in again.stderr
 
 
 # ----------------------------------------------------------------------------- real browser
