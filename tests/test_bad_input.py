@@ -64,7 +64,7 @@ CHECKPOINT_CASES = [
     ("missing.pt", "checkpoint not found"),
     ("empty.pt", "empty"),
     ("truncated.pt", "corrupt"),
-    ("random.pt", "cannot read checkpoint"),
+    ("random.pt", "corrupt"),
     ("newer.pt", "schema 99"),
     ("nan.pt", "non-finite"),
     ("inf.pt", "non-finite"),

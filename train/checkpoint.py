@@ -141,7 +141,11 @@ def load(path: str | os.PathLike, system: str | None = None) -> Checkpoint:
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many types for corrupt or unsafe files
-        reason = "it holds objects that are not plain data (refused)" if "weights_only" in str(err) or "Unsupported global" in str(err) else "it is corrupt or not a checkpoint"
+        # torch's weights-only unpickler reports both a refused object and plain garbage as a
+        # "weights only" failure; only a GLOBAL (a class or function to import) is an object
+        text = str(err)
+        unsafe = "GLOBAL" in text or "Unsupported global" in text
+        reason = "it holds objects that are not plain data (refused)" if unsafe else "it is corrupt or not a checkpoint"
         raise CheckpointError(f"cannot read checkpoint {path}: {reason}") from None
     if not isinstance(data, dict) or data.get("kind") != KIND:
         raise CheckpointError(f"{path} is not an adaptcert checkpoint")
