@@ -8,8 +8,9 @@ different size weigh alike. With the closed loop f_cl(x) = f(x, sat(pi(x)); xi):
   continuous:  A_z^T P + P A_z <= -I,          discrete (Euler):  A_d^T P A_d - P <= -dt I,
   with A_z = S^-1 A_mid S, A_d = I + dt A_z;
 - the Taylor remainder r(z) = f_cl,z(z) - A_z z obeys |r(z)| <= a |z| + (M / 2) |z|^2 with
-  a = |A_rad|_F (scaled) and M = sqrt(sum_i |H_i|_F^2), H_i enclosures of the Hessians of the
-  components of f_cl,z over the bounding box of E (second-order interval AD, on sub-boxes);
+  a = |A_rad|_F (scaled) and M = sqrt(sum_i |H_i|_2^2), |H_i| the entrywise magnitude bounds of
+  the Hessians of the components of f_cl,z over the bounding box of E (second-order interval AD,
+  on sub-boxes) and |.|_2 its largest eigenvalue (nonnegative, symmetrised);
 - continuous: W = z^T P z has  Wdot <= -gamma |z|^2 + 2 |P| |r(z)|,  gamma = -lambda_max(N) with
   N = A_z^T P + P A_z (bounded soundly: eigenvalue error bounds added), so
   Wdot <= -(gamma - 2 |P| (a + M R / 2)) |z|^2 < 0 on E, R = sqrt(c / lambda_min(P));
@@ -161,7 +162,11 @@ def _hessian_bound(cl: ClosedLoop, zbox: np.ndarray, S: np.ndarray, splits: int)
     mag = torch.maximum(H.lo.abs(), H.hi.abs()).amax(0).numpy()  # (n, n, n)
     s = np.diag(S)
     Hz = mag * s[None, :, None] * s[None, None, :] / s[:, None, None]  # S H_i S / s_i
-    return float(np.sqrt((Hz**2).sum()) * (1.0 + _FP_SLACK))
+    # |r_i(z)| <= (1/2) |z|^T Hz_i |z| <= (1/2) lambda_max(sym Hz_i) |z|^2 (Hz_i >= 0 entrywise, so its
+    # spectral norm is its largest eigenvalue; the max with the transpose keeps the bound sound)
+    Hs = np.maximum(Hz, np.transpose(Hz, (0, 2, 1)))
+    lam = np.linalg.eigvalsh(Hs)[:, -1] + _FP_SLACK * np.sqrt((Hs**2).sum(axis=(1, 2)))
+    return float(np.sqrt((lam**2).sum()) * (1.0 + _FP_SLACK))
 
 
 def local_certificate(
