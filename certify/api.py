@@ -173,8 +173,8 @@ def _roa_figures(r: RoAResult) -> dict:
         figs["roa.rho0"] = {"value": r.rho0, "evidence": "verified",
                             "method": {CLOSED_FORM: "closed form for the quadratic V = x^T S x: c S - rho0 P positive definite, "
                                                     "checked by eigenvalues with a backward-error margin",
-                                       OWN_ELLIPSOID: "the quadratic V's own sublevel set {x^T S x <= rho0} is the LMI ellipsoid "
-                                                      "(the LMI argument run with P = S)"}.get(
+                                       OWN_ELLIPSOID: "the LMI argument run with P = S (the quadratic V's own matrix): {x^T S x "
+                                                      "<= rho0} inside that ellipsoid, rho0 within 1e-6 of its c, checked in closed form"}.get(
                                 how, "branch-and-bound: V > rho0 wherever x^T P x >= c in the box")}
         figs["roa.volume_fraction"] = _sampled(r.volume, "Monte Carlo fraction of the box with V <= rho (the certified set), Clopper-Pearson interval", beta)
     else:

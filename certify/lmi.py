@@ -252,15 +252,15 @@ def local_certificate(
         return p_max * max(r, reach) ** 2 * (1 + 1e-6)
     zmax = np.minimum(-lo, hi) / s * settings.box_fraction
 
-    def decay(c: float) -> tuple[float, float | None]:
-        """The proven decay rate on E_c (<= 0: not proven), and M."""
+    def decay(c: float) -> tuple[float, float | None, float]:
+        """The proven decay rate on E_c (<= 0: not proven), M, and q (|r(z)| <= q |z| on E_c)."""
         zbox = np.sqrt(c * Pinv_diag) * (1 + _FP_SLACK)
         if np.any(zbox > zmax):
-            return -math.inf, None
+            return -math.inf, None, 0.0
         try:
             M = _hessian_bound(cl, zbox, S, settings.hessian_splits)
         except NotSmooth:  # a saturation or kink inside E: no Taylor bound there
-            return -math.inf, None
+            return -math.inf, None, 0.0
         R = math.sqrt(c / p_min) * (1 + _FP_SLACK)
         q = a_rad + 0.5 * M * R  # |r(z)| <= q |z| on E
         if time == "continuous":
@@ -268,17 +268,15 @@ def local_certificate(
         else:
             kappa = gamma - 2.0 * dt * adp * q - dt * dt * p_max * q * q
         if delta > 0 and kappa > 0 and ultimate(kappa, q) > 0.25 * c:
-            return -math.inf, M  # the offset's ball is not far inside E
-        last_q[0] = q
-        return kappa, M
+            return -math.inf, M, q  # the offset's ball is not far inside E
+        return kappa, M, q
 
-    last_q = [0.0]
     c = float(np.min(zmax**2 / Pinv_diag))
     good, rate, M_good, q_good = None, 0.0, None, 0.0
     for _ in range(settings.max_halvings):
-        r, M = decay(c)
+        r, M, q = decay(c)
         if r > 0:
-            good, rate, M_good, q_good = c, r, M, last_q[0]
+            good, rate, M_good, q_good = c, r, M, q
             break
         c *= 0.5
     if good is None:
@@ -289,9 +287,9 @@ def local_certificate(
     hi_c = 2.0 * good if good < float(np.min(zmax**2 / Pinv_diag)) else good
     for _ in range(settings.refine_steps if hi_c > good else 0):
         mid = 0.5 * (good + hi_c)
-        r, M = decay(mid)
+        r, M, q = decay(mid)
         if r > 0:
-            good, rate, M_good, q_good = mid, r, M, last_q[0]
+            good, rate, M_good, q_good = mid, r, M, q
         else:
             hi_c = mid
     Px = Sinv @ P @ Sinv

@@ -270,13 +270,21 @@ def quadratic_matrix(V: nn.Module) -> np.ndarray | None:
     return S.detach().to(DTYPE).numpy()
 
 
+def proven_positive_definite(M: np.ndarray, scale: float) -> bool:
+    """M (formed in float64 from terms of Frobenius norm at most ``scale``) is positive definite.
+
+    Forming M rounds each entry by at most a few eps times its terms, and the symmetric eigensolver
+    is backward stable (the computed eigenvalues are exact for M + E, |E| <= p(n) eps |M|); a
+    smallest computed eigenvalue above 1e3 n eps scale covers both."""
+    M = 0.5 * (M + M.T)
+    return float(np.linalg.eigvalsh(M).min()) > 1e3 * M.shape[0] * np.finfo(float).eps * scale
+
+
 def quadratic_inner_level(S: np.ndarray, P: np.ndarray, c: float) -> float | None:
     """The largest rho0 (to a relative 1e-6) with {x^T S x <= rho0} inside {x^T P x <= c}.
 
-    The inclusion holds iff c S - rho0 P is positive semidefinite. rho0 = c / lambda_max(S^-1 P)
-    shrunk by 1e-6, then checked: the symmetric eigensolver is backward stable (the computed
-    eigenvalues are exact for M + E with |E| <= p(n) eps |M|), so a smallest computed eigenvalue
-    above 1e3 n eps |M|_F proves M positive definite."""
+    The inclusion holds iff c S - rho0 P is positive semidefinite: rho0 = c / lambda_max(S^-1 P)
+    shrunk by 1e-6, then checked by :func:`proven_positive_definite`."""
     S = 0.5 * (S + S.T)
     P = 0.5 * (P + P.T)
     try:
@@ -288,24 +296,21 @@ def quadratic_inner_level(S: np.ndarray, P: np.ndarray, c: float) -> float | Non
     if not lam > 0:
         return None
     rho0 = (1 - 1e-6) * c / lam
-    M = c * S - rho0 * P
-    M = 0.5 * (M + M.T)
-    n = M.shape[0]
-    if float(np.linalg.eigvalsh(M).min()) > 1e3 * n * np.finfo(float).eps * float(np.linalg.norm(M)):
-        return rho0
-    return None
+    scale = c * float(np.linalg.norm(S)) + rho0 * float(np.linalg.norm(P))
+    return rho0 if proven_positive_definite(c * S - rho0 * P, scale) else None
 
 
 def quadratic_above_on_hyperplane(S: np.ndarray, d: int, b: float, rho: float) -> bool:
     """Proves x^T S x > rho wherever x_d = b (b != 0): S - (rho'/b^2) e_d e_d^T is positive definite
-    for rho' = rho (1 + 1e-9), by the eigenvalue check of :func:`quadratic_inner_level`. False when
-    not proven (then branch-and-bound decides)."""
+    for rho' = rho (1 + 1e-9) (:func:`proven_positive_definite`). False when not proven (then
+    branch-and-bound decides)."""
     if b == 0 or not math.isfinite(rho):
         return False
-    M = 0.5 * (S + S.T)
-    M[d, d] -= rho * (1 + 1e-9) / (b * b)
-    n = M.shape[0]
-    return float(np.linalg.eigvalsh(M).min()) > 1e3 * n * np.finfo(float).eps * float(np.linalg.norm(M))
+    S = 0.5 * (S + S.T)
+    t = rho * (1 + 1e-9) / (b * b)
+    M = S.copy()
+    M[d, d] -= t
+    return proven_positive_definite(M, float(np.linalg.norm(S)) + t)
 
 
 def inner_level(V: nn.Module, local: LocalCertificate, domain: Interval, settings: RoASettings,
@@ -518,11 +523,8 @@ def sampled_level(prop: Decrease, V: nn.Module, rho0: float, rho_upper: float, n
     S = quadratic_matrix(V)
     lo, hi = prop.domain.lo.reshape(-1), prop.domain.hi.reshape(-1)
     if S is not None:  # uniform in the ellipsoid {x^T S x <= rho_upper}, then kept if in the box
-        d = lo.numel()
-        u = torch.randn(n, d, generator=gen, dtype=DTYPE)
-        u = u / u.norm(dim=-1, keepdim=True) * torch.rand(n, 1, generator=gen, dtype=DTYPE) ** (1.0 / d)
-        L = torch.linalg.cholesky(torch.as_tensor(0.5 * (S + S.T), dtype=DTYPE))
-        x = math.sqrt(rho_upper) * torch.linalg.solve_triangular(L.T, u.T, upper=True).T
+        radius = torch.rand(n, 1, generator=gen, dtype=DTYPE) ** (1.0 / lo.numel())
+        x = radius * _surface_points(0.5 * (S + S.T), rho_upper, n, gen)
         x = x[((x >= lo) & (x <= hi)).all(-1)]
     else:
         x = lo + (hi - lo) * torch.rand(n, lo.numel(), generator=gen, dtype=DTYPE)
@@ -604,9 +606,11 @@ def region_of_attraction(
         # a quadratic V's own sublevel sets are ellipsoids: the same LMI argument with P = S
         # proves {V <= c_S} invariant and attractive directly; keep whichever level is larger
         own = local_certificate(system, pi, xi, time, dt, (dom.lo, dom.hi), settings.lmi, P_x=S)
-        if own.status == "verified" and own.c > (rho0 or 0.0):
-            progress(f"roa: V's own ellipsoid: c = {own.c:.4g} (LMI argument with P = S) beats rho0 = {rho0 or 0:.4g}")
-            local, rho0 = own, own.c
+        # (own.P is S up to the rounding of the scaling, so the inclusion is still proven)
+        own_rho0 = quadratic_inner_level(S, np.asarray(own.P), own.c) if own.status == "verified" else None
+        if own_rho0 is not None and own_rho0 > (rho0 or 0.0):
+            progress(f"roa: V's own ellipsoid: rho0 = {own_rho0:.4g} (LMI argument with P = S) beats {rho0 or 0:.4g}")
+            local, rho0 = own, own_rho0
             res.local = own
             inner = BaBResult(status="verified", counterexample=None, counterexample_g=None, n_boxes=0, undecided_fraction=0.0,
                               proven_fraction=1.0, wall_time=own.wall_time, margin=0.0, method=OWN_ELLIPSOID, rho=math.inf,

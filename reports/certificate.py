@@ -348,23 +348,24 @@ def model_from_checkpoint(doc: dict, path: str | None, base: str | pathlib.Path 
     """The Model for the pictures: from ``path`` (must match the certificate's hash), else from the
     recorded path (as given, or relative to ``base``, the certificate's folder) when it still exists
     with the same hash; else (None, why)."""
-    from train.checkpoint import load, sha256
+    from train.checkpoint import load
 
     ident = doc["identity"]
     ck = ident.get("checkpoint") or {}
     want = ck.get("sha256")
-    if path is None:
+    given = path is not None
+    if not given:
         rec = ck.get("path")
         if rec and not pathlib.Path(rec).is_file() and base is not None and (pathlib.Path(base) / rec).is_file():
             rec = str(pathlib.Path(base) / rec)
         if not rec or not pathlib.Path(rec).is_file():
             return None, "The checkpoint recorded in the certificate is not here; give --ckpt for the level-set pictures."
-        if want and sha256(rec) != want:
-            return None, f"The file at the recorded checkpoint path {rec} has changed since certification; pictures left out."
         path = rec
-    elif want and sha256(path) != want:
-        raise UsageError(f"{path} is not the checkpoint this certificate was made from (sha256 differs)")
-    ckpt = load(path, system=ident.get("system"))
+    ckpt = load(path, system=ident.get("system"))  # its meta carries the file's sha256
+    if want and ckpt.meta["sha256"] != want:
+        if given:
+            raise UsageError(f"{path} is not the checkpoint this certificate was made from (sha256 differs)")
+        return None, f"The file at the recorded checkpoint path {path} has changed since certification; pictures left out."
     xi = ident.get("xi")
     xi_t = torch.tensor([float(xi[n]) for n in ckpt.system.params.names], dtype=torch.float64) if isinstance(xi, dict) else ckpt.xi
     return Model(V=ckpt.V, pi=ckpt.pi, system=ckpt.system, xi=xi_t), None

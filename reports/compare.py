@@ -21,6 +21,7 @@ import sys
 import torch
 
 from reports.certificate import UsageError, model_from_checkpoint
+from train.checkpoint import CheckpointError
 from reports.html import esc, evidence, figure_png, num, page, pyplot, run_cli, table, write
 
 HEADLINE = ("roa.rho", "roa.rho_upper", "roa.volume_fraction", "roa.empirical_fraction", "lmi.ellipsoid_c", "margins.verdict")
@@ -76,7 +77,7 @@ def level_overlay(docs: list[dict], labels: list[str], plt, bases: list | None =
     for lab, d, base in zip(labels, docs, bases or [None] * len(docs)):
         try:
             model, _ = model_from_checkpoint(d, None, base)
-        except Exception:  # a checkpoint that cannot be read just leaves its curve out
+        except (CheckpointError, ValueError, OSError):  # a checkpoint that cannot be read leaves its curve out
             model = None
         rho = _fig(d, "roa.rho")
         if model is not None and model.system.n_x == 2 and rho.get("evidence") == "verified" and rho.get("value"):

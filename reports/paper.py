@@ -107,16 +107,16 @@ def tree_sources(dirs: tuple[str, ...] = FINGERPRINT_DIRS) -> dict[str, str]:
 
 def unit_key(unit: Unit) -> str:
     """Hash of the unit and its settings (the code it ran is checked separately, file by file)."""
-    from train.settings import for_system, to_dict
-    from train.settings import quick as quick_preset
+    from train.settings import to_dict
 
     if unit.system == "cost":
         settings: Any = {"K": COST_K}
     elif unit.system == "pendulum_roa":
         settings = {"iterations": PENDULUM_ROA_ITERATIONS}
+    elif unit.system == "pendulum_growth":
+        settings = {"steps": GROWTH_STEPS, "train": to_dict(_settings("pendulum", unit.seed, unit.quick))}
     else:
-        st = for_system(unit.system, seed=unit.seed)
-        settings = to_dict(quick_preset(st) if unit.quick else st)
+        settings = to_dict(_settings(unit.system, unit.seed, unit.quick))
     blob = json.dumps({"unit": dataclasses.asdict(unit), "settings": settings}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
 

@@ -67,12 +67,11 @@ def remove_stale_temporaries(out: pathlib.Path) -> None:
     """A run killed while writing leaves at most a hidden temporary file (atomic_write's
     ``.<name>.*.tmp``, also of its .resume and .json companions); the next run writing the same
     output removes them."""
-    for pattern in (f".{out.name}.*.tmp", f".{out.name}.resume.*.tmp", f".{out.name}.json.*.tmp"):
-        for tmp in out.parent.glob(pattern):
-            try:
-                tmp.unlink()
-            except OSError:
-                pass
+    for tmp in out.parent.glob(f".{out.name}.*.tmp"):  # also matches .<name>.resume.* and .<name>.json.*
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
 
 
 def write_record(out: pathlib.Path, record: dict) -> None:
