@@ -298,3 +298,14 @@ def test_uav_local_certificate_with_a_float32_trim_has_a_sound_ultimate_bound(ow
     assert bool((W[-1] <= loc.ultimate_c).all())  # and ends in the ultimate set
     # the equilibrium really is off 0 (so a claim of convergence to 0 itself would be false)
     assert float(W[-1].min()) > 0
+
+
+def test_positive_definite_check_covers_the_rounding_of_the_terms():
+    """A difference that is positive only within the rounding of its terms is not 'proven'."""
+    from certify.roa import proven_positive_definite
+
+    big = 1e8 * np.eye(3)
+    tiny = 1e-9 * np.eye(3)  # far below eps * 1e8
+    M = (big + tiny) - big  # may come out as 0, or as a rounding artefact of either sign
+    assert not proven_positive_definite(M, 2 * np.linalg.norm(big))
+    assert proven_positive_definite(np.eye(3), 1.0)
