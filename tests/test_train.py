@@ -11,7 +11,7 @@ import torch
 import systems
 from train import learn, losses, lqr, metrics
 from train.checkpoint import CheckpointError, load
-from train.dlearning import Family, sample_states, stack
+from train.dlearning import Family, iteration, rollout_success, safeguard, sample_states, stack
 from train.settings import SettingsError, TrainSettings, apply_overrides, from_dict, quick
 
 t = torch.tensor
@@ -52,6 +52,70 @@ def test_reptile_update_equals_formula():
     torch.testing.assert_close(new["V"]["w"], t([1.0 + 0.5 * (3.0 - 1.0), 2.0 + 0.5 * (1.0 - 2.0)]))
     torch.testing.assert_close(new["D"]["w"], t([2.0]))
     torch.testing.assert_close(new["pi"]["w"], t([4.0 + 0.25 * (1.0 - 4.0)]))
+
+
+def test_effort_term_by_hand():
+    w, z2 = t([[[1.0, 2.0], [0.0, 3.0]]]), t([[1.0, 2.0]])
+    assert losses.effort(w, z2, 1.0).item() == pytest.approx(0.5 * (5.0 / 2.0 + 9.0 / 3.0))
+
+
+# ---- safeguarded policy improvement ---------------------------------------------------------
+def _pendulum_case(n_tasks=2):
+    s = systems.get("pendulum")
+    settings = quick(TrainSettings(system="pendulum", seed=0))
+    fam, state = learn.initial_state(settings)  # pi regressed onto the stabilising LQR controller
+    xi = s.params.nominal.expand(n_tasks, -1).clone()
+    T = stack(state.theta, n_tasks)
+    buf = fam.buffers(s.u_eq(xi))
+    dl = dataclasses.replace(settings.dlearning, pi_check_steps=200, pi_check_states=64)
+    return fam, T, buf, xi.float()[:, None, :], dl
+
+
+def test_rollout_success_of_stabilising_and_destabilising_policies():
+    fam, T, buf, xi32, dl = _pendulum_case()
+    x0 = sample_states(fam.system, 2, 64, torch.Generator().manual_seed(1), 0.5)
+    good = rollout_success(fam, T["pi"], buf["pi"], x0, xi32, 200)
+    flipped = {k: v.detach().clone() for k, v in T["pi"].items()}
+    last = [k for k in flipped if k.endswith("weight")][-1]
+    flipped[last] = -flipped[last]  # positive feedback: pushes the pendulum over
+    bad = rollout_success(fam, flipped, buf["pi"], x0, xi32, 200)
+    assert good.tolist() == [1.0, 1.0]
+    assert bad.max() < 0.5
+
+
+def test_safeguard_drops_a_destabilising_step_and_keeps_a_harmless_one():
+    fam, T, buf, xi32, dl = _pendulum_case()
+    before = {k: v.detach().clone() for k, v in T["pi"].items()}
+    last = [k for k in before if k.endswith("weight")][-1]
+    with torch.no_grad():  # task 0: a destabilising step; task 1: no change at all
+        T["pi"][last][0].mul_(-1.0)
+    alpha = safeguard(fam, T, before, buf["pi"], xi32, dl, torch.Generator().manual_seed(2))
+    assert alpha.tolist()[1] == 1.0
+    assert alpha.tolist()[0] < 1.0
+    # what is left of task 0's step does not lose rollouts
+    x0 = sample_states(fam.system, 2, 64, torch.Generator().manual_seed(3), 0.5)
+    kept = rollout_success(fam, {k: v.detach() for k, v in T["pi"].items()}, buf["pi"], x0, xi32, 200)
+    assert kept[0] >= 0.9
+    if alpha[0] == 0:
+        for k in before:
+            torch.testing.assert_close(T["pi"][k][0].detach(), before[k][0], rtol=0, atol=0)
+
+
+def test_safeguard_off_leaves_the_iteration_as_the_paper_writes_it():
+    s = systems.get("pendulum")
+    settings = quick(TrainSettings(system="pendulum", seed=0))
+    fam, state = learn.initial_state(settings)
+    xi = s.params.nominal[None]
+    out = []
+    for steps in (0, 50):
+        T = stack(state.theta, 1)
+        dl = dataclasses.replace(settings.dlearning, pi_check_steps=steps)
+        stats = iteration(fam, T, xi, s.u_eq(xi), dl, torch.Generator().manual_seed(5))
+        out.append((stats, T))
+    assert out[0][0].accepted is None and out[1][0].accepted.shape == (1,)
+    if out[1][0].accepted.item() == 1.0:  # a kept step is the same step
+        for k in out[0][1]["pi"]:
+            torch.testing.assert_close(out[0][1]["pi"][k], out[1][1]["pi"][k])
 
 
 # ---- networks -------------------------------------------------------------------------------

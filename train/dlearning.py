@@ -105,6 +105,8 @@ class IterationStats:
     loss_V: float
     loss_D: float
     loss_pi: float
+    #: per task, the fraction of the policy step kept by the safeguard (None: safeguard off)
+    accepted: torch.Tensor | None = None
 
 
 def _adam_steps(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn: Callable[[], torch.Tensor]) -> float:
@@ -130,7 +132,9 @@ def iteration(
 
     collect: x_i ~ U(box), a_i = pi(x_i) + noise (saturated), x_i' = x_i + dt f(x_i, a_i; xi);
     evaluate: Adam on L_V, then on L_D with Vdot_i from the updated V; improve: Adam on L_pi on a
-    separate batch of states, only pi's parameters updated.
+    separate batch of states, only pi's parameters updated (with the optional effort term and
+    proximal term); then, if settings.pi_check_steps > 0, :func:`safeguard` keeps, halves or drops
+    the policy step per task.
     """
     sysm, dt = fam.system, fam.system.dt
     N = xi.shape[0]
@@ -174,12 +178,60 @@ def iteration(
     def l_pi():
         u = fam.call("pi", theta["pi"], buf["pi"], x_pi)
         L = losses.loss_pi(fam.call("D", D_frozen, buf["D"], x_pi, u), z2_pi, s.lam_pi, s.pi_loss)
+        if s.pi_effort > 0:
+            L = L + s.pi_effort * losses.effort((u - u0) / fam.u_scale, z2_pi, s.lam_pi)
         if s.pi_prox > 0:
             L = L + s.pi_prox * (((u - u_before) / fam.u_scale) ** 2).sum(-1).mean(-1)
         return L
 
+    pi_before = {k: v.detach().clone() for k, v in theta["pi"].items()} if s.pi_check_steps > 0 else None
     lp = _adam_steps(theta["pi"], s.pi_lr, s.pi_steps, l_pi)
-    return IterationStats(lv, ld, lp)
+    accepted = None
+    if pi_before is not None:
+        accepted = safeguard(fam, theta, pi_before, buf["pi"], xi32, s, gen)
+    return IterationStats(lv, ld, lp, accepted)
+
+
+def rollout_success(fam: Family, pi_params: dict, buf_pi: dict, x0: torch.Tensor, xi32: torch.Tensor, steps: int) -> torch.Tensor:
+    """Per task, the fraction of Euler rollouts x_{k+1} = x_k + dt f(x_k, sat(pi(x_k)); xi) from x0
+    (N, B, n_x) that stay finite and end with |z_steps| < |z_0|; shape (N,)."""
+    sysm = fam.system
+    x = x0
+    with torch.no_grad():
+        for _ in range(steps):
+            x = sysm.step(x, sysm.saturate(fam.call("pi", pi_params, buf_pi, x)), xi32)
+            x = torch.nan_to_num(x, nan=1e6, posinf=1e6, neginf=-1e6).clamp(-1e6, 1e6)
+        ok = fam.z2(x) < fam.z2(x0)
+    return ok.float().mean(-1)
+
+
+def safeguard(fam: Family, theta: Theta, pi_before: dict, buf_pi: dict, xi32: torch.Tensor, s: DLearningSettings,
+              gen: torch.Generator) -> torch.Tensor:
+    """Keep, halve or drop each task's policy step (settings.pi_check_*), in place on theta["pi"].
+
+    Candidates phi_before + alpha (phi_after - phi_before), alpha = 1, 1/2, .., 2^-backtracks, are
+    tried in turn on the same rollout states; the first whose success fraction is at least the old
+    policy's is kept, else alpha = 0. Returns the accepted alpha per task, shape (N,).
+    """
+    N = xi32.shape[0]
+    x0 = sample_states(fam.system, N, s.pi_check_states, gen, s.pi_check_scale)
+    after = {k: v.detach().clone() for k, v in theta["pi"].items()}
+    base = rollout_success(fam, pi_before, buf_pi, x0, xi32, s.pi_check_steps)
+    alpha = torch.zeros(N)
+    pending = torch.ones(N, dtype=torch.bool)
+    for j in range(s.pi_check_backtracks + 1):
+        a = 0.5**j
+        cand = {k: pi_before[k] + a * (after[k] - pi_before[k]) for k in after}
+        good = pending & (rollout_success(fam, cand, buf_pi, x0, xi32, s.pi_check_steps) >= base)
+        alpha = torch.where(good, torch.full_like(alpha, a), alpha)
+        pending &= ~good
+        if not bool(pending.any()):
+            break
+    with torch.no_grad():
+        for k, v in theta["pi"].items():
+            shape = (N,) + (1,) * (v.dim() - 1)
+            v.copy_(pi_before[k] + alpha.reshape(shape) * (after[k] - pi_before[k]))
+    return alpha
 
 
 def pretrain_policy(fam: Family, theta: Theta, K: torch.Tensor, steps: int, gen: torch.Generator, lr: float = 3e-3) -> float:

@@ -107,7 +107,10 @@ def dlearning_step(fam: Family, state: RunState, xi: torch.Tensor, settings: Tra
     T = stack(state.theta, 1)
     s = iteration(fam, T, xi[None], fam.system.u_eq(xi)[None], settings.dlearning, state.generator)
     state.theta = unstack(T, 0)
-    return {"unit": state.done, "loss_V": s.loss_V, "loss_D": s.loss_D, "loss_pi": s.loss_pi, "seconds": time.perf_counter() - t0}
+    rec = {"unit": state.done, "loss_V": s.loss_V, "loss_D": s.loss_D, "loss_pi": s.loss_pi, "seconds": time.perf_counter() - t0}
+    if s.accepted is not None:
+        rec["pi_step_kept"] = float(s.accepted[0])
+    return rec
 
 
 def run_units(

@@ -50,3 +50,8 @@ def loss_pi(D_xpi, z2, lam_pi, form="paper"):
     if form == "sharp":
         return 10.0 * D_xpi.amax(-1) + 50.0 * D_xpi.mean(-1) + 100.0 * relu(D_xpi).sum(-1)
     raise ValueError(f"unknown policy loss {form!r} (paper | sharp)")
+
+
+def effort(w, z2, lam_pi):
+    """Input-effort term per task: mean[|w_i|^2 / (|z_i|^2 + lam')], w the scaled input deviation."""
+    return ((w * w).sum(-1) / (z2 + lam_pi)).mean(-1)

@@ -62,6 +62,20 @@ class DLearningSettings:
     #: proximal weight: + pi_prox mean |(pi(x) - pi_before(x)) / u_scale|^2 keeps one policy step
     #: close to the policy that collected the data (0 = the paper's loss alone)
     pi_prox: float = 0.0
+    #: input-effort weight mu: + mu mean[|w|^2 / (|z|^2 + lam')], w = (pi(x) - u_trim) / u_scale.
+    #: With a control-affine D the paper's L_pi is linear in u and drives pi to bang-bang; the
+    #: effort term makes the pointwise minimiser w = -h_1(z) / (2 mu), the L_gV (inverse-optimal)
+    #: form, which for a quadratic V is LQR's -R^-1 B^T S x (0 = the paper's loss alone)
+    pi_effort: float = 0.0
+    #: safeguarded policy improvement (0 = off, the paper's step): after the L_pi steps, roll the
+    #: candidate pi out for this many Euler steps of the task's plant from pi_check_states fresh
+    #: states in pi_check_scale of the box; a rollout succeeds when it stays finite and ends with a
+    #: smaller |z| than it began. The step is kept only if no fewer rollouts succeed than under the
+    #: policy before it; otherwise it is halved (pi_check_backtracks times) and then dropped.
+    pi_check_steps: int = 0
+    pi_check_states: int = 256
+    pi_check_scale: float = 0.5
+    pi_check_backtracks: int = 2
 
 
 @dataclass
@@ -99,10 +113,15 @@ class TrainSettings:
 #: with the generic D and pi_lr = 1e-3 the tracking error rose from 2.8 m to 18.6 m; with the
 #: control-affine D and pi_lr = 2e-4 it fell to 0.51 m. The 7- and 12-state plants leave the
 #: generic D too few samples to get the action dependence right.
+#: The safeguard (pi_check_steps, horizons of 3 s for the car and 1 s for the UAV, about half their
+#: LQR settle times): D-learning on the UAV at 1.5x from the LQR-regressed policy (seed 0) went
+#: from 100% success to 0% at iteration 5 without it (the learned V is flat in the body rates, so
+#: L_pi destabilised the fast rate loop unseen: closed-loop eigenvalue 2.4 +- 32.8j), and stayed at
+#: 100% with it through 13 iterations (settle 131 -> 121 steps, later steps mostly dropped).
 SYSTEM_DEFAULTS: dict[str, dict] = {
     "pendulum": {},
-    "car": {"nets": {"d_form": "affine"}, "dlearning": {"pi_lr": 2e-4}},
-    "uav": {"nets": {"d_form": "affine"}, "dlearning": {"pi_lr": 2e-4}},
+    "car": {"nets": {"d_form": "affine"}, "dlearning": {"pi_lr": 2e-4, "pi_check_steps": 300}},
+    "uav": {"nets": {"d_form": "affine"}, "dlearning": {"pi_lr": 2e-4, "pi_check_steps": 100}},
 }
 
 
