@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import scipy.linalg as sla
@@ -53,7 +55,8 @@ def ellipse_box(P, rho, pad=1.02):
     return -half, half
 
 
-SETTINGS = BaBSettings(time_limit=20.0, batch_size=2048)
+#: box budgets only (no time limit), so the outcome does not depend on the machine's load
+SETTINGS = BaBSettings(time_limit=math.inf, batch_size=2048, max_boxes=200_000)
 
 
 def _dense_check(prop, rho, rho0, n=20000, seed=0):
@@ -163,7 +166,7 @@ def test_mean_value_needs_fewer_boxes_than_intervals(lqr):
     for method in ("interval", "mean_value"):
         r = verify_decrease(
             s, Quadratic(P), Linear(K), xi, rho, 0.01 * rho, domain=ellipse_box(P, rho),
-            settings=BaBSettings(method=method, time_limit=20.0),
+            settings=BaBSettings(method=method, time_limit=math.inf, max_boxes=200_000),
         )
         assert r.status == "verified"
         n[method] = r.n_boxes

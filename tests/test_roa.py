@@ -20,9 +20,9 @@ from train import lqr
 
 D64 = torch.float64
 SMALL = RoASettings(
-    bab=BaBSettings(time_limit=20.0, batch_size=2048, n_samples=512, max_boxes=300_000),
+    bab=BaBSettings(time_limit=math.inf, batch_size=2048, n_samples=512, max_boxes=300_000),
     n_samples=1024, n_starts=4, ipopt_iter=40, face_samples=64, gap_tol=0.05, max_bisections=4,
-    time_budget=60.0, surface_samples=256, volume_samples=4000, sim_samples=64, sim_horizon=600,
+    time_budget=math.inf, surface_samples=256, volume_samples=4000, sim_samples=64, sim_horizon=600,
 )
 
 
@@ -82,7 +82,7 @@ def test_wrong_sign_gain_is_falsified_with_witness(pendulum):
     pi, V = lqr.controller(s, xi)
     with torch.no_grad():
         pi.K.mul_(-1.0)  # positive feedback: the upright equilibrium is unstable
-    r = verify_decrease(s, V, pi, xi, rho=0.05, rho0=0.001, settings=BaBSettings(time_limit=20.0))
+    r = verify_decrease(s, V, pi, xi, rho=0.05, rho0=0.001, settings=BaBSettings(time_limit=math.inf, max_boxes=200_000))
     assert r.status == "falsified"
     v, g = Decrease(s, V, pi, xi).evaluate(r.counterexample.unsqueeze(0))
     assert float(g[0]) > 0 and 0.001 <= float(v[0]) <= 0.05
@@ -129,12 +129,12 @@ def test_level_set_leaving_the_box_is_refused(pendulum):
     dom = as_box(*s.box)
     V = Elongated()
     rho = 0.01  # {V <= 0.01} holds theta_dot up to 10 > 8: it meets the box boundary
-    chk = boundary_inside(V, dom, rho, BaBSettings(time_limit=10.0))
+    chk = boundary_inside(V, dom, rho, BaBSettings(time_limit=math.inf, max_boxes=200_000))
     assert chk.status == "falsified"
     w = torch.tensor(chk.witness.x, dtype=D64)
     assert float(V(w)) <= rho and bool(((w == s.box[0]) | (w == s.box[1])).any())
     # a level below the boundary minimum (V = 0.0064 at theta = 0, theta_dot = 8) is proven
-    assert boundary_inside(V, dom, 0.006, BaBSettings(time_limit=10.0)).status == "verified"
+    assert boundary_inside(V, dom, 0.006, BaBSettings(time_limit=math.inf, max_boxes=200_000)).status == "verified"
     # the upper limit never exceeds the boundary's minimum of V
     xi = s.params.nominal
     pi, _ = lqr.controller(s, xi)
@@ -247,7 +247,7 @@ def test_recorded_bab_boxes_bound_the_decrease():
     prop = Decrease(s, V, pi, xi)
     from certify.bab import branch_and_bound
 
-    r = branch_and_bound(prop, 0.01, 1e-4, BaBSettings(time_limit=60, seed=0), record=True)
+    r = branch_and_bound(prop, 0.01, 1e-4, BaBSettings(time_limit=math.inf, max_boxes=200_000, seed=0), record=True)
     assert r.status == "verified" and r.proven is not None and r.proven_g.shape[0] == r.proven.lo.shape[0] > 10
     gen = torch.Generator().manual_seed(0)
     idx = torch.randperm(r.proven_g.shape[0], generator=gen)[:200]
