@@ -513,6 +513,7 @@ def section_adaptation(system: str, entries: list[dict], plt) -> str:
                     ax.axhline(scale * v, ls="--" if base != "lqr_nominal" else ":", color="gray" if base != "lqr_scheduled" else "k", label=base.replace("_", " "))
                 rows.append([esc(base.replace("_", " "))] + [ms_html([r[base][key] for r in runs])] * len(steps))
         ax.set_xscale("symlog", linthresh=1)
+        ax.set_xlim(-0.5, 1.5 * max(steps))
         ax.set_xlabel("adaptation iterations")
         ax.set_ylabel(label_y)
         if system == "car":
@@ -526,8 +527,24 @@ def section_adaptation(system: str, entries: list[dict], plt) -> str:
         out.append(table(["method"] + [str(k) for k in steps], rows, [False] + [True] * len(steps)))
         if system == "uav":
             srows = []
+            fig, ax = plt.subplots(figsize=(6.4, 3.6))
             for m in ("reptile", "dlearning", "transfer"):
-                srows.append([esc(m)] + [ms_html([_at(r[m]["figures"], k)["mean_settle_steps"] for r in runs], 3, "none settled") for k in steps])
+                vals = [[_at(r[m]["figures"], k)["mean_settle_steps"] for r in runs] for k in steps]
+                srows.append([esc(m)] + [ms_html(v, 3, "none settled") for v in vals])
+                pts = [(k, mean_sd([x for x in v if x is not None])) for k, v in zip(steps, vals) if any(x is not None for x in v)]
+                ax.errorbar([k for k, _ in pts], [a for _, (a, _, _) in pts], yerr=[b for _, (_, b, _) in pts], marker="o", capsize=3, label=m)
+            for base in ("lqr_nominal", "lqr_scheduled"):
+                v = [r[base]["mean_settle_steps"] for r in runs if base in r and r[base]["mean_settle_steps"] is not None]
+                if v:
+                    ax.axhline(mean_sd(v)[0], ls=":" if base == "lqr_nominal" else "--", color="gray" if base == "lqr_nominal" else "k",
+                               label=base.replace("_", " "))
+            ax.set_xscale("symlog", linthresh=1)
+            ax.set_xlim(-0.5, 1.5 * max(steps))
+            ax.set_xlabel("adaptation iterations")
+            ax.set_ylabel("mean settle step (0.01 s)")
+            ax.legend(fontsize=8)
+            out.append(figure_png(fig, f"convergence time of the successful runs vs adaptation iterations ({cfg}); lower is faster.",
+                                  f"{system}-{cfg}-settle"))
             out.append("<p>Mean settle step (convergence time, steps of 0.01 s) of the successful runs:</p>"
                        + table(["method"] + [str(k) for k in steps], srows, [False] + [True] * len(steps)))
     if system == "uav" and "shift" in res[0]:
