@@ -531,12 +531,12 @@ def section_adaptation(system: str, entries: list[dict], plt) -> str:
             for m in ("reptile", "dlearning", "transfer"):
                 vals = [[_at(r[m]["figures"], k)["mean_settle_steps"] for r in runs] for k in steps]
                 srows.append([esc(m)] + [ms_html(v, 3, "none settled") for v in vals])
-                pts = [(k, mean_sd([x for x in v if x is not None])) for k, v in zip(steps, vals) if any(x is not None for x in v)]
-                ax.errorbar([k for k, _ in pts], [a for _, (a, _, _) in pts], yerr=[b for _, (_, b, _) in pts], marker="o", capsize=3, label=m)
+                pts = [(k, a, b) for k, (a, b, _) in ((k, mean_sd(v)) for k, v in zip(steps, vals)) if a is not None]
+                ax.errorbar([p[0] for p in pts], [p[1] for p in pts], yerr=[p[2] for p in pts], marker="o", capsize=3, label=m)
             for base in ("lqr_nominal", "lqr_scheduled"):
-                v = [r[base]["mean_settle_steps"] for r in runs if base in r and r[base]["mean_settle_steps"] is not None]
-                if v:
-                    ax.axhline(mean_sd(v)[0], ls=":" if base == "lqr_nominal" else "--", color="gray" if base == "lqr_nominal" else "k",
+                v = mean_sd([r[base]["mean_settle_steps"] for r in runs if base in r])[0]
+                if v is not None:
+                    ax.axhline(v, ls=":" if base == "lqr_nominal" else "--", color="gray" if base == "lqr_nominal" else "k",
                                label=base.replace("_", " "))
             ax.set_xscale("symlog", linthresh=1)
             ax.set_xlim(-0.5, 1.5 * max(steps))

@@ -96,9 +96,11 @@ def test_safeguard_drops_a_destabilising_step_and_keeps_a_harmless_one():
     x0 = sample_states(fam.system, 2, 64, torch.Generator().manual_seed(3), 0.5)
     kept = rollout_success(fam, {k: v.detach() for k, v in T["pi"].items()}, buf["pi"], x0, xi32, 200)
     assert kept[0] >= 0.9
-    if alpha[0] == 0:
-        for k in before:
-            torch.testing.assert_close(T["pi"][k][0].detach(), before[k][0], rtol=0, atol=0)
+    # the kept parameters are phi_before + alpha (phi_after - phi_before), task by task
+    for k in before:
+        after0 = -before[k][0] if k == last else before[k][0]
+        torch.testing.assert_close(T["pi"][k][0].detach(), before[k][0] + alpha[0] * (after0 - before[k][0]))
+        torch.testing.assert_close(T["pi"][k][1].detach(), before[k][1])
 
 
 def test_safeguard_off_leaves_the_iteration_as_the_paper_writes_it():
@@ -112,10 +114,16 @@ def test_safeguard_off_leaves_the_iteration_as_the_paper_writes_it():
         dl = dataclasses.replace(settings.dlearning, pi_check_steps=steps)
         stats = iteration(fam, T, xi, s.u_eq(xi), dl, torch.Generator().manual_seed(5))
         out.append((stats, T))
-    assert out[0][0].accepted is None and out[1][0].accepted.shape == (1,)
-    if out[1][0].accepted.item() == 1.0:  # a kept step is the same step
-        for k in out[0][1]["pi"]:
-            torch.testing.assert_close(out[0][1]["pi"][k], out[1][1]["pi"][k])
+    (off, T_off), (on, T_on) = out
+    assert off.accepted is None and on.accepted.shape == (1,)
+    # the check runs after the policy step on the same random numbers: V and D are the same, and
+    # pi is the unguarded step scaled by the kept fraction
+    for net in ("V", "D"):
+        for k in T_off[net]:
+            torch.testing.assert_close(T_on[net][k], T_off[net][k], rtol=0, atol=0)
+    a = float(on.accepted[0])
+    for k, before in state.theta["pi"].items():
+        torch.testing.assert_close(T_on["pi"][k][0].detach(), before + a * (T_off["pi"][k][0].detach() - before))
 
 
 # ---- networks -------------------------------------------------------------------------------
