@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 import systems
+from adaptcert.plumbing import code_version
 from certify.certificate import KIND, SCHEMA_VERSION, Certificate
 from certify.intervals import DTYPE
 from certify.margins import MarginSettings, Margins, proposition2
@@ -111,7 +112,7 @@ def certify(
             "u_bounds": [sysm.u_low.tolist(), sysm.u_high.tolist()],
             "checkpoint": checkpoint,
             "settings": dataclasses.asdict(settings),
-            "code_version": _code_version(),
+            "code_version": code_version(),
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "wall_time": None,
         },
@@ -132,12 +133,6 @@ def certify(
     }
     doc["identity"]["wall_time"] = perf_counter() - t0
     return Certificate(doc)
-
-
-def _code_version() -> str:
-    from train.checkpoint import code_version
-
-    return code_version()
 
 
 def _sampled(frac, method: str, beta: float) -> dict:

@@ -23,6 +23,8 @@ import pathlib
 from dataclasses import dataclass, field
 from typing import Any
 
+from adaptcert.plumbing import UsageError, write_text
+
 SCHEMA_VERSION = 1
 KIND = "adaptcert-certificate"
 #: evidence levels, strongest first; "undecided" marks a proof attempt that neither proved nor refuted
@@ -30,7 +32,7 @@ EVIDENCE = ("verified", "sampled", "undecided", "falsified")
 RANK = {"verified": 3, "sampled": 2, "undecided": 1, "falsified": 0}
 
 
-class CertificateError(ValueError):
+class CertificateError(UsageError):
     """A certificate file that cannot be used (a one-line reason)."""
 
 
@@ -76,10 +78,7 @@ class Certificate:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write atomically: a temporary file beside the target, then a rename."""
-        from train.checkpoint import atomic_write
-
-        text = self.to_json()
-        atomic_write(path, lambda tmp: pathlib.Path(tmp).write_text(text))
+        write_text(path, self.to_json())
 
     def summary(self) -> str:
         """One line per figure: name, value, evidence."""

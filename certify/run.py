@@ -20,6 +20,7 @@ import time as _time
 import torch
 
 import systems
+from adaptcert.plumbing import UsageError, check_output, make_parser, parse_assignments, run_main
 from certify.api import CertifySettings, certify
 from certify.bab import BaBSettings
 from certify.graph import UnsupportedOperation
@@ -30,13 +31,8 @@ from certify.roa import RoASettings
 NO_LIMIT = 1e9
 
 
-class UsageError(ValueError):
-    pass
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m certify.run", description=__doc__.split("\n")[0].split(": ", 1)[1],
-                                epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = make_parser("python -m certify.run", __doc__)
     p.add_argument("--ckpt", required=True, help="checkpoint (train.run / train.adapt output)")
     p.add_argument("--system", help="plant family; must match the checkpoint's")
     p.add_argument("--xi", metavar="NAME=VALUE,...", help="task parameters (required for a meta checkpoint); "
@@ -75,8 +71,6 @@ def settings_from_args(args: argparse.Namespace) -> CertifySettings:
 
 
 def parse_xi_arg(text: str) -> dict[str, float]:
-    from train.settings import parse_assignments
-
     values = parse_assignments(text)
     if not values:
         raise UsageError("--xi is empty; give name=value pairs, e.g. --xi m=3,L=1,b=1")
@@ -84,8 +78,7 @@ def parse_xi_arg(text: str) -> dict[str, float]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from train.checkpoint import load
-    from train.cli import check_output
+    from train.checkpoint import load  # a CLI may read checkpoints; certify's library code never does
 
     out = check_output(args.out)
     html = check_output(args.html) if args.html else None
@@ -140,25 +133,10 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from certify.certificate import CertificateError
-    from train.checkpoint import CheckpointError
-    from train.settings import SettingsError
-
+    args = build_parser().parse_args(argv)
     # the bound propagation and the rollouts run many small tensor operations: one thread is
     # faster than two, and far faster on a loaded machine
-    torch.set_num_threads(1)
-    args = build_parser().parse_args(argv)
-    try:
-        return _run(args)
-    except (UsageError, SettingsError, CheckpointError, CertificateError, UnsupportedOperation, ValueError) as err:
-        print(f"error: {str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__}", file=sys.stderr)
-        return 2
-    except OSError as err:
-        print(f"error: cannot write {args.out}: {err.strerror or err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    return run_main(lambda: _run(args), errors=(UnsupportedOperation,), out_arg=args.out)
 
 
 if __name__ == "__main__":

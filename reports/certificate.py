@@ -23,6 +23,7 @@ from typing import Any
 
 import torch
 
+from adaptcert.plumbing import UsageError, check_output
 from reports.html import esc, evidence, figure_png, num, page, pyplot, run_cli, table, write
 
 #: state pairs drawn as slices (others held at 0), per system; unknown systems get (0, 1)
@@ -30,10 +31,6 @@ SLICES = {"pendulum": [(0, 1)], "car": [(1, 4), (4, 5), (0, 3)], "uav": [(0, 4),
 #: grid points per axis of the slice pictures, and of the simulated empirical RoA
 GRID = 161
 SIM_GRID = 21
-
-
-class UsageError(ValueError):
-    pass
 
 
 @dataclass
@@ -377,7 +374,6 @@ def write_report(doc: dict, out: str | pathlib.Path, model: Model | None = None,
 
 def main(argv: list[str] | None = None) -> int:
     from certify.certificate import load_certificate
-    from train.cli import check_output
 
     p = argparse.ArgumentParser(prog="python -m reports.certificate", description=__doc__.split("\n")[0].split(": ", 1)[1],
                                 epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)

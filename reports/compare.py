@@ -20,7 +20,8 @@ import sys
 
 import torch
 
-from reports.certificate import UsageError, model_from_checkpoint
+from adaptcert.plumbing import UsageError, check_output
+from reports.certificate import model_from_checkpoint
 from train.checkpoint import CheckpointError
 from reports.html import esc, evidence, figure_png, num, page, pyplot, run_cli, table, write
 
@@ -110,7 +111,6 @@ def level_overlay(docs: list[dict], labels: list[str], plt, bases: list | None =
 
 def main(argv: list[str] | None = None) -> int:
     from certify.certificate import load_certificate
-    from train.cli import check_output
 
     p = argparse.ArgumentParser(prog="python -m reports.compare", description=__doc__.split("\n")[0].split(": ", 1)[1],
                                 epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)

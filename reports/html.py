@@ -15,6 +15,9 @@ import pathlib
 from collections.abc import Iterable, Sequence
 from typing import Any
 
+from adaptcert.plumbing import run_main
+from adaptcert.plumbing import write_text as write  # noqa: F401 (the reports' atomic write)
+
 CSS = """
 body{font-family:system-ui,-apple-system,'Segoe UI',Roboto,sans-serif;margin:0 auto;max-width:1100px;
 padding:1.2em 1.6em;color:#1d1d1f;line-height:1.45}
@@ -98,15 +101,6 @@ def page(title: str, body: str) -> str:
             f"<title>{esc(title)}</title><style>{CSS}</style></head><body>{body}</body></html>\n")
 
 
-def write(path: str | pathlib.Path, text: str) -> pathlib.Path:
-    """Write atomically (temporary file in the same folder, then rename)."""
-    from train.checkpoint import atomic_write
-
-    path = pathlib.Path(path)
-    atomic_write(path, lambda tmp: pathlib.Path(tmp).write_text(text, encoding="utf-8"))
-    return path
-
-
 def pyplot():
     """matplotlib.pyplot on the non-interactive Agg backend."""
     import matplotlib
@@ -120,21 +114,9 @@ def pyplot():
 def run_cli(body, out_arg: str) -> int:
     """Run a report command's body (returns the path written): bad input becomes one line on
     stderr and exit code 2 (no traceback; the atomic writes leave no partial file)."""
-    import sys
 
-    import torch
+    def run() -> int:
+        print(f"wrote {body()}")
+        return 0
 
-    from certify.certificate import CertificateError
-    from train.checkpoint import CheckpointError
-
-    torch.set_num_threads(1)
-    try:
-        path = body()
-    except (CertificateError, CheckpointError, ValueError) as err:
-        print(f"error: {str(err).strip().splitlines()[0]}", file=sys.stderr)
-        return 2
-    except OSError as err:
-        print(f"error: cannot write {out_arg}: {err.strerror or err}", file=sys.stderr)
-        return 2
-    print(f"wrote {path}")
-    return 0
+    return run_main(run, out_arg=out_arg)

@@ -33,6 +33,8 @@ import sys
 import time
 from typing import Any
 
+from adaptcert.plumbing import UsageError, atomic_write, code_version
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 FINGERPRINT_DIRS = ("systems", "train", "certify")
 SYSTEMS = ("pendulum", "car", "uav")
@@ -55,10 +57,6 @@ PAPER = {
            "stays below after 50; D-learning keeps its performance for the first two rounds, then collapses to 0% success.",
     "cost": "Reptile needs at most 5 GB of GPU memory, MAML above 900 GB (their sizes, GPU).",
 }
-
-
-class UsageError(ValueError):
-    pass
 
 
 # ----------------------------------------------------------------------------- units
@@ -284,7 +282,6 @@ def _work(unit: Unit, cache: str, key: str, upstream: str | None) -> tuple[str, 
     """Worker: compute one unit and write its cache entry atomically; returns (name, seconds)."""
     import torch
 
-    from train.checkpoint import atomic_write
 
     torch.set_num_threads(1)
     before = tree_sources((*FINGERPRINT_DIRS, "benchmarks"))  # the code as this process imports it (one fresh process per unit)
@@ -654,7 +651,6 @@ def render(entries: dict[str, dict], args_line: str, wall: float, out: pathlib.P
     for v in by_system.values():
         v.sort(key=lambda e: e["unit"]["seed"] if e["unit"]["seed"] is not None else -1)
     quick = any(e["unit"]["quick"] for e in entries.values())
-    from train.checkpoint import code_version
 
     body = [f"<h1>adaptcert: the paper's experiments{' (quick: figures are meaningless)' if quick else ''}</h1>",
             (f"<p>Command: <code>{esc(args_line)}</code><br>Code version {esc(code_version())}; written "

@@ -176,10 +176,10 @@ def test_real_command_lines_have_no_traceback(files, tmp_path):
 @pytest.mark.parametrize("cli", ["train.run", "certify.run", "reports.certificate"])
 def test_output_folder_without_write_permission(files, tmp_path, capsys, monkeypatch, cli):
     """(The tests run as root, for whom every folder is writable: the permission check is faked.)"""
-    import train.cli
+    import adaptcert.plumbing
 
     real = os.access
-    monkeypatch.setattr(train.cli.os, "access", lambda p, mode: False if mode == os.W_OK else real(p, mode))
+    monkeypatch.setattr(adaptcert.plumbing.os, "access", lambda p, mode: False if mode == os.W_OK else real(p, mode))
     lead = {"train.run": ["--quick", "--no-progress"],
             "certify.run": ["--ckpt", str(files / "good.pt"), "--fast", "--no-progress"],
             "reports.certificate": [str(files / "good.pt")]}[cli]

@@ -14,7 +14,8 @@ import time
 
 from train import learn
 from train.checkpoint import load
-from train.cli import make_parser, check_output, main_guard, parse_xi, write_record
+from adaptcert.plumbing import check_output, make_parser
+from train.cli import main_guard, parse_xi, write_record
 from train.settings import apply_overrides, to_dict
 
 

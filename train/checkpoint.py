@@ -9,64 +9,24 @@ Writes are atomic: a temporary file in the target folder, then a rename.
 from __future__ import annotations
 
 import datetime
-import hashlib
 import math
 import os
 import pathlib
-import subprocess
-import tempfile
 from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 
 import systems
+from adaptcert.plumbing import UsageError, atomic_write, code_version, sha256
 from train.nets import REGISTRY
 
 SCHEMA_VERSION = 1
 KIND = "adaptcert-checkpoint"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UsageError):
     """A checkpoint that cannot be used (reported to the user without a traceback)."""
-
-
-def code_version() -> str:
-    """``git describe --always --dirty`` of the source tree, or the package version."""
-    here = pathlib.Path(__file__).resolve().parent.parent
-    try:
-        out = subprocess.run(
-            ["git", "-C", str(here), "describe", "--always", "--dirty"], capture_output=True, text=True, timeout=5
-        )
-        if out.returncode == 0 and out.stdout.strip():
-            return out.stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        pass
-    try:
-        from importlib.metadata import version
-
-        return f"adaptcert {version('adaptcert')}"
-    except Exception:  # pragma: no cover - not installed
-        return "unknown"
-
-
-def atomic_write(path: str | os.PathLike, write) -> None:
-    """Call ``write(tmp_path)`` then rename onto ``path``; no partial file is left on failure."""
-    path = pathlib.Path(path)
-    if not path.parent.exists():
-        raise CheckpointError(f"output folder does not exist: {path.parent}")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would differ from a plain open()
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def net_record(module: torch.nn.Module | None) -> dict | None:
@@ -118,14 +78,6 @@ class Checkpoint:
         payload.setdefault("code_version", code_version())
         payload.setdefault("created", datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"))
         atomic_write(path, lambda tmp: torch.save(payload, tmp))
-
-
-def sha256(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def load(path: str | os.PathLike, system: str | None = None) -> Checkpoint:

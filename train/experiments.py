@@ -25,7 +25,7 @@ import torch
 
 import systems
 from train import learn, lqr, metrics
-from train.checkpoint import atomic_write
+from adaptcert.plumbing import atomic_write
 from train.settings import TrainSettings
 
 CHECKPOINTS_AT = (1, 2, 5, 10, 20)

@@ -18,8 +18,8 @@ import torch
 
 import systems
 from train import learn
-from train.checkpoint import atomic_write
-from train.cli import make_parser, add_settings_arguments, check_output, main_guard, parse_xi, settings_from_args, write_record
+from adaptcert.plumbing import atomic_write, check_output, make_parser
+from train.cli import add_settings_arguments, main_guard, parse_xi, settings_from_args, write_record
 from train.settings import SettingsError, from_dict, to_dict
 
 RESUME_KIND = "adaptcert-resume"

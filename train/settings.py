@@ -15,6 +15,8 @@ import tomllib
 from dataclasses import dataclass, field
 from typing import Any
 
+from adaptcert.plumbing import UsageError, parse_assignments
+
 
 @dataclass
 class NetSettings:
@@ -147,7 +149,7 @@ def quick(settings: TrainSettings) -> TrainSettings:
     return s
 
 
-class SettingsError(ValueError):
+class SettingsError(UsageError):
     """A bad settings file or override (reported to the user without a traceback)."""
 
 
@@ -193,20 +195,6 @@ def _coerce(current: Any, value: Any, where: str) -> Any:
     except (TypeError, ValueError):
         raise SettingsError(f"setting {where} cannot take the value {value!r}") from None
     return value
-
-
-def parse_assignments(text: str) -> dict[str, float]:
-    """'m=3,L=1,b=1' -> {'m': 3.0, 'L': 1.0, 'b': 1.0}."""
-    out: dict[str, float] = {}
-    for part in filter(None, (p.strip() for p in text.split(","))):
-        name, sep, value = part.partition("=")
-        if not sep:
-            raise SettingsError(f"expected name=value, got {part!r}")
-        try:
-            out[name.strip()] = float(value)
-        except ValueError:
-            raise SettingsError(f"value of {name.strip()} is not a number: {value!r}") from None
-    return out
 
 
 def load_toml(path: str) -> dict:

@@ -1,0 +1,208 @@
+"""Shared plumbing: one user-error type, atomic writes, hashes, the code version, CLI helpers.
+
+Imports none of the project's packages (``systems``, ``train``, ``certify``, ``reports``), so any
+of them may import it; ``tests/test_repository.py`` enforces that.
+
+Atomic write: the content goes to a hidden temporary file in the target folder, is flushed and
+fsync'ed, then renamed onto the target (``os.replace``, atomic on POSIX), and the folder is
+fsync'ed; a failure at any point removes the temporary, so a reader sees the old file or the
+complete new one, never a half-written one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import pathlib
+import subprocess
+import sys
+import tempfile
+from typing import Any, Callable
+
+from adaptcert import __version__
+
+#: environment variable that sets the torch thread count of every command (default 1)
+THREADS_ENV = "ADAPTCERT_THREADS"
+
+
+class UsageError(ValueError):
+    """A user mistake (bad option, file, setting): reported as one line, exit code 2, no traceback."""
+
+
+def first_line(err: BaseException) -> str:
+    """The first line of an error's message (its type name when the message is empty)."""
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+# ---- files -----------------------------------------------------------------------------------
+def atomic_write(path: str | os.PathLike, write: Callable[[str], Any]) -> pathlib.Path:
+    """Call ``write(tmp_path)``, fsync, rename onto ``path``; no partial file is left on failure.
+
+    UsageError when the target's folder does not exist.
+    """
+    path = pathlib.Path(path)
+    if not path.parent.is_dir():
+        raise UsageError(f"output folder does not exist: {path.parent}")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would differ from a plain open()
+        write(tmp)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def _fsync_dir(folder: pathlib.Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory descriptors
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover - some file systems refuse fsync on folders
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_text(path: str | os.PathLike, text: str) -> pathlib.Path:
+    """Write a text file atomically (UTF-8)."""
+    return atomic_write(path, lambda tmp: pathlib.Path(tmp).write_text(text, encoding="utf-8"))
+
+
+def sha256(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def check_output(path: str | os.PathLike) -> pathlib.Path:
+    """Fail early (before any work) if the output file cannot be written; remove stale temporaries."""
+    out = pathlib.Path(path)
+    if out.is_dir():
+        raise UsageError(f"output path is a folder: {out}")
+    if not out.parent.exists():
+        raise UsageError(f"output folder does not exist: {out.parent}")
+    if not os.access(out.parent, os.W_OK):
+        raise UsageError(f"output folder is not writable: {out.parent}")
+    remove_stale_temporaries(out)
+    return out
+
+
+def remove_stale_temporaries(out: pathlib.Path) -> None:
+    """A run killed while writing leaves at most a hidden temporary (``.<name>.*.tmp``, also of
+    its ``.resume`` and ``.json`` companions); the next run writing the same output removes them."""
+    for tmp in out.parent.glob(f".{out.name}.*.tmp"):
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+
+
+# ---- identity --------------------------------------------------------------------------------
+def code_version() -> str:
+    """``git describe --always --dirty`` of the source tree, or the package version."""
+    here = pathlib.Path(__file__).resolve().parent.parent
+    try:
+        out = subprocess.run(["git", "-C", str(here), "describe", "--always", "--dirty"],
+                             capture_output=True, text=True, timeout=5)
+        if out.returncode == 0 and out.stdout.strip():
+            return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return f"adaptcert {__version__}"
+
+
+def parse_assignments(text: str) -> dict[str, float]:
+    """'m=3,L=1,b=1' -> {'m': 3.0, 'L': 1.0, 'b': 1.0}; UsageError on a malformed pair."""
+    out: dict[str, float] = {}
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        name, sep, value = part.partition("=")
+        if not sep or not name.strip():
+            raise UsageError(f"expected name=value, got {part!r}")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise UsageError(f"value of {name.strip()} is not a number: {value!r}") from None
+    return out
+
+
+# ---- command lines ---------------------------------------------------------------------------
+def make_parser(prog: str, doc: str) -> argparse.ArgumentParser:
+    """A parser whose description is the docstring's first line (after 'prog: '), whose epilog is
+    the rest of the docstring (examples), with ``--version``."""
+    head = doc.split("\n")[0]
+    p = argparse.ArgumentParser(prog=prog, description=head.split(": ", 1)[-1],
+                                epilog=doc.split("\n", 2)[2] if doc.count("\n") >= 2 else None,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"adaptcert {__version__} ({code_version()})")
+    return p
+
+
+def add_common_arguments(p: argparse.ArgumentParser, progress: bool = True) -> None:
+    """``--threads`` (and ``--no-progress``): the options every long command shares."""
+    p.add_argument("--threads", type=int, metavar="N",
+                   help=f"torch threads (default ${THREADS_ENV} or 1: the networks are small, more threads rarely pay)")
+    if progress:
+        p.add_argument("--no-progress", action="store_true", help="no progress bars or progress lines")
+
+
+def set_threads(n: int | None = None) -> int:
+    """Set torch's thread count: ``n``, else ``$ADAPTCERT_THREADS``, else 1."""
+    import torch
+
+    if n is None:
+        text = os.environ.get(THREADS_ENV, "1")
+        try:
+            n = int(text)
+        except ValueError:
+            raise UsageError(f"${THREADS_ENV} must be a positive integer, got {text!r}") from None
+    if n < 1:
+        raise UsageError(f"the thread count must be a positive integer, got {n}")
+    torch.set_num_threads(n)
+    return n
+
+
+def jobs(n: int | None) -> int:
+    """A ``--jobs`` value: 0 means every core, a positive number itself; UsageError otherwise."""
+    if n is None:
+        return 1
+    if n < 0:
+        raise UsageError(f"--jobs must be 0 (all cores) or a positive integer, got {n}")
+    return n if n > 0 else (os.cpu_count() or 1)
+
+
+def run_main(body: Callable[[], int], errors: tuple[type[BaseException], ...] = (), threads: int | None = None,
+             out_arg: str | None = None) -> int:
+    """Run a CLI body; user mistakes become one line on stderr and exit code 2.
+
+    ``errors`` adds further exception types counted as user mistakes (``UsageError`` and
+    ``ValueError`` always are); an ``OSError`` while writing ``out_arg`` is reported as such.
+    """
+    try:
+        set_threads(threads)
+        return body()
+    except (UsageError, ValueError, *errors) as err:
+        print(f"error: {first_line(err)}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        where = f" {out_arg}" if out_arg else ""
+        print(f"error: cannot write{where}: {err.strerror or err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
