@@ -19,7 +19,9 @@ from torch import nn
 
 import systems
 from adaptcert.plumbing import code_version
-from certify.certificate import KIND, SCHEMA_VERSION, Certificate
+from certify.bab import BaBResult
+from certify.certificate import Certificate, Evidence, Figure, Name
+from certify.closedloop import TIMES, ClosedLoop
 from certify.intervals import DTYPE
 from certify.margins import MarginSettings, Margins, proposition2
 from certify.roa import CLOSED_FORM, OWN_ELLIPSOID, RoAResult, RoASettings, bab_summary, region_of_attraction
@@ -57,6 +59,25 @@ def _box(system: systems.System, box: Any) -> tuple[torch.Tensor, torch.Tensor]:
     return lo, hi
 
 
+def closed_loop(V: nn.Module, pi: nn.Module, system: systems.System | str, xi: Any, box: Sequence | None = None,
+                u_bounds: Sequence | None = None, time: str = "continuous", dt: float | None = None) -> ClosedLoop:
+    """The :class:`ClosedLoop` of :func:`certify`'s arguments, checked (ValueError naming the problem)."""
+    sysm = _system(system)
+    if time not in TIMES:
+        raise ValueError(f"time must be 'continuous' or 'discrete', got {time!r}")
+    if u_bounds is not None:
+        ulo, uhi = (torch.as_tensor(b, dtype=DTYPE).reshape(-1) for b in u_bounds)
+        if ulo.numel() != sysm.n_u or uhi.numel() != sysm.n_u or not bool((ulo <= uhi).all()):
+            raise ValueError(f"u_bounds must be (lo, hi) with {sysm.n_u} components each and lo <= hi")
+        u_bounds = (ulo, uhi)
+    xi_t = resolve_xi(sysm, xi)
+    lo, hi = _box(sysm, box)
+    dt = float(sysm.dt if dt is None else dt)
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be positive, got {dt}")
+    return ClosedLoop(sysm, V, pi, xi_t, time, dt, (lo, hi), u_bounds)
+
+
 def certify(
     V: nn.Module,
     pi: nn.Module,
@@ -78,143 +99,175 @@ def certify(
     Euler step of the training data). V and pi may be any torch modules the tracer supports.
     ``checkpoint`` (path, sha256, method, ...) goes into the identity as given.
     """
+    cl = closed_loop(V, pi, system, xi, box, u_bounds, time, dt)
+    return certify_loop(cl, D, settings, checkpoint, progress)
+
+
+def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySettings = CertifySettings(),
+                 checkpoint: dict | None = None, progress: Callable[[str], None] | None = None) -> Certificate:
+    """The certificate of a :class:`ClosedLoop` (see :func:`certify`): margins, then the region of
+    attraction, then the typed figures."""
     t0 = perf_counter()
     say = progress or (lambda _m: None)
-    sysm = _system(system)
-    if time not in ("continuous", "discrete"):
-        raise ValueError(f"time must be 'continuous' or 'discrete', got {time!r}")
-    if u_bounds is not None:
-        ulo, uhi = (torch.as_tensor(b, dtype=DTYPE).reshape(-1) for b in u_bounds)
-        if ulo.numel() != sysm.n_u or uhi.numel() != sysm.n_u or not bool((ulo <= uhi).all()):
-            raise ValueError(f"u_bounds must be (lo, hi) with {sysm.n_u} components each and lo <= hi")
-        sysm = dataclasses.replace(sysm, u_low=ulo, u_high=uhi)
-    xi_t = resolve_xi(sysm, xi)
-    lo, hi = _box(sysm, box)
-    dt = float(sysm.dt if dt is None else dt)
-    if not (math.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be positive, got {dt}")
+    sysm, xi_t, lo, hi, dt, time = cl.system, cl.xi, cl.box.lo, cl.box.hi, cl.dt, cl.time
 
     margins = None
     if settings.margins is not None:
         say("margins: Proposition 2 (sampling and bound propagation)")
-        margins = proposition2(sysm, V, pi, xi_t, (lo, hi), D, time, dt, settings.margins)
+        margins = proposition2(cl, D, settings.margins)
     say("roa: region of attraction")
-    roa = region_of_attraction(sysm, V, pi, xi_t, time, dt, (lo, hi), settings.roa, say)
-    doc = {
-        "kind": KIND,
-        "schema_version": SCHEMA_VERSION,
-        "identity": {
-            "system": sysm.name,
-            "xi": dict(zip(sysm.params.names, xi_t.tolist())),
-            "time": time,
-            "dt": dt,
-            "box": [lo.tolist(), hi.tolist()],
-            "u_bounds": [sysm.u_low.tolist(), sysm.u_high.tolist()],
-            "checkpoint": checkpoint,
-            "settings": dataclasses.asdict(settings),
-            "code_version": code_version(),
-            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "wall_time": None,
-        },
-        "figures": {**_roa_figures(roa), **(_margin_figures(margins) if margins else {})},
-        "derived": {"roa.ratio": {"value": roa.ratio, "of": "roa.rho / roa.rho_upper (the certification gap; 1.0 is the limit)"}},
-        "counterexamples": _counterexamples(roa, margins),
-        "details": {
-            "lmi": roa.local.to_dict(),
-            "roa": {"status": roa.status, "reason": roa.reason, "bisection": roa.bisection,
-                    "inner": bab_summary(roa.inner), "decrease": bab_summary(roa.decrease),
-                    "boundary": None if roa.boundary is None else {"status": roa.boundary.status, "rho": roa.boundary.rho,
-                                                                   "n_boxes": roa.boundary.n_boxes, "wall_time": roa.boundary.wall_time},
-                    "wall_time": roa.wall_time},
-            "margins": None if margins is None else {"mean_dynamics": margins.mean_dynamics, "ball_radius": margins.radius,
-                                                     "domain": margins.domain, "time": "continuous (Proposition 2 is stated for Vdot)",
-                                                     "wall_time": margins.wall_time},
-        },
+    roa = region_of_attraction(cl, settings.roa, say)
+    identity = {
+        "system": sysm.name,
+        "xi": dict(zip(sysm.params.names, xi_t.tolist())),
+        "time": time,
+        "dt": dt,
+        "box": [lo.tolist(), hi.tolist()],
+        "u_bounds": [sysm.u_low.tolist(), sysm.u_high.tolist()],
+        "checkpoint": checkpoint,
+        "settings": dataclasses.asdict(settings),
+        "code_version": code_version(),
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "wall_time": None,
     }
-    doc["identity"]["wall_time"] = perf_counter() - t0
-    return Certificate(doc)
+    cert = Certificate(
+        identity=identity,
+        figures={**roa_figures(roa), **(margin_figures(margins) if margins else {})},
+        derived={Name.RATIO: {"value": roa.ratio, "of": "roa.rho / roa.rho_upper (the certification gap; 1.0 is the limit)"}},
+        counterexamples=_counterexamples(roa, margins),
+        details={"lmi": roa.local.to_dict(), "roa": _roa_details(roa),
+                 "margins": None if margins is None else {
+                     "mean_dynamics": margins.mean_dynamics, "ball_radius": margins.radius, "domain": margins.domain,
+                     "time": "continuous (Proposition 2 is stated for Vdot)", "wall_time": margins.wall_time}},
+    )
+    cert.identity["wall_time"] = perf_counter() - t0
+    return cert
 
 
-def _sampled(frac, method: str, beta: float) -> dict:
-    return {"value": frac.value, "evidence": "sampled", "method": method, "n": frac.n, "ci": [frac.low, frac.high],
-            "confidence": 1.0 - frac.beta, "beta": beta, "scenario_bound": math.log(1.0 / beta) / frac.n}
+def _roa_details(roa: RoAResult) -> dict:
+    bnd = roa.boundary
+    return {"status": roa.status, "reason": roa.reason, "bisection": roa.bisection,
+            "inner": bab_summary(roa.inner), "decrease": bab_summary(roa.decrease),
+            "boundary": None if bnd is None else {"status": bnd.status, "rho": bnd.rho, "n_boxes": bnd.n_boxes,
+                                                  "wall_time": bnd.wall_time},
+            "decrease_boxes": recorded_boxes(roa.decrease),
+            "wall_time": roa.wall_time}
 
 
-def _roa_figures(r: RoAResult) -> dict:
+def recorded_boxes(r: BaBResult | None) -> dict | None:
+    """The proven boxes of a recorded decrease proof with their bound sup g, for the margin map
+    (rounded to 7 digits: a picture of the proof, not the proof)."""
+    if r is None or r.proven is None or r.proven_g is None:
+        return None
+
+    def rounded(t: torch.Tensor) -> list:
+        return [[float(f"{v:.7g}") for v in row] for row in t.reshape(t.shape[0], -1).tolist()]
+
+    return {"lo": rounded(r.proven.lo), "hi": rounded(r.proven.hi), "g": [float(f"{v:.7g}") for v in r.proven_g.tolist()],
+            "n_boxes": r.n_boxes}
+
+
+def _fraction(frac, method: str, beta: float) -> Figure:
+    """A Monte Carlo fraction with its Clopper-Pearson interval."""
+    return Figure.sampled(frac.value, method, frac.n, beta, ci=[frac.low, frac.high], confidence=1.0 - frac.beta)
+
+
+def roa_figures(r: RoAResult) -> dict[str, Figure]:
+    """The region-of-attraction figures of a certificate, each with its evidence and method."""
     beta = RoASettings.beta if r.volume is None else r.volume.beta
-    figs: dict[str, dict] = {}
+    figs: dict[str, Figure] = {}
     lmi = r.local
-    figs["lmi.ellipsoid_c"] = {
-        "value": lmi.c if lmi.status == "verified" else None,
-        "evidence": "verified" if lmi.status == "verified" else "undecided",
-        "method": "cvxpy/CLARABEL LMI on the closed-loop linearisation, Taylor remainder bounded by interval Hessians;"
-                  " E = {x^T P x <= c} invariant and attractive (P in details.lmi)",
-        **({} if lmi.status == "verified" else {"reason": lmi.reason}),
-    }
-    if lmi.status == "verified":
-        figs["lmi.ultimate_c"] = {
-            "value": lmi.ultimate_c, "evidence": "verified",
-            "method": "trajectories in E end in {x^T P x <= ultimate_c}: the sound bound delta on |f_cl(0)| (rounding, a float "
-                      "trim) enters Wdot as an offset (details.lmi.offset); 0 means convergence to x = 0 itself",
-        }
+    ok = lmi.status == Evidence.VERIFIED
+    figs[Name.LMI_C] = Figure(
+        lmi.c if ok else None, Evidence.VERIFIED if ok else Evidence.UNDECIDED,
+        "cvxpy/CLARABEL LMI on the closed-loop linearisation, Taylor remainder bounded by interval Hessians;"
+        " E = {x^T P x <= c} invariant and attractive (P in details.lmi)",
+        extra={} if ok else {"reason": lmi.reason})
+    if ok:
+        figs[Name.LMI_ULTIMATE] = Figure(
+            lmi.ultimate_c, Evidence.VERIFIED,
+            "trajectories in E end in {x^T P x <= ultimate_c}: the sound bound delta on |f_cl(0)| (rounding, a float "
+            "trim) enters Wdot as an offset (details.lmi.offset); 0 means convergence to x = 0 itself")
     if r.status == "verified":
         bab = r.decrease
-        figs["roa.rho"] = {"value": r.rho, "evidence": "verified",
-                           "method": "bisection; each level: V > rho on every box face and V decreasing on {rho0 <= V <= rho}, both by "
-                                     "branch-and-bound with sound float64 bounds and zero undecided volume; {V <= rho0} inside the LMI ellipsoid"
-                                     " (so every state of the box with V <= rho ends in {x^T P x <= lmi.ultimate_c})",
-                           "margin": None if bab is None else bab.margin, "bab_method": None if bab is None else bab.method}
+        figs[Name.RHO] = Figure(
+            r.rho, Evidence.VERIFIED,
+            "bisection; each level: V > rho on every box face and V decreasing on {rho0 <= V <= rho}, both by "
+            "branch-and-bound with sound float64 bounds and zero undecided volume; {V <= rho0} inside the LMI ellipsoid"
+            " (so every state of the box with V <= rho ends in {x^T P x <= lmi.ultimate_c})",
+            extra={"margin": None if bab is None else bab.margin, "bab_method": None if bab is None else bab.method})
         how = r.inner.method if r.inner is not None else None
-        figs["roa.rho0"] = {"value": r.rho0, "evidence": "verified",
-                            "method": {CLOSED_FORM: "closed form for the quadratic V = x^T S x: c S - rho0 P positive definite, "
-                                                    "checked by eigenvalues with a backward-error margin",
-                                       OWN_ELLIPSOID: "the LMI argument run with P = S (the quadratic V's own matrix): {x^T S x "
-                                                      "<= rho0} inside that ellipsoid, rho0 within 1e-6 of its c, checked in closed form"}.get(
-                                how, "branch-and-bound: V > rho0 wherever x^T P x >= c in the box")}
-        figs["roa.volume_fraction"] = _sampled(r.volume, "Monte Carlo fraction of the box with V <= rho (the certified set), Clopper-Pearson interval", beta)
+        figs[Name.RHO0] = Figure(r.rho0, Evidence.VERIFIED, {
+            CLOSED_FORM: "closed form for the quadratic V = x^T S x: c S - rho0 P positive definite, "
+                         "checked by eigenvalues with a backward-error margin",
+            OWN_ELLIPSOID: "the LMI argument run with P = S (the quadratic V's own matrix): {x^T S x "
+                           "<= rho0} inside that ellipsoid, rho0 within 1e-6 of its c, checked in closed form"}.get(
+            how, "branch-and-bound: V > rho0 wherever x^T P x >= c in the box"))
+        figs[Name.VOLUME] = _fraction(r.volume, "Monte Carlo fraction of the box with V <= rho (the certified set), "
+                                                "Clopper-Pearson interval", beta)
     else:
-        ev = "falsified" if r.status == "falsified" else "undecided"
-        figs["roa.rho"] = {"value": None, "evidence": ev, "method": r.reason,
-                           **({"state": r.witnesses[0].x} if r.witnesses else {})}
-        figs["roa.volume_fraction"] = {"value": 0.0, "evidence": ev, "method": f"no certified level: {r.reason}"}
+        ev = Evidence.FALSIFIED if r.status == "falsified" else Evidence.UNDECIDED
+        figs[Name.RHO] = Figure(None, ev, r.reason, state=r.witnesses[0].x if r.witnesses else None)
+        figs[Name.VOLUME] = Figure(0.0, ev, f"no certified level: {r.reason}")
     if r.rho_upper is not None and r.upper_witness is not None:
         w = r.upper_witness
-        figs["roa.rho_upper"] = {"value": r.rho_upper, "evidence": "falsified",
-                                 "method": "sampling and CasADi/IPOPT multistart: the smallest V(x), V >= rho0, where the claim fails; "
-                                           "an upper limit on any certifiable rho",
-                                 "claim": w.claim, "state": w.x, "g": w.g}
+        figs[Name.RHO_UPPER] = Figure(
+            r.rho_upper, Evidence.FALSIFIED,
+            "sampling and CasADi/IPOPT multistart: the smallest V(x), V >= rho0, where the claim fails; "
+            "an upper limit on any certifiable rho", state=w.x, extra={"claim": w.claim, "g": w.g})
     if r.rho_sampled is not None:
-        n = r.sampled_n
-        figs["roa.rho_sampled"] = {
-            "value": r.rho_sampled, "evidence": "sampled", "n": n, "beta": beta,
-            "scenario_bound": math.log(1 / beta) / n if n else None,
-            "method": "the largest level below the upper limit at which V decreased at every uniform sample of {rho0 <= V <= rho} "
-                      "(and {V <= rho} stayed inside the box at every IPOPT and sampling start); the scenario bound is the "
-                      "violating fraction of that ring at confidence 1 - beta. Not a proof: the verified figure is roa.rho"}
+        figs[Name.RHO_SAMPLED] = Figure.sampled(
+            r.rho_sampled,
+            "the largest level below the upper limit at which V decreased at every uniform sample of {rho0 <= V <= rho} "
+            "(and {V <= rho} stayed inside the box at every IPOPT and sampling start); the scenario bound is the "
+            "violating fraction of that ring at confidence 1 - beta. Not a proof: the verified figure is roa.rho",
+            r.sampled_n, beta)
     if r.empirical is not None:
-        figs["roa.empirical_fraction"] = _sampled(r.empirical, "fraction of uniform box states whose RK4 closed loop of the true plant stays "
-                                                  "in the box and ends within the convergence radius", beta)
+        figs[Name.EMPIRICAL] = _fraction(r.empirical, "fraction of uniform box states whose RK4 closed loop of the true plant "
+                                                      "stays in the box and ends within the convergence radius", beta)
     return figs
 
 
-def _margin_figures(m: Margins) -> dict:
-    figs = {}
-    for name in ("eta0", "c_delta", "L_V", "eps_delta"):
-        for level in ("sampled", "verified"):
-            figs[f"margins.{name}.{level}"] = m.figures[name][level]
-    figs["margins.verdict"] = m.figures["verdict"]
-    figs["margins.c_delta_coarse"] = m.figures["c_delta_coarse"]
-    if "D_fit" in m.figures:
-        figs["margins.D_fit"] = m.figures["D_fit"]
+def margin_figures(m: Margins) -> dict[str, Figure]:
+    """Proposition 2's figures: each quantity sampled and verified, the verdict, the coarse bound, D's fit."""
+    figs: dict[str, Figure] = {}
+    for q, key, sign in (("eta0", "minus_eta0", -1.0), ("c_delta", "c_delta", 1.0), ("L_V", "L_V", 1.0),
+                         ("eps_delta", "eps_delta", 1.0)):
+        s = m.sups[key]
+        figs[Name.margin(q, "sampled")] = Figure.sampled(
+            sign * s.sampled, "max over seeded uniform states in the region" if sign > 0 else
+            "min over seeded uniform states in the region", m.n, m.beta, state=s.witness)
+        finite = math.isfinite(s.verified)
+        figs[Name.margin(q, "verified")] = Figure(
+            sign * s.verified if finite else None, Evidence.VERIFIED if finite else Evidence.UNDECIDED,
+            f"branch-and-bound over boxes covering the region, {m.method} enclosures, float64",
+            extra={"n_boxes": s.n_boxes, "kind": "upper bound of the sup" if sign > 0 else "lower bound of the inf"})
+    figs[Name.VERDICT] = _verdict(m)
+    figs[Name.C_DELTA_COARSE] = Figure(m.coarse, Evidence.VERIFIED if m.coarse is not None else Evidence.UNDECIDED,
+                                       "L_V eps_delta / r^2 from the verified L_V and eps_delta")
+    if m.d_fit is not None:
+        d = m.d_fit
+        figs[Name.D_FIT] = Figure.sampled(
+            d.max, "max |D(x, sat(pi(x))) - Vdot(x)| over the region's samples (D is never used in a proof)", d.n, m.beta,
+            state=d.state, mean=d.mean, relative_rms=d.relative_rms)
     return figs
+
+
+def _verdict(m: Margins) -> Figure:
+    if m.verdict == Evidence.VERIFIED:
+        return Figure(True, m.verdict, "verified sup c_delta < verified inf eta0", extra={"margin": m.verdict_margin})
+    if m.verdict == Evidence.FALSIFIED:
+        return Figure(False, m.verdict, "sampled c_delta >= sampled eta0 (both attained at stored states)",
+                      extra={"states": {"eta0": m.sups["minus_eta0"].witness, "c_delta": m.sups["c_delta"].witness}})
+    return Figure.sampled(True, "sampled c_delta < sampled eta0; the bounds do not separate", m.n, m.beta)
 
 
 def _counterexamples(r: RoAResult, m: Margins | None) -> list[dict]:
     out = [w.to_dict() for w in r.witnesses]
     if r.upper_witness is not None:
         out.append({**r.upper_witness.to_dict(), "role": "upper limit"})
-    if m is not None and m.figures["verdict"]["evidence"] == "falsified":
-        st = m.figures["verdict"]["states"]
-        out.append({"claim": "c_delta < eta0 (Proposition 2)", "x": st["c_delta"], "role": "state attaining the sampled c_delta"})
-        out.append({"claim": "c_delta < eta0 (Proposition 2)", "x": st["eta0"], "role": "state attaining the sampled eta0"})
+    if m is not None and m.verdict == Evidence.FALSIFIED:
+        claim = "c_delta < eta0 (Proposition 2)"
+        out.append({"claim": claim, "x": m.sups["c_delta"].witness, "role": "state attaining the sampled c_delta"})
+        out.append({"claim": claim, "x": m.sups["minus_eta0"].witness, "role": "state attaining the sampled eta0"})
     return out

@@ -22,6 +22,7 @@ from typing import Any, Protocol
 
 import torch
 
+from certify.closedloop import ClosedLoop
 from certify.decrease import Decrease
 from certify.intervals import DTYPE, Interval
 
@@ -216,17 +217,13 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
 
 
 def verify_decrease(
-    system,
-    V,
-    pi,
-    xi: Any,
+    cl: ClosedLoop,
     rho: float,
     rho0: float = 0.0,
     kappa: float = 0.0,
-    time: str = "continuous",
     domain: Any = None,
     settings: BaBSettings = BaBSettings(),
 ) -> BaBResult:
     """Prove or refute the decrease of V on {rho0 <= V <= rho} for the closed loop u = sat(pi(x))."""
-    prop = Decrease(system, V, pi, xi, kappa=kappa, time=time, domain=domain)
+    prop = Decrease(cl, kappa=kappa, domain=domain)
     return branch_and_bound(prop, rho, rho0, settings)

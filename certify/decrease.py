@@ -17,19 +17,15 @@ u = sat(pi(x)), level = V:
 
 from __future__ import annotations
 
-import copy
 from typing import Any
 
 import torch
 from torch import nn
 
-from certify.bounds import check_method, graph
+from certify.bounds import bounds, check_method
+from certify.closedloop import ClosedLoop, TracedV, traced
 from certify.intervals import DTYPE, Interval, as_box
 from certify.jets import Jet, NotSmooth, mean_value, outer_self
-from systems import System
-
-TIMES = ("continuous", "discrete")
-
 
 def _amax(iv: Interval) -> Interval:
     """max over the last dimension (exact)."""
@@ -41,43 +37,23 @@ def _excursion(xp: Interval, domain: Interval) -> Interval:
     return _amax((xp - domain.hi).maximum(domain.lo - xp))
 
 
-def _float64(module: nn.Module) -> nn.Module:
-    m = copy.deepcopy(module).to(DTYPE)
-    m.requires_grad_(False)
-    return m
-
-
 class Decrease:
-    """V decreases along x' = f(x, sat(pi(x)); xi) at rate kappa (continuous or discrete time).
+    """V decreases along the closed loop ``cl`` at rate kappa (continuous or discrete time).
 
-    ``xi`` is a parameter vector (tensor) or an Interval of parameters (then the claim holds for
-    every xi in it; counterexamples are checked at its midpoint). ``domain`` defaults to the
-    system's state box.
+    ``cl.xi`` may be an Interval of parameters (then the claim holds for every xi in it;
+    counterexamples are checked at its midpoint). ``domain`` defaults to the loop's box.
     """
 
-    def __init__(
-        self,
-        system: System,
-        V: nn.Module,
-        pi: nn.Module,
-        xi: Any,
-        kappa: float = 0.0,
-        time: str = "continuous",
-        dt: float | None = None,
-        domain: tuple[torch.Tensor, torch.Tensor] | Interval | None = None,
-    ):
-        if time not in TIMES:
-            raise ValueError(f"time must be one of {TIMES}, got {time!r}")
+    def __init__(self, cl: ClosedLoop, kappa: float = 0.0, domain: tuple[torch.Tensor, torch.Tensor] | Interval | None = None):
         if kappa < 0:
             raise ValueError("kappa must be >= 0")
-        self.system, self.kappa, self.time = system, float(kappa), time
-        self.dt = float(system.dt if dt is None else dt)
-        self.xi = xi if isinstance(xi, Interval) else torch.as_tensor(xi, dtype=DTYPE)
-        dom = domain if domain is not None else system.box
+        if cl.V is None:
+            raise ValueError("the decrease claim needs the closed loop's V")
+        self.cl, self.kappa = cl, float(kappa)
+        self.system, self.time, self.dt, self.xi = cl.system, cl.time, cl.dt, cl.xi
+        dom = cl.box if domain is None else domain
         self.domain = dom if isinstance(dom, Interval) else as_box(*dom)
-        self.V, self.pi = graph(V), graph(pi)
-        self.V64, self.pi64 = _float64(V), _float64(pi)
-        self.u_low, self.u_high = system.u_low.to(DTYPE), system.u_high.to(DTYPE)
+        self.V, self.pi, self.V64, self.pi64 = cl.V, cl.pi, cl.V64, cl.pi64
 
     @property
     def n_x(self) -> int:
@@ -85,8 +61,7 @@ class Decrease:
 
     # ---- the closed loop on bound objects ------------------------------------------------------
     def _f(self, x: Any) -> Any:
-        u = self.pi(x).clamp(self.u_low, self.u_high)
-        return self.system.f(x, u, self.xi)
+        return self.cl.f(x)
 
     def bounds(self, box: Interval, method: str = "mean_value") -> tuple[Interval, Interval]:
         """Enclosures (V(X), g(X)) for a batch of boxes X (B, n)."""
@@ -168,17 +143,11 @@ class Decrease:
     def evaluate(self, x: torch.Tensor, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """(V(x), g(x)) in float64 torch; differentiable in x when create_graph."""
         x = x.to(DTYPE)
-        xi = self.xi.mid if isinstance(self.xi, Interval) else self.xi
         if self.time == "continuous":
-            with torch.enable_grad():
-                xg = x if x.requires_grad else x.detach().requires_grad_(True)
-                V = self.V64(xg)
-                (gV,) = torch.autograd.grad(V.sum(), xg, create_graph=create_graph)
-            u = self.system.saturate(self.pi64(x))
-            F = (gV * self.system.f(x, u, xi)).sum(-1) + self.kappa * (V if create_graph else V.detach())
-            return V if create_graph else V.detach(), F if create_graph else F.detach()
-        u = self.system.saturate(self.pi64(x))
-        xp = x + self.dt * self.system.f(x, u, xi)
+            V, gV = self.cl.V_and_grad64(x, create_graph)
+            F = (gV * self.cl.f64(x)).sum(-1) + self.kappa * V
+            return V, F
+        xp = self.cl.step64(x)
         V = self.V64(x)
         F = self.V64(xp) - V + self.kappa * V
         e = torch.maximum(xp - self.domain.hi, self.domain.lo - xp).amax(-1)
@@ -188,18 +157,17 @@ class Decrease:
 class Positivity:
     """V(x) > 0 for x in the domain with |x|_inf >= rho0 (level = |x|_inf, g = -V)."""
 
-    def __init__(self, V: nn.Module, domain: tuple[torch.Tensor, torch.Tensor] | Interval):
+    def __init__(self, V: nn.Module | TracedV | ClosedLoop, domain: tuple[torch.Tensor, torch.Tensor] | Interval):
         self.domain = domain if isinstance(domain, Interval) else as_box(*domain)
-        self.V, self.V64 = graph(V), _float64(V)
+        t = traced(V)
+        self.V, self.V64 = t.V, t.V64
 
     @property
     def n_x(self) -> int:
         return self.domain.shape[-1]
 
     def bounds(self, box: Interval, method: str = "mean_value") -> tuple[Interval, Interval]:
-        from certify.bounds import bounds as _bounds
-
-        return _amax(box.abs()), -_bounds(self.V, box, method=method)
+        return _amax(box.abs()), -bounds(self.V, box, method=method)
 
     def evaluate(self, x: torch.Tensor, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         x = x.to(DTYPE)

@@ -10,15 +10,15 @@ baseline's (relative), or any baseline figure whose evidence level dropped in th
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from dataclasses import dataclass
 
-from certify.certificate import RANK, Certificate, CertificateError, load_certificate
+from adaptcert.plumbing import make_parser
+from certify.certificate import Certificate, CertificateError, Evidence, Name, load_certificate
 
 #: figures whose value must not shrink (larger is better)
-GUARDED = ("roa.volume_fraction", "roa.rho")
+GUARDED = Name.GUARDED
 
 
 @dataclass
@@ -26,13 +26,13 @@ class Row:
     name: str
     base_value: object
     cand_value: object
-    base_evidence: str
-    cand_evidence: str | None
+    base_evidence: Evidence
+    cand_evidence: Evidence | None
     problem: str  # "" when fine
 
     def cells(self) -> list[str]:
         return [self.name, _fmt(self.base_value), _fmt(self.cand_value), _change(self.base_value, self.cand_value),
-                f"{self.base_evidence} -> {self.cand_evidence or 'missing'}", self.problem or "ok"]
+                f"{self.base_evidence.value} -> {self.cand_evidence.value if self.cand_evidence else 'missing'}", self.problem or "ok"]
 
 
 def _fmt(v: object) -> str:
@@ -55,19 +55,19 @@ def compare(base: Certificate, cand: Certificate, tolerance: float = 0.02) -> li
     for name, bf in base.figures.items():
         cf = cand.figures.get(name)
         if cf is None:
-            rows.append(Row(name, bf.get("value"), None, bf["evidence"], None, "missing in candidate"))
+            rows.append(Row(name, bf.value, None, bf.evidence, None, "missing in candidate"))
             continue
         problem = ""
-        if RANK[cf["evidence"]] < RANK[bf["evidence"]]:
-            problem = f"evidence dropped ({bf['evidence']} -> {cf['evidence']})"
+        if cf.evidence.rank < bf.evidence.rank:
+            problem = f"evidence dropped ({bf.evidence.value} -> {cf.evidence.value})"
         if name in GUARDED:
-            bv, cv = bf.get("value"), cf.get("value")
+            bv, cv = bf.value, cf.value
             if isinstance(bv, (int, float)) and bv > 0:
                 if not isinstance(cv, (int, float)) or not math.isfinite(cv):
                     problem = problem or "no value in candidate"
                 elif cv < (1.0 - tolerance) * bv:
                     problem = (problem + "; " if problem else "") + f"shrank beyond tolerance {tolerance:g}"
-        rows.append(Row(name, bf.get("value"), cf.get("value"), bf["evidence"], cf["evidence"], problem))
+        rows.append(Row(name, bf.value, cf.value, bf.evidence, cf.evidence, problem))
     return rows
 
 
@@ -79,10 +79,9 @@ def table(rows: list[Row]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m certify.gate", description=__doc__.split("\n")[0].split(": ", 1)[1],
-                                epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--baseline", required=True)
-    p.add_argument("--candidate", required=True)
+    p = make_parser("python -m certify.gate", __doc__)
+    p.add_argument("--baseline", required=True, help="the certificate to compare against (e.g. configs/ci/baseline.json)")
+    p.add_argument("--candidate", required=True, help="the new certificate")
     p.add_argument("--tolerance", type=float, default=0.02, help="relative shrink allowed (default 0.02)")
     args = p.parse_args(argv)
     try:

@@ -26,7 +26,7 @@ required far inside E (c_u <= c / 4). For an exact equilibrium c_u = 0.
 
 The largest c found by halving then bisection with these inequalities true, and E inside the box,
 is returned as ``verified``; an unstable linearisation, an infeasible LMI or a remainder that no
-ellipsoid beats gives ``failed`` with the reason (never a verified label it did not earn).
+ellipsoid beats gives ``undecided`` with the reason (never a verified label it did not earn).
 """
 
 from __future__ import annotations
@@ -38,12 +38,11 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import nn
 
-from certify.bounds import graph
+from certify.certificate import Evidence
+from certify.closedloop import ClosedLoop
 from certify.intervals import DTYPE, Interval
 from certify.jets import Jet, NotSmooth
-from systems import System
 
 #: relative slack added to float64 eigenvalue and norm computations (their rounding errors are
 #: of order n * 2**-52 relative; 1e-9 is a wide margin)
@@ -68,7 +67,7 @@ class LMISettings:
 class LocalCertificate:
     """Outcome of :func:`local_certificate`; ``P`` is in original x coordinates."""
 
-    status: str  # "verified" | "failed"
+    status: Evidence  # VERIFIED, or UNDECIDED with the reason
     reason: str
     time: str
     P: np.ndarray | None = None
@@ -89,24 +88,12 @@ class LocalCertificate:
 
     def to_dict(self) -> dict:
         return {
-            "status": self.status, "reason": self.reason, "time": self.time,
+            "status": self.status.value, "reason": self.reason, "time": self.time,
             "P": None if self.P is None else np.asarray(self.P).tolist(), "c": self.c, "decay": self.decay,
             "eigenvalues": [[float(np.real(e)), float(np.imag(e))] for e in self.eigenvalues],
             "remainder_M": self.remainder_M, "ultimate_c": self.ultimate_c, "offset": self.offset,
             "wall_time": self.wall_time,
         }
-
-
-class ClosedLoop:
-    """f_cl(x) = f(x, clamp(pi(x), u_low, u_high); xi) on Intervals / Jets."""
-
-    def __init__(self, system: System, pi: nn.Module, xi: Any):
-        self.system, self.pi = system, graph(pi)
-        self.xi = torch.as_tensor(xi, dtype=DTYPE)
-        self.u_low, self.u_high = system.u_low.to(DTYPE), system.u_high.to(DTYPE)
-
-    def __call__(self, x: Any) -> Any:
-        return self.system.f(x, self.pi(x).clamp(self.u_low, self.u_high), self.xi)
 
 
 def _sym_eig_bounds(M: np.ndarray, scale: float = 0.0) -> tuple[float, float]:
@@ -157,7 +144,7 @@ def _hessian_bound(cl: ClosedLoop, zbox: np.ndarray, S: np.ndarray, splits: int)
     lo_t, hi_t = torch.as_tensor(lo, dtype=DTYPE), torch.as_tensor(hi, dtype=DTYPE)
     # widen outward by one part in 1e12 so the float product S * z never shrinks the box
     pad = 1e-12 * (hi_t - lo_t).abs() + 1e-300
-    F = cl(Jet.seed(Interval(lo_t - pad, hi_t + pad), 2))
+    F = cl.f(Jet.seed(Interval(lo_t - pad, hi_t + pad), 2))
     H = F.hess  # (B, n_out, n, n) w.r.t. x
     mag = torch.maximum(H.lo.abs(), H.hi.abs()).amax(0).numpy()  # (n, n, n)
     s = np.diag(S)
@@ -169,35 +156,23 @@ def _hessian_bound(cl: ClosedLoop, zbox: np.ndarray, S: np.ndarray, splits: int)
     return float(np.sqrt((lam**2).sum()) * (1.0 + _FP_SLACK))
 
 
-def local_certificate(
-    system: System,
-    pi: nn.Module,
-    xi: Any,
-    time: str = "continuous",
-    dt: float | None = None,
-    box: tuple[torch.Tensor, torch.Tensor] | None = None,
-    settings: LMISettings = LMISettings(),
-    P_x: np.ndarray | None = None,
-) -> LocalCertificate:
+def local_certificate(cl: ClosedLoop, settings: LMISettings = LMISettings(), P_x: np.ndarray | None = None) -> LocalCertificate:
     """Prove an ellipsoid around x = 0 invariant and attractive (module docstring).
 
     ``P_x`` (x coordinates) fixes the quadratic form instead of solving the LMI for it, e.g. a
     quadratic V's own matrix: then E = {V <= c} is a certified level of V itself."""
     t0 = perf_counter()
-    dt = float(system.dt if dt is None else dt)
-    lo, hi = box if box is not None else system.box
-    lo, hi = lo.to(DTYPE).numpy(), hi.to(DTYPE).numpy()
-    n = system.n_x
+    time, dt = cl.time, cl.dt
+    lo, hi = cl.box.lo.numpy(), cl.box.hi.numpy()
+    n = cl.n_x
 
     def fail(reason: str, eig=()) -> LocalCertificate:
-        return LocalCertificate("failed", reason, time, eigenvalues=list(eig), wall_time=perf_counter() - t0)
+        return LocalCertificate(Evidence.UNDECIDED, reason, time, eigenvalues=list(eig), wall_time=perf_counter() - t0)
 
     if not (np.all(lo < 0) and np.all(hi > 0)):
         return fail("the equilibrium x = 0 is not inside the box")
-    cl = ClosedLoop(system, pi, xi)
     try:
-        J = cl(Jet.seed(Interval.point(torch.zeros(1, n, dtype=DTYPE)), 1)).grad[0]
-        f0 = cl(Interval.point(torch.zeros(1, n, dtype=DTYPE)))[0]
+        J, f0 = cl.jacobian_at_zero()
     except NotSmooth as err:
         return fail(f"closed loop not differentiable at 0 ({err})")
     A_mid, A_rad = J.mid.numpy(), (0.5 * J.width).numpy()
@@ -293,6 +268,6 @@ def local_certificate(
         else:
             hi_c = mid
     Px = Sinv @ P @ Sinv
-    return LocalCertificate("verified", "ok", time, P=0.5 * (Px + Px.T), c=good, decay=rate, eigenvalues=list(eig),
+    return LocalCertificate(Evidence.VERIFIED, "ok", time, P=0.5 * (Px + Px.T), c=good, decay=rate, eigenvalues=list(eig),
                             remainder_M=M_good, ultimate_c=ultimate(rate, q_good), offset=delta,
                             wall_time=perf_counter() - t0)

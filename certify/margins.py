@@ -20,7 +20,6 @@ D's fit error |D(x, u) - grad V . f(x, u; xi_new)| is sampled only: D is never u
 
 from __future__ import annotations
 
-import copy
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -31,7 +30,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from certify.bounds import graph
+from certify.certificate import Evidence
+from certify.closedloop import ClosedLoop, float64_copy
 from certify.intervals import DTYPE, Interval, IntervalError, as_box
 from certify.jets import Jet, NotSmooth, mean_value
 from systems import System
@@ -80,42 +80,32 @@ def mean_nodes(system: System, settings: MarginSettings = MarginSettings()) -> t
     raise ValueError(f"quadrature must be 'gauss' or 'samples', got {settings.quadrature!r}")
 
 
-def _float64(module: nn.Module) -> nn.Module:
-    m = copy.deepcopy(module).to(DTYPE)
-    m.requires_grad_(False)
-    return m
-
-
 class Terms:
     """grad V . fbar, grad V . delta_new, |grad V|, |delta_new| on points and on boxes."""
 
     QUANTITIES = ("vdot_nominal", "q_delta", "grad_norm", "delta_norm")
 
-    def __init__(self, system: System, V: nn.Module, pi: nn.Module, xi_new: Any, xis: torch.Tensor, w: torch.Tensor):
-        self.system, self.xis, self.w = system, xis, w
-        self.xi_new = torch.as_tensor(xi_new, dtype=DTYPE)
-        self.V, self.pi = graph(V), graph(pi)
-        self.V64, self.pi64 = _float64(V), _float64(pi)
-        self.u_low, self.u_high = system.u_low.to(DTYPE), system.u_high.to(DTYPE)
+    def __init__(self, cl: ClosedLoop, xis: torch.Tensor, w: torch.Tensor):
+        self.cl, self.system, self.xis, self.w = cl, cl.system, xis, w
+        self.xi_new = cl.xi_point
+        self.V, self.V64 = cl.V, cl.V64
 
     # ---- plain float64 -----------------------------------------------------------------------
     def fbar_delta(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        u = self.system.saturate(self.pi64(x))
+        u = self.cl.u64(x)
         fbar = (self.w[:, None, None] * self.system.f(x[None], u[None], self.xis[:, None, :])).sum(0)
         return fbar, self.system.f(x, u, self.xi_new) - fbar
 
     def evaluate(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        x = x.to(DTYPE).detach().requires_grad_(True)
-        with torch.enable_grad():
-            (gV,) = torch.autograd.grad(self.V64(x).sum(), x)
-        x = x.detach()
+        x = x.to(DTYPE).detach()
+        gV = self.cl.V_and_grad64(x)[1]
         fbar, delta = self.fbar_delta(x)
         return {"vdot_nominal": (gV * fbar).sum(-1), "q_delta": (gV * delta).sum(-1),
                 "grad_norm": gV.norm(dim=-1), "delta_norm": delta.norm(dim=-1)}
 
     # ---- sound enclosures over boxes X (B, n) ------------------------------------------------
     def _f_parts(self, x: Any) -> tuple[Any, Any]:
-        u = self.pi(x).clamp(self.u_low, self.u_high)
+        u = self.cl.u(x)
         fbar = None
         for xi_k, w_k in zip(self.xis, self.w):
             term = self.system.f(x, u, xi_k) * Interval.point(w_k)
@@ -263,40 +253,63 @@ def _box_upper(box_fn, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
 
 
 @dataclass
-class Margins:
-    """Proposition 2 for one task; each figure a dict (value, evidence, method, ...)."""
+class DFit:
+    """|D(x, sat(pi(x))) - Vdot(x)| over the region's samples (sampled; D is never used in a proof)."""
 
-    figures: dict[str, dict]
+    max: float
+    mean: float
+    relative_rms: float
+    n: int
+    state: list
+
+
+@dataclass
+class Margins:
+    """Proposition 2 for one task: the sups (sampled and verified), the verdict, D's fit.
+
+    ``sups`` holds ``minus_eta0`` (sup of Vdot_nominal / |x|^2, so eta0 = -it), ``c_delta``,
+    ``L_V`` and ``eps_delta``; ``n`` samples at confidence ``1 - beta``; ``method`` the enclosure.
+    """
+
+    sups: dict[str, Sup]
+    n: int
+    beta: float
+    method: str
+    verdict: Evidence
+    verdict_margin: float | None
+    coarse: float | None
+    d_fit: DFit | None
     mean_dynamics: str
     radius: float
     domain: list
     wall_time: float
-    witnesses: list = field(default_factory=list)
+
+    @property
+    def eta0(self) -> tuple[float, float]:
+        """(sampled, verified) eta0: an upper bound of the infimum from samples, a sound lower bound."""
+        s = self.sups["minus_eta0"]
+        return -s.sampled, -s.verified
+
+    @property
+    def holds(self) -> bool | None:
+        """The verdict c_delta < eta0: True, False (refuted by samples) or None."""
+        return {Evidence.VERIFIED: True, Evidence.SAMPLED: True, Evidence.FALSIFIED: False}.get(self.verdict)
 
 
-def proposition2(
-    system: System,
-    V: nn.Module,
-    pi: nn.Module,
-    xi_new: Any,
-    domain: tuple[torch.Tensor, torch.Tensor] | None = None,
-    D: nn.Module | None = None,
-    time: str = "continuous",
-    dt: float | None = None,
-    settings: MarginSettings = MarginSettings(),
-) -> Margins:
-    """eta0, c_delta, L_V, eps_delta and the verdict c_delta < eta0 (module docstring)."""
+def proposition2(cl: ClosedLoop, D: nn.Module | None = None, settings: MarginSettings = MarginSettings()) -> Margins:
+    """eta0, c_delta, L_V, eps_delta and the verdict c_delta < eta0 for the task of ``cl`` about
+    its box (module docstring); D's fit error in the loop's time setting when D is given."""
     t0 = perf_counter()
-    lo, hi = domain if domain is not None else system.box
+    system = cl.system
+    lo, hi = cl.box.lo, cl.box.hi
     dom = as_box(settings.domain_scale * lo.to(DTYPE), settings.domain_scale * hi.to(DTYPE))
     half = 0.5 * (dom.hi - dom.lo)
     r = settings.ball_fraction * float(half.min())
     xis, w, desc = mean_nodes(system, settings)
-    terms = Terms(system, V, pi, xi_new, xis, w)
+    terms = Terms(cl, xis, w)
     gen = torch.Generator().manual_seed(settings.seed)
     xs = _region_samples(dom, r, settings.n_samples, gen)
     N = int(xs.shape[0])
-    scen = math.log(1.0 / settings.beta) / N
     m = settings.method
 
     specs = {
@@ -310,64 +323,33 @@ def proposition2(
     }
     sups = {k: sup_over_region(p, b, dom, r, xs, settings) for k, (p, b) in specs.items()}
 
-    def figure(name: str, s: Sup, sign: float = 1.0) -> dict:
-        sampled = {"value": sign * s.sampled, "evidence": "sampled", "method": "max over seeded uniform states in the region" if sign > 0 else "min over seeded uniform states in the region",
-                   "n": N, "beta": settings.beta, "scenario_bound": scen, "state": s.witness}
-        finite = math.isfinite(s.verified)
-        verified = {"value": sign * s.verified if finite else None, "evidence": "verified" if finite else "undecided",
-                    "method": f"branch-and-bound over boxes covering the region, {m} enclosures, float64",
-                    "n_boxes": s.n_boxes, "kind": "upper bound of the sup" if sign > 0 else "lower bound of the inf"}
-        return {"sampled": sampled, "verified": verified}
-
-    figs = {
-        "eta0": figure("eta0", sups["minus_eta0"], -1.0),
-        "c_delta": figure("c_delta", sups["c_delta"]),
-        "L_V": figure("L_V", sups["L_V"]),
-        "eps_delta": figure("eps_delta", sups["eps_delta"]),
-    }
     eta0_s, c_s = -sups["minus_eta0"].sampled, sups["c_delta"].sampled
     eta0_v, c_v = -sups["minus_eta0"].verified, sups["c_delta"].verified
+    margin = None
     if math.isfinite(eta0_v) and math.isfinite(c_v) and c_v < eta0_v:
-        verdict = {"value": True, "evidence": "verified", "method": "verified sup c_delta < verified inf eta0",
-                   "margin": eta0_v - c_v}
+        verdict, margin = Evidence.VERIFIED, eta0_v - c_v
     elif c_s >= eta0_s:
         # sampled c_delta <= true c_delta and sampled eta0 >= true eta0: the condition is false
-        verdict = {"value": False, "evidence": "falsified", "method": "sampled c_delta >= sampled eta0 (both attained at stored states)",
-                   "states": {"eta0": sups["minus_eta0"].witness, "c_delta": sups["c_delta"].witness}}
+        verdict = Evidence.FALSIFIED
     else:
-        verdict = {"value": True, "evidence": "sampled", "method": "sampled c_delta < sampled eta0; the bounds do not separate",
-                   "n": N, "beta": settings.beta, "scenario_bound": scen}
-    figs["verdict"] = verdict
-    LV, ed = sups["L_V"].verified, sups["eps_delta"].verified
-    coarse = LV * ed / r**2
-    figs["c_delta_coarse"] = {"value": coarse if math.isfinite(coarse) else None,
-                              "evidence": "verified" if math.isfinite(coarse) else "undecided",
-                              "method": "L_V eps_delta / r^2 from the verified L_V and eps_delta"}
-    if D is not None:
-        figs["D_fit"] = d_fit(system, V, pi, D, xi_new, xs, time, dt, settings.beta)
-    return Margins(figs, desc, r, [dom.lo.tolist(), dom.hi.tolist()], perf_counter() - t0)
+        verdict = Evidence.SAMPLED
+    coarse = sups["L_V"].verified * sups["eps_delta"].verified / r**2
+    fit = d_fit(cl, D, xs) if D is not None else None
+    return Margins(sups, N, settings.beta, m, verdict, margin, coarse if math.isfinite(coarse) else None, fit, desc, r,
+                   [dom.lo.tolist(), dom.hi.tolist()], perf_counter() - t0)
 
 
-def d_fit(system: System, V: nn.Module, pi: nn.Module, D: nn.Module, xi: Any, xs: torch.Tensor,
-          time: str, dt: float | None, beta: float) -> dict:
+def d_fit(cl: ClosedLoop, D: nn.Module, xs: torch.Tensor) -> DFit:
     """|D(x, u) - Vdot(x)| on the sampled states (Vdot = grad V . f, or the Euler difference)."""
-    V64, pi64, D64 = _float64(V), _float64(pi), _float64(D)
-    xi = torch.as_tensor(xi, dtype=DTYPE)
-    dt = float(system.dt if dt is None else dt)
-    u = system.saturate(pi64(xs))
-    f = system.f(xs, u, xi)
-    if time == "continuous":
-        x = xs.detach().requires_grad_(True)
-        with torch.enable_grad():
-            (gV,) = torch.autograd.grad(V64(x).sum(), x)
-        vdot = (gV * f).sum(-1)
+    D64 = float64_copy(D)
+    u = cl.u64(xs)
+    f = cl.f64(xs)
+    if cl.time == "continuous":
+        vdot = (cl.V_and_grad64(xs)[1] * f).sum(-1)
     else:
-        vdot = (V64(xs + dt * f) - V64(xs)) / dt
+        vdot = (cl.V64(xs + cl.dt * f) - cl.V64(xs)) / cl.dt
     with torch.no_grad():
         err = (D64(xs, u) - vdot).abs()
-    N = int(xs.shape[0])
     i = int(err.argmax())
-    return {"value": float(err.max()), "mean": float(err.mean()),
-            "relative_rms": float(err.pow(2).mean().sqrt() / (vdot.pow(2).mean().sqrt() + 1e-300)),
-            "evidence": "sampled", "method": "max |D(x, sat(pi(x))) - Vdot(x)| over the region's samples (D is never used in a proof)",
-            "n": N, "beta": beta, "scenario_bound": math.log(1.0 / beta) / N, "state": xs[i].tolist()}
+    return DFit(float(err.max()), float(err.mean()), float(err.pow(2).mean().sqrt() / (vdot.pow(2).mean().sqrt() + 1e-300)),
+                int(xs.shape[0]), xs[i].tolist())

@@ -36,8 +36,8 @@ from certify.bounds import bounds as net_bounds
 from certify.bounds import graph
 from certify.decrease import Decrease
 from certify.intervals import DTYPE, Interval, as_box
+from certify.closedloop import ClosedLoop, TracedV, traced
 from certify.lmi import LMISettings, LocalCertificate, local_certificate
-from systems import System
 
 Progress = Callable[[str], None]
 
@@ -73,6 +73,8 @@ class RoASettings:
     sim_radius: float = 0.3
     beta: float = 1e-3
     seed: int = 0
+    #: the decrease proof keeps its proven boxes (for the report's margin map) up to this many states
+    record_max_dim: int = 2
 
 
 @dataclass
@@ -96,12 +98,6 @@ def clopper_pearson(k: int, n: int, beta: float) -> Fraction:
     return Fraction(k / n, lo, hi, n, beta)
 
 
-def _float64(module: nn.Module) -> nn.Module:
-    m = copy.deepcopy(module).to(DTYPE)
-    m.requires_grad_(False)
-    return m
-
-
 class Quadratic(nn.Module):
     """W(x) = x^T P x with P in float64 (the LMI ellipsoid's form, kept exact)."""
 
@@ -117,12 +113,13 @@ class Quadratic(nn.Module):
 class AboveOnFace:
     """V(x) > rho on the face x_dim = value of the box (level identically 0, g = rho - V)."""
 
-    def __init__(self, V: nn.Module, lo: torch.Tensor, hi: torch.Tensor, dim: int, value: float, rho: float):
+    def __init__(self, V: nn.Module | TracedV | ClosedLoop, lo: torch.Tensor, hi: torch.Tensor, dim: int, value: float, rho: float):
         keep = [i for i in range(lo.numel()) if i != dim]
         self.keep, self.dim, self.value, self.rho = keep, dim, float(value), float(rho)
         self.n = lo.numel()
         self.domain = as_box(lo[keep], hi[keep])
-        self.V, self.V64 = graph(V), _float64(V)
+        t = traced(V)
+        self.V, self.V64 = t.V, t.V64
 
     @property
     def n_x(self) -> int:
@@ -160,9 +157,10 @@ class AboveOnFace:
 class AboveOutside:
     """V(x) > rho0 wherever W(x) = x^T P x >= c in the box (level W, g = rho0 - V)."""
 
-    def __init__(self, V: nn.Module, P: Any, rho0: float, domain: Interval):
+    def __init__(self, V: nn.Module | TracedV | ClosedLoop, P: Any, rho0: float, domain: Interval):
         self.domain, self.rho0 = domain, float(rho0)
-        self.V, self.V64 = graph(V), _float64(V)
+        t = traced(V)
+        self.V, self.V64 = t.V, t.V64
         self.Wm = Quadratic(P)
         self.W = graph(self.Wm)
 
@@ -313,11 +311,11 @@ def quadratic_above_on_hyperplane(S: np.ndarray, d: int, b: float, rho: float) -
     return proven_positive_definite(M, float(np.linalg.norm(S)) + t)
 
 
-def inner_level(V: nn.Module, local: LocalCertificate, domain: Interval, settings: RoASettings,
+def inner_level(cl: ClosedLoop, local: LocalCertificate, domain: Interval, settings: RoASettings,
                 gen: torch.Generator) -> tuple[float | None, BaBResult | None, list]:
     """rho0 with {V <= rho0} in the box inside E, proven; halved after each failed proof.
     For a quadratic V the inclusion of ellipsoids is decided in closed form (no boxes)."""
-    S = quadratic_matrix(V)
+    S = quadratic_matrix(cl.V_module)
     if S is not None:
         t0 = perf_counter()
         rho0 = quadratic_inner_level(S, np.asarray(local.P), local.c)
@@ -326,7 +324,7 @@ def inner_level(V: nn.Module, local: LocalCertificate, domain: Interval, setting
                             proven_fraction=1.0, wall_time=perf_counter() - t0, margin=0.0, method=CLOSED_FORM, rho=math.inf,
                             rho0=local.c)
             return rho0, res, []
-    V64 = _float64(V)
+    V64 = cl.V64
     with torch.no_grad():
         vmin = float(V64(_surface_points(local.P, local.c, settings.surface_samples, gen)).min())
     rho0 = settings.rho0_fraction * vmin
@@ -334,7 +332,7 @@ def inner_level(V: nn.Module, local: LocalCertificate, domain: Interval, setting
     for _ in range(settings.rho0_tries):
         if not rho0 > 0:
             break
-        last = branch_and_bound(AboveOutside(V, local.P, rho0, domain), math.inf, local.c, settings.bab)
+        last = branch_and_bound(AboveOutside(cl, local.P, rho0, domain), math.inf, local.c, settings.bab)
         if last.status == "verified":
             return rho0, last, witnesses
         if last.counterexample is not None:
@@ -419,17 +417,18 @@ def upper_level(prop: Decrease, rho0: float, settings: RoASettings, gen: torch.G
 
 
 # ---- step 4: the certified level ----------------------------------------------------------------
-def boundary_inside(V: nn.Module, domain: Interval, rho: float, settings: BaBSettings) -> BoundaryCheck:
+def boundary_inside(V: nn.Module | TracedV | ClosedLoop, domain: Interval, rho: float, settings: BaBSettings) -> BoundaryCheck:
     """Prove V > rho on every face of the box (so {x in box : V <= rho} avoids the boundary).
     For a quadratic V in closed form: on the hyperplane x_d = b, min x^T S x = b^2 / (S^-1)_dd."""
     lo, hi = domain.lo.reshape(-1), domain.hi.reshape(-1)
     t0, n_boxes = perf_counter(), 0
-    S = quadratic_matrix(V)
+    V = traced(V)
+    S = quadratic_matrix(V.V_module)
     if S is not None:
         ok = all(quadratic_above_on_hyperplane(S, d, float(value), rho) for d, value in _faces(lo, hi))
         if ok:
             return BoundaryCheck("verified", rho, 0, perf_counter() - t0)
-    V64 = _float64(V)
+    V64 = V.V64
     undecided = False
     for d, value in _faces(lo, hi):
         prop = AboveOnFace(V, lo, hi, d, value, rho)
@@ -466,11 +465,11 @@ def quadratic_region_box(S: np.ndarray, rho: float, domain: Interval) -> Interva
     return Interval(lo.unsqueeze(0) if domain.lo.dim() > 1 else lo, hi.unsqueeze(0) if domain.hi.dim() > 1 else hi)
 
 
-def _restricted(prop: Decrease, V: nn.Module, rho: float) -> Decrease:
+def _restricted(prop: Decrease, rho: float) -> Decrease:
     """The continuous-time decrease property searched only over a proven box around {V <= rho}
     (quadratic V); the discrete-time one keeps its domain (x+ must stay in the whole box)."""
-    S = quadratic_matrix(V)
-    if S is None or getattr(prop, "time", None) != "continuous":
+    S = quadratic_matrix(prop.cl.V_module)
+    if S is None or prop.time != "continuous":
         return prop
     box = quadratic_region_box(S, rho, prop.domain)
     if box is None:
@@ -480,7 +479,7 @@ def _restricted(prop: Decrease, V: nn.Module, rho: float) -> Decrease:
     return out
 
 
-def certified_level(prop: Decrease, V: nn.Module, rho0: float, rho_upper: float, settings: RoASettings,
+def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoASettings,
                     progress: Progress = _quiet) -> tuple[float, BaBResult | None, BoundaryCheck | None, list, list]:
     """Bisection: the largest rho in [rho0, rho_upper) found with both checks verified."""
     t0 = perf_counter()
@@ -492,8 +491,8 @@ def certified_level(prop: Decrease, V: nn.Module, rho0: float, rho_upper: float,
             break
         budget = max(1.0, min(settings.bab.time_limit, settings.time_budget - (perf_counter() - t0)))
         bs = replace(settings.bab, time_limit=budget, seed=settings.bab.seed + step)
-        bnd = boundary_inside(V, prop.domain, rho, bs)
-        dec = branch_and_bound(_restricted(prop, V, rho), rho, rho0, bs) if bnd.status == "verified" else None
+        bnd = boundary_inside(prop.cl, prop.domain, rho, bs)
+        dec = branch_and_bound(_restricted(prop, rho), rho, rho0, bs, record=prop.n_x <= settings.record_max_dim) if bnd.status == "verified" else None
         ok = bnd.status == "verified" and dec is not None and dec.status == "verified"
         entry = {"rho": rho, "boundary": bnd.status, "decrease": None if dec is None else dec.status,
                  "n_boxes": bnd.n_boxes + (0 if dec is None else dec.n_boxes),
@@ -514,13 +513,13 @@ def certified_level(prop: Decrease, V: nn.Module, rho0: float, rho_upper: float,
     return lo, best_dec, best_bnd, log, witnesses
 
 
-def sampled_level(prop: Decrease, V: nn.Module, rho0: float, rho_upper: float, n: int,
+def sampled_level(prop: Decrease, rho0: float, rho_upper: float, n: int,
                   gen: torch.Generator) -> tuple[float, int]:
     """The sampled level: n states uniform in the box (for a quadratic V, uniform in the ellipsoid
     {V <= rho_upper}, kept if in the box); rho_s = rho_upper, lowered below any sampled state of {rho0 <= V <= rho_s}
     where the decrease fails. Returns (rho_s, the number of samples in {rho0 <= V <= rho_s}, where
     all hold); the scenario bound ln(1/beta)/n bounds the violating fraction of that ring."""
-    S = quadratic_matrix(V)
+    S = quadratic_matrix(prop.cl.V_module)
     lo, hi = prop.domain.lo.reshape(-1), prop.domain.hi.reshape(-1)
     if S is not None:  # uniform in the ellipsoid {x^T S x <= rho_upper}, then kept if in the box
         radius = torch.rand(n, 1, generator=gen, dtype=DTYPE) ** (1.0 / lo.numel())
@@ -537,22 +536,22 @@ def sampled_level(prop: Decrease, V: nn.Module, rho0: float, rho_upper: float, n
 
 
 # ---- step 5: volumes --------------------------------------------------------------------------------
-def volume_fraction(V: nn.Module, rho: float, domain: Interval, n: int, beta: float, gen: torch.Generator) -> Fraction:
+def volume_fraction(V: nn.Module | TracedV | ClosedLoop, rho: float, domain: Interval, n: int, beta: float, gen: torch.Generator) -> Fraction:
     """Fraction of the box with V(x) <= rho: Monte Carlo on n uniform states, Clopper-Pearson CI."""
     lo, hi = domain.lo.reshape(-1), domain.hi.reshape(-1)
     x = lo + (hi - lo) * torch.rand(n, lo.numel(), generator=gen, dtype=DTYPE)
     with torch.no_grad():
-        k = int((_float64(V)(x) <= rho).sum())
+        k = int((traced(V).V64(x) <= rho).sum())
     return clopper_pearson(k, n, beta)
 
 
-def converges(system: System, pi: nn.Module, xi: Any, x0: torch.Tensor, horizon: int | None = None,
-              radius: float = 0.3, domain: Interval | None = None) -> torch.Tensor:
+def converges(cl: ClosedLoop, x0: torch.Tensor, horizon: int | None = None, radius: float = 0.3,
+              domain: Interval | None = None) -> torch.Tensor:
     """RK4 closed loop of the true plant from each x0: stays in the box and ends (last 10% of the
     horizon) within ``radius`` of 0. Returns a bool per state."""
-    pi64 = _float64(pi)
+    system = cl.system
     horizon = system.horizon if horizon is None else horizon
-    roll = system.rollout(pi64, x0.to(DTYPE), torch.as_tensor(xi, dtype=DTYPE), horizon=horizon, method="rk4")
+    roll = system.rollout(cl.pi64, x0.to(DTYPE), cl.xi_point, horizon=horizon, method="rk4")
     xs = roll.x
     lo, hi = (system.box if domain is None else (domain.lo.reshape(-1), domain.hi.reshape(-1)))
     inside = ((xs >= lo) & (xs <= hi)).all(-1).all(0)
@@ -560,35 +559,23 @@ def converges(system: System, pi: nn.Module, xi: Any, x0: torch.Tensor, horizon:
     return inside & (tail <= radius)
 
 
-def empirical_roa(system: System, pi: nn.Module, xi: Any, domain: Interval, settings: RoASettings,
-                  gen: torch.Generator) -> Fraction:
+def empirical_roa(cl: ClosedLoop, domain: Interval, settings: RoASettings, gen: torch.Generator) -> Fraction:
     """Fraction of uniform box states whose RK4 closed loop converges (:func:`converges`)."""
     lo, hi = domain.lo.reshape(-1), domain.hi.reshape(-1)
     x0 = lo + (hi - lo) * torch.rand(settings.sim_samples, lo.numel(), generator=gen, dtype=DTYPE)
-    ok = converges(system, pi, xi, x0, settings.sim_horizon, settings.sim_radius, domain)
+    ok = converges(cl, x0, settings.sim_horizon, settings.sim_radius, domain)
     return clopper_pearson(int(ok.sum()), settings.sim_samples, settings.beta)
 
 
 # ---- the pipeline -------------------------------------------------------------------------------------
-def region_of_attraction(
-    system: System,
-    V: nn.Module,
-    pi: nn.Module,
-    xi: Any,
-    time: str = "continuous",
-    dt: float | None = None,
-    domain: tuple[torch.Tensor, torch.Tensor] | None = None,
-    settings: RoASettings = RoASettings(),
-    progress: Progress = _quiet,
-) -> RoAResult:
-    """Steps 1-5 of the module docstring."""
+def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), progress: Progress = _quiet) -> RoAResult:
+    """Steps 1-5 of the module docstring, for the closed loop ``cl`` about its box."""
     t0 = perf_counter()
     gen = torch.Generator().manual_seed(settings.seed)
-    dom = as_box(*(domain if domain is not None else system.box))
-    xi = torch.as_tensor(xi, dtype=DTYPE)
-    prop = Decrease(system, V, pi, xi, kappa=settings.kappa, time=time, dt=dt, domain=dom)
+    dom, time = cl.box, cl.time
+    prop = Decrease(cl, kappa=settings.kappa)
     progress("roa: LMI on the closed-loop linearisation")
-    local = local_certificate(system, pi, xi, time, dt, (dom.lo, dom.hi), settings.lmi)
+    local = local_certificate(cl, settings.lmi)
     res = RoAResult("undecided", "", time, None, None, None, None, local)
 
     def finish() -> RoAResult:
@@ -597,15 +584,15 @@ def region_of_attraction(
 
     if local.status != "verified":
         res.reason = f"no local certificate: {local.reason}"
-        res.empirical = empirical_roa(system, pi, xi, dom, settings, gen)
+        res.empirical = empirical_roa(cl, dom, settings, gen)
         return finish()
     progress(f"roa: ellipsoid c = {local.c:.4g}; proving rho0")
-    rho0, inner, wits = inner_level(V, local, dom, settings, gen)
-    S = quadratic_matrix(V)
+    rho0, inner, wits = inner_level(cl, local, dom, settings, gen)
+    S = quadratic_matrix(cl.V_module)
     if S is not None:
         # a quadratic V's own sublevel sets are ellipsoids: the same LMI argument with P = S
         # proves {V <= c_S} invariant and attractive directly; keep whichever level is larger
-        own = local_certificate(system, pi, xi, time, dt, (dom.lo, dom.hi), settings.lmi, P_x=S)
+        own = local_certificate(cl, settings.lmi, P_x=S)
         # (own.P is S up to the rounding of the scaling, so the inclusion is still proven)
         own_rho0 = quadratic_inner_level(S, np.asarray(own.P), own.c) if own.status == "verified" else None
         if own_rho0 is not None and own_rho0 > (rho0 or 0.0):
@@ -619,7 +606,7 @@ def region_of_attraction(
     if rho0 is None:
         res.status = "falsified" if wits else "undecided"
         res.reason = "no level rho0 with {V <= rho0} inside the LMI ellipsoid was proven"
-        res.empirical = empirical_roa(system, pi, xi, dom, settings, gen)
+        res.empirical = empirical_roa(cl, dom, settings, gen)
         return finish()
     res.rho0 = rho0
     progress(f"roa: rho0 = {rho0:.4g}; searching the upper limit (IPOPT multistart)")
@@ -630,7 +617,7 @@ def region_of_attraction(
         # rho0 alone is certified by steps 1-2 ({V <= rho0} inside E, E inside the box)
         res.rho, res.status, res.reason = rho0, "verified", "certified at rho0 only (the upper limit is at rho0)"
     else:
-        rho, dec, bnd, log, wits = certified_level(prop, V, rho0, rho_upper, settings, progress)
+        rho, dec, bnd, log, wits = certified_level(prop, rho0, rho_upper, settings, progress)
         res.bisection, res.decrease, res.boundary = log, dec, bnd
         res.witnesses += wits
         for w in wits:  # a failure found by the verifier below the IPOPT one lowers the upper limit
@@ -638,8 +625,8 @@ def region_of_attraction(
                 res.rho_upper, res.upper_witness = w.V, w
         res.rho, res.status = rho, "verified"
         res.reason = "ok" if dec is not None else "certified at rho0 only (no larger level was proven)"
-    res.rho_sampled, res.sampled_n = sampled_level(prop, V, rho0, res.rho_upper, settings.volume_samples, gen)
+    res.rho_sampled, res.sampled_n = sampled_level(prop, rho0, res.rho_upper, settings.volume_samples, gen)
     progress(f"roa: certified rho = {res.rho:.6g} (sampled level {res.rho_sampled:.6g}); volumes (Monte Carlo, RK4 simulation)")
-    res.volume = volume_fraction(V, res.rho, dom, settings.volume_samples, settings.beta, gen)
-    res.empirical = empirical_roa(system, pi, xi, dom, settings, gen)
+    res.volume = volume_fraction(cl, res.rho, dom, settings.volume_samples, settings.beta, gen)
+    res.empirical = empirical_roa(cl, dom, settings, gen)
     return finish()

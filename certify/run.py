@@ -21,7 +21,8 @@ import torch
 
 import systems
 from adaptcert.plumbing import UsageError, check_output, make_parser, parse_assignments, run_main
-from certify.api import CertifySettings, certify
+from certify.api import CertifySettings, certify_loop, closed_loop
+from certify.certificate import Name
 from certify.bab import BaBSettings
 from certify.graph import UnsupportedOperation
 from certify.margins import MarginSettings
@@ -113,21 +114,17 @@ def _run(args: argparse.Namespace) -> int:
     ident = {"path": str(args.ckpt), "sha256": ckpt.meta.get("sha256"), "method": ckpt.meta.get("method"),
              "seed": ckpt.meta.get("seed"), "code_version": ckpt.meta.get("code_version"),
              "xi": None if ckpt.xi is None else ckpt.xi.tolist()}
-    cert = certify(ckpt.V, ckpt.pi, sysm, xi, time=args.time, dt=args.dt, D=ckpt.D, settings=settings,
-                   checkpoint=ident, progress=progress)
+    cl = closed_loop(ckpt.V, ckpt.pi, sysm, xi, time=args.time, dt=args.dt)
+    cert = certify_loop(cl, D=ckpt.D, settings=settings, checkpoint=ident, progress=progress)
     cert.save(out)
-    rho = cert.figures["roa.rho"]
-    vol = cert.figures["roa.volume_fraction"]
-    print(f"wrote {out}: rho = {rho['value']} ({rho['evidence']}), certified volume fraction {vol['value']:.4g} "
-          f"({vol['evidence']}), {cert.identity['wall_time']:.1f} s")
+    rho, vol = cert.figure(Name.RHO), cert.figure(Name.VOLUME)
+    print(f"wrote {out}: rho = {rho.value} ({rho.evidence}), certified volume fraction {vol.value:.4g} "
+          f"({vol.evidence}), {cert.identity['wall_time']:.1f} s")
     if html is not None:
-        import json
-
-        from reports.certificate import Model, write_report
+        from reports.certificate import write_report  # a CLI may render; certify's library code never does
 
         progress("writing the HTML report")
-        model = Model(V=ckpt.V, pi=ckpt.pi, system=sysm, xi=xi)
-        write_report(json.loads(cert.to_json()), html, model)
+        write_report(cert, html, cl)
         print(f"wrote {html}: open {html.resolve().as_uri()} in a browser")
     return 0
 

@@ -18,12 +18,13 @@ from __future__ import annotations
 import argparse
 import pathlib
 import sys
-from dataclasses import dataclass
-from typing import Any
 
 import torch
 
 from adaptcert.plumbing import UsageError, check_output
+from certify.certificate import KIND, Certificate, Evidence, Figure, Name, load_certificate
+from certify.closedloop import ClosedLoop
+from certify.roa import converges
 from reports.html import esc, evidence, figure_png, num, page, pyplot, run_cli, table, write
 
 #: state pairs drawn as slices (others held at 0), per system; unknown systems get (0, 1)
@@ -33,39 +34,24 @@ GRID = 161
 SIM_GRID = 21
 
 
-@dataclass
-class Model:
-    """What the pictures need: the certified closed loop (V and pi kept as float64 copies)."""
-
-    V: torch.nn.Module
-    pi: torch.nn.Module
-    system: Any
-    xi: torch.Tensor
-
-    def __post_init__(self) -> None:
-        self.V, self.pi = _float(self.V), _float(self.pi)
-        self.xi = torch.as_tensor(self.xi, dtype=torch.float64)
+def _f(cert: Certificate, name: str) -> Figure | None:
+    return cert.figure(name)
 
 
-def _f(doc: dict, name: str) -> dict | None:
-    return doc["figures"].get(name)
-
-
-def _value(doc: dict, name: str):
-    f = _f(doc, name)
-    return None if f is None else f.get("value")
+def _value(cert: Certificate, name: str):
+    return cert.value(name)
 
 
 # ----------------------------------------------------------------------------- sections
 
 
-def verdict_block(doc: dict) -> str:
-    rho, vol = _f(doc, "roa.rho"), _f(doc, "roa.volume_fraction")
-    verdict = _f(doc, "margins.verdict")
+def verdict_block(cert: Certificate) -> str:
+    rho, vol = _f(cert, "roa.rho"), _f(cert, "roa.volume_fraction")
+    verdict = _f(cert, "margins.verdict")
     lines = []
     good = rho is not None and rho.get("evidence") == "verified" and (rho.get("value") or 0) > 0
     if good:
-        ult = _value(doc, "lmi.ultimate_c") or 0.0
+        ult = _value(cert, "lmi.ultimate_c") or 0.0
         goal = ("converges to the equilibrium" if ult == 0 else
                 f"ends within {{x<sup>T</sup>P x ≤ {num(ult, 'lmi.ultimate_c', 3)}}} of the equilibrium (f(0) is enclosed, not exactly 0)")
         lines.append(f"Region of attraction <b>proven</b>: every state of the box with V(x) ≤ ρ = {num(rho['value'], 'roa.rho', 6)} "
@@ -76,12 +62,12 @@ def verdict_block(doc: dict) -> str:
                          f"({100 * (1 - vol.get('beta', 0.001)):.1f}% interval {num(ci[0])}–{num(ci[1])}, n = {vol.get('n')}) {evidence(vol['evidence'])}.")
     elif rho is not None:
         lines.append(f"No region of attraction was proven (ρ: {num(rho.get('value'), 'roa.rho')} {evidence(rho.get('evidence'))}).")
-    samp = _f(doc, "roa.rho_sampled")
+    samp = _f(cert, "roa.rho_sampled")
     if samp is not None and samp.get("value") is not None and (not good or samp["value"] > rho["value"] * 1.0001):
         lines.append(f"Sampled level ρ = {num(samp['value'], 'roa.rho_sampled', 6)}: V decreased at all n = {samp.get('n')} uniform "
                      f"samples of its ring (violating fraction ≤ {num(samp.get('scenario_bound'), digits=3)} at confidence "
                      f"{1 - samp.get('beta', 0.001):.3g}) {evidence('sampled')}; not a proof.")
-    lmi = _f(doc, "lmi.ellipsoid_c")
+    lmi = _f(cert, "lmi.ellipsoid_c")
     if lmi is not None:
         lines.append(f"Local certificate (LMI ellipsoid, c = {num(lmi['value'], 'lmi.ellipsoid_c')}) {evidence(lmi['evidence'])}.")
     if verdict is not None:
@@ -91,9 +77,9 @@ def verdict_block(doc: dict) -> str:
     return f'<div class="verdict {klass}">' + "<br>".join(lines) + "</div>"
 
 
-def figures_table(doc: dict) -> str:
+def figures_table(cert: Certificate) -> str:
     rows = []
-    for name, f in doc["figures"].items():
+    for name, f in cert.figures.items():
         extra = []
         if f.get("n") is not None:
             extra.append(f"n = {f['n']}")
@@ -116,8 +102,8 @@ def _vec(x) -> str:
     return "(" + ", ".join(f"{float(v):.4g}" for v in x) + ")"
 
 
-def identity_block(doc: dict) -> str:
-    ident = doc["identity"]
+def identity_block(cert: Certificate) -> str:
+    ident = cert.identity
     ck = ident.get("checkpoint") or {}
     xi = ident.get("xi") or {}
     rows = [["system", esc(ident.get("system"))],
@@ -130,7 +116,7 @@ def identity_block(doc: dict) -> str:
             ["code version", f"<code>{esc(ident.get('code_version'))}</code>"],
             ["created", esc(ident.get("created"))],
             ["wall time", num(ident.get("wall_time"), "identity.wall_time", 3) + " s"],
-            ["schema", esc(f"{doc.get('kind')} v{doc.get('schema_version')}")]]
+            ["schema", esc(f"{KIND} v{cert.schema_version}")]]
     import json
 
     settings = esc(json.dumps(ident.get("settings"), indent=1))
@@ -144,8 +130,8 @@ def _box_text(box) -> str:
     return " × ".join(f"[{a:.4g}, {b:.4g}]" for a, b in zip(lo, hi))
 
 
-def counterexamples_block(doc: dict, names: list[str] | None) -> str:
-    cx = doc.get("counterexamples") or []
+def counterexamples_block(cert: Certificate, names: list[str] | None) -> str:
+    cx = cert.counterexamples
     if not cx:
         return "<p>None: no claim of this certificate was refuted.</p>"
     rows = []
@@ -158,9 +144,9 @@ def counterexamples_block(doc: dict, names: list[str] | None) -> str:
             "it marks where a larger level would fail).</p>" + table(["role", "claim", head, "V(x)", "g(x)"], rows))
 
 
-def margins_figure(doc: dict, plt) -> str:
+def margins_figure(cert: Certificate, plt) -> str:
     names = [("eta0", "η₀ (inf of −V̇ on the ring)"), ("c_delta", "c_δ")]
-    vals = {n: {lvl: _value(doc, f"margins.{n}.{lvl}") for lvl in ("sampled", "verified")} for n, _ in names}
+    vals = {n: {lvl: _value(cert, f"margins.{n}.{lvl}") for lvl in ("sampled", "verified")} for n, _ in names}
     if all(v is None for d in vals.values() for v in d.values()):
         return "<p>Proposition 2 was not computed for this certificate.</p>"
     fig, ax = plt.subplots(figsize=(6.0, 2.6))
@@ -184,10 +170,10 @@ def margins_figure(doc: dict, plt) -> str:
     extra = []
     for n in ("L_V", "eps_delta"):
         for lvl in ("sampled", "verified"):
-            v = _value(doc, f"margins.{n}.{lvl}")
+            v = _value(cert, f"margins.{n}.{lvl}")
             if v is not None:
                 extra.append(f"{n} ({lvl}) = {num(v, f'margins.{n}.{lvl}')}")
-    fit = _f(doc, "margins.D_fit")
+    fit = _f(cert, "margins.D_fit")
     if fit:
         extra.append(f"D's fit error max |D − V̇| = {num(fit['value'], 'margins.D_fit')} (mean {num(fit.get('mean'))}, sampled)")
     return figure_png(fig, cap, "margins") + ("<p>" + "; ".join(extra) + ".</p>" if extra else "")
@@ -196,7 +182,7 @@ def margins_figure(doc: dict, plt) -> str:
 # ----------------------------------------------------------------------------- model pictures
 
 
-def _slice_states(model: Model, i: int, j: int, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _slice_states(model: ClosedLoop, i: int, j: int, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     lo, hi = (b.to(torch.float64) for b in model.system.box)
     a = torch.linspace(float(lo[i]), float(hi[i]), n, dtype=torch.float64)
     b = torch.linspace(float(lo[j]), float(hi[j]), n, dtype=torch.float64)
@@ -206,15 +192,13 @@ def _slice_states(model: Model, i: int, j: int, n: int) -> tuple[torch.Tensor, t
     return A, B, X
 
 
-def _V(model: Model, X: torch.Tensor) -> torch.Tensor:
+def _V(model: ClosedLoop, X: torch.Tensor) -> torch.Tensor:
     with torch.no_grad():
-        return model.V(X).reshape(-1)
+        return model.V64(X).reshape(-1)
 
 
-def roa_figures(doc: dict, model: Model, plt) -> str:
-    from certify.roa import converges
-
-    rho, rho_up = _value(doc, "roa.rho"), _value(doc, "roa.rho_upper")
+def roa_figures(cert: Certificate, model: ClosedLoop, plt) -> str:
+    rho, rho_up = _value(cert, "roa.rho"), _value(cert, "roa.rho_upper")
     sysm = model.system
     names = list(sysm.state_names)
     out = []
@@ -226,7 +210,7 @@ def roa_figures(doc: dict, model: Model, plt) -> str:
         fig.colorbar(pc, ax=ax, label="log10 V(x)")
         # empirical RoA on a coarse grid of the slice
         As, Bs, Xs = _slice_states(model, i, j, SIM_GRID)
-        ok = converges(sysm, model.pi, model.xi, Xs)
+        ok = converges(model, Xs)
         ax.scatter(Xs[ok, i], Xs[ok, j], s=9, c="#2f855a", marker="o", label="simulated: converges")
         ax.scatter(Xs[~ok, i], Xs[~ok, j], s=9, c="#c53030", marker="x", label="simulated: does not")
         if rho_up:
@@ -238,7 +222,7 @@ def roa_figures(doc: dict, model: Model, plt) -> str:
             # trajectories from states on (or just inside) the certified level in the slice
             starts = _on_level(model, X, Vg.reshape(-1), rho, 8)
             if starts is not None:
-                roll = sysm.rollout(model.pi, starts, model.xi, horizon=sysm.horizon, method="rk4")
+                roll = sysm.rollout(model.pi64, starts, model.xi_point, horizon=sysm.horizon, method="rk4")
                 for k in range(starts.shape[0]):
                     ax.plot(roll.x[:, k, i].numpy(), roll.x[:, k, j].numpy(), color="#553c9a", lw=0.9, alpha=0.8)
                 ax.plot([], [], color="#553c9a", label="trajectories from the certified level")
@@ -255,15 +239,7 @@ def roa_figures(doc: dict, model: Model, plt) -> str:
     return "<div class='grid'>" + "".join(out) + "</div>"
 
 
-def _float(m: torch.nn.Module) -> torch.nn.Module:
-    import copy
-
-    m = copy.deepcopy(m).to(torch.float64)
-    m.requires_grad_(False)
-    return m
-
-
-def _on_level(model: Model, X: torch.Tensor, Vx: torch.Tensor, rho: float, k: int) -> torch.Tensor | None:
+def _on_level(model: ClosedLoop, X: torch.Tensor, Vx: torch.Tensor, rho: float, k: int) -> torch.Tensor | None:
     """k grid states just inside the certified level (0.9 rho < V <= rho), spread by angle."""
     ring = (Vx <= rho) & (Vx > 0.9 * rho)
     if not bool(ring.any()):
@@ -276,78 +252,71 @@ def _on_level(model: Model, X: torch.Tensor, Vx: torch.Tensor, rho: float, k: in
     return P[idx]
 
 
-def margin_map(doc: dict, model: Model, plt) -> str:
-    """2-state plants: sup g per proven box of the decrease proof at the certified level."""
-    from certify.bab import BaBSettings, branch_and_bound
-    from certify.decrease import Decrease
-
-    ident = doc["identity"]
-    rho, rho0 = _value(doc, "roa.rho"), _value(doc, "roa.rho0")
-    if model.system.n_x != 2 or not rho or _f(doc, "roa.rho").get("evidence") != "verified":
+def margin_map(cert: Certificate, state_names: list[str] | None, plt) -> str:
+    """2-state plants: the proven boxes the certificate's decrease proof recorded, coloured by
+    their sound margin -sup g (details.roa.decrease_boxes; nothing is recomputed here)."""
+    rec = ((cert.details or {}).get("roa") or {}).get("decrease_boxes")
+    if not rec or not rec.get("g") or cert.evidence(Name.RHO) != Evidence.VERIFIED:
         return ""
-    box = [torch.tensor(b, dtype=torch.float64) for b in ident["box"]]
-    st = ident.get("settings", {}).get("roa", {})
-    prop = Decrease(model.system, model.V, model.pi, model.xi, kappa=st.get("kappa", 0.0), time=ident.get("time", "continuous"),
-                    domain=box)
-    res = branch_and_bound(prop, rho, rho0 or 0.0, BaBSettings(time_limit=60.0, seed=0), record=True)
-    if res.status != "verified" or res.proven is None:
-        return (f"<p>The decrease proof, rerun for this map, ended {esc(res.status)} (the certificate's own run was verified: "
-                "a time limit on this machine can do this).</p>")
+    lo, hi, g = (torch.tensor(rec[k], dtype=torch.float64) for k in ("lo", "hi", "g"))
+    if lo.dim() != 2 or lo.shape[1] != 2:
+        return ""
+    import matplotlib.colors as mcolors
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Rectangle
 
-    lo, hi, g = res.proven.lo.numpy(), res.proven.hi.numpy(), res.proven_g.numpy()
+    box = cert.identity["box"]
     fig, ax = plt.subplots(figsize=(6.4, 4.6))
-    rects = [Rectangle((a[0], a[1]), b[0] - a[0], b[1] - a[1]) for a, b in zip(lo, hi)]
-    gmin = float(g.min())
+    rects = [Rectangle((float(a[0]), float(a[1])), float(b[0] - a[0]), float(b[1] - a[1])) for a, b in zip(lo, hi)]
     coll = PatchCollection(rects, cmap="viridis", edgecolor="white", linewidths=0.15)
-    coll.set_array(-g)
-    import matplotlib.colors as mcolors
-
-    coll.set_norm(mcolors.LogNorm(vmin=max(1e-6, float((-g).min())), vmax=max(1e-5, -gmin)))
+    coll.set_array((-g).numpy())
+    coll.set_norm(mcolors.LogNorm(vmin=max(1e-6, float((-g).min())), vmax=max(1e-5, float((-g).max()))))
     ax.add_collection(coll)
-    fig.colorbar(coll, ax=ax, label="proven margin  −sup V̇ over the box")
-    names = list(model.system.state_names)
+    fig.colorbar(coll, ax=ax, label="proven margin  −sup g over the box")
+    names = state_names or ["x1", "x2"]
     ax.set_xlim(float(box[0][0]), float(box[1][0]))
     ax.set_ylim(float(box[0][1]), float(box[1][1]))
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
-    return figure_png(fig, f"The {res.n_boxes} branch-and-bound boxes of the decrease proof on {{ρ₀ ≤ V ≤ ρ}}: "
-                           f"{len(g)} boxes met the region and were proven, coloured by their sound margin −sup g; white space is "
-                           "outside the region (discarded by V's bounds). Recomputed for this picture with the same property.",
+    return figure_png(fig, f"The {rec.get('n_boxes', len(g))} branch-and-bound boxes of the certificate's decrease proof on "
+                           f"{{ρ₀ ≤ V ≤ ρ}}: {len(g)} boxes met the region and were proven, coloured by their sound margin "
+                           "−sup g; white space is outside the region (discarded by V's bounds). As recorded by the proof.",
                       "bab-margin-map")
 
 
 # ----------------------------------------------------------------------------- page
 
 
-def render(doc: dict, model: Model | None = None, note: str | None = None) -> str:
+def render(cert: Certificate, model: ClosedLoop | None = None, note: str | None = None) -> str:
     plt = pyplot()
-    ident = doc["identity"]
+    ident = cert.identity
     xi = ident.get("xi") or {}
     xi_text = ", ".join(f"{k} = {v:g}" for k, v in xi.items()) if isinstance(xi, dict) else str(xi)
-    body = [f"<h1>Certificate: {esc(ident.get('system'))} ({esc(xi_text)})</h1>", verdict_block(doc)]
+    body = [f"<h1>Certificate: {esc(ident.get('system'))} ({esc(xi_text)})</h1>", verdict_block(cert)]
+    names = list(model.system.state_names) if model is not None else None
+    body.append("<h2>Region of attraction</h2>")
     if model is not None:
-        body += ["<h2>Region of attraction</h2>", roa_figures(doc, model, plt), margin_map(doc, model, plt)]
+        body.append(roa_figures(cert, model, plt))
     else:
         body.append(f"<p class='small'>{esc(note or 'No checkpoint: the level-set pictures need the checkpoint (--ckpt).')}</p>")
-    body += ["<h2>Proposition 2 margins</h2>", margins_figure(doc, plt),
-             "<h2>Every figure</h2>", figures_table(doc),
-             "<h2>Counterexamples</h2>", counterexamples_block(doc, list(model.system.state_names) if model else None),
-             "<h2>Identity</h2>", identity_block(doc),
+    body.append(margin_map(cert, names, plt))
+    body += ["<h2>Proposition 2 margins</h2>", margins_figure(cert, plt),
+             "<h2>Every figure</h2>", figures_table(cert),
+             "<h2>Counterexamples</h2>", counterexamples_block(cert, names),
+             "<h2>Identity</h2>", identity_block(cert),
              "<p class='small'>Evidence levels: <b>verified</b> = a sound computation over the whole region; <b>sampled</b> = "
              "seen on the stated number of samples (with its scenario bound); <b>falsified</b> = refuted by a stored state; "
              "<b>undecided</b> = neither proven nor refuted within the budget.</p>"]
     return page(f"adaptcert certificate: {ident.get('system')}", "\n".join(body))
 
 
-def model_from_checkpoint(doc: dict, path: str | None, base: str | pathlib.Path | None = None) -> tuple[Model | None, str | None]:
-    """The Model for the pictures: from ``path`` (must match the certificate's hash), else from the
+def model_from_checkpoint(cert: Certificate, path: str | None, base: str | pathlib.Path | None = None) -> tuple[ClosedLoop | None, str | None]:
+    """The certified closed loop for the pictures: from ``path`` (must match the certificate's hash), else from the
     recorded path (as given, or relative to ``base``, the certificate's folder) when it still exists
     with the same hash; else (None, why)."""
-    from train.checkpoint import load
+    from train.checkpoint import load  # this module's CLI reads checkpoints; its rendering never does
 
-    ident = doc["identity"]
+    ident = cert.identity
     ck = ident.get("checkpoint") or {}
     want = ck.get("sha256")
     given = path is not None
@@ -365,16 +334,19 @@ def model_from_checkpoint(doc: dict, path: str | None, base: str | pathlib.Path 
         return None, f"The file at the recorded checkpoint path {path} has changed since certification; pictures left out."
     xi = ident.get("xi")
     xi_t = torch.tensor([float(xi[n]) for n in ckpt.system.params.names], dtype=torch.float64) if isinstance(xi, dict) else ckpt.xi
-    return Model(V=ckpt.V, pi=ckpt.pi, system=ckpt.system, xi=xi_t), None
+    return ClosedLoop(ckpt.system, ckpt.V, ckpt.pi, xi_t, ident.get("time", "continuous"), ident.get("dt"),
+                      _box(ident.get("box")), _box(ident.get("u_bounds"))), None
 
 
-def write_report(doc: dict, out: str | pathlib.Path, model: Model | None = None, note: str | None = None) -> pathlib.Path:
-    return write(out, render(doc, model, note))
+def _box(b) -> tuple[torch.Tensor, torch.Tensor] | None:
+    return None if not b else (torch.tensor(b[0], dtype=torch.float64), torch.tensor(b[1], dtype=torch.float64))
+
+
+def write_report(cert: Certificate, out: str | pathlib.Path, model: ClosedLoop | None = None, note: str | None = None) -> pathlib.Path:
+    return write(out, render(cert, model, note))
 
 
 def main(argv: list[str] | None = None) -> int:
-    from certify.certificate import load_certificate
-
     p = argparse.ArgumentParser(prog="python -m reports.certificate", description=__doc__.split("\n")[0].split(": ", 1)[1],
                                 epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("certificate", help="certificate JSON (certify.run output)")
@@ -385,8 +357,8 @@ def main(argv: list[str] | None = None) -> int:
     def body() -> pathlib.Path:
         out = check_output(args.out)
         cert = load_certificate(args.certificate)
-        model, note = model_from_checkpoint(cert.document, args.ckpt, pathlib.Path(args.certificate).parent)
-        return write_report(cert.document, out, model, note)
+        model, note = model_from_checkpoint(cert, args.ckpt, pathlib.Path(args.certificate).parent)
+        return write_report(cert, out, model, note)
 
     return run_cli(body, args.out)
 

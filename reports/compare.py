@@ -21,6 +21,7 @@ import sys
 import torch
 
 from adaptcert.plumbing import UsageError, check_output
+from certify.certificate import Certificate, Figure, as_certificate, load_certificate
 from reports.certificate import model_from_checkpoint
 from train.checkpoint import CheckpointError
 from reports.html import esc, evidence, figure_png, num, page, pyplot, run_cli, table, write
@@ -28,13 +29,15 @@ from reports.html import esc, evidence, figure_png, num, page, pyplot, run_cli, 
 HEADLINE = ("roa.rho", "roa.rho_upper", "roa.volume_fraction", "roa.empirical_fraction", "lmi.ellipsoid_c", "margins.verdict")
 
 
-def _fig(doc: dict, name: str) -> dict:
-    return doc["figures"].get(name) or {}
+def _fig(cert: Certificate, name: str) -> Figure | dict:
+    return cert.figure(name) or {}
 
 
-def render(docs: list[dict], labels: list[str], bases: list | None = None) -> str:
+def render(docs: list[Certificate | dict], labels: list[str], bases: list | None = None) -> str:
+    """The comparison page of certificates (typed, or their JSON documents)."""
+    docs = [as_certificate(d) for d in docs]
     plt = pyplot()
-    systems_ = {d["identity"]["system"] for d in docs}
+    systems_ = {d.identity["system"] for d in docs}
     rows = []
     for lab, d in zip(labels, docs):
         cells = [esc(lab)]
@@ -43,7 +46,7 @@ def render(docs: list[dict], labels: list[str], bases: list | None = None) -> st
             cells.append((num(f.get("value"), f"{lab}:{name}") + " " + evidence(f.get("evidence"))) if f else "–")
         rho, up = _fig(d, "roa.rho").get("value"), _fig(d, "roa.rho_upper").get("value")
         cells.append(num(rho / up if rho and up else None, digits=3))
-        cells.append(num(d["identity"].get("wall_time"), digits=3))
+        cells.append(num(d.identity.get("wall_time"), digits=3))
         rows.append(cells)
     body = [f"<h1>Certificates compared ({esc(', '.join(sorted(systems_)))})</h1>",
             table(["certificate", "certified ρ", "upper ρ", "certified volume fraction", "empirical RoA fraction", "LMI c",
@@ -73,7 +76,9 @@ def render(docs: list[dict], labels: list[str], bases: list | None = None) -> st
     return page("adaptcert: certificates compared", "\n".join(body))
 
 
-def level_overlay(docs: list[dict], labels: list[str], plt, bases: list | None = None) -> str:
+def level_overlay(docs: list[Certificate | dict], labels: list[str], plt, bases: list | None = None) -> str:
+    """Certified level sets {V <= rho} of 2-state certificates over one box (needs their checkpoints)."""
+    docs = [as_certificate(d) for d in docs]
     models = []
     for lab, d, base in zip(labels, docs, bases or [None] * len(docs)):
         try:
@@ -96,7 +101,7 @@ def level_overlay(docs: list[dict], labels: list[str], plt, bases: list | None =
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for k, (lab, model, rho) in enumerate(models):
         with torch.no_grad():
-            Vg = model.V(X).reshape(n, n)
+            Vg = model.V64(X).reshape(n, n)
         ax.contour(A.numpy(), B.numpy(), Vg.numpy(), levels=[rho], colors=[colors[k % len(colors)]], linewidths=1.8)
         ax.plot([], [], color=colors[k % len(colors)], label=lab)
     names = list(sysm.state_names)
@@ -110,8 +115,6 @@ def level_overlay(docs: list[dict], labels: list[str], plt, bases: list | None =
 
 
 def main(argv: list[str] | None = None) -> int:
-    from certify.certificate import load_certificate
-
     p = argparse.ArgumentParser(prog="python -m reports.compare", description=__doc__.split("\n")[0].split(": ", 1)[1],
                                 epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("certificates", nargs="+", help="certificate JSON files, in the order to show them")
@@ -121,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def body() -> pathlib.Path:
         out = check_output(args.out)
-        docs = [load_certificate(c).document for c in args.certificates]
+        docs = [load_certificate(c) for c in args.certificates]
         if args.labels and len(args.labels) != len(docs):
             raise UsageError(f"{len(args.labels)} labels for {len(docs)} certificates")
         labels = args.labels or [_label(d, i) for i, d in enumerate(docs)]
@@ -130,8 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     return run_cli(body, args.out)
 
 
-def _label(doc: dict, i: int) -> str:
-    ck = doc["identity"].get("checkpoint") or {}
+def _label(cert: Certificate, i: int) -> str:
+    ck = cert.identity.get("checkpoint") or {}
     return f"{i + 1}: {ck.get('method') or 'certificate'}"
 
 

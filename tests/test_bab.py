@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 import systems
+from certify.closedloop import ClosedLoop
 from certify import BaBSettings, Decrease, Positivity, branch_and_bound, verify_decrease
 
 D64 = torch.float64
@@ -75,18 +76,18 @@ def test_lqr_level_set_is_verified(lqr, time):
     s, xi, K, P = lqr
     rho, rho0 = 5.0, 0.05
     V, pi = Quadratic(P), Linear(K)
-    r = verify_decrease(s, V, pi, xi, rho, rho0, time=time, domain=ellipse_box(P, rho), settings=SETTINGS)
+    r = verify_decrease(ClosedLoop(s, V, pi, xi, time=time), rho, rho0, domain=ellipse_box(P, rho), settings=SETTINGS)
     assert r.status == "verified", r
     assert r.counterexample is None and r.undecided_fraction == 0.0 and r.n_boxes > 1
     assert r.margin == SETTINGS.margin and r.wall_time > 0
-    _dense_check(Decrease(s, V, pi, xi, time=time, domain=ellipse_box(P, rho)), rho, rho0)
+    _dense_check(Decrease(ClosedLoop(s, V, pi, xi, time=time), domain=ellipse_box(P, rho)), rho, rho0)
 
 
 def test_verified_region_converges_in_simulation(lqr):
     s, xi, K, P = lqr
     rho = 5.0
     V, pi = Quadratic(P), Linear(K)
-    r = verify_decrease(s, V, pi, xi, rho, 0.05, domain=ellipse_box(P, rho), settings=SETTINGS)
+    r = verify_decrease(ClosedLoop(s, V, pi, xi), rho, 0.05, domain=ellipse_box(P, rho), settings=SETTINGS)
     assert r.status == "verified"
     g = torch.Generator().manual_seed(1)
     lo, hi = ellipse_box(P, rho)
@@ -112,7 +113,7 @@ def test_unstable_closed_loop_is_falsified(lqr, K_bad):
     s, xi, K, P = lqr
     K_bad = -K if K_bad == "wrong_sign" else np.array(K_bad)
     rho = 5.0
-    r = verify_decrease(s, Quadratic(P), Linear(K_bad), xi, rho, 0.05, domain=ellipse_box(P, rho), settings=SETTINGS)
+    r = verify_decrease(ClosedLoop(s, Quadratic(P), Linear(K_bad), xi), rho, 0.05, domain=ellipse_box(P, rho), settings=SETTINGS)
     assert r.status == "falsified"
     x = r.counterexample
     v = float(x @ torch.as_tensor(P, dtype=D64) @ x)
@@ -125,7 +126,7 @@ def test_too_large_level_is_falsified(lqr):
     """Beyond the torque limit the quadratic V stops decreasing: the claim at rho = 200 is false."""
     s, xi, K, P = lqr
     rho = 200.0
-    r = verify_decrease(s, Quadratic(P), Linear(K), xi, rho, 1.0, domain=ellipse_box(P, rho), settings=SETTINGS)
+    r = verify_decrease(ClosedLoop(s, Quadratic(P), Linear(K), xi), rho, 1.0, domain=ellipse_box(P, rho), settings=SETTINGS)
     assert r.status == "falsified"
     assert _witness_vdot(s, xi, K, P, r.counterexample) > 0
 
@@ -134,7 +135,7 @@ def test_discrete_witness_fails_euler_decrease(lqr):
     s, xi, K, P = lqr
     K_bad = np.array([[5.0, 1.0]])
     rho = 5.0
-    prop = Decrease(s, Quadratic(P), Linear(K_bad), xi, time="discrete", domain=ellipse_box(P, rho))
+    prop = Decrease(ClosedLoop(s, Quadratic(P), Linear(K_bad), xi, time="discrete"), domain=ellipse_box(P, rho))
     r = branch_and_bound(prop, rho, 0.05, SETTINGS)
     assert r.status == "falsified"
     x = r.counterexample.reshape(1, 2)
@@ -155,7 +156,7 @@ def test_indefinite_V_is_falsified(lqr):
     assert float(x @ torch.as_tensor(P_bad, dtype=D64) @ x) < 0 and float(x.abs().max()) >= 0.1
     ok = branch_and_bound(Positivity(Quadratic(P), dom), rho=np.inf, rho0=0.1, settings=SETTINGS)
     assert ok.status == "verified"
-    r = verify_decrease(s, Quadratic(P_bad), Linear(K), xi, 0.5, 0.01, domain=dom, settings=SETTINGS)
+    r = verify_decrease(ClosedLoop(s, Quadratic(P_bad), Linear(K), xi), 0.5, 0.01, domain=dom, settings=SETTINGS)
     assert r.status == "falsified"
 
 
@@ -165,7 +166,7 @@ def test_mean_value_needs_fewer_boxes_than_intervals(lqr):
     n = {}
     for method in ("interval", "mean_value"):
         r = verify_decrease(
-            s, Quadratic(P), Linear(K), xi, rho, 0.01 * rho, domain=ellipse_box(P, rho),
+            ClosedLoop(s, Quadratic(P), Linear(K), xi), rho, 0.01 * rho, domain=ellipse_box(P, rho),
             settings=BaBSettings(method=method, time_limit=math.inf, max_boxes=200_000),
         )
         assert r.status == "verified"
@@ -177,7 +178,7 @@ def test_budget_exhausted_is_undecided(lqr):
     s, xi, K, P = lqr
     rho = 5.0
     r = verify_decrease(
-        s, Quadratic(P), Linear(K), xi, rho, 0.05, domain=ellipse_box(P, rho),
+        ClosedLoop(s, Quadratic(P), Linear(K), xi), rho, 0.05, domain=ellipse_box(P, rho),
         settings=BaBSettings(method="interval", max_boxes=64, batch_size=32),
     )
     assert r.status == "undecided" and r.counterexample is None
@@ -194,5 +195,5 @@ def test_kappa_rate_is_part_of_the_claim(lqr):
     eig = np.linalg.eigvalsh(np.eye(2) + K.T @ K)
     rate = float(eig.min() / np.linalg.eigvalsh(P).max())  # Vdot <= -rate V for the linearisation
     V, pi = Quadratic(P), Linear(K)
-    assert verify_decrease(s, V, pi, xi, rho, 0.01, kappa=0.5 * rate, domain=dom, settings=SETTINGS).status == "verified"
-    assert verify_decrease(s, V, pi, xi, rho, 0.01, kappa=20.0, domain=dom, settings=SETTINGS).status == "falsified"
+    assert verify_decrease(ClosedLoop(s, V, pi, xi), rho, 0.01, kappa=0.5 * rate, domain=dom, settings=SETTINGS).status == "verified"
+    assert verify_decrease(ClosedLoop(s, V, pi, xi), rho, 0.01, kappa=20.0, domain=dom, settings=SETTINGS).status == "falsified"

@@ -22,6 +22,7 @@ import certify  # noqa: F401  (registers the dynamics backend)
 import systems
 from certify import Interval, IntervalError, Jet, UnsupportedOperation
 from certify.bounds import bounds, grad_bounds, interval_bounds
+from certify.closedloop import ClosedLoop
 from certify.decrease import Decrease
 from train.nets import DerivativeNet, LyapunovNet, PolicyNet
 
@@ -304,7 +305,7 @@ def test_decrease_bounds_enclose_samples(name, time):
     scale = 0.5 * (hi - lo)
     V = LyapunovNet(scale, hidden=(6, 6), n_features=3)
     pi = PolicyNet(scale, s.u_eq(), s.u_low, s.u_high, hidden=(5,))
-    prop = Decrease(s, V, pi, s.params.nominal, kappa=0.3, time=time)
+    prop = Decrease(ClosedLoop(s, V, pi, s.params.nominal, time=time), kappa=0.3)
     g = torch.Generator().manual_seed(11)
     for rel in (1e-3, 0.05, 0.3):
         box = random_boxes(lo, hi, 12, rel, g)
@@ -328,6 +329,6 @@ def test_tighter_form_is_measurably_tighter_on_small_boxes():
     box = random_boxes(lo * 0.5, hi * 0.5, 256, 1e-2, torch.Generator().manual_seed(0))
     wV = bounds(V, box, method="mean_value").width / bounds(V, box, method="interval").width
     assert float(wV.median()) < 0.5
-    prop = Decrease(s, V, pi, s.params.nominal)
+    prop = Decrease(ClosedLoop(s, V, pi, s.params.nominal))
     ratio = prop.bounds(box, "mean_value")[1].width / prop.bounds(box, "interval")[1].width
     assert float(ratio.median()) < 0.5

@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 import systems
+from certify.closedloop import ClosedLoop
 from certify import UnsupportedOperation, certify
 from certify.intervals import as_box
 from certify.roa import converges
@@ -70,7 +71,7 @@ def test_l1_lyapunov_certificate_is_consistent_with_simulation(byo):
         with torch.no_grad():
             x0 = x[V.to(D64)(x) <= cert.value("roa.rho")][:64]
         assert x0.shape[0] > 0
-        assert bool(converges(s40, pi, xi, x0, horizon=800, radius=0.05, domain=as_box(lo, hi)).all())
+        assert bool(converges(ClosedLoop(s40, None, pi, xi), x0, horizon=800, radius=0.05, domain=as_box(lo, hi)).all())
     for w in cert.counterexamples:  # every stored witness is a real state of the box
         x = torch.tensor(w["x"], dtype=D64)
         assert bool(((x >= lo - 1e-12) & (x <= hi + 1e-12)).all())

@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 import systems
+from certify.closedloop import ClosedLoop
 from certify import (BaBSettings, Certificate, CertificateError, CertifySettings, Decrease, MarginSettings, RoASettings,
                      certify, load_certificate)
 from certify.certificate import EVIDENCE, SCHEMA_VERSION
@@ -97,7 +98,7 @@ def test_counterexamples_recheck(case):
     import dataclasses
 
     s40 = dataclasses.replace(s40, u_low=torch.tensor([-40.0], dtype=D64), u_high=torch.tensor([40.0], dtype=D64))
-    prop = Decrease(s40, V, pi, xi, domain=(torch.tensor(BOX[0], dtype=D64), torch.tensor(BOX[1], dtype=D64)))
+    prop = Decrease(ClosedLoop(s40, V, pi, xi), domain=(torch.tensor(BOX[0], dtype=D64), torch.tensor(BOX[1], dtype=D64)))
     assert cert.counterexamples
     for w in cert.counterexamples:
         x = torch.tensor(w["x"], dtype=D64)
@@ -122,7 +123,7 @@ def test_states_in_the_verified_roa_converge(case):
     with torch.no_grad():
         x0 = x[V.to(D64)(x) <= cert.value("roa.rho")][:64]
     assert x0.shape[0] == 64
-    ok = converges(s40, pi, xi, x0, horizon=800, radius=0.05, domain=cert_box(lo, hi))
+    ok = converges(ClosedLoop(s40, None, pi, xi), x0, horizon=800, radius=0.05, domain=cert_box(lo, hi))
     assert bool(ok.all())
 
 
@@ -186,7 +187,7 @@ def test_unstable_loop_never_certified():
     assert cert.value("roa.volume_fraction") == 0.0 and cert.evidence("roa.volume_fraction") != "sampled"
     assert "not stable" in cert.document["details"]["lmi"]["reason"]
     assert cert.figures["roa.empirical_fraction"]["value"] < 0.1
-    assert isinstance(Certificate(json.loads(cert.to_json())).figures, dict)
+    assert isinstance(Certificate.from_document(json.loads(cert.to_json())).figures, dict)
 
 
 def test_bad_arguments_are_refused():

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 import systems
+from certify.closedloop import ClosedLoop
 from certify import gate, run
 from train import lqr
 from train.checkpoint import Checkpoint
@@ -98,7 +99,7 @@ def test_certificate_is_written(produced, ckpts):
     x = lo + (hi - lo) * torch.rand(20000, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
     with torch.no_grad():
         x0 = x[V.to(torch.float64)(x) <= doc["figures"]["roa.rho"]["value"]][:64]
-    assert x0.shape[0] == 64 and bool(converges(s, pi, xi, x0, horizon=800, radius=0.05).all())
+    assert x0.shape[0] == 64 and bool(converges(ClosedLoop(s, None, pi, xi), x0, horizon=800, radius=0.05).all())
 
 
 def test_meta_checkpoint_with_xi(ckpts, tmp_path, capsys):

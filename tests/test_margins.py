@@ -11,6 +11,9 @@ import torch
 from torch import nn
 
 import systems
+from certify.api import margin_figures
+from certify.certificate import Name
+from certify.closedloop import ClosedLoop
 from certify.margins import MarginSettings, d_fit, mean_nodes, proposition2
 from systems._base import ParamSpace, System, _vec
 
@@ -75,8 +78,10 @@ def closed_form(xi_new):
 def test_sampled_and_verified_bracket_the_true_margins(xi_new):
     s = linear_family()
     P, true = closed_form(xi_new)
-    m = proposition2(s, Quadratic(P), Gain(K), torch.tensor(xi_new, dtype=D64), settings=SETTINGS)
-    f = m.figures
+    m = proposition2(ClosedLoop(s, Quadratic(P), Gain(K), torch.tensor(xi_new, dtype=D64)), settings=SETTINGS)
+    figs = margin_figures(m)
+    f = {q: {lvl: figs[Name.margin(q, lvl)] for lvl in ("sampled", "verified")} for q in Name.MARGIN_QUANTITIES}
+    f["verdict"], f["c_delta_coarse"] = figs[Name.VERDICT], figs[Name.C_DELTA_COARSE]
     tol = 1e-9
     for name in ("c_delta", "L_V", "eps_delta"):  # suprema
         sampled, verified = f[name]["sampled"]["value"], f[name]["verified"]["value"]
@@ -147,10 +152,11 @@ def test_d_fit_error():
             return torch.zeros(x.shape[:-1], dtype=x.dtype)
 
     xs = torch.rand(500, 2, generator=torch.Generator().manual_seed(0), dtype=D64) * 4 - 2
-    exact = d_fit(s, V, pi, ExactD(), xi, xs, "continuous", None, 1e-3)
-    assert exact["value"] < 1e-10 and exact["evidence"] == "sampled" and exact["n"] == 500
-    zero = d_fit(s, V, pi, ZeroD(), xi, xs, "continuous", None, 1e-3)
+    cl = ClosedLoop(s, V, pi, xi)
+    exact = d_fit(cl, ExactD(), xs)
+    assert exact.max < 1e-10 and exact.n == 500
+    zero = d_fit(cl, ZeroD(), xs)
     x = xs.clone().requires_grad_(True)
     vdot = (2 * (x @ Pt) * s.f(x, pi(x), xi)).sum(-1)
-    assert zero["value"] == pytest.approx(float(vdot.detach().abs().max()), rel=1e-12)
-    assert zero["relative_rms"] == pytest.approx(1.0, rel=1e-12)
+    assert zero.max == pytest.approx(float(vdot.detach().abs().max()), rel=1e-12)
+    assert zero.relative_rms == pytest.approx(1.0, rel=1e-12)

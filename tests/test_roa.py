@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 import systems
+from certify.closedloop import ClosedLoop
 from certify import BaBSettings, Decrease, verify_decrease
 from certify.intervals import as_box
 from certify.lmi import LMISettings, _solve_lmi, local_certificate
@@ -47,14 +48,14 @@ def test_lqr_roa_is_verified_bounded_by_upper_and_converges(pendulum, time):
     s = pendulum
     xi = s.xi(m=3, L=1, b=1)
     pi, V = lqr.controller(s, xi, design_xi=xi)
-    r = region_of_attraction(s, V, pi, xi, time=time, settings=SMALL)
+    r = region_of_attraction(ClosedLoop(s, V, pi, xi, time=time), settings=SMALL)
     assert r.status == "verified", r.reason
     assert r.local.status == "verified" and r.inner.status == "verified"
     assert r.decrease is not None and r.decrease.status == "verified" and r.decrease.undecided_fraction == 0.0
     assert r.boundary.status == "verified"
     assert 0 < r.rho0 < r.rho <= r.rho_upper
     # the upper limit is attained by a stored witness that re-checks
-    prop = Decrease(s, V, pi, xi, time=time)
+    prop = Decrease(ClosedLoop(s, V, pi, xi, time=time))
     w = torch.tensor(r.upper_witness.x, dtype=D64)
     v, g = prop.evaluate(w.unsqueeze(0))
     assert abs(float(v[0]) - r.rho_upper) <= 1e-12 * r.rho_upper
@@ -65,12 +66,12 @@ def test_lqr_roa_is_verified_bounded_by_upper_and_converges(pendulum, time):
     assert r.ratio >= 0.9
     # states inside the verified RoA converge in RK4 simulations of the true plant (and stay in the box)
     x0 = sample_in_sublevel(V, r.rho, s.box, 64, seed=1)
-    assert bool(converges(s, pi, xi, x0, horizon=800, radius=0.05).all())
+    assert bool(converges(ClosedLoop(s, None, pi, xi), x0, horizon=800, radius=0.05).all())
     # and so do states of the inner level (inside the LMI ellipsoid)
     half = torch.as_tensor(np.sqrt(r.local.c * np.diag(np.linalg.inv(r.local.P))), dtype=D64)
     x0 = sample_in_sublevel(V, r.rho0, (-half, half), 32, seed=2)
     assert bool((r.local.W(x0) <= r.local.c).all())
-    assert bool(converges(s, pi, xi, x0, horizon=800, radius=0.05).all())
+    assert bool(converges(ClosedLoop(s, None, pi, xi), x0, horizon=800, radius=0.05).all())
     # volumes: the certified set is a strict subset of what simulation finds
     assert 0 < r.volume.value < 1 and r.volume.low <= r.volume.value <= r.volume.high
     assert r.empirical.value >= r.volume.low
@@ -82,14 +83,14 @@ def test_wrong_sign_gain_is_falsified_with_witness(pendulum):
     pi, V = lqr.controller(s, xi)
     with torch.no_grad():
         pi.K.mul_(-1.0)  # positive feedback: the upright equilibrium is unstable
-    r = verify_decrease(s, V, pi, xi, rho=0.05, rho0=0.001, settings=BaBSettings(time_limit=math.inf, max_boxes=200_000))
+    r = verify_decrease(ClosedLoop(s, V, pi, xi), rho=0.05, rho0=0.001, settings=BaBSettings(time_limit=math.inf, max_boxes=200_000))
     assert r.status == "falsified"
-    v, g = Decrease(s, V, pi, xi).evaluate(r.counterexample.unsqueeze(0))
+    v, g = Decrease(ClosedLoop(s, V, pi, xi)).evaluate(r.counterexample.unsqueeze(0))
     assert float(g[0]) > 0 and 0.001 <= float(v[0]) <= 0.05
     # the local step refuses it honestly, and so does the whole pipeline
-    loc = local_certificate(s, pi, xi)
-    assert loc.status == "failed" and "not stable" in loc.reason and loc.P is None
-    res = region_of_attraction(s, V, pi, xi, settings=SMALL)
+    loc = local_certificate(ClosedLoop(s, None, pi, xi))
+    assert loc.status == "undecided" and "not stable" in loc.reason and loc.P is None
+    res = region_of_attraction(ClosedLoop(s, V, pi, xi), settings=SMALL)
     assert res.status != "verified" and res.rho is None and res.volume is None
 
 
@@ -104,7 +105,7 @@ def test_lmi_ellipsoid_is_invariant_on_samples(pendulum):
     s = pendulum
     xi = s.params.nominal
     pi, _ = lqr.controller(s, xi)
-    loc = local_certificate(s, pi, xi)
+    loc = local_certificate(ClosedLoop(s, None, pi, xi))
     assert loc.status == "verified" and loc.c > 0 and loc.decay > 0
     # on the ellipsoid's surface, W = x^T P x strictly decreases along the true closed loop
     g = torch.Generator().manual_seed(0)
@@ -138,7 +139,7 @@ def test_level_set_leaving_the_box_is_refused(pendulum):
     # the upper limit never exceeds the boundary's minimum of V
     xi = s.params.nominal
     pi, _ = lqr.controller(s, xi)
-    up, _ = upper_level(Decrease(s, V, pi, xi), 0.0, SMALL, torch.Generator().manual_seed(0))
+    up, _ = upper_level(Decrease(ClosedLoop(s, V, pi, xi)), 0.0, SMALL, torch.Generator().manual_seed(0))
     assert up <= 0.0064 + 1e-12
 
 
@@ -244,7 +245,7 @@ def test_recorded_bab_boxes_bound_the_decrease():
     s = systems.get("pendulum")
     xi = s.xi(m=3.0, L=1.0, b=1.0)
     pi, V = lqr.controller(s, xi, design_xi=xi)
-    prop = Decrease(s, V, pi, xi)
+    prop = Decrease(ClosedLoop(s, V, pi, xi))
     from certify.bab import branch_and_bound
 
     r = branch_and_bound(prop, 0.01, 1e-4, BaBSettings(time_limit=math.inf, max_boxes=200_000, seed=0), record=True)
@@ -264,14 +265,14 @@ def test_sampled_level_lies_between_the_verified_and_the_upper_level(pendulum):
     s = pendulum
     xi = s.xi(m=3, L=1, b=1)
     pi, V = lqr.controller(s, xi, design_xi=xi)
-    r = region_of_attraction(s, V, pi, xi, settings=SMALL)
+    r = region_of_attraction(ClosedLoop(s, V, pi, xi), settings=SMALL)
     assert r.status == "verified" and r.sampled_n > 0
     assert r.rho <= r.rho_sampled <= r.rho_upper
     # a planted failure: with a wrong-sign gain the sampled level drops below the first failing sample
     bad = copy.deepcopy(pi)
     bad.K.mul_(-1.0)
-    prop = Decrease(s, V, bad, xi)
-    rho_s, n = sampled_level(prop, V, 1e-6, r.rho_upper, 4096, torch.Generator().manual_seed(0))
+    prop = Decrease(ClosedLoop(s, V, bad, xi))
+    rho_s, n = sampled_level(prop, 1e-6, r.rho_upper, 4096, torch.Generator().manual_seed(0))
     assert rho_s < r.rho_upper
 
 
@@ -285,7 +286,7 @@ def test_uav_local_certificate_with_a_float32_trim_has_a_sound_ultimate_bound(ow
     pi, V = lqr.controller(s, xi, design_xi=xi)
     from certify.roa import quadratic_matrix
 
-    loc = local_certificate(s, pi, xi, P_x=quadratic_matrix(V) if own else None)
+    loc = local_certificate(ClosedLoop(s, None, pi, xi), P_x=quadratic_matrix(V) if own else None)
     assert loc.status == "verified" and loc.offset > 0 and 0 < loc.ultimate_c <= 0.25 * loc.c
     gen = torch.Generator().manual_seed(0)
     L = np.linalg.cholesky(loc.P)
