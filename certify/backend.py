@@ -5,6 +5,9 @@ of each plant's dynamics, ``system.f(box_x, box_u, xi)``, returns an enclosure o
 ``{f(x, u; xi) : x in box_x, u in box_u, xi in xi}``. Any of x, u, xi may be a plain tensor or
 number: it enters as a point interval, so that even arithmetic on xi alone (``m * L**2``) is
 rounded outward.
+
+The elementary functions are those of ``systems._backend.ELEMENTARY``, each bounded by the
+:mod:`certify.ops` registry entry of the same name (an ImportError names any that lacks one).
 """
 
 from __future__ import annotations
@@ -15,28 +18,35 @@ import torch
 
 import systems
 from certify.intervals import DTYPE, Interval
-from certify.jets import Jet
+from certify.ops import REGISTRY, BoundOp, kind_of
+from certify.ops import is_bound as _bound
+from systems._backend import ELEMENTARY, with_elementary
 
 
-def _bound(v: Any) -> bool:
-    return isinstance(v, (Interval, Jet))
+def _registered(name: str) -> BoundOp:
+    if name not in REGISTRY:
+        raise ImportError(f"plant elementary function {name!r} (systems._backend.ELEMENTARY) has no "
+                          "bound operation in certify.ops.REGISTRY")
+    return REGISTRY[name]
 
 
 def _fn(name: str):
+    """The registry's rule for ``name`` on a bound value (a constant enters as a point interval)."""
+    op = _registered(name)
+
     def f(a: Any) -> Any:
-        return getattr(a if _bound(a) else Interval.point(a), name)()
+        a = a if _bound(a) else Interval.point(a)
+        return op.rule(kind_of((a,)))(a)
 
     f.__name__ = name
-    return staticmethod(f)
+    return f
 
 
+@with_elementary(_fn)
 class BoundOps:
     """Backend ops for Interval / Jet values (the last dimension holds the components)."""
 
     name = "bounds"
-    sin = _fn("sin")
-    cos = _fn("cos")
-    tan = _fn("tan")
 
     @staticmethod
     def unstack(v: Any) -> list[Any]:
@@ -46,9 +56,7 @@ class BoundOps:
 
     @staticmethod
     def stack(parts: Sequence[Any]) -> Any:
-        if any(isinstance(p, Jet) for p in parts):
-            return Jet.stack(parts, -1)
-        return Interval.stack(parts, -1)
+        return REGISTRY["stack"].apply(list(parts), -1)
 
 
 OPS = BoundOps()

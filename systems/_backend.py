@@ -9,8 +9,11 @@ functions and the (un)stacking differ per backend:
   ``x`` of shape (N, M, n) and ``xi`` of shape (N, 1, p) evaluate N tasks x M states in one call.
 - ``casadi``: SX / MX / DM column vectors, for optimisation and exact Jacobians.
 
-A third backend (sound bound objects, for verification) plugs in with :func:`register`: give a
-predicate that recognises its values and an ops object with the same methods.
+The elementary functions are the names in :data:`ELEMENTARY`, defined here once: each backend
+takes the function of that name from its library (``torch.sin``, ``casadi.sin``), and a plant may
+call ``ops.<name>`` for exactly these names. A third backend (sound bound objects, for
+verification) plugs in with :func:`register`: give a predicate that recognises its values and an
+ops object with the same methods.
 """
 
 from __future__ import annotations
@@ -21,29 +24,36 @@ import casadi as ca
 import torch
 
 
+#: The elementary functions a plant's dynamics may call as ``ops.<name>(a)``.
+ELEMENTARY: tuple[str, ...] = ("sin", "cos", "tan")
+
+
 class Ops(Protocol):
-    """What a backend provides to the dynamics."""
+    """What a backend provides to the dynamics: ``name``, (un)stacking, and each ELEMENTARY function."""
 
     name: str
-
-    def sin(self, a: Any) -> Any: ...
-
-    def cos(self, a: Any) -> Any: ...
-
-    def tan(self, a: Any) -> Any: ...
 
     def unstack(self, v: Any) -> list[Any]: ...
 
     def stack(self, parts: Sequence[Any]) -> Any: ...
 
 
+def with_elementary(lookup: Callable[[str], Callable[[Any], Any]]) -> Callable[[type], type]:
+    """Class decorator: give an ops class ``name = staticmethod(lookup(name))`` for each ELEMENTARY name."""
+
+    def decorate(cls: type) -> type:
+        for fn_name in ELEMENTARY:
+            setattr(cls, fn_name, staticmethod(lookup(fn_name)))
+        return cls
+
+    return decorate
+
+
+@with_elementary(lambda fn_name: getattr(torch, fn_name))
 class TorchOps:
     """Batched torch tensors; the last dimension holds the components."""
 
     name = "torch"
-    sin = staticmethod(torch.sin)
-    cos = staticmethod(torch.cos)
-    tan = staticmethod(torch.tan)
 
     @staticmethod
     def unstack(v: torch.Tensor) -> list[torch.Tensor]:
@@ -59,13 +69,11 @@ class TorchOps:
 _CASADI_TYPES = (ca.SX, ca.MX, ca.DM)
 
 
+@with_elementary(lambda fn_name: getattr(ca, fn_name))
 class CasadiOps:
     """CasADi column vectors (SX, MX or DM); plain numbers and arrays act as constants."""
 
     name = "casadi"
-    sin = staticmethod(ca.sin)
-    cos = staticmethod(ca.cos)
-    tan = staticmethod(ca.tan)
 
     @staticmethod
     def unstack(v: Any) -> list[Any]:

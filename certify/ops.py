@@ -1,0 +1,351 @@
+"""The registry of bound operations: one entry per operation, with every rule the certifier has.
+
+A :class:`BoundOp` is the single place that knows an elementary operation:
+
+- ``rules``: one rule per bound kind (:data:`KINDS`), ``rule(*args, **kwargs) -> bound value``.
+  ``"interval"`` is the natural interval extension (:mod:`certify.intervals`, outward rounded);
+  ``"jet"`` is forward-mode interval AD (:mod:`certify.jets`), the mean-value form's derivative
+  enclosures. Each rule returns an enclosure of the exact image of its operands, which is what
+  makes the composed bounds sound; the arguments are in the module docstrings of those two files.
+  A kind the operation cannot bound has a :class:`Refusal` (raises :class:`UnsupportedOperation`).
+- ``functions`` / ``methods`` / ``modules`` / ``attributes``: the torch functions (``torch.*``,
+  ``F.*``, ``operator.*``), tensor method names, ``nn.Module`` classes and ``getattr`` names that
+  :class:`~certify.graph.BoundGraph` maps to it. ``modules`` maps a class to a function giving the
+  module's constant arguments (``nn.Linear -> (weight, bias)``).
+- ``exact``: a plain torch function for operations that are exact on constants (indexing, cat,
+  neg, abs, relu, clamp...), run on constant operands as is; other operations on constants alone
+  run on point intervals, so their rounding is enclosed.
+
+Adding an operation is one :func:`register_op` call. Adding a kind of bound (e.g. a linear
+relaxation) is one more key in :data:`KINDS` and one more rule per entry; the test
+``tests/test_ops_registry.py`` fails for any entry that lacks a rule of some kind.
+"""
+
+from __future__ import annotations
+
+import inspect
+import operator
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from certify.intervals import DTYPE, Interval
+from certify.jets import Jet
+
+#: Bound kinds, highest priority first: a call with any Jet operand uses the Jet rule.
+KINDS: dict[str, type] = {"jet": Jet, "interval": Interval}
+BOUND_TYPES = tuple(KINDS.values())
+
+
+class UnsupportedOperation(TypeError):
+    """The module uses an operation the bound propagation does not implement."""
+
+
+def is_bound(v: Any) -> bool:
+    return isinstance(v, BOUND_TYPES)
+
+
+def kind_of(args: tuple, kwargs: dict | None = None) -> str | None:
+    """The bound kind of a call: the highest-priority kind among its operands (lists included)."""
+    flat: list[Any] = []
+    for a in list(args) + list((kwargs or {}).values()):
+        flat.extend(a if isinstance(a, (list, tuple)) else (a,))
+    for kind, cls in KINDS.items():
+        if any(isinstance(a, cls) for a in flat):
+            return kind
+    return None
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """A rule that does not exist for a bound kind: calling it raises UnsupportedOperation(reason)."""
+
+    reason: str
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        raise UnsupportedOperation(self.reason)
+
+
+@dataclass(frozen=True)
+class BoundOp:
+    """One operation: its rule per bound kind and the torch spellings that map to it."""
+
+    name: str
+    rules: Mapping[str, Callable[..., Any]]
+    functions: tuple[Any, ...] = ()
+    methods: tuple[str, ...] = ()
+    modules: Mapping[type, Callable[[nn.Module], tuple]] = field(default_factory=dict)
+    attributes: tuple[str, ...] = ()
+    exact: Callable[..., Any] | None = None
+
+    @property
+    def structural(self) -> bool:
+        """Exact on constants: run as plain torch when no operand is bounded."""
+        return self.exact is not None
+
+    def rule(self, kind: str) -> Callable[..., Any]:
+        try:
+            return self.rules[kind]
+        except KeyError:
+            raise UnsupportedOperation(f"{self.name} has no {kind} rule") from None
+
+    def apply(self, *args: Any, **kwargs: Any) -> Any:
+        """The rule for the operands' kind (constants count as intervals)."""
+        return self.rule(kind_of(args, kwargs) or "interval")(*args, **kwargs)
+
+
+class Registry:
+    """Bound operations by name, with the lookup tables the tracer uses derived from them."""
+
+    def __init__(self) -> None:
+        self._ops: dict[str, BoundOp] = {}
+        self._functions: dict[Any, BoundOp] = {}
+        self._methods: dict[str, BoundOp] = {}
+        self._attributes: dict[str, BoundOp] = {}
+        self._modules: dict[type, BoundOp] = {}
+
+    def add(self, op: BoundOp) -> BoundOp:
+        """Register ``op``; ValueError if its name or any of its spellings is taken."""
+        tables = [(self._ops, (op.name,)), (self._functions, op.functions), (self._methods, op.methods),
+                  (self._attributes, op.attributes), (self._modules, tuple(op.modules))]
+        for table, keys in tables:
+            taken = [k for k in keys if k in table]
+            if taken:
+                raise ValueError(f"bound operation {op.name!r}: {taken!r} already registered")
+        for table, keys in tables:
+            table.update(dict.fromkeys(keys, op))
+        return op
+
+    def __getitem__(self, name: str) -> BoundOp:
+        return self._ops[name]
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._ops
+
+    def entries(self) -> tuple[BoundOp, ...]:
+        return tuple(self._ops.values())
+
+    def for_function(self, target: Any) -> BoundOp | None:
+        try:
+            return self._functions.get(target)
+        except TypeError:  # unhashable target
+            return None
+
+    def for_method(self, name: str) -> BoundOp | None:
+        return self._methods.get(name)
+
+    def for_attribute(self, name: Any) -> BoundOp | None:
+        return self._attributes.get(name) if isinstance(name, str) else None
+
+    def for_module(self, m: nn.Module) -> tuple[BoundOp, Callable[[nn.Module], tuple]] | None:
+        """The entry of the first registered class ``m`` is an instance of, and its argument getter."""
+        for cls, op in self._modules.items():
+            if isinstance(m, cls):
+                return op, op.modules[cls]
+        return None
+
+    def functions(self) -> tuple[Any, ...]:
+        return tuple(self._functions)
+
+    def methods(self) -> tuple[str, ...]:
+        return tuple(self._methods)
+
+    def module_types(self) -> tuple[type, ...]:
+        return tuple(self._modules)
+
+    def python_functions(self) -> tuple[Callable, ...]:
+        """Registered plain Python functions from outside torch: torch.fx must record, not enter, them."""
+        return tuple(f for f in self._functions if inspect.isfunction(f) and not f.__module__.startswith("torch"))
+
+    def supported(self) -> str:
+        """A one-line-per-entry listing of what the tracer accepts."""
+        lines = []
+        for op in self._ops.values():
+            names = [f"{getattr(f, '__module__', '').lstrip('_')}.{getattr(f, '__name__', f)}" for f in op.functions]
+            names += [f".{m}()" for m in op.methods] + [c.__name__ for c in op.modules] + [f".{a}" for a in op.attributes]
+            lines.append(f"{op.name}: {', '.join(names)}")
+        return "\n".join(lines)
+
+
+#: The registry: the only mutable state of the bound propagation.
+REGISTRY = Registry()
+
+
+def register_op(
+    name: str,
+    interval: Callable[..., Any],
+    jet: Callable[..., Any],
+    *,
+    functions: tuple[Any, ...] = (),
+    methods: tuple[str, ...] = (),
+    modules: Mapping[type, Callable[[nn.Module], tuple]] | None = None,
+    attributes: tuple[str, ...] = (),
+    exact: Callable[..., Any] | None = None,
+) -> BoundOp:
+    """Register a bound operation (cf. auto_LiRPA's ``register_custom_op``).
+
+    ``interval(*args)`` must enclose the exact image of the operation over Interval operands and
+    ``jet(*args)`` its value and derivatives over Jet operands (or be a :class:`Refusal`); the
+    tracer then accepts every spelling listed. A registered plain Python function (not from
+    torch) is recorded by torch.fx as one call instead of being traced into, and a registered
+    module class is a leaf of the trace.
+    """
+    op = BoundOp(name, {"interval": interval, "jet": jet}, tuple(functions), tuple(methods), dict(modules or {}),
+                 tuple(attributes), exact)
+    return REGISTRY.add(op)
+
+
+def _both(fn: Callable[..., Any]) -> dict[str, Callable[..., Any]]:
+    """The rule of an operation whose code is the operands' own (Interval and Jet overload it)."""
+    return {"interval": fn, "jet": fn}
+
+
+def _bound_op(name: str, fn: Callable[..., Any], **spellings: Any) -> None:
+    """Register an operation whose rule for every kind is ``fn`` (see :func:`_both`)."""
+    REGISTRY.add(BoundOp(name, _both(fn), **spellings))
+
+
+# ---- rules whose code is shared by both kinds ---------------------------------------------------
+def _add(a, b, alpha=None):
+    if alpha not in (None, 1):
+        b = b * alpha
+    return a + b
+
+
+def _sub(a, b, alpha=None):
+    if alpha not in (None, 1):
+        b = b * alpha
+    return a - b
+
+
+def _pow(a, k):
+    if is_bound(k):
+        raise UnsupportedOperation("pow with a bounded exponent")
+    return a**k
+
+
+def _matmul(a, b):
+    if is_bound(a) and isinstance(b, torch.Tensor):
+        return a.matmul(b.to(DTYPE))
+    if isinstance(a, Interval) and isinstance(b, Interval):
+        return a @ b
+    raise UnsupportedOperation("matmul: only bounded @ constant matrix (or Interval @ Interval) is supported")
+
+
+def _linear(x, weight, bias=None):
+    return x.linear(weight.to(DTYPE), None if bias is None else bias.to(DTYPE))
+
+
+def _sum(x, dim=None, keepdim=False, dtype=None):
+    return x.sum(dim, keepdim)
+
+
+def _mean(x, dim=None, keepdim=False, dtype=None):
+    dims = tuple(range(x.ndim)) if dim is None else (dim if isinstance(dim, (tuple, list)) else (dim,))
+    n = 1
+    for d in dims:
+        n *= x.shape[d]
+    return x.sum(dim, keepdim) / float(n)
+
+
+def _norm(x, p="fro", dim=None, keepdim=False, dtype=None, ord=None):
+    p = ord if ord is not None else p
+    if p in ("fro", 2, 2.0, None):
+        return (x * x).sum(dim, keepdim).sqrt()
+    if p in (1, 1.0):
+        return x.abs().sum(dim, keepdim)
+    raise UnsupportedOperation(f"norm with p={p!r} (only 2 and 1)")
+
+
+def _clamp(x, min=None, max=None):
+    for bnd in (min, max):
+        if is_bound(bnd):
+            raise UnsupportedOperation("clamp with bounded (non-constant) limits")
+    return x.clamp(min, max)
+
+
+def _leaky_relu(x, negative_slope=0.01, inplace=False):
+    return x.leaky_relu(float(negative_slope))
+
+
+def _relu(x, inplace=False):
+    return x.relu()
+
+
+def _squeeze(x, dim=None):
+    if dim is None:
+        raise UnsupportedOperation("squeeze without a dim (give the dimension explicitly)")
+    return x.squeeze(dim)
+
+
+def _joiner(join: Callable[[Any, int], Any]) -> Callable[..., Any]:
+    """cat / stack of a list of parts along dim (``axis`` is numpy's spelling)."""
+
+    def rule(parts, dim=0, axis=None):
+        return join(parts, axis if axis is not None else dim)
+
+    rule.__name__ = join.__name__
+    return rule
+
+
+def _transpose_exact(x: torch.Tensor, attr: str) -> torch.Tensor:
+    return x.mT if x.dim() > 2 or attr == "mT" else x.T
+
+
+def _module_args(*attrs: str) -> Callable[[nn.Module], tuple]:
+    """The module's constant arguments ``(float(m.a), ...)``."""
+    return lambda m: tuple(float(getattr(m, a)) for a in attrs)
+
+
+def _linear_args(m: nn.Module) -> tuple:
+    return m.weight.detach(), None if m.bias is None else m.bias.detach()
+
+
+# ---- the built-in operations --------------------------------------------------------------------
+_bound_op("add", _add, functions=(operator.add, torch.add), methods=("add",))
+_bound_op("sub", _sub, functions=(operator.sub, torch.sub, torch.subtract), methods=("sub",))
+_bound_op("rsub", lambda a, b, alpha=None: b - a, functions=(torch.rsub,))
+_bound_op("mul", lambda a, b: a * b, functions=(operator.mul, torch.mul, torch.multiply), methods=("mul",))
+_bound_op("div", lambda a, b, rounding_mode=None: a / b,
+          functions=(operator.truediv, torch.div, torch.divide, torch.true_divide), methods=("div",))
+_bound_op("neg", lambda a: -a, functions=(operator.neg, torch.neg), methods=("neg",), exact=torch.neg)
+_bound_op("pow", _pow, functions=(operator.pow, torch.pow), methods=("pow",))
+_bound_op("matmul", _matmul, functions=(operator.matmul, torch.matmul), methods=("matmul",))
+_bound_op("linear", _linear, functions=(F.linear,), modules={nn.Linear: _linear_args})
+_bound_op("getitem", lambda a, idx: a[idx], functions=(operator.getitem,), methods=("__getitem__",),
+          exact=operator.getitem)
+_bound_op("sum", _sum, functions=(torch.sum,), methods=("sum",))
+_bound_op("mean", _mean, functions=(torch.mean,), methods=("mean",))
+_bound_op("norm", _norm, functions=(torch.norm, torch.linalg.norm, torch.linalg.vector_norm), methods=("norm",))
+_bound_op("clamp", _clamp, functions=(torch.clamp, torch.clip), methods=("clamp", "clip"), exact=torch.clamp,
+          modules={nn.Hardtanh: _module_args("min_val", "max_val")})
+_bound_op("relu", _relu, functions=(torch.relu, F.relu), methods=("relu",), exact=torch.relu,
+          modules={nn.ReLU: lambda m: ()})
+_bound_op("leaky_relu", _leaky_relu, functions=(F.leaky_relu,), modules={nn.LeakyReLU: _module_args("negative_slope")})
+_bound_op("squeeze", _squeeze, functions=(torch.squeeze,), methods=("squeeze",), exact=torch.squeeze)
+_bound_op("unsqueeze", lambda x, dim: x.unsqueeze(dim), functions=(torch.unsqueeze,), methods=("unsqueeze",),
+          exact=torch.unsqueeze)
+_bound_op("identity", lambda x: x, modules={nn.Identity: lambda m: ()})
+REGISTRY.add(BoundOp("cat", {"interval": _joiner(Interval.cat), "jet": _joiner(Jet.cat)},
+                     functions=(torch.cat, torch.concat, torch.concatenate), exact=torch.cat))
+REGISTRY.add(BoundOp("stack", {"interval": _joiner(Interval.stack), "jet": _joiner(Jet.stack)},
+                     functions=(torch.stack,), exact=torch.stack))
+_bound_op("T", Refusal("transpose of a bounded value"), attributes=("T", "mT"), exact=_transpose_exact)
+
+
+def _elementwise(name: str, functions: tuple = (), modules: tuple[type, ...] = (), exact: Callable | None = None) -> None:
+    """f(x) with the Interval and Jet methods of the same name as its two rules."""
+    REGISTRY.add(BoundOp(name, {"interval": getattr(Interval, name), "jet": getattr(Jet, name)},
+                         functions=(getattr(torch, name), *functions), methods=(name,),
+                         modules={cls: (lambda m: ()) for cls in modules}, exact=exact))
+
+
+_elementwise("tanh", functions=(F.tanh,), modules=(nn.Tanh,))
+_elementwise("sigmoid", functions=(F.sigmoid,), modules=(nn.Sigmoid,))
+for _name in ("exp", "sin", "cos", "tan", "sqrt", "square"):
+    _elementwise(_name)
+_elementwise("abs", functions=(operator.abs,), exact=torch.abs)
+del _name
