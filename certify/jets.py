@@ -39,11 +39,14 @@ def _step(lo_cond: torch.Tensor, hi_cond: torch.Tensor, inside: float, outside: 
 
     The conditions are strict (the box off the kink), so a box touching the kink gets the hull,
     which holds any convention for the derivative at the kink itself (torch uses 0 for relu).
+    The slopes enter as float64 tensors: with Python floats torch.where would round them to float32
+    (0.01 -> 0.0099999998), an enclosure of another function's derivative.
     """
-    a, b = min(inside, outside), max(inside, outside)
-    lo = torch.where(lo_cond, inside, torch.where(hi_cond, outside, a))
-    hi = torch.where(lo_cond, inside, torch.where(hi_cond, outside, b))
-    return Interval(lo.to(DTYPE), hi.to(DTYPE))
+    s_in, s_out = torch.tensor(inside, dtype=DTYPE), torch.tensor(outside, dtype=DTYPE)
+    a, b = torch.minimum(s_in, s_out), torch.maximum(s_in, s_out)
+    lo = torch.where(lo_cond, s_in, torch.where(hi_cond, s_out, a))
+    hi = torch.where(lo_cond, s_in, torch.where(hi_cond, s_out, b))
+    return Interval(lo, hi)
 
 
 def outer_self(g: Interval) -> Interval:
