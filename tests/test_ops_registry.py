@@ -116,6 +116,11 @@ def test_plant_elementary_functions_have_entries_and_backends():
         assert _inside(f(Jet.seed(box, 1)).val, getattr(torch, name)(_points(box, 50, 2)))
 
 
+def test_a_plant_function_without_an_entry_fails_loudly():
+    with pytest.raises(ImportError, match="no bound operation"):
+        certify.backend._fn("sinh")
+
+
 @pytest.mark.parametrize("name", sorted(EXAMPLES))
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_rules_enclose_sampled_values(name, seed):
