@@ -26,8 +26,6 @@ import torch
 from adaptcert.plumbing import UsageError, check_output
 from reports.html import esc, evidence, figure_png, num, page, pyplot, run_cli, table, write
 
-#: state pairs drawn as slices (others held at 0), per system; unknown systems get (0, 1)
-SLICES = {"pendulum": [(0, 1)], "car": [(1, 4), (4, 5), (0, 3)], "uav": [(0, 4), (1, 3), (2, 8), (5, 11)]}
 #: grid points per axis of the slice pictures, and of the simulated empirical RoA
 GRID = 161
 SIM_GRID = 21
@@ -218,7 +216,7 @@ def roa_figures(doc: dict, model: Model, plt) -> str:
     sysm = model.system
     names = list(sysm.state_names)
     out = []
-    for i, j in [s for s in SLICES.get(sysm.name, [(0, 1)]) if max(s) < sysm.n_x]:
+    for i, j in [s for s in sysm.report_slices if max(s) < sysm.n_x]:
         A, B, X = _slice_states(model, i, j, GRID)
         Vg = _V(model, X).reshape(GRID, GRID)
         fig, ax = plt.subplots(figsize=(6.4, 4.6))

@@ -109,6 +109,14 @@ class System:
     bounds, ``x_eq`` the equilibrium (0 in error coordinates) and ``u_eq(xi)`` the trim input with
     ``f(x_eq, u_eq(xi); xi) = 0``. ``dt`` is the step of the Euler data and of the simulations,
     ``horizon`` the number of steps a rollout runs by default.
+
+    The plant's own choices for training, experiments and reports (all optional, so a user plant
+    need not give them): ``lqr_r`` the Bryson-rule factor of the LQR's R (``train.lqr.weights``),
+    ``train_defaults`` a nested partial settings dict applied before any user file or override
+    (``train.settings.for_system``), ``report_slices`` the state pairs drawn as 2-D slices,
+    ``metric`` / ``metric_label`` the evaluation figure the experiments report, ``metric_fn`` the
+    per-trajectory tracking error (T+1, B, n_x) -> (B,) for plants whose metric is one (None
+    otherwise), ``adapt_steps`` the adaptation iteration counts the experiments evaluate at.
     """
 
     name: str
@@ -127,6 +135,13 @@ class System:
     trim: Callable[[torch.Tensor], torch.Tensor] = field(repr=False)
     initial_states: torch.Tensor | None = None
     notes: tuple[str, ...] = ()
+    lqr_r: float = 1.0
+    train_defaults: Mapping[str, Any] = field(default_factory=dict)
+    report_slices: tuple[tuple[int, int], ...] = ((0, 1),)
+    metric: str = "success_rate"
+    metric_label: str = "success rate (%)"
+    metric_fn: Callable[[torch.Tensor], torch.Tensor] | None = field(default=None, repr=False)
+    adapt_steps: tuple[int, ...] = (1, 2, 5, 10, 20)
 
     # ---- shape facts -------------------------------------------------------------------------
     @property

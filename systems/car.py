@@ -42,6 +42,14 @@ _VEHICLE = parameters_vehicle2()
 C_S = -_VEHICLE.tire.p_ky1 / _VEHICLE.tire.p_dy1
 #: Height of the centre of mass (m), fixed.
 H_S = _VEHICLE.h_s
+#: Departures from train.settings' defaults. Measured on the car at -50% (4 D-learning iterations
+#: from the LQR-regressed policy): with the generic D and pi_lr = 1e-3 the tracking error rose from
+#: 2.8 m to 18.6 m; with the control-affine D and pi_lr = 2e-4 it fell to 0.51 m. The 7- and
+#: 12-state plants leave the generic D too few samples to get the action dependence right.
+#: The safeguard's horizon (pi_check_steps = 300, 3 s) is about half the car's LQR settle time.
+TRAIN_DEFAULTS = {"nets": {"d_form": "affine"}, "dlearning": {"pi_lr": 2e-4, "pi_check_steps": 300}}
+#: State pairs drawn as 2-D slices in reports (others held at 0).
+REPORT_SLICES = ((1, 4), (4, 5), (0, 3))
 NOMINAL = {
     "a": _VEHICLE.a,
     "b": _VEHICLE.b,
@@ -77,6 +85,11 @@ def dynamics(x, u, xi, ops):
         psi_ddot,
         beta_dot,
     ]
+
+
+def tracking_error(x: torch.Tensor) -> torch.Tensor:
+    """The car's metric: mean over the run of |(s_xe, s_ye)|, per trajectory; x (T+1, B, n_x) -> (B,)."""
+    return x[..., :2].norm(dim=-1).mean(dim=0)
 
 
 def _trim(xi: torch.Tensor) -> torch.Tensor:
@@ -115,4 +128,11 @@ def make() -> System:
             "C_S held at nominal; p_dy1 acts as the friction mu (CommonRoad's mu * C_S = -p_ky1 would cancel it)",
             "straight reference path (omega_ref = 0) so that x* = 0 is an equilibrium for every xi",
         ),
+        lqr_r=1.0,
+        train_defaults=TRAIN_DEFAULTS,
+        report_slices=REPORT_SLICES,
+        metric="tracking_error",
+        metric_label="mean tracking error (m)",
+        metric_fn=tracking_error,
+        adapt_steps=(1, 2, 5, 10, 20),
     )

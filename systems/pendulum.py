@@ -18,6 +18,8 @@ from systems._base import DTYPE, ParamSpace, System, _vec
 G = 9.81
 #: Torque limit |u| <= U_MAX (N m); see README, Protocol.
 U_MAX = 50.0
+#: Bryson-rule R factor of the LQR baseline (README, Protocol: LQR weights).
+LQR_R = 0.05
 
 
 def dynamics(x, u, xi, ops):
@@ -62,4 +64,5 @@ def make() -> System:
         trim=_trim,
         initial_states=torch.tensor([[2.0, 2.0], [-2.0, 2.0], [2.0, -2.0]], dtype=DTYPE),
         notes=("Table II pairs each in-range configuration with the initial states (2,2), (-2,2), (2,-2)",),
+        lqr_r=LQR_R,
     )

@@ -34,6 +34,19 @@ _H = ARM / math.sqrt(2.0)
 #: Rotor positions (x, y) in the body frame and spin directions, X layout.
 ROTOR_XY = ((_H, _H), (_H, -_H), (-_H, -_H), (-_H, _H))
 ROTOR_DIRECTIONS = (1.0, -1.0, 1.0, -1.0)
+#: Bryson-rule R factor of the LQR baseline: keeps the closed loop slow enough for dt = 0.01 s
+#: (README, Protocol: the Crazyflie's rate loop is fast).
+LQR_R = 5.0
+#: Departures from train.settings' defaults: the control-affine D and pi_lr = 2e-4, as for the car
+#: (the 12 states leave the generic D too few samples to get the action dependence right), and the
+#: safeguarded policy step with a 1 s horizon (pi_check_steps = 100, about half the LQR settle
+#: time). D-learning on the UAV at 1.5x from the LQR-regressed policy (seed 0) went from 100%
+#: success to 0% at iteration 5 without it (the learned V is flat in the body rates, so L_pi
+#: destabilised the fast rate loop unseen: closed-loop eigenvalue 2.4 +- 32.8j), and stayed at
+#: 100% with it through 13 iterations (settle 131 -> 121 steps, later steps mostly dropped).
+TRAIN_DEFAULTS = {"nets": {"d_form": "affine"}, "dlearning": {"pi_lr": 2e-4, "pi_check_steps": 100}}
+#: State pairs drawn as 2-D slices in reports (others held at 0).
+REPORT_SLICES = ((0, 4), (1, 3), (2, 8), (5, 11))
 
 
 def mixer(f):
@@ -110,4 +123,8 @@ def make() -> System:
         dynamics=dynamics,
         trim=_trim,
         notes=("inputs are rotor thrusts; hover needs m g / 4 per rotor (0.0993 N at 1.5x mass, of 0.16 N)",),
+        lqr_r=LQR_R,
+        train_defaults=TRAIN_DEFAULTS,
+        report_slices=REPORT_SLICES,
+        adapt_steps=(1, 2, 5, 10, 20, 50),
     )

@@ -103,9 +103,6 @@ def ood(seed: int, quick: bool = False, meta=None, grid: int = 11) -> dict:
     }
 
 
-ADAPT_STEPS = {"car": (1, 2, 5, 10, 20), "uav": (1, 2, 5, 10, 20, 50)}
-
-
 def adaptation(system: str, xi_key: str, seed: int, quick: bool = False, meta=None, steps=None) -> dict:
     """Car / UAV: the evaluation figures (metrics.summary on metrics.evaluation_states) after k
     adaptation iterations on the test task, for Reptile initialisation, D-learning from scratch
@@ -114,7 +111,7 @@ def adaptation(system: str, xi_key: str, seed: int, quick: bool = False, meta=No
 
     sysm = systems.get(system)
     xi = sysm.params.ood[xi_key]
-    steps = steps or ADAPT_STEPS[system]
+    steps = steps or sysm.adapt_steps
     settings = for_system(system, seed=seed)
     settings = quick_preset(settings) if quick else settings
     x0 = metrics.evaluation_states(sysm)
@@ -153,7 +150,7 @@ def adaptation(system: str, xi_key: str, seed: int, quick: bool = False, meta=No
 
 def summarise_adaptation(results: list[dict]) -> str:
     r0 = results[0]
-    key = "tracking_error" if r0["system"] == "car" else "success_rate"
+    key = systems.get(r0["system"]).metric
     lines = [f"{r0['system']} {r0['xi']}: {key} (mean +- sd over {len(results)} seeds); mean settle steps in brackets"]
     for base in ("lqr_nominal", "lqr_true", "lqr_scheduled"):
         if base in r0:

@@ -14,12 +14,6 @@ import torch
 import systems
 from train.nets import LinearPolicy, QuadraticV
 
-#: Weights per system, Bryson-style: Q_ii = 1 / (box half-width)^2, R_jj = r / (input half-range)^2.
-#: r trades speed for effort; for the UAV it keeps the closed loop slow enough for dt = 0.01 s
-#: (README, Protocol: the Crazyflie's rate loop is fast).
-R_FACTOR = {"pendulum": 0.05, "car": 1.0, "uav": 5.0}
-
-
 def lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Continuous-time LQR: K = R^-1 B^T S with S the stabilising CARE solution; E = eig(A - B K)."""
     S = scipy.linalg.solve_continuous_are(A, B, Q, R)
@@ -28,11 +22,12 @@ def lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.
 
 
 def weights(system: systems.System) -> tuple[np.ndarray, np.ndarray]:
-    """The default (Q, R) of ``system`` (see R_FACTOR)."""
+    """The default (Q, R) of ``system``, Bryson-style: Q_ii = 1 / (box half-width)^2 and
+    R_jj = r / (input half-range)^2 with r = ``system.lqr_r``, the plant's trade of speed for effort."""
     lo, hi = system.box
     half_x = (0.5 * (hi - lo)).numpy()
     half_u = (0.5 * (system.u_high - system.u_low)).numpy()
-    return np.diag(1.0 / half_x**2), np.diag(R_FACTOR.get(system.name, 1.0) / half_u**2)
+    return np.diag(1.0 / half_x**2), np.diag(system.lqr_r / half_u**2)
 
 
 def design(system: systems.System, xi=None, Q=None, R=None) -> tuple[np.ndarray, np.ndarray]:

@@ -48,11 +48,6 @@ def success_rate(x: torch.Tensor, radius: float = SUCCESS_RADIUS) -> float:
     return sum(s is not None for s in steps) / len(steps)
 
 
-def tracking_error(x: torch.Tensor) -> torch.Tensor:
-    """Car: mean over the run of |(s_xe, s_ye)|, per trajectory (B,)."""
-    return x[..., :2].norm(dim=-1).mean(dim=0)
-
-
 @dataclass
 class Evaluation:
     """Summary of a batch of closed-loop runs from given initial states."""
@@ -78,7 +73,8 @@ def evaluate(
     x0: torch.Tensor,
     horizon: int | None = None,
 ) -> Evaluation:
-    """RK4 closed-loop runs from x0 (B, n_x) in float64 and their metrics."""
+    """RK4 closed-loop runs from x0 (B, n_x) in float64 and their metrics (the tracking error
+    where the plant has a ``metric_fn``)."""
 
     def pi64(x: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
@@ -90,7 +86,7 @@ def evaluate(
         steps=convergence_steps(x),
         settle=settle_steps(x),
         success_rate=success_rate(x),
-        tracking_error=tracking_error(x).tolist() if system.name == "car" else None,
+        tracking_error=system.metric_fn(x).tolist() if system.metric_fn is not None else None,
     )
 
 
@@ -107,7 +103,7 @@ def evaluation_states(system: systems.System, n: int = EVAL_COUNT) -> torch.Tens
 
 def summary(ev: "Evaluation") -> dict:
     """Scalar figures of an evaluation: success rate, mean settle step of the successful runs,
-    and for the car the mean tracking error over all runs (diverging runs included)."""
+    and for a plant with a tracking error (the car) its mean over all runs (diverging runs included)."""
     settled = [v for v in ev.settle if v is not None]
     out = {"success_rate": ev.success_rate, "mean_settle_steps": sum(settled) / len(settled) if settled else None}
     if ev.tracking_error is not None:

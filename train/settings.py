@@ -5,7 +5,8 @@ Defaults follow the D-learning authors' known-working pendulum settings where th
 budget. Measured on the nominal pendulum (8 iterations from the LQR-regressed policy): with 200 D
 steps D's fit was too poor for policy improvement to help (steps-to-0.3 rose from 125 to 237);
 with 1000 D steps, half the states drawn near the equilibrium and lam = lam' = 0.01 it fell to 66.
-``quick()`` gives the tiny preset used by tests and the README demo.
+``for_system`` applies a plant's own departures from these defaults (``System.train_defaults``, set
+and justified in the plant modules); ``quick()`` gives the tiny preset used by tests and the README demo.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import tomllib
 from dataclasses import dataclass, field
 from typing import Any
 
+import systems
 from adaptcert.plumbing import UsageError, parse_assignments
 
 
@@ -110,26 +112,9 @@ class TrainSettings:
     reptile: ReptileSettings = field(default_factory=ReptileSettings)
 
 
-#: Per-system departures from the defaults above, applied by ``for_system`` before any user file or
-#: override. Measured on the car at -50% (4 D-learning iterations from the LQR-regressed policy):
-#: with the generic D and pi_lr = 1e-3 the tracking error rose from 2.8 m to 18.6 m; with the
-#: control-affine D and pi_lr = 2e-4 it fell to 0.51 m. The 7- and 12-state plants leave the
-#: generic D too few samples to get the action dependence right.
-#: The safeguard (pi_check_steps, horizons of 3 s for the car and 1 s for the UAV, about half their
-#: LQR settle times): D-learning on the UAV at 1.5x from the LQR-regressed policy (seed 0) went
-#: from 100% success to 0% at iteration 5 without it (the learned V is flat in the body rates, so
-#: L_pi destabilised the fast rate loop unseen: closed-loop eigenvalue 2.4 +- 32.8j), and stayed at
-#: 100% with it through 13 iterations (settle 131 -> 121 steps, later steps mostly dropped).
-SYSTEM_DEFAULTS: dict[str, dict] = {
-    "pendulum": {},
-    "car": {"nets": {"d_form": "affine"}, "dlearning": {"pi_lr": 2e-4, "pi_check_steps": 300}},
-    "uav": {"nets": {"d_form": "affine"}, "dlearning": {"pi_lr": 2e-4, "pi_check_steps": 100}},
-}
-
-
 def for_system(name: str, **fields) -> TrainSettings:
-    """Default settings for plant family ``name`` (SYSTEM_DEFAULTS applied), then ``fields``."""
-    settings = from_dict(SYSTEM_DEFAULTS.get(name, {}))
+    """Default settings for the plant ``name`` (a name or spec; its ``train_defaults`` applied), then ``fields``."""
+    settings = from_dict(systems.get(name).train_defaults)
     settings.system = name
     for key, value in fields.items():
         setattr(settings, key, value)
