@@ -5,6 +5,7 @@ Examples:
   python -m certify.run --ckpt meta.pt --system pendulum --xi m=3,L=1,b=1 --time discrete --out cert.json
   python -m certify.run --ckpt ci.pt --out cert.json --no-time-limits   # deterministic (box budgets only)
   python -m certify.run --ckpt adapted.pt --out cert.json --html report.html   # and its HTML report
+  python -m certify.run --ckpt adapted.pt --system myplant.py:make --out cert.json   # a plant of your own
 Exit status 0 when the certificate was written (whatever it proves), 2 on bad input (one line on
 stderr, no output file).
 """
@@ -34,7 +35,8 @@ NO_LIMIT = 1e9
 def build_parser() -> argparse.ArgumentParser:
     p = make_parser("python -m certify.run", __doc__)
     p.add_argument("--ckpt", required=True, help="checkpoint (train.run / train.adapt output)")
-    p.add_argument("--system", help="plant family; must match the checkpoint's")
+    p.add_argument("--system", metavar="NAME|SPEC", help="plant (a name, or FILE.py:FUNCTION / MODULE:FUNCTION for a "
+                   "plant of your own); must match the checkpoint's")
     p.add_argument("--xi", metavar="NAME=VALUE,...", help="task parameters (required for a meta checkpoint); "
                    "names not given keep the checkpoint's xi (or the nominal one)")
     p.add_argument("--time", choices=("continuous", "discrete"), default="continuous", help="Vdot = grad V . f, or the Euler step")
@@ -84,11 +86,10 @@ def _run(args: argparse.Namespace) -> int:
     html = check_output(args.html) if args.html else None
     if html is not None and html.resolve() == out.resolve():
         raise UsageError("--html and --out name the same file")
-    if args.system is not None and args.system not in systems.names():
-        raise UsageError(f"unknown system {args.system!r}; known: {', '.join(systems.names())}")
+    expected = systems.get(args.system).name if args.system is not None else None
     if args.dt is not None and not (math.isfinite(args.dt) and args.dt > 0):
         raise UsageError(f"--dt must be positive, got {args.dt}")
-    ckpt = load(args.ckpt, system=args.system)
+    ckpt = load(args.ckpt, system=expected)
     sysm = ckpt.system
     if ckpt.xi is None and not args.xi:
         raise UsageError(f"{args.ckpt} is a meta checkpoint (no task xi): give --xi, e.g. --xi "

@@ -117,6 +117,8 @@ class System:
     ``metric`` / ``metric_label`` the evaluation figure the experiments report, ``metric_fn`` the
     per-trajectory tracking error (T+1, B, n_x) -> (B,) for plants whose metric is one (None
     otherwise), ``adapt_steps`` the adaptation iteration counts the experiments evaluate at.
+    ``source`` is the spec the plant was loaded from (``systems.get("file.py:make")`` sets it to
+    the absolute one; None for built-in and registered plants).
     """
 
     name: str
@@ -142,6 +144,7 @@ class System:
     metric_label: str = "success rate (%)"
     metric_fn: Callable[[torch.Tensor], torch.Tensor] | None = field(default=None, repr=False)
     adapt_steps: tuple[int, ...] = (1, 2, 5, 10, 20)
+    source: str | None = None
 
     # ---- shape facts -------------------------------------------------------------------------
     @property

@@ -1,5 +1,8 @@
 """Checkpoints: one file with V, D, pi, the system, xi, method, settings, seed and code version.
 
+A plant from a spec (``systems.get("file.py:make")``) is recorded by name and by its absolute spec
+(``system_source``), from which ``load`` rebuilds it; built-in plants are recorded by name alone.
+
 The file is a ``torch.save`` of plain data (dicts, lists, strings, numbers, tensors) and is read
 with ``torch.load(weights_only=True)``, so loading never unpickles arbitrary objects. Networks are
 stored as (type name, constructor config, state dict) and rebuilt from ``train.nets.REGISTRY``.
@@ -23,6 +26,10 @@ from train.nets import REGISTRY
 
 SCHEMA_VERSION = 1
 KIND = "adaptcert-checkpoint"
+
+
+#: keys a checkpoint file takes from the Checkpoint itself, never from its meta
+OWN_KEYS = ("kind", "schema", "system", "system_source", "xi", "nets")
 
 
 class CheckpointError(UsageError):
@@ -71,13 +78,33 @@ class Checkpoint:
             "kind": KIND,
             "schema": SCHEMA_VERSION,
             "system": self.system.name,
+            **({"system_source": self.system.source} if self.system.source else {}),
             "xi": None if self.xi is None else [float(v) for v in self.xi],
             "nets": {"V": net_record(self.V), "D": net_record(self.D), "pi": net_record(self.pi)},
-            **{k: v for k, v in self.meta.items() if k not in ("kind", "schema", "system", "xi", "nets", "sha256")},
+            **{k: v for k, v in self.meta.items() if k not in (*OWN_KEYS, "sha256")},
         }
         payload.setdefault("code_version", code_version())
         payload.setdefault("created", datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"))
         atomic_write(path, lambda tmp: torch.save(payload, tmp))
+
+
+def plant_of(path: pathlib.Path, name: Any, source: Any) -> systems.System:
+    """The checkpoint's plant: the built-in or registered one called ``name``, else the one its
+    recorded ``source`` spec builds (which must still carry that name)."""
+    if not isinstance(name, str) or not name:
+        raise CheckpointError(f"{path}: checkpoint names no system")
+    if name in systems.names() or not isinstance(source, str):
+        try:
+            return systems.get(name)
+        except ValueError as err:
+            raise CheckpointError(f"{path}: {err}") from None
+    try:
+        sysm = systems.get(source)
+    except ValueError as err:
+        raise CheckpointError(f"checkpoint's plant {name!r} came from {source}, which cannot be loaded: {err}") from None
+    if sysm.name != name:
+        raise CheckpointError(f"checkpoint's plant {name!r} came from {source}, which now builds a plant named {sysm.name!r}")
+    return sysm
 
 
 def load(path: str | os.PathLike, system: str | None = None) -> Checkpoint:
@@ -105,10 +132,7 @@ def load(path: str | os.PathLike, system: str | None = None) -> Checkpoint:
     if not isinstance(schema, int) or schema > SCHEMA_VERSION:
         raise CheckpointError(f"{path} has checkpoint schema {schema!r}; this adaptcert reads up to {SCHEMA_VERSION} (upgrade adaptcert)")
     name = data.get("system")
-    try:
-        sysm = systems.get(name)
-    except ValueError as err:
-        raise CheckpointError(f"{path}: {err}") from None
+    sysm = plant_of(path, name, data.get("system_source"))
     if system is not None and system != name:
         raise CheckpointError(f"{path} is a checkpoint for system {name!r}, not {system!r}")
     xi = data.get("xi")

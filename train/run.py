@@ -5,6 +5,7 @@ Examples:
   python -m train.run --system pendulum --method dlearning --xi m=2 --out dl.pt
   python -m train.run --system uav --method lqr --xi m=0.0405 --out lqr.pt
   python -m train.run --quick --out meta.pt          # tiny sizes, well under a minute
+  python -m train.run --system myplant.py:make --quick --out meta.pt   # a plant of your own
 Long runs save <out>.resume every few iterations; --resume continues from it.
 """
 
@@ -27,7 +28,8 @@ RESUME_KIND = "adaptcert-resume"
 
 def build_parser() -> argparse.ArgumentParser:
     p = make_parser("python -m train.run", __doc__)
-    p.add_argument("--system", choices=systems.names(), help="plant family (default pendulum)")
+    p.add_argument("--system", metavar="NAME|SPEC", help=f"plant: {', '.join(systems.names())} (default pendulum), "
+                   "or a plant of your own as FILE.py:FUNCTION or MODULE:FUNCTION (FUNCTION() returns a systems.System)")
     p.add_argument("--method", choices=("reptile", "dlearning", "lqr"), help="what to train (default reptile)")
     p.add_argument("--xi", metavar="NAME=VALUE,...", help="task parameters for dlearning/lqr (others nominal)")
     p.add_argument("--out", required=True, help="checkpoint to write")
@@ -48,6 +50,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.xi:
         settings.xi = parse_xi(args.xi)
     sysm = systems.get(settings.system)
+    settings.system = sysm.source or sysm.name  # a spec made absolute, so the run can be resumed from anywhere
     sysm.xi(**settings.xi)  # validate names and physical sense before any work
     state = None
     if args.resume and resume_path.exists():
