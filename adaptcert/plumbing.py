@@ -12,13 +12,15 @@ complete new one, never a half-written one.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
+import math
 import os
 import pathlib
 import subprocess
 import sys
 import tempfile
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from adaptcert import __version__
 
@@ -141,28 +143,84 @@ def parse_assignments(text: str) -> dict[str, float]:
     return out
 
 
+# ---- numbers ---------------------------------------------------------------------------------
+def check_number(name: str, value: float, low: float | None = None, high: float | None = None, *, strict: bool = False,
+                 error: type[UsageError] = UsageError) -> float:
+    """``value`` itself when it is finite and in range: ``>= low`` (``> low`` when ``strict``) and ``<= high``.
+
+    Otherwise ``error`` naming ``name``, e.g. "--budget must be > 0; got -1.0".
+    """
+    if not math.isfinite(value):
+        raise error(f"{name} must be finite; got {value!r}")
+    too_low = low is not None and (value <= low if strict else value < low)
+    if too_low or (high is not None and value > high):
+        raise error(f"{name} must be {describe_range(low, high, strict)}; got {value!r}")
+    return value
+
+
+def describe_range(low: float | None, high: float | None, strict: bool = False) -> str:
+    """'> 0', '>= 0', 'in (0, 1]', '<= 1': the range :func:`check_number` accepts, in words."""
+    if low is not None and high is not None:
+        return f"in {'(' if strict else '['}{low:g}, {high:g}]"
+    if low is not None:
+        return f"{'>' if strict else '>='} {low:g}"
+    return f"<= {high:g}" if high is not None else "finite"
+
+
 # ---- command lines ---------------------------------------------------------------------------
+#: the program name the ``adaptcert`` dispatcher runs a command under (``None``: the command's own)
+_invoked_as: str | None = None
+
+
+def version_text() -> str:
+    """What ``--version`` prints: the package version and the code version."""
+    return f"adaptcert {__version__} ({code_version()})"
+
+
+@contextlib.contextmanager
+def invoked_as(prog: str) -> Iterator[None]:
+    """Within the block, :func:`make_parser` names its program ``prog`` (``adaptcert train``, ...)."""
+    global _invoked_as
+    before, _invoked_as = _invoked_as, prog
+    try:
+        yield
+    finally:
+        _invoked_as = before
+
+
 def make_parser(prog: str, doc: str) -> argparse.ArgumentParser:
     """A parser whose description is the docstring's first line (after 'prog: '), whose epilog is
     the rest of the docstring (examples), with ``--version``."""
     head = doc.split("\n")[0]
-    p = argparse.ArgumentParser(prog=prog, description=head.split(": ", 1)[-1],
+    p = argparse.ArgumentParser(prog=_invoked_as or prog, description=head.split(": ", 1)[-1],
                                 epilog=doc.split("\n", 2)[2] if doc.count("\n") >= 2 else None,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--version", action="version", version=f"adaptcert {__version__} ({code_version()})")
+    p.add_argument("--version", action="version", version=version_text(), help="print the version and exit")
     return p
 
 
 def add_common_arguments(p: argparse.ArgumentParser, progress: bool = True) -> None:
-    """``--threads`` (and ``--no-progress``): the options every long command shares."""
+    """``--threads`` (and ``--no-progress``): the options every command (every long one) shares."""
     p.add_argument("--threads", type=int, metavar="N",
                    help=f"torch threads (default ${THREADS_ENV} or 1: the networks are small, more threads rarely pay)")
     if progress:
         p.add_argument("--no-progress", action="store_true", help="no progress bars or progress lines")
 
 
-def set_threads(n: int | None = None) -> int:
-    """Set torch's thread count: ``n``, else ``$ADAPTCERT_THREADS``, else 1."""
+def progress_printer(enabled: bool = True) -> Callable[[str], None]:
+    """What a command says about its progress: each message as one stderr line, or nothing
+    when not ``enabled`` (``--no-progress``)."""
+
+    def say(message: str) -> None:
+        if enabled:
+            print(message, file=sys.stderr, flush=True)
+
+    return say
+
+
+def set_threads(n: int | None = None, children: bool = False) -> int:
+    """Set torch's thread count: ``n``, else ``$ADAPTCERT_THREADS``, else 1; with ``children`` also
+    export it, so that the worker processes this one starts use the same count."""
     import torch
 
     if n is None:
@@ -174,7 +232,15 @@ def set_threads(n: int | None = None) -> int:
     if n < 1:
         raise UsageError(f"the thread count must be a positive integer, got {n}")
     torch.set_num_threads(n)
+    if children:
+        os.environ[THREADS_ENV] = str(n)
     return n
+
+
+def add_jobs_argument(p: argparse.ArgumentParser, what: str = "units") -> None:
+    """``--jobs N``: how many worker processes (0: one per core); resolve it with :func:`jobs`."""
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help=f"{what} computed in parallel, each in its own process on one core (0: all cores; default 1)")
 
 
 def jobs(n: int | None) -> int:

@@ -10,7 +10,7 @@ cd "$(dirname "$0")/.."
 PY="${PYTHON:-python}"
 CKPT=configs/ci/pendulum_adapted.pt
 BASELINE=configs/ci/baseline.json
-ARGS=(--ckpt "$CKPT" --system pendulum --time continuous --fast --no-time-limits --seed 0 --no-progress)
+ARGS=(--ckpt "$CKPT" --system pendulum --time continuous --quick --no-time-limits --seed 0 --no-progress)
 if [[ "${1:-}" == "--rebaseline" ]]; then
     "$PY" -m certify.run "${ARGS[@]}" --out "$BASELINE"
     exit 0

@@ -15,6 +15,7 @@ import math
 import sys
 from dataclasses import dataclass
 
+from adaptcert.plumbing import add_common_arguments, make_parser, run_main
 from certify.certificate import RANK, Certificate, CertificateError, load_certificate
 
 #: figures whose value must not shrink (larger is better)
@@ -78,23 +79,28 @@ def table(rows: list[Row]) -> str:
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in data)
 
 
+def build_parser() -> argparse.ArgumentParser:
+    p = make_parser("python -m certify.gate", __doc__)
+    p.add_argument("--baseline", required=True, help="the baseline certificate (JSON)")
+    p.add_argument("--candidate", required=True, help="the certificate to check against it (JSON)")
+    p.add_argument("--tolerance", type=float, default=0.02, help="relative shrink allowed, in [0, 1) (default 0.02)")
+    add_common_arguments(p, progress=False)
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m certify.gate", description=__doc__.split("\n")[0].split(": ", 1)[1],
-                                epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--baseline", required=True)
-    p.add_argument("--candidate", required=True)
-    p.add_argument("--tolerance", type=float, default=0.02, help="relative shrink allowed (default 0.02)")
-    args = p.parse_args(argv)
-    try:
-        if not (0.0 <= args.tolerance < 1.0):
-            raise CertificateError(f"--tolerance must be in [0, 1), got {args.tolerance}")
-        base, cand = load_certificate(args.baseline), load_certificate(args.candidate)
-        bs, cs = base.identity.get("system"), cand.identity.get("system")
-        if bs != cs:
-            raise CertificateError(f"the certificates are for different systems ({bs} vs {cs})")
-    except CertificateError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    args = build_parser().parse_args(argv)
+    return run_main(lambda: _gate(args), threads=args.threads)
+
+
+def _gate(args: argparse.Namespace) -> int:
+    """Compare the two certificates, print the table; 0 pass, 1 regression."""
+    if not 0.0 <= args.tolerance < 1.0:  # (NaN fails too)
+        raise CertificateError(f"--tolerance must be in [0, 1); got {args.tolerance}")
+    base, cand = load_certificate(args.baseline), load_certificate(args.candidate)
+    bs, cs = base.identity.get("system"), cand.identity.get("system")
+    if bs != cs:
+        raise CertificateError(f"the certificates are for different systems ({bs} vs {cs})")
     notes = []
     for key in ("xi", "time", "box"):
         if base.identity.get(key) != cand.identity.get(key):

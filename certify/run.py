@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import sys
 import time as _time
 
 import torch
 
 import systems
-from adaptcert.plumbing import UsageError, check_output, make_parser, parse_assignments, run_main
+from adaptcert.plumbing import UsageError, add_common_arguments, check_number, check_output, make_parser, parse_assignments, run_main
 from certify.api import CertifySettings, certify
 from certify.bab import BaBSettings
 from certify.graph import UnsupportedOperation
@@ -41,25 +40,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dt", type=float, help="time step of the discrete setting (default the system's)")
     p.add_argument("--out", required=True, help="certificate file to write (JSON)")
     p.add_argument("--html", metavar="PATH", help="also write the certificate's HTML report (self-contained, opens from disk)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random step (default 0)")
-    p.add_argument("--budget", type=float, default=45.0, help="seconds for the rho bisection (default 45)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random step, >= 0 (default 0)")
+    p.add_argument("--budget", type=float, default=45.0, help="seconds for the rho bisection, > 0 (default 45)")
     p.add_argument("--no-margins", action="store_true", help="skip Proposition 2")
     p.add_argument("--margins-scale", type=float, default=1.0, metavar="S",
                    help="Proposition 2 on the box scaled by S about 0 (default 1: the whole box)")
-    p.add_argument("--fast", action="store_true", help="smaller samples and budgets (CI)")
+    p.add_argument("--quick", action="store_true", help="smaller samples and budgets (CI)")
+    p.add_argument("--fast", dest="quick", action="store_true", help=argparse.SUPPRESS)  # deprecated alias of --quick
     p.add_argument("--no-time-limits", action="store_true",
                    help="bound the work by box and step counts only, so the result does not depend on machine speed")
-    p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
+    add_common_arguments(p)
     return p
 
 
+def check_numbers(args: argparse.Namespace) -> None:
+    """The numeric options in range (UsageError naming the option otherwise)."""
+    check_number("--seed", args.seed, 0)
+    check_number("--budget", args.budget, 0, strict=True)
+    check_number("--margins-scale", args.margins_scale, 0, 1, strict=True)
+    if args.dt is not None:
+        check_number("--dt", args.dt, 0, strict=True)
+
+
 def settings_from_args(args: argparse.Namespace) -> CertifySettings:
+    """The certification settings of the command line (--quick: the smaller CI sizes)."""
     bab = BaBSettings(time_limit=10.0, batch_size=4096, n_samples=2048, seed=args.seed)
     roa = RoASettings(bab=bab, time_budget=args.budget, seed=args.seed)
-    if not (math.isfinite(args.margins_scale) and 0 < args.margins_scale <= 1):
-        raise UsageError(f"--margins-scale must be in (0, 1], got {args.margins_scale}")
     margins = MarginSettings(seed=args.seed, domain_scale=args.margins_scale)
-    if args.fast:
+    if args.quick:
         bab = dataclasses.replace(bab, max_boxes=200_000, n_samples=1024)
         roa = dataclasses.replace(roa, bab=bab, n_samples=2048, n_starts=6, face_samples=128, max_bisections=6,
                                   gap_tol=0.02, volume_samples=10000, sim_samples=200, surface_samples=512)
@@ -71,6 +79,7 @@ def settings_from_args(args: argparse.Namespace) -> CertifySettings:
 
 
 def parse_xi_arg(text: str) -> dict[str, float]:
+    """--xi as {name: value}; UsageError when it holds no pair."""
     values = parse_assignments(text)
     if not values:
         raise UsageError("--xi is empty; give name=value pairs, e.g. --xi m=3,L=1,b=1")
@@ -80,14 +89,13 @@ def parse_xi_arg(text: str) -> dict[str, float]:
 def _run(args: argparse.Namespace) -> int:
     from train.checkpoint import load  # a CLI may read checkpoints; certify's library code never does
 
+    check_numbers(args)
     out = check_output(args.out)
     html = check_output(args.html) if args.html else None
     if html is not None and html.resolve() == out.resolve():
         raise UsageError("--html and --out name the same file")
     if args.system is not None and args.system not in systems.names():
         raise UsageError(f"unknown system {args.system!r}; known: {', '.join(systems.names())}")
-    if args.dt is not None and not (math.isfinite(args.dt) and args.dt > 0):
-        raise UsageError(f"--dt must be positive, got {args.dt}")
     ckpt = load(args.ckpt, system=args.system)
     sysm = ckpt.system
     if ckpt.xi is None and not args.xi:
@@ -136,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     # the bound propagation and the rollouts run many small tensor operations: one thread is
     # faster than two, and far faster on a loaded machine
-    return run_main(lambda: _run(args), errors=(UnsupportedOperation,), out_arg=args.out)
+    return run_main(lambda: _run(args), errors=(UnsupportedOperation,), threads=args.threads, out_arg=args.out)
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ from typing import Any
 
 import torch
 
-from adaptcert.plumbing import UsageError, check_output
+from adaptcert.plumbing import UsageError, add_common_arguments, check_output, make_parser
 from reports.html import esc, evidence, figure_png, num, page, pyplot, run_cli, table, write
 
 #: state pairs drawn as slices (others held at 0), per system; unknown systems get (0, 1)
@@ -372,15 +372,19 @@ def write_report(doc: dict, out: str | pathlib.Path, model: Model | None = None,
     return write(out, render(doc, model, note))
 
 
-def main(argv: list[str] | None = None) -> int:
-    from certify.certificate import load_certificate
-
-    p = argparse.ArgumentParser(prog="python -m reports.certificate", description=__doc__.split("\n")[0].split(": ", 1)[1],
-                                epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> argparse.ArgumentParser:
+    p = make_parser("python -m reports.certificate", __doc__)
     p.add_argument("certificate", help="certificate JSON (certify.run output)")
     p.add_argument("--ckpt", help="the checkpoint it certifies (for the pictures; default: the recorded path)")
     p.add_argument("--out", required=True, help="HTML file to write")
-    args = p.parse_args(argv)
+    add_common_arguments(p, progress=False)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from certify.certificate import load_certificate
+
+    args = build_parser().parse_args(argv)
 
     def body() -> pathlib.Path:
         out = check_output(args.out)
@@ -388,7 +392,7 @@ def main(argv: list[str] | None = None) -> int:
         model, note = model_from_checkpoint(cert.document, args.ckpt, pathlib.Path(args.certificate).parent)
         return write_report(cert.document, out, model, note)
 
-    return run_cli(body, args.out)
+    return run_cli(body, args.out, args.threads)
 
 
 if __name__ == "__main__":

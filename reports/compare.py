@@ -20,7 +20,7 @@ import sys
 
 import torch
 
-from adaptcert.plumbing import UsageError, check_output
+from adaptcert.plumbing import UsageError, add_common_arguments, check_output, make_parser
 from reports.certificate import model_from_checkpoint
 from train.checkpoint import CheckpointError
 from reports.html import esc, evidence, figure_png, num, page, pyplot, run_cli, table, write
@@ -109,15 +109,19 @@ def level_overlay(docs: list[dict], labels: list[str], plt, bases: list | None =
                            "of attraction of its own closed loop).", "level-overlay")
 
 
-def main(argv: list[str] | None = None) -> int:
-    from certify.certificate import load_certificate
-
-    p = argparse.ArgumentParser(prog="python -m reports.compare", description=__doc__.split("\n")[0].split(": ", 1)[1],
-                                epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> argparse.ArgumentParser:
+    p = make_parser("python -m reports.compare", __doc__)
     p.add_argument("certificates", nargs="+", help="certificate JSON files, in the order to show them")
     p.add_argument("--labels", nargs="+", help="one label per certificate (default: method and xi from each)")
     p.add_argument("--out", required=True, help="HTML file to write")
-    args = p.parse_args(argv)
+    add_common_arguments(p, progress=False)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from certify.certificate import load_certificate
+
+    args = build_parser().parse_args(argv)
 
     def body() -> pathlib.Path:
         out = check_output(args.out)
@@ -127,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         labels = args.labels or [_label(d, i) for i, d in enumerate(docs)]
         return write(out, render(docs, labels, [pathlib.Path(c).parent for c in args.certificates]))
 
-    return run_cli(body, args.out)
+    return run_cli(body, args.out, args.threads)
 
 
 def _label(doc: dict, i: int) -> str:

@@ -11,7 +11,6 @@ import base64
 import html
 import io
 import math
-import pathlib
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -111,12 +110,13 @@ def pyplot():
     return plt
 
 
-def run_cli(body, out_arg: str) -> int:
-    """Run a report command's body (returns the path written): bad input becomes one line on
-    stderr and exit code 2 (no traceback; the atomic writes leave no partial file)."""
+def run_cli(body, out_arg: str, threads: int | None = None) -> int:
+    """Run a report command's body (returns the path written) with ``threads`` torch threads: bad
+    input becomes one line on stderr and exit code 2 (no traceback; the atomic writes leave no
+    partial file)."""
 
     def run() -> int:
         print(f"wrote {body()}")
         return 0
 
-    return run_main(run, out_arg=out_arg)
+    return run_main(run, threads=threads, out_arg=out_arg)

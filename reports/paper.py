@@ -33,7 +33,8 @@ import sys
 import time
 from typing import Any
 
-from adaptcert.plumbing import UsageError, atomic_write, code_version
+from adaptcert.plumbing import (UsageError, add_common_arguments, add_jobs_argument, atomic_write, code_version, jobs,
+                                make_parser, progress_printer, set_threads)
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 FINGERPRINT_DIRS = ("systems", "train", "certify")
@@ -280,10 +281,7 @@ NEEDS = {"pendulum_roa": "pendulum"}
 
 def _work(unit: Unit, cache: str, key: str, upstream: str | None) -> tuple[str, float]:
     """Worker: compute one unit and write its cache entry atomically; returns (name, seconds)."""
-    import torch
-
-
-    torch.set_num_threads(1)
+    set_threads()  # --threads, passed on by the parent (default 1)
     before = tree_sources((*FINGERPRINT_DIRS, "benchmarks"))  # the code as this process imports it (one fresh process per unit)
     t0 = time.perf_counter()
     result = RUNNERS[unit.system](unit, pathlib.Path(cache))
@@ -680,16 +678,16 @@ def render(entries: dict[str, dict], args_line: str, wall: float, out: pathlib.P
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m reports.paper", description=__doc__.split("\n")[0].split(": ", 1)[1],
-                                epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = make_parser("python -m reports.paper", __doc__)
     p.add_argument("--system", choices=(*SYSTEMS, "all"), default="all", help="which experiments (default all, with the cost table)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds (default 0 1 2)")
     p.add_argument("--quick", action="store_true", help="tiny sizes, one seed: minutes; the figures are meaningless")
-    p.add_argument("--jobs", type=int, default=1, help="units computed in parallel (each on one core; default 1)")
+    add_jobs_argument(p)
     p.add_argument("--force", action="store_true", help="recompute even the cached units")
     p.add_argument("--render-only", action="store_true", help="write the report from whatever is cached; compute nothing")
     p.add_argument("--units", nargs="+", metavar="NAME", help="only these units (e.g. pendulum_s0 car_s1); the report shows the cached rest")
     p.add_argument("--out", required=True, help="output folder (report.html and cache/)")
+    add_common_arguments(p)
     return p
 
 
@@ -697,8 +695,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     argv_line = "python -m reports.paper " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
-        if args.jobs < 1:
-            raise UsageError("--jobs must be at least 1")
+        args.jobs = jobs(args.jobs)
+        set_threads(args.threads, children=True)  # the units' worker processes read it
         out = pathlib.Path(args.out)
         if out.exists() and not out.is_dir():
             raise UsageError(f"--out must be a folder: {out} is a file")
@@ -722,8 +720,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise UsageError(f"unknown unit(s) {', '.join(unknown)}; this run has {', '.join(u.name for u in units)}")
             units = [u for u in units if u.name in args.units]
 
-        def log(msg: str) -> None:
-            print(msg, file=sys.stderr, flush=True)
+        log = progress_printer(not args.no_progress)
 
         t0 = time.perf_counter()
         if args.render_only:

@@ -13,6 +13,14 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 SYSTEM_NAMES = ("pendulum", "car", "uav")
 
 
+@pytest.fixture
+def keep_threads():
+    """Restore torch's thread count after a test that runs a command in-process (--threads)."""
+    n = torch.get_num_threads()
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(params=SYSTEM_NAMES)
 def system(request):
     return systems.get(request.param)

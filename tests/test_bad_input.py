@@ -19,11 +19,7 @@ from train.settings import TrainSettings
 ENTRY = {name: importlib.import_module(name).main for name in ("train.run", "train.adapt", "certify.run", "reports.certificate")}
 
 
-@pytest.fixture(autouse=True)
-def keep_threads():
-    n = torch.get_num_threads()
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("keep_threads")
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +93,7 @@ def test_adapt_refuses_bad_checkpoints(files, tmp_path, capsys, name, message):
 @pytest.mark.parametrize("name, message", CHECKPOINT_CASES)
 def test_certify_refuses_bad_checkpoints(files, tmp_path, capsys, name, message):
     code, err = _call("certify.run", ["--ckpt", str(files / name), "--out", str(tmp_path / "c.json"), "--html",
-                                      str(tmp_path / "r.html"), "--fast", "--no-progress"], capsys)
+                                      str(tmp_path / "r.html"), "--quick", "--no-progress"], capsys)
     _assert_refused(code, err, message, tmp_path)
 
 
@@ -121,7 +117,7 @@ def test_train_run_refuses_bad_settings(files, tmp_path, capsys, args, message):
 @pytest.mark.parametrize("cli", ["train.run", "certify.run", "reports.certificate"])
 def test_unwritable_outputs(files, tmp_path, capsys, cli):
     lead = {"train.run": ["--quick", "--no-progress"],
-            "certify.run": ["--ckpt", str(files / "good.pt"), "--fast", "--no-progress"],
+            "certify.run": ["--ckpt", str(files / "good.pt"), "--quick", "--no-progress"],
             "reports.certificate": [str(files / "good.pt")]}[cli]
     code, err = _call(cli, [*lead, "--out", str(tmp_path / "no" / "such" / "x")], capsys)
     _assert_refused(code, err, "does not exist", tmp_path)
@@ -155,7 +151,7 @@ def test_pickled_payload_never_runs(tmp_path, capsys, cli):
     assert not marker.exists()
     outdir = tmp_path / "out"
     outdir.mkdir()
-    extra = ["--xi", "m=3"] if cli == "train.adapt" else ["--fast"]
+    extra = ["--xi", "m=3"] if cli == "train.adapt" else ["--quick"]
     code, err = _call(cli, ["--ckpt", str(evil), *extra, "--out", str(outdir / "x")], capsys)
     _assert_refused(code, err, "not plain data", outdir)
     assert not marker.exists(), "the payload ran"
@@ -181,7 +177,7 @@ def test_output_folder_without_write_permission(files, tmp_path, capsys, monkeyp
     real = os.access
     monkeypatch.setattr(adaptcert.plumbing.os, "access", lambda p, mode: False if mode == os.W_OK else real(p, mode))
     lead = {"train.run": ["--quick", "--no-progress"],
-            "certify.run": ["--ckpt", str(files / "good.pt"), "--fast", "--no-progress"],
+            "certify.run": ["--ckpt", str(files / "good.pt"), "--quick", "--no-progress"],
             "reports.certificate": [str(files / "good.pt")]}[cli]
     code, err = _call(cli, [*lead, "--out", str(tmp_path / "x")], capsys)
     _assert_refused(code, err, "not writable", tmp_path)

@@ -34,7 +34,7 @@ def ckpts(tmp_path_factory):
     return d
 
 
-FAST = ["--fast", "--no-margins", "--no-time-limits", "--no-progress"]
+QUICK = ["--quick", "--no-margins", "--no-time-limits", "--no-progress"]
 
 
 def call(argv, capsys):
@@ -59,7 +59,7 @@ def call(argv, capsys):
 )
 def test_bad_input_exits_2_with_one_line(ckpts, tmp_path, capsys, args, message):
     out = tmp_path / "cert.json"
-    argv = [a.format(d=ckpts) for a in args] + ["--out", str(out)] + FAST
+    argv = [a.format(d=ckpts) for a in args] + ["--out", str(out)] + QUICK
     code, stdout, err = call(argv, capsys)
     assert code == 2
     assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
@@ -68,16 +68,16 @@ def test_bad_input_exits_2_with_one_line(ckpts, tmp_path, capsys, args, message)
 
 
 def test_unwritable_output(ckpts, tmp_path, capsys):
-    code, _, err = call(["--ckpt", str(ckpts / "task.pt"), "--out", str(tmp_path / "no" / "such" / "c.json")] + FAST, capsys)
+    code, _, err = call(["--ckpt", str(ckpts / "task.pt"), "--out", str(tmp_path / "no" / "such" / "c.json")] + QUICK, capsys)
     assert code == 2 and "does not exist" in err and err.count("\n") == 1
-    code, _, err = call(["--ckpt", str(ckpts / "task.pt"), "--out", str(tmp_path)] + FAST, capsys)
+    code, _, err = call(["--ckpt", str(ckpts / "task.pt"), "--out", str(tmp_path)] + QUICK, capsys)
     assert code == 2 and "folder" in err
 
 
 @pytest.fixture(scope="module")
 def produced(ckpts, tmp_path_factory):
     out = tmp_path_factory.mktemp("cert") / "cert.json"
-    code = run.main(["--ckpt", str(ckpts / "task.pt"), "--system", "pendulum", "--out", str(out)] + FAST)
+    code = run.main(["--ckpt", str(ckpts / "task.pt"), "--system", "pendulum", "--out", str(out)] + QUICK)
     assert code == 0
     return out
 
@@ -103,7 +103,7 @@ def test_certificate_is_written(produced, ckpts):
 
 def test_meta_checkpoint_with_xi(ckpts, tmp_path, capsys):
     out = tmp_path / "c.json"
-    code, stdout, _ = call(["--ckpt", str(ckpts / "meta.pt"), "--xi", "m=3,L=1,b=1", "--time", "discrete", "--out", str(out)] + FAST, capsys)
+    code, stdout, _ = call(["--ckpt", str(ckpts / "meta.pt"), "--xi", "m=3,L=1,b=1", "--time", "discrete", "--out", str(out)] + QUICK, capsys)
     assert code == 0 and out.exists() and "wrote" in stdout
     doc = json.loads(out.read_text())
     assert doc["identity"]["time"] == "discrete" and doc["identity"]["checkpoint"]["xi"] is None

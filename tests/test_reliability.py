@@ -56,7 +56,7 @@ def test_same_seed_same_certificate(tmp_path):
     docs = []
     for k in range(2):
         out = tmp_path / f"c{k}.json"
-        r = subprocess.run([sys.executable, "-m", "certify.run", "--ckpt", str(ckpt), "--out", str(out), "--fast",
+        r = subprocess.run([sys.executable, "-m", "certify.run", "--ckpt", str(ckpt), "--out", str(out), "--quick",
                             "--no-time-limits", "--no-progress", "--seed", "3"], capture_output=True, text=True, env=ENV,
                            cwd=ROOT, timeout=300)
         assert r.returncode == 0, r.stderr

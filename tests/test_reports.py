@@ -30,7 +30,7 @@ def certified(tmp_path_factory):
     """The committed CI checkpoint certified with the CLI, with its HTML report (--html)."""
     d = tmp_path_factory.mktemp("cert")
     r = _cli("certify.run", "--ckpt", str(CKPT), "--out", str(d / "cert.json"), "--html", str(d / "report.html"),
-             "--fast", "--no-time-limits", "--no-progress")
+             "--quick", "--no-time-limits", "--no-progress")
     assert r.returncode == 0, r.stderr
     return d, json.loads((d / "cert.json").read_text())
 
@@ -165,7 +165,7 @@ def test_paper_bad_input(tmp_path):
     f.write_text("x")
     r = _cli("reports.paper", "--quick", "--out", str(f))
     assert r.returncode == 2 and "is a file" in r.stderr
-    r = _cli("reports.paper", "--quick", "--jobs", "0", "--out", str(tmp_path / "p"))
+    r = _cli("reports.paper", "--quick", "--jobs", "-1", "--out", str(tmp_path / "p"))
     assert r.returncode == 2 and "--jobs" in r.stderr
     r = _cli("reports.paper", "--quick", "--render-only", "--out", str(tmp_path / "p"))
     assert r.returncode == 2 and "nothing cached" in r.stderr and not (tmp_path / "p" / "report.html").exists()

@@ -14,7 +14,7 @@ import time
 
 from train import learn
 from train.checkpoint import load
-from adaptcert.plumbing import check_output, make_parser
+from adaptcert.plumbing import add_common_arguments, check_number, check_output, make_parser
 from train.cli import main_guard, parse_xi, write_record
 from train.settings import apply_overrides, to_dict
 
@@ -23,24 +23,24 @@ def build_parser() -> argparse.ArgumentParser:
     p = make_parser("python -m train.adapt", __doc__)
     p.add_argument("--ckpt", required=True, help="checkpoint to start from (meta or D-learning)")
     p.add_argument("--xi", required=True, metavar="NAME=VALUE,...", help="the new task's parameters (others nominal)")
-    p.add_argument("--iterations", type=int, default=5, help="D-learning iterations K' (default 5)")
+    p.add_argument("--iterations", type=int, default=5, help="D-learning iterations K', >= 0 (default 5)")
     p.add_argument("--out", required=True, help="adapted checkpoint to write")
-    p.add_argument("--seed", type=int, default=0, help="random seed of the adaptation data (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the adaptation data, >= 0 (default 0)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a setting of the checkpoint's, e.g. --set dlearning.d_steps=500")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_common_arguments(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return main_guard(lambda: _run(args))
+    return main_guard(lambda: _run(args), args.threads)
 
 
 def _run(args: argparse.Namespace) -> int:
     out = check_output(args.out)
-    if args.iterations < 0:
-        raise ValueError("--iterations must be >= 0")
+    check_number("--iterations", args.iterations, 0)
+    check_number("--seed", args.seed, 0)
     ckpt = load(args.ckpt)
     xi = ckpt.system.xi(**parse_xi(args.xi))
     _, base = learn.family_of(ckpt)

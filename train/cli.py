@@ -7,7 +7,7 @@ import json
 import pathlib
 from typing import Callable
 
-from adaptcert.plumbing import atomic_write, code_version, parse_assignments, run_main
+from adaptcert.plumbing import add_common_arguments, atomic_write, code_version, parse_assignments, run_main
 from train.settings import TrainSettings, merge_into, apply_overrides, for_system, load_toml, quick
 
 
@@ -16,26 +16,24 @@ def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override one setting, e.g. --set dlearning.d_steps=500 (repeatable)")
     parser.add_argument("--quick", action="store_true", help="tiny sizes: a run finishes in well under a minute")
-    parser.add_argument("--seed", type=int, help="random seed (default 0)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--seed", type=int, help="random seed, >= 0 (default 0)")
+    add_common_arguments(parser)
 
 
 def settings_from_args(args: argparse.Namespace, **fixed) -> TrainSettings:
     """System defaults, then the TOML file, then --system/--method, --seed, --quick, --set."""
     data = load_toml(args.config) if args.config else {}
     system = fixed.get("system") or data.get("system") or "pendulum"
-    settings = merge_into(for_system(system), data, "settings")
-    for key, value in fixed.items():
-        if value is not None:
-            setattr(settings, key, value)
-    if args.seed is not None:
-        settings.seed = args.seed
+    settings = merge_into(for_system(system), data)
+    given = {key: value for key, value in {**fixed, "seed": args.seed}.items() if value is not None}
+    settings = merge_into(settings, given)
     if args.quick:
         settings = quick(settings)
     return apply_overrides(settings, args.overrides)
 
 
 def parse_xi(text: str | None) -> dict[str, float]:
+    """--xi 'm=3,L=1' as {name: value} ({} when not given)."""
     return parse_assignments(text) if text else {}
 
 

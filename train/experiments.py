@@ -21,11 +21,10 @@ import statistics
 import sys
 import time
 
-import torch
-
 import systems
 from train import learn, lqr, metrics
-from adaptcert.plumbing import atomic_write
+from adaptcert.plumbing import (add_common_arguments, atomic_write, check_number, check_output, make_parser,
+                                progress_printer, run_main)
 from train.settings import TrainSettings
 
 CHECKPOINTS_AT = (1, 2, 5, 10, 20)
@@ -210,20 +209,36 @@ def summarise_ood(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m train.experiments", description=__doc__.split("\n")[0].split(": ", 1)[1],
-                                epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> argparse.ArgumentParser:
+    p = make_parser("python -m train.experiments", __doc__)
     p.add_argument("experiment", choices=("table2", "ood", "both", "car", "uav", "summary"),
                    help="what to run; 'summary' prints the mean and spread over the --inputs result files")
     p.add_argument("--inputs", nargs="+", help="summary: result files of earlier runs (pendulum table2/ood)")
-    p.add_argument("--steps", type=int, nargs="+", help="car/uav: adaptation iterations to evaluate at (default per system)")
+    p.add_argument("--steps", type=int, nargs="+", help="car/uav: adaptation iterations to evaluate at, each > 0 (default per system)")
     p.add_argument("--xi", help="car/uav: the named test configuration (default: every OOD entry of the system)")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds, each >= 0 (default 0 1 2)")
     p.add_argument("--quick", action="store_true", help="tiny sizes (for a smoke test; figures are meaningless)")
     p.add_argument("--out", help="JSON results file (required except for summary)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: these small networks gain nothing from more, and oversubscribed threads slow everything)")
+    add_common_arguments(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
-    torch.set_num_threads(args.threads)
+    if args.experiment != "summary" and not args.out:
+        p.error("--out is required")
+    return run_main(lambda: _run(args), threads=args.threads, out_arg=args.out)
+
+
+def _run(args: argparse.Namespace) -> int:
+    for seed in args.seeds:
+        check_number("--seeds", seed, 0)
+    for k in args.steps or ():
+        check_number("--steps", k, 0, strict=True)
+    if args.out:
+        check_output(args.out)
+    say = progress_printer(not args.no_progress)
     if args.experiment == "summary":
         merged: dict[str, list] = {"table2": [], "ood": []}
         for path in args.inputs or []:
@@ -238,8 +253,6 @@ def main(argv: list[str] | None = None) -> int:
         if merged["ood"]:
             print(summarise_ood(merged["ood"]))
         return 0
-    if not args.out:
-        p.error("--out is required")
     if args.experiment in ("car", "uav"):
         sysm = systems.get(args.experiment)
         keys = [args.xi] if args.xi else list(sysm.params.ood)
@@ -256,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
                 r["meta_seconds"] = meta_seconds
                 out[k].append(r)
             atomic_write(args.out, lambda tmp: pathlib.Path(tmp).write_text(json.dumps(out, indent=1, default=str)))
-            print(f"seed {seed} done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+            say(f"seed {seed} done ({time.perf_counter() - t0:.0f} s)")
         for k in keys:
             print(summarise_adaptation(out[k]))
         return 0
@@ -272,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.experiment in ("ood", "both"):
             results["ood"].append(ood(seed, quick=args.quick, meta=meta))
         atomic_write(args.out, lambda tmp: pathlib.Path(tmp).write_text(json.dumps(results, indent=1)))
-        print(f"seed {seed} done ({time.perf_counter() - t0:.0f} s, meta-training {meta_seconds:.0f} s)", file=sys.stderr)
+        say(f"seed {seed} done ({time.perf_counter() - t0:.0f} s, meta-training {meta_seconds:.0f} s)")
     if results["table2"]:
         print(summarise_table2(results["table2"]))
     if results["ood"]:

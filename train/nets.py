@@ -14,7 +14,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
-V_FORMS = ("pd", "plain")
+from train.settings import D_FORMS, V_FORMS
 
 
 def mlp(n_in: int, hidden: Sequence[int], n_out: int, activation: type[nn.Module]) -> nn.Sequential:
@@ -62,9 +62,6 @@ class LyapunovNet(nn.Module):
             return self.phi(z).squeeze(-1)
         d = self.phi(z) - self.phi(self.zero)
         return (d * d).sum(-1) + self.eps * (z * z).sum(-1)
-
-
-D_FORMS = ("generic", "affine")
 
 
 class DerivativeNet(nn.Module):

@@ -20,7 +20,7 @@ import systems
 from train import learn
 from adaptcert.plumbing import atomic_write, check_output, make_parser
 from train.cli import add_settings_arguments, main_guard, parse_xi, settings_from_args, write_record
-from train.settings import SettingsError, from_dict, to_dict
+from train.settings import METHODS, SettingsError, from_dict, to_dict
 
 RESUME_KIND = "adaptcert-resume"
 
@@ -28,7 +28,7 @@ RESUME_KIND = "adaptcert-resume"
 def build_parser() -> argparse.ArgumentParser:
     p = make_parser("python -m train.run", __doc__)
     p.add_argument("--system", choices=systems.names(), help="plant family (default pendulum)")
-    p.add_argument("--method", choices=("reptile", "dlearning", "lqr"), help="what to train (default reptile)")
+    p.add_argument("--method", choices=METHODS, help="what to train (default reptile)")
     p.add_argument("--xi", metavar="NAME=VALUE,...", help="task parameters for dlearning/lqr (others nominal)")
     p.add_argument("--out", required=True, help="checkpoint to write")
     p.add_argument("--resume", action="store_true", help="continue from <out>.resume if it exists")
@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return main_guard(lambda: _run(args))
+    return main_guard(lambda: _run(args), args.threads)
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -15,96 +15,133 @@ import tomllib
 from dataclasses import dataclass, field
 from typing import Any
 
-from adaptcert.plumbing import UsageError, parse_assignments
+from adaptcert.plumbing import UsageError, check_number, parse_assignments
+
+#: the allowed values of the mode settings (train.nets and train.losses implement them)
+V_FORMS = ("pd", "plain")
+D_FORMS = ("generic", "affine")
+V_LOSSES = ("margin", "paper", "rate")
+PI_LOSSES = ("paper", "sharp")
+METHODS = ("reptile", "dlearning", "lqr")
+
+
+def _rule(default: Any, **rule) -> Any:
+    """A settings field whose values ``merge_into`` checks against ``rule`` (see :func:`check_rule`)."""
+    return field(default=default, metadata=rule)
+
+
+def positive(default: Any) -> Any:
+    """A field that must be > 0 (every element, for a tuple of sizes)."""
+    return _rule(default, low=0, strict=True)
+
+
+def non_negative(default: Any) -> Any:
+    """A field that must be >= 0 (a count or weight where 0 switches something off)."""
+    return _rule(default, low=0)
+
+
+def fraction(default: float) -> Any:
+    """A field in (0, 1]: a scale of the state box."""
+    return _rule(default, low=0, high=1, strict=True)
+
+
+def share(default: float) -> Any:
+    """A field in [0, 1]: a share of the samples."""
+    return _rule(default, low=0, high=1)
+
+
+def one_of(default: str, choices: tuple[str, ...]) -> Any:
+    """A mode field: one of ``choices``."""
+    return _rule(default, choices=choices)
 
 
 @dataclass
 class NetSettings:
     """Network sizes (the same for every learned method)."""
 
-    v_hidden: tuple[int, ...] = (64, 64)
-    v_features: int = 16
-    v_eps: float = 1e-2
+    v_hidden: tuple[int, ...] = positive((64, 64))
+    v_features: int = positive(16)
+    v_eps: float = non_negative(1e-2)
     #: "pd": V = |phi(z) - phi(0)|^2 + eps |z|^2 (structurally positive definite, the default:
     #: the paper's L_V has the trivial minimiser V = 0, which this form cannot reach);
     #: "plain": V = phi(z), the paper's scalar network.
-    v_form: str = "pd"
-    d_hidden: tuple[int, ...] = (64, 64)
-    d_form: str = "generic"  # "generic": D(x, u) the paper's way; "affine": h0(x) + h1(x) . u
-    pi_hidden: tuple[int, ...] = (32,)
+    v_form: str = one_of("pd", V_FORMS)
+    d_hidden: tuple[int, ...] = positive((64, 64))
+    d_form: str = one_of("generic", D_FORMS)  # "generic": D(x, u) the paper's way; "affine": h0(x) + h1(x) . u
+    pi_hidden: tuple[int, ...] = positive((32,))
 
 
 @dataclass
 class DLearningSettings:
     """One D-learning iteration: collect, evaluate (V then D), improve (pi)."""
 
-    samples: int = 2000  # states per iteration for V and D
-    policy_samples: int = 700  # separate states for the policy step
-    policy_box_scale: float = 0.75  # policy states are drawn from this fraction of the box
-    near_fraction: float = 0.5  # fraction of states drawn from the box shrunk by near_scale
-    near_scale: float = 0.2
-    noise: float = 0.2  # exploration noise std, as a fraction of the input half-range
-    v_steps: int = 200
-    d_steps: int = 1000
-    pi_steps: int = 100
-    v_lr: float = 2e-3
-    d_lr: float = 1e-3
-    pi_lr: float = 1e-3
+    samples: int = positive(2000)  # states per iteration for V and D
+    policy_samples: int = positive(700)  # separate states for the policy step
+    policy_box_scale: float = fraction(0.75)  # policy states are drawn from this fraction of the box
+    near_fraction: float = share(0.5)  # fraction of states drawn from the box shrunk by near_scale
+    near_scale: float = fraction(0.2)
+    noise: float = non_negative(0.2)  # exploration noise std, as a fraction of the input half-range
+    v_steps: int = non_negative(200)
+    d_steps: int = non_negative(1000)
+    pi_steps: int = non_negative(100)
+    v_lr: float = positive(2e-3)
+    d_lr: float = positive(1e-3)
+    pi_lr: float = positive(1e-3)
     #: "margin": w0 V(0)^2 + w_neg mean relu(-V) + mean relu(Vdot + margin) (the authors' code's
     #: decrease margin, immune to the V = 0 collapse); "paper": mean[relu(-V) + relu(Vdot)] + V(0)^2.
-    v_loss: str = "margin"
-    v_margin: float = 0.5
-    v_rate: float = 1.0  # decrease rate of the "rate" form: relu(Vdot + v_rate V)
-    v_w0: float = 100.0
-    v_wneg: float = 10.0
-    lam: float = 0.01  # L_D normaliser |z|^2 + lam
+    v_loss: str = one_of("margin", V_LOSSES)
+    v_margin: float = non_negative(0.5)
+    v_rate: float = non_negative(1.0)  # decrease rate of the "rate" form: relu(Vdot + v_rate V)
+    v_w0: float = non_negative(100.0)
+    v_wneg: float = non_negative(10.0)
+    lam: float = positive(0.01)  # L_D normaliser |z|^2 + lam
     #: "paper": mean[D / (|z|^2 + lam') + relu(D)]; "sharp": 10 max D + 50 mean D + 100 sum relu(D).
-    pi_loss: str = "paper"
-    lam_pi: float = 0.01
+    pi_loss: str = one_of("paper", PI_LOSSES)
+    lam_pi: float = positive(0.01)
     #: proximal weight: + pi_prox mean |(pi(x) - pi_before(x)) / u_scale|^2 keeps one policy step
     #: close to the policy that collected the data (0 = the paper's loss alone)
-    pi_prox: float = 0.0
+    pi_prox: float = non_negative(0.0)
     #: input-effort weight mu: + mu mean[|w|^2 / (|z|^2 + lam')], w = (pi(x) - u_trim) / u_scale.
     #: With a control-affine D the paper's L_pi is linear in u and drives pi to bang-bang; the
     #: effort term makes the pointwise minimiser w = -h_1(z) / (2 mu), the L_gV (inverse-optimal)
     #: form, which for a quadratic V is LQR's -R^-1 B^T S x (0 = the paper's loss alone)
-    pi_effort: float = 0.0
+    pi_effort: float = non_negative(0.0)
     #: safeguarded policy improvement (0 = off, the paper's step): after the L_pi steps, roll the
     #: candidate pi out for this many Euler steps of the task's plant from pi_check_states fresh
     #: states in pi_check_scale of the box; a rollout succeeds when it stays finite and ends with a
     #: smaller |z| than it began. The step is kept only if no fewer rollouts succeed than under the
     #: policy before it; otherwise it is halved (pi_check_backtracks times) and then dropped.
-    pi_check_steps: int = 0
-    pi_check_states: int = 256
-    pi_check_scale: float = 0.5
-    pi_check_backtracks: int = 2
+    pi_check_steps: int = non_negative(0)
+    pi_check_states: int = positive(256)
+    pi_check_scale: float = fraction(0.5)
+    pi_check_backtracks: int = non_negative(2)
 
 
 @dataclass
 class ReptileSettings:
     """Meta-training: N tasks per meta-iteration, K inner D-learning iterations each."""
 
-    tasks: int = 4
-    inner: int = 2
-    meta_iterations: int = 20
+    tasks: int = positive(4)
+    inner: int = positive(2)
+    meta_iterations: int = non_negative(20)
     #: separate meta-rates: V captures the energy shape shared across tasks (less sensitive),
     #: D and pi the task's dynamics (more sensitive); the paper gives no values.
-    eps_V: float = 0.3
-    eps_D: float = 0.5
-    eps_pi: float = 0.5
+    eps_V: float = non_negative(0.3)
+    eps_D: float = non_negative(0.5)
+    eps_pi: float = non_negative(0.5)
     batched: bool = True  # run the N inner loops as one vmapped computation
 
 
 @dataclass
 class TrainSettings:
     system: str = "pendulum"
-    method: str = "reptile"  # reptile | dlearning | lqr
-    seed: int = 0
+    method: str = one_of("reptile", METHODS)
+    seed: int = non_negative(0)
     #: task parameters for dlearning / adaptation as {name: value}; empty = nominal
     xi: dict[str, float] = field(default_factory=dict)
-    iterations: int = 40  # D-learning iterations for method = dlearning
-    pretrain_steps: int = 500  # regress pi onto the nominal LQR controller first (0: off)
-    save_every: int = 5  # resume checkpoint every this many (meta-)iterations
+    iterations: int = non_negative(40)  # D-learning iterations for method = dlearning
+    pretrain_steps: int = non_negative(500)  # regress pi onto the nominal LQR controller first (0: off)
+    save_every: int = non_negative(5)  # resume checkpoint every this many (meta-)iterations
     nets: NetSettings = field(default_factory=NetSettings)
     dlearning: DLearningSettings = field(default_factory=DLearningSettings)
     reptile: ReptileSettings = field(default_factory=ReptileSettings)
@@ -158,43 +195,96 @@ def to_dict(settings: Any) -> dict:
 
 
 def from_dict(data: dict, cls: type = TrainSettings) -> Any:
-    """Build settings from a (possibly partial) nested dict; unknown keys raise SettingsError."""
-    return merge_into(cls(), data, cls.__name__)
+    """Build settings from a (possibly partial) nested dict; unknown keys or bad values raise SettingsError."""
+    return merge_into(cls(), data)
 
 
-def merge_into(obj: Any, data: dict, where: str) -> Any:
+def merge_into(obj: Any, data: dict, where: str = "") -> Any:
+    """Set ``data``'s values on the settings ``obj`` (nested tables into nested settings), each
+    coerced to the field's type and checked against its rule; SettingsError naming the setting."""
     fields = {f.name: f for f in dataclasses.fields(obj)}
     for key, value in data.items():
+        name = f"{where}.{key}" if where else key
         if key not in fields:
-            raise SettingsError(f"unknown setting {where}.{key}; known: {', '.join(fields)}")
+            raise SettingsError(f"unknown setting {name}; known: {', '.join(fields)}")
         current = getattr(obj, key)
         if dataclasses.is_dataclass(current):
             if not isinstance(value, dict):
-                raise SettingsError(f"setting {where}.{key} must be a table")
-            setattr(obj, key, merge_into(dataclasses.replace(current), value, f"{where}.{key}"))
+                raise SettingsError(f"setting {name} must be a table")
+            setattr(obj, key, merge_into(dataclasses.replace(current), value, name))
         else:
-            setattr(obj, key, _coerce(current, value, f"{where}.{key}"))
+            setattr(obj, key, check_rule(fields[key], _coerce(current, value, name), name))
     return obj
 
 
-def _coerce(current: Any, value: Any, where: str) -> Any:
+def check_rule(f: dataclasses.Field, value: Any, name: str) -> Any:
+    """``value`` when it satisfies the field's rule (its choices, or its range for every number)."""
+    choices = f.metadata.get("choices")
+    if choices is not None and value not in choices:
+        raise SettingsError(f"setting {name} must be one of {', '.join(map(repr, choices))}; got {value!r}")
+    rule = {k: f.metadata[k] for k in ("low", "high", "strict") if k in f.metadata}
+    numbers = value if isinstance(value, tuple) else value.values() if isinstance(value, dict) else (value,)
+    for number in numbers:
+        if isinstance(number, (int, float)) and not isinstance(number, bool):
+            check_number(f"setting {name}", number, error=SettingsError, **rule)
+    return value
+
+
+def _coerce(current: Any, value: Any, name: str) -> Any:
+    """``value`` (from TOML, a --set string or a dict) as the type of the field's ``current`` value."""
     try:
         if isinstance(current, bool):
-            if isinstance(value, str):
-                if value.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError(value)
-                return value.lower() in ("true", "1")
-            return bool(value)
+            return _boolean(value)
         if isinstance(current, tuple):
             items = value.split(",") if isinstance(value, str) else value
-            return tuple(int(v) for v in items)
+            return tuple(_integer(v, name) for v in items)
         if isinstance(current, dict):
-            return dict(value) if not isinstance(value, str) else parse_assignments(value)
-        if isinstance(current, (int, float, str)):
-            return type(current)(value)
+            return parse_assignments(value) if isinstance(value, str) else {str(k): _real(v) for k, v in dict(value).items()}
+        if isinstance(current, int):
+            return _integer(value, name)
+        if isinstance(current, float):
+            return _real(value)
+        if isinstance(current, str):
+            if not isinstance(value, str):
+                raise TypeError(value)
+            return value
+    except SettingsError:
+        raise
     except (TypeError, ValueError):
-        raise SettingsError(f"setting {where} cannot take the value {value!r}") from None
+        raise SettingsError(f"setting {name} cannot take the value {value!r}") from None
     return value
+
+
+def _boolean(value: Any) -> bool:
+    if isinstance(value, str):
+        if value.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(value)
+        return value.lower() in ("true", "1")
+    if not isinstance(value, (bool, int)) or value not in (0, 1):
+        raise ValueError(value)
+    return bool(value)
+
+
+def _real(value: Any) -> float:
+    """A float from a number or a string; booleans are refused."""
+    if isinstance(value, bool):
+        raise TypeError(value)
+    return float(value)
+
+
+def _integer(value: Any, name: str) -> int:
+    """An int from an int, an integer-valued float (2.0 -> 2) or a string of either; 2.7 is refused."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if isinstance(value, str):
+        try:
+            return int(value.strip())
+        except ValueError:
+            pass
+    number = check_number(f"setting {name}", _real(value), error=SettingsError)
+    if not number.is_integer():
+        raise SettingsError(f"setting {name} must be an integer; got {value!r}")
+    return int(number)
 
 
 def load_toml(path: str) -> dict:
@@ -219,5 +309,5 @@ def apply_overrides(settings: TrainSettings, overrides: list[str]) -> TrainSetti
         for p in parts[:-1]:
             node = node.setdefault(p, {})
         node[parts[-1]] = value.strip()
-        settings = merge_into(settings, nested, "settings")
+        settings = merge_into(settings, nested)
     return settings
