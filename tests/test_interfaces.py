@@ -136,8 +136,16 @@ def test_python_m_adaptcert_is_fast():
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "unknown command" in r.stderr
 
 
-def test_pyproject_declares_the_console_script():
+def test_pyproject_declares_the_console_script_and_ruff():
     meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
     assert meta["project"]["scripts"]["adaptcert"] == "adaptcert.cli:main"
     module, func = meta["project"]["scripts"]["adaptcert"].split(":")
     assert callable(getattr(importlib.import_module(module), func))
+    assert any(dep.startswith("ruff") for dep in meta["project"]["optional-dependencies"]["test"])
+    assert {"docs", ".venv"} <= set(meta["tool"]["ruff"]["extend-exclude"])
+
+
+def test_ci_runs_ruff_after_the_install_and_before_the_tests():
+    ci = (ROOT / ".ci" / "run").read_text()
+    install, ruff, tests = (ci.index(s) for s in ("pip install -e '.[test]'", ".venv/bin/ruff check .", "-m pytest"))
+    assert install < ruff < tests

@@ -138,7 +138,10 @@ def test_euler_step_and_rollout_saturate(system):
     xi = s.params.nominal
     u = s.u_eq(xi).expand(8, -1)
     torch.testing.assert_close(s.step(x0, u, xi), x0 + s.dt * s.f(x0, u, xi))
-    huge = lambda x: torch.full((*x.shape[:-1], s.n_u), 1e6, dtype=x.dtype)
+
+    def huge(x):
+        return torch.full((*x.shape[:-1], s.n_u), 1e6, dtype=x.dtype)
+
     r = s.rollout(huge, x0, xi, horizon=3, method="euler")
     assert r.x.shape == (4, 8, s.n_x) and r.u.shape == (3, 8, s.n_u)
     assert torch.equal(r.u, s.u_high.expand(3, 8, -1))
