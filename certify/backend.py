@@ -20,7 +20,7 @@ import systems
 from certify.intervals import DTYPE, Interval
 from certify.ops import REGISTRY, BoundOp, kind_of
 from certify.ops import is_bound as _bound
-from systems._backend import ELEMENTARY, with_elementary
+from systems._backend import with_elementary
 
 
 def _registered(name: str) -> BoundOp:

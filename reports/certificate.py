@@ -21,7 +21,7 @@ import sys
 
 import torch
 
-from adaptcert.plumbing import UsageError, check_output
+from adaptcert.plumbing import UsageError, add_common_arguments, check_output, make_parser
 from certify.certificate import KIND, Certificate, Evidence, Figure, Name, load_certificate
 from certify.closedloop import ClosedLoop
 from certify.roa import converges
@@ -344,13 +344,19 @@ def write_report(cert: Certificate, out: str | pathlib.Path, model: ClosedLoop |
     return write(out, render(cert, model, note))
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m reports.certificate", description=__doc__.split("\n")[0].split(": ", 1)[1],
-                                epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> argparse.ArgumentParser:
+    p = make_parser("python -m reports.certificate", __doc__)
     p.add_argument("certificate", help="certificate JSON (certify.run output)")
     p.add_argument("--ckpt", help="the checkpoint it certifies (for the pictures; default: the recorded path)")
     p.add_argument("--out", required=True, help="HTML file to write")
-    args = p.parse_args(argv)
+    add_common_arguments(p, progress=False)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+
+
+    args = build_parser().parse_args(argv)
 
     def body() -> pathlib.Path:
         out = check_output(args.out)
@@ -358,7 +364,7 @@ def main(argv: list[str] | None = None) -> int:
         model, note = model_from_checkpoint(cert, args.ckpt, pathlib.Path(args.certificate).parent)
         return write_report(cert, out, model, note)
 
-    return run_cli(body, args.out)
+    return run_cli(body, args.out, args.threads)
 
 
 if __name__ == "__main__":
