@@ -202,3 +202,101 @@ def test_bad_arguments_are_refused():
     with pytest.raises(ValueError, match="box"):
         certify(V, pi, s, s.params.nominal, box=([1.0, -1.0], [-1.0, 1.0]))
     assert np.isfinite(s.dt)
+
+
+# ---- the typed certificate, schema 2 and the migration of schema 1 ----------------------------
+def test_evidence_enum_and_names():
+    from certify.certificate import RANK, Evidence, Name
+
+    assert [e.value for e in Evidence] == list(EVIDENCE) == ["verified", "sampled", "undecided", "falsified"]
+    assert [e.rank for e in Evidence] == [3, 2, 1, 0] and RANK["sampled"] == Evidence.SAMPLED.rank
+    assert Evidence("verified") is Evidence.VERIFIED and Evidence.VERIFIED == "verified"
+    assert Name.margin("c_delta", "verified") == "margins.c_delta.verified"
+    with pytest.raises(KeyError):
+        Name.margin("c_delta", "guessed")
+    assert set(Name.GUARDED) == {Name.RHO, Name.VOLUME}
+
+
+def test_figure_round_trip_keeps_every_key():
+    from certify.certificate import Evidence, Figure
+
+    d = {"value": 0.25, "evidence": "sampled", "method": "m", "n": 400, "beta": 1e-3, "scenario_bound": 0.0173,
+         "state": [0.1, -0.2], "ci": [0.2, 0.3], "confidence": 0.999}
+    f = Figure.from_dict(d)
+    assert f.evidence is Evidence.SAMPLED and f.n == 400 and f.extra == {"ci": [0.2, 0.3], "confidence": 0.999}
+    assert f.to_dict() == d and f["ci"] == [0.2, 0.3] and f.get("missing", 7) == 7 and "state" in f
+    s = Figure.sampled(0.5, "m", 1000, 1e-3)
+    assert s.scenario_bound == pytest.approx(math.log(1e3) / 1000) and s.evidence == "sampled"
+    with pytest.raises(ValueError):
+        Figure(1.0, "guessed")
+
+
+def test_a_fresh_certificate_is_schema_2_with_typed_figures(case):
+    from certify.certificate import Evidence, Figure, Name
+
+    *_, cert = case
+    assert cert.schema_version == SCHEMA_VERSION == 2 and cert.document["schema_version"] == 2
+    assert all(isinstance(f, Figure) and isinstance(f.evidence, Evidence) for f in cert.figures.values())
+    assert cert.figure(Name.RHO).evidence is Evidence.VERIFIED
+    assert cert.document["details"]["lmi"]["status"] in ("verified", "undecided")
+
+
+def _schema1(tmp_path):
+    """The committed CI baseline is a schema-1 file; make it one with a failed LMI too."""
+    import pathlib
+
+    base = pathlib.Path(__file__).resolve().parent.parent / "configs" / "ci" / "baseline.json"
+    doc = json.loads(base.read_text())
+    assert doc["schema_version"] == 1
+    failed = json.loads(json.dumps(doc))
+    failed["details"]["lmi"]["status"] = "failed"
+    failed["figures"]["lmi.ellipsoid_c"] = {"value": None, "evidence": "undecided", "method": "LMI", "reason": "not stable"}
+    return base, doc, _write(tmp_path, failed, "failed.json")
+
+
+def test_schema_1_files_are_read_and_migrated(tmp_path):
+    from certify.certificate import Evidence, migrate
+
+    base, doc, failed = _schema1(tmp_path)
+    cert = load_certificate(base)
+    assert cert.schema_version == 2 and cert.document["schema_version"] == 2
+    # the figures are carried over unchanged: every key and value
+    assert {k: f.to_dict() for k, f in cert.figures.items()} == doc["figures"]
+    assert cert.identity == doc["identity"] and cert.counterexamples == doc["counterexamples"]
+    # the one vocabulary: schema 1's LMI "failed" reads as "undecided"
+    back = load_certificate(failed)
+    assert back.details["lmi"]["status"] == Evidence.UNDECIDED.value
+    assert migrate(json.loads(failed.read_text()))["details"]["lmi"]["status"] == "undecided"
+    assert json.loads(failed.read_text())["details"]["lmi"]["status"] == "failed"  # migrate copies, never edits the input
+    # a migrated file saves as schema 2 and reads back the same
+    out = tmp_path / "migrated.json"
+    back.save(out)
+    again = load_certificate(out)
+    assert json.loads(out.read_text())["schema_version"] == 2 and again.document == back.document
+
+
+def test_every_committed_certificate_still_loads():
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parent.parent
+    files = [p for p in (root / "docs").rglob("*.json") if '"adaptcert-certificate"' in p.read_text()[:200]]
+    assert len(files) >= 10
+    for p in files:
+        cert = load_certificate(p)
+        assert cert.schema_version == 2 and cert.figure("roa.rho") is not None, p
+
+
+def test_the_gate_compares_a_schema_2_candidate_with_the_schema_1_baseline(case, tmp_path):
+    from certify import gate
+
+    base, doc, _ = _schema1(tmp_path)
+    same = load_certificate(base)
+    same.save(tmp_path / "cand.json")
+    assert gate.main(["--baseline", str(base), "--candidate", str(tmp_path / "cand.json")]) == 0
+    worse = load_certificate(base)
+    from certify.certificate import Figure, Name
+
+    f = worse.figure(Name.RHO)
+    worse.figures[Name.RHO] = Figure(f.value * 0.5, f.evidence, f.method, extra=f.extra)
+    worse.save(tmp_path / "worse.json")
+    assert gate.main(["--baseline", str(base), "--candidate", str(tmp_path / "worse.json")]) == 1

@@ -94,6 +94,26 @@ def test_certificate_report_from_the_json_alone(certified, tmp_path):
     assert float(page.values["roa.rho"]) == doc["figures"]["roa.rho"]["value"]
 
 
+def test_margin_map_is_drawn_from_the_recorded_proof_not_recomputed(certified, tmp_path, monkeypatch):
+    """The report only renders: the map comes from details.roa.decrease_boxes, and no branch-and-bound
+    runs while rendering (it would raise here); without the checkpoint the map is still there."""
+    import certify.bab
+    from certify.certificate import load_certificate
+    from reports.certificate import render
+
+    d, doc = certified
+    rec = doc["details"]["roa"]["decrease_boxes"]
+    assert len(rec["g"]) == len(rec["lo"]) == len(rec["hi"]) > 0 and max(rec["g"]) < 0  # every box proven
+    assert rec["n_boxes"] == doc["details"]["roa"]["decrease"]["n_boxes"]
+
+    def forbidden(*a, **k):
+        raise AssertionError("the report reran branch-and-bound")
+
+    monkeypatch.setattr(certify.bab, "branch_and_bound", forbidden)
+    html = render(load_certificate(d / "cert.json"), None, "no checkpoint")
+    assert 'data-figure="bab-margin-map"' in html
+
+
 @pytest.mark.parametrize("case", ["missing", "not-json", "not-certificate", "newer-schema", "wrong-ckpt", "out-folder-missing"])
 def test_certificate_report_bad_input(certified, tmp_path, case):
     d, doc = certified
