@@ -1,13 +1,12 @@
 """python -m reports.paper: rerun the paper's experiments and write one HTML report, ours beside the paper's.
 
-Experiments (../shared/DESIGN.md section 2), one cached *unit* per system and seed:
-  pendulum  Table II, OOD adaptation curves (Reptile / D-learning from scratch / transfer), and the
-            RoA comparison: certificates of Reptile-adapted, D-learning and LQR on the OOD plant
-  car       mean tracking error at -50% and +50% parameters vs adaptation iterations, LQR beside
-  uav       success rate and settle time at 1.5x mass and inertia vs adaptation iterations (1..50),
-            and the mass-shift robustness sweep
-  cost      Reptile vs MAML: peak memory and time of one meta-gradient vs K (1, 2, 5, 10)
+The experiments are the units of ``experiments.paper`` (../shared/DESIGN.md section 2): per seed the
+pendulum (Table II, OOD adaptation curves, the RoA comparison of Reptile-adapted, D-learning and LQR
+on the OOD plant, and the RoA growth with adaptation), the car (tracking error at -50% and +50%
+parameters vs adaptation iterations) and the UAV (success rate and settle time at 1.5x mass and
+inertia vs adaptation iterations, and the mass-shift sweep), plus the Reptile vs MAML cost table.
 The ablation figure (D-learning vs Reptile across the three systems) is drawn from the same data.
+This module only renders; ``experiments.schedule`` computes and caches the units.
 
 Results are cached under OUT/cache, keyed by the unit and its settings, with the hash of every
 source file of systems/, train/ and certify/ the unit ran: a rerun recomputes only the units whose
@@ -19,32 +18,18 @@ settings or code changed (--force recomputes all). Examples:
 from __future__ import annotations
 
 import argparse
-import concurrent.futures as cf
-import dataclasses
 import datetime
-import hashlib
-import json
 import math
-import multiprocessing
 import os
 import pathlib
 import statistics
 import sys
 import time
-from typing import Any
 
-from adaptcert.plumbing import UsageError, atomic_write, code_version
-
-ROOT = pathlib.Path(__file__).resolve().parent.parent
-FINGERPRINT_DIRS = ("systems", "train", "certify")
-SYSTEMS = ("pendulum", "car", "uav")
-#: measured seconds per unit at one torch thread on the 2-core project machine (for the ETA)
-EXPECTED = {False: {"pendulum": 950, "pendulum_roa": 150, "pendulum_growth": 650, "car": 1300, "uav": 1700, "cost": 90},
-            True: {"pendulum": 30, "pendulum_roa": 10, "pendulum_growth": 15, "car": 40, "uav": 45, "cost": 30}}
-UAV_SHIFTS = (0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0)
-UAV_SHIFT_ITERATIONS = 5
-COST_K = (1, 2, 5, 10)
-PENDULUM_ROA_ITERATIONS = 5
+import systems
+from adaptcert.plumbing import UsageError, code_version, jobs, make_parser
+from experiments import schedule
+from experiments.paper import SYSTEMS
 
 #: the paper's reported figures (LaTeX source, Table II and the text of section IV)
 PAPER = {
@@ -57,307 +42,6 @@ PAPER = {
            "stays below after 50; D-learning keeps its performance for the first two rounds, then collapses to 0% success.",
     "cost": "Reptile needs at most 5 GB of GPU memory, MAML above 900 GB (their sizes, GPU).",
 }
-
-
-# ----------------------------------------------------------------------------- units
-
-
-@dataclasses.dataclass(frozen=True)
-class Unit:
-    system: str  # pendulum | car | uav | cost
-    seed: int | None
-    quick: bool
-
-    @property
-    def name(self) -> str:
-        return self.system if self.seed is None else f"{self.system}_s{self.seed}"
-
-
-def _file_hash(rel: str) -> str | None:
-    try:
-        return hashlib.sha256((ROOT / rel).read_bytes()).hexdigest()[:16]
-    except OSError:
-        return None
-
-
-def loaded_sources() -> dict[str, str]:
-    """{path: hash} of every project module this process has imported (outside reports/): what a
-    unit's result depends on, checked again before a cached result is reused."""
-    out = {}
-    for mod in list(sys.modules.values()):
-        f = getattr(mod, "__file__", None)
-        if not f:
-            continue
-        try:
-            rel = pathlib.Path(f).resolve().relative_to(ROOT)
-        except ValueError:
-            continue
-        if rel.parts[0] in FINGERPRINT_DIRS:
-            out[str(rel)] = _file_hash(str(rel))
-    return dict(sorted(out.items()))
-
-
-def tree_sources(dirs: tuple[str, ...] = FINGERPRINT_DIRS) -> dict[str, str]:
-    """{path: hash} of every source file of ``dirs`` (for units whose work runs in subprocesses)."""
-    return {str(f.relative_to(ROOT)): _file_hash(str(f.relative_to(ROOT)))
-            for d in dirs for f in sorted((ROOT / d).rglob("*.py"))}
-
-
-def unit_key(unit: Unit) -> str:
-    """Hash of the unit and its settings (the code it ran is checked separately, file by file)."""
-    from train.settings import to_dict
-
-    if unit.system == "cost":
-        settings: Any = {"K": COST_K}
-    elif unit.system == "pendulum_roa":
-        settings = {"iterations": PENDULUM_ROA_ITERATIONS}
-    elif unit.system == "pendulum_growth":
-        settings = {"steps": GROWTH_STEPS, "train": to_dict(_settings("pendulum", unit.seed, unit.quick))}
-    else:
-        settings = to_dict(_settings(unit.system, unit.seed, unit.quick))
-    blob = json.dumps({"unit": dataclasses.asdict(unit), "settings": settings}, sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:20]
-
-
-def _settings(system: str, seed: int, quick: bool):
-    from train.settings import for_system
-    from train.settings import quick as quick_preset
-
-    st = for_system(system, seed=seed)
-    return quick_preset(st) if quick else st
-
-
-def _certify(ckpt, xi, quick: bool, seed: int, path: pathlib.Path) -> dict:
-    """The RoA part of a certificate (Proposition 2 is in certify.run's reports, not in this table)."""
-    import certify
-    from certify.api import CertifySettings
-    from certify.bab import BaBSettings
-    from certify.roa import RoASettings
-
-    bab = BaBSettings(time_limit=10.0, batch_size=4096, n_samples=2048, seed=seed)
-    roa = RoASettings(bab=bab, time_budget=45.0, seed=seed)
-    if quick:
-        roa = dataclasses.replace(roa, n_starts=4, max_bisections=5, volume_samples=5000, sim_samples=100, time_budget=15.0)
-    cert = certify.certify(ckpt.V, ckpt.pi, ckpt.system, xi, D=ckpt.D, settings=CertifySettings(roa=roa, margins=None),
-                           checkpoint={"path": path.name, "sha256": ckpt.meta.get("sha256"), "method": ckpt.meta.get("method"), "seed": seed})
-    cert.save(path.with_suffix(".cert.json"))
-    return json.loads(cert.to_json())
-
-
-def run_pendulum(unit: Unit, cache: pathlib.Path) -> dict:
-    """Learning part: Table II, OOD curves, and the OOD checkpoints the RoA unit certifies."""
-    import systems
-    from train import experiments, learn
-
-    sysm = systems.get("pendulum")
-    st = _settings("pendulum", unit.seed, unit.quick)
-    t0 = time.perf_counter()
-    meta = learn.meta_train(st)
-    meta_seconds = time.perf_counter() - t0
-    t2 = experiments.table2(unit.seed, quick=unit.quick, meta=meta)
-    t2["meta_seconds"] = meta_seconds
-    ood = experiments.ood(unit.seed, quick=unit.quick, meta=meta)
-    xi = sysm.params.ood["ood"]
-    k = PENDULUM_ROA_ITERATIONS
-    names = dict(zip(sysm.params.names, xi.tolist()))
-    ckpts = {
-        "reptile": learn.adapt(meta, xi, k, seed=unit.seed),
-        "dlearning": learn.dlearning(dataclasses.replace(st, xi=names, iterations=k)),
-        "lqr": learn.lqr_checkpoint(dataclasses.replace(st, xi=names)),
-    }
-    saved = {}
-    for method, ck in ckpts.items():
-        path = cache / f"{unit.name}_{method}.pt"
-        ck.save(path)
-        saved[method] = path.name
-    return {"table2": t2, "ood": ood, "checkpoints": saved, "roa_iterations": k}
-
-
-def run_pendulum_roa(unit: Unit, cache: pathlib.Path) -> dict:
-    """Certificates (RoA) of the pendulum unit's OOD checkpoints."""
-    import systems
-    from train.checkpoint import load
-
-    src = json.loads((cache / f"pendulum_s{unit.seed}.json").read_text())["result"]
-    xi = systems.get("pendulum").params.ood["ood"]
-    roa = {}
-    for method, name in src["checkpoints"].items():
-        path = cache / name
-        ck = load(path)
-        roa[method] = {"checkpoint": name, "certificate": _certify(ck, xi, unit.quick, unit.seed, path)}
-    return {"roa": roa, "iterations": src["roa_iterations"]}
-
-
-def run_adaptation(unit: Unit, cache: pathlib.Path) -> dict:
-    import systems
-    from train import experiments, learn
-
-    sysm = systems.get(unit.system)
-    st = _settings(unit.system, unit.seed, unit.quick)
-    t0 = time.perf_counter()
-    meta = learn.meta_train(st)
-    meta_seconds = time.perf_counter() - t0
-    steps = (1, 2) if unit.quick else None
-    out: dict[str, Any] = {"meta_seconds": meta_seconds, "configs": {}}
-    for key in sysm.params.ood:
-        r = experiments.adaptation(unit.system, key, unit.seed, unit.quick, meta=meta, steps=steps)
-        r["meta_seconds"] = meta_seconds
-        out["configs"][key] = r
-    if unit.system == "uav":
-        out["shift"] = uav_shift(meta, unit.seed, 1 if unit.quick else UAV_SHIFT_ITERATIONS,
-                                 UAV_SHIFTS[2::2] if unit.quick else UAV_SHIFTS)
-    return out
-
-
-def uav_shift(meta, seed: int, iterations: int, shifts) -> dict:
-    """Success rate and settle steps vs a common factor on mass and inertia: LQR (nominal design),
-    gain-scheduled LQR, the Reptile meta-init (at the task's trim) and after `iterations` adaptations."""
-    import systems
-    from train import learn, lqr, metrics
-
-    sysm = systems.get("uav")
-    x0 = metrics.evaluation_states(sysm)
-    rows = []
-    for s in shifts:
-        xi = sysm.params.nominal * s
-        fam, _ = learn.family_of(meta)
-        pi0 = fam.module("pi", learn.theta_of(fam, meta)["pi"], sysm.u_eq(xi))
-        pi_nom, _ = lqr.controller(sysm, xi)
-        sched = lqr.GainScheduledLQR(sysm, m=float(xi[0]))
-        adapted = learn.adapt(meta, xi, iterations, seed=seed)
-        rows.append({"shift": s,
-                     "lqr_nominal": metrics.summary(metrics.evaluate(sysm, pi_nom, xi, x0)),
-                     "lqr_scheduled": metrics.summary(metrics.evaluate(sysm, sched, xi, x0)),
-                     "reptile_meta_init": metrics.summary(metrics.evaluate(sysm, pi0, xi, x0)),
-                     "reptile_adapted": metrics.summary(metrics.evaluate(sysm, adapted.pi, xi, x0))})
-    return {"iterations": iterations, "rows": rows}
-
-
-GROWTH_STEPS = (0, 1, 2, 5, 10)
-
-
-def run_growth(unit: Unit, cache: pathlib.Path) -> dict:
-    """The certified RoA as it grows with adaptation: Reptile meta-init adapted k steps to the OOD
-    pendulum, certified after each k (one seed)."""
-    import systems
-    from train import learn
-    from train.checkpoint import load
-
-    sysm = systems.get("pendulum")
-    xi = sysm.params.ood["ood"]
-    meta = learn.meta_train(_settings("pendulum", unit.seed, unit.quick))
-    steps = GROWTH_STEPS[:3] if unit.quick else GROWTH_STEPS
-    rows, done, ck = [], 0, meta
-    for k in steps:
-        ck = learn.adapt(ck, xi, k - done, seed=unit.seed + k) if k > done else learn.adapt(meta, xi, 0, seed=unit.seed)
-        done = k
-        path = cache / f"{unit.name}_k{k}.pt"
-        ck.save(path)
-        ck = load(path)
-        rows.append({"k": k, "checkpoint": path.name, "certificate": _certify(ck, xi, unit.quick, unit.seed, path)})
-    return {"rows": rows}
-
-
-def run_cost(unit: Unit, cache: pathlib.Path) -> dict:
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from reptile_vs_maml import measure
-
-    samples = 500 if unit.quick else 2000
-    ks = (1, 2) if unit.quick else COST_K
-    rows = []
-    for K in ks:
-        r, m = measure("reptile", K, "pendulum", samples), measure("maml", K, "pendulum", samples)
-        rows.append({"K": K, "reptile": r, "maml": m, "memory_ratio": m["peak_mib"] / max(r["peak_mib"], 1e-3),
-                     "time_ratio": m["seconds"] / r["seconds"]})
-    return {"samples": samples, "rows": rows}
-
-
-RUNNERS = {"pendulum": run_pendulum, "pendulum_roa": run_pendulum_roa, "pendulum_growth": run_growth, "car": run_adaptation,
-           "uav": run_adaptation, "cost": run_cost}
-#: units that read another unit's outputs, computed after it
-NEEDS = {"pendulum_roa": "pendulum"}
-
-
-def _work(unit: Unit, cache: str, key: str, upstream: str | None) -> tuple[str, float]:
-    """Worker: compute one unit and write its cache entry atomically; returns (name, seconds)."""
-    import torch
-
-
-    torch.set_num_threads(1)
-    before = tree_sources((*FINGERPRINT_DIRS, "benchmarks"))  # the code as this process imports it (one fresh process per unit)
-    t0 = time.perf_counter()
-    result = RUNNERS[unit.system](unit, pathlib.Path(cache))
-    seconds = time.perf_counter() - t0
-    after = tree_sources((*FINGERPRINT_DIRS, "benchmarks"))
-    # the cost unit's subprocesses use systems/ and train/ (and benchmarks/reptile_vs_maml.py)
-    used = {**tree_sources(("systems", "train")), "benchmarks/reptile_vs_maml.py": None} if unit.system == "cost" else loaded_sources()
-    # a file edited while the unit ran gets no hash, so the entry is never reused
-    sources = {f: (before.get(f) if before.get(f) == after.get(f) else None) for f in used}
-    entry = {"unit": dataclasses.asdict(unit), "key": key, "upstream": upstream, "sources": sources, "seconds": seconds,
-             "result": result, "finished": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
-    atomic_write(pathlib.Path(cache) / f"{unit.name}.json",
-                 lambda tmp: pathlib.Path(tmp).write_text(json.dumps(entry, indent=1, default=str)))
-    return unit.name, seconds
-
-
-def _upstream(unit: Unit) -> Unit | None:
-    return Unit(NEEDS[unit.system], unit.seed, unit.quick) if unit.system in NEEDS else None
-
-
-def load_entry(cache: pathlib.Path, unit: Unit) -> dict | None:
-    """The cached entry if its settings, the code it ran (file by file) and its upstream unit are unchanged."""
-    try:
-        entry = json.loads((cache / f"{unit.name}.json").read_text())
-    except (OSError, ValueError):
-        return None
-    if entry.get("key") != unit_key(unit):
-        return None
-    if any(h is None or _file_hash(f) != h for f, h in entry.get("sources", {}).items()):
-        return None
-    up = _upstream(unit)
-    if up is not None:
-        up_entry = load_entry(cache, up)
-        if up_entry is None or up_entry.get("finished") != entry.get("upstream"):
-            return None
-    return entry
-
-
-def run_units(units: list[Unit], cache: pathlib.Path, jobs: int, force: bool, log) -> dict[str, dict]:
-    todo = [u for u in units if force or load_entry(cache, u) is None]
-    # a unit whose upstream is recomputed is recomputed too
-    names = {u.name for u in todo}
-    todo += [u for u in units if u not in todo and _upstream(u) is not None and _upstream(u).name in names]
-    cached = len(units) - len(todo)
-    est = sum(EXPECTED[u.quick][u.system] for u in todo)
-    log(f"{len(units)} units: {cached} cached, {len(todo)} to compute; expected about {est / max(1, min(jobs, len(todo) or 1)) / 60:.0f} min "
-        f"with {jobs} job(s) ({est / 60:.0f} min of one core)")
-    if not todo:
-        return {u.name: load_entry(cache, u) for u in units}
-    t0 = time.perf_counter()
-    left = est
-    ctx = multiprocessing.get_context("spawn")
-    waiting = [u for u in todo if _upstream(u) is not None and _upstream(u) in todo]
-    ready = [u for u in todo if u not in waiting]
-    done = 0
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, max_tasks_per_child=1) as pool:
-        def submit(u: Unit):
-            up = _upstream(u)
-            up_stamp = None if up is None else json.loads((cache / f"{up.name}.json").read_text())["finished"]
-            return pool.submit(_work, u, str(cache), unit_key(u), up_stamp)
-
-        futures = {submit(u): u for u in ready}
-        while futures:
-            fut = next(cf.as_completed(futures))
-            u = futures.pop(fut)
-            name, seconds = fut.result()
-            done += 1
-            left -= EXPECTED[u.quick][u.system]
-            log(f"[{(time.perf_counter() - t0) / 60:5.1f} min] {name} done in {seconds:.0f} s ({done}/{len(todo)}); "
-                f"about {max(left, 0) / max(1, min(jobs, len(todo) - done or 1)) / 60:.0f} min left")
-            for w in [w for w in waiting if _upstream(w) == u]:
-                waiting.remove(w)
-                futures[submit(w)] = w
-    return {u.name: load_entry(cache, u) for u in units}
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -399,6 +83,20 @@ def _sorted_steps(d: dict) -> list[int]:
     return sorted(int(k) for k in d)
 
 
+#: section titles of the adaptation experiments
+TITLES = {"car": "Single-track car", "uav": "Crazyflie UAV"}
+
+
+def metric(system: str) -> tuple[str, str, float]:
+    """(figure key, axis label, scale) of a plant's learning metric: ``systems.System.metric`` and
+    ``metric_label`` where the plant has them, else the tracking error for the car and the success
+    rate for the others. A success rate is shown in % on a linear axis, any other metric on a log axis."""
+    plant = systems.get(system)
+    key = getattr(plant, "metric", None) or ("tracking_error" if system == "car" else "success_rate")
+    label = getattr(plant, "metric_label", None) or {"tracking_error": "mean tracking error (m)"}.get(key, "success rate (%)")
+    return key, label, (100.0 if key == "success_rate" else 1.0)
+
+
 def section_pendulum(entries: list[dict], roa_entries: list[dict], plt, cache: pathlib.Path | None = None) -> str:
     from reports.html import esc, figure_png, num, table
 
@@ -406,8 +104,6 @@ def section_pendulum(entries: list[dict], roa_entries: list[dict], plt, cache: p
     seeds = [e["unit"]["seed"] for e in entries]
     out = [(f"<h2>Inverted pendulum</h2><p class='small'>Seeds {esc(seeds)}; mean ± sample standard deviation; "
            "n.c. = runs that never reached |x| ≤ 0.3 in the horizon (counted apart, never averaged in).</p>")]
-    import systems
-
     sysm = systems.get("pendulum")
     x0s = sysm.initial_states.tolist()
     rows = []
@@ -485,11 +181,9 @@ def section_adaptation(system: str, entries: list[dict], plt) -> str:
     from reports.html import esc, figure_png, table
 
     res = [e["result"] for e in entries]
-    key = "tracking_error" if system == "car" else "success_rate"
-    label_y = "mean tracking error (m)" if system == "car" else "success rate (%)"
-    scale = 1.0 if system == "car" else 100.0
-    title = "Single-track car" if system == "car" else "Crazyflie UAV"
-    out = [(f"<h2>{title}</h2><p class='small'>Seeds {esc([e['unit']['seed'] for e in entries])}; mean ± sample sd; "
+    key, label_y, scale = metric(system)
+    rate = key == "success_rate"
+    out = [(f"<h2>{TITLES.get(system, system)}</h2><p class='small'>Seeds {esc([e['unit']['seed'] for e in entries])}; mean ± sample sd; "
            f"64 evaluation states (seed 1234, half the box). Paper: {esc(PAPER[system])}</p>")]
     for cfg in res[0]["configs"]:
         runs = [r["configs"][cfg] for r in res]
@@ -513,16 +207,16 @@ def section_adaptation(system: str, entries: list[dict], plt) -> str:
         ax.set_xlim(-0.5, 1.5 * max(steps))
         ax.set_xlabel("adaptation iterations")
         ax.set_ylabel(label_y)
-        if system == "car":
-            ax.set_yscale("log")
-        else:
+        if rate:
             ax.set_ylim(-5, 105)
+        else:
+            ax.set_yscale("log")
         ax.legend(fontsize=8)
         out.append(f"<h3>{esc(cfg)}</h3>")
         out.append(figure_png(fig, f"{label_y} vs adaptation iterations ({cfg}); non-finite runs are left out of the mean "
                                    "and counted in the table.", f"{system}-{cfg}"))
         out.append(table(["method"] + [str(k) for k in steps], rows, [False] + [True] * len(steps)))
-        if system == "uav":
+        if rate:  # the convergence time of the successful runs
             srows = []
             fig, ax = plt.subplots(figsize=(6.4, 3.6))
             for m in ("reptile", "dlearning", "transfer"):
@@ -544,7 +238,7 @@ def section_adaptation(system: str, entries: list[dict], plt) -> str:
                                   f"{system}-{cfg}-settle"))
             out.append("<p>Mean settle step (convergence time, steps of 0.01 s) of the successful runs:</p>"
                        + table(["method"] + [str(k) for k in steps], srows, [False] + [True] * len(steps)))
-    if system == "uav" and "shift" in res[0]:
+    if "shift" in res[0]:
         rows_by = [r["shift"]["rows"] for r in res]
         shifts = [row["shift"] for row in rows_by[0]]
         fig, ax = plt.subplots(figsize=(6.4, 3.6))
@@ -602,16 +296,14 @@ def section_ablation(by_system: dict[str, list[dict]], plt) -> str:
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
     for ax, s in zip(axes[0], panels):
         res = [e["result"] for e in by_system[s]]
+        key, ylab, scale = metric(s)
         for m, lab in (("reptile", "Reptile"), ("dlearning", "D-learning")):
-            if s == "pendulum":
+            if s == "pendulum":  # the OOD success curves
                 curves = [r["ood"][m]["success"] for r in res]
-                ylab, scale = "success rate (%)", 100
                 get = lambda c, k: c.get(k, c.get(str(k)))
             else:
                 cfg = next(iter(res[0]["configs"]))
                 curves = [r["configs"][cfg][m]["figures"] for r in res]
-                key = "tracking_error" if s == "car" else "success_rate"
-                ylab, scale = ("tracking error (m)", 1) if s == "car" else ("success rate (%)", 100)
                 get = lambda c, k, key=key: (c.get(k) or c.get(str(k)))[key]
             steps = _sorted_steps(curves[0])
             ys = [mean_sd([get(c, k) for c in curves])[0] for k in steps]
@@ -620,7 +312,7 @@ def section_ablation(by_system: dict[str, list[dict]], plt) -> str:
         ax.set_title(s)
         ax.set_xlabel("adaptation iterations")
         ax.set_ylabel(ylab)
-        if s == "car":
+        if key != "success_rate":
             ax.set_yscale("log")
         ax.legend(fontsize=8)
     return ("<h2>Ablation: Reptile initialisation vs plain D-learning</h2>"
@@ -680,12 +372,11 @@ def render(entries: dict[str, dict], args_line: str, wall: float, out: pathlib.P
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m reports.paper", description=__doc__.split("\n")[0].split(": ", 1)[1],
-                                epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = make_parser("python -m reports.paper", __doc__)
     p.add_argument("--system", choices=(*SYSTEMS, "all"), default="all", help="which experiments (default all, with the cost table)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds (default 0 1 2)")
     p.add_argument("--quick", action="store_true", help="tiny sizes, one seed: minutes; the figures are meaningless")
-    p.add_argument("--jobs", type=int, default=1, help="units computed in parallel (each on one core; default 1)")
+    p.add_argument("--jobs", type=int, default=1, help="units computed in parallel (each on one core; 0 = all cores; default 1)")
     p.add_argument("--force", action="store_true", help="recompute even the cached units")
     p.add_argument("--render-only", action="store_true", help="write the report from whatever is cached; compute nothing")
     p.add_argument("--units", nargs="+", metavar="NAME", help="only these units (e.g. pendulum_s0 car_s1); the report shows the cached rest")
@@ -693,48 +384,59 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _cache_folder(out: pathlib.Path) -> pathlib.Path:
+    """OUT/cache, created; UsageError when OUT is a file or cannot be written."""
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out must be a folder: {out} is a file")
+    if not out.parent.exists():
+        raise UsageError(f"folder does not exist: {out.parent}")
+    cache = out / "cache"
+    cache.mkdir(parents=True, exist_ok=True)
+    if not os.access(cache, os.W_OK):
+        raise UsageError(f"cannot write to {cache}")
+    return cache
+
+
+def _units(args) -> list[schedule.Unit]:
+    """The run's units (``--quick`` alone: the first seed only), narrowed to ``--units``."""
+    seeds = [args.seeds[0]] if args.quick and args.seeds == [0, 1, 2] else args.seeds
+    units = schedule.plan(args.system, seeds, args.quick)
+    if args.units:
+        unknown = sorted(set(args.units) - {u.name for u in units})
+        if unknown:
+            raise UsageError(f"unknown unit(s) {', '.join(unknown)}; this run has {', '.join(u.name for u in units)}")
+        units = [u for u in units if u.name in args.units]
+    return units
+
+
+def _cached(units: list[schedule.Unit], cache: pathlib.Path, log) -> dict[str, dict | None]:
+    """--render-only: the cached entries; UsageError when none is."""
+    entries = {u.name: schedule.load_entry(cache, u) for u in units}
+    missing = [n for n, e in entries.items() if e is None]
+    if len(missing) == len(units):
+        raise UsageError(f"nothing cached in {cache} for these units and this code version")
+    if missing:
+        log(f"not cached (left out): {', '.join(missing)}")
+    return entries
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     argv_line = "python -m reports.paper " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
-        if args.jobs < 1:
-            raise UsageError("--jobs must be at least 1")
+        n_jobs = jobs(args.jobs)
         out = pathlib.Path(args.out)
-        if out.exists() and not out.is_dir():
-            raise UsageError(f"--out must be a folder: {out} is a file")
-        if not out.parent.exists():
-            raise UsageError(f"folder does not exist: {out.parent}")
-        cache = out / "cache"
-        cache.mkdir(parents=True, exist_ok=True)
-        if not os.access(cache, os.W_OK):
-            raise UsageError(f"cannot write to {cache}")
-        seeds = [args.seeds[0]] if args.quick and args.seeds == [0, 1, 2] else args.seeds
-        systems_ = SYSTEMS if args.system == "all" else (args.system,)
-        units = [Unit(s, seed, args.quick) for s in systems_ for seed in seeds]
-        units += [Unit("pendulum_roa", seed, args.quick) for seed in seeds if "pendulum" in systems_]
-        if "pendulum" in systems_:
-            units.append(Unit("pendulum_growth", seeds[0], args.quick))
-        if args.system == "all":
-            units.append(Unit("cost", None, args.quick))
-        if args.units:
-            unknown = sorted(set(args.units) - {u.name for u in units})
-            if unknown:
-                raise UsageError(f"unknown unit(s) {', '.join(unknown)}; this run has {', '.join(u.name for u in units)}")
-            units = [u for u in units if u.name in args.units]
-
-        def log(msg: str) -> None:
-            print(msg, file=sys.stderr, flush=True)
-
+        cache = _cache_folder(out)
+        units = _units(args)
         t0 = time.perf_counter()
         if args.render_only:
-            entries = {u.name: load_entry(cache, u) for u in units}
-            missing = [n for n, e in entries.items() if e is None]
-            if len(missing) == len(units):
-                raise UsageError(f"nothing cached in {cache} for these units and this code version")
-            if missing:
-                log(f"not cached (left out): {', '.join(missing)}")
+            entries = _cached(units, cache, log)
         else:
-            entries = run_units(units, cache, args.jobs, args.force, log)
+            entries = schedule.run_units(units, cache, n_jobs, args.force, log)
         entries = {k: v for k, v in entries.items() if v is not None}
         path = render(entries, argv_line, time.perf_counter() - t0, out)
         print(f"wrote {path}")

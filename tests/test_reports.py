@@ -12,8 +12,6 @@ import sys
 
 import pytest
 
-from reports import paper
-
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 CKPT = ROOT / "configs" / "ci" / "pendulum_adapted.pt"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -141,31 +139,12 @@ def test_compare_page(certified, tmp_path):
     assert r.returncode == 2 and "2 labels for 1 certificates" in r.stderr and not (tmp_path / "x.html").exists()
 
 
-def test_paper_cache_reuses_and_invalidates(tmp_path, monkeypatch):
-    """An entry is reused only while its settings and every source file it ran are unchanged."""
-    unit = paper.Unit("cost", None, True)
-    cache = tmp_path / "cache"
-    cache.mkdir()
-    entry = {"unit": {"system": "cost", "seed": None, "quick": True}, "key": paper.unit_key(unit), "finished": "t",
-             "sources": paper.tree_sources(("train",)), "seconds": 1.0, "result": {}}
-    (cache / "cost.json").write_text(json.dumps(entry))
-    assert paper.load_entry(cache, unit) is not None
-    stale = {**entry, "sources": {**entry["sources"], "train/learn.py": "0" * 16}}
-    (cache / "cost.json").write_text(json.dumps(stale))
-    assert paper.load_entry(cache, unit) is None
-    edited = {**entry, "sources": {**entry["sources"], "train/learn.py": None}}  # edited while it ran
-    (cache / "cost.json").write_text(json.dumps(edited))
-    assert paper.load_entry(cache, unit) is None
-    (cache / "cost.json").write_text(json.dumps({**entry, "key": "other settings"}))
-    assert paper.load_entry(cache, unit) is None
-
-
 def test_paper_bad_input(tmp_path):
     f = tmp_path / "file"
     f.write_text("x")
     r = _cli("reports.paper", "--quick", "--out", str(f))
     assert r.returncode == 2 and "is a file" in r.stderr
-    r = _cli("reports.paper", "--quick", "--jobs", "0", "--out", str(tmp_path / "p"))
+    r = _cli("reports.paper", "--quick", "--jobs", "-1", "--out", str(tmp_path / "p"))
     assert r.returncode == 2 and "--jobs" in r.stderr
     r = _cli("reports.paper", "--quick", "--render-only", "--out", str(tmp_path / "p"))
     assert r.returncode == 2 and "nothing cached" in r.stderr and not (tmp_path / "p" / "report.html").exists()

@@ -27,6 +27,7 @@ LAYERS = {
     "train": {"train", "systems", "adaptcert.plumbing"},
     "certify": {"certify", "systems", "adaptcert.plumbing"},
     "reports": {"reports", "certify", "systems", "adaptcert.plumbing"},
+    "experiments": {"experiments", "reports", "train", "certify", "systems", "adaptcert.plumbing"},
 }
 #: command-line entry points: they wire the layers together (certify.run reads checkpoints and
 #: renders reports, the report commands load checkpoints), so they may import across
@@ -75,7 +76,7 @@ def test_layering_map():
     problems = []
     for name, path in _modules():
         layer = _layer(name)
-        if name in CLIS or layer is None:  # entry points and the experiments layer sit above all
+        if name in CLIS or layer is None:  # entry points (and the benchmark scripts) wire the layers together
             continue
         for target in _imports(path, name):
             if not _allowed(target, LAYERS[layer]):

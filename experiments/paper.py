@@ -1,0 +1,203 @@
+"""The paper's experiments (../shared/DESIGN.md section 2), one function per cached *unit*.
+
+  pendulum         Table II, the OOD adaptation curves (Reptile / D-learning from scratch /
+                   transfer) and the OOD checkpoints that ``pendulum_roa`` certifies
+  pendulum_roa     the RoA comparison: certificates of Reptile-adapted, D-learning and LQR on the OOD plant
+  pendulum_growth  the certified RoA as it grows with adaptation (one seed)
+  car              mean tracking error at -50% and +50% parameters vs adaptation iterations, LQR beside
+  uav              success rate and settle time at 1.5x mass and inertia vs adaptation iterations
+                   (1..50), and the mass-shift robustness sweep
+  cost             Reptile vs MAML: peak memory and time of one meta-gradient vs K (``train.cost``)
+
+Each ``run_*(unit, cache)`` computes one unit (``experiments.schedule.Unit``) and returns its
+result as JSON-able data, writing its checkpoints and certificates into ``cache``;
+``experiments.schedule`` caches and schedules them, ``reports.paper`` renders them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from experiments.schedule import Unit
+
+SYSTEMS = ("pendulum", "car", "uav")
+#: measured seconds per unit at one torch thread on the 2-core project machine (for the ETA)
+EXPECTED = {False: {"pendulum": 950, "pendulum_roa": 150, "pendulum_growth": 650, "car": 1300, "uav": 1700, "cost": 90},
+            True: {"pendulum": 30, "pendulum_roa": 10, "pendulum_growth": 15, "car": 40, "uav": 45, "cost": 30}}
+UAV_SHIFTS = (0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0)
+UAV_SHIFT_ITERATIONS = 5
+COST_K = (1, 2, 5, 10)
+PENDULUM_ROA_ITERATIONS = 5
+GROWTH_STEPS = (0, 1, 2, 5, 10)
+
+
+def unit_settings(unit: Unit) -> Any:
+    """The settings a unit runs with, as they enter its cache key."""
+    from train.settings import to_dict
+
+    if unit.system == "cost":
+        return {"K": COST_K}
+    if unit.system == "pendulum_roa":
+        return {"iterations": PENDULUM_ROA_ITERATIONS}
+    if unit.system == "pendulum_growth":
+        return {"steps": GROWTH_STEPS, "train": to_dict(_settings("pendulum", unit.seed, unit.quick))}
+    return to_dict(_settings(unit.system, unit.seed, unit.quick))
+
+
+def _settings(system: str, seed: int, quick: bool):
+    """The training settings of a system and seed (``--quick``: the quick preset)."""
+    from train.settings import for_system
+    from train.settings import quick as quick_preset
+
+    st = for_system(system, seed=seed)
+    return quick_preset(st) if quick else st
+
+
+def _certify(ckpt, xi, quick: bool, seed: int, path: pathlib.Path) -> dict:
+    """The RoA part of a certificate (Proposition 2 is in certify.run's reports, not in this table)."""
+    import certify
+    from certify.api import CertifySettings
+    from certify.bab import BaBSettings
+    from certify.roa import RoASettings
+
+    bab = BaBSettings(time_limit=10.0, batch_size=4096, n_samples=2048, seed=seed)
+    roa = RoASettings(bab=bab, time_budget=45.0, seed=seed)
+    if quick:
+        roa = dataclasses.replace(roa, n_starts=4, max_bisections=5, volume_samples=5000, sim_samples=100, time_budget=15.0)
+    cert = certify.certify(ckpt.V, ckpt.pi, ckpt.system, xi, D=ckpt.D, settings=CertifySettings(roa=roa, margins=None),
+                           checkpoint={"path": path.name, "sha256": ckpt.meta.get("sha256"), "method": ckpt.meta.get("method"), "seed": seed})
+    cert.save(path.with_suffix(".cert.json"))
+    return json.loads(cert.to_json())
+
+
+def run_pendulum(unit: Unit, cache: pathlib.Path) -> dict:
+    """Learning part: Table II, OOD curves, and the OOD checkpoints the RoA unit certifies."""
+    import systems
+    from train import experiments, learn
+
+    sysm = systems.get("pendulum")
+    st = _settings("pendulum", unit.seed, unit.quick)
+    t0 = time.perf_counter()
+    meta = learn.meta_train(st)
+    meta_seconds = time.perf_counter() - t0
+    t2 = experiments.table2(unit.seed, quick=unit.quick, meta=meta)
+    t2["meta_seconds"] = meta_seconds
+    ood = experiments.ood(unit.seed, quick=unit.quick, meta=meta)
+    xi = sysm.params.ood["ood"]
+    k = PENDULUM_ROA_ITERATIONS
+    names = dict(zip(sysm.params.names, xi.tolist()))
+    ckpts = {
+        "reptile": learn.adapt(meta, xi, k, seed=unit.seed),
+        "dlearning": learn.dlearning(dataclasses.replace(st, xi=names, iterations=k)),
+        "lqr": learn.lqr_checkpoint(dataclasses.replace(st, xi=names)),
+    }
+    saved = {}
+    for method, ck in ckpts.items():
+        path = cache / f"{unit.name}_{method}.pt"
+        ck.save(path)
+        saved[method] = path.name
+    return {"table2": t2, "ood": ood, "checkpoints": saved, "roa_iterations": k}
+
+
+def run_pendulum_roa(unit: Unit, cache: pathlib.Path) -> dict:
+    """Certificates (RoA) of the pendulum unit's OOD checkpoints."""
+    import systems
+    from train.checkpoint import load
+
+    src = json.loads((cache / f"pendulum_s{unit.seed}.json").read_text())["result"]
+    xi = systems.get("pendulum").params.ood["ood"]
+    roa = {}
+    for method, name in src["checkpoints"].items():
+        path = cache / name
+        ck = load(path)
+        roa[method] = {"checkpoint": name, "certificate": _certify(ck, xi, unit.quick, unit.seed, path)}
+    return {"roa": roa, "iterations": src["roa_iterations"]}
+
+
+def run_adaptation(unit: Unit, cache: pathlib.Path) -> dict:
+    """Car and UAV: the adaptation curves of every OOD configuration (and the UAV's mass-shift sweep)."""
+    import systems
+    from train import experiments, learn
+
+    sysm = systems.get(unit.system)
+    st = _settings(unit.system, unit.seed, unit.quick)
+    t0 = time.perf_counter()
+    meta = learn.meta_train(st)
+    meta_seconds = time.perf_counter() - t0
+    steps = (1, 2) if unit.quick else None
+    out: dict[str, Any] = {"meta_seconds": meta_seconds, "configs": {}}
+    for key in sysm.params.ood:
+        r = experiments.adaptation(unit.system, key, unit.seed, unit.quick, meta=meta, steps=steps)
+        r["meta_seconds"] = meta_seconds
+        out["configs"][key] = r
+    if unit.system == "uav":
+        out["shift"] = uav_shift(meta, unit.seed, 1 if unit.quick else UAV_SHIFT_ITERATIONS,
+                                 UAV_SHIFTS[2::2] if unit.quick else UAV_SHIFTS)
+    return out
+
+
+def uav_shift(meta, seed: int, iterations: int, shifts) -> dict:
+    """Success rate and settle steps vs a common factor on mass and inertia: LQR (nominal design),
+    gain-scheduled LQR, the Reptile meta-init (at the task's trim) and after `iterations` adaptations."""
+    import systems
+    from train import learn, lqr, metrics
+
+    sysm = systems.get("uav")
+    x0 = metrics.evaluation_states(sysm)
+    rows = []
+    for s in shifts:
+        xi = sysm.params.nominal * s
+        fam, _ = learn.family_of(meta)
+        pi0 = fam.module("pi", learn.theta_of(fam, meta)["pi"], sysm.u_eq(xi))
+        pi_nom, _ = lqr.controller(sysm, xi)
+        sched = lqr.GainScheduledLQR(sysm, m=float(xi[0]))
+        adapted = learn.adapt(meta, xi, iterations, seed=seed)
+        rows.append({"shift": s,
+                     "lqr_nominal": metrics.summary(metrics.evaluate(sysm, pi_nom, xi, x0)),
+                     "lqr_scheduled": metrics.summary(metrics.evaluate(sysm, sched, xi, x0)),
+                     "reptile_meta_init": metrics.summary(metrics.evaluate(sysm, pi0, xi, x0)),
+                     "reptile_adapted": metrics.summary(metrics.evaluate(sysm, adapted.pi, xi, x0))})
+    return {"iterations": iterations, "rows": rows}
+
+
+def run_growth(unit: Unit, cache: pathlib.Path) -> dict:
+    """The certified RoA as it grows with adaptation: Reptile meta-init adapted k steps to the OOD
+    pendulum, certified after each k (one seed)."""
+    import systems
+    from train import learn
+    from train.checkpoint import load
+
+    sysm = systems.get("pendulum")
+    xi = sysm.params.ood["ood"]
+    meta = learn.meta_train(_settings("pendulum", unit.seed, unit.quick))
+    steps = GROWTH_STEPS[:3] if unit.quick else GROWTH_STEPS
+    rows, done, ck = [], 0, meta
+    for k in steps:
+        ck = learn.adapt(ck, xi, k - done, seed=unit.seed + k) if k > done else learn.adapt(meta, xi, 0, seed=unit.seed)
+        done = k
+        path = cache / f"{unit.name}_k{k}.pt"
+        ck.save(path)
+        ck = load(path)
+        rows.append({"k": k, "checkpoint": path.name, "certificate": _certify(ck, xi, unit.quick, unit.seed, path)})
+    return {"rows": rows}
+
+
+def run_cost(unit: Unit, cache: pathlib.Path) -> dict:
+    """Reptile vs MAML: peak memory and time of one meta-gradient on the pendulum vs K."""
+    from train.cost import compare
+
+    samples = 500 if unit.quick else 2000
+    ks = (1, 2) if unit.quick else COST_K
+    return {"samples": samples, "rows": [compare(K, "pendulum", samples) for K in ks]}
+
+
+RUNNERS = {"pendulum": run_pendulum, "pendulum_roa": run_pendulum_roa, "pendulum_growth": run_growth, "car": run_adaptation,
+           "uav": run_adaptation, "cost": run_cost}
+#: units that read another unit's outputs, computed after it
+NEEDS = {"pendulum_roa": "pendulum"}
+

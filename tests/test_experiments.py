@@ -1,0 +1,93 @@
+"""The paper's experiments live in ``experiments``; ``reports.paper`` only renders them."""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import pathlib
+
+import pytest
+
+from experiments import paper, schedule
+from reports import paper as report
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+UNITS = ("pendulum", "pendulum_roa", "pendulum_growth", "car", "uav", "cost")
+
+
+def test_the_units_are_experiments_not_reports():
+    assert set(paper.RUNNERS) == set(UNITS) == set(paper.EXPECTED[True]) == set(paper.EXPECTED[False])
+    for name in ("run_pendulum", "run_pendulum_roa", "run_adaptation", "run_growth", "run_cost", "uav_shift", "_certify"):
+        assert callable(getattr(paper, name)) and not hasattr(report, name), name
+    tree = ast.parse((ROOT / "reports" / "paper.py").read_text())
+    defined = {n.name for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+    assert not [n for n in defined if n.startswith("run_")] and "Unit" not in defined
+    imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    imported |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    assert not imported & {"concurrent.futures", "multiprocessing", "hashlib", "train"}, imported
+
+
+def test_the_cost_measurement_is_train_cost():
+    from train import cost
+
+    assert callable(cost.measure) and callable(cost.compare) and callable(cost.measure_here)
+
+
+def test_cache_keys_of_the_committed_run_are_unchanged():
+    """unit_key is the same function of the same inputs (units whose settings are constants here)."""
+    cache = ROOT / "docs" / "paper" / "cache"
+    for name, unit in (("cost", schedule.Unit("cost", None, False)), ("pendulum_roa_s0", schedule.Unit("pendulum_roa", 0, False))):
+        assert schedule.unit_key(unit) == json.loads((cache / f"{name}.json").read_text())["key"], name
+
+
+def test_plan_of_a_quick_pendulum_run():
+    units = schedule.plan("pendulum", [0], True)
+    assert [u.name for u in units] == ["pendulum_s0", "pendulum_roa_s0", "pendulum_growth_s0"]
+    assert schedule.plan("all", [0, 1], False)[-1] == schedule.Unit("cost", None, False)
+
+
+def test_cache_reuses_and_invalidates(tmp_path):
+    """An entry is reused only while its settings and every source file it ran are unchanged."""
+    unit = schedule.Unit("cost", None, True)
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    entry = {"unit": {"system": "cost", "seed": None, "quick": True}, "key": schedule.unit_key(unit), "finished": "t",
+             "sources": schedule.tree_sources(("train",)), "seconds": 1.0, "result": {}}
+    (cache / "cost.json").write_text(json.dumps(entry))
+    assert schedule.load_entry(cache, unit) is not None
+    stale = {**entry, "sources": {**entry["sources"], "train/learn.py": "0" * 16}}
+    (cache / "cost.json").write_text(json.dumps(stale))
+    assert schedule.load_entry(cache, unit) is None
+    edited = {**entry, "sources": {**entry["sources"], "train/learn.py": None}}  # edited while it ran
+    (cache / "cost.json").write_text(json.dumps(edited))
+    assert schedule.load_entry(cache, unit) is None
+    (cache / "cost.json").write_text(json.dumps({**entry, "key": "other settings"}))
+    assert schedule.load_entry(cache, unit) is None
+
+
+@pytest.mark.parametrize("system, key, scale", [("pendulum", "success_rate", 100.0), ("car", "tracking_error", 1.0),
+                                                ("uav", "success_rate", 100.0)])
+def test_the_report_reads_each_plants_metric(system, key, scale):
+    assert report.metric(system)[::2] == (key, scale)
+
+
+def test_the_plants_own_metric_wins(monkeypatch):
+    class Plant:
+        metric, metric_label = "tracking_error", "lateral error (m)"
+
+    monkeypatch.setattr(report.systems, "get", lambda name: Plant())
+    assert report.metric("uav") == ("tracking_error", "lateral error (m)", 1.0)
+
+
+def test_jobs_zero_means_every_core(monkeypatch, tmp_path):
+    seen = []
+
+    def run_units(units, cache, jobs, force, log):
+        seen.append(jobs)
+        return {}
+
+    monkeypatch.setattr(report.schedule, "run_units", run_units)
+    monkeypatch.setattr(report, "render", lambda entries, line, wall, out: out / "report.html")
+    assert report.main(["--quick", "--jobs", "0", "--out", str(tmp_path / "p")]) == 0
+    assert seen == [os.cpu_count() or 1]
