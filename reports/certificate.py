@@ -354,8 +354,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-
-
     args = build_parser().parse_args(argv)
 
     def body() -> pathlib.Path:
