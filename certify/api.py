@@ -150,7 +150,7 @@ def _roa_details(roa: RoAResult) -> dict:
             "inner": bab_summary(roa.inner), "decrease": bab_summary(roa.decrease),
             "boundary": None if bnd is None else {"status": bnd.status, "rho": bnd.rho, "n_boxes": bnd.n_boxes,
                                                   "wall_time": bnd.wall_time},
-            "decrease_boxes": recorded_boxes(roa.decrease),
+            "decrease_boxes": recorded_boxes(roa.decrease), "region": roa.region,
             "wall_time": roa.wall_time}
 
 
@@ -170,6 +170,19 @@ def recorded_boxes(r: BaBResult | None) -> dict | None:
 def _fraction(frac, method: str, beta: float) -> Figure:
     """A Monte Carlo fraction with its Clopper-Pearson interval."""
     return Figure.sampled(frac.value, method, frac.n, beta, ci=[frac.low, frac.high], confidence=1.0 - frac.beta)
+
+
+#: what the certified level's proof checked, per region definition and time setting (certify.roa's docstring)
+REGION_TEXT = {
+    ("invariant", "discrete"): "V(x+) - V(x) <= -kappa V(x) and x+ in the box on {rho0 <= V <= rho} (no face condition: "
+                               "S is invariant)",
+    ("invariant", "continuous"): "Vdot < -kappa V on {rho0 <= V <= rho}, and on every box face V > rho or the flow "
+                                 "points strictly into the box (S is invariant)",
+    ("inside", "discrete"): "V > rho on every box face (S strictly inside the box) and V(x+) - V(x) <= -kappa V(x) with "
+                            "x+ in the box on {rho0 <= V <= rho}",
+    ("inside", "continuous"): "V > rho on every box face (S strictly inside the box) and Vdot < -kappa V on "
+                              "{rho0 <= V <= rho}",
+}
 
 
 def roa_figures(r: RoAResult) -> dict[str, Figure]:
@@ -192,10 +205,11 @@ def roa_figures(r: RoAResult) -> dict[str, Figure]:
         bab = r.decrease
         figs[Name.RHO] = Figure(
             r.rho, Evidence.VERIFIED,
-            "bisection; each level: V > rho on every box face and V decreasing on {rho0 <= V <= rho}, both by "
-            "branch-and-bound with sound float64 bounds and zero undecided volume; {V <= rho0} inside the LMI ellipsoid"
-            " (so every state of the box with V <= rho ends in {x^T P x <= lmi.ultimate_c})",
-            extra={"margin": None if bab is None else bab.margin, "bab_method": None if bab is None else bab.method})
+            f"bisection; each level: {REGION_TEXT[(r.region, r.time)]}, by branch-and-bound with sound float64 bounds and "
+            "zero undecided volume; {V <= rho0} inside the LMI ellipsoid (so every state of S = {x in box : V(x) <= rho} "
+            "stays in S and ends in {x^T P x <= lmi.ultimate_c})",
+            extra={"margin": None if bab is None else bab.margin, "bab_method": None if bab is None else bab.method,
+                   "region": "S = {x in box : V(x) <= rho}", "conditions": REGION_TEXT[(r.region, r.time)]})
         how = r.inner.method if r.inner is not None else None
         figs[Name.RHO0] = Figure(r.rho0, Evidence.VERIFIED, {
             CLOSED_FORM: "closed form for the quadratic V = x^T S x: c S - rho0 P positive definite, "
@@ -219,7 +233,7 @@ def roa_figures(r: RoAResult) -> dict[str, Figure]:
         figs[Name.RHO_SAMPLED] = Figure.sampled(
             r.rho_sampled,
             "the largest level below the upper limit at which V decreased at every uniform sample of {rho0 <= V <= rho} "
-            "(and {V <= rho} stayed inside the box at every IPOPT and sampling start); the scenario bound is the "
+            "(below the upper limit, where no sampled or IPOPT state refuted a face condition); the scenario bound is the "
             "violating fraction of that ring at confidence 1 - beta. Not a proof: the verified figure is roa.rho",
             r.sampled_n, beta)
     if r.empirical is not None:

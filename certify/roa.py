@@ -6,15 +6,30 @@
 3. upper:    rho_upper = min V over the states (with V >= rho0) where the decrease fails, and over
              the box boundary, found by sampling and CasADi/IPOPT multistart and re-evaluated: no
              level at or above it can be certified;
-4. certify:  bisection on rho in [rho0, rho_upper] with two sound checks per level: V > rho on
-             every face of the box (so {V <= rho} is strictly inside it), and V decreasing on
-             {rho0 <= V <= rho} (branch-and-bound of :class:`~certify.decrease.Decrease`);
+4. certify:  bisection on rho in [rho0, rho_upper] with sound checks per level (below), each by
+             branch-and-bound: V decreasing on {rho0 <= V <= rho} (:class:`~certify.decrease.Decrease`),
+             and the face condition of the region definition;
 5. volumes:  the certified set's volume fraction of the box by Monte Carlo (Clopper-Pearson
              interval), beside the empirical RoA fraction from RK4 simulations of the true plant.
 
-Only all of 1, 2 and 4 together make rho certified: then every trajectory from {V <= rho} in the
-box stays there, reaches {V <= rho0} (V decreases at a rate bounded away from 0 on the compact
-region), hence E, and converges to 0.
+The certified set is S = {x in B : V(x) <= rho} (B the box). It is invariant when
+
+- discrete time: on S minus {V < rho0}, V(x+) - V(x) <= -kappa V(x) < 0 and x+ lies in B (the
+  decrease property includes the excursion of x+). No condition on the faces: a step from S either
+  lands in B with a smaller V, so in S, or starts in {V <= rho0} inside E, which is invariant.
+- continuous time: a trajectory leaves S only through {V = rho} (blocked by Vdot < 0 there) or
+  through a face of B. On every face point of S the flow must point strictly into B
+  (f_d(x) < 0 on x_d = hi_d, f_d(x) > 0 on x_d = lo_d) or V(x) > rho there: the per-box
+  disjunction g = min(rho - V, s f_d) < 0 (:class:`InflowOrAbove`), proven by branch-and-bound.
+  At the first time t* a trajectory would leave S, x(t*) is in S (closed): if V(x(t*)) = rho it is in
+  the ring and Vdot < 0; on each face it touches, the flow points strictly inward; so it stays in S
+  a little longer, a contradiction. (f is continuous: the saturation is.)
+  ``region="inside"`` asks instead V > rho on every face (S strictly inside B): stricter.
+
+Only all of 1, 2 and 4 together make rho certified: then every trajectory from S stays in S,
+reaches {V <= rho0} (V decreases at a rate bounded away from 0 on the compact ring: finitely many
+boxes, each with a negative bound), which lies in E, and converges to 0 (or to the LMI step's
+ultimate set). E lies strictly inside B, so no face point of S has V <= rho0.
 """
 
 from __future__ import annotations
@@ -36,6 +51,7 @@ from certify.bounds import bounds as net_bounds
 from certify.bounds import graph
 from certify.decrease import Decrease
 from certify.intervals import DTYPE, Interval, as_box
+from certify.jets import Jet, NotSmooth, mean_value
 from certify.closedloop import ClosedLoop, TracedV, traced
 from certify.lmi import LMISettings, LocalCertificate, local_certificate
 
@@ -44,6 +60,9 @@ Progress = Callable[[str], None]
 
 def _quiet(_msg: str) -> None:
     pass
+
+
+REGIONS = ("invariant", "inside")
 
 
 @dataclass(frozen=True)
@@ -75,6 +94,14 @@ class RoASettings:
     seed: int = 0
     #: the decrease proof keeps its proven boxes (for the report's margin map) up to this many states
     record_max_dim: int = 2
+    #: the certified set (module docstring): "invariant" (S = {x in box : V <= rho} with the
+    #: conditions of its time setting) or "inside" ({V <= rho} strictly inside the box: V > rho on
+    #: every face; stricter, the definition of certificates before schema 2)
+    region: str = "invariant"
+
+    def __post_init__(self) -> None:
+        if self.region not in REGIONS:
+            raise ValueError(f"region must be one of {REGIONS}, got {self.region!r}")
 
 
 @dataclass
@@ -152,6 +179,40 @@ class AboveOnFace:
         x = self._embed_grad(y.to(DTYPE))
         v = self.V64(x)
         return torch.zeros_like(v), self.rho - v
+
+
+class InflowOrAbove(AboveOnFace):
+    """On the face x_dim = value: V(x) > rho or the flow points strictly into the box.
+
+    g = min(rho - V(x), s f_dim(x)) with s = +1 on the upper face, -1 on the lower one; g < 0 on a
+    box says one of the two holds on all of it (level identically 0)."""
+
+    def __init__(self, cl: ClosedLoop, lo: torch.Tensor, hi: torch.Tensor, dim: int, value: float, rho: float, upper: bool):
+        super().__init__(cl, lo, hi, dim, value, rho)
+        self.cl, self.sign = cl, 1.0 if upper else -1.0
+
+    def _flow(self, X: Interval, method: str) -> Interval:
+        """An enclosure of s f_dim over the embedded boxes X (mean-value form where f is smooth)."""
+        F = self.cl.f(X)[..., self.dim]
+        if method == "mean_value":
+            try:
+                c = X.mid
+                Fj = self.cl.f(Jet.seed(X, 1))[..., self.dim]
+                F = F.intersect(mean_value(Fj, self.cl.f(Interval.point(c))[..., self.dim], X, c))
+            except NotSmooth:  # a kink (saturation, ReLU) inside some box: the interval enclosure
+                pass
+        return F * self.sign
+
+    def bounds(self, box: Interval, method: str = "mean_value") -> tuple[Interval, Interval]:
+        X = Interval(self.embed(box.lo), self.embed(box.hi))
+        v = net_bounds(self.V, X, method=method)
+        zero = Interval.point(torch.zeros(v.shape, dtype=DTYPE))
+        return zero, (self.rho - v).minimum(self._flow(X, method))
+
+    def evaluate(self, y: torch.Tensor, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self._embed_grad(y.to(DTYPE))
+        v = self.V64(x)
+        return torch.zeros_like(v), torch.minimum(self.rho - v, self.sign * self.cl.f64(x)[..., self.dim])
 
 
 class AboveOutside:
@@ -234,10 +295,13 @@ class RoAResult:
     rho_sampled: float | None = None
     sampled_n: int = 0
     wall_time: float = 0.0
+    #: the region definition the level was certified with (RoASettings.region)
+    region: str = "invariant"
 
     @property
     def ratio(self) -> float | None:
-        if self.rho is None or not self.rho_upper:
+        """rho / rho_upper (None without an upper limit that a witness attains)."""
+        if self.rho is None or not self.rho_upper or self.upper_witness is None:
             return None
         return self.rho / self.rho_upper
 
@@ -349,36 +413,39 @@ def _faces(lo: torch.Tensor, hi: torch.Tensor):
             yield d, value
 
 
-def upper_level(prop: Decrease, rho0: float, settings: RoASettings, gen: torch.Generator) -> tuple[float, Witness]:
-    """min V over {x in box: g(x) > 0, V(x) >= rho0} and over the box boundary (a witness each).
+def upper_level(prop: Decrease, rho0: float, settings: RoASettings, gen: torch.Generator) -> tuple[float, Witness | None]:
+    """The smallest V >= rho0 at a state where the claim being proven fails (a witness each).
 
-    Every candidate is re-evaluated in float64; the result is an upper limit on any level the
-    verifier can certify (at or above it either the decrease fails or {V <= rho} meets the boundary).
+    The claims: the decrease (g(x) > 0), and the boundary condition of the region definition: for
+    ``region="inside"`` a face state at all; for "invariant" in continuous time a face state where
+    the flow does not point into the box (s f_d(x) >= 0); in discrete time none (the decrease
+    property already holds x+ in the box). Every candidate is re-evaluated in float64, so the
+    result is an upper limit on any level the verifier can certify. When no state fails, the
+    result is the largest V sampled in the box (S is then nearly the whole box) with no witness.
     """
     lo, hi = prop.domain.lo.reshape(-1), prop.domain.hi.reshape(-1)
     n = lo.numel()
     best: Witness | None = None
 
-    def consider(x: torch.Tensor, claim: str) -> None:
+    def consider(x: torch.Tensor, claim: str, fails=None) -> None:
+        """Keep the lowest-V state of x (V >= rho0) where ``claim`` fails (``fails(x, g)`` or g > 0)."""
         nonlocal best
         x = torch.minimum(torch.maximum(x, lo), hi)
         with torch.no_grad():
             v, g = prop.evaluate(x)
-        ok = (v >= rho0) & torch.isfinite(v)
-        if claim == "decrease":
-            ok = ok & (g > 0)
+            ok = (v >= rho0) & torch.isfinite(v) & (g > 0 if fails is None else fails(x))
         if not bool(ok.any()):
             return
         i = int(torch.where(ok, v, torch.inf).argmin())
         if best is None or float(v[i]) < best.V:
-            what = "V decreases on {rho0 <= V <= rho}" if claim == "decrease" else "{V <= rho} lies strictly inside the box"
-            best = Witness(what, x[i].tolist(), float(v[i]), float(g[i]) if claim == "decrease" else None)
+            best = Witness(claim, x[i].tolist(), float(v[i]), float(g[i]) if fails is None else None)
 
     # random states, then IPOPT from the lowest failing ones and from random ones
     x = lo + (hi - lo) * torch.rand(settings.n_samples, n, generator=gen, dtype=DTYPE)
-    consider(x, "decrease")
+    consider(x, DECREASE_CLAIM)
     with torch.no_grad():
         v, g = prop.evaluate(x)
+    v_max = float(torch.nan_to_num(v, nan=-math.inf).max())
     bad = torch.where((g > 0) & (v >= rho0), v, torch.inf)
     order = torch.argsort(bad)
     n_bad = int(torch.isfinite(bad).sum())
@@ -393,27 +460,49 @@ def upper_level(prop: Decrease, rho0: float, settings: RoASettings, gen: torch.G
 
     if settings.n_starts > 0:
         for z in ipopt.minimise(fn, 2, starts.numpy(), lo.numpy(), hi.numpy(), settings.ipopt_iter):
-            consider(torch.as_tensor(z).unsqueeze(0), "decrease")
+            consider(torch.as_tensor(z).unsqueeze(0), DECREASE_CLAIM)
+    if settings.region == "inside":
+        _search_faces(prop, lo, hi, settings, gen, consider, INSIDE_CLAIM, None)
+    elif prop.time == "continuous":
+        _search_faces(prop, lo, hi, settings, gen, consider, FACE_CLAIM, prop.cl)
+    if best is None:
+        return v_max, None
+    return best.V, best
 
-    # the box boundary: samples on each face, IPOPT from the lowest (the face's coordinate fixed)
-    def vfn(z: torch.Tensor) -> torch.Tensor:
-        return prop.V64(z.unsqueeze(0)).reshape(1)
 
+def _search_faces(prop: Decrease, lo, hi, settings: RoASettings, gen: torch.Generator, consider, claim: str,
+                  cl: ClosedLoop | None) -> None:
+    """Face states where the boundary claim fails: samples on each face, then IPOPT (minimise V on
+    the face, with ``cl``: subject to the flow not pointing into the box, s f_d(x) >= 0)."""
+    n = lo.numel()
     for d, value in _faces(lo, hi):
+        sign = 1.0 if value == float(hi[d]) else -1.0
+
+        def outflow(z: torch.Tensor, d=d, sign=sign) -> torch.Tensor:
+            return sign * cl.f64(z)[..., d]
+
+        fails = None if cl is None else (lambda z, outflow=outflow: outflow(z) >= 0)
         y = lo + (hi - lo) * torch.rand(settings.face_samples, n, generator=gen, dtype=DTYPE)
         y[:, d] = value
-        consider(y, "boundary")
+        consider(y, claim, fails or (lambda z: torch.ones(z.shape[0], dtype=torch.bool)))
         with torch.no_grad():
-            start = y[torch.argsort(prop.V64(y))[:2]]
+            vy = prop.V64(y)
+            if cl is not None:  # start from the lowest states with outward flow, else the lowest
+                vy = torch.where(outflow(y) >= 0, vy, vy + (vy.max() - vy.min() + 1.0))
+            start = y[torch.argsort(vy)[:2]]
         flo, fhi = lo.clone(), hi.clone()
         flo[d] = fhi[d] = value
-        if settings.n_starts > 0:
-            for z in ipopt.minimise(vfn, 0, start.numpy(), flo.numpy(), fhi.numpy(), settings.ipopt_iter):
-                zz = torch.as_tensor(z).unsqueeze(0)
-                zz[:, d] = value
-                consider(zz, "boundary")
-    assert best is not None  # the boundary always yields a candidate
-    return best.V, best
+        if settings.n_starts == 0:
+            continue
+
+        def vfn(z: torch.Tensor, outflow=outflow) -> torch.Tensor:
+            vz = prop.V64(z.unsqueeze(0)).reshape(1)
+            return vz if cl is None else torch.cat([vz, outflow(z.unsqueeze(0)).reshape(1)])
+
+        for z in ipopt.minimise(vfn, 0 if cl is None else 1, start.numpy(), flo.numpy(), fhi.numpy(), settings.ipopt_iter):
+            zz = torch.as_tensor(z).unsqueeze(0)
+            zz[:, d] = value
+            consider(zz, claim, fails or (lambda z: torch.ones(z.shape[0], dtype=torch.bool)))
 
 
 # ---- step 4: the certified level ----------------------------------------------------------------
@@ -436,10 +525,47 @@ def boundary_inside(V: nn.Module | TracedV | ClosedLoop, domain: Interval, rho: 
         n_boxes += r.n_boxes
         if r.status == "falsified":
             x = prop.embed(r.counterexample.unsqueeze(0))[0]
-            w = Witness("{V <= rho} lies strictly inside the box", x.tolist(), float(V64(x)), None)
+            w = Witness(INSIDE_CLAIM, x.tolist(), float(V64(x)), None)
             return BoundaryCheck("falsified", rho, n_boxes, perf_counter() - t0, w)
         undecided = undecided or r.status != "verified"
     return BoundaryCheck("undecided" if undecided else "verified", rho, n_boxes, perf_counter() - t0)
+
+
+def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettings) -> BoundaryCheck:
+    """The face condition of S = {x in box : V <= rho} (module docstring): none in discrete time;
+    in continuous time, on every face V > rho or the flow points strictly into the box. A face on
+    which V > rho is proven in closed form (quadratic V) needs no boxes."""
+    t0, n_boxes = perf_counter(), 0
+    if cl.time == "discrete":
+        return BoundaryCheck("verified", rho, 0, perf_counter() - t0)
+    lo, hi = domain.lo.reshape(-1), domain.hi.reshape(-1)
+    S = quadratic_matrix(cl.V_module)
+    undecided = False
+    for d, value in _faces(lo, hi):
+        if S is not None and quadratic_above_on_hyperplane(S, d, value, rho):
+            continue
+        prop = InflowOrAbove(cl, lo, hi, d, value, rho, upper=value == float(hi[d]))
+        r = branch_and_bound(prop, 1.0, -1.0, settings)
+        n_boxes += r.n_boxes
+        if r.status == "falsified":
+            x = prop.embed(r.counterexample.unsqueeze(0))[0]
+            w = Witness(FACE_CLAIM, x.tolist(), float(cl.V64(x.unsqueeze(0))[0]), float(r.counterexample_g))
+            return BoundaryCheck("falsified", rho, n_boxes, perf_counter() - t0, w)
+        undecided = undecided or r.status != "verified"
+    return BoundaryCheck("undecided" if undecided else "verified", rho, n_boxes, perf_counter() - t0)
+
+
+#: the claims a witness can refute
+DECREASE_CLAIM = "V decreases on {rho0 <= V <= rho}"
+FACE_CLAIM = "on every face of the box: V > rho or the flow points into the box"
+INSIDE_CLAIM = "{V <= rho} lies strictly inside the box"
+
+
+def region_boundary(prop: Decrease, rho: float, settings: BaBSettings, region: str) -> BoundaryCheck:
+    """The boundary condition of the region definition ``region`` at level rho."""
+    if region == "inside":
+        return boundary_inside(prop.cl, prop.domain, rho, settings)
+    return faces_hold(prop.cl, prop.domain, rho, settings)
 
 
 def quadratic_region_box(S: np.ndarray, rho: float, domain: Interval) -> Interval | None:
@@ -491,7 +617,7 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
             break
         budget = max(1.0, min(settings.bab.time_limit, settings.time_budget - (perf_counter() - t0)))
         bs = replace(settings.bab, time_limit=budget, seed=settings.bab.seed + step)
-        bnd = boundary_inside(prop.cl, prop.domain, rho, bs)
+        bnd = region_boundary(prop, rho, bs, settings.region)
         dec = branch_and_bound(_restricted(prop, rho), rho, rho0, bs, record=prop.n_x <= settings.record_max_dim) if bnd.status == "verified" else None
         ok = bnd.status == "verified" and dec is not None and dec.status == "verified"
         entry = {"rho": rho, "boundary": bnd.status, "decrease": None if dec is None else dec.status,
@@ -508,7 +634,7 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
             if dec is not None and dec.counterexample is not None:
                 x = dec.counterexample
                 v, g = prop.evaluate(x.unsqueeze(0))
-                witnesses.append(Witness("V decreases on {rho0 <= V <= rho}", x.tolist(), float(v[0]), float(g[0])))
+                witnesses.append(Witness(DECREASE_CLAIM, x.tolist(), float(v[0]), float(g[0])))
         rho = 0.5 * (lo + hi)
     return lo, best_dec, best_bnd, log, witnesses
 
@@ -576,7 +702,7 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
     prop = Decrease(cl, kappa=settings.kappa)
     progress("roa: LMI on the closed-loop linearisation")
     local = local_certificate(cl, settings.lmi)
-    res = RoAResult("undecided", "", time, None, None, None, None, local)
+    res = RoAResult("undecided", "", time, None, None, None, None, local, region=settings.region)
 
     def finish() -> RoAResult:
         res.wall_time = perf_counter() - t0

@@ -215,8 +215,10 @@ def roa_figures(cert: Certificate, model: ClosedLoop, plt) -> str:
             ax.contour(A.numpy(), B.numpy(), Vg.numpy(), levels=[rho_up], colors=["#dd6b20"], linestyles="dashed", linewidths=1.4)
             ax.plot([], [], color="#dd6b20", ls="--", label=f"upper level {rho_up:.4g} (falsified beyond)")
         if rho:
+            # the certified set S = {x in box : V <= rho}: filled, so where it meets the box it shows
+            ax.contourf(A.numpy(), B.numpy(), Vg.numpy(), levels=[-1e300, rho], colors=["#2b6cb0"], alpha=0.18)
             ax.contour(A.numpy(), B.numpy(), Vg.numpy(), levels=[rho], colors=["#2b6cb0"], linewidths=2.0)
-            ax.plot([], [], color="#2b6cb0", label=f"certified level {rho:.4g}")
+            ax.plot([], [], color="#2b6cb0", label=f"certified set S: V ≤ {rho:.4g} in the box")
             # trajectories from states on (or just inside) the certified level in the slice
             starts = _on_level(model, X, Vg.reshape(-1), rho, 8)
             if starts is not None:
