@@ -454,12 +454,23 @@ def upper_level(prop: Decrease, rho0: float, settings: RoASettings, gen: torch.G
     scale_g = float(g.abs().mean()) + 1e-12
 
     def fn(z: torch.Tensor) -> torch.Tensor:
-        vz, gz = prop.evaluate(z.unsqueeze(0), create_graph=True)
+        vz, gz = prop.evaluate(z, create_graph=True)
         # g > 0 strictly: ask for a little more than 0 so the re-evaluated point is a witness
-        return torch.stack([vz[0], gz[0] / scale_g - 1e-6, vz[0] - rho0])
+        return torch.stack([vz, gz / scale_g - 1e-6, vz - rho0], -1)
 
     if settings.n_starts > 0:
-        for z in ipopt.minimise(fn, 2, starts.numpy(), lo.numpy(), hi.numpy(), settings.ipopt_iter):
+        found = torch.as_tensor(np.stack(ipopt.minimise_batched(fn, 2, starts.numpy(), lo.numpy(), hi.numpy(), settings.ipopt_iter)))
+        consider(found, DECREASE_CLAIM)
+        # polish the two most promising end points one at a time (the joint problem couples the
+        # starts through IPOPT's step and barrier choices)
+        with torch.no_grad():
+            vf, gf = prop.evaluate(found)
+        best2 = found[torch.argsort(torch.where(vf >= rho0, vf - torch.clamp(gf, max=0.0) * 1e6, torch.inf))[:2]]
+
+        def fn1(z: torch.Tensor) -> torch.Tensor:
+            return fn(z.unsqueeze(0))[0]
+
+        for z in ipopt.minimise(fn1, 2, best2.numpy(), lo.numpy(), hi.numpy(), settings.ipopt_iter):
             consider(torch.as_tensor(z).unsqueeze(0), DECREASE_CLAIM)
     if settings.region == "inside":
         _search_faces(prop, lo, hi, settings, gen, consider, INSIDE_CLAIM, None)
@@ -499,6 +510,7 @@ def _search_faces(prop: Decrease, lo, hi, settings: RoASettings, gen: torch.Gene
             vz = prop.V64(z.unsqueeze(0)).reshape(1)
             return vz if cl is None else torch.cat([vz, outflow(z.unsqueeze(0)).reshape(1)])
 
+        # one start at a time: the two starts of a face often meet the constraint differently
         for z in ipopt.minimise(vfn, 0 if cl is None else 1, start.numpy(), flo.numpy(), fhi.numpy(), settings.ipopt_iter):
             zz = torch.as_tensor(z).unsqueeze(0)
             zz[:, d] = value
