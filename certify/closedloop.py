@@ -9,6 +9,9 @@ the simulated region) and the reports evaluate the same object:
 - on float64 tensors: ``f64(x)`` with frozen float64 copies ``V64``, ``pi64`` of the modules (a
   float32 weight converts exactly, so the copy computes the real-arithmetic network the bounds
   enclose, up to float64 rounding);
+- output shapes, normalised once here for both forms: V gives (N,) (a V returning (N, 1) is
+  squeezed), pi gives (N, n_u) (a pi returning (N,) is unsqueezed, which only fits n_u = 1); any
+  other shape, or a module mixing the states of a batch, is refused when the loop is built;
 - its linearisation at x = 0 (``jacobian_at_zero``: first-order interval AD, a sound enclosure).
 
 ``time`` is "continuous" (``Vdot = grad V . f``) or "discrete" (the Euler step ``x + dt f`` of the
@@ -26,13 +29,17 @@ from typing import Any
 import torch
 from torch import nn
 
-from certify.bounds import graph
-from certify.graph import BoundGraph
+from certify.graph import BoundGraph, fit_output
 from certify.intervals import DTYPE, Interval, as_box
 from certify.jets import Jet
+from certify.ops import UnsupportedOperation
 from systems import System
 
 TIMES = ("continuous", "discrete")
+
+
+#: Output ranks: V is one number per state, (N,); pi one control vector, (N, n_u).
+V_RANK, PI_RANK = 0, 1
 
 
 def float64_copy(module: nn.Module) -> nn.Module:
@@ -42,14 +49,48 @@ def float64_copy(module: nn.Module) -> nn.Module:
     return m.eval()
 
 
+class Fitted(nn.Module):
+    """A float64 copy whose output has the per-state shape :func:`~certify.graph.fit_output` gives,
+    exactly as the bound graph of the same module (``BoundGraph(module, rank)``) has it."""
+
+    def __init__(self, module: nn.Module, rank: int):
+        super().__init__()
+        self.net, self.rank = float64_copy(module), rank
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return fit_output(self.net(x), x, self.rank)
+
+
+def check_per_state(net: nn.Module, probe: torch.Tensor, shape: tuple[int, ...], what: str) -> None:
+    """``net`` maps each state of a batch (N, n) to an output of ``shape`` (after fitting), alone:
+    a module that mixes the states of a batch (a sum over dim 0, ``x.view(-1)``) has no per-state
+    bound. UnsupportedOperation otherwise. Its outputs on the probe states are compared one by one."""
+    with torch.no_grad():
+        y = net(probe)
+        if tuple(y.shape) != (probe.shape[0], *shape):
+            raise UnsupportedOperation(f"{what} returns shape {tuple(y.shape)} for states {tuple(probe.shape)}; "
+                                       f"expected {(probe.shape[0], *shape)} (one {'value' if not shape else 'row'} "
+                                       "per state)")
+        alone = torch.cat([net(probe[i : i + 1]) for i in range(probe.shape[0])])
+    if not torch.allclose(y, alone, rtol=1e-9, atol=1e-12, equal_nan=True):
+        raise UnsupportedOperation(f"{what} mixes the states of a batch (its value for one state depends on the others)")
+
+
+def _probe(box: Interval) -> torch.Tensor:
+    """Four states of the box (lo, centre, hi, a mixed corner): the shape check's inputs."""
+    lo, hi = box.lo.reshape(-1), box.hi.reshape(-1)
+    return torch.stack([lo, 0.5 * (lo + hi), hi, torch.where(torch.arange(lo.numel()) % 2 == 0, lo, hi)])
+
+
 class TracedV:
     """A Lyapunov candidate traced and converted once: ``V`` (BoundGraph), ``V64``, ``V_module``.
 
+    Both return one value per state, (N,): a V written to return (N, 1) is squeezed (V_RANK).
     A :class:`ClosedLoop` carries the same three attributes, so either serves where only V is needed.
     """
 
     def __init__(self, V: nn.Module):
-        self.V_module, self.V, self.V64 = V, graph(V), float64_copy(V)
+        self.V_module, self.V, self.V64 = V, BoundGraph(V, V_RANK), Fitted(V, V_RANK)
 
 
 def traced(V: "nn.Module | TracedV | ClosedLoop") -> "TracedV | ClosedLoop":
@@ -78,10 +119,14 @@ class ClosedLoop:
         self.box = dom if isinstance(dom, Interval) else as_box(*dom)
         self.u_low, self.u_high = system.u_low.to(DTYPE), system.u_high.to(DTYPE)
         self.V_module, self.pi_module = V, pi
-        self.V: BoundGraph | None = None if V is None else graph(V)
-        self.pi: BoundGraph = graph(pi)
-        self.V64 = None if V is None else float64_copy(V)
-        self.pi64 = float64_copy(pi)
+        self.V: BoundGraph | None = None if V is None else BoundGraph(V, V_RANK)
+        self.pi: BoundGraph = BoundGraph(pi, PI_RANK)
+        self.V64 = None if V is None else Fitted(V, V_RANK)
+        self.pi64 = Fitted(pi, PI_RANK)
+        probe = _probe(self.box)
+        if V is not None:
+            check_per_state(self.V64, probe, (), "V")
+        check_per_state(self.pi64, probe, (system.n_u,), "pi")
 
     # ---- facts -----------------------------------------------------------------------------
     @property

@@ -16,6 +16,9 @@ operations come in with :func:`certify.ops.register_op`. Anything else raises
 
 from __future__ import annotations
 
+import os
+import re
+import traceback
 from typing import Any
 
 import torch
@@ -38,16 +41,50 @@ def _lift_first(args: tuple) -> tuple:
     return tuple(out)
 
 
+#: Source files that are not the user's: a refusal names the innermost frame outside them.
+_LIBRARY_DIRS = (os.path.dirname(torch.__file__), os.path.dirname(__file__))
+_FRAME = re.compile(r'File "(?P<file>[^"]+)", line (?P<line>\d+), in [^\n]*\n\s*(?P<code>[^\n]*)')
+
+
+def _user_frame(frames: list[tuple[str, int, str]]) -> str:
+    """``file.py:LINE: code`` of the innermost (file, line, code) outside torch and certify, or ''."""
+    for file, line, code in reversed(frames):
+        if not os.path.abspath(file).startswith(_LIBRARY_DIRS):
+            return f"{os.path.basename(file)}:{line}: {(code or '').strip()}"
+    return ""
+
+
+def _node_line(node: fx.Node) -> str:
+    """The user's line that created a node (torch.fx records the stack with record_stack_traces)."""
+    stack = node.stack_trace or node.meta.get("stack_trace") or ""
+    return _user_frame([(m["file"], int(m["line"]), m["code"]) for m in _FRAME.finditer(stack)])
+
+
 def _describe(node: fx.Node) -> str:
     target = node.target if isinstance(node.target, str) else getattr(node.target, "__name__", repr(node.target))
-    return f"{node.op} {target!s} (node {node.name!r})"
+    line = _node_line(node)
+    return f"{node.op} {target!s} (node {node.name!r})" + (f" at {line}" if line else "")
+
+
+def _trace_error(module: nn.Module, e: Exception) -> UnsupportedOperation:
+    """A tracing failure as a refusal naming the user's line; control flow and len() explained."""
+    frames = [(f.filename, f.lineno, f.line) for f in traceback.extract_tb(e.__traceback__)]
+    line = _user_frame(frames)
+    text = str(e)
+    if isinstance(e, fx.proxy.TraceError) and "control flow" in text:
+        text = "data-dependent control flow (if/while/bool on a value computed from the input) is not supported"
+    elif "'len' is not supported" in text:
+        text = "len() of a traced value is not supported: use x.shape[0]"
+    return UnsupportedOperation(f"torch.fx cannot trace {type(module).__name__}: {text}" + (f" at {line}" if line else ""))
 
 
 class _Tracer(fx.Tracer):
-    """torch.fx's tracer, with registered module classes as leaves and registered functions recorded."""
+    """torch.fx's tracer, with registered module classes as leaves and registered functions recorded;
+    every node keeps the stack that created it (for refusals naming the user's line)."""
 
     def __init__(self) -> None:
         super().__init__(autowrap_functions=REGISTRY.python_functions())
+        self.record_stack_traces = True
 
     def is_leaf_module(self, m: nn.Module, qualname: str) -> bool:
         return type(m) in REGISTRY.module_types() or super().is_leaf_module(m, qualname)
@@ -60,15 +97,32 @@ def _trace(module: nn.Module) -> fx.GraphModule:
     return fx.GraphModule(tracer.root, graph, type(module).__name__)
 
 
-class BoundGraph:
-    """A module traced with torch.fx, callable on Intervals / Jets (and plain tensors as points)."""
+def fit_output(y: Any, x: Any, rank: int) -> Any:
+    """A per-state output of ``rank`` trailing dims (0: V's (N,), 1: pi's (N, n_u)), from the usual
+    spellings: a trailing size-1 dim is squeezed for rank 0, a missing one added for rank 1.
 
-    def __init__(self, module: nn.Module):
-        self.module = module
+    Shape only (exact for tensors, Intervals and Jets alike).
+    """
+    extra = y.ndim - (x.ndim - 1)
+    if rank == 0 and extra == 1 and y.shape[-1] == 1:
+        return y.squeeze(-1)
+    if rank == 1 and extra == 0:
+        return y.unsqueeze(-1)
+    return y
+
+
+class BoundGraph:
+    """A module traced with torch.fx, callable on Intervals / Jets (and plain tensors as points).
+
+    ``rank`` (0 for V, 1 for pi) normalises the output's trailing dims with :func:`fit_output`.
+    """
+
+    def __init__(self, module: nn.Module, rank: int | None = None):
+        self.module, self.rank = module, rank
         try:
             self.gm = _trace(module)
         except Exception as e:  # data-dependent control flow and the like
-            raise UnsupportedOperation(f"torch.fx cannot trace {type(module).__name__}: {e}") from e
+            raise _trace_error(module, e) from e
         self._steps = [self._compile(node) for node in self.gm.graph.nodes]
 
     def _compile(self, node: fx.Node):
@@ -111,7 +165,8 @@ class BoundGraph:
                         raise TypeError(f"missing input {node.target!r}") from None
                 continue
             if node.op == "output":
-                return fx.node.map_arg(node.args[0], lambda n: env[n.name])
+                out = fx.node.map_arg(node.args[0], lambda n: env[n.name])
+                return out if self.rank is None else fit_output(out, inputs[0], self.rank)
             if node.op == "get_attr":
                 env[node.name] = step
                 continue
@@ -119,18 +174,21 @@ class BoundGraph:
             kwargs = fx.node.map_arg(node.kwargs, lambda n: env[n.name])
             op, module_args = step
             if module_args is not None:
-                env[node.name] = self._run_module(op, module_args(), args)
+                env[node.name] = self._run_module(op, module_args(), args, node)
             else:
                 env[node.name] = self._run(op, args, kwargs, node)
         raise RuntimeError("graph has no output")
 
     @staticmethod
-    def _run_module(op: BoundOp, module_args: tuple, args: tuple) -> Any:
+    def _run_module(op: BoundOp, module_args: tuple, args: tuple, node: fx.Node) -> Any:
         """A leaf module: its one input (a constant enters as a point interval) and its constants."""
         (x,) = args
         if not is_bound(x):
             x = Interval.point(torch.as_tensor(x, dtype=DTYPE))
-        return op.rule(kind_of((x,)))(x, *module_args)
+        try:
+            return op.rule(kind_of((x,)))(x, *module_args)
+        except UnsupportedOperation as e:
+            raise UnsupportedOperation(f"{e} at {_describe(node)}") from e
 
     @staticmethod
     def _run(op: BoundOp, args: tuple, kwargs: dict, node: fx.Node) -> Any:
@@ -147,8 +205,8 @@ class BoundGraph:
             raise UnsupportedOperation(f"{rule.reason} at {_describe(node)}")
         try:
             return rule(*args, **kwargs)
-        except UnsupportedOperation:
-            raise
+        except UnsupportedOperation as e:
+            raise UnsupportedOperation(f"{e} at {_describe(node)}") from e
         except TypeError as e:
             raise UnsupportedOperation(f"{_describe(node)} with these arguments: {e}") from e
 

@@ -108,6 +108,15 @@ class Interval:
         return self.lo.dim()
 
     @property
+    def dtype(self) -> torch.dtype:
+        """float64: what a module's float64 copy computes in (``zeros_like`` of it is float64)."""
+        return self.lo.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.lo.device
+
+    @property
     def mid(self) -> torch.Tensor:
         """A float inside the interval (the rounded midpoint, exactly representable)."""
         return (0.5 * self.lo + 0.5 * self.hi).clamp(self.lo, self.hi)
@@ -137,6 +146,9 @@ class Interval:
 
     def expand(self, *shape) -> "Interval":
         return Interval(self.lo.expand(*shape), self.hi.expand(*shape))
+
+    def permute(self, *dims) -> "Interval":
+        return Interval(self.lo.permute(*dims), self.hi.permute(*dims))
 
     def transpose(self, a: int, b: int) -> "Interval":
         return Interval(self.lo.transpose(a, b), self.hi.transpose(a, b))
@@ -290,6 +302,10 @@ class Interval:
 
     clip = clamp
 
+    def amax(self, dim: Any = -1, keepdim: bool = False) -> "Interval":
+        """max over dim: monotone in every element, so [max lo, max hi] (exact: no rounding)."""
+        return Interval(self.lo.amax(dim, keepdim), self.hi.amax(dim, keepdim))
+
     def maximum(self, o: Any) -> "Interval":
         o = Interval.lift(o)
         return Interval(torch.maximum(self.lo, o.lo), torch.maximum(self.hi, o.hi))
@@ -314,6 +330,32 @@ class Interval:
             raise IntervalError("sqrt of an interval below 0")
         lo = down(torch.sqrt(self.lo.clamp(min=0.0))).clamp(min=0.0)
         return Interval(lo, up(torch.sqrt(self.hi)))
+
+    def softplus(self, beta: float = 1.0, threshold: float = 20.0) -> "Interval":
+        """torch's softplus (beta > 0): log(1 + exp(beta x)) / beta, but x itself where beta x > threshold.
+
+        The smooth branch is increasing, evaluated at the endpoints in the stable form
+        relu(x) + log1p(exp(-|beta x|)) / beta and pushed out by (|x| + |value|) 2**-44 + 2**-1000:
+        rounding beta x moves the log1p term by at most |x| 2**-53 (its slope is at most 1/2 in
+        beta x), exp, log1p and the division add a few ulps, exp's underflow less than 2**-1000.
+        Where the box may reach torch's threshold branch (``x beta > threshold`` for some x <= hi,
+        rounded up), the image is joined with the x of X beyond threshold / beta (with slack).
+        """
+        lo, hi = self._softplus_smooth(self.lo, down, beta), self._softplus_smooth(self.hi, up, beta)
+        branch = up(self.hi * beta) > threshold
+        if bool(branch.any()):
+            t = threshold / beta
+            floor = _t(t - abs(t) * 2.0**-40 - _TINY)
+            lo = torch.where(branch, torch.minimum(lo, torch.maximum(self.lo, floor)), lo)
+            hi = torch.where(branch, torch.maximum(hi, self.hi), hi)
+        return Interval(lo, hi)
+
+    @staticmethod
+    def _softplus_smooth(x: torch.Tensor, out, beta: float) -> torch.Tensor:
+        """log(1 + exp(beta x)) / beta at x, moved outward by ``out`` (down or up) past its rounding."""
+        v = x.clamp(min=0.0) + torch.log1p(torch.exp(-(x * beta).abs())) / beta
+        m = (x.abs() + v.abs()) * FUNC_REL + FUNC_ABS
+        return (v - m).clamp(min=0.0) if out is down else v + m
 
     # ---- periodic functions --------------------------------------------------------------------
     def sin(self) -> "Interval":

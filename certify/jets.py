@@ -23,7 +23,7 @@ from typing import Any, Sequence
 
 import torch
 
-from certify.intervals import DTYPE, Interval
+from certify.intervals import DTYPE, Interval, up
 
 
 class NotSmooth(ArithmeticError):
@@ -114,6 +114,14 @@ class Jet:
 
     def dim(self) -> int:
         return self.val.ndim
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.val.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.val.device
 
     def const_like(self, c: Any) -> "Jet":
         """A constant (zero derivatives) of this Jet's n and order."""
@@ -269,6 +277,19 @@ class Jet:
         s = v.sqrt()
         return self._chain(s, lambda: 0.5 * s.reciprocal(), lambda: -0.25 * (s * v).reciprocal())
 
+    def softplus(self, beta: float = 1.0, threshold: float = 20.0) -> "Jet":
+        """softplus' = sigmoid(beta x), softplus'' = beta s (1 - s).
+
+        torch's threshold branch (x itself where beta x > threshold) jumps by up to
+        exp(-threshold) / beta, so no mean-value form holds across it: NotSmooth where a box may
+        reach it (callers fall back to the interval rule, which encloses both branches).
+        """
+        v = self.val
+        if bool((up(v.hi * beta) > threshold).any()):
+            raise NotSmooth(f"softplus reaches its threshold branch (beta x > {threshold}), where torch jumps")
+        s = (v * beta).sigmoid()
+        return self._chain(v.softplus(beta, threshold), lambda: s, lambda: beta * s * (1.0 - s))
+
     # kinks: first derivative is the hull of the one-sided slopes; no second derivative across one
     def _kinked(self, val: Interval, slope: Interval, straddle: torch.Tensor, what: str) -> "Jet":
         def d2():
@@ -364,6 +385,34 @@ class Jet:
         hess = self.hess.unsqueeze(d) if self.hess is not None else None
         return Jet(self.val.unsqueeze(d), self.grad.unsqueeze(d), hess)
 
+    def reshape(self, *shape) -> "Jet":
+        """Any reshape of the value: the derivative dims trail, so each element keeps its own."""
+        new = self.val.lo.reshape(*shape).shape
+        n = self.n
+        hess = self.hess.reshape(*new, n, n) if self.hess is not None else None
+        return Jet(self.val.reshape(*new), self.grad.reshape(*new, n), hess)
+
+    def permute(self, *dims) -> "Jet":
+        dims = [d % self.ndim for d in (dims[0] if len(dims) == 1 and isinstance(dims[0], (tuple, list)) else dims)]
+        k = self.ndim
+        hess = self.hess.permute(*dims, k, k + 1) if self.hess is not None else None
+        return Jet(self.val.permute(*dims), self.grad.permute(*dims, k), hess)
+
+    def amax(self, dim: int = -1, keepdim: bool = False) -> "Jet":
+        """max over dim. Where one element is the max on the whole box it is that element; else the
+        derivative is the hull of those that may attain it, which holds Clarke's generalised
+        gradient conv{grad y_i : y_i active} (max of Lipschitz functions), so the mean-value
+        form stays sound. No second derivative where two elements may tie (NotSmooth)."""
+        d = dim % self.ndim
+        v = self.val
+        cand = v.hi >= v.lo.amax(d, keepdim=True)
+        hess = None
+        if self.hess is not None:
+            if bool((cand.sum(d) > 1).any()):
+                raise NotSmooth("second derivative of a max where two elements may tie")
+            hess = _masked_hull(self.hess, cand.unsqueeze(-1).unsqueeze(-1), d, keepdim)
+        return Jet(v.amax(d, keepdim), _masked_hull(self.grad, cand.unsqueeze(-1), d, keepdim), hess)
+
     def unbind(self, dim: int = -1) -> list["Jet"]:
         d = dim % self.ndim
         return [self[(slice(None),) * d + (i,)] for i in range(self.shape[d])]
@@ -391,6 +440,14 @@ class Jet:
 
     def __repr__(self) -> str:
         return f"Jet(shape={tuple(self.shape)}, n={self.n}, order={self.order})"
+
+
+def _masked_hull(iv: Interval, mask: torch.Tensor, dim: int, keepdim: bool) -> Interval:
+    """The hull over dim of the elements where mask holds (at least one does, along every line)."""
+    inf = torch.tensor(torch.inf, dtype=DTYPE)
+    lo = torch.where(mask, iv.lo, inf).amin(dim, keepdim)
+    hi = torch.where(mask, iv.hi, -inf).amax(dim, keepdim)
+    return Interval(lo, hi)
 
 
 def _is_const(o: Any) -> bool:

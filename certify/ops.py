@@ -252,12 +252,26 @@ def _mean(x, dim=None, keepdim=False, dtype=None):
 
 
 def _norm(x, p="fro", dim=None, keepdim=False, dtype=None, ord=None):
+    """The vector p-norm over dim (torch.norm's and vector_norm's meaning for a numeric p)."""
     p = ord if ord is not None else p
     if p in ("fro", 2, 2.0, None):
         return (x * x).sum(dim, keepdim).sqrt()
     if p in (1, 1.0):
         return x.abs().sum(dim, keepdim)
-    raise UnsupportedOperation(f"norm with p={p!r} (only 2 and 1)")
+    if p == float("inf"):
+        if not isinstance(dim, int):
+            raise UnsupportedOperation("norm with ord=inf needs one integer dim")
+        return x.abs().amax(dim, keepdim)
+    raise UnsupportedOperation(f"norm with p={p!r} (only 2, 1 and inf)")
+
+
+def _linalg_norm(x, ord=None, dim=None, keepdim=False, dtype=None):
+    """torch.linalg.norm: a vector norm, unless it is a matrix norm (two dims, or a 2-D input and
+    no dim, with a numeric ord: spectral, max column sum...), which is refused."""
+    matrix = isinstance(dim, (tuple, list)) and len(dim) == 2 or (dim is None and x.ndim >= 2)
+    if matrix and ord not in (None, "fro"):
+        raise UnsupportedOperation(f"linalg.norm as a matrix norm (ord={ord!r} over two dims): give dim=-1")
+    return _norm(x, "fro" if ord is None else ord, dim, keepdim)
 
 
 def _clamp(x, min=None, max=None):
@@ -279,6 +293,125 @@ def _squeeze(x, dim=None):
     if dim is None:
         raise UnsupportedOperation("squeeze without a dim (give the dimension explicitly)")
     return x.squeeze(dim)
+
+
+def _metadata(x, attr):
+    """``x.shape``/``.ndim``/``.dtype``/``.device``: exact facts (a bounded value is float64 and has
+    the shape of the states it bounds, which is what the module's float64 copy sees)."""
+    return getattr(x, attr)
+
+
+def _size(x, dim=None):
+    return x.shape if dim is None else x.shape[dim]
+
+
+def _like(fill: float | None) -> Callable[..., torch.Tensor]:
+    """``zeros_like``/``ones_like`` (fill given) or ``full_like``: an exact constant of x's shape."""
+
+    def rule(x, *args, dtype=None, **kwargs):
+        value = fill if fill is not None else args[0] if args else kwargs.pop("fill_value")
+        if is_bound(value):
+            raise UnsupportedOperation("full_like with a bounded fill value")
+        return torch.full(tuple(x.shape), value, dtype=dtype or x.dtype)
+
+    return rule
+
+
+def _constructor(fn: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]:
+    """``torch.zeros(x.shape)``, ``torch.eye(n)``...: an exact constant; a bounded argument is refused."""
+
+    def rule(*args, **kwargs):
+        if kind_of(args, kwargs) is not None:
+            raise UnsupportedOperation(f"{fn.__name__} of a bounded value")
+        return fn(*args, **kwargs)
+
+    rule.__name__ = fn.__name__
+    return rule
+
+
+def _reshape(x, *shape):
+    """Any reshape is exact on bounds (Interval) and keeps each element's derivatives (Jet)."""
+    return x.reshape(*shape)
+
+
+def _flatten(x, start_dim=0, end_dim=-1):
+    return x.reshape(*torch.empty(tuple(x.shape), device="meta").flatten(start_dim, end_dim).shape)
+
+
+def _permute(x, *dims):
+    return x.permute(*dims)
+
+
+def _amax(x, dim=-1, keepdim=False):
+    if not isinstance(dim, int):
+        raise UnsupportedOperation("amax over several dims (give one integer dim)")
+    return x.amax(dim, keepdim)
+
+
+def _einsum(equation, *operands):
+    """An einsum without repeated letters in one operand, as a broadcast product and a sum.
+
+    Every operand is permuted to one common letter order (output letters first) and unsqueezed
+    where it lacks a letter; the product of all (sound multiplication of its kind) summed over the
+    contracted letters is the einsum, term by term, so the enclosure is the natural extension.
+    """
+    if len(operands) == 1 and isinstance(operands[0], (list, tuple)):
+        operands = tuple(operands[0])
+    subs, out = _einsum_parse(equation.replace(" ", ""), [o.ndim for o in operands])
+    letters = out + "".join(sorted({c for s in subs for c in s} - set(out)))
+    term = None
+    for sub, o in zip(subs, operands):
+        o = o if is_bound(o) else torch.as_tensor(o, dtype=DTYPE)
+        o = o.permute(*sorted(range(len(sub)), key=lambda i: letters.index(sub[i])))
+        for i, c in enumerate(letters):
+            if c not in sub:
+                o = o.unsqueeze(i)
+        term = o if term is None else term * o
+    contracted = tuple(range(len(out), len(letters)))
+    return term.sum(contracted) if contracted else term
+
+
+def _einsum_parse(eq: str, ndims: list[int]) -> tuple[list[str], str]:
+    """Explicit-output subscripts, '...' replaced by capital letters; UnsupportedOperation otherwise."""
+    if "->" not in eq:
+        raise UnsupportedOperation(f"einsum {eq!r} without an explicit output ('->')")
+    ins, out = eq.split("->")
+    subs = ins.split(",")
+    if len(subs) != len(ndims):
+        raise UnsupportedOperation(f"einsum {eq!r} with {len(ndims)} operands")
+    n_ell = max([n - (len(s) - 3) for s, n in zip(subs, ndims) if "..." in s] or [0])
+    if n_ell and not eq.replace("...", "").replace(",", "").replace("->", "").islower():
+        raise UnsupportedOperation(f"einsum {eq!r}: '...' with capital letters")
+    ell = "ABCDEFGH"[:n_ell]
+    subs = [s.replace("...", ell[n_ell - (n - (len(s) - 3)):]) if "..." in s else s for s, n in zip(subs, ndims)]
+    out = out.replace("...", ell)
+    for s, n in zip(subs, ndims):
+        if len(set(s)) != len(s) or len(s) != n or not s.isalpha():
+            raise UnsupportedOperation(f"einsum {eq!r}: only distinct letters per operand (no diagonals)")
+    if len(set(out)) != len(out) or not set(out) <= set("".join(subs)):
+        raise UnsupportedOperation(f"einsum {eq!r}: unsupported output subscripts")
+    return subs, out
+
+
+def _softplus(x, beta=1.0, threshold=20.0):
+    if not float(beta) > 0:
+        raise UnsupportedOperation(f"softplus with beta={beta!r} (only beta > 0)")
+    return x.softplus(float(beta), float(threshold))
+
+
+def _elu(x, alpha=1.0, inplace=False):
+    """relu(x) + alpha (exp(min(x, 0)) - 1): equal to elu everywhere; for alpha >= 0 both terms
+    increase with x, so the interval sum of their enclosures is tight."""
+    return x.relu() + float(alpha) * (x.clamp(max=0.0).exp() - 1.0)
+
+
+def _silu(x, inplace=False):
+    """x sigmoid(x), the natural extension (the product rule for Jets)."""
+    return x * x.sigmoid()
+
+
+def _hardtanh(x, min_val=-1.0, max_val=1.0, inplace=False):
+    return _clamp(x, min_val, max_val)
 
 
 def _joiner(join: Callable[[Any, int], Any]) -> Callable[..., Any]:
@@ -319,7 +452,9 @@ _bound_op("getitem", lambda a, idx: a[idx], functions=(operator.getitem,), metho
           exact=operator.getitem)
 _bound_op("sum", _sum, functions=(torch.sum,), methods=("sum",))
 _bound_op("mean", _mean, functions=(torch.mean,), methods=("mean",))
-_bound_op("norm", _norm, functions=(torch.norm, torch.linalg.norm, torch.linalg.vector_norm), methods=("norm",))
+_bound_op("norm", _norm, functions=(torch.norm, torch.linalg.vector_norm), methods=("norm",))
+_bound_op("linalg_norm", _linalg_norm, functions=(torch.linalg.norm,))
+_bound_op("amax", _amax, functions=(torch.amax,), methods=("amax",))
 _bound_op("clamp", _clamp, functions=(torch.clamp, torch.clip), methods=("clamp", "clip"), exact=torch.clamp,
           modules={nn.Hardtanh: _module_args("min_val", "max_val")})
 _bound_op("relu", _relu, functions=(torch.relu, F.relu), methods=("relu",), exact=torch.relu,
@@ -329,6 +464,23 @@ _bound_op("squeeze", _squeeze, functions=(torch.squeeze,), methods=("squeeze",),
 _bound_op("unsqueeze", lambda x, dim: x.unsqueeze(dim), functions=(torch.unsqueeze,), methods=("unsqueeze",),
           exact=torch.unsqueeze)
 _bound_op("identity", lambda x: x, modules={nn.Identity: lambda m: ()})
+_bound_op("hardtanh", _hardtanh, functions=(F.hardtanh,))
+_bound_op("softplus", _softplus, functions=(F.softplus,), modules={nn.Softplus: _module_args("beta", "threshold")})
+_bound_op("elu", _elu, functions=(F.elu,), modules={nn.ELU: _module_args("alpha")})
+_bound_op("silu", _silu, functions=(F.silu,), modules={nn.SiLU: lambda m: ()})
+_bound_op("einsum", _einsum, functions=(torch.einsum,))
+# shapes and constants built from them: exact, so both kinds share the plain torch code
+_bound_op("metadata", _metadata, attributes=("shape", "ndim", "dtype", "device"), exact=getattr)
+_bound_op("size", _size, methods=("size",), exact=torch.Tensor.size)
+_bound_op("dim", lambda x: x.ndim, methods=("dim",), exact=torch.Tensor.dim)
+for _name in ("zeros", "ones", "full", "eye", "tensor", "as_tensor"):
+    _bound_op(_name, _constructor(getattr(torch, _name)), functions=(getattr(torch, _name),), exact=getattr(torch, _name))
+for _name, _fill in (("zeros_like", 0.0), ("ones_like", 1.0), ("full_like", None)):
+    _bound_op(_name, _like(_fill), functions=(getattr(torch, _name),), exact=getattr(torch, _name))
+_bound_op("reshape", _reshape, functions=(torch.reshape,), methods=("reshape", "view"), exact=_reshape)
+_bound_op("flatten", _flatten, functions=(torch.flatten,), methods=("flatten",), exact=torch.flatten,
+          modules={nn.Flatten: lambda m: (m.start_dim, m.end_dim)})
+_bound_op("permute", _permute, functions=(torch.permute,), methods=("permute",), exact=_permute)
 REGISTRY.add(BoundOp("cat", {"interval": _joiner(Interval.cat), "jet": _joiner(Jet.cat)},
                      functions=(torch.cat, torch.concat, torch.concatenate), exact=torch.cat))
 REGISTRY.add(BoundOp("stack", {"interval": _joiner(Interval.stack), "jet": _joiner(Jet.stack)},

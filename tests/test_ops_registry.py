@@ -55,11 +55,34 @@ EXAMPLES = {
     "stack": (torch.stack, lambda f, x: f([x[..., 0], x[..., 3]], -1)),
     "sqrt": (torch.sqrt, lambda f, x: f(x + 1.5)),
     **{n: (getattr(torch, n), lambda f, x: f(x)) for n in ("tanh", "sigmoid", "exp", "sin", "cos", "tan", "square", "abs")},
+    # bring-your-own modules: activations, norms, einsum, shapes and the constants built from them
+    "linalg_norm": (torch.linalg.norm, lambda f, x: f(x + 1.5, dim=-1)),
+    "amax": (torch.amax, lambda f, x: f(x, -1)),
+    "hardtanh": (F.hardtanh, lambda f, x: f(x, -0.3, 0.4)),
+    "softplus": (F.softplus, lambda f, x: f(x, 2.0, 4.0)),
+    "elu": (F.elu, lambda f, x: f(x, 0.7)),
+    "silu": (F.silu, lambda f, x: f(x)),
+    "einsum": (torch.einsum, lambda f, x: f("bi,ij->bj", x, M)),
+    "metadata": (getattr, lambda f, x: x * f(x, "shape")[-1]),
+    "size": (torch.Tensor.size, lambda f, x: x * f(x, -1)),
+    "dim": (torch.Tensor.dim, lambda f, x: x * f(x)),
+    "zeros": (torch.zeros, lambda f, x: x + f(tuple(x.shape), dtype=D64)),
+    "ones": (torch.ones, lambda f, x: x * f(tuple(x.shape))),
+    "full": (torch.full, lambda f, x: x * f(tuple(x.shape), 0.5)),
+    "eye": (torch.eye, lambda f, x: x @ f(4, dtype=D64)),
+    "tensor": (torch.tensor, lambda f, x: x * f([0.5, -1.0, 2.0, 0.25], dtype=D64)),
+    "as_tensor": (torch.as_tensor, lambda f, x: x * f([0.5, -1.0, 2.0, 0.25], dtype=D64)),
+    "zeros_like": (torch.zeros_like, lambda f, x: x + f(x)),
+    "ones_like": (torch.ones_like, lambda f, x: x * f(x)),
+    "full_like": (torch.full_like, lambda f, x: x * f(x, 0.5)),
+    "reshape": (torch.reshape, lambda f, x: f(x, (x.shape[0], 2, 2)).sum(-1)),
+    "flatten": (torch.flatten, lambda f, x: f(x.reshape(x.shape[0], 2, 2), 1)),
+    "permute": (torch.permute, lambda f, x: f(x.reshape(x.shape[0], 2, 2), (0, 2, 1))),
 }
 #: Entries whose bound rules are all Refusals (structural: they run on constants only), with a constant example.
 REFUSED = {"T": lambda f, x: f(x, "T")}
 #: Operations whose jets refuse second derivatives across a kink (NotSmooth), as jets.py documents.
-KINKED = {"relu", "leaky_relu", "abs", "clamp"}
+KINKED = {"relu", "leaky_relu", "abs", "clamp", "hardtanh", "elu", "amax"}
 
 
 def _boxes(seed: int, n_boxes: int = 4) -> Interval:
