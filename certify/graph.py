@@ -60,6 +60,19 @@ def _node_line(node: fx.Node) -> str:
     return _user_frame([(m["file"], int(m["line"]), m["code"]) for m in _FRAME.finditer(stack)])
 
 
+def _integral(v: Any) -> bool:
+    return (isinstance(v, int) and not isinstance(v, bool)) or (isinstance(v, (tuple, list)) and all(map(_integral, v)))
+
+
+def _integer_arithmetic(node: fx.Node, args: tuple, kwargs: dict) -> int | None:
+    """Python arithmetic on integers (``x.dim() - 1``, ``n // 2`` of shape reads) when its result is an
+    integer: exact, so it runs as is; anything else (``n / 3``) is lifted to point intervals."""
+    if node.op != "call_function" or kwargs or not all(map(_integral, args)):
+        return None
+    out = node.target(*args)
+    return out if _integral(out) else None
+
+
 def _describe(node: fx.Node) -> str:
     target = node.target if isinstance(node.target, str) else getattr(node.target, "__name__", repr(node.target))
     line = _node_line(node)
@@ -73,6 +86,8 @@ def _trace_error(module: nn.Module, e: Exception) -> UnsupportedOperation:
     text = str(e)
     if isinstance(e, fx.proxy.TraceError) and "control flow" in text:
         text = "data-dependent control flow (if/while/bool on a value computed from the input) is not supported"
+    elif "takes 1 positional argument" in text:  # torch.ones(x.shape[0], 1): torch.fx passes one size only
+        text = f"{text} (give a size computed from the input as one tuple: torch.ones((x.shape[0], 1)))"
     elif "'len' is not supported" in text:
         text = "len() of a traced value is not supported: use x.shape[0]"
     return UnsupportedOperation(f"torch.fx cannot trace {type(module).__name__}: {text}" + (f" at {line}" if line else ""))
@@ -199,6 +214,9 @@ class BoundGraph:
         if kind is None:
             if op.structural:
                 return op.exact(*args, **kwargs)
+            exact = _integer_arithmetic(node, args, kwargs)
+            if exact is not None:
+                return exact
             args, kind = _lift_first(args), "interval"
         rule = op.rule(kind)
         if isinstance(rule, Refusal):

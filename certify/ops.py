@@ -232,6 +232,8 @@ def _matmul(a, b):
         return a.matmul(b.to(DTYPE))
     if isinstance(a, Interval) and isinstance(b, Interval):
         return a @ b
+    if isinstance(a, Jet) and isinstance(b, Interval):  # a computed constant matrix: the natural extension
+        return (a.unsqueeze(-1) * b).sum(-2) if b.ndim == 2 else (a * b).sum(-1)
     raise UnsupportedOperation("matmul: only bounded @ constant matrix (or Interval @ Interval) is supported")
 
 
