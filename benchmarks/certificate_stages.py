@@ -1,0 +1,78 @@
+"""Wall time of each stage of a pendulum certificate, one JSON line per stage (and the total).
+
+Certifies the CI checkpoint (configs/ci/pendulum_adapted.pt, default settings, one thread as
+``certify.run`` uses) and times the gaps between the progress messages of ``certify_loop``:
+margins, LMI, rho0, upper limit (IPOPT), bisection, volumes/simulation. The last line is the
+total and the margins figures of the certificate (to compare runs: values must not move, verified
+bounds may only tighten).
+
+  python benchmarks/certificate_stages.py [--repeat 3] [--ckpt configs/ci/pendulum_adapted.pt]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import statistics
+import time
+
+from adaptcert.plumbing import set_threads
+from certify.api import CertifySettings, certify_loop, closed_loop
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+#: (stage name, prefix of the progress message that *ends* it)
+STAGES = (
+    ("margins", "roa: region of attraction"),
+    ("lmi", "roa: ellipsoid"),
+    ("rho0", "roa: rho0 = "),
+    ("upper_ipopt", "roa: upper rho"),
+    ("bisection", "roa: certified rho"),
+)
+
+
+def stage_times(stamps: list[tuple[float, str]], total: float) -> dict[str, float]:
+    """Seconds per stage from (time, message) pairs; volumes run from the last message to the end."""
+    out, start = {}, 0.0
+    for name, prefix in STAGES:
+        end = next((t for t, m in stamps if m.startswith(prefix)), None)
+        if end is None:
+            continue
+        out[name], start = end - start, end
+    out["volumes_simulation"] = total - start
+    out["total"] = total
+    return out
+
+
+def one_run(ckpt_path: pathlib.Path) -> tuple[dict[str, float], dict]:
+    from train.checkpoint import load  # a benchmark may read checkpoints, like the CLIs
+
+    ckpt = load(ckpt_path)
+    cl = closed_loop(ckpt.V, ckpt.pi, ckpt.system, ckpt.xi)
+    stamps: list[tuple[float, str]] = []
+    t0 = time.perf_counter()
+    cert = certify_loop(cl, D=ckpt.D, settings=CertifySettings(),
+                        progress=lambda m: stamps.append((time.perf_counter() - t0, m)))
+    times = stage_times(stamps, time.perf_counter() - t0)
+    figures = {k: v for k, v in cert.document["figures"].items() if k.startswith("margins.")}
+    return times, figures
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--ckpt", type=pathlib.Path, default=ROOT / "configs/ci/pendulum_adapted.pt")
+    p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args()
+    set_threads(args.threads)
+    runs = [one_run(args.ckpt) for _ in range(args.repeat)]
+    for name in runs[0][0]:
+        vals = [r[0][name] for r in runs]
+        print(json.dumps({"stage": name, "median_s": round(statistics.median(vals), 3),
+                          "runs_s": [round(v, 3) for v in vals]}))
+    margins = {k: {f: v.get(f) for f in ("value", "evidence", "n_boxes") if f in v} for k, v in runs[-1][1].items()}
+    print(json.dumps({"margins_figures": margins}))
+
+
+if __name__ == "__main__":
+    main()
