@@ -24,7 +24,7 @@ import itertools
 import math
 from dataclasses import dataclass
 from time import perf_counter
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import torch
@@ -80,6 +80,13 @@ def mean_nodes(system: System, settings: MarginSettings = MarginSettings()) -> t
     raise ValueError(f"quadrature must be 'gauss' or 'samples', got {settings.quadrature!r}")
 
 
+#: the quantities bounded over boxes, and which need V's jets, f's jets (both for the ratios)
+BOX_QUANTITIES = ("vdot_ratio", "q_ratio", "grad_norm", "delta_norm")
+NEEDS_V = frozenset({"vdot_ratio", "q_ratio", "grad_norm"})
+NEEDS_F = frozenset({"vdot_ratio", "q_ratio", "delta_norm"})
+_RATIO_OF = {"vdot": "vdot_nominal", "q": "q_delta"}
+
+
 class Terms:
     """grad V . fbar, grad V . delta_new, |grad V|, |delta_new| on points and on boxes."""
 
@@ -105,49 +112,80 @@ class Terms:
 
     # ---- sound enclosures over boxes X (B, n) ------------------------------------------------
     def _f_parts(self, x: Any) -> tuple[Any, Any]:
+        """Enclosures of fbar and delta_new over x: fbar = sum_k w_k f(x, u; xi_k), summed in node
+        order with outward rounding; each f(x, u; xi_k) is a sound enclosure whether it comes from
+        one broadcast call over all nodes or from one call per node."""
         u = self.cl.u(x)
+        per_node = self._f_all_nodes(x, u)
         fbar = None
-        for xi_k, w_k in zip(self.xis, self.w):
-            term = self.system.f(x, u, xi_k) * Interval.point(w_k)
+        for k, w_k in enumerate(self.w):
+            f_k = per_node[k] if per_node is not None else self.system.f(x, u, self.xis[k])
+            term = f_k * Interval.point(w_k)
             fbar = term if fbar is None else fbar + term
         return fbar, self.system.f(x, u, self.xi_new) - fbar
 
-    def bounds(self, X: Interval, method: str) -> dict[str, Interval]:
-        """Enclosures over each box; the ratios ``*_ratio`` divide by |x|^2 (X must avoid 0)."""
+    def _f_all_nodes(self, x: Any, u: Any) -> Any:
+        """f(x, u; xi_k) for every node at once, shape (K, *x.shape), the x-only parts (sin theta...)
+        computed once; None when the plant's dynamics do not broadcast over a leading node axis."""
+        K, p = self.xis.shape
+        xi = self.xis.reshape(K, *([1] * (x.ndim - 1)), p)
+        try:
+            F = self.system.f(x, u, xi)
+        except (RuntimeError, ValueError, IndexError, TypeError):
+            return None
+        return F if tuple(F.shape) == (K, *x.shape) else None
+
+    def bounds(self, X: Interval, method: str, wanted: Iterable[str] = BOX_QUANTITIES) -> dict[str, Interval]:
+        """Enclosures over each box of the ``wanted`` quantities (of :data:`BOX_QUANTITIES`) and of
+        ``vdot_nominal``/``q_delta`` with their ratios; ``*_ratio`` divide by |x|^2 (X must avoid 0).
+        Only the parts the wanted quantities need are computed (V's jets, f's jets or both)."""
+        wanted = frozenset(wanted)
         if method == "mean_value":
             try:
-                return self._mean_value(X)
+                return self._mean_value(X, wanted)
             except NotSmooth:
                 pass
-        Vj = self.V(Jet.seed(X, 1))
-        fbar, delta = self._f_parts(X)
-        vdot, q = (Vj.grad * fbar).sum(-1), (Vj.grad * delta).sum(-1)
-        nsq = (X * X).sum(-1)
-        return {"vdot_nominal": vdot, "q_delta": q, "vdot_ratio": vdot / nsq, "q_ratio": q / nsq,
-                "grad_norm": _norm(Vj.grad), "delta_norm": _norm(delta)}
+        return self._interval(X, wanted)
 
-    def _mean_value(self, X: Interval) -> dict[str, Interval]:
+    def _interval(self, X: Interval, wanted: frozenset) -> dict[str, Interval]:
+        out = {}
+        grad = self.V(Jet.seed(X, 1)).grad if wanted & NEEDS_V else None
+        if wanted & NEEDS_F:
+            fbar, delta = self._f_parts(X)
+            out["delta_norm"] = _norm(delta)
+            if grad is not None:
+                nsq = (X * X).sum(-1)
+                for name, F in (("vdot", fbar), ("q", delta)):
+                    key = _RATIO_OF[name]
+                    out[key] = (grad * F).sum(-1)
+                    out[f"{name}_ratio"] = out[key] / nsq
+        if grad is not None:
+            out["grad_norm"] = _norm(grad)
+        return out
+
+    def _mean_value(self, X: Interval, wanted: frozenset) -> dict[str, Interval]:
         # the ratios get their own centred form: h = q / |x|^2 is homogeneous of degree 0 for
         # quadratic-like q, and dividing two separate enclosures would lose O(width / |x|)
-        V2 = self.V(Jet.seed(X, 2))
-        xj = Jet.seed(X, 1)
-        fbar_j, delta_j = self._f_parts(xj)
-        G = Jet(V2.grad, V2.hess)
         c = X.mid
         C = Interval.point(c)
-        Vc = self.V(Jet.seed(C, 1))
-        fbar_c, delta_c = self._f_parts(C)
-        nsq_j, nsq_c = (xj * xj).sum(-1), (C * C).sum(-1)
         out = {}
-        for name, Fj, Fc in (("vdot", fbar_j, fbar_c), ("q", delta_j, delta_c)):
-            qj, qc = (G * Fj).sum(-1), (Vc.grad * Fc).sum(-1)
-            key = "vdot_nominal" if name == "vdot" else "q_delta"
-            out[key] = mean_value(qj, qc, X, c)
-            ratio = mean_value(qj / nsq_j, qc / nsq_c, X, c)
-            out[f"{name}_ratio"] = ratio.intersect(out[key] / nsq_j.val)
-        grad = mean_value(G, Vc.grad, X, c)
-        delta = mean_value(delta_j, delta_c, X, c)
-        out["grad_norm"], out["delta_norm"] = _norm(grad), _norm(delta)
+        if wanted & NEEDS_V:
+            V2 = self.V(Jet.seed(X, 2))
+            G, Vc = Jet(V2.grad, V2.hess), self.V(Jet.seed(C, 1))
+            out["grad_norm"] = _norm(mean_value(G, Vc.grad, X, c))
+        if wanted & NEEDS_F:
+            xj = Jet.seed(X, 1)
+            fbar_j, delta_j = self._f_parts(xj)
+            fbar_c, delta_c = self._f_parts(C)
+            out["delta_norm"] = _norm(mean_value(delta_j, delta_c, X, c))
+        if wanted & NEEDS_V and wanted & NEEDS_F:
+            nsq_j, nsq_c = (xj * xj).sum(-1), (C * C).sum(-1)
+            for name, Fj, Fc in (("vdot", fbar_j, fbar_c), ("q", delta_j, delta_c)):
+                qj, qc = (G * Fj).sum(-1), (Vc.grad * Fc).sum(-1)
+                key = _RATIO_OF[name]
+                out[key] = mean_value(qj, qc, X, c)
+                ratio = mean_value(qj / nsq_j, qc / nsq_c, X, c)
+                out[f"{name}_ratio"] = ratio.intersect(out[key] / nsq_j.val)
         return out
 
 
@@ -173,83 +211,183 @@ def _region_samples(domain: Interval, r: float, n: int, gen: torch.Generator) ->
     return x[x.norm(dim=-1) >= r][:n]
 
 
+#: each sup of Proposition 2: (the point quantity, the box enclosure, and how h is read from them)
+SUPS = {
+    "minus_eta0": "vdot_ratio",  # sup of Vdot_nominal / |x|^2 = -eta0
+    "c_delta": "q_ratio",
+    "L_V": "grad_norm",
+    "eps_delta": "delta_norm",
+}
+
+
+def _point_values(terms: Terms, x: torch.Tensor) -> dict[str, torch.Tensor]:
+    """h at the states x for every sup of :data:`SUPS` (plain float64, one evaluation)."""
+    e = terms.evaluate(x)
+    nsq = x.norm(dim=-1) ** 2
+    return {"minus_eta0": e["vdot_nominal"] / nsq, "c_delta": e["q_delta"].abs() / nsq,
+            "L_V": e["grad_norm"], "eps_delta": e["delta_norm"]}
+
+
+def _box_uppers(terms: Terms, X: Interval, method: str, names: Iterable[str]) -> dict[str, torch.Tensor]:
+    """Sound upper bounds of h over each box for the sups ``names`` (one enclosure pass)."""
+    b = terms.bounds(X, method, {SUPS[q] for q in names})
+    read = {"minus_eta0": lambda: b["vdot_ratio"].hi, "c_delta": lambda: b["q_ratio"].abs().hi,
+            "L_V": lambda: b["grad_norm"].hi, "eps_delta": lambda: b["delta_norm"].hi}
+    return {q: read[q]() for q in names}
+
+
+@dataclass
+class _Tree:
+    """One sup's branch-and-bound: boxes (lo, hi) covering Omega, their upper bounds ``ub`` (inf
+    until computed, ``fresh`` marks those), the sampled max ``best`` at ``best_x``."""
+
+    lo: torch.Tensor
+    hi: torch.Tensor
+    ub: torch.Tensor
+    fresh: torch.Tensor
+    best: float
+    best_x: torch.Tensor
+    n_boxes: int = 0
+    elapsed: float = 0.0
+    bound: float = math.inf
+    done: bool = False
+
+    @staticmethod
+    def start(domain: Interval, hs: torch.Tensor, xs: torch.Tensor) -> "_Tree":
+        i = int(torch.nan_to_num(hs, nan=-math.inf).argmax())
+        return _Tree(domain.lo.reshape(1, -1).clone(), domain.hi.reshape(1, -1).clone(),
+                     torch.full((1,), math.inf, dtype=DTYPE), torch.ones(1, dtype=torch.bool), float(hs[i]), xs[i])
+
+    def prune(self, r: float) -> None:
+        """Drop the boxes wholly inside the open ball (outside Omega); the bound is the max over the rest."""
+        far = torch.maximum(self.lo.abs(), self.hi.abs()).norm(dim=-1)
+        keep = ~(far < r)
+        self.lo, self.hi, self.ub, self.fresh = self.lo[keep], self.hi[keep], self.ub[keep], self.fresh[keep]
+        self.bound = float(self.ub.max()) if self.ub.numel() else -math.inf
+
+    def finished(self, s: MarginSettings) -> bool:
+        """Within tolerance of the sampled value, or out of budget (boxes or this sup's time)."""
+        close = self.bound - self.best <= s.rel_tol * abs(self.best) + s.abs_tol
+        return close or self.n_boxes >= s.max_boxes or self.elapsed > s.time_limit
+
+    def split(self, scale: torch.Tensor, s: MarginSettings) -> torch.Tensor:
+        """Bisect the worst boxes along their widest side (relative to the domain); their centres."""
+        k = min(s.batch_size // 2 or 1, self.ub.numel())
+        worst = torch.topk(torch.nan_to_num(self.ub, nan=math.inf), k).indices
+        lo, hi = self.lo[worst], self.hi[worst]
+        d = ((hi - lo) / scale).argmax(-1, keepdim=True)
+        m = 0.5 * (lo.gather(-1, d) + hi.gather(-1, d))
+        left_hi, right_lo = hi.scatter(-1, d, m), lo.scatter(-1, d, m)
+        rest = torch.ones(self.ub.numel(), dtype=torch.bool)
+        rest[worst] = False
+        self.lo = torch.cat([self.lo[rest], lo, right_lo])
+        self.hi = torch.cat([self.hi[rest], left_hi, hi])
+        self.ub = torch.cat([self.ub[rest], torch.full((2 * k,), math.inf, dtype=DTYPE)])
+        self.fresh = torch.cat([self.fresh[rest], torch.ones(2 * k, dtype=torch.bool)])
+        return 0.5 * (torch.cat([lo, right_lo]) + torch.cat([left_hi, hi]))
+
+    def see(self, cen: torch.Tensor, hc: torch.Tensor) -> None:
+        """Centres of new boxes improve the sampled value (the first maximum, as by argmax)."""
+        jc = int(torch.nan_to_num(hc, nan=-math.inf).argmax())
+        if float(hc[jc]) > self.best:
+            self.best, self.best_x = float(hc[jc]), cen[jc]
+
+
+def _bound_fresh(trees: dict[str, _Tree], box_fn: Callable, chunk: int) -> None:
+    """Upper bounds of every tree's fresh boxes, each distinct box enclosed once for all trees
+    that hold it (one ``box_fn(X, names)`` per set of holders); inf where a box holds 0 (|x|^2 has
+    no positive lower bound) or its enclosure fails (IntervalError, NaN)."""
+    names = list(trees)
+    idx = {q: torch.where(t.fresh)[0] for q, t in trees.items()}
+    ok = {q: ~((t.lo[idx[q]] <= 0) & (t.hi[idx[q]] >= 0)).all(-1) for q, t in trees.items()}
+    rows = torch.cat([torch.cat([t.lo[idx[q]][ok[q]], t.hi[idx[q]][ok[q]]], -1) for q, t in trees.items()])
+    uniq, inv = torch.unique(rows, dim=0, return_inverse=True) if rows.shape[0] else (rows, rows[:, 0].long())
+    holders = torch.zeros(uniq.shape[0], dtype=torch.long)
+    parts = dict(zip(names, inv.split([int(ok[q].sum()) for q in names])))
+    for i, q in enumerate(names):
+        holders[parts[q]] |= 1 << i
+    ub = {q: torch.full((uniq.shape[0],), math.inf, dtype=DTYPE) for q in names}
+    n = trees[names[0]].lo.shape[-1]
+    for mask in holders.unique().tolist():
+        group = [q for i, q in enumerate(names) if mask >> i & 1]
+        sel = torch.where(holders == mask)[0]
+        for s in range(0, sel.numel(), chunk):
+            j = sel[s : s + chunk]
+            t0 = perf_counter()
+            try:
+                vals = box_fn(Interval(uniq[j, :n], uniq[j, n:]), group)
+                for q in group:
+                    ub[q][j] = torch.where(torch.isnan(vals[q]), math.inf, vals[q])
+            except IntervalError:
+                pass
+            for q in group:
+                trees[q].elapsed += (perf_counter() - t0) / len(group)
+    for q, t in trees.items():
+        got = torch.full((idx[q].numel(),), math.inf, dtype=DTYPE)
+        got[ok[q]] = ub[q][parts[q]]
+        t.ub[idx[q]] = got
+        t.fresh[:] = False
+        t.n_boxes += idx[q].numel()
+
+
+def _see_centres(trees: dict[str, _Tree], centres: dict[str, torch.Tensor], point_fn: Callable, r: float) -> None:
+    """Evaluate each tree's new centres in Omega, once per distinct set of centres."""
+    done: list[tuple[torch.Tensor, dict]] = []
+    for q, cen in centres.items():
+        t0 = perf_counter()
+        cen = cen[cen.norm(dim=-1) >= r]
+        if not cen.shape[0]:
+            continue
+        hit = next((h for c, h in done if c.shape == cen.shape and torch.equal(c, cen)), None)
+        if hit is None:
+            with torch.no_grad():
+                hit = point_fn(cen)
+            done.append((cen, hit))
+        trees[q].see(cen, hit[q])
+        trees[q].elapsed += perf_counter() - t0
+
+
 def sup_over_region(
-    point_fn: Callable[[torch.Tensor], torch.Tensor],
-    box_fn: Callable[[Interval], Interval],
+    point_fn: Callable[[torch.Tensor], dict[str, torch.Tensor]],
+    box_fn: Callable[[Interval, list[str]], dict[str, torch.Tensor]],
+    names: Iterable[str],
     domain: Interval,
     r: float,
     x_samples: torch.Tensor,
     settings: MarginSettings,
-) -> Sup:
-    """Sampled max and a verified upper bound of h over {x in domain : |x| >= r}.
+) -> dict[str, Sup]:
+    """Sampled max and a verified upper bound of each h_q over {x in domain : |x| >= r}.
 
-    Boxes entirely inside the ball are dropped; every other box keeps an upper bound (inf when a
-    box holds 0 or its enclosure fails), and the worst boxes are split until the bound is within
-    tolerance of the sampled value or the budget ends. The bound is the max over all kept boxes,
-    which cover Omega, so it is sound at any stopping point.
+    ``point_fn(x)`` gives every h_q at states, ``box_fn(X, names)`` upper bounds of the named h_q
+    over boxes. One branch-and-bound per q: boxes entirely inside the ball are dropped; every
+    other box keeps an upper bound (inf when a box holds 0 or its enclosure fails), and the worst
+    boxes are split until the bound is within tolerance of the sampled value or the budget ends.
+    The bound is the max over all kept boxes, which cover Omega, so it is sound at any stopping
+    point. The trees run in lockstep and a box that several of them hold (the same lo and hi) is
+    enclosed once for all: each tree makes the decisions a lone run would, on the same bounds.
+    Each q's time is its share of the shared work (``time_limit`` applies per q).
     """
     t0 = perf_counter()
     with torch.no_grad():
         hs = point_fn(x_samples)
-    i = int(torch.nan_to_num(hs, nan=-math.inf).argmax())
-    best, best_x = float(hs[i]), x_samples[i]
-    lo_all, hi_all = domain.lo.reshape(1, -1).clone(), domain.hi.reshape(1, -1).clone()
-    scale = (hi_all - lo_all)[0]
-    ub_all = torch.full((1,), math.inf, dtype=DTYPE)
-    fresh = torch.ones(1, dtype=torch.bool)  # boxes whose bound is not computed yet
-    n_boxes = 0
-    while True:
-        idx = torch.where(fresh)[0]
-        for s in range(0, idx.numel(), settings.batch_size):
-            j = idx[s : s + settings.batch_size]
-            ub_all[j] = _box_upper(box_fn, lo_all[j], hi_all[j])
-            n_boxes += j.numel()
-        fresh[:] = False
-        far = torch.maximum(lo_all.abs(), hi_all.abs()).norm(dim=-1)
-        keep = ~(far < r)  # boxes wholly inside the open ball are outside Omega
-        lo_all, hi_all, ub_all, fresh = lo_all[keep], hi_all[keep], ub_all[keep], fresh[keep]
-        bound = float(ub_all.max()) if ub_all.numel() else -math.inf
-        if bound - best <= settings.rel_tol * abs(best) + settings.abs_tol:
-            break
-        if n_boxes >= settings.max_boxes or perf_counter() - t0 > settings.time_limit:
-            break
-        # split the worst boxes along their widest side (relative to the domain)
-        k = min(settings.batch_size // 2 or 1, ub_all.numel())
-        worst = torch.topk(torch.nan_to_num(ub_all, nan=math.inf), k).indices
-        lo, hi = lo_all[worst], hi_all[worst]
-        d = ((hi - lo) / scale).argmax(-1, keepdim=True)
-        m = 0.5 * (lo.gather(-1, d) + hi.gather(-1, d))
-        left_hi, right_lo = hi.scatter(-1, d, m), lo.scatter(-1, d, m)
-        rest = torch.ones(ub_all.numel(), dtype=torch.bool)
-        rest[worst] = False
-        lo_all = torch.cat([lo_all[rest], lo, right_lo])
-        hi_all = torch.cat([hi_all[rest], left_hi, hi])
-        ub_all = torch.cat([ub_all[rest], torch.full((2 * k,), math.inf, dtype=DTYPE)])
-        fresh = torch.cat([fresh[rest], torch.ones(2 * k, dtype=torch.bool)])
-        # centres of the new boxes improve the sampled value
-        cen = 0.5 * (torch.cat([lo, right_lo]) + torch.cat([left_hi, hi]))
-        cen = cen[cen.norm(dim=-1) >= r]
-        if cen.shape[0]:
-            with torch.no_grad():
-                hc = point_fn(cen)
-            jc = int(torch.nan_to_num(hc, nan=-math.inf).argmax())
-            if float(hc[jc]) > best:
-                best, best_x = float(hc[jc]), cen[jc]
-    return Sup(best, best_x.tolist(), bound, int(x_samples.shape[0]), n_boxes, perf_counter() - t0)
-
-
-def _box_upper(box_fn, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-    """Upper bounds per box; inf where the box holds 0 (|x|^2 has no positive lower bound)."""
-    out = torch.full((lo.shape[0],), math.inf, dtype=DTYPE)
-    holds0 = ((lo <= 0) & (hi >= 0)).all(-1)
-    ok = ~holds0
-    if bool(ok.any()):
-        try:
-            v = box_fn(Interval(lo[ok], hi[ok])).hi
-            out[ok] = torch.where(torch.isnan(v), math.inf, v)
-        except IntervalError:
-            pass
-    return out
+    names = list(names)
+    trees = {q: _Tree.start(domain, hs[q], x_samples) for q in names}
+    for t in trees.values():
+        t.elapsed = (perf_counter() - t0) / len(names)
+    scale = (domain.hi - domain.lo).reshape(-1)
+    active = dict(trees)
+    while active:
+        _bound_fresh(active, box_fn, settings.batch_size * len(active))
+        centres = {}
+        for q, t in list(active.items()):
+            t.prune(r)
+            if t.finished(settings):
+                del active[q]
+            else:
+                centres[q] = t.split(scale, settings)
+        _see_centres(active, centres, point_fn, r)
+    return {q: Sup(t.best, t.best_x.tolist(), t.bound, int(x_samples.shape[0]), t.n_boxes, t.elapsed)
+            for q, t in trees.items()}
 
 
 @dataclass
@@ -312,16 +450,8 @@ def proposition2(cl: ClosedLoop, D: nn.Module | None = None, settings: MarginSet
     N = int(xs.shape[0])
     m = settings.method
 
-    specs = {
-        # sup of Vdot_nominal / |x|^2 = -eta0
-        "minus_eta0": (lambda x: terms.evaluate(x)["vdot_nominal"] / x.norm(dim=-1) ** 2,
-                       lambda X: terms.bounds(X, m)["vdot_ratio"]),
-        "c_delta": (lambda x: terms.evaluate(x)["q_delta"].abs() / x.norm(dim=-1) ** 2,
-                    lambda X: terms.bounds(X, m)["q_ratio"].abs()),
-        "L_V": (lambda x: terms.evaluate(x)["grad_norm"], lambda X: terms.bounds(X, m)["grad_norm"]),
-        "eps_delta": (lambda x: terms.evaluate(x)["delta_norm"], lambda X: terms.bounds(X, m)["delta_norm"]),
-    }
-    sups = {k: sup_over_region(p, b, dom, r, xs, settings) for k, (p, b) in specs.items()}
+    sups = sup_over_region(lambda x: _point_values(terms, x), lambda X, q: _box_uppers(terms, X, m, q),
+                           SUPS, dom, r, xs, settings)
 
     eta0_s, c_s = -sups["minus_eta0"].sampled, sups["c_delta"].sampled
     eta0_v, c_v = -sups["minus_eta0"].verified, sups["c_delta"].verified
