@@ -160,3 +160,34 @@ def test_d_fit_error():
     vdot = (2 * (x @ Pt) * s.f(x, pi(x), xi)).sum(-1)
     assert zero.max == pytest.approx(float(vdot.detach().abs().max()), rel=1e-12)
     assert zero.relative_rms == pytest.approx(1.0, rel=1e-12)
+
+
+def test_lockstep_sups_equal_lone_runs_and_shared_nodes():
+    """The four sups run in lockstep make the decisions of lone runs (same figures), and fbar from
+    one broadcast call over the quadrature nodes equals the per-node sum."""
+    from certify.intervals import Interval, as_box
+    from certify.margins import SUPS, Terms, _box_uppers, _point_values, _region_samples, sup_over_region
+
+    s = linear_family()
+    P, _ = closed_form((2.4, 0.5))
+    cl = ClosedLoop(s, Quadratic(P), Gain(K), torch.tensor((2.4, 0.5), dtype=D64))
+    xis, w, _ = mean_nodes(s)
+    terms = Terms(cl, xis, w)
+    dom, r = as_box(cl.box.lo, cl.box.hi), 0.2
+    xs = _region_samples(dom, r, 512, torch.Generator().manual_seed(0))
+    settings = MarginSettings(max_boxes=3000, time_limit=math.inf, batch_size=256, rel_tol=1e-4)
+
+    def run(names):
+        return sup_over_region(lambda x: _point_values(terms, x), lambda X, q: _box_uppers(terms, X, "mean_value", q),
+                               names, dom, r, xs, settings)
+
+    together = run(SUPS)
+    for q in SUPS:
+        alone = run([q])[q]
+        assert (alone.sampled, alone.witness, alone.verified, alone.n_boxes) == (
+            together[q].sampled, together[q].witness, together[q].verified, together[q].n_boxes)
+    X = Interval(torch.tensor([[0.5, -1.0]], dtype=D64), torch.tensor([[0.7, -0.6]], dtype=D64))
+    shared = terms.bounds(X, "mean_value")
+    terms._f_all_nodes = lambda x, u: None  # the per-node path
+    for k, v in terms.bounds(X, "mean_value").items():
+        assert torch.equal(v.lo, shared[k].lo) and torch.equal(v.hi, shared[k].hi), k
