@@ -4,7 +4,7 @@ Certifies the CI checkpoint (configs/ci/pendulum_adapted.pt, default settings, o
 ``certify.run`` uses) and times the gaps between the progress messages of ``certify_loop``:
 margins, LMI, rho0, upper limit (IPOPT), bisection, volumes/simulation. The last line is the
 total and the margins figures of the certificate (to compare runs: values must not move, verified
-bounds may only tighten).
+bounds may only tighten). Each stage line has wall-clock and process CPU seconds (median and runs).
 
   python benchmarks/certificate_stages.py [--repeat 3] [--ckpt configs/ci/pendulum_adapted.pt]
 """
@@ -32,7 +32,8 @@ STAGES = (
 
 
 def stage_times(stamps: list[tuple[float, str]], total: float) -> dict[str, float]:
-    """Seconds per stage from (time, message) pairs; volumes run from the last message to the end."""
+    """Seconds per stage from (time, message) pairs; volumes run from the last message to the end.
+    Used twice: wall-clock and process CPU time (steadier on a shared machine)."""
     out, start = {}, 0.0
     for name, prefix in STAGES:
         end = next((t for t, m in stamps if m.startswith(prefix)), None)
@@ -49,11 +50,16 @@ def one_run(ckpt_path: pathlib.Path) -> tuple[dict[str, float], dict]:
 
     ckpt = load(ckpt_path)
     cl = closed_loop(ckpt.V, ckpt.pi, ckpt.system, ckpt.xi)
-    stamps: list[tuple[float, str]] = []
-    t0 = time.perf_counter()
-    cert = certify_loop(cl, D=ckpt.D, settings=CertifySettings(),
-                        progress=lambda m: stamps.append((time.perf_counter() - t0, m)))
-    times = stage_times(stamps, time.perf_counter() - t0)
+    wall: list[tuple[float, str]] = []
+    cpu: list[tuple[float, str]] = []
+    t0, c0 = time.perf_counter(), time.process_time()
+
+    def progress(m: str) -> None:
+        wall.append((time.perf_counter() - t0, m))
+        cpu.append((time.process_time() - c0, m))
+
+    cert = certify_loop(cl, D=ckpt.D, settings=CertifySettings(), progress=progress)
+    times = {"wall": stage_times(wall, time.perf_counter() - t0), "cpu": stage_times(cpu, time.process_time() - c0)}
     figures = {k: v for k, v in cert.document["figures"].items() if k.startswith("margins.")}
     return times, figures
 
@@ -66,10 +72,13 @@ def main() -> None:
     args = p.parse_args()
     set_threads(args.threads)
     runs = [one_run(args.ckpt) for _ in range(args.repeat)]
-    for name in runs[0][0]:
-        vals = [r[0][name] for r in runs]
-        print(json.dumps({"stage": name, "median_s": round(statistics.median(vals), 3),
-                          "runs_s": [round(v, 3) for v in vals]}))
+    for name in runs[0][0]["wall"]:
+        row = {"stage": name}
+        for clock in ("wall", "cpu"):
+            vals = [r[0][clock][name] for r in runs]
+            row[f"{clock}_median_s"] = round(statistics.median(vals), 3)
+            row[f"{clock}_runs_s"] = [round(v, 3) for v in vals]
+        print(json.dumps(row))
     margins = {k: {f: v.get(f) for f in ("value", "evidence", "n_boxes") if f in v} for k, v in runs[-1][1].items()}
     print(json.dumps({"margins_figures": margins}))
 
