@@ -71,24 +71,30 @@ class Decrease:
         return self._discrete(box, method)
 
     def _continuous(self, X: Interval, method: str) -> tuple[Interval, Interval]:
-        k = self.kappa
         if method == "mean_value":
             try:
-                V2 = self.V(Jet.seed(X, 2))
-                fj = self._f(Jet.seed(X, 1))
-            except NotSmooth:  # grad V has a kink in some box: plain intervals for this batch
-                V2 = None
-            if V2 is not None:
-                V1 = Jet(V2.val, V2.grad)
-                Fj = (Jet(V2.grad, V2.hess) * fj).sum(-1) + k * V1
-                c = X.mid
-                C = Interval.point(c)
-                Vc = self.V(Jet.seed(C, 1))
-                Fc = (Vc.grad * self._f(C)).sum(-1) + k * Vc.val
-                return mean_value(V1, Vc.val, X, c), mean_value(Fj, Fc, X, c)
-        Vj = self.V(Jet.seed(X, 1))
-        F = (Vj.grad * self._f(X)).sum(-1) + k * Vj.val
+                return self._continuous_mean_value(X)
+            except NotSmooth:  # grad V has a kink in some box (or at a centre): first order for this batch
+                pass
+        try:
+            Vj = self.V(Jet.seed(X, 1))
+        except NotSmooth:  # grad V itself unbounded somewhere (a norm at 0): no bound on Vdot here
+            inf = torch.full(X.shape[:-1], torch.inf, dtype=DTYPE)
+            return self.V(X), Interval(-inf, inf)
+        F = (Vj.grad * self._f(X)).sum(-1) + self.kappa * Vj.val
         return Vj.val, F
+
+    def _continuous_mean_value(self, X: Interval) -> tuple[Interval, Interval]:
+        k = self.kappa
+        V2 = self.V(Jet.seed(X, 2))
+        fj = self._f(Jet.seed(X, 1))
+        V1 = Jet(V2.val, V2.grad)
+        Fj = (Jet(V2.grad, V2.hess) * fj).sum(-1) + k * V1
+        c = X.mid
+        C = Interval.point(c)
+        Vc = self.V(Jet.seed(C, 1))
+        Fc = (Vc.grad * self._f(C)).sum(-1) + k * Vc.val
+        return mean_value(V1, Vc.val, X, c), mean_value(Fj, Fc, X, c)
 
     def _discrete(self, X: Interval, method: str) -> tuple[Interval, Interval]:
         k, dt = self.kappa, self.dt
