@@ -38,6 +38,8 @@ from certify.decrease import Decrease
 from certify.intervals import DTYPE, Interval, as_box
 from certify.closedloop import ClosedLoop, TracedV, traced
 from certify.lmi import LMISettings, LocalCertificate, local_certificate
+from certify.quadratic import (QuadraticForm, proven_positive_definite, quadratic_above_on_hyperplane,  # noqa: F401
+                               quadratic_form, quadratic_inner_level, quadratic_matrix, quadratic_region_box)
 
 Progress = Callable[[str], None]
 
@@ -251,74 +253,19 @@ def _surface_points(P: np.ndarray, c: float, n: int, gen: torch.Generator) -> to
     return math.sqrt(c) * torch.as_tensor(np.linalg.solve(L.T, u.numpy().T).T, dtype=DTYPE)
 
 
-#: the quadratic Lyapunov modules whose forward is exactly x^T P x (buffer P): train's LQR V and ours
-QUADRATIC_TYPES = {("train.nets", "QuadraticV"), ("certify.roa", "Quadratic")}
 CLOSED_FORM = "closed_form_quadratic"
 #: rho0 is V's own LMI level: {V <= rho0} is the proven ellipsoid itself
 OWN_ELLIPSOID = "own_ellipsoid_quadratic"
-
-
-def quadratic_matrix(V: nn.Module) -> np.ndarray | None:
-    """S with V(x) = x^T S x exactly, for the known quadratic module types (not subclasses); else None."""
-    if (type(V).__module__, type(V).__name__) not in QUADRATIC_TYPES:
-        return None
-    S = getattr(V, "P", None)
-    if not isinstance(S, torch.Tensor) or S.dim() != 2 or S.shape[0] != S.shape[1]:
-        return None
-    return S.detach().to(DTYPE).numpy()
-
-
-def proven_positive_definite(M: np.ndarray, scale: float) -> bool:
-    """M (formed in float64 from terms of Frobenius norm at most ``scale``) is positive definite.
-
-    Forming M rounds each entry by at most a few eps times its terms, and the symmetric eigensolver
-    is backward stable (the computed eigenvalues are exact for M + E, |E| <= p(n) eps |M|); a
-    smallest computed eigenvalue above 1e3 n eps scale covers both."""
-    M = 0.5 * (M + M.T)
-    return float(np.linalg.eigvalsh(M).min()) > 1e3 * M.shape[0] * np.finfo(float).eps * scale
-
-
-def quadratic_inner_level(S: np.ndarray, P: np.ndarray, c: float) -> float | None:
-    """The largest rho0 (to a relative 1e-6) with {x^T S x <= rho0} inside {x^T P x <= c}.
-
-    The inclusion holds iff c S - rho0 P is positive semidefinite: rho0 = c / lambda_max(S^-1 P)
-    shrunk by 1e-6, then checked by :func:`proven_positive_definite`."""
-    S = 0.5 * (S + S.T)
-    P = 0.5 * (P + P.T)
-    try:
-        L = np.linalg.cholesky(S)
-    except np.linalg.LinAlgError:
-        return None  # S not positive definite: V is not a Lyapunov candidate
-    Linv = np.linalg.inv(L)
-    lam = float(np.linalg.eigvalsh(Linv @ P @ Linv.T).max())
-    if not lam > 0:
-        return None
-    rho0 = (1 - 1e-6) * c / lam
-    scale = c * float(np.linalg.norm(S)) + rho0 * float(np.linalg.norm(P))
-    return rho0 if proven_positive_definite(c * S - rho0 * P, scale) else None
-
-
-def quadratic_above_on_hyperplane(S: np.ndarray, d: int, b: float, rho: float) -> bool:
-    """Proves x^T S x > rho wherever x_d = b (b != 0): S - (rho'/b^2) e_d e_d^T is positive definite
-    for rho' = rho (1 + 1e-9) (:func:`proven_positive_definite`). False when not proven (then
-    branch-and-bound decides)."""
-    if b == 0 or not math.isfinite(rho):
-        return False
-    S = 0.5 * (S + S.T)
-    t = rho * (1 + 1e-9) / (b * b)
-    M = S.copy()
-    M[d, d] -= t
-    return proven_positive_definite(M, float(np.linalg.norm(S)) + t)
 
 
 def inner_level(cl: ClosedLoop, local: LocalCertificate, domain: Interval, settings: RoASettings,
                 gen: torch.Generator) -> tuple[float | None, BaBResult | None, list]:
     """rho0 with {V <= rho0} in the box inside E, proven; halved after each failed proof.
     For a quadratic V the inclusion of ellipsoids is decided in closed form (no boxes)."""
-    S = quadratic_matrix(cl.V_module)
-    if S is not None:
+    Q = quadratic_form(cl)
+    if Q is not None:
         t0 = perf_counter()
-        rho0 = quadratic_inner_level(S, np.asarray(local.P), local.c)
+        rho0 = quadratic_inner_level(Q.S, np.asarray(local.P), local.c, Q.err)
         if rho0 is not None:
             res = BaBResult(status="verified", counterexample=None, counterexample_g=None, n_boxes=0, undecided_fraction=0.0,
                             proven_fraction=1.0, wall_time=perf_counter() - t0, margin=0.0, method=CLOSED_FORM, rho=math.inf,
@@ -423,9 +370,9 @@ def boundary_inside(V: nn.Module | TracedV | ClosedLoop, domain: Interval, rho: 
     lo, hi = domain.lo.reshape(-1), domain.hi.reshape(-1)
     t0, n_boxes = perf_counter(), 0
     V = traced(V)
-    S = quadratic_matrix(V.V_module)
-    if S is not None:
-        ok = all(quadratic_above_on_hyperplane(S, d, float(value), rho) for d, value in _faces(lo, hi))
+    Q = quadratic_form(V, lo.numel())
+    if Q is not None:
+        ok = all(quadratic_above_on_hyperplane(Q.S, d, float(value), rho, Q.err) for d, value in _faces(lo, hi))
         if ok:
             return BoundaryCheck("verified", rho, 0, perf_counter() - t0)
     V64 = V.V64
@@ -442,36 +389,13 @@ def boundary_inside(V: nn.Module | TracedV | ClosedLoop, domain: Interval, rho: 
     return BoundaryCheck("undecided" if undecided else "verified", rho, n_boxes, perf_counter() - t0)
 
 
-def quadratic_region_box(S: np.ndarray, rho: float, domain: Interval) -> Interval | None:
-    """A box containing {x^T S x <= rho}, intersected with the domain: |x_i| <= h_i with
-    h_i = sqrt(rho (S^-1)_ii), each face proven by :func:`quadratic_above_on_hyperplane` (widened
-    by 1% until proven). None when not proven (then the whole domain is searched)."""
-    try:
-        Sinv = np.linalg.inv(0.5 * (S + S.T))
-    except np.linalg.LinAlgError:
-        return None
-    lo, hi = domain.lo.reshape(-1).clone(), domain.hi.reshape(-1).clone()
-    for i in range(S.shape[0]):
-        if not Sinv[i, i] > 0:
-            return None
-        h = math.sqrt(rho * Sinv[i, i]) * (1 + 1e-6)
-        for _ in range(20):
-            if quadratic_above_on_hyperplane(S, i, h, rho):
-                break
-            h *= 1.01
-        else:
-            return None
-        lo[i], hi[i] = max(float(lo[i]), -h), min(float(hi[i]), h)
-    return Interval(lo.unsqueeze(0) if domain.lo.dim() > 1 else lo, hi.unsqueeze(0) if domain.hi.dim() > 1 else hi)
-
-
 def _restricted(prop: Decrease, rho: float) -> Decrease:
     """The continuous-time decrease property searched only over a proven box around {V <= rho}
     (quadratic V); the discrete-time one keeps its domain (x+ must stay in the whole box)."""
-    S = quadratic_matrix(prop.cl.V_module)
-    if S is None or prop.time != "continuous":
+    Q = quadratic_form(prop.cl)
+    if Q is None or prop.time != "continuous":
         return prop
-    box = quadratic_region_box(S, rho, prop.domain)
+    box = quadratic_region_box(Q.S, rho, prop.domain, Q.err)
     if box is None:
         return prop
     out = copy.copy(prop)
@@ -519,9 +443,10 @@ def sampled_level(prop: Decrease, rho0: float, rho_upper: float, n: int,
     {V <= rho_upper}, kept if in the box); rho_s = rho_upper, lowered below any sampled state of {rho0 <= V <= rho_s}
     where the decrease fails. Returns (rho_s, the number of samples in {rho0 <= V <= rho_s}, where
     all hold); the scenario bound ln(1/beta)/n bounds the violating fraction of that ring."""
-    S = quadratic_matrix(prop.cl.V_module)
+    Q = quadratic_form(prop.cl)
     lo, hi = prop.domain.lo.reshape(-1), prop.domain.hi.reshape(-1)
-    if S is not None:  # uniform in the ellipsoid {x^T S x <= rho_upper}, then kept if in the box
+    if Q is not None:
+        S = Q.S  # uniform in the ellipsoid {x^T S x <= rho_upper}, then kept if in the box
         radius = torch.rand(n, 1, generator=gen, dtype=DTYPE) ** (1.0 / lo.numel())
         x = radius * _surface_points(0.5 * (S + S.T), rho_upper, n, gen)
         x = x[((x >= lo) & (x <= hi)).all(-1)]
@@ -588,13 +513,14 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
         return finish()
     progress(f"roa: ellipsoid c = {local.c:.4g}; proving rho0")
     rho0, inner, wits = inner_level(cl, local, dom, settings, gen)
-    S = quadratic_matrix(cl.V_module)
-    if S is not None:
+    Q = quadratic_form(cl)
+    if Q is not None:
         # a quadratic V's own sublevel sets are ellipsoids: the same LMI argument with P = S
-        # proves {V <= c_S} invariant and attractive directly; keep whichever level is larger
-        own = local_certificate(cl, settings.lmi, P_x=S)
-        # (own.P is S up to the rounding of the scaling, so the inclusion is still proven)
-        own_rho0 = quadratic_inner_level(S, np.asarray(own.P), own.c) if own.status == "verified" else None
+        # proves {x^T S x <= c_S} invariant and attractive directly; keep whichever level is larger
+        own = local_certificate(cl, settings.lmi, P_x=Q.S)
+        # (own.P is S up to the rounding of the scaling, and V's S_true is within Q.err of S: the
+        # inclusion {V <= rho0} in {x^T own.P x <= own.c} is proven with that err)
+        own_rho0 = quadratic_inner_level(Q.S, np.asarray(own.P), own.c, Q.err) if own.status == "verified" else None
         if own_rho0 is not None and own_rho0 > (rho0 or 0.0):
             progress(f"roa: V's own ellipsoid: rho0 = {own_rho0:.4g} (LMI argument with P = S) beats {rho0 or 0:.4g}")
             local, rho0 = own, own_rho0
