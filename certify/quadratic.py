@@ -721,7 +721,7 @@ def form_of_graph(gm: fx.GraphModule, n: int) -> QuadraticForm | None:
             if any(not np.array_equal(forms[0], f) for f in forms[1:]):
                 raise NotQuadratic("the form depends on the batch size")
             memo[key] = _rounded(forms[0])
-        except NotQuadratic:
+        except Exception:  # NotQuadratic, or anything the replay did not foresee: no closed forms (sound)
             memo[key] = None
     return memo[key]
 

@@ -122,6 +122,7 @@ REFUSED = [
     ("float32 cast", lambda s, x: (x @ s.P * x).sum(-1).float()),
     ("float32 sum", lambda s, x: (x @ s.P * x).sum(-1, dtype=torch.float32)),
     ("division by x", lambda s, x: (x ** 3).sum(-1) / x[:, 0]),
+    ("batch-size hack", lambda s, x: (x.reshape(2, -1) ** 2).sum(-1)),
 ]
 
 
@@ -137,6 +138,17 @@ def test_tampered_subclass_is_refused():
             return super().forward(x) - 1.0
 
     assert quadratic_form(Tampered(M), N) is None
+
+
+def test_a_buffer_changed_in_place_is_a_new_form():
+    from certify.graph import BoundGraph
+
+    V = Quadratic(M.clone())
+    g = BoundGraph(V)
+    assert np.array_equal(quadratic_form(g, N).S, M.numpy())
+    with torch.no_grad():
+        V.P.mul_(2.0)
+    assert np.array_equal(quadratic_form(g, N).S, 2 * M.numpy())
 
 
 def _random_module(seed: int, n: int, kind: int) -> nn.Module:
