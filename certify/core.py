@@ -135,7 +135,6 @@ def _split_dim(cl: ClosedLoop, X: Interval, P: torch.Tensor) -> torch.Tensor:
 def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings = CoreSettings()) -> CoreCheck:
     """Branch-and-bound of the matrix condition over boxes covering E_c = {x^T P x <= c} (module docstring)."""
     Pt = torch.as_tensor(P, dtype=DTYPE)
-    n = Pt.shape[0]
     half = torch.as_tensor(np.sqrt(c * np.diag(np.linalg.inv(P))) * (1 + 1e-6), dtype=DTYPE)
     lo_s, hi_s = [-half.unsqueeze(0)], [half.unsqueeze(0)]
     gamma, n_boxes = math.inf, 0
