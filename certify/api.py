@@ -24,7 +24,7 @@ from certify.certificate import Certificate, Evidence, Figure, Name
 from certify.closedloop import TIMES, ClosedLoop
 from certify.intervals import DTYPE
 from certify.margins import MarginSettings, Margins, proposition2
-from certify.roa import CLOSED_FORM, OWN_ELLIPSOID, RoAResult, RoASettings, bab_summary, region_of_attraction
+from certify.roa import CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult, RoASettings, bab_summary, region_of_attraction
 
 
 @dataclass(frozen=True)
@@ -135,7 +135,7 @@ def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySe
         figures={**roa_figures(roa), **(margin_figures(margins) if margins else {})},
         derived={Name.RATIO: {"value": roa.ratio, "of": "roa.rho / roa.rho_upper (the certification gap; 1.0 is the limit)"}},
         counterexamples=_counterexamples(roa, margins),
-        details={"lmi": roa.local.to_dict(), "roa": _roa_details(roa),
+        details={"lmi": roa.local.to_dict(), "core": None if roa.core is None else roa.core.to_dict(), "roa": _roa_details(roa),
                  "margins": None if margins is None else {
                      "mean_dynamics": margins.mean_dynamics, "ball_radius": margins.radius, "domain": margins.domain,
                      "time": "continuous (Proposition 2 is stated for Vdot)", "wall_time": margins.wall_time}},
@@ -201,13 +201,17 @@ def roa_figures(r: RoAResult) -> dict[str, Figure]:
             lmi.ultimate_c, Evidence.VERIFIED,
             "trajectories in E end in {x^T P x <= ultimate_c}: the sound bound delta on |f_cl(0)| (rounding, a float "
             "trim) enters Wdot as an offset (details.lmi.offset); 0 means convergence to x = 0 itself")
+    if r.core is not None:
+        figs.update(_core_figures(r.core))
+    in_core = r.inner is not None and r.inner.method == CORE
+    ultimate = Name.CORE_ULTIMATE if in_core else Name.LMI_ULTIMATE
     if r.status == "verified":
         bab = r.decrease
         figs[Name.RHO] = Figure(
             r.rho, Evidence.VERIFIED,
             f"bisection; each level: {REGION_TEXT[(r.region, r.time)]}, by branch-and-bound with sound float64 bounds and "
             "zero undecided volume; {V <= rho0} inside the LMI ellipsoid (so every state of S = {x in box : V(x) <= rho} "
-            "stays in S and ends in {x^T P x <= lmi.ultimate_c})",
+            f"stays in S and ends in the ultimate set {{x^T P x <= {ultimate}}} of the ellipsoid rho0 lies in)",
             extra={"margin": None if bab is None else bab.margin, "bab_method": None if bab is None else bab.method,
                    "region": "S = {x in box : V(x) <= rho}", "conditions": REGION_TEXT[(r.region, r.time)]})
         how = r.inner.method if r.inner is not None else None
@@ -215,7 +219,9 @@ def roa_figures(r: RoAResult) -> dict[str, Figure]:
             CLOSED_FORM: "closed form for the quadratic V = x^T S x: c S - rho0 P positive definite, "
                          "checked by eigenvalues with a backward-error margin",
             OWN_ELLIPSOID: "the LMI argument run with P = S (the quadratic V's own matrix): {x^T S x "
-                           "<= rho0} inside that ellipsoid, rho0 within 1e-6 of its c, checked in closed form"}.get(
+                           "<= rho0} inside that ellipsoid, rho0 within 1e-6 of its c, checked in closed form",
+            CORE: "{V <= rho0} inside the proven core's ellipsoid {x^T P x <= core.ellipsoid_c} (P in details.core), in "
+                  "closed form for a quadratic V, else by branch-and-bound"}.get(
             how, "branch-and-bound: V > rho0 wherever x^T P x >= c in the box"))
         figs[Name.VOLUME] = _fraction(r.volume, "Monte Carlo fraction of the box with V <= rho (the certified set), "
                                                 "Clopper-Pearson interval", beta)
@@ -240,6 +246,19 @@ def roa_figures(r: RoAResult) -> dict[str, Figure]:
         figs[Name.EMPIRICAL] = _fraction(r.empirical, "fraction of uniform box states whose RK4 closed loop of the true plant "
                                                       "stays in the box and ends within the convergence radius", beta)
     return figs
+
+
+def _core_figures(core) -> dict[str, Figure]:
+    """The proven core: its ellipsoid level (verified, or undecided with the reason) and ultimate set."""
+    method = ("Jacobian enclosures of the closed loop over boxes covering E = {x^T P x <= c}, the matrix condition "
+              "(continuous: lambda_max(A^T P + P A) < 0; discrete: lambda_max(A_d^T P A_d - P) < 0) proven for every "
+              "enclosed Jacobian with rounding margins; E invariant and attractive (certify.core; P in details.core)")
+    if core.status != Evidence.VERIFIED:
+        return {Name.CORE_C: Figure(None, Evidence.UNDECIDED, method, extra={"reason": core.reason})}
+    return {Name.CORE_C: Figure(core.c, Evidence.VERIFIED, method, extra={"boxes": core.reason}),
+            Name.CORE_ULTIMATE: Figure(core.ultimate_c, Evidence.VERIFIED,
+                                       "trajectories in the core end in {x^T P x <= core.ultimate_c}: the sound bound on "
+                                       "|f_cl(0)| enters as an offset; 0 means convergence to x = 0 itself")}
 
 
 def margin_figures(m: Margins) -> dict[str, Figure]:

@@ -68,6 +68,8 @@ class Name:
 
     LMI_C = "lmi.ellipsoid_c"
     LMI_ULTIMATE = "lmi.ultimate_c"
+    CORE_C = "core.ellipsoid_c"
+    CORE_ULTIMATE = "core.ultimate_c"
     RHO = "roa.rho"
     RHO0 = "roa.rho0"
     RHO_UPPER = "roa.rho_upper"

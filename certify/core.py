@@ -55,12 +55,15 @@ _SLACK = 1e-9
 class CoreSettings:
     """Effort of the core search: boxes per level, bisection steps, batch size."""
 
-    max_boxes: int = 20_000
+    max_boxes: int = 8192
     batch_size: int = 1024
-    max_halvings: int = 30
-    refine_steps: int = 8
+    max_halvings: int = 8
+    refine_steps: int = 5
     #: the ellipsoid's bounding box may use at most this fraction of the distance to the box faces
     box_fraction: float = 0.999
+    #: seconds for the whole search of one P (checked between levels and within one); the best
+    #: level proven by then is kept
+    time_budget: float = 15.0
 
 
 @dataclass
@@ -132,8 +135,10 @@ def _split_dim(cl: ClosedLoop, X: Interval, P: torch.Tensor) -> torch.Tensor:
     return torch.where((score > 0).any(-1), score.argmax(-1), w.argmax(-1))
 
 
-def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings = CoreSettings()) -> CoreCheck:
-    """Branch-and-bound of the matrix condition over boxes covering E_c = {x^T P x <= c} (module docstring)."""
+def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings = CoreSettings(),
+                deadline: float = math.inf) -> CoreCheck:
+    """Branch-and-bound of the matrix condition over boxes covering E_c = {x^T P x <= c} (module
+    docstring); undecided when the box budget or the ``deadline`` (perf_counter) runs out."""
     Pt = torch.as_tensor(P, dtype=DTYPE)
     half = torch.as_tensor(np.sqrt(c * np.diag(np.linalg.inv(P))) * (1 + 1e-6), dtype=DTYPE)
     lo_s, hi_s = [-half.unsqueeze(0)], [half.unsqueeze(0)]
@@ -144,8 +149,8 @@ def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings 
         for s in range(0, lo.shape[0], settings.batch_size):
             X = Interval(lo[s:s + settings.batch_size], hi[s:s + settings.batch_size])
             n_boxes += X.shape[0]
-            if n_boxes > settings.max_boxes:
-                return CoreCheck(False, gamma, n_boxes, f"undecided after {settings.max_boxes} boxes")
+            if n_boxes > settings.max_boxes or perf_counter() > deadline:
+                return CoreCheck(False, gamma, n_boxes, f"undecided after {n_boxes} boxes")
             W = ((X @ Pt) * X).sum(-1)  # interval enclosure of x^T P x
             meets = ~(W.lo > c)  # boxes wholly outside E_c need nothing
             if not bool(meets.any()):
@@ -188,41 +193,44 @@ def ultimate_level(time: str, gamma: float, p_max: float, delta: float, dt: floa
     return (b / (1.0 - q)) ** 2 * (1 + 1e-6)
 
 
-def core_certificate(cl: ClosedLoop, P: np.ndarray, settings: CoreSettings = CoreSettings(),
+def core_certificate(cl: ClosedLoop, P: np.ndarray, c_start: float, settings: CoreSettings = CoreSettings(),
                      eigenvalues: list | None = None) -> LocalCertificate:
-    """The largest c (halving, then bisection) with E_c = {x^T P x <= c} inside the box and proven
-    invariant and attractive by :func:`prove_level`; as a LocalCertificate (status VERIFIED or
-    UNDECIDED with the reason), so the rest of the pipeline uses it like the LMI's ellipsoid."""
+    """The largest c found with E_c = {x^T P x <= c} inside the box and proven invariant and
+    attractive by :func:`prove_level`: from ``c_start`` (halved until proven), doubled until a level
+    fails, then bisected; as a LocalCertificate (status VERIFIED, or UNDECIDED with the reason), so
+    the rest of the pipeline uses it like the LMI's ellipsoid."""
     t0 = perf_counter()
     P = _exact_symmetric(np.asarray(P, dtype=np.float64))
     eig = list(eigenvalues or [])
+
+    def undecided(why: str) -> LocalCertificate:
+        return LocalCertificate(Evidence.UNDECIDED, f"core: {why}", cl.time, eigenvalues=eig, wall_time=perf_counter() - t0)
+
     try:
         np.linalg.cholesky(P)
     except np.linalg.LinAlgError:
-        return LocalCertificate(Evidence.UNDECIDED, "P is not positive definite", cl.time, eigenvalues=eig)
-    if np.linalg.cond(P) > 1e9:  # the bounding box of E_c below is exact only up to cond(P) eps
-        return LocalCertificate(Evidence.UNDECIDED, "P is too ill-conditioned for the core", cl.time, eigenvalues=eig)
+        return undecided("P is not positive definite")
+    if np.linalg.cond(P) > 1e9:  # the bounding box of E_c is exact only up to cond(P) eps
+        return undecided("P is too ill-conditioned")
     lo, hi = cl.box.lo.reshape(-1).numpy(), cl.box.hi.reshape(-1).numpy()
     if not (np.all(lo < 0) and np.all(hi > 0)):
-        return LocalCertificate(Evidence.UNDECIDED, "the equilibrium x = 0 is not inside the box", cl.time, eigenvalues=eig)
+        return undecided("the equilibrium x = 0 is not inside the box")
     p_max = float(np.linalg.eigvalsh(P)[-1]) * (1 + _SLACK)
-    Pinv_diag = np.diag(np.linalg.inv(P))
     zmax = np.minimum(-lo, hi) * settings.box_fraction
+    c_top = float(np.min(zmax**2 / np.diag(np.linalg.inv(P)))) / (1 + 1e-5)  # E_c inside the box
     delta = _offset(cl)
+    deadline = t0 + settings.time_budget
 
     def check(c: float) -> CoreCheck:
-        try:
-            r = prove_level(cl, P, c, settings)
-        except NotSmooth as err:  # pragma: no cover - first-order jets bound kinks by slopes
-            return CoreCheck(False, math.nan, 0, str(err))
+        if perf_counter() > deadline:
+            return CoreCheck(False, math.nan, 0, f"time budget of {settings.time_budget:g} s spent")
+        r = prove_level(cl, P, c, settings, deadline)
         if r.proven and delta > 0 and ultimate_level(cl.time, r.gamma, p_max, delta, cl.dt) > 0.25 * c:
             return CoreCheck(False, r.gamma, r.n_boxes, "the offset's ultimate set is not far inside E_c")
         return r
 
-    c = float(np.min(zmax**2 / Pinv_diag)) / (1 + 1e-5)
-    c_top = c
-    good: tuple[float, CoreCheck] | None = None
-    last = None
+    c = min(c_start, c_top)
+    good, last = None, None
     for _ in range(settings.max_halvings):
         last = check(c)
         if last.proven:
@@ -230,16 +238,22 @@ def core_certificate(cl: ClosedLoop, P: np.ndarray, settings: CoreSettings = Cor
             break
         c *= 0.5
     if good is None:
-        why = last.reason if last is not None and last.reason else "the matrix condition fails on every level tried"
-        return LocalCertificate(Evidence.UNDECIDED, f"core: {why}", cl.time, eigenvalues=eig, wall_time=perf_counter() - t0)
-    hi_c = min(2.0 * good[0], c_top) if good[0] < c_top else good[0]
-    for _ in range(settings.refine_steps if hi_c > good[0] else 0):
-        mid = 0.5 * (good[0] + hi_c)
+        return undecided(last.reason if last is not None and last.reason else "the matrix condition fails on every level tried")
+    bad = None
+    while bad is None and good[0] < c_top:
+        c = min(2.0 * good[0], c_top)
+        r = check(c)
+        if r.proven:
+            good = (c, r)
+        else:
+            bad = c
+    for _ in range(settings.refine_steps if bad is not None else 0):
+        mid = math.sqrt(good[0] * bad)  # bisect on log c
         r = check(mid)
         if r.proven:
             good = (mid, r)
         else:
-            hi_c = mid
+            bad = mid
     c, r = good
     return LocalCertificate(Evidence.VERIFIED, f"core: Jacobian enclosures over {r.n_boxes} boxes", cl.time, P=P, c=c,
                             decay=r.gamma, eigenvalues=eig, remainder_M=None,

@@ -53,6 +53,7 @@ from certify.decrease import Decrease
 from certify.intervals import DTYPE, Interval, as_box
 from certify.jets import Jet, NotSmooth, mean_value
 from certify.closedloop import ClosedLoop, TracedV, traced
+from certify.core import CoreSettings, core_certificate
 from certify.lmi import LMISettings, LocalCertificate, local_certificate
 from certify.quadratic import (QuadraticForm, proven_positive_definite, quadratic_above_on_hyperplane,  # noqa: F401
                                quadratic_form, quadratic_inner_level, quadratic_matrix, quadratic_region_box)
@@ -100,6 +101,8 @@ class RoASettings:
     #: conditions of its time setting) or "inside" ({V <= rho} strictly inside the box: V > rho on
     #: every face; stricter, the definition of certificates before schema 2)
     region: str = "invariant"
+    #: the proven core (:mod:`certify.core`) tried as rho0's ellipsoid; None: the LMI's only
+    core: CoreSettings | None = CoreSettings()
 
     def __post_init__(self) -> None:
         if self.region not in REGIONS:
@@ -299,6 +302,9 @@ class RoAResult:
     wall_time: float = 0.0
     #: the region definition the level was certified with (RoASettings.region)
     region: str = "invariant"
+    #: the proven core (its largest ellipsoid), when it was tried; rho0 lies in it when
+    #: ``inner.method`` is CORE
+    core: LocalCertificate | None = None
 
     @property
     def ratio(self) -> float | None:
@@ -320,6 +326,8 @@ def _surface_points(P: np.ndarray, c: float, n: int, gen: torch.Generator) -> to
 CLOSED_FORM = "closed_form_quadratic"
 #: rho0 is V's own LMI level: {V <= rho0} is the proven ellipsoid itself
 OWN_ELLIPSOID = "own_ellipsoid_quadratic"
+#: rho0 lies in the proven core's ellipsoid (certify.core)
+CORE = "core_ellipsoid"
 
 
 def inner_level(cl: ClosedLoop, local: LocalCertificate, domain: Interval, settings: RoASettings,
@@ -631,6 +639,36 @@ def empirical_roa(cl: ClosedLoop, domain: Interval, settings: RoASettings, gen: 
 
 
 # ---- the pipeline -------------------------------------------------------------------------------------
+def _core_level(cl: ClosedLoop, local: LocalCertificate, Q: QuadraticForm | None, rho0: float | None, dom: Interval,
+                settings: RoASettings, gen: torch.Generator, progress: Progress):
+    """The proven core (certify.core) in the LMI's P, and in V's own S for a quadratic V (grown
+    from the levels already proven); the best rho0 it gives: (core, rho0 or None, inner proof, witnesses)."""
+    candidates = [("the LMI's P", np.asarray(local.P), local.c)]
+    if Q is not None and not np.allclose(np.asarray(local.P), Q.S, rtol=1e-6, atol=0.0):  # (not V's own ellipsoid already)
+        candidates.append(("V's own S", Q.S, rho0 or local.c))
+    best: tuple = (None, None, None, [])
+    for what, P, c0 in candidates:
+        core = core_certificate(cl, P, c0, settings.core, local.eigenvalues)
+        progress(f"roa: core in {what}: {core.status.value}" + (f", c = {core.c:.4g}" if core.status == "verified" else ""))
+        if core.status != "verified":
+            best = best if best[0] is not None else (core, None, None, [])
+            continue
+        if Q is not None:  # {V <= rho0} inside the core's ellipsoid in closed form
+            t0 = perf_counter()
+            level = quadratic_inner_level(Q.S, np.asarray(core.P), core.c, Q.err)
+            inner = BaBResult(status="verified", counterexample=None, counterexample_g=None, n_boxes=0, undecided_fraction=0.0,
+                              proven_fraction=1.0, wall_time=perf_counter() - t0, margin=0.0, method=CORE, rho=math.inf,
+                              rho0=core.c)
+            wits: list = []
+        else:
+            level, inner, wits = inner_level(cl, core, dom, settings, gen)
+            if inner is not None and level is not None:
+                inner.method = CORE
+        if level is not None and (best[1] is None or level > best[1]):
+            best = (core, level, inner, wits)
+    return best
+
+
 def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), progress: Progress = _quiet) -> RoAResult:
     """Steps 1-5 of the module docstring, for the closed loop ``cl`` about its box."""
     t0 = perf_counter()
@@ -666,6 +704,12 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
             inner = BaBResult(status="verified", counterexample=None, counterexample_g=None, n_boxes=0, undecided_fraction=0.0,
                               proven_fraction=1.0, wall_time=own.wall_time, margin=0.0, method=OWN_ELLIPSOID, rho=math.inf,
                               rho0=own.c)
+    if settings.core is not None:
+        core, core_rho0, core_inner, core_wits = _core_level(cl, local, Q, rho0, dom, settings, gen, progress)
+        res.core = core
+        if core_rho0 is not None and core_rho0 > (rho0 or 0.0):
+            progress(f"roa: the proven core: rho0 = {core_rho0:.4g} beats {rho0 or 0:.4g}")
+            rho0, inner, wits = core_rho0, core_inner, wits + core_wits
     res.inner, res.witnesses = inner, wits
     if rho0 is None:
         res.status = "falsified" if wits else "undecided"

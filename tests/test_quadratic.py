@@ -20,7 +20,7 @@ from certify.closedloop import ClosedLoop
 from certify.intervals import as_box
 from certify.quadratic import (proven_positive_definite, quadratic_above_on_hyperplane, quadratic_form,
                                quadratic_inner_level, quadratic_matrix, quadratic_region_box)
-from certify.roa import CLOSED_FORM, OWN_ELLIPSOID, Quadratic, RoASettings, region_of_attraction
+from certify.roa import CLOSED_FORM, CORE, OWN_ELLIPSOID, Quadratic, RoASettings, region_of_attraction
 from train import lqr
 from train.nets import QuadraticV
 
@@ -276,11 +276,12 @@ def test_plain_module_car_lqr_gets_its_rho0_in_closed_form():
     assert 0 < q.err < 1e-12 * np.linalg.norm(q.S)
     r = region_of_attraction(cl, settings=TINY)
     assert r.status == "verified" and r.rho0 is not None and r.rho0 > 0
-    assert r.inner.status == "verified" and r.inner.method in (CLOSED_FORM, OWN_ELLIPSOID)
+    assert r.inner.status == "verified" and r.inner.method in (CLOSED_FORM, OWN_ELLIPSOID, CORE)
     # {V <= rho0} lies in the proven ellipsoid: check at its worst points (sampled, in float64)
     gen = torch.Generator().manual_seed(0)
     u = torch.randn(4096, s.n_x, generator=gen, dtype=D64)
     Lq = np.linalg.cholesky(q.S - q.err * np.eye(s.n_x))
     x = torch.as_tensor(np.linalg.solve(Lq.T, (u / u.norm(dim=-1, keepdim=True)).numpy().T).T) * math.sqrt(r.rho0)
     assert bool((copy.deepcopy(V).double()(x) <= r.rho0 * (1 + 1e-9)).all())
-    assert bool((r.local.W(x) <= r.local.c).all())
+    ell = r.core if r.inner.method == CORE else r.local  # the ellipsoid rho0 was proven in
+    assert bool((ell.W(x) <= ell.c).all())

@@ -67,10 +67,13 @@ def test_lqr_roa_is_verified_bounded_by_upper_and_converges(pendulum, time):
     # states inside the verified RoA converge in RK4 simulations of the true plant (and stay in the box)
     x0 = sample_in_sublevel(V, r.rho, s.box, 64, seed=1)
     assert bool(converges(ClosedLoop(s, None, pi, xi), x0, horizon=800, radius=0.05).all())
-    # and so do states of the inner level (inside the LMI ellipsoid)
-    half = torch.as_tensor(np.sqrt(r.local.c * np.diag(np.linalg.inv(r.local.P))), dtype=D64)
+    # and so do states of the inner level (inside the ellipsoid it was proven in: the LMI's or the core's)
+    from certify.roa import CORE
+
+    ell = r.core if r.inner.method == CORE else r.local
+    half = torch.as_tensor(np.sqrt(ell.c * np.diag(np.linalg.inv(ell.P))), dtype=D64)
     x0 = sample_in_sublevel(V, r.rho0, (-half, half), 32, seed=2)
-    assert bool((r.local.W(x0) <= r.local.c).all())
+    assert bool((ell.W(x0) <= ell.c).all())
     assert bool(converges(ClosedLoop(s, None, pi, xi), x0, horizon=800, radius=0.05).all())
     # volumes: the certified set is a strict subset of what simulation finds
     assert 0 < r.volume.value < 1 and r.volume.low <= r.volume.value <= r.volume.high

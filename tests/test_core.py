@@ -1,0 +1,111 @@
+"""The proven core (certify.core): every per-box rate is a lower bound of the true pointwise
+margin of the matrix condition, a verified ellipsoid holds that condition at every sampled state
+of it, its trajectories stay in it and converge, and an unstable loop is never given a core."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import systems
+from certify.closedloop import ClosedLoop
+from certify.core import CoreSettings, _gamma_continuous, _gamma_discrete, core_certificate
+from certify.intervals import Interval
+from certify.jets import Jet
+from certify.lmi import local_certificate
+from train import lqr
+from train.nets import LinearPolicy
+
+D64 = torch.float64
+SETTINGS = CoreSettings(max_boxes=4096, refine_steps=4)
+
+
+@pytest.fixture(scope="module")
+def loop():
+    s = systems.get("pendulum")
+    xi = s.xi(m=3, L=1, b=1)
+    pi, V = lqr.controller(s, xi, design_xi=xi)
+    return s, xi, pi, V
+
+
+def _jacobians(cl: ClosedLoop, x: torch.Tensor) -> torch.Tensor:
+    """Df at each state, by autograd (float64)."""
+    return torch.stack([torch.autograd.functional.jacobian(lambda z: cl.f64(z.unsqueeze(0))[0], xi) for xi in x])
+
+
+def _margin(A: torch.Tensor, P: torch.Tensor, time: str, dt: float) -> torch.Tensor:
+    """-lambda_max of the matrix condition at each Jacobian (the true pointwise rate)."""
+    if time == "continuous":
+        N = A.transpose(-1, -2) @ P + P @ A
+    else:
+        Ad = torch.eye(A.shape[-1], dtype=D64) + dt * A
+        N = Ad.transpose(-1, -2) @ P @ Ad - P
+    return -torch.linalg.eigvalsh(0.5 * (N + N.transpose(-1, -2)))[..., -1]
+
+
+@pytest.mark.parametrize("time", ["continuous", "discrete"])
+def test_per_box_rate_is_below_the_pointwise_margin(loop, time):
+    s, xi, pi, V = loop
+    cl = ClosedLoop(s, V, pi, xi, time=time)
+    P = V.P.detach().to(D64)
+    g = torch.Generator().manual_seed(0)
+    centre = (torch.rand(64, 2, generator=g, dtype=D64) - 0.5) * torch.tensor([1.0, 3.0], dtype=D64)
+    half = torch.rand(64, 2, generator=g, dtype=D64) * torch.tensor([0.2, 0.6], dtype=D64)
+    X = Interval(centre - half, centre + half)
+    A = cl.f(Jet.seed(X, 1)).grad
+    gb = _gamma_continuous(A, P) if time == "continuous" else _gamma_discrete(A, P, cl.dt)
+    for b in range(64):
+        pts = X.lo[b] + (X.hi[b] - X.lo[b]) * torch.rand(40, 2, generator=g, dtype=D64)
+        true = _margin(_jacobians(cl, pts), P, time, cl.dt)
+        assert float(gb[b]) <= float(true.min()) + 1e-12, (b, float(gb[b]), float(true.min()))
+    assert bool((gb > 0).any()) and bool((gb < 0).any())  # both outcomes occur: the check is not vacuous
+
+
+@pytest.mark.parametrize("time", ["continuous", "discrete"])
+def test_a_verified_core_holds_everywhere_it_claims(loop, time):
+    s, xi, pi, V = loop
+    cl = ClosedLoop(s, V, pi, xi, time=time)
+    lmi = local_certificate(cl)
+    core = core_certificate(cl, lmi.P, lmi.c, SETTINGS)
+    assert core.status == "verified" and core.c >= lmi.c  # grown from the LMI's level (2.5x here in continuous time)
+    P = torch.as_tensor(core.P)
+    # states of E_c (uniform in it): the pointwise matrix condition holds at every one
+    g = torch.Generator().manual_seed(1)
+    L = torch.linalg.cholesky(P)
+    u = torch.randn(3000, 2, generator=g, dtype=D64)
+    u = u / u.norm(dim=-1, keepdim=True) * torch.rand(3000, 1, generator=g, dtype=D64).sqrt()
+    x = torch.linalg.solve_triangular(L.T, (math.sqrt(core.c) * u).T, upper=True).T  # x^T P x = c |u|^2
+    assert float(((x @ P) * x).sum(-1).max()) <= core.c * (1 + 1e-9)
+    assert float(_margin(_jacobians(cl, x[:400]), P, time, cl.dt).min()) > 0
+    # and its trajectories stay in it and converge (Euler map of the certificate, or RK4 of the flow)
+    with torch.no_grad():
+        W0 = ((x @ P) * x).sum(-1)
+        for _ in range(600):
+            x = cl.step64(x) if time == "discrete" else s.step_rk4(x, cl.u64(x), cl.xi_point, 0.002)
+            W = ((x @ P) * x).sum(-1)
+            assert bool((W <= core.c * (1 + 1e-9)).all())
+        assert float(W.max()) < 0.05 * float(W0.max())
+
+
+def test_an_unstable_loop_gets_no_core(loop):
+    s, xi, pi, V = loop
+    bad = LinearPolicy(-pi.K.detach().clone(), pi.u_trim, s.u_low, s.u_high)  # positive feedback
+    cl = ClosedLoop(s, V, bad, xi)
+    core = core_certificate(cl, V.P.detach().numpy(), 1e-3, SETTINGS)
+    assert core.status == "undecided" and core.c == 0.0
+
+
+def test_the_pipeline_uses_the_core_when_it_beats_the_lmi(loop):
+    from certify.roa import CORE, RoASettings, region_of_attraction
+    from tests.test_roa import SMALL
+
+    s, xi, pi, V = loop
+    r = region_of_attraction(ClosedLoop(s, V, pi, xi), SMALL)
+    assert r.core is not None and r.core.status == "verified"
+    assert r.inner.method == CORE and r.rho0 > r.local.c
+    off = region_of_attraction(ClosedLoop(s, V, pi, xi), RoASettings(**{**SMALL.__dict__, "core": None}))
+    assert off.core is None and off.rho0 < r.rho0 and r.rho >= off.rho * (1 - 1e-9)
+    assert np.isfinite(r.rho)
