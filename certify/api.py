@@ -268,8 +268,9 @@ def margin_figures(m: Margins) -> dict[str, Figure]:
                          ("eps_delta", "eps_delta", 1.0)):
         s = m.sups[key]
         figs[Name.margin(q, "sampled")] = Figure.sampled(
-            sign * s.sampled, "max over seeded uniform states in the region" if sign > 0 else
-            "min over seeded uniform states in the region", m.n, m.beta, state=s.witness)
+            sign * s.sampled, f"{'max' if sign > 0 else 'min'} over n seeded uniform states in the region and the "
+            "centres of the boxes the bound's branch-and-bound split (the stored state attains it; n and the scenario "
+            "bound count the uniform states)", m.n, m.beta, state=s.witness)
         finite = math.isfinite(s.verified)
         figs[Name.margin(q, "verified")] = Figure(
             sign * s.verified if finite else None, Evidence.VERIFIED if finite else Evidence.UNDECIDED,

@@ -22,86 +22,15 @@ import torch
 Fn = Callable[[torch.Tensor], torch.Tensor]  # (n,) float64 -> (k,) outputs [objective, constraints...]
 
 
-class _TorchCallback(ca.Callback):
-    """x (n) -> fn(x) (k) with a torch-autograd Jacobian."""
-
-    def __init__(self, name: str, fn: Fn, n: int, k: int):
-        ca.Callback.__init__(self)
-        self.fn, self.n, self.k = fn, n, k
-        self._jac = None  # CasADi keeps no Python reference: hold it here
-        self.construct(name, {"enable_fd": False})
-
-    def get_n_in(self):
-        return 1
-
-    def get_n_out(self):
-        return 1
-
-    def get_sparsity_in(self, i):
-        return ca.Sparsity.dense(self.n, 1)
-
-    def get_sparsity_out(self, i):
-        return ca.Sparsity.dense(self.k, 1)
-
-    def eval(self, arg):
-        x = torch.as_tensor(np.asarray(arg[0], dtype=np.float64).reshape(-1))
-        with torch.no_grad():
-            y = self.fn(x)
-        return [ca.DM(np.nan_to_num(y.detach().numpy().astype(np.float64), nan=1e30))]
-
-    def has_jacobian(self):
-        return True
-
-    def get_jacobian(self, name, inames, onames, opts):
-        self._jac = _JacobianCallback(name, self.fn, self.n, self.k, opts)
-        return self._jac
-
-
-class _JacobianCallback(ca.Callback):
-    """(x, fn(x)) -> d fn / dx (k x n)."""
-
-    def __init__(self, name: str, fn: Fn, n: int, k: int, opts: dict):
-        ca.Callback.__init__(self)
-        self.fn, self.n, self.k = fn, n, k
-        self.construct(name, opts)
-
-    def get_n_in(self):
-        return 2
-
-    def get_n_out(self):
-        return 1
-
-    def get_sparsity_in(self, i):
-        return ca.Sparsity.dense(self.n, 1) if i == 0 else ca.Sparsity.dense(self.k, 1)
-
-    def get_sparsity_out(self, i):
-        return ca.Sparsity.dense(self.k, self.n)
-
-    def eval(self, arg):
-        x = torch.as_tensor(np.asarray(arg[0], dtype=np.float64).reshape(-1))
-        J = torch.autograd.functional.jacobian(self.fn, x)
-        return [ca.DM(np.nan_to_num(J.detach().numpy().reshape(self.k, self.n)))]
-
-
 def minimise(fn: Fn, n_cons: int, starts: np.ndarray, lo: np.ndarray, hi: np.ndarray,
              max_iter: int = 100) -> list[np.ndarray]:
-    """Run IPOPT from each start; fn(x) = [objective, c_1, ..., c_k] with c_i(x) >= 0 wanted.
+    """Run IPOPT from each start, one at a time; fn(x) = [objective, c_1, ..., c_k] with c_i(x) >= 0
+    wanted. Returns the final iterates (feasible or not: the caller checks)."""
 
-    Returns the final iterates (feasible or not: the caller checks).
-    """
-    n = starts.shape[1]
-    cb = _TorchCallback("torch_fn", fn, n, 1 + n_cons)
-    x = ca.MX.sym("x", n)
-    y = cb(x)
-    nlp = {"x": x, "f": y[0], "g": y[1:] if n_cons else ca.MX(0, 1)}
-    opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": max_iter,
-            "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-8}
-    solver = ca.nlpsol("solver", "ipopt", nlp, opts)
-    out = []
-    for x0 in starts:
-        res = solver(x0=x0, lbx=lo, ubx=hi, lbg=np.zeros(n_cons), ubg=np.full(n_cons, np.inf))
-        out.append(np.asarray(res["x"], dtype=np.float64).reshape(-1))
-    return out
+    def one(X: torch.Tensor) -> torch.Tensor:
+        return fn(X[0]).unsqueeze(0)
+
+    return [minimise_batched(one, n_cons, x0[None, :], lo, hi, max_iter)[0] for x0 in np.asarray(starts)]
 
 
 BatchFn = Callable[[torch.Tensor], torch.Tensor]  # (k, n) float64 -> (k, m) outputs per start
