@@ -213,7 +213,8 @@ def roa_figures(r: RoAResult) -> dict[str, Figure]:
             "zero undecided volume; {V <= rho0} inside the LMI ellipsoid (so every state of S = {x in box : V(x) <= rho} "
             f"stays in S and ends in the ultimate set {{x^T P x <= {ultimate}}} of the ellipsoid rho0 lies in)",
             extra={"margin": None if bab is None else bab.margin, "bab_method": None if bab is None else bab.method,
-                   "region": "S = {x in box : V(x) <= rho}", "conditions": REGION_TEXT[(r.region, r.time)]})
+                   "region": "S = {x in box : V(x) <= rho}", "conditions": REGION_TEXT[(r.region, r.time)],
+                   "ultimate": ultimate})
         how = r.inner.method if r.inner is not None else None
         figs[Name.RHO0] = Figure(r.rho0, Evidence.VERIFIED, {
             CLOSED_FORM: "closed form for the quadratic V = x^T S x: c S - rho0 P positive definite, "

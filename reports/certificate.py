@@ -49,9 +49,10 @@ def verdict_block(cert: Certificate) -> str:
     lines = []
     good = rho is not None and rho.get("evidence") == "verified" and (rho.get("value") or 0) > 0
     if good:
-        ult = _value(cert, "lmi.ultimate_c") or 0.0
+        ult_name = rho.get("ultimate") or Name.LMI_ULTIMATE  # the ellipsoid rho0 lies in: the LMI's or the core's
+        ult = _value(cert, ult_name) or 0.0
         goal = ("converges to the equilibrium" if ult == 0 else
-                f"ends within {{x<sup>T</sup>P x ≤ {num(ult, 'lmi.ultimate_c', 3)}}} of the equilibrium (f(0) is enclosed, not exactly 0)")
+                f"ends within {{x<sup>T</sup>P x ≤ {num(ult, ult_name, 3)}}} of the equilibrium (f(0) is enclosed, not exactly 0)")
         lines.append(f"Region of attraction <b>proven</b>: every state of the box with V(x) ≤ ρ = {num(rho['value'], 'roa.rho', 6)} "
                      f"{goal} {evidence('verified')}.")
         if vol:
@@ -68,6 +69,10 @@ def verdict_block(cert: Certificate) -> str:
     lmi = _f(cert, "lmi.ellipsoid_c")
     if lmi is not None:
         lines.append(f"Local certificate (LMI ellipsoid, c = {num(lmi['value'], 'lmi.ellipsoid_c')}) {evidence(lmi['evidence'])}.")
+    core = _f(cert, Name.CORE_C)
+    if core is not None:
+        lines.append(f"Proven core (Jacobian enclosures in P's norm, c = {num(core['value'], Name.CORE_C)}) "
+                     f"{evidence(core['evidence'])}.")
     if verdict is not None:
         word = {True: "holds", False: "fails"}.get(verdict.get("value"), "undecided")
         lines.append(f"Proposition 2 robustness condition c_δ &lt; η₀ on the margin domain: <b>{word}</b> {evidence(verdict.get('evidence'))}.")
