@@ -135,7 +135,8 @@ def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySe
         figures={**roa_figures(roa), **(margin_figures(margins) if margins else {})},
         derived={Name.RATIO: {"value": roa.ratio, "of": "roa.rho / roa.rho_upper (the certification gap; 1.0 is the limit)"}},
         counterexamples=_counterexamples(roa, margins),
-        details={"lmi": roa.local.to_dict(), "core": None if roa.core is None else roa.core.to_dict(), "roa": _roa_details(roa),
+        details={"lmi": roa.local.to_dict(), "core": None if roa.core is None else roa.core.to_dict(),
+                 "instability": None if roa.instability is None else roa.instability.to_dict(), "roa": _roa_details(roa),
                  "margins": None if margins is None else {
                      "mean_dynamics": margins.mean_dynamics, "ball_radius": margins.radius, "domain": margins.domain,
                      "time": "continuous (Proposition 2 is stated for Vdot)", "wall_time": margins.wall_time}},
@@ -196,6 +197,16 @@ def roa_figures(r: RoAResult) -> dict[str, Figure]:
         "cvxpy/CLARABEL LMI on the closed-loop linearisation, Taylor remainder bounded by interval Hessians;"
         " E = {x^T P x <= c} invariant and attractive (P in details.lmi)",
         extra={} if ok else {"reason": lmi.reason})
+    if r.instability is not None and r.instability.proven:
+        u = r.instability
+        figs[Name.LMI_C] = Figure(
+            None, Evidence.FALSIFIED,
+            f"Krawczyk's test proves exactly one equilibrium x* in the box X (details.instability.box, within {u.distance:.3g} "
+            "of 0); a Lyapunov (continuous) / Stein (discrete) inequality checked over X's Jacobian enclosure, with a "
+            "positive direction of P, proves x* unstable (Chetaev): states arbitrarily close to x* leave X, and the "
+            f"linearisation has {'max Re lambda' if u.time == 'continuous' else 'spectral radius'} >= {u.rate:.4g}; "
+            "no ellipsoid around 0 is invariant and attractive",
+            state=r.witnesses[0].x if r.witnesses else None, extra={"rate": u.rate})
     if ok:
         figs[Name.LMI_ULTIMATE] = Figure(
             lmi.ultimate_c, Evidence.VERIFIED,

@@ -54,6 +54,7 @@ from certify.intervals import DTYPE, Interval, as_box
 from certify.jets import Jet, NotSmooth, mean_value
 from certify.closedloop import ClosedLoop, TracedV, traced
 from certify.core import CoreSettings, core_certificate
+from certify.instability import InstabilityProof, prove_unstable
 from certify.lmi import LMISettings, LocalCertificate, local_certificate
 from certify.quadratic import (QuadraticForm, proven_positive_definite, quadratic_above_on_hyperplane,  # noqa: F401
                                quadratic_form, quadratic_inner_level, quadratic_matrix, quadratic_region_box)
@@ -305,6 +306,8 @@ class RoAResult:
     #: the proven core (its largest ellipsoid), when it was tried; rho0 lies in it when
     #: ``inner.method`` is CORE
     core: LocalCertificate | None = None
+    #: the proof that the loop is unstable next to 0, when its linearisation is (certify.instability)
+    instability: InstabilityProof | None = None
 
     @property
     def ratio(self) -> float | None:
@@ -526,6 +529,7 @@ def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettin
 DECREASE_CLAIM = "V decreases on {rho0 <= V <= rho}"
 FACE_CLAIM = "on every face of the box: V > rho or the flow points into the box"
 INSIDE_CLAIM = "{V <= rho} lies strictly inside the box"
+STABLE_CLAIM = "the equilibrium next to x = 0 is stable (its unstable linearisation is proven: details.instability)"
 
 
 def region_boundary(prop: Decrease, rho: float, settings: BaBSettings, region: str) -> BoundaryCheck:
@@ -685,6 +689,17 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
 
     if local.status != "verified":
         res.reason = f"no local certificate: {local.reason}"
+        if "not stable" in local.reason:  # prove it: an equilibrium next to 0 that is unstable
+            progress("roa: the linearisation is unstable; proving instability (Krawczyk, Lyapunov inequality)")
+            res.instability = prove_unstable(cl)
+            if res.instability.proven:
+                lo, hi = res.instability.box
+                x = [0.5 * (a + b) for a, b in zip(lo, hi)]
+                with torch.no_grad():
+                    v = float(cl.V64(torch.tensor([x], dtype=DTYPE))[0])
+                res.witnesses.append(Witness(STABLE_CLAIM, x, v, None))
+                res.status = "falsified"
+                res.reason = f"the closed loop is unstable next to x = 0: {res.instability.reason}"
         res.empirical = empirical_roa(cl, dom, settings, gen)
         return finish()
     progress(f"roa: ellipsoid c = {local.c:.4g}; proving rho0")

@@ -10,7 +10,7 @@ import systems
 torch.set_num_threads(1)
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-SYSTEM_NAMES = ("pendulum", "car", "uav")
+SYSTEM_NAMES = ("pendulum", "car", "uav", "pvtol")
 
 
 @pytest.fixture

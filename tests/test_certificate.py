@@ -183,7 +183,14 @@ def test_unstable_loop_never_certified():
         pi.K.mul_(-1.0)
     cert = certify(V, pi, "pendulum", xi, settings=CertifySettings(roa=SMALL.roa, margins=None))
     assert cert.evidence("roa.rho") != "verified" and cert.value("roa.rho") is None
-    assert cert.evidence("lmi.ellipsoid_c") == "undecided"
+    # the instability is proven (certify.instability), not left undecided: an equilibrium x* within
+    # the stored box and a Lyapunov inequality over its Jacobian enclosure
+    assert cert.evidence("lmi.ellipsoid_c") == "falsified" and cert.evidence("roa.rho") == "falsified"
+    inst = cert.details["instability"]
+    assert inst["proven"] and inst["rate"] > 0 and inst["distance"] < 1e-6
+    x = torch.tensor([cert.figure("lmi.ellipsoid_c").state], dtype=D64)
+    A = torch.autograd.functional.jacobian(lambda z: s.f(z, pi(z.float()).double(), xi)[0], x)[:, 0, :]
+    assert float(torch.linalg.eigvals(A).real.max()) >= inst["rate"]  # the proven bound holds for the true loop
     assert cert.value("roa.volume_fraction") == 0.0 and cert.evidence("roa.volume_fraction") != "sampled"
     assert "not stable" in cert.document["details"]["lmi"]["reason"]
     assert cert.figures["roa.empirical_fraction"]["value"] < 0.1

@@ -14,7 +14,7 @@ from tests.conftest import SYSTEM_NAMES, random_inputs, random_states
 
 def test_names_and_unknown_system():
     assert set(SYSTEM_NAMES) <= set(systems.names())
-    with pytest.raises(ValueError, match="valid systems: car, pendulum, uav"):
+    with pytest.raises(ValueError, match="valid systems: car, pendulum, pvtol, uav"):
         systems.get("cartpole")
 
 
