@@ -151,13 +151,14 @@ class ClosedLoop:
         return other
 
     # ---- bound objects ---------------------------------------------------------------------
-    def u(self, x: Any) -> Any:
-        """sat(pi(X)) = clamp(pi(X), u_low, u_high) on bound objects."""
-        return self.pi(x).clamp(self.u_low, self.u_high)
+    def u(self, x: Any, refine: dict | None = None) -> Any:
+        """sat(pi(X)) = clamp(pi(X), u_low, u_high) on bound objects (``refine``: see BoundGraph)."""
+        return self.pi(x, refine=refine).clamp(self.u_low, self.u_high)
 
-    def f(self, x: Any, xi: Any = None) -> Any:
-        """f(X, sat(pi(X)); xi) on bound objects (xi defaults to the loop's)."""
-        return self.system.f(x, self.u(x), self.xi if xi is None else xi)
+    def f(self, x: Any, xi: Any = None, refine: dict | None = None) -> Any:
+        """f(X, sat(pi(X)); xi) on bound objects (xi defaults to the loop's; ``refine`` narrows
+        nodes of pi, valid only for the states it was computed for: the proven core's ellipsoid)."""
+        return self.system.f(x, self.u(x, refine), self.xi if xi is None else xi)
 
     def jacobian_at_zero(self) -> tuple[Interval, Interval]:
         """Enclosures of d f_cl / dx at 0 (n, n) and of f_cl(0) (n,); NotSmooth if pi kinks at 0."""

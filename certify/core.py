@@ -34,6 +34,7 @@ do boxes need splitting, and E_c may be most of the certified region. c is bisec
 from __future__ import annotations
 
 import math
+from typing import Any
 from dataclasses import dataclass
 from time import perf_counter
 
@@ -45,6 +46,7 @@ from certify.closedloop import ClosedLoop
 from certify.intervals import DTYPE, Interval
 from certify.jets import Jet, NotSmooth
 from certify.lmi import LocalCertificate
+from certify.quadratic import affine_nodes, ellipsoid_range
 
 EPS = float(np.finfo(np.float64).eps)
 #: relative slack on float64 norms and eigenvalues (their rounding is of order n eps)
@@ -64,6 +66,8 @@ class CoreSettings:
     #: seconds for the whole search of one P (checked between levels and within one); the best
     #: level proven by then is kept
     time_budget: float = 15.0
+    #: clip pi's affine nodes to their range over the ellipsoid (:func:`ellipsoid_refinement`)
+    refine: bool = True
 
 
 @dataclass
@@ -82,6 +86,14 @@ def _exact_symmetric(P: np.ndarray) -> np.ndarray:
     return U + np.triu(P, 1).T
 
 
+def _norm2_bound(M: torch.Tensor) -> torch.Tensor:
+    """An upper bound of the spectral norm of each (nonnegative) matrix: min(||M||_F,
+    sqrt(||M||_1 ||M||_inf)) (Hoelder), before the caller's rounding slack."""
+    fro = torch.linalg.matrix_norm(M, "fro")
+    holder = torch.sqrt(M.sum(-2).amax(-1) * M.sum(-1).amax(-1))
+    return torch.minimum(fro, holder)
+
+
 def _gamma_continuous(A: Interval, P: torch.Tensor) -> torch.Tensor:
     """Per box: gamma_b with lambda_max(A^T P + P A) <= -gamma_b for every A in the enclosure."""
     n = P.shape[0]
@@ -95,7 +107,7 @@ def _gamma_continuous(A: Interval, P: torch.Tensor) -> torch.Tensor:
     lam = torch.linalg.eigvalsh(N)[..., -1]
     fro = lambda X: torch.linalg.matrix_norm(X, "fro")  # noqa: E731 (a local shorthand)
     eig_err = _SLACK * (fro(N) + fro(round_N)) + fro(round_N)
-    pert = 2.0 * fro(Pa @ D)
+    pert = 2.0 * _norm2_bound(Pa @ D)
     return -(lam + eig_err + pert * (1 + _SLACK))
 
 
@@ -120,12 +132,42 @@ def _gamma_discrete(A: Interval, P: torch.Tensor, dt: float) -> torch.Tensor:
     return -(lam + eig_err + pert * (1 + _SLACK))
 
 
-def _split_dim(cl: ClosedLoop, X: Interval, P: torch.Tensor) -> torch.Tensor:
+def _refiner(lo: np.ndarray, hi: np.ndarray):
+    """v -> v with its value interval clipped to [lo, hi] (never inverted; a box whose value range
+    misses [lo, hi] holds no state of the ellipsoid, so any value is sound for it)."""
+    L, U = torch.as_tensor(lo, dtype=DTYPE), torch.as_tensor(hi, dtype=DTYPE)
+
+    def clip(iv: Interval) -> Interval:
+        shape = iv.lo.shape[1:]
+        l, u = L.reshape(shape), U.reshape(shape)
+        return Interval(torch.minimum(torch.maximum(iv.lo, l), u), torch.maximum(torch.minimum(iv.hi, u), l))
+
+    def fn(v: Any) -> Any:
+        if isinstance(v, Jet):
+            return Jet(clip(v.val), v.grad, v.hess)
+        return clip(v) if isinstance(v, Interval) else v
+
+    return fn
+
+
+def ellipsoid_refinement(cl: ClosedLoop, P: np.ndarray, c: float) -> dict:
+    """{node of pi: refiner}: every node of pi that is affine in x, clipped to its exact range over
+    E_c = {x^T P x <= c} (support function, rounded outward). Sound for the states of E_c, which are
+    the only ones the core's mean-value argument evaluates the Jacobian at; it keeps a saturation
+    that E_c never reaches from widening the Jacobian enclosure of boxes that stick out of E_c."""
+    out = {}
+    for name, (A, b) in affine_nodes(cl.pi.gm, cl.n_x).items():
+        lo, hi = ellipsoid_range(A, b, P, c)
+        out[name] = _refiner(lo, hi)
+    return out
+
+
+def _split_dim(cl: ClosedLoop, X: Interval, P: torch.Tensor, refine: dict | None = None) -> torch.Tensor:
     """The dimension to split per box: the one along which the Jacobian varies most in P's
     weighting (|P| |H_i| w_i from second-order jets), or the widest where f is not twice smooth."""
     w = X.hi - X.lo
     try:
-        H = cl.f(Jet.seed(X, 2)).hess  # (B, n_out, n, n)
+        H = cl.f(Jet.seed(X, 2), refine=refine).hess  # (B, n_out, n, n)
     except NotSmooth:
         return w.argmax(-1)
     mag = torch.maximum(H.lo.abs(), H.hi.abs())  # (B, n_out, n_j, n_i): d (Df)_{o j} / d x_i
@@ -141,6 +183,7 @@ def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings 
     docstring); undecided when the box budget or the ``deadline`` (perf_counter) runs out."""
     Pt = torch.as_tensor(P, dtype=DTYPE)
     half = torch.as_tensor(np.sqrt(c * np.diag(np.linalg.inv(P))) * (1 + 1e-6), dtype=DTYPE)
+    refine = ellipsoid_refinement(cl, P, c) if settings.refine else None
     lo_s, hi_s = [-half.unsqueeze(0)], [half.unsqueeze(0)]
     gamma, n_boxes = math.inf, 0
     while lo_s:
@@ -156,7 +199,7 @@ def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings 
             if not bool(meets.any()):
                 continue
             X = Interval(X.lo[meets], X.hi[meets])
-            A = cl.f(Jet.seed(X, 1)).grad  # (B, n, n): Df enclosed over each box
+            A = cl.f(Jet.seed(X, 1), refine=refine).grad  # (B, n, n): Df enclosed over each box (at its states in E_c)
             gb = _gamma_continuous(A, Pt) if cl.time == "continuous" else _gamma_discrete(A, Pt, cl.dt)
             ok = gb > 0  # NaN (an unbounded enclosure) is never ok
             if bool(ok.any()):
@@ -165,7 +208,7 @@ def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings 
                 Y = Interval(X.lo[~ok], X.hi[~ok])
                 if bool(((Y.hi - Y.lo) < 1e-9 * (2 * half)).all(-1).any()):
                     return CoreCheck(False, gamma, n_boxes, "the condition fails on an unsplittable box")
-                d = _split_dim(cl, Y, Pt).unsqueeze(-1)
+                d = _split_dim(cl, Y, Pt, refine).unsqueeze(-1)
                 m = 0.5 * (Y.lo.gather(-1, d) + Y.hi.gather(-1, d))
                 lo_s += [Y.lo, Y.lo.scatter(-1, d, m)]
                 hi_s += [Y.hi.scatter(-1, d, m), Y.hi]

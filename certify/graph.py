@@ -166,7 +166,10 @@ class BoundGraph:
             raise UnsupportedOperation(f"unsupported operation {_describe(node)}")
         return op, None
 
-    def __call__(self, *inputs: Any) -> Any:
+    def __call__(self, *inputs: Any, refine: dict | None = None) -> Any:
+        """Replay the graph on ``inputs``; ``refine`` {node name: fn} replaces a node's value v by
+        fn(v) (the proven core intersects affine nodes with their range over an ellipsoid: sound
+        for the states of that ellipsoid only)."""
         env: dict[str, Any] = {}
         it = iter(inputs)
         for node, step in zip(self.gm.graph.nodes, self._steps):
@@ -192,6 +195,8 @@ class BoundGraph:
                 env[node.name] = self._run_module(op, module_args(), args, node)
             else:
                 env[node.name] = self._run(op, args, kwargs, node)
+            if refine and node.name in refine:
+                env[node.name] = refine[node.name](env[node.name])
         raise RuntimeError("graph has no output")
 
     @staticmethod

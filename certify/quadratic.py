@@ -819,3 +819,51 @@ def quadratic_region_box(S: np.ndarray, rho: float, domain: Interval, err: float
             return None
         lo[i], hi[i] = max(float(lo[i]), -h), min(float(hi[i]), h)
     return Interval(lo.unsqueeze(0) if domain.lo.dim() > 1 else lo, hi.unsqueeze(0) if domain.hi.dim() > 1 else hi)
+
+
+# ---- affine nodes (for the proven core's ellipsoid-aware enclosures) -----------------------------
+def affine_nodes(gm: fx.GraphModule, n: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The graph's nodes, up to its first operation the exact replay does not support, whose value
+    is affine in the input x (n,): {node name: (A, b)} with value(x) = A x + b exactly, A (k, n) and
+    b (k,) as Python rationals (object arrays), k the node's number of elements per row."""
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    env: dict[str, Any] = {}
+    first = True
+    for node in gm.graph.nodes:
+        try:
+            if node.op == "placeholder":
+                if not first:
+                    return out
+                env[node.name], first = _input(n, 1), False
+                continue
+            if node.op == "get_attr":
+                value = _fetch(gm, node.target)
+                env[node.name] = Poly.const(value) if isinstance(value, torch.Tensor) else value
+                continue
+            if node.op == "output":
+                return out
+            args = fx.node.map_arg(node.args, lambda a: env[a.name])
+            kwargs = fx.node.map_arg(node.kwargs, lambda a: env[a.name])
+            value = _call(node, gm, args, kwargs)
+        except (NotQuadratic, KeyError):
+            return out
+        env[node.name] = value
+        if isinstance(value, Poly) and 2 not in value.parts and 1 in value.parts and value.shape[:1] == (1,):
+            k = int(np.prod(value.shape[1:], dtype=np.int64)) if value.ndim > 1 else 1
+            A = value.parts[1].reshape(n, k).T
+            b = value.parts[0].reshape(k)
+            out[node.name] = (A, b)
+    return out
+
+
+def ellipsoid_range(A: np.ndarray, b: np.ndarray, P: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sound (lo, hi) of A x + b over {x^T P x <= c}: b_i -+ sqrt(c a_i^T P^-1 a_i), widened for
+    the float64 rounding of A, b, P^-1 and the square root (relative 1e-6 plus an absolute floor)."""
+    Af = np.vectorize(float, otypes=[np.float64])(A)
+    bf = np.vectorize(float, otypes=[np.float64])(b)
+    Pinv = np.linalg.inv(P)
+    q = np.einsum("ij,jk,ik->i", Af, Pinv, Af)
+    lam = float(np.linalg.eigvalsh(0.5 * (Pinv + Pinv.T))[-1])
+    a_err = 4 * np.finfo(np.float64).eps * np.linalg.norm(Af, axis=1) * math.sqrt(max(c * lam, 0.0))  # |A - fl(A)| on E_c
+    r = np.sqrt(np.maximum(c * q, 0.0)) * (1 + 1e-6) + a_err + 1e-12 * (1 + np.abs(bf)) + 1e-300
+    return bf - r, bf + r

@@ -109,3 +109,40 @@ def test_the_pipeline_uses_the_core_when_it_beats_the_lmi(loop):
     off = region_of_attraction(ClosedLoop(s, V, pi, xi), RoASettings(**{**SMALL.__dict__, "core": None}))
     assert off.core is None and off.rho0 < r.rho0 and r.rho >= off.rho * (1 - 1e-9)
     assert np.isfinite(r.rho)
+
+
+@pytest.mark.parametrize("system", ["pendulum", "uav"])
+def test_ellipsoid_refinement_encloses_the_jacobian_at_every_state_of_the_ellipsoid(system):
+    """pi's affine nodes clipped to their range over E_c: the Jacobian enclosure of a box stays
+    sound at the box's states inside E_c, even where the box itself reaches a saturation."""
+    from certify.core import ellipsoid_refinement
+    from certify.quadratic import affine_nodes
+
+    s = systems.get(system)
+    xi = s.params.nominal
+    pi, V = lqr.controller(s, xi)
+    cl = ClosedLoop(s, V, pi, xi)
+    assert affine_nodes(cl.pi.gm, s.n_x)  # the LQR's pre-saturation value is recognised as affine
+    P = V.P.detach().to(D64).numpy()
+    P = np.triu(P) + np.triu(P, 1).T
+    c_sat = float(min((np.asarray(pi.u_trim - pi.u_low) / np.sqrt(np.einsum("ij,jk,ik->i", pi.K.double().numpy(),
+                                                                                np.linalg.inv(P), pi.K.double().numpy()))) ** 2))
+    g = torch.Generator().manual_seed(3)
+    for c in (0.5 * c_sat, 2.0 * c_sat):  # without, then with saturating states in E_c
+        ref = ellipsoid_refinement(cl, P, c)
+        half = torch.as_tensor(np.sqrt(c * np.diag(np.linalg.inv(P))), dtype=D64)
+        X = Interval(-half.unsqueeze(0), half.unsqueeze(0))
+        A = cl.f(Jet.seed(X, 1), refine=ref).grad[0]
+        u = torch.randn(300, s.n_x, generator=g, dtype=D64)
+        u = u / u.norm(dim=-1, keepdim=True) * torch.rand(300, 1, generator=g, dtype=D64) ** (1 / s.n_x)
+        L = np.linalg.cholesky(P)
+        x = torch.as_tensor(np.linalg.solve(L.T, (math.sqrt(c) * u.numpy()).T).T)
+        J = _jacobians(cl, x)
+        assert bool(((J >= A.lo - 1e-12) & (J <= A.hi + 1e-12)).all()), c
+    # below saturation the refined enclosure is much tighter than the plain one over the same box
+    c = 0.5 * c_sat
+    half = torch.as_tensor(np.sqrt(c * np.diag(np.linalg.inv(P))), dtype=D64)
+    X = Interval(-half.unsqueeze(0), half.unsqueeze(0))
+    plain = cl.f(Jet.seed(X, 1)).grad[0]
+    tight = cl.f(Jet.seed(X, 1), refine=ellipsoid_refinement(cl, P, c)).grad[0]
+    assert float((tight.hi - tight.lo).max()) <= float((plain.hi - plain.lo).max())
