@@ -215,7 +215,7 @@ class Interval:
         o = self._other(o)
         if o is None:
             return NotImplemented
-        p = torch.stack(torch.broadcast_tensors(self.lo * o.lo, self.lo * o.hi, self.hi * o.lo, self.hi * o.hi))
+        p = torch.stack(torch.broadcast_tensors(*(_times(a, b) for a in (self.lo, self.hi) for b in (o.lo, o.hi))))
         return Interval(down(p.amin(0)), up(p.amax(0)))
 
     __rmul__ = __mul__
@@ -438,6 +438,14 @@ class Interval:
         if isinstance(M, torch.Tensor):
             return self.matmul(M)
         return NotImplemented
+
+
+def _times(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a * b for interval endpoints, with 0 * (+-inf) = 0: an infinite endpoint stands for values
+    that are finite but unbounded, and 0 times any of them is 0 (IEEE gives NaN)."""
+    p = a * b
+    zero_inf = ((a == 0) & torch.isinf(b)) | ((b == 0) & torch.isinf(a))
+    return torch.where(zero_inf, torch.zeros_like(p), p) if bool(zero_inf.any()) else p
 
 
 def _const(v: Any) -> torch.Tensor:

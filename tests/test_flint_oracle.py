@@ -23,7 +23,7 @@ import math
 
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from certify.intervals import Interval, IntervalError
@@ -208,6 +208,7 @@ def test_integer_powers_and_square(ab, k):
 
 @FAST
 @given(intervals, intervals)
+@example((0.0, 0.0), (2.225073858507e-311, 2.225073858507e-311))  # 0 / subnormal: 1/Y overflows, 0 * inf must be 0
 def test_arithmetic_and_division(ab, cd):
     (a, b), (c, d) = ab, cd
     X, Y = _box(a, b), _box(c, d)
