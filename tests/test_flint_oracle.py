@@ -35,7 +35,7 @@ PRECISIONS = (256, 1024, 4096)
 flint.ctx.prec = PRECISIONS[0]
 
 D64 = torch.float64
-FAST = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FAST = settings(max_examples=300, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 
 
 def _pi():

@@ -165,7 +165,7 @@ def _random_module(seed: int, n: int, kind: int) -> nn.Module:
     return Fn(forms[kind], L=Lr, M=Mr, d=dr)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 10_000), n=st.integers(1, 6), kind=st.integers(0, 2))
 def test_recognised_forms_enclose_the_float64_values(seed, n, kind):
     """|V64(x) - x^T S x| <= err |x|^2 + (the float64 rounding of both sides) at random states."""
