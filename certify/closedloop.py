@@ -138,18 +138,6 @@ class ClosedLoop:
         """xi itself, or the midpoint of an Interval of parameters."""
         return self.xi.mid if isinstance(self.xi, Interval) else self.xi
 
-    def with_box(self, box: Any) -> "ClosedLoop":
-        """The same loop (same traced graphs) about another box."""
-        other = copy.copy(self)
-        other.box = box if isinstance(box, Interval) else as_box(*box)
-        return other
-
-    def with_xi(self, xi: Any) -> "ClosedLoop":
-        """The same controller and V on another task xi (same traced graphs)."""
-        other = copy.copy(self)
-        other.xi = xi if isinstance(xi, Interval) else torch.as_tensor(xi, dtype=DTYPE).reshape(-1)
-        return other
-
     # ---- bound objects ---------------------------------------------------------------------
     def u(self, x: Any, refine: dict | None = None) -> Any:
         """sat(pi(X)) = clamp(pi(X), u_low, u_high) on bound objects (``refine``: see BoundGraph)."""
@@ -186,8 +174,3 @@ class ClosedLoop:
             V = self.V64(xg)
             (gV,) = torch.autograd.grad(V.sum(), xg, create_graph=create_graph)
         return (V, gV) if create_graph else (V.detach(), gV.detach())
-
-    def policy64(self, x: torch.Tensor) -> torch.Tensor:
-        """pi(x) in float64, unsaturated (the rollouts saturate it themselves)."""
-        with torch.no_grad():
-            return self.pi64(x.to(DTYPE))

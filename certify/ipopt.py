@@ -24,13 +24,17 @@ Fn = Callable[[torch.Tensor], torch.Tensor]  # (n,) float64 -> (k,) outputs [obj
 
 def minimise(fn: Fn, n_cons: int, starts: np.ndarray, lo: np.ndarray, hi: np.ndarray,
              max_iter: int = 100) -> list[np.ndarray]:
-    """Run IPOPT from each start, one at a time; fn(x) = [objective, c_1, ..., c_k] with c_i(x) >= 0
-    wanted. Returns the final iterates (feasible or not: the caller checks)."""
+    """Run IPOPT from each start, one at a time (one solver for all); fn(x) = [objective, c_1, ...,
+    c_k] with c_i(x) >= 0 wanted. Returns the final iterates (feasible or not: the caller checks)."""
+    starts = np.asarray(starts)
+    if starts.shape[0] == 0:
+        return []
 
     def one(X: torch.Tensor) -> torch.Tensor:
         return fn(X[0]).unsqueeze(0)
 
-    return [minimise_batched(one, n_cons, x0[None, :], lo, hi, max_iter)[0] for x0 in np.asarray(starts)]
+    solve = _solver(one, n_cons, 1, starts.shape[1], lo, hi, max_iter)
+    return [solve(x0[None, :])[0] for x0 in starts]
 
 
 BatchFn = Callable[[torch.Tensor], torch.Tensor]  # (k, n) float64 -> (k, m) outputs per start
@@ -109,13 +113,9 @@ class _BatchJacobian(ca.Callback):
         return [ca.DM(J.reshape(p.k * p.m, p.k * p.n))]
 
 
-def minimise_batched(fn: BatchFn, n_cons: int, starts: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                     max_iter: int = 100) -> list[np.ndarray]:
-    """IPOPT from every start at once (module docstring); fn(X) = [objective, c_1, ..., c_m] per
-    start (rows), c_i >= 0 wanted. Returns each start's final iterate (the caller checks them)."""
-    k, n = starts.shape
-    if k == 0:
-        return []
+def _solver(fn: BatchFn, n_cons: int, k: int, n: int, lo: np.ndarray, hi: np.ndarray, max_iter: int):
+    """An IPOPT solver of the separable problem of k starts (module docstring): starts (k, n) ->
+    final iterates (k, n)."""
     m = 1 + n_cons
     cb = _BatchCallback("torch_batch_fn", fn, k, n, m)
     x = ca.MX.sym("x", k * n)
@@ -125,6 +125,21 @@ def minimise_batched(fn: BatchFn, n_cons: int, starts: np.ndarray, lo: np.ndarra
     opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": max_iter,
             "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-8}
     solver = ca.nlpsol("solver_batched", "ipopt", nlp, opts)
-    res = solver(x0=starts.reshape(-1), lbx=np.tile(lo, k), ubx=np.tile(hi, k), lbg=np.zeros(k * n_cons),
-                 ubg=np.full(k * n_cons, np.inf))
-    return list(np.asarray(res["x"], dtype=np.float64).reshape(k, n))
+    bounds = {"lbx": np.tile(lo, k), "ubx": np.tile(hi, k), "lbg": np.zeros(k * n_cons), "ubg": np.full(k * n_cons, np.inf)}
+
+    def solve(starts: np.ndarray) -> np.ndarray:
+        res = solver(x0=starts.reshape(-1), **bounds)
+        return np.asarray(res["x"], dtype=np.float64).reshape(k, n)
+
+    solve.callback = cb  # CasADi keeps no Python reference to the callback: hold it with the solver
+    return solve
+
+
+def minimise_batched(fn: BatchFn, n_cons: int, starts: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                     max_iter: int = 100) -> list[np.ndarray]:
+    """IPOPT from every start at once (module docstring); fn(X) = [objective, c_1, ..., c_m] per
+    start (rows), c_i >= 0 wanted. Returns each start's final iterate (the caller checks them)."""
+    starts = np.asarray(starts)
+    if starts.shape[0] == 0:
+        return []
+    return list(_solver(fn, n_cons, starts.shape[0], starts.shape[1], lo, hi, max_iter)(starts))

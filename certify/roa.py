@@ -333,6 +333,12 @@ OWN_ELLIPSOID = "own_ellipsoid_quadratic"
 CORE = "core_ellipsoid"
 
 
+def closed_form_result(method: str, c: float, wall_time: float) -> BaBResult:
+    """The record of an inclusion {V <= rho0} in {x^T P x <= c} proven without boxes (``method``)."""
+    return BaBResult(status="verified", counterexample=None, counterexample_g=None, n_boxes=0, undecided_fraction=0.0,
+                     proven_fraction=1.0, wall_time=wall_time, margin=0.0, method=method, rho=math.inf, rho0=c)
+
+
 def inner_level(cl: ClosedLoop, local: LocalCertificate, domain: Interval, settings: RoASettings,
                 gen: torch.Generator) -> tuple[float | None, BaBResult | None, list]:
     """rho0 with {V <= rho0} in the box inside E, proven; halved after each failed proof.
@@ -342,9 +348,7 @@ def inner_level(cl: ClosedLoop, local: LocalCertificate, domain: Interval, setti
         t0 = perf_counter()
         rho0 = quadratic_inner_level(Q.S, np.asarray(local.P), local.c, Q.err)
         if rho0 is not None:
-            res = BaBResult(status="verified", counterexample=None, counterexample_g=None, n_boxes=0, undecided_fraction=0.0,
-                            proven_fraction=1.0, wall_time=perf_counter() - t0, margin=0.0, method=CLOSED_FORM, rho=math.inf,
-                            rho0=local.c)
+            res = closed_form_result(CLOSED_FORM, local.c, perf_counter() - t0)
             return rho0, res, []
     V64 = cl.V64
     with torch.no_grad():
@@ -439,6 +443,10 @@ def upper_level(prop: Decrease, rho0: float, settings: RoASettings, gen: torch.G
     return best.V, best
 
 
+def _everywhere(z: torch.Tensor) -> torch.Tensor:
+    return torch.ones(z.shape[0], dtype=torch.bool)
+
+
 def _search_faces(prop: Decrease, lo, hi, settings: RoASettings, gen: torch.Generator, consider, claim: str,
                   cl: ClosedLoop | None) -> None:
     """Face states where the boundary claim fails: samples on each face, then IPOPT (minimise V on
@@ -450,10 +458,11 @@ def _search_faces(prop: Decrease, lo, hi, settings: RoASettings, gen: torch.Gene
         def outflow(z: torch.Tensor, d=d, sign=sign) -> torch.Tensor:
             return sign * cl.f64(z)[..., d]
 
-        fails = None if cl is None else (lambda z, outflow=outflow: outflow(z) >= 0)
+        # the boundary claim fails at every face state ("inside"), or where the flow leaves the box
+        fails = _everywhere if cl is None else (lambda z, outflow=outflow: outflow(z) >= 0)
         y = lo + (hi - lo) * torch.rand(settings.face_samples, n, generator=gen, dtype=DTYPE)
         y[:, d] = value
-        consider(y, claim, fails or (lambda z: torch.ones(z.shape[0], dtype=torch.bool)))
+        consider(y, claim, fails)
         with torch.no_grad():
             vy = prop.V64(y)
             if cl is not None:  # start from the lowest states with outward flow, else the lowest
@@ -472,7 +481,7 @@ def _search_faces(prop: Decrease, lo, hi, settings: RoASettings, gen: torch.Gene
         for z in ipopt.minimise(vfn, 0 if cl is None else 1, start.numpy(), flo.numpy(), fhi.numpy(), settings.ipopt_iter):
             zz = torch.as_tensor(z).unsqueeze(0)
             zz[:, d] = value
-            consider(zz, claim, fails or (lambda z: torch.ones(z.shape[0], dtype=torch.bool)))
+            consider(zz, claim, fails)
 
 
 # ---- step 4: the certified level ----------------------------------------------------------------
@@ -660,9 +669,7 @@ def _core_level(cl: ClosedLoop, local: LocalCertificate, Q: QuadraticForm | None
         if Q is not None:  # {V <= rho0} inside the core's ellipsoid in closed form
             t0 = perf_counter()
             level = quadratic_inner_level(Q.S, np.asarray(core.P), core.c, Q.err)
-            inner = BaBResult(status="verified", counterexample=None, counterexample_g=None, n_boxes=0, undecided_fraction=0.0,
-                              proven_fraction=1.0, wall_time=perf_counter() - t0, margin=0.0, method=CORE, rho=math.inf,
-                              rho0=core.c)
+            inner = closed_form_result(CORE, core.c, perf_counter() - t0)
             wits: list = []
         else:
             level, inner, wits = inner_level(cl, core, dom, settings, gen)
@@ -716,9 +723,7 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
             progress(f"roa: V's own ellipsoid: rho0 = {own_rho0:.4g} (LMI argument with P = S) beats {rho0 or 0:.4g}")
             local, rho0 = own, own_rho0
             res.local = own
-            inner = BaBResult(status="verified", counterexample=None, counterexample_g=None, n_boxes=0, undecided_fraction=0.0,
-                              proven_fraction=1.0, wall_time=own.wall_time, margin=0.0, method=OWN_ELLIPSOID, rho=math.inf,
-                              rho0=own.c)
+            inner = closed_form_result(OWN_ELLIPSOID, own.c, own.wall_time)
     if settings.core is not None:
         core, core_rho0, core_inner, core_wits = _core_level(cl, local, Q, rho0, dom, settings, gen, progress)
         res.core = core
