@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from typing import Any
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from time import perf_counter
 
 import numpy as np
@@ -68,6 +68,9 @@ class CoreSettings:
     time_budget: float = 15.0
     #: clip pi's affine nodes to their range over the ellipsoid (:func:`ellipsoid_refinement`)
     refine: bool = True
+    #: where the Jacobian's interval fails a box, try its first-order model (continuous time,
+    #: :func:`_gamma_continuous_taylor`) before splitting
+    taylor: bool = True
 
 
 @dataclass
@@ -94,42 +97,168 @@ def _norm2_bound(M: torch.Tensor) -> torch.Tensor:
     return torch.minimum(fro, holder)
 
 
-def _gamma_continuous(A: Interval, P: torch.Tensor) -> torch.Tensor:
-    """Per box: gamma_b with lambda_max(A^T P + P A) <= -gamma_b for every A in the enclosure."""
-    n = P.shape[0]
+def _congruence(Nc: torch.Tensor) -> torch.Tensor:
+    """T ~ (-N_c)^(-1/2) per box. Any float matrix is sound here: it only enters a congruence."""
+    Nc = torch.nan_to_num(Nc, nan=0.0, posinf=0.0, neginf=0.0)  # (such a box fails in the rate)
+    w, U = torch.linalg.eigh(-0.5 * (Nc + Nc.transpose(-1, -2)))
+    w = torch.clamp(w, min=1e-12 * w.abs().amax(-1, keepdim=True).clamp(min=1e-300))
+    return (U * w.rsqrt().unsqueeze(-2)) @ U.transpose(-1, -2)
+
+
+def _congruence_rate(T: torch.Tensor, K: torch.Tensor, Z: torch.Tensor, s: torch.Tensor | float = 0.0) -> torch.Tensor:
+    """gamma_b from T^T N T <= mu I for every N of the box, where K is the float T^T N_c T and
+    Z >= 0 bounds every other term entrywise (the perturbation and all rounding, one triangle of
+    it: Z + Z^T is charged) and s >= 0 the norm of any further symmetric term:
+    mu = lambda_max(sym K) + ||Z + Z^T||_2 + s. When mu < 0,
+    N <= mu T^-T T^-1, so lambda_max(N) <= mu / ||T||_2^2 and gamma_b = -mu / ||T||_2^2."""
+    fro = lambda X: torch.linalg.matrix_norm(X, "fro")  # noqa: E731 (a local shorthand)
+    finite = torch.isfinite(K).all(-1).all(-1) & torch.isfinite(Z).all(-1).all(-1)
+    Ks = torch.nan_to_num(0.5 * (K + K.transpose(-1, -2)), nan=0.0, posinf=0.0, neginf=0.0)
+    lam = torch.where(finite, torch.linalg.eigvalsh(Ks)[..., -1], torch.nan)
+    mu = lam + _SLACK * fro(Ks) + (_norm2_bound(Z + Z.transpose(-1, -2)) + s) * (1 + _SLACK)
+    sig = torch.linalg.matrix_norm(T, 2) * (1 + _SLACK) + _SLACK * fro(T)
+    return torch.where(mu < 0, -mu / (sig * sig), -mu)  # (not proven: a rate <= 0)
+
+
+def _centre_radius(A: Interval) -> tuple[torch.Tensor, torch.Tensor]:
+    """A_c and D with A.lo >= A_c - D, A.hi <= A_c + D (rounded outward)."""
     Ac = 0.5 * (A.lo + A.hi)
-    D = torch.maximum(A.hi - Ac, Ac - A.lo) * (1 + 4 * EPS) + 1e-300
+    return Ac, torch.maximum(A.hi - Ac, Ac - A.lo) * (1 + 4 * EPS) + 1e-300
+
+
+def _gamma_continuous(A: Interval, P: torch.Tensor) -> torch.Tensor:
+    """Per box: gamma_b with lambda_max(A^T P + P A) <= -gamma_b for every A in the enclosure.
+
+    A = A_c + Delta, |Delta| <= D, N(A) = N_c + P Delta + Delta^T P. In the congruence
+    T ~ (-N_c)^(-1/2) the perturbation is weighed against N_c's own negativity in each direction
+    (Weyl's lambda_max(N_c) + ||P Delta + Delta^T P|| charges all of it to the least negative
+    one): T^T N T = T^T N_c T + T^T P Delta T + (.)^T, |T^T P Delta T| <= |T^T P| D |T|."""
+    n = P.shape[0]
+    Ac, D = _centre_radius(A)
     Pa = P.abs()
     M = P @ Ac
-    N = M + M.transpose(-1, -2)  # exactly symmetric
     g = n * EPS / (1 - n * EPS)
-    round_N = 2.2 * g * (Pa @ Ac.abs())  # forming P A_c (twice) and the sum
-    lam = torch.linalg.eigvalsh(N)[..., -1]
-    fro = lambda X: torch.linalg.matrix_norm(X, "fro")  # noqa: E731 (a local shorthand)
-    eig_err = _SLACK * (fro(N) + fro(round_N)) + fro(round_N)
-    pert = 2.0 * _norm2_bound(Pa @ D)
-    return -(lam + eig_err + pert * (1 + _SLACK))
+    T = _congruence(M + M.transpose(-1, -2))
+    Ta = T.abs()
+    TtP = T.transpose(-1, -2) @ P
+    U = TtP.abs() + g * (Ta.transpose(-1, -2) @ Pa)  # >= |T^T P|
+    Y = (TtP @ Ac) @ T  # T^T N_c T = Y + Y^T exactly, with Y = T^T P A_c T (three roundings)
+    K = Y + Y.transpose(-1, -2)
+    Z = ((4 * g) * ((U @ Ac.abs()) @ Ta) + (U @ D) @ Ta) * (1 + 8 * g)
+    return _congruence_rate(T, K, Z)
+
+
+def ellipsoid_factor(P: np.ndarray) -> tuple[torch.Tensor, float]:
+    """(C, scale): every x with x^T P x <= c is C z with |z|^2 <= scale c (C ~ chol(P^-1) in
+    float; scale = 1 / lambda_min(C^T P C), that eigenvalue bounded below with its rounding)."""
+    n = P.shape[0]
+    C = np.linalg.cholesky(np.linalg.inv(P))
+    G = C.T @ P @ C
+    g = 2 * n * EPS / (1 - 2 * n * EPS)
+    err = 2.1 * g * np.linalg.norm(np.abs(C).T @ np.abs(P) @ np.abs(C), "fro")
+    lam = float(np.linalg.eigvalsh(0.5 * (G + G.T))[0]) - _SLACK * np.linalg.norm(G, "fro") - err
+    if not lam > 0:
+        raise ValueError("P is not positive definite enough for the ellipsoid factor")
+    return torch.as_tensor(C, dtype=DTYPE), 1.0 / lam
+
+
+def _linear_map_norm(S: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
+    """Per box, an upper bound of sup_{|z| <= 1} ||sum_k (C z)_k S_k||_2 for symmetric S_k (B, k, n, n):
+    with S'_j = sum_k C_kj S_k, the smaller of ||[vec S'_j]_j||_2 (the Frobenius norm bounds the
+    spectral) and ||sum_j S'_j^2||_2^(1/2) (||sum z_j S'_j v|| <= sum |z_j| ||S'_j v|| <= |z| (v^T sum
+    S'_j^2 v)^(1/2), Cauchy-Schwarz), the rounding of S' and of the products added."""
+    B, k, n, _ = S.shape
+    fro = lambda A: torch.linalg.matrix_norm(A, "fro")  # noqa: E731
+    Sp = torch.einsum("kj,bkim->bjim", C, S)
+    g = (k + 2 * n) * EPS / (1 - (k + 2 * n) * EPS)
+    err = g * torch.einsum("kj,bkim->bjim", C.abs(), S.abs())  # |fl(S'_j) - S'_j| entrywise
+    err_norm = torch.sqrt((fro(err) ** 2).sum(-1))  # >= sup_{|z| <= 1} ||sum_j z_j E_j||_F
+    Smat = Sp.reshape(B, k, n * n).transpose(-1, -2)  # columns vec(S'_j)
+    frob = torch.linalg.matrix_norm(Smat, 2) * (1 + _SLACK) + _SLACK * fro(Smat)
+    G = torch.einsum("bjim,bjml->bil", Sp, Sp)
+    Ga = torch.einsum("bjim,bjml->bil", Sp.abs(), Sp.abs())
+    lam = torch.linalg.eigvalsh(0.5 * (G + G.transpose(-1, -2)))[..., -1] + _SLACK * fro(G) + g * fro(Ga)
+    cs = torch.sqrt(lam.clamp(min=0.0)) * (1 + _SLACK)
+    return torch.minimum(frob, cs) + err_norm * (1 + _SLACK)
+
+
+def _gamma_continuous_taylor(cl: ClosedLoop, X: Interval, P: torch.Tensor, c: float, refine: dict | None,
+                             ell: tuple[torch.Tensor, float]) -> torch.Tensor:
+    """Per box B: gamma_b with lambda_max(A^T P + P A) <= -gamma_b for A = Df(x), every x in B and E_c,
+    from a first-order model of the Jacobian instead of its interval.
+
+    With p in B and E_c (the box centre pulled into E_c) and t = x - p, the segment [p, x] lies in
+    both (convex), so Df(x) = Df(p) + sum_k t_k H_k(xi), H_k = d Df / d x_k enclosed over B as
+    Hc_k +- Hr_k. In the congruence of :func:`_gamma_continuous`, T^T N T = K + sum_k t_k S_k + R
+    with S_k = sym(T^T P Hc_k T) kept as signed matrices and R entrywise below |T^T P| (Dp + sum_k
+    |t_k| Hr_k) |T| (twice). ||sum_k t_k S_k|| <= min(sum_k h_k ||S_k||, ||S C|| |z| + ||sum_k p_k S_k||),
+    x = C z (:func:`ellipsoid_factor`), the second using x in E_c. -inf where no such p is proven
+    or f is not twice smooth on B."""
+    n, B = P.shape[0], X.shape[0]
+    fail = torch.full((B,), -math.inf, dtype=DTYPE)
+    xc = 0.5 * (X.lo + X.hi)
+    w = ((xc @ P) * xc).sum(-1)
+    s = torch.where(w > 0, torch.sqrt(c / w.clamp(min=1e-300)) * (1 - 1e-6), torch.ones_like(w)).clamp(max=1.0)
+    p = torch.minimum(torch.maximum(xc * s.unsqueeze(-1), X.lo), X.hi)
+    Ip = Interval.point(p)
+    inside = ((Ip @ P) * Ip).sum(-1).hi <= c
+    try:
+        H = cl.f(Jet.seed(X, 2), refine=refine).hess  # (B, n_out, n_j, n_k): d (Df)_{oj} / d x_k
+    except NotSmooth:
+        return fail
+    Jp = cl.f(Jet.seed(Ip, 1), refine=refine).grad
+    Ac, Dp = _centre_radius(Jp)
+    Hc, Hr = _centre_radius(H)
+    h = torch.maximum(X.hi - p, p - X.lo) * (1 + 4 * EPS)  # |t_k| <= h_k
+    D = (Dp + torch.einsum("bojk,bk->boj", Hr, h)) * (1 + 2 * n * EPS)
+    Pa = P.abs()
+    g = n * EPS / (1 - n * EPS)
+    M = P @ Ac
+    T = _congruence(M + M.transpose(-1, -2))
+    Ta = T.abs()
+    TtP = T.transpose(-1, -2) @ P
+    U = TtP.abs() + g * (Ta.transpose(-1, -2) @ Pa)  # >= |T^T P|
+    Y = (TtP @ Ac) @ T
+    K = Y + Y.transpose(-1, -2)
+    Yk = torch.einsum("bio,bojk,bjm->bkim", TtP, Hc, T)  # T^T P Hc_k T, (B, k, n, n)
+    S = Yk + Yk.transpose(-1, -2)
+    Hca = Hc.abs()
+    round_S = torch.einsum("bio,bojk,bk,bjm->bim", U, Hca, h, Ta)  # sum_k h_k |T^T P| |Hc_k| |T|
+    Z = ((4 * g) * ((U @ Ac.abs()) @ Ta + round_S) + (U @ D) @ Ta) * (1 + 8 * g)
+    fro = lambda A: torch.linalg.matrix_norm(A, "fro")  # noqa: E731
+    norm2 = lambda A: torch.linalg.matrix_norm(A, 2) * (1 + _SLACK) + _SLACK * fro(A)  # noqa: E731
+    s_box = (h * norm2(S)).sum(-1)
+    C, scale = ell
+    s_ell = _linear_map_norm(S, C) * math.sqrt(c * scale) + norm2(torch.einsum("bk,bkim->bim", p, S))
+    extra = torch.minimum(s_box, s_ell) * (1 + 4 * n * EPS)
+    out = _congruence_rate(T, K, Z, extra)
+    return torch.where(inside & torch.isfinite(out), out, fail)
 
 
 def _gamma_discrete(A: Interval, P: torch.Tensor, dt: float) -> torch.Tensor:
-    """Per box: gamma_b with lambda_max(A_d^T P A_d - P) <= -gamma_b, A_d = I + dt A, every A in the enclosure."""
+    """Per box: gamma_b with lambda_max(A_d^T P A_d - P) <= -gamma_b, A_d = I + dt A, every A in the enclosure.
+
+    A_d = A_dc + E, |E| <= dt D + (rounding of A_dc), so N = N_c + A_dc^T P E + E^T P A_dc + E^T P E;
+    in the congruence T ~ (-N_c)^(-1/2) (as :func:`_gamma_continuous`) the terms are bounded by
+    |T^T A_dc^T P| |E| |T| (twice) and (|E| |T|)^T |P| (|E| |T|)."""
     n = P.shape[0]
     eye = torch.eye(n, dtype=DTYPE)
-    Ac = 0.5 * (A.lo + A.hi)
-    D = torch.maximum(A.hi - Ac, Ac - A.lo) * (1 + 4 * EPS) + 1e-300
+    Ac, D = _centre_radius(A)
     Adc = eye + dt * Ac
-    r1 = 2 * EPS * (1 + dt * Ac.abs())  # rounding of I + dt A_c, entrywise
-    fro = lambda X: torch.linalg.matrix_norm(X, "fro")  # noqa: E731
-    e = (dt * fro(D) + fro(r1)) * (1 + _SLACK)  # ||A_d - A_dc||_2 for every A in the enclosure
-    PA = P @ Adc
-    N = Adc.transpose(-1, -2) @ PA - P
-    N = 0.5 * (N + N.transpose(-1, -2))
+    Ed = (dt * D + 2 * EPS * (1 + dt * Ac.abs())) * (1 + 4 * EPS)  # |A_d - A_dc| entrywise
+    Pa, Ada = P.abs(), Adc.abs()
+    Nc = Adc.transpose(-1, -2) @ (P @ Adc) - P
+    Nc = 0.5 * (Nc + Nc.transpose(-1, -2))
     g = (2 * n + 2) * EPS / (1 - (2 * n + 2) * EPS)
-    round_N = g * (Adc.abs().transpose(-1, -2) @ P.abs() @ Adc.abs() + P.abs())
-    lam = torch.linalg.eigvalsh(N)[..., -1]
-    eig_err = _SLACK * (fro(N) + fro(round_N)) + fro(round_N)
-    pert = 2.0 * fro(PA) * e + fro(P) * e * e
-    return -(lam + eig_err + pert * (1 + _SLACK))
+    RN = g * (Ada.transpose(-1, -2) @ Pa @ Ada + Pa)  # |fl(N_c) - N_c| entrywise
+    T = _congruence(Nc)
+    Ta, Tt = T.abs(), T.transpose(-1, -2)
+    W = Tt @ (Adc.transpose(-1, -2) @ P)
+    U = W.abs() + 2.1 * g * (Ta.transpose(-1, -2) @ Ada.transpose(-1, -2) @ Pa)  # >= |T^T A_dc^T P|
+    K = Tt @ Nc @ T
+    ET = Ed @ Ta
+    Z = (Ta.transpose(-1, -2) @ (RN + 2.1 * g * Nc.abs()) @ Ta + U @ ET + 0.5 * ET.transpose(-1, -2) @ Pa @ ET) * (1 + 4 * g)
+    return _congruence_rate(T, K, Z)
 
 
 def _refiner(lo: np.ndarray, hi: np.ndarray):
@@ -184,6 +313,7 @@ def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings 
     Pt = torch.as_tensor(P, dtype=DTYPE)
     half = torch.as_tensor(np.sqrt(c * np.diag(np.linalg.inv(P))) * (1 + 1e-6), dtype=DTYPE)
     refine = ellipsoid_refinement(cl, P, c) if settings.refine else None
+    ell = ellipsoid_factor(P) if settings.taylor else None
     lo_s, hi_s = [-half.unsqueeze(0)], [half.unsqueeze(0)]
     gamma, n_boxes = math.inf, 0
     while lo_s:
@@ -202,6 +332,12 @@ def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings 
             A = cl.f(Jet.seed(X, 1), refine=refine).grad  # (B, n, n): Df enclosed over each box (at its states in E_c)
             gb = _gamma_continuous(A, Pt) if cl.time == "continuous" else _gamma_discrete(A, Pt, cl.dt)
             ok = gb > 0  # NaN (an unbounded enclosure) is never ok
+            if settings.taylor and cl.time == "continuous" and bool((~ok).any()):
+                idx = (~ok).nonzero().squeeze(-1)
+                gt = _gamma_continuous_taylor(cl, Interval(X.lo[idx], X.hi[idx]), Pt, c, refine, ell)
+                gb = gb.clone()
+                gb[idx] = torch.where(gt > 0, gt, gb[idx])
+                ok = gb > 0
             if bool(ok.any()):
                 gamma = min(gamma, float(gb[ok].min()))
             if bool((~ok).any()):
@@ -240,7 +376,8 @@ def core_certificate(cl: ClosedLoop, P: np.ndarray, c_start: float, settings: Co
                      eigenvalues: list | None = None) -> LocalCertificate:
     """The largest c found with E_c = {x^T P x <= c} inside the box and proven invariant and
     attractive by :func:`prove_level`: from ``c_start`` (halved until proven), doubled until a level
-    fails, then bisected; as a LocalCertificate (status VERIFIED, or UNDECIDED with the reason), so
+    fails, then bisected, first with one box per level, then with splitting above the level found
+    while the time budget lasts; as a LocalCertificate (status VERIFIED, or UNDECIDED with the reason), so
     the rest of the pipeline uses it like the LMI's ellipsoid."""
     t0 = perf_counter()
     P = _exact_symmetric(np.asarray(P, dtype=np.float64))
@@ -264,39 +401,51 @@ def core_certificate(cl: ClosedLoop, P: np.ndarray, c_start: float, settings: Co
     delta = _offset(cl)
     deadline = t0 + settings.time_budget
 
-    def check(c: float) -> CoreCheck:
+    def check(c: float, cap: int) -> CoreCheck:
         if perf_counter() > deadline:
             return CoreCheck(False, math.nan, 0, f"time budget of {settings.time_budget:g} s spent")
-        r = prove_level(cl, P, c, settings, deadline)
+        r = prove_level(cl, P, c, replace(settings, max_boxes=cap), deadline)
         if r.proven and delta > 0 and ultimate_level(cl.time, r.gamma, p_max, delta, cl.dt) > 0.25 * c:
             return CoreCheck(False, r.gamma, r.n_boxes, "the offset's ultimate set is not far inside E_c")
         return r
 
-    c = min(c_start, c_top)
-    good, last = None, None
-    for _ in range(settings.max_halvings):
-        last = check(c)
-        if last.proven:
-            good = (c, last)
-            break
-        c *= 0.5
+    def search(c: float, cap: int, good: tuple | None, bad: float | None) -> tuple:
+        """Halve from c until proven (without a good level yet), double until a level fails, then
+        bisect on log c: (good (c, check) or None, the lowest failed level or None, last check)."""
+        last = None
+        for _ in range(settings.max_halvings if good is None else 0):
+            last = check(c, cap)
+            if last.proven:
+                good = (c, last)
+                break
+            bad, c = c, 0.5 * c
+        if good is None:
+            return None, bad, last
+        while (bad is None or bad > 2.0 * good[0]) and good[0] < c_top:
+            c = min(2.0 * good[0], c_top)
+            last = check(c, cap)
+            if last.proven:
+                good = (c, last)
+            else:
+                bad = c
+                break
+        for _ in range(settings.refine_steps if bad is not None else 0):
+            mid = math.sqrt(good[0] * bad)
+            last = check(mid, cap)
+            if last.proven:
+                good = (mid, last)
+            else:
+                bad = mid
+        return good, bad, last
+
+    # one box first (cheap: a failed level costs one batch), then splitting above the level found
+    good, bad, last = search(min(c_start, c_top), 1, None, None)
+    if good is None:
+        good, bad, last = search(min(c_start, c_top), settings.max_boxes, None, None)
+    elif bad is not None and perf_counter() < deadline:
+        good, bad, _ = search(good[0], settings.max_boxes, good, min(4.0 * good[0], c_top))
     if good is None:
         return undecided(last.reason if last is not None and last.reason else "the matrix condition fails on every level tried")
-    bad = None
-    while bad is None and good[0] < c_top:
-        c = min(2.0 * good[0], c_top)
-        r = check(c)
-        if r.proven:
-            good = (c, r)
-        else:
-            bad = c
-    for _ in range(settings.refine_steps if bad is not None else 0):
-        mid = math.sqrt(good[0] * bad)  # bisect on log c
-        r = check(mid)
-        if r.proven:
-            good = (mid, r)
-        else:
-            bad = mid
     c, r = good
     return LocalCertificate(Evidence.VERIFIED, f"core: Jacobian enclosures over {r.n_boxes} boxes", cl.time, P=P, c=c,
                             decay=r.gamma, eigenvalues=eig, remainder_M=None,

@@ -653,10 +653,11 @@ def empirical_roa(cl: ClosedLoop, domain: Interval, settings: RoASettings, gen: 
 
 # ---- the pipeline -------------------------------------------------------------------------------------
 def _core_level(cl: ClosedLoop, local: LocalCertificate, Q: QuadraticForm | None, rho0: float | None, dom: Interval,
-                settings: RoASettings, gen: torch.Generator, progress: Progress):
-    """The proven core (certify.core) in the LMI's P, and in V's own S for a quadratic V (grown
-    from the levels already proven); the best rho0 it gives: (core, rho0 or None, inner proof, witnesses)."""
-    candidates = [("the LMI's P", np.asarray(local.P), local.c)]
+                settings: RoASettings, gen: torch.Generator, progress: Progress, lmi_P: bool = True):
+    """The proven core (certify.core) in the LMI's P (unless ``lmi_P`` is False: already tried),
+    and in V's own S for a quadratic V (grown from the levels already proven); the best rho0 it
+    gives: (core, rho0 or None, inner proof, witnesses)."""
+    candidates = [("the LMI's P", np.asarray(local.P), local.c)] if lmi_P else []
     if Q is not None and not np.allclose(np.asarray(local.P), Q.S, rtol=1e-6, atol=0.0):  # (not V's own ellipsoid already)
         candidates.append(("V's own S", Q.S, rho0 or local.c))
     best: tuple = (None, None, None, [])
@@ -694,7 +695,14 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
         res.wall_time = perf_counter() - t0
         return res
 
-    if local.status != "verified":
+    rescued = None
+    if local.status != "verified" and local.P is not None and settings.core is not None:
+        # the LMI found P but not its Taylor bound (e.g. an offset equilibrium): the core may prove it
+        progress("roa: the LMI's ellipsoid is undecided; trying the proven core in its P")
+        rescued = core_certificate(cl, local.P, math.inf, settings.core, local.eigenvalues)
+        res.core = rescued
+        progress(f"roa: core in the LMI's P: {rescued.status.value}" + (f", c = {rescued.c:.4g}" if rescued.status == "verified" else ""))
+    if local.status != "verified" and (rescued is None or rescued.status != "verified"):
         res.reason = f"no local certificate: {local.reason}"
         if "not stable" in local.reason:  # prove it: an equilibrium next to 0 that is unstable
             progress("roa: the linearisation is unstable; proving instability (Krawczyk, Lyapunov inequality)")
@@ -709,8 +717,14 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
                 res.reason = f"the closed loop is unstable next to x = 0: {res.instability.reason}"
         res.empirical = empirical_roa(cl, dom, settings, gen)
         return finish()
-    progress(f"roa: ellipsoid c = {local.c:.4g}; proving rho0")
+    if rescued is not None and rescued.status == "verified":
+        local = rescued
+        progress(f"roa: core ellipsoid c = {local.c:.4g}; proving rho0")
+    else:
+        progress(f"roa: ellipsoid c = {local.c:.4g}; proving rho0")
     rho0, inner, wits = inner_level(cl, local, dom, settings, gen)
+    if rescued is not None and inner is not None:
+        inner.method = CORE
     Q = quadratic_form(cl)
     if Q is not None:
         # a quadratic V's own sublevel sets are ellipsoids: the same LMI argument with P = S
@@ -725,8 +739,10 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
             res.local = own
             inner = closed_form_result(OWN_ELLIPSOID, own.c, own.wall_time)
     if settings.core is not None:
-        core, core_rho0, core_inner, core_wits = _core_level(cl, local, Q, rho0, dom, settings, gen, progress)
-        res.core = core
+        core, core_rho0, core_inner, core_wits = _core_level(cl, local, Q, rho0, dom, settings, gen, progress,
+                                                             lmi_P=rescued is None)
+        if res.core is None or (core_rho0 is not None and core_rho0 > (rho0 or 0.0)):
+            res.core = core  # (the core record is the one rho0's proof used, when a core gave rho0)
         if core_rho0 is not None and core_rho0 > (rho0 or 0.0):
             progress(f"roa: the proven core: rho0 = {core_rho0:.4g} beats {rho0 or 0:.4g}")
             rho0, inner, wits = core_rho0, core_inner, wits + core_wits

@@ -111,6 +111,12 @@ def test_the_pipeline_uses_the_core_when_it_beats_the_lmi(loop):
     assert np.isfinite(r.rho)
 
 
+def _saturation_level(pi: LinearPolicy, P: np.ndarray) -> float:
+    """The largest c at which the LQR's u_trim - K x reaches no lower input bound on E_c."""
+    K = pi.K.double().numpy()
+    return float(min((np.asarray(pi.u_trim - pi.u_low) / np.sqrt(np.einsum("ij,jk,ik->i", K, np.linalg.inv(P), K))) ** 2))
+
+
 @pytest.mark.parametrize("system", ["pendulum", "uav"])
 def test_ellipsoid_refinement_encloses_the_jacobian_at_every_state_of_the_ellipsoid(system):
     """pi's affine nodes clipped to their range over E_c: the Jacobian enclosure of a box stays
@@ -125,8 +131,7 @@ def test_ellipsoid_refinement_encloses_the_jacobian_at_every_state_of_the_ellips
     assert affine_nodes(cl.pi.gm, s.n_x)  # the LQR's pre-saturation value is recognised as affine
     P = V.P.detach().to(D64).numpy()
     P = np.triu(P) + np.triu(P, 1).T
-    c_sat = float(min((np.asarray(pi.u_trim - pi.u_low) / np.sqrt(np.einsum("ij,jk,ik->i", pi.K.double().numpy(),
-                                                                                np.linalg.inv(P), pi.K.double().numpy()))) ** 2))
+    c_sat = _saturation_level(pi, P)
     g = torch.Generator().manual_seed(3)
     for c in (0.5 * c_sat, 2.0 * c_sat):  # without, then with saturating states in E_c
         ref = ellipsoid_refinement(cl, P, c)
@@ -146,3 +151,37 @@ def test_ellipsoid_refinement_encloses_the_jacobian_at_every_state_of_the_ellips
     plain = cl.f(Jet.seed(X, 1)).grad[0]
     tight = cl.f(Jet.seed(X, 1), refine=ellipsoid_refinement(cl, P, c)).grad[0]
     assert float((tight.hi - tight.lo).max()) <= float((plain.hi - plain.lo).max())
+
+
+@pytest.mark.parametrize("system", ["pendulum", "uav"])
+def test_the_taylor_rate_is_below_the_pointwise_margin_at_the_states_of_box_and_ellipsoid(system):
+    """The first-order Jacobian model (certify.core._gamma_continuous_taylor) is a lower bound of
+    -lambda_max(A^T P + P A) at every sampled state of each box inside E_c, with pi's saturation
+    reachable in the boxes (the refinement then keeps only E_c's states), and it is not vacuous."""
+    from certify.core import _gamma_continuous_taylor, ellipsoid_factor, ellipsoid_refinement
+
+    s = systems.get(system)
+    xi = s.params.nominal
+    pi, V = lqr.controller(s, xi)
+    cl = ClosedLoop(s, V, pi, xi)
+    P = V.P.detach().to(D64).numpy()
+    P = np.triu(P) + np.triu(P, 1).T
+    Pt = torch.as_tensor(P)
+    c = min(0.5 * _saturation_level(pi, P), 4e-3)
+    g = torch.Generator().manual_seed(4)
+    n = s.n_x
+    Pinv_half = torch.as_tensor(np.sqrt(c * np.diag(np.linalg.inv(P))))
+    centre = (torch.rand(48, n, generator=g, dtype=D64) - 0.5) * Pinv_half
+    half = torch.rand(48, n, generator=g, dtype=D64) * 0.5 * Pinv_half
+    X = Interval(centre - half, centre + half)
+    gb = _gamma_continuous_taylor(cl, X, Pt, c, ellipsoid_refinement(cl, P, c), ellipsoid_factor(P))
+    checked = 0
+    for b in range(48):
+        pts = X.lo[b] + (X.hi[b] - X.lo[b]) * torch.rand(400, n, generator=g, dtype=D64)
+        pts = pts[((pts @ Pt) * pts).sum(-1) <= c][:40]
+        if len(pts) == 0:
+            continue
+        checked += 1
+        true = _margin(_jacobians(cl, pts), Pt, "continuous", cl.dt)
+        assert float(gb[b]) <= float(true.min()) + 1e-12, (b, float(gb[b]), float(true.min()))
+    assert checked >= 24 and bool((gb > 0).any())
