@@ -218,11 +218,13 @@ def roa_figures(r: RoAResult) -> dict[str, Figure]:
     ultimate = Name.CORE_ULTIMATE if in_core else Name.LMI_ULTIMATE
     if r.status == "verified":
         bab = r.decrease
+        # below rho0 nothing proves V itself decreasing: the invariant set is then E, which holds S
+        stays = "stays in S" if r.rho > r.rho0 else "stays in E (S itself is not proven invariant at rho = rho0)"
         figs[Name.RHO] = Figure(
             r.rho, Evidence.VERIFIED,
             f"bisection; each level: {REGION_TEXT[(r.region, r.time)]}, by branch-and-bound with sound float64 bounds and "
-            "zero undecided volume; {V <= rho0} inside the LMI ellipsoid (so every state of S = {x in box : V(x) <= rho} "
-            f"stays in S and ends in the ultimate set {{x^T P x <= {ultimate}}} of the ellipsoid rho0 lies in)",
+            f"zero undecided volume; {{V <= rho0}} inside the proven ellipsoid E ({'the core' if in_core else 'the LMI'}'s), so every "
+            f"state of S = {{x in box : V(x) <= rho}} {stays} and ends in the ultimate set {{x^T P x <= {ultimate}}} of E",
             extra={"margin": None if bab is None else bab.margin, "bab_method": None if bab is None else bab.method,
                    "region": "S = {x in box : V(x) <= rho}", "conditions": REGION_TEXT[(r.region, r.time)],
                    "ultimate": ultimate})
