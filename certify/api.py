@@ -24,6 +24,7 @@ from certify.certificate import Certificate, Evidence, Figure, Name
 from certify.closedloop import TIMES, ClosedLoop
 from certify.intervals import DTYPE
 from certify.margins import MarginSettings, Margins, proposition2
+from certify.proof import proof_of
 from certify.roa import CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult, RoASettings, bab_summary, region_of_attraction
 
 
@@ -141,6 +142,9 @@ def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySe
                      "mean_dynamics": margins.mean_dynamics, "ball_radius": margins.radius, "domain": margins.domain,
                      "time": "continuous (Proposition 2 is stated for Vdot)", "wall_time": margins.wall_time}},
     )
+    proof = proof_of(roa)
+    if proof is not None:
+        cert.details["proof"], cert.proof_arrays = proof
     cert.identity["wall_time"] = perf_counter() - t0
     return cert
 

@@ -71,6 +71,13 @@ class BaBResult:
     #: with ``record=True``: the proven boxes and the sound upper bound sup g over each (for maps)
     proven: Interval | None = field(default=None, repr=False)
     proven_g: torch.Tensor | None = field(default=None, repr=False)
+    #: with ``record=True``: every closed leaf (lo, hi, rule), rule one of :data:`LEAF_RULES`'s codes:
+    #: the partition of the domain a "verified" result stands on (the proof file, certify.check)
+    leaves: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = field(default=None, repr=False)
+
+
+#: why branch-and-bound closed a leaf: level(X) > rho, level(X) < rho0, or sup g(X) < -margin
+LEAF_RULES = {"above": 0, "below": 1, "proven": 2}
 
 
 def _volume(lo: torch.Tensor, hi: torch.Tensor, scale: torch.Tensor) -> float:
@@ -119,7 +126,8 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
                      record: bool = False) -> BaBResult:
     """Prove or refute g < 0 on {x in prop.domain : rho0 <= level(x) <= rho} (module docstring).
 
-    ``record`` keeps every proven box with its bound sup g(X) (memory grows with the box count)."""
+    ``record`` keeps every proven box with its bound sup g(X), and every closed leaf with the rule
+    that closed it (``leaves``; memory grows with the box count)."""
     t0 = perf_counter()
     gen = torch.Generator().manual_seed(settings.seed)
     dom = prop.domain
@@ -144,12 +152,16 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
             undecided=undecided,
             proven=Interval(torch.cat(kept_lo), torch.cat(kept_hi)) if record and kept_lo else None,
             proven_g=torch.cat(kept_g) if record and kept_g else None,
+            leaves=(torch.cat(leaf_lo), torch.cat(leaf_hi), torch.cat(leaf_rule)) if record and leaf_lo else None,
         )
 
     proven_vol = 0.0
     kept_lo: list[torch.Tensor] = []
     kept_hi: list[torch.Tensor] = []
     kept_g: list[torch.Tensor] = []
+    leaf_lo: list[torch.Tensor] = []
+    leaf_hi: list[torch.Tensor] = []
+    leaf_rule: list[torch.Tensor] = []
     # falsify first: a false claim should fail fast
     x0 = dlo + scale * torch.rand(settings.n_samples, dlo.numel(), generator=gen, dtype=DTYPE)
     hit = search.check(x0)
@@ -179,6 +191,12 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
             kept_lo.append(lo[proven])
             kept_hi.append(hi[proven])
             kept_g.append(g.hi[proven])
+            closed = outside | proven
+            rule = torch.where(level.lo > rho, LEAF_RULES["above"],
+                               torch.where(level.hi < rho0, LEAF_RULES["below"], LEAF_RULES["proven"]))
+            leaf_lo.append(lo[closed])
+            leaf_hi.append(hi[closed])
+            leaf_rule.append(rule[closed].to(torch.int8))
         lo, hi, g_hi = lo[open_], hi[open_], g.hi[open_]
         if lo.shape[0] == 0:
             continue

@@ -17,6 +17,8 @@ falsified one adds the ``state`` that refutes it. Figure names are defined once,
 Schema history: 1 had the same figures; its ``details.lmi.status`` said ``"failed"`` where every
 other step says ``"undecided"``, and it recorded no branch-and-bound boxes. :func:`migrate` reads
 schema 1 as schema 2 (tested), so older certificates (the CI baseline, ``docs/``) stay readable.
+An optional ``details.proof`` (:mod:`certify.proof`) names the proof file written beside the JSON
+(``<name>.proof.npz``) and its sha256; certificates without it load as before.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import pathlib
 from dataclasses import dataclass, field
 from typing import Any, Iterator
 
-from adaptcert.plumbing import UsageError, write_text
+from adaptcert.plumbing import UsageError, atomic_write, sha256, write_text
 
 SCHEMA_VERSION = 2
 KIND = "adaptcert-certificate"
@@ -175,6 +177,8 @@ class Certificate:
     counterexamples: list[dict] = field(default_factory=list)
     details: dict = field(default_factory=dict)
     schema_version: int = SCHEMA_VERSION
+    #: the proof file's arrays (certify.proof), written beside the JSON by :meth:`save`; not in the document
+    proof_arrays: dict | None = field(default=None, repr=False, compare=False)
 
     def figure(self, name: str) -> Figure | None:
         return self.figures.get(name)
@@ -198,7 +202,20 @@ class Certificate:
         return json.dumps(self.document, indent=2, allow_nan=False)
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write atomically (a temporary file beside the target, fsync, rename)."""
+        """Write atomically (a temporary file beside the target, fsync, rename); with proof arrays,
+        the proof file first (:func:`proof_path`), its name and sha256 then go into ``details.proof``."""
+        path = pathlib.Path(path)
+        if self.proof_arrays is not None and isinstance(self.details.get("proof"), dict):
+            import numpy as np
+
+            npz = proof_path(path)
+
+            def write(tmp: str) -> None:
+                with open(tmp, "wb") as fh:
+                    np.savez_compressed(fh, **self.proof_arrays)
+
+            atomic_write(npz, write)
+            self.details["proof"].update(file=npz.name, sha256=sha256(npz))
         write_text(path, self.to_json())
 
     def summary(self) -> str:
@@ -216,6 +233,12 @@ class Certificate:
         return cls(identity=doc["identity"], figures={k: Figure.from_dict(f) for k, f in doc["figures"].items()},
                    derived=doc.get("derived") or {}, counterexamples=doc.get("counterexamples") or [],
                    details=doc.get("details") or {}, schema_version=SCHEMA_VERSION)
+
+
+def proof_path(cert_path: str | os.PathLike) -> pathlib.Path:
+    """The proof file beside a certificate: ``cert.json`` -> ``cert.proof.npz``."""
+    p = pathlib.Path(cert_path)
+    return p.with_name(p.stem + ".proof.npz")
 
 
 def validate(doc: Any, where: str = "certificate") -> dict:

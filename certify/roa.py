@@ -276,6 +276,8 @@ class BoundaryCheck:
     n_boxes: int = 0
     wall_time: float = 0.0
     witness: Witness | None = None
+    #: with ``record``: (dim, value, BaBResult with its leaves) per face proven by boxes (certify.check)
+    proofs: list = field(default_factory=list)
 
 
 @dataclass
@@ -358,7 +360,8 @@ def inner_level(cl: ClosedLoop, local: LocalCertificate, domain: Interval, setti
     for _ in range(settings.rho0_tries):
         if not rho0 > 0:
             break
-        last = branch_and_bound(AboveOutside(cl, local.P, rho0, domain), math.inf, local.c, settings.bab)
+        last = branch_and_bound(AboveOutside(cl, local.P, rho0, domain), math.inf, local.c, settings.bab,
+                                record=cl.n_x <= settings.record_max_dim)
         if last.status == "verified":
             return rho0, last, witnesses
         if last.counterexample is not None:
@@ -510,7 +513,7 @@ def boundary_inside(V: nn.Module | TracedV | ClosedLoop, domain: Interval, rho: 
     return BoundaryCheck("undecided" if undecided else "verified", rho, n_boxes, perf_counter() - t0)
 
 
-def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettings) -> BoundaryCheck:
+def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettings, record: bool = False) -> BoundaryCheck:
     """The face condition of S = {x in box : V <= rho} (module docstring): none in discrete time;
     in continuous time, on every face V > rho or the flow points strictly into the box. A face on
     which V > rho is proven in closed form (quadratic V) needs no boxes."""
@@ -519,19 +522,20 @@ def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettin
         return BoundaryCheck("verified", rho, 0, perf_counter() - t0)
     lo, hi = domain.lo.reshape(-1), domain.hi.reshape(-1)
     Q = quadratic_form(cl)
-    undecided = False
+    undecided, proofs = False, []
     for d, value in _faces(lo, hi):
         if Q is not None and quadratic_above_on_hyperplane(Q.S, d, value, rho, Q.err):
             continue
         prop = InflowOrAbove(cl, lo, hi, d, value, rho, upper=value == float(hi[d]))
-        r = branch_and_bound(prop, 1.0, -1.0, settings)
+        r = branch_and_bound(prop, 1.0, -1.0, settings, record=record)
+        proofs.append((d, value, r))
         n_boxes += r.n_boxes
         if r.status == "falsified":
             x = prop.embed(r.counterexample.unsqueeze(0))[0]
             w = Witness(FACE_CLAIM, x.tolist(), float(cl.V64(x.unsqueeze(0))[0]), float(r.counterexample_g))
             return BoundaryCheck("falsified", rho, n_boxes, perf_counter() - t0, w)
         undecided = undecided or r.status != "verified"
-    return BoundaryCheck("undecided" if undecided else "verified", rho, n_boxes, perf_counter() - t0)
+    return BoundaryCheck("undecided" if undecided else "verified", rho, n_boxes, perf_counter() - t0, proofs=proofs)
 
 
 #: the claims a witness can refute
@@ -541,11 +545,12 @@ INSIDE_CLAIM = "{V <= rho} lies strictly inside the box"
 STABLE_CLAIM = "the equilibrium next to x = 0 is stable (its unstable linearisation is proven: details.instability)"
 
 
-def region_boundary(prop: Decrease, rho: float, settings: BaBSettings, region: str) -> BoundaryCheck:
-    """The boundary condition of the region definition ``region`` at level rho."""
+def region_boundary(prop: Decrease, rho: float, settings: BaBSettings, region: str, record: bool = False) -> BoundaryCheck:
+    """The boundary condition of the region definition ``region`` at level rho (``record``: keep the
+    face proofs' leaves, continuous time, region "invariant")."""
     if region == "inside":
         return boundary_inside(prop.cl, prop.domain, rho, settings)
-    return faces_hold(prop.cl, prop.domain, rho, settings)
+    return faces_hold(prop.cl, prop.domain, rho, settings, record)
 
 
 def _restricted(prop: Decrease, rho: float) -> Decrease:
@@ -574,8 +579,9 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
             break
         budget = max(1.0, min(settings.bab.time_limit, settings.time_budget - (perf_counter() - t0)))
         bs = replace(settings.bab, time_limit=budget, seed=settings.bab.seed + step)
-        bnd = region_boundary(prop, rho, bs, settings.region)
-        dec = branch_and_bound(_restricted(prop, rho), rho, rho0, bs, record=prop.n_x <= settings.record_max_dim) if bnd.status == "verified" else None
+        record = prop.n_x <= settings.record_max_dim
+        bnd = region_boundary(prop, rho, bs, settings.region, record)
+        dec = branch_and_bound(_restricted(prop, rho), rho, rho0, bs, record=record) if bnd.status == "verified" else None
         ok = bnd.status == "verified" and dec is not None and dec.status == "verified"
         entry = {"rho": rho, "boundary": bnd.status, "decrease": None if dec is None else dec.status,
                  "n_boxes": bnd.n_boxes + (0 if dec is None else dec.n_boxes),

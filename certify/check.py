@@ -1,0 +1,564 @@
+"""python -m certify.check: replay a certificate's stored proof without the search code.
+
+Example:
+  python -m certify.check cert.json [--ckpt adapted.pt]
+Reads the certificate, its proof file (``details.proof``: the ``.proof.npz`` beside it, sha256
+checked) and the checkpoint (``--ckpt`` or the recorded path; refused when its sha256 is not the
+certificate's), then re-checks, with its own float64 interval arithmetic (:mod:`certify.check_arith`,
+outward rounding, plus the mean-value rule), every claim the certified level rho stands on:
+
+1. the LMI step: A = Df_cl(0) enclosed again, gamma = -lambda_max(A_z^T P + P A_z) and the Taylor
+   remainder's Hessian bound recomputed, decay > 0 on E = {x^T P x <= c} inside the box, the
+   ultimate set no larger than claimed, the stored margins no larger than recomputed;
+2. roa.rho0: the stored leaves tile the box exactly (a sweep over the partition) and on each
+   x^T P x < c (inside E) or V > rho0;
+3. the faces at rho (continuous time, S = {x in box : V <= rho}): on each face's leaves V > rho or
+   the flow points strictly into the box;
+4. the decrease on {rho0 <= V <= rho}: the leaves tile the box; on each V > rho, V < rho0, or
+   Vdot + kappa V < -margin.
+It prints one line per claim and then ``valid``, or ``invalid`` with the first failing leaf and a
+state in it. It never says ``valid`` for a claim it did not re-check: the lines say which were
+checked; Proposition 2's verified bounds, the proven core and a quadratic V's closed forms are
+named as not re-checked, and a certificate whose rho needs one of them is ``incomplete``.
+Exit status 0 valid, 1 invalid or incomplete, 2 bad input (one line on stderr).
+
+The checker imports none of the search modules (roa, bab, bounds, graph, ops, intervals, jets,
+core, ...; tests/test_check.py checks its imports); it uses systems/ for the plant's dynamics
+(through its own interval backend) and the checkpoint loader for the weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import pathlib
+import sys
+from dataclasses import dataclass, field
+from time import perf_counter
+from typing import Callable
+
+import numpy as np
+
+import systems
+from adaptcert.plumbing import UsageError, add_common_arguments, make_parser, run_main, sha256
+from certify.certificate import Certificate, Name, load_certificate
+from certify.check_arith import Iv, Jet, JetOps, Kink, mean_value
+
+systems.register_backend(lambda v: isinstance(v, Jet), JetOps())
+
+#: leaf rule codes of the proof file (details.proof.rules gives them too)
+ABOVE, BELOW, PROVEN = 0, 1, 2
+#: relative slack on float64 eigenvalues and norms (rounding is of order n 2**-52)
+SLACK = 1e-9
+
+
+@dataclass
+class Report:
+    """The outcome: ``status`` valid | invalid | incomplete, one line per claim, the first failure."""
+
+    status: str = "valid"
+    lines: list[str] = field(default_factory=list)
+    failure: str | None = None
+    unchecked: list[str] = field(default_factory=list)
+    wall_time: float = 0.0
+
+    def fail(self, claim: str, why: str) -> None:
+        if self.failure is None:
+            self.status, self.failure = "invalid", f"{claim}: {why}"
+        self.lines.append(f"FAILED   {claim}: {why}")
+
+    def ok(self, claim: str, how: str) -> None:
+        self.lines.append(f"checked  {claim}: {how}")
+
+    def text(self) -> str:
+        out = list(self.lines)
+        out += [f"not re-checked: {u}" for u in self.unchecked]
+        if self.status == "valid":
+            out.append("valid")
+        elif self.status == "invalid":
+            out.append(f"invalid: {self.failure}")
+        else:
+            out.append("incomplete: the certified level rests on claims the checker did not re-check (listed above)")
+        return "\n".join(out)
+
+
+# ---- the networks, written again over the checker's jets --------------------------------------------
+def _np(t) -> np.ndarray:
+    return t.detach().cpu().double().numpy()
+
+
+def _layers(seq) -> list:
+    """An nn.Sequential of Linear / Tanh / ReLU as [(kind, W, b)]; UsageError for anything else."""
+    out = []
+    for m in seq:
+        kind = type(m).__name__
+        if kind == "Linear":
+            out.append(("linear", _np(m.weight), None if m.bias is None else _np(m.bias)))
+        elif kind in ("Tanh", "ReLU"):
+            out.append((kind.lower(), None, None))
+        else:
+            raise UsageError(f"the checker has no rule for a {kind} layer")
+    return out
+
+
+def _run(layers: list, x: Jet) -> Jet:
+    for kind, W, b in layers:
+        if kind == "linear":
+            x = x.linear(W, b)
+        elif kind == "tanh":
+            x = x.tanh()
+        else:
+            x = x.clamp(np.array(0.0), np.array(np.inf))
+    return x
+
+
+def _const(v: np.ndarray) -> Jet:
+    return Jet(Iv(v[None, :]))
+
+
+def network(module, what: str) -> Callable[[Jet], Jet]:
+    """The function of a checkpoint's V or pi on the checker's jets (the network types of train.nets:
+    LyapunovNet, PolicyNet, QuadraticV, LinearPolicy); UsageError for another type."""
+    kind = type(module).__name__
+    if kind == "LyapunovNet":
+        phi, inv, zero, eps = _layers(module.phi), _np(module.inv_scale), _np(module.zero), float(module.eps)
+        phi0 = None if module.form == "plain" else _run(phi, _const(zero * inv))
+
+        def V(x: Jet) -> Jet:
+            z = x * inv
+            if phi0 is None:
+                return _run(phi, z)[0]
+            d = _run(phi, z) - phi0
+            return (d * d).sum() + eps * (z * z).sum()
+
+        return V
+    if kind == "PolicyNet":
+        g, inv, zero = _layers(module.g), _np(module.inv_scale), _np(module.zero)
+        trim, scale, lo, hi = (_np(getattr(module, k)) for k in ("u_trim", "u_scale", "u_low", "u_high"))
+        g0 = _run(g, _const(zero * inv))
+        return lambda x: (trim + scale * (_run(g, x * inv) - g0)).clamp(lo, hi)
+    if kind == "QuadraticV":
+        P = _np(module.P)
+        return lambda x: (x.linear(P.T) * x).sum()
+    if kind == "LinearPolicy":
+        K, trim, lo, hi = (_np(getattr(module, k)) for k in ("K", "u_trim", "u_low", "u_high"))
+        return lambda x: (trim - x.linear(K)).clamp(lo, hi)
+    raise UsageError(f"the checker has no rule for a {what} of type {kind}")
+
+
+class Loop:
+    """The certified closed loop x' = f(x, sat(pi(x)); xi) and V on the checker's jets."""
+
+    def __init__(self, system: systems.System, V, pi, xi: np.ndarray, u_bounds):
+        self.system, self.V, self.pi = system, V, pi
+        self.xi = Jet(Iv(np.asarray(xi, dtype=np.float64)))
+        self.u_lo, self.u_hi = (np.asarray(b, dtype=np.float64) for b in u_bounds)
+        #: a sound bound on |u_deployed(x) - sat(pi(x))| per input (0: pi in real arithmetic)
+        self.u_err: np.ndarray | None = None
+
+    def f(self, x: Jet) -> Jet:
+        u = self.pi(x).clamp(self.u_lo, self.u_hi)
+        return self.system.f(x, u, self.xi)
+
+
+def _centre(X: Iv) -> np.ndarray:
+    return np.clip(0.5 * X.lo + 0.5 * X.hi, X.lo, X.hi)
+
+
+def level_bounds(V, X: Iv) -> Iv:
+    """V over the boxes X (B, n): the natural enclosure intersected with the mean-value form."""
+    c = _centre(X)
+    V1 = V(Jet.seed(X, 1))
+    return mean_value(V1, V(Jet(Iv(c))).v, X, c)
+
+
+def decrease_bounds(loop: Loop, X: Iv, kappa: float) -> tuple[Iv, Iv]:
+    """(V, Vdot + kappa V) over the boxes X, continuous time (natural and mean-value forms)."""
+    c = _centre(X)
+    try:
+        V2 = loop.V(Jet.seed(X, 2))
+        grad = Jet(V2.g, V2.h, None, 1)  # grad V as a first-order jet (its gradient: the Hessian)
+        g = (grad * loop.f(Jet.seed(X, 1))).sum() + kappa * Jet(V2.v, V2.g, None, 1)
+        Vc = loop.V(Jet.seed(Iv(c), 1))
+        gc = (Vc.g * loop.f(Jet(Iv(c))).v).sum(-1) + kappa * Vc.v
+        return mean_value(Jet(V2.v, V2.g, None, 1), Vc.v, X, c), mean_value(g, gc, X, c)
+    except Kink:  # V not twice differentiable in some box: the natural enclosure of grad V . f
+        V1 = loop.V(Jet.seed(X, 1))
+        return V1.v, (V1.g * loop.f(Jet(X)).v).sum(-1) + kappa * V1.v
+
+
+# ---- partitions --------------------------------------------------------------------------------------
+def tiling_error(lo: np.ndarray, hi: np.ndarray, blo: np.ndarray, bhi: np.ndarray) -> str | None:
+    """None when the boxes [lo_i, hi_i] tile the box [blo, bhi] exactly (disjoint interiors, union
+    the box), else where they do not. A sweep: every leaf edge along x_0 cuts the box into slabs; a
+    leaf either spans a slab or misses its interior, and the leaves spanning each slab must tile it
+    in the remaining coordinates (recursively; along the last, their intervals must chain exactly)."""
+    if lo.shape[0] == 0:
+        return "no leaves"
+    bad = np.nonzero(~(lo < hi).all(-1))[0]
+    if bad.size:
+        return f"leaf {bad[0]} is empty or not a box"
+    out = np.nonzero(((lo < blo) | (hi > bhi)).any(-1))[0]
+    if out.size:
+        return f"leaf {out[0]} sticks out of the region's box"
+    return _sweep(lo, hi, blo, bhi, 0)
+
+
+def _sweep(lo, hi, blo, bhi, d) -> str | None:
+    if d == lo.shape[1] - 1:
+        order = np.argsort(lo[:, d], kind="stable")
+        a, b = lo[order, d], hi[order, d]
+        if a[0] != blo[d]:
+            return f"x_{d} in [{blo[d]!r}, {a[0]!r}] is covered by no leaf"
+        if b[-1] != bhi[d]:
+            return f"x_{d} in [{b[-1]!r}, {bhi[d]!r}] is covered by no leaf"
+        gap = np.nonzero(b[:-1] != a[1:])[0]
+        if gap.size:
+            k = gap[0]
+            what = "overlap" if b[k] > a[k + 1] else "a gap"
+            return f"{what} at x_{d} between {b[k]!r} and {a[k + 1]!r}"
+        return None
+    cuts = np.unique(np.concatenate([lo[:, d], hi[:, d]]))
+    if cuts[0] != blo[d] or cuts[-1] != bhi[d]:
+        return f"the leaves do not reach the box's faces along x_{d}"
+    order = np.argsort(lo[:, d], kind="stable")
+    lo, hi = lo[order], hi[order]
+    start = np.searchsorted(lo[:, d], cuts[:-1], side="right")  # leaves with lo_d <= cut
+    for k in range(cuts.size - 1):
+        head = slice(0, start[k])
+        sel = hi[head, d] >= cuts[k + 1]
+        if not sel.any():
+            return f"x_{d} in [{cuts[k]!r}, {cuts[k + 1]!r}] is covered by no leaf"
+        msg = _sweep(lo[head][sel], hi[head][sel], blo, bhi, d + 1)
+        if msg is not None:
+            return f"x_{d} in [{cuts[k]!r}, {cuts[k + 1]!r}]: {msg}"
+    return None
+
+
+def _leaf_text(lo: np.ndarray, hi: np.ndarray, i: int, embed=None) -> str:
+    c = _centre(Iv(lo[i], hi[i]))
+    if embed is not None:
+        c = embed(c[None, :])[0]
+    box = ", ".join(f"[{a:.9g}, {b:.9g}]" for a, b in zip(lo[i], hi[i]))
+    return f"leaf {i} {box}, state x = ({', '.join(f'{v:.9g}' for v in c)})"
+
+
+def _first(bad: np.ndarray) -> int | None:
+    idx = np.nonzero(bad)[0]
+    return int(idx[0]) if idx.size else None
+
+
+def _batches(n: int, size: int = 2048):
+    for s in range(0, n, size):
+        yield slice(s, min(n, s + size))
+
+
+# ---- the claims --------------------------------------------------------------------------------------
+def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimate: float | None, lo: np.ndarray,
+              hi: np.ndarray, rep: Report, splits: int = 4) -> bool:
+    """The LMI step (certify.lmi's argument, recomputed): E = {x^T P x <= c} inside the box and
+    invariant, its ultimate set no larger than claimed, the stored margins no larger than recomputed."""
+    claim = f"{Name.LMI_C} = {c:.6g}"
+    n = lo.size
+    if not (np.all(lo < 0) and np.all(hi > 0)):
+        rep.fail(claim, "x = 0 is not inside the box")
+        return False
+    s = 0.5 * (hi - lo)
+    S, Sinv = np.diag(s), np.diag(1.0 / s)
+    zero = Iv(np.zeros((1, n)))
+    F0 = loop.f(Jet.seed(zero, 1))
+    A_lo, A_hi = F0.g.lo[0], F0.g.hi[0]
+    A_mid = 0.5 * A_lo + 0.5 * A_hi
+    A_rad = np.nextafter(np.maximum(A_hi - A_mid, A_mid - A_lo), np.inf)
+    f0 = F0.v[0].mag() + (0.0 if loop.u_err is None else deployed_error(loop, zero)[0])
+    delta = 0.0 if not np.any(f0) else float(np.linalg.norm(f0 / s)) * (1 + SLACK)
+    Pz = S @ P @ S
+    Pz = 0.5 * (Pz + Pz.T)
+    fro = np.linalg.norm(Pz)
+    ev = np.linalg.eigvalsh(Pz)
+    p_min, p_max = ev[0] - SLACK * fro, ev[-1] + SLACK * fro
+    if not p_min > 0 or np.linalg.cond(Pz) > 1e8:
+        rep.fail(claim, "P is not (well-conditioned) positive definite")
+        return False
+    Az = Sinv @ A_mid @ S
+    N = Az.T @ Pz + Pz @ Az
+    N = 0.5 * (N + N.T)
+    gamma_ = -(np.linalg.eigvalsh(N)[-1] + SLACK * (np.linalg.norm(N) + 2 * np.linalg.norm(Az) * fro))
+    a = float(np.linalg.norm(Sinv @ A_rad @ S)) * (1 + SLACK)
+    zbox = np.sqrt(c * np.diag(np.linalg.inv(Pz))) * (1 + SLACK)
+    if np.any(zbox >= np.minimum(-lo, hi) / s):
+        rep.fail(claim, "the ellipsoid is not inside the box")
+        return False
+    edges = [np.linspace(-zb, zb, splits + 1) for zb in zbox]
+    idx = np.stack(np.meshgrid(*[np.arange(splits)] * n, indexing="ij"), -1).reshape(-1, n)
+    xlo = np.nextafter(np.stack([edges[j][idx[:, j]] for j in range(n)], -1) * s, -np.inf)
+    xhi = np.nextafter(np.stack([edges[j][idx[:, j] + 1] for j in range(n)], -1) * s, np.inf)
+    try:
+        H = loop.f(Jet.seed(Iv(xlo, xhi), 2)).h
+    except Kink:
+        rep.fail(claim, "the closed loop is not twice differentiable on the ellipsoid's box (a saturation)")
+        return False
+    mag = H.mag().max(0)  # (n_out, n, n)
+    Hz = mag * s[None, :, None] * s[None, None, :] / s[:, None, None]
+    Hs = np.maximum(Hz, np.transpose(Hz, (0, 2, 1)))
+    lam = np.linalg.eigvalsh(Hs)[:, -1] + SLACK * np.sqrt((Hs**2).sum(axis=(1, 2)))
+    M = float(np.sqrt((lam**2).sum())) * (1 + SLACK)
+    R = math.sqrt(c / p_min) * (1 + SLACK)
+    decay = gamma_ - 2.0 * p_max * (a + 0.5 * M * R)
+    if not decay > 0:
+        rep.fail(claim, f"recomputed decay {decay:.6g} <= 0 (gamma {gamma_:.6g}, remainder M {M:.6g})")
+        return False
+    ultimate = 0.0
+    if delta > 0:
+        r = 2.0 * p_max * delta / decay
+        ultimate = p_max * r * r * (1 + SLACK)
+        if ultimate > 0.25 * c:
+            rep.fail(claim, f"the offset's ultimate set {ultimate:.3g} is not far inside E")
+            return False
+    v = stored.get("decay")
+    if v is not None and v > decay * (1 + 1e-6):
+        rep.fail(claim, f"the stored margin decay = {v:.9g} exceeds the recomputed {decay:.9g}")
+        return False
+    rep.ok(claim, f"decay {decay:.4g} > 0 (gamma {gamma_:.4g}, Taylor remainder M {M:.4g} on {splits ** n} boxes), "
+                  f"ultimate level {ultimate:.3g}")
+    if claimed_ultimate is not None:
+        if ultimate <= claimed_ultimate * (1 + 1e-6):
+            rep.ok(f"{Name.LMI_ULTIMATE} = {claimed_ultimate:.6g}", f"recomputed {ultimate:.6g}")
+        else:  # the checker's own enclosure of f_cl(0) is wider than the search's: a weaker bound only
+            rep.unchecked.append(f"{Name.LMI_ULTIMATE} = {claimed_ultimate:.6g} (the checker proves only {ultimate:.3g}, "
+                                 "its own enclosure of f_cl(0) being wider; E's invariance does not depend on it)")
+    return True
+
+
+def check_partition(rep: Report, claim: str, lo: np.ndarray, hi: np.ndarray, rule: np.ndarray, blo: np.ndarray,
+                    bhi: np.ndarray, judge: Callable[[Iv, np.ndarray], np.ndarray], embed=None) -> bool:
+    """Tiling, then ``judge(boxes, rules) -> ok per leaf`` over batches; the first failure is reported."""
+    why = tiling_error(lo, hi, blo, bhi)
+    if why is not None:
+        rep.fail(claim, f"the leaves do not tile the region's box: {why}")
+        return False
+    if rule.shape != (lo.shape[0],):
+        rep.fail(claim, "one rule per leaf is required")
+        return False
+    for sl in _batches(lo.shape[0]):
+        ok = judge(Iv(lo[sl], hi[sl]), rule[sl])
+        i = _first(~ok)
+        if i is not None:
+            k = sl.start + i
+            rep.fail(claim, f"{_leaf_text(lo, hi, k, embed)} is not closed by its rule {int(rule[k])}")
+            return False
+    rep.ok(claim, f"{lo.shape[0]} leaves tile the box, each closed by its rule")
+    return True
+
+
+def deployed_error(loop: Loop, X: Iv) -> np.ndarray:
+    """Per state component, a bound over the boxes X on |f(x, u_deployed) - f(x, sat(pi(x)))|:
+    sum_j sup |df_i / du_j| u_err_j, df/du enclosed over X and the whole input box (B, n)."""
+    B, n = X.shape
+    m = loop.u_lo.size
+    U = Iv(np.broadcast_to(loop.u_lo, (B, m)), np.broadcast_to(loop.u_hi, (B, m)))
+    Uj = Jet(U, Iv(np.broadcast_to(np.eye(m), (B, m, m))), None, 1)
+    G = loop.system.f(Jet(X), Uj, loop.xi).g  # (B, n, m)
+    return (G.mag() * loop.u_err).sum(-1)
+
+
+def _inflow_face(loop: Loop, V, d: int, value: float, upper: bool, rho: float, lo: np.ndarray, hi: np.ndarray):
+    keep = [i for i in range(lo.size) if i != d]
+
+    def embed(y: np.ndarray) -> np.ndarray:
+        x = np.full((y.shape[0], lo.size), value)
+        x[:, keep] = y
+        return x
+
+    def judge(Y: Iv, rule: np.ndarray) -> np.ndarray:
+        X = Iv(embed(Y.lo), embed(Y.hi))
+        v = level_bounds(V, X)
+        c = _centre(X)
+        sgn = 1.0 if upper else -1.0
+        F = mean_value(loop.f(Jet.seed(X, 1))[d], loop.f(Jet(Iv(c))).v[..., d], X, c) * sgn
+        if loop.u_err is not None:
+            F = F + deployed_error(loop, X)[:, d]
+        return (rule == PROVEN) & ((v.lo > rho) | (F.hi < 0))
+
+    return judge, embed, keep
+
+
+def _decrease_judge(loop: Loop, rho: float, rho0: float, kappa: float):
+    def judge(X: Iv, rule: np.ndarray) -> np.ndarray:
+        v, g = decrease_bounds(loop, X, kappa)
+        if loop.u_err is not None:  # Vdot of the deployed loop: grad V . (f(x, u_deployed) - f(x, sat(pi(x))))
+            grad = loop.V(Jet.seed(X, 1)).g
+            g = g + (grad.mag() * deployed_error(loop, X)).sum(-1)
+        return (((rule == ABOVE) & (v.lo > rho)) | ((rule == BELOW) & (v.hi < rho0))
+                | ((rule == PROVEN) & (g.hi < 0)))
+
+    return judge
+
+
+def _inner_judge(loop: Loop, P: np.ndarray, c: float, rho0: float):
+    def judge(X: Iv, rule: np.ndarray) -> np.ndarray:
+        cc = _centre(X)
+        W = lambda x: (x.linear(P.T) * x).sum()  # noqa: E731 (x^T P x on jets)
+        w = mean_value(W(Jet.seed(X, 1)), W(Jet(Iv(cc))).v, X, cc)
+        v = level_bounds(loop.V, X)
+        return ((rule == BELOW) & (w.hi < c)) | ((rule == PROVEN) & (v.lo > rho0))
+
+    return judge
+
+
+def _figure(cert: Certificate, name: str) -> float | None:
+    f = cert.figure(name)
+    if f is None or f.evidence.value != "verified" or not isinstance(f.value, (int, float)):
+        return None
+    return float(f.value)
+
+
+def load_proof(cert_path: pathlib.Path, cert: Certificate) -> tuple[dict, dict]:
+    """(details.proof, its arrays); UsageError when there is none or its file is not the recorded one."""
+    meta = cert.details.get("proof")
+    if not isinstance(meta, dict) or "file" not in meta:
+        raise UsageError(f"{cert_path} stores no proof (certificates written before proof files, or of more than "
+                         "record_max_dim states); nothing to check")
+    path = cert_path.parent / pathlib.Path(meta["file"]).name
+    if not path.is_file():
+        raise UsageError(f"proof file not found: {path}")
+    if sha256(path) != meta.get("sha256"):
+        raise UsageError(f"proof file {path} has changed since certification (sha256 differs); refused")
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    return meta, arrays
+
+
+def load_loop(cert: Certificate, cert_path: pathlib.Path, ckpt: str | None) -> Loop:
+    """The closed loop of the certificate from its checkpoint; UsageError when the checkpoint's sha256
+    is not the certificate's."""
+    from train.checkpoint import load  # a command may read checkpoints (safely: weights only)
+
+    ident = cert.identity
+    rec = ident.get("checkpoint") or {}
+    path = ckpt or rec.get("path")
+    if path is None:
+        raise UsageError("the certificate names no checkpoint; give --ckpt")
+    p = pathlib.Path(path)
+    if not p.is_file() and not p.is_absolute() and (cert_path.parent / p).is_file():
+        p = cert_path.parent / p
+    if not p.is_file():
+        raise UsageError(f"checkpoint not found: {p} (give --ckpt)")
+    digest = sha256(p)
+    if digest != rec.get("sha256"):
+        raise UsageError(f"checkpoint {p} is not the certified one (sha256 {digest[:12]}... differs from the "
+                         f"certificate's {str(rec.get('sha256'))[:12]}...); refused")
+    ck = load(p)
+    sysm = ck.system
+    if sysm.name != ident.get("system"):
+        raise UsageError(f"the checkpoint is for {sysm.name}, the certificate for {ident.get('system')}")
+    xi = np.array([float(ident["xi"][k]) for k in sysm.params.names])
+    return Loop(sysm, network(ck.V, "V"), network(ck.pi, "pi"), xi, ident["u_bounds"])
+
+
+def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
+    """Re-check a certificate's stored proof (module docstring); a :class:`Report`."""
+    t0 = perf_counter()
+    cert_path = pathlib.Path(cert_path)
+    cert = load_certificate(cert_path)
+    meta, arrays = load_proof(cert_path, cert)
+    loop = load_loop(cert, cert_path, ckpt)
+    rep = Report()
+    ident = cert.identity
+    lo, hi = (np.asarray(b, dtype=np.float64) for b in ident["box"])
+    claims = meta.get("claims") or {}
+    rep.unchecked += [f"{k} (Proposition 2's bound: no partition stored)" for k, f in cert.figures.items()
+                      if k.startswith("margins.") and f.evidence.value == "verified"]
+    rep.unchecked += list(meta.get("not_recorded") or [])
+    if cert.figure(Name.CORE_C) is not None and cert.figure(Name.CORE_C).evidence.value == "verified":
+        rep.unchecked.append(f"{Name.CORE_C} (the proven core's box proof is not recorded)")
+    arith = meta.get("arithmetic") or {}
+    if arith.get("pi") == "float32":
+        from certify.float32 import pi_error
+
+        loop.u_err = pi_error(loop_pi_module(ckpt, cert, cert_path), lo, hi)
+        rep.ok("pi in float32 as deployed", f"a-priori error bound |u_32 - u| <= {np.array2string(loop.u_err, precision=3)} "
+                                            "recomputed; every bound below includes it")
+    rho, rho0, c = _figure(cert, Name.RHO), _figure(cert, Name.RHO0), _figure(cert, Name.LMI_C)
+    if rho is None:
+        rep.status = "incomplete"
+        rep.unchecked.append(f"{Name.RHO}: not verified in the certificate; nothing to check")
+        return _done(rep, t0)
+    if ident.get("time") != "continuous" or (cert.figure(Name.RHO).get("region") is None):
+        rep.status = "incomplete"
+        rep.unchecked.append("this checker replays continuous-time certificates of the region S only")
+        return _done(rep, t0)
+    kappa = float(((ident.get("settings") or {}).get("roa") or {}).get("kappa") or 0.0)
+    P = arrays.get("lmi.P")
+    ok = P is not None and c is not None and "lmi" in claims
+    if ok:
+        ok = check_lmi(loop, P, c, claims["lmi"], _figure(cert, Name.LMI_ULTIMATE), lo, hi, rep)
+    else:
+        rep.unchecked.append(f"{Name.LMI_C}: no LMI record")
+    if "inner" in claims and rho0 is not None and c is not None and P is not None:
+        ok &= check_partition(rep, f"{Name.RHO0} = {rho0:.6g} ({{V <= rho0}} inside E)", arrays["inner.lo"], arrays["inner.hi"],
+                              arrays["inner.rule"], lo, hi, _inner_judge(loop, P, c, rho0))
+    else:
+        rep.unchecked.append(f"{Name.RHO0}: no partition stored")
+    if rho > (rho0 or 0.0):
+        faces = {(f["dim"], f["value"]): f for f in claims.get("faces", [])}
+        for d in range(lo.size):
+            for value, upper in ((float(lo[d]), False), (float(hi[d]), True)):
+                f = faces.get((d, value))
+                name = f"{Name.RHO} = {rho:.6g}: face x_{d} = {value:.6g}"
+                if f is None:
+                    rep.unchecked.append(f"{name} (no partition stored)")
+                    continue
+                judge, embed, keep = _inflow_face(loop, loop.V, d, value, upper, rho, lo, hi)
+                k = f["key"]
+                ok &= check_partition(rep, name, arrays[f"{k}.lo"], arrays[f"{k}.hi"], arrays[f"{k}.rule"], lo[keep],
+                                      hi[keep], judge, embed)
+        if "decrease" in claims:
+            ok &= check_partition(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}}", arrays["decrease.lo"],
+                                  arrays["decrease.hi"], arrays["decrease.rule"], lo, hi,
+                                  _decrease_judge(loop, rho, rho0, kappa))
+        else:
+            rep.unchecked.append(f"{Name.RHO}: the decrease partition is not stored")
+    if rep.status == "valid" and any(u.startswith((Name.RHO, Name.LMI_C)) or u.startswith("roa.rho") for u in rep.unchecked):
+        rep.status = "incomplete"
+    return _done(rep, t0)
+
+
+def loop_pi_module(ckpt: str | None, cert: Certificate, cert_path: pathlib.Path):
+    """pi as a torch module (for the float32 error bound, which reads its layers)."""
+    from train.checkpoint import load
+
+    rec = cert.identity.get("checkpoint") or {}
+    p = pathlib.Path(ckpt or rec.get("path"))
+    if not p.is_file() and (cert_path.parent / p).is_file():
+        p = cert_path.parent / p
+    return load(p).pi
+
+
+def _done(rep: Report, t0: float) -> Report:
+    rep.wall_time = perf_counter() - t0
+    return rep
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = make_parser("python -m certify.check", __doc__)
+    p.add_argument("certificate", help="the certificate (JSON) whose stored proof to replay")
+    p.add_argument("--ckpt", help="the checkpoint it certifies (default: the recorded path); its sha256 must match")
+    add_common_arguments(p, progress=False)
+    return p
+
+
+def _main(args: argparse.Namespace) -> int:
+    rep = check(args.certificate, args.ckpt)
+    print(rep.text())
+    print(f"({rep.wall_time:.2f} s)")
+    return 0 if rep.status == "valid" else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run_main(lambda: _main(args), threads=args.threads)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

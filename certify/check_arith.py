@@ -1,0 +1,371 @@
+"""The checker's own arithmetic (:mod:`certify.check`): float64 intervals with outward rounding
+and forward jets of order <= 2 over them, in numpy. It imports nothing of the search (no
+``certify.intervals``, ``jets``, ``graph``, ``ops``), so a bug there cannot hide a wrong check here.
+
+Soundness, operation by operation (``Iv(lo, hi)`` encloses a real number per element):
+
+- ``+ - * /`` are correctly rounded (IEEE 754, error <= 1/2 ulp): each bound moves one ulp outward
+  (``nextafter``), which encloses the exact result (subnormals included: the move is one
+  subnormal ulp, at least the error);
+- ``tanh sin cos`` come from libm, accurate to a few ulps: their bounds move outward by a relative
+  ``2**-40`` plus ``2**-1000`` and are clipped to the function's range; sin and cos take +-1
+  wherever an extremum may lie in the interval (tested with a margin, so never missed);
+- dot products with a point matrix (``linear``) and sums use the a-priori bound
+  ``|fl(sum a_i) - sum a_i| <= gamma_n sum |a_i|``, ``gamma_n = n u / (1 - n u)``, with n + 2 terms
+  and u doubled, in midpoint-radius form; ``2**-1000`` per term covers underflow;
+- ``clamp`` is exact; its derivative is 1 or 0 where the interval lies on one side of a kink and
+  [0, 1] across one (the mean-value rule holds for Lipschitz functions with the derivative taken
+  almost everywhere along the segment); a second derivative across a kink raises :class:`Kink`.
+
+A :class:`Jet` carries the value, the gradient and (order 2) the Hessian with respect to the n
+seeded inputs, each an ``Iv``; ``None`` stands for an exactly zero derivative (a constant).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import numpy as np
+
+U = 2.0**-53
+TINY = 2.0**-1000
+FUNC_REL = 2.0**-40
+
+
+class Kink(ArithmeticError):
+    """A second derivative was asked of a function across its kink (clamp)."""
+
+
+def _dn(a):
+    return np.nextafter(a, -np.inf)
+
+
+def _up(a):
+    return np.nextafter(a, np.inf)
+
+
+def gamma(n: int) -> float:
+    """gamma_{n+2} with u doubled: covers a dot product of n terms plus a bias (module docstring)."""
+    k = (n + 2) * 2 * U
+    return k / (1 - k)
+
+
+class Iv:
+    """Intervals [lo, hi] elementwise (float64 arrays of one shape)."""
+
+    __array_ufunc__ = None  # numpy arrays on the left defer to Iv's operators
+
+    def __init__(self, lo: Any, hi: Any = None):
+        self.lo = np.asarray(lo, dtype=np.float64)
+        self.hi = self.lo if hi is None else np.asarray(hi, dtype=np.float64)
+
+    @staticmethod
+    def of(v: Any) -> "Iv":
+        return v if isinstance(v, Iv) else Iv(v)
+
+    @property
+    def shape(self) -> tuple:
+        return np.broadcast_shapes(self.lo.shape, self.hi.shape)
+
+    def __getitem__(self, idx) -> "Iv":
+        lo, hi = np.broadcast_arrays(self.lo, self.hi)
+        return Iv(lo[idx], hi[idx])
+
+    def move(self, src: int, dst: int) -> "Iv":
+        lo, hi = np.broadcast_arrays(self.lo, self.hi)
+        return Iv(np.moveaxis(lo, src, dst), np.moveaxis(hi, src, dst))
+
+    def __add__(self, o: Any) -> "Iv":
+        o = Iv.of(o)
+        return Iv(_dn(self.lo + o.lo), _up(self.hi + o.hi))
+
+    __radd__ = __add__
+
+    def __neg__(self) -> "Iv":
+        return Iv(-self.hi, -self.lo)
+
+    def __sub__(self, o: Any) -> "Iv":
+        o = Iv.of(o)
+        return Iv(_dn(self.lo - o.hi), _up(self.hi - o.lo))
+
+    def __rsub__(self, o: Any) -> "Iv":
+        return Iv.of(o) - self
+
+    def __mul__(self, o: Any) -> "Iv":
+        o = Iv.of(o)
+        p = (self.lo * o.lo, self.lo * o.hi, self.hi * o.lo, self.hi * o.hi)
+        return Iv(_dn(np.minimum(np.minimum(p[0], p[1]), np.minimum(p[2], p[3]))),
+                  _up(np.maximum(np.maximum(p[0], p[1]), np.maximum(p[2], p[3]))))
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, o: Any) -> "Iv":
+        o = Iv.of(o)
+        if not bool(np.all((o.lo > 0) | (o.hi < 0))):
+            raise ZeroDivisionError("division by an interval containing 0")
+        p = (self.lo / o.lo, self.lo / o.hi, self.hi / o.lo, self.hi / o.hi)
+        return Iv(_dn(np.minimum(np.minimum(p[0], p[1]), np.minimum(p[2], p[3]))),
+                  _up(np.maximum(np.maximum(p[0], p[1]), np.maximum(p[2], p[3]))))
+
+    def __rtruediv__(self, o: Any) -> "Iv":
+        return Iv.of(o) / self
+
+    def sqr(self) -> "Iv":
+        a, b = self.lo * self.lo, self.hi * self.hi
+        lo = np.where((self.lo <= 0) & (self.hi >= 0), 0.0, np.maximum(_dn(np.minimum(a, b)), 0.0))
+        return Iv(lo, _up(np.maximum(a, b)))
+
+    def intersect(self, o: "Iv") -> "Iv":
+        return Iv(np.maximum(self.lo, o.lo), np.minimum(self.hi, o.hi))
+
+    def mag(self) -> np.ndarray:
+        return np.maximum(np.abs(self.lo), np.abs(self.hi))
+
+    def sum(self, axis: int = -1) -> "Iv":
+        n = self.shape[axis]
+        g = gamma(n)
+        lo, hi = np.broadcast_arrays(self.lo, self.hi)
+        return Iv(_dn(_dn(lo.sum(axis) - _up(g * np.abs(lo).sum(axis))) - n * TINY),
+                  _up(_up(hi.sum(axis) + _up(g * np.abs(hi).sum(axis))) + n * TINY))
+
+    def linear(self, W: np.ndarray, b: np.ndarray | None = None) -> "Iv":
+        """x @ W.T + b along the last axis for a point matrix W (out, in) (midpoint-radius form)."""
+        n = W.shape[1]
+        g = gamma(n)
+        m = 0.5 * self.lo + 0.5 * self.hi
+        r = _up(np.maximum(self.hi - m, m - self.lo))
+        Wa = np.abs(W)
+        c = m @ W.T
+        err = np.abs(m) @ Wa.T
+        if b is not None:
+            c = c + b
+            err = err + np.abs(b)
+        rad = _up((r @ Wa.T) * (1 + 2 * g) + err * (g * (1 + 2 * g)) + (n + 1) * TINY)
+        return Iv(_dn(c - rad), _up(c + rad))
+
+    def clamp(self, a: np.ndarray, b: np.ndarray) -> "Iv":
+        return Iv(np.clip(self.lo, a, b), np.clip(self.hi, a, b))
+
+
+def _func(lo: np.ndarray, hi: np.ndarray, rlo: float, rhi: float) -> Iv:
+    lo = lo - np.abs(lo) * FUNC_REL - TINY
+    hi = hi + np.abs(hi) * FUNC_REL + TINY
+    return Iv(np.clip(lo, rlo, rhi), np.clip(hi, rlo, rhi))
+
+
+def tanh(x: Iv) -> Iv:
+    return _func(np.tanh(x.lo), np.tanh(x.hi), -1.0, 1.0)
+
+
+def _hits(lo: np.ndarray, hi: np.ndarray, offset: float) -> np.ndarray:
+    """Whether offset + 2 pi k may lie in [lo, hi] for some integer k (never a false 'no')."""
+    period = 2 * math.pi
+    k = np.ceil((lo - offset) / period - 1e-9)
+    return (offset + k * period <= hi + 1e-9 * (1 + np.abs(hi))) | (hi - lo >= period)
+
+
+def _periodic(fn, x: Iv, top: float, bottom: float) -> Iv:
+    a, b = fn(x.lo), fn(x.hi)
+    out = _func(np.minimum(a, b), np.maximum(a, b), -1.0, 1.0)
+    return Iv(np.where(_hits(x.lo, x.hi, bottom), -1.0, out.lo), np.where(_hits(x.lo, x.hi, top), 1.0, out.hi))
+
+
+def sin(x: Iv) -> Iv:
+    return _periodic(np.sin, x, 0.5 * math.pi, -0.5 * math.pi)
+
+
+def cos(x: Iv) -> Iv:
+    return _periodic(np.cos, x, 0.0, math.pi)
+
+
+# ---- jets ------------------------------------------------------------------------------------------
+def _add(a: Iv | None, b: Iv | None) -> Iv | None:
+    if a is None:
+        return b
+    return a if b is None else a + b
+
+
+def _outer(a: Iv, b: Iv) -> Iv:
+    return a[..., :, None] * b[..., None, :]
+
+
+class Jet:
+    """Value, gradient and Hessian (order 2) with respect to n seeded inputs (module docstring)."""
+
+    __array_ufunc__ = None
+
+    def __init__(self, v: Iv, g: Iv | None = None, h: Iv | None = None, order: int = 0):
+        self.v, self.g, self.h, self.order = v, g, h, order
+
+    @staticmethod
+    def of(x: Any) -> "Jet":
+        return x if isinstance(x, Jet) else Jet(Iv.of(x))
+
+    @staticmethod
+    def seed(X: Iv, order: int) -> "Jet":
+        """The jet of the identity at the boxes X (B, n)."""
+        B, n = X.shape
+        eye = Iv(np.broadcast_to(np.eye(n), (B, n, n)))
+        return Jet(X, eye if order >= 1 else None, None, order)
+
+    def __getitem__(self, i) -> "Jet":
+        """Component i of the last value axis."""
+        return Jet(self.v[..., i], None if self.g is None else self.g[..., i, :],
+                   None if self.h is None else self.h[..., i, :, :], self.order)
+
+    def _unary(self, f: Iv, d1: Iv, d2: Iv | None) -> "Jet":
+        if self.order == 0 or self.g is None:
+            return Jet(f, order=self.order)
+        g = d1[..., None] * self.g
+        h = None
+        if self.order >= 2:
+            if d2 is None:
+                raise Kink("no second derivative across a kink")
+            h = _add(d2[..., None, None] * _outer(self.g, self.g), None if self.h is None else d1[..., None, None] * self.h)
+        return Jet(f, g, h, self.order)
+
+    def __add__(self, o: Any) -> "Jet":
+        o = Jet.of(o)
+        return Jet(self.v + o.v, _add(self.g, o.g), _add(self.h, o.h), max(self.order, o.order))
+
+    __radd__ = __add__
+
+    def __neg__(self) -> "Jet":
+        return Jet(-self.v, None if self.g is None else -self.g, None if self.h is None else -self.h, self.order)
+
+    def __sub__(self, o: Any) -> "Jet":
+        return self + (-Jet.of(o))
+
+    def __rsub__(self, o: Any) -> "Jet":
+        return Jet.of(o) + (-self)
+
+    def __mul__(self, o: Any) -> "Jet":
+        o = Jet.of(o)
+        order = max(self.order, o.order)
+        g = h = None
+        if order >= 1:
+            g = _add(None if self.g is None else self.g * o.v[..., None], None if o.g is None else self.v[..., None] * o.g)
+        if order >= 2:
+            h = _add(None if self.h is None else self.h * o.v[..., None, None],
+                     None if o.h is None else self.v[..., None, None] * o.h)
+            if self.g is not None and o.g is not None:
+                h = _add(h, _outer(self.g, o.g) + _outer(o.g, self.g))
+        return Jet(self.v.sqr() if o is self else self.v * o.v, g, h, order)  # x * x: a square, never < 0
+
+    __rmul__ = __mul__
+
+    def reciprocal(self) -> "Jet":
+        v = self.v
+        r = 1.0 / v
+        return self._unary(r, -(r.sqr()), 2.0 * r * r.sqr())
+
+    def __truediv__(self, o: Any) -> "Jet":
+        return self * Jet.of(o).reciprocal()
+
+    def __rtruediv__(self, o: Any) -> "Jet":
+        return Jet.of(o) * self.reciprocal()
+
+    def __pow__(self, k: int) -> "Jet":
+        if not isinstance(k, int) or k < 1:
+            raise TypeError("only positive integer powers")
+        out = self
+        for _ in range(k - 1):
+            out = out * self
+        return out
+
+    def tanh(self) -> "Jet":
+        t = tanh(self.v)
+        d1 = (1.0 - t.sqr()).intersect(Iv(0.0, 1.0))
+        return self._unary(t, d1, -2.0 * t * d1)
+
+    def sin(self) -> "Jet":
+        s, c = sin(self.v), cos(self.v)
+        return self._unary(s, c, -s)
+
+    def cos(self) -> "Jet":
+        s, c = sin(self.v), cos(self.v)
+        return self._unary(c, -s, -c)
+
+    def clamp(self, a: np.ndarray, b: np.ndarray) -> "Jet":
+        v = self.v
+        inside = (v.lo >= a) & (v.hi <= b)
+        out = (v.hi <= a) | (v.lo >= b)
+        d1 = Iv(np.where(inside, 1.0, 0.0), np.where(out, 0.0, 1.0))
+        kink = not bool(np.all(inside | out))
+        d2 = None if kink else Iv(np.zeros(v.shape))
+        if self.order >= 2 and not kink:  # identity or constant: the Hessian is h or 0
+            g = self.g * d1[..., None]
+            h = None if self.h is None else self.h * d1[..., None, None]
+            return Jet(v.clamp(a, b), g, h, self.order)
+        return self._unary(v.clamp(a, b), d1, d2)
+
+    def linear(self, W: np.ndarray, b: np.ndarray | None = None) -> "Jet":
+        """x @ W.T + b along the value axis (W a point matrix)."""
+        g = None if self.g is None else self.g.move(-1, -2).linear(W).move(-1, -2)
+        h = None
+        if self.h is not None:
+            h = self.h.move(-3, -1).linear(W).move(-1, -3)
+        return Jet(self.v.linear(W, b), g, h, self.order)
+
+    def sum(self) -> "Jet":
+        """Sum over the last value axis."""
+        return Jet(self.v.sum(-1), None if self.g is None else self.g.sum(-2), None if self.h is None else self.h.sum(-3),
+                   self.order)
+
+
+def stack(parts: Sequence[Jet], n: int) -> Jet:
+    """Components -> one jet with them on the last value axis (n inputs, for zero derivatives)."""
+    parts = [Jet.of(p) for p in parts]
+    order = max(p.order for p in parts)
+    shape = np.broadcast_shapes(*(p.v.shape for p in parts))
+
+    def stk(items: list, extra: tuple) -> Iv:
+        lo = [np.broadcast_to(i.lo if i is not None else 0.0, shape + extra) for i in items]
+        hi = [np.broadcast_to(i.hi if i is not None else 0.0, shape + extra) for i in items]
+        axis = len(shape)
+        return Iv(np.stack(lo, axis), np.stack(hi, axis))
+
+    v = stk([p.v for p in parts], ())
+    g = stk([p.g for p in parts], (n,)) if order >= 1 else None
+    h = stk([p.h for p in parts], (n, n)) if order >= 2 else None
+    return Jet(v, g, h, order)
+
+
+class JetOps:
+    """The dynamics backend of systems (systems._backend) for the checker's jets."""
+
+    name = "check"
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    def unstack(self, v: Any) -> list:
+        j = Jet.of(v)
+        return [j[i] for i in range(j.v.shape[-1])]
+
+    def stack(self, parts: Sequence[Any]) -> Jet:
+        n = next((p.g.shape[-1] for p in parts if isinstance(p, Jet) and p.g is not None), 0)
+        return stack(parts, n)
+
+    @staticmethod
+    def sin(a: Any) -> Jet:
+        return Jet.of(a).sin()
+
+    @staticmethod
+    def cos(a: Any) -> Jet:
+        return Jet.of(a).cos()
+
+    @staticmethod
+    def tan(a: Any) -> Jet:
+        raise NotImplementedError("the checker has no tan")
+
+
+def mean_value(F: Jet, Fc: Iv, X: Iv, c: np.ndarray) -> Iv:
+    """F(X) inside F(c) + grad F(X) . (X - c), intersected with the natural enclosure F.v."""
+    if F.g is None:
+        return F.v
+    dx = (X - c)
+    extra = len(F.v.shape) - (len(X.shape) - 1)
+    dx = dx[(slice(None),) + (None,) * extra] if extra else dx
+    return (Fc + (F.g * dx).sum(-1)).intersect(F.v)

@@ -1,0 +1,75 @@
+"""The proof file of a certificate: what its ``verified`` claims stand on, for :mod:`certify.check`.
+
+Branch-and-bound proofs are partitions: every closed leaf box and the rule that closed it (the
+codes of :data:`certify.bab.LEAF_RULES`); the LMI step is its matrix P (x coordinates) and the
+margins it checked. The arrays go into a compressed ``.npz`` beside the certificate (plain numeric
+arrays, read back with ``allow_pickle=False``); ``details.proof`` in the certificate names the
+file, its sha256 and, per claim, what the arrays mean. Recorded for states of dimension up to
+``RoASettings.record_max_dim`` (the decrease, face and rho0 partitions); the proven core and the
+closed forms of a quadratic V are listed as not recorded, so the checker says it did not check them.
+
+Format 1 (``details.proof``)::
+
+    {"format": 1, "file": "cert.proof.npz", "sha256": "...", "arithmetic": {...},
+     "claims": {"lmi": {...}, "inner": {...}, "faces": [{...}, ...], "decrease": {...}},
+     "not_recorded": ["why", ...]}
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from certify.bab import LEAF_RULES, BaBResult
+from certify.roa import CORE, RoAResult
+
+FORMAT = 1
+
+
+def _leaves(arrays: dict, key: str, r: BaBResult | None) -> int | None:
+    """Store r's leaves under ``key``; their count, or None when r recorded none."""
+    if r is None or r.leaves is None or r.status != "verified":
+        return None
+    lo, hi, rule = r.leaves
+    arrays[f"{key}.lo"] = lo.reshape(lo.shape[0], -1).numpy().astype(np.float64)
+    arrays[f"{key}.hi"] = hi.reshape(hi.shape[0], -1).numpy().astype(np.float64)
+    arrays[f"{key}.rule"] = rule.numpy().astype(np.int8)
+    return int(lo.shape[0])
+
+
+def proof_of(roa: RoAResult, arithmetic: dict | None = None) -> tuple[dict, dict[str, np.ndarray]] | None:
+    """(the ``details.proof`` entry without file and sha256, the arrays), or None when the region of
+    attraction verified nothing."""
+    if roa.status != "verified" or roa.local is None or roa.local.P is None:
+        return None
+    arrays: dict[str, np.ndarray] = {}
+    claims: dict = {}
+    missing: list[str] = []
+    lmi = roa.local
+    arrays["lmi.P"] = np.asarray(lmi.P, dtype=np.float64)
+    claims["lmi"] = {"c": lmi.c, "decay": lmi.decay, "remainder_M": lmi.remainder_M, "offset": lmi.offset,
+                     "ultimate_c": lmi.ultimate_c, "time": lmi.time}
+    if roa.inner is not None and roa.inner.method == CORE:
+        missing.append("roa.rho0 lies in the proven core (certify.core), whose box proof is not recorded")
+    n = _leaves(arrays, "inner", roa.inner)
+    if n is not None:
+        claims["inner"] = {"n_leaves": n, "level": "x^T P x (P: lmi.P)", "rho0_bab": roa.inner.rho0,
+                           "method": roa.inner.method, "margin": roa.inner.margin}
+    elif roa.inner is not None and roa.inner.method != CORE:
+        missing.append(f"roa.rho0: proven by {roa.inner.method}, not recorded as a partition")
+    if roa.decrease is not None:
+        n = _leaves(arrays, "decrease", roa.decrease)
+        if n is None:
+            missing.append("roa.rho: the decrease partition is not recorded (more states than record_max_dim)")
+        else:
+            claims["decrease"] = {"n_leaves": n, "rho": roa.decrease.rho, "rho0": roa.decrease.rho0,
+                                  "method": roa.decrease.method, "margin": roa.decrease.margin}
+        faces = []
+        for k, (d, value, r) in enumerate(roa.boundary.proofs if roa.boundary is not None else []):
+            m = _leaves(arrays, f"face{k}", r)
+            if m is None:
+                missing.append(f"roa.rho: the face x_{d} = {value} proof is not recorded")
+                continue
+            faces.append({"key": f"face{k}", "dim": int(d), "value": float(value), "n_leaves": m, "margin": r.margin})
+        claims["faces"] = faces
+    return {"format": FORMAT, "rules": dict(LEAF_RULES), "claims": claims, "not_recorded": missing,
+            "arithmetic": arithmetic or {"pi": "float64", "V": "float64"}}, arrays
