@@ -41,13 +41,14 @@ import numpy as np
 
 import systems
 from adaptcert.plumbing import UsageError, add_common_arguments, make_parser, run_main, sha256
-from certify.certificate import Certificate, Name, load_certificate
+from certify.certificate import Certificate, Name, load_certificate, proof_path
 from certify.check_arith import Iv, Jet, JetOps, Kink, mean_value
 
 systems.register_backend(lambda v: isinstance(v, Jet), JetOps())
 
 #: leaf rule codes of the proof file (details.proof.rules gives them too)
 ABOVE, BELOW, PROVEN = 0, 1, 2
+RULE_TEXT = {ABOVE: "'above': level > rho", BELOW: "'below': level < rho0", PROVEN: "'proven': the claim's bound < 0"}
 #: relative slack on float64 eigenvalues and norms (rounding is of order n 2**-52)
 SLACK = 1e-9
 
@@ -209,14 +210,14 @@ def _sweep(lo, hi, blo, bhi, d) -> str | None:
         order = np.argsort(lo[:, d], kind="stable")
         a, b = lo[order, d], hi[order, d]
         if a[0] != blo[d]:
-            return f"x_{d} in [{blo[d]!r}, {a[0]!r}] is covered by no leaf"
+            return f"x_{d} in [{float(blo[d])!r}, {float(a[0])!r}] is covered by no leaf"
         if b[-1] != bhi[d]:
-            return f"x_{d} in [{b[-1]!r}, {bhi[d]!r}] is covered by no leaf"
+            return f"x_{d} in [{float(b[-1])!r}, {float(bhi[d])!r}] is covered by no leaf"
         gap = np.nonzero(b[:-1] != a[1:])[0]
         if gap.size:
             k = gap[0]
             what = "overlap" if b[k] > a[k + 1] else "a gap"
-            return f"{what} at x_{d} between {b[k]!r} and {a[k + 1]!r}"
+            return f"{what} at x_{d} between {float(b[k])!r} and {float(a[k + 1])!r}"
         return None
     cuts = np.unique(np.concatenate([lo[:, d], hi[:, d]]))
     if cuts[0] != blo[d] or cuts[-1] != bhi[d]:
@@ -228,10 +229,10 @@ def _sweep(lo, hi, blo, bhi, d) -> str | None:
         head = slice(0, start[k])
         sel = hi[head, d] >= cuts[k + 1]
         if not sel.any():
-            return f"x_{d} in [{cuts[k]!r}, {cuts[k + 1]!r}] is covered by no leaf"
+            return f"x_{d} in [{float(cuts[k])!r}, {float(cuts[k + 1])!r}] is covered by no leaf"
         msg = _sweep(lo[head][sel], hi[head][sel], blo, bhi, d + 1)
         if msg is not None:
-            return f"x_{d} in [{cuts[k]!r}, {cuts[k + 1]!r}]: {msg}"
+            return f"x_{d} in [{float(cuts[k])!r}, {float(cuts[k + 1])!r}]: {msg}"
     return None
 
 
@@ -345,7 +346,7 @@ def check_partition(rep: Report, claim: str, lo: np.ndarray, hi: np.ndarray, rul
         i = _first(~ok)
         if i is not None:
             k = sl.start + i
-            rep.fail(claim, f"{_leaf_text(lo, hi, k, embed)} is not closed by its rule {int(rule[k])}")
+            rep.fail(claim, f"{_leaf_text(lo, hi, k, embed)} is not closed by its rule {RULE_TEXT.get(int(rule[k]), int(rule[k]))}")
             return False
     rep.ok(claim, f"{lo.shape[0]} leaves tile the box, each closed by its rule")
     return True
@@ -420,6 +421,8 @@ def load_proof(cert_path: pathlib.Path, cert: Certificate) -> tuple[dict, dict]:
         raise UsageError(f"{cert_path} stores no proof (certificates written before proof files, or of more than "
                          "record_max_dim states); nothing to check")
     path = cert_path.parent / pathlib.Path(meta["file"]).name
+    if not path.is_file():  # a certificate renamed with its proof file (the sha256 still binds them)
+        path = proof_path(cert_path)
     if not path.is_file():
         raise UsageError(f"proof file not found: {path}")
     if sha256(path) != meta.get("sha256"):

@@ -1,0 +1,174 @@
+"""certify.check: a stored proof replayed without the search; tampered certificates are rejected."""
+
+from __future__ import annotations
+
+import ast
+import json
+import pathlib
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from adaptcert.plumbing import UsageError, sha256
+from certify import check
+from certify.api import CertifySettings, certify_loop, closed_loop
+from certify.bab import BaBSettings
+from certify.certificate import Name, proof_path
+from certify.decrease import Decrease
+from certify.intervals import Interval
+from certify.roa import RoASettings
+from train.checkpoint import load
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+CKPT = ROOT / "configs" / "ci" / "pendulum_adapted.pt"
+#: small effort: one level just below the upper limit (certified at once for this checkpoint)
+SETTINGS = CertifySettings(margins=None, roa=RoASettings(
+    bab=BaBSettings(time_limit=1e9, n_samples=256, attack_boxes=8, attack_steps=2, max_boxes=200_000),
+    core=None, n_samples=512, n_starts=6, ipopt_iter=80, face_samples=128, max_bisections=1, volume_samples=500,
+    sim_samples=16, surface_samples=256, time_budget=1e9))
+
+
+def certificate(out: pathlib.Path) -> pathlib.Path:
+    ck = load(CKPT)
+    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
+    cert = certify_loop(cl, settings=SETTINGS, checkpoint={"path": str(CKPT), "sha256": ck.meta["sha256"]})
+    cert.save(out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def cert_file(tmp_path_factory) -> pathlib.Path:
+    return certificate(tmp_path_factory.mktemp("cert") / "cert.json")
+
+
+def copy(cert_file: pathlib.Path, tmp_path: pathlib.Path) -> pathlib.Path:
+    out = tmp_path / "cert.json"
+    shutil.copy(cert_file, out)
+    shutil.copy(proof_path(cert_file), proof_path(out))
+    return out
+
+
+def edit_json(path: pathlib.Path, fn) -> None:
+    doc = json.loads(path.read_text())
+    fn(doc)
+    path.write_text(json.dumps(doc))
+
+
+def edit_proof(path: pathlib.Path, fn) -> None:
+    """Change the proof's arrays and record the new file's sha256 (a tamperer who knows the format)."""
+    npz = proof_path(path)
+    with np.load(npz, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    fn(arrays)
+    with open(npz, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+    edit_json(path, lambda d: d["details"]["proof"].update(sha256=sha256(npz)))
+
+
+def test_untampered_certificate_is_valid(cert_file, capsys):
+    rep = check.check(cert_file)
+    assert rep.status == "valid", rep.text()
+    text = rep.text()
+    for claim in (Name.LMI_C, Name.RHO0, "V decreases", "face x_0", "face x_1"):
+        assert f"checked  {claim}" in text or claim in text
+    assert check.main([str(cert_file)]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-2] == "valid"
+
+
+@pytest.mark.parametrize("tamper", ["rho_up_1pct", "leaf_removed", "leaf_moved", "rule_changed", "box_widened",
+                                    "margin_changed", "ellipsoid_raised"])
+def test_tampered_certificate_is_rejected(cert_file, tmp_path, tamper):
+    path = copy(cert_file, tmp_path)
+    if tamper == "rho_up_1pct":
+        edit_json(path, lambda d: d["figures"][Name.RHO].update(value=d["figures"][Name.RHO]["value"] * 1.01))
+    elif tamper == "leaf_removed":
+        def drop(a):
+            for k in ("lo", "hi", "rule"):
+                a[f"decrease.{k}"] = np.delete(a[f"decrease.{k}"], 7, axis=0)
+        edit_proof(path, drop)
+    elif tamper == "leaf_moved":  # one leaf's bound altered: it no longer meets its neighbour
+        def move(a):
+            a["decrease.hi"][3, 1] = 0.5 * (a["decrease.lo"][3, 1] + a["decrease.hi"][3, 1])
+        edit_proof(path, move)
+    elif tamper == "rule_changed":  # a leaf closed as "proven" relabelled "above rho"
+        def relabel(a):
+            i = int(np.nonzero(a["decrease.rule"] == check.PROVEN)[0][0])
+            a["decrease.rule"][i] = check.ABOVE
+        edit_proof(path, relabel)
+    elif tamper == "box_widened":
+        edit_json(path, lambda d: d["identity"]["box"][1].__setitem__(1, d["identity"]["box"][1][1] * 1.05))
+    elif tamper == "margin_changed":  # the LMI's stored decay margin
+        edit_json(path, lambda d: d["details"]["proof"]["claims"]["lmi"].update(
+            decay=d["details"]["proof"]["claims"]["lmi"]["decay"] * 1.01))
+    elif tamper == "ellipsoid_raised":
+        edit_json(path, lambda d: d["figures"][Name.LMI_C].update(value=d["figures"][Name.LMI_C]["value"] * 4))
+    rep = check.check(path)
+    assert rep.status == "invalid", rep.text()
+    assert rep.text().splitlines()[-1].startswith("invalid: ")
+    assert check.main([str(path)]) == 1
+
+
+def test_changed_checkpoint_or_proof_file_is_refused(cert_file, tmp_path, capsys):
+    path = copy(cert_file, tmp_path)
+    ck = tmp_path / "other.pt"
+    data = torch.load(CKPT, weights_only=True)
+    data["nets"]["pi"]["state"]["g.2.bias"] = data["nets"]["pi"]["state"]["g.2.bias"] + 1e-3
+    torch.save(data, ck)
+    with pytest.raises(UsageError, match="not the certified one"):
+        check.check(path, str(ck))
+    assert check.main([str(path), "--ckpt", str(ck)]) == 2
+    assert "refused" in capsys.readouterr().err
+    npz = proof_path(path)
+    npz.write_bytes(npz.read_bytes() + b"\0")
+    with pytest.raises(UsageError, match="has changed since certification"):
+        check.check(path)
+
+
+def test_planted_search_bug_is_caught(tmp_path, monkeypatch):
+    """A search that 'proves' every wide box (a pruning bug) certifies; the checker rejects it."""
+    honest = Decrease.bounds
+
+    def buggy(self, box: Interval, method: str = "mean_value"):
+        level, g = honest(self, box, method)
+        wide = (box.hi - box.lo)[..., 0] > 1.0  # boxes wider than 1 rad in theta: pretend proven
+        return level, Interval(torch.where(wide, -torch.ones_like(g.lo), g.lo), torch.where(wide, -torch.ones_like(g.hi), g.hi))
+
+    monkeypatch.setattr(Decrease, "bounds", buggy)
+    path = certificate(tmp_path / "bug.json")
+    monkeypatch.setattr(Decrease, "bounds", honest)
+    doc = json.loads(path.read_text())
+    assert doc["figures"][Name.RHO]["evidence"] == "verified"
+    rep = check.check(path)
+    assert rep.status == "invalid", rep.text()
+    assert "V decreases" in rep.failure and "state x = (" in rep.failure
+
+
+def test_tiling_sweep_is_exact():
+    lo = np.array([[0.0, 0.0], [0.5, 0.0], [0.5, 0.5]])
+    hi = np.array([[0.5, 1.0], [1.0, 0.5], [1.0, 1.0]])
+    b0, b1 = np.zeros(2), np.ones(2)
+    assert check.tiling_error(lo, hi, b0, b1) is None
+    assert "covered by no leaf" in check.tiling_error(lo, np.where(hi == 0.5, np.nextafter(0.5, 0), hi), b0, b1)
+    assert "overlap" in check.tiling_error(lo, np.where(hi == 0.5, np.nextafter(0.5, 1), hi), b0, b1)
+    assert "covered by no leaf" in check.tiling_error(lo[:2], hi[:2], b0, b1)
+    assert check.tiling_error(lo, hi, b0, np.array([1.0, 1.5])) is not None
+
+
+#: the search's modules the checker must not import (its own arithmetic is certify.check_arith)
+SEARCH = {"certify.roa", "certify.bab", "certify.bounds", "certify.graph", "certify.ops", "certify.intervals", "certify.jets",
+          "certify.core", "certify.decrease", "certify.closedloop", "certify.lmi", "certify.quadratic", "certify.margins",
+          "certify.api", "certify.backend", "certify.ipopt", "certify.instability", "certify.proof"}
+
+
+def test_the_checker_imports_none_of_the_search():
+    for name in ("check", "check_arith", "float32"):
+        tree = ast.parse((ROOT / "certify" / f"{name}.py").read_text())
+        mods = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                mods |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                mods |= {node.module or ""} | {f"{node.module}.{a.name}" for a in node.names}
+        assert not (mods & SEARCH), (name, mods & SEARCH)
