@@ -142,11 +142,25 @@ def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySe
                      "mean_dynamics": margins.mean_dynamics, "ball_radius": margins.radius, "domain": margins.domain,
                      "time": "continuous (Proposition 2 is stated for Vdot)", "wall_time": margins.wall_time}},
     )
-    proof = proof_of(roa)
+    identity["arithmetic"] = arithmetic(settings)
+    proof = proof_of(roa, identity["arithmetic"])
     if proof is not None:
         cert.details["proof"], cert.proof_arrays = proof
     cert.identity["wall_time"] = perf_counter() - t0
     return cert
+
+
+def arithmetic(settings: CertifySettings) -> dict:
+    """Which arithmetic of pi and V the certificate covers (identity.arithmetic, details.proof)."""
+    u = settings.roa.u_error
+    if u is None:
+        return {"pi": "real", "V": "real", "text": "pi and V in real arithmetic (the bounds are float64 with outward "
+                                                   "rounding; float64 evaluation approximates them)"}
+    return {"pi": "float32", "V": "real", "u_error": list(u), "f_error": list(settings.roa.lmi.f_error or []),
+            "text": "pi evaluated in float32 as deployed (the state rounded to float32, every layer rounded; a-priori "
+                    "bounds, float32 tanh within 8 ulps assumed): |u_32 - sat(pi(x))| <= u_error, enclosed in every bound "
+                    "of the decrease and face proofs and in the LMI step's offset; V (not run on the robot) in real "
+                    "arithmetic; Proposition 2's margins, the volumes and the simulations are about pi in real arithmetic"}
 
 
 def _roa_details(roa: RoAResult) -> dict:

@@ -42,9 +42,8 @@ import numpy as np
 import systems
 from adaptcert.plumbing import UsageError, add_common_arguments, make_parser, run_main, sha256
 from certify.certificate import Certificate, Name, load_certificate, proof_path
-from certify.check_arith import Iv, Jet, JetOps, Kink, mean_value
-
-systems.register_backend(lambda v: isinstance(v, Jet), JetOps())
+from certify import float32
+from certify.check_arith import Iv, Jet, Kink, mean_value
 
 #: leaf rule codes of the proof file (details.proof.rules gives them too)
 ABOVE, BELOW, PROVEN = 0, 1, 2
@@ -152,7 +151,8 @@ class Loop:
 
     def __init__(self, system: systems.System, V, pi, xi: np.ndarray, u_bounds):
         self.system, self.V, self.pi = system, V, pi
-        self.xi = Jet(Iv(np.asarray(xi, dtype=np.float64)))
+        self.xi_value = np.asarray(xi, dtype=np.float64)
+        self.xi = Jet(Iv(self.xi_value))
         self.u_lo, self.u_hi = (np.asarray(b, dtype=np.float64) for b in u_bounds)
         #: a sound bound on |u_deployed(x) - sat(pi(x))| per input (0: pi in real arithmetic)
         self.u_err: np.ndarray | None = None
@@ -271,7 +271,9 @@ def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimat
     A_lo, A_hi = F0.g.lo[0], F0.g.hi[0]
     A_mid = 0.5 * A_lo + 0.5 * A_hi
     A_rad = np.nextafter(np.maximum(A_hi - A_mid, A_mid - A_lo), np.inf)
-    f0 = F0.v[0].mag() + (0.0 if loop.u_err is None else deployed_error(loop, zero)[0])
+    f0 = F0.v[0].mag()  # |f_cl(0)|, plus the deployed controller's effect anywhere in the box (lmi.f_error)
+    if loop.u_err is not None:
+        f0 = f0 + deployed_error(loop, Iv(lo[None, :], hi[None, :]))[0]
     delta = 0.0 if not np.any(f0) else float(np.linalg.norm(f0 / s)) * (1 + SLACK)
     Pz = S @ P @ S
     Pz = 0.5 * (Pz + Pz.T)
@@ -353,14 +355,8 @@ def check_partition(rep: Report, claim: str, lo: np.ndarray, hi: np.ndarray, rul
 
 
 def deployed_error(loop: Loop, X: Iv) -> np.ndarray:
-    """Per state component, a bound over the boxes X on |f(x, u_deployed) - f(x, sat(pi(x)))|:
-    sum_j sup |df_i / du_j| u_err_j, df/du enclosed over X and the whole input box (B, n)."""
-    B, n = X.shape
-    m = loop.u_lo.size
-    U = Iv(np.broadcast_to(loop.u_lo, (B, m)), np.broadcast_to(loop.u_hi, (B, m)))
-    Uj = Jet(U, Iv(np.broadcast_to(np.eye(m), (B, m, m))), None, 1)
-    G = loop.system.f(Jet(X), Uj, loop.xi).g  # (B, n, m)
-    return (G.mag() * loop.u_err).sum(-1)
+    """Per box of X and state component, a bound on |f(x, u_deployed) - f(x, sat(pi(x)))| (certify.float32)."""
+    return float32.deployed_error(loop.system, loop.xi_value, loop.u_lo, loop.u_hi, loop.u_err, X.lo, X.hi)
 
 
 def _inflow_face(loop: Loop, V, d: int, value: float, upper: bool, rho: float, lo: np.ndarray, hi: np.ndarray):
@@ -475,12 +471,10 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
     rep.unchecked += list(meta.get("not_recorded") or [])
     if cert.figure(Name.CORE_C) is not None and cert.figure(Name.CORE_C).evidence.value == "verified":
         rep.unchecked.append(f"{Name.CORE_C} (the proven core's box proof is not recorded)")
-    arith = meta.get("arithmetic") or {}
+    arith = ident.get("arithmetic") or meta.get("arithmetic") or {}
     if arith.get("pi") == "float32":
-        from certify.float32 import pi_error
-
-        loop.u_err = pi_error(loop_pi_module(ckpt, cert, cert_path), lo, hi)
-        rep.ok("pi in float32 as deployed", f"a-priori error bound |u_32 - u| <= {np.array2string(loop.u_err, precision=3)} "
+        loop.u_err = float32.pi_error(loop_pi_module(ckpt, cert, cert_path), lo, hi)
+        rep.ok("pi in float32 as deployed", f"a-priori error bound |u_32 - u| <= {', '.join(f'{e:.3g}' for e in loop.u_err)} "
                                             "recomputed; every bound below includes it")
     rho, rho0, c = _figure(cert, Name.RHO), _figure(cert, Name.RHO0), _figure(cert, Name.LMI_C)
     if rho is None:

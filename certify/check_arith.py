@@ -28,6 +28,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+import systems
+
 U = 2.0**-53
 TINY = 2.0**-1000
 FUNC_REL = 2.0**-40
@@ -359,6 +361,9 @@ class JetOps:
     @staticmethod
     def tan(a: Any) -> Jet:
         raise NotImplementedError("the checker has no tan")
+
+
+systems.register_backend(lambda v: isinstance(v, Jet), JetOps())
 
 
 def mean_value(F: Jet, Fc: Iv, X: Iv, c: np.ndarray) -> Iv:

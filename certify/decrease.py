@@ -27,6 +27,22 @@ from certify.closedloop import ClosedLoop, TracedV, traced
 from certify.intervals import DTYPE, Interval, as_box
 from certify.jets import Jet, NotSmooth, mean_value, outer_self
 
+def deployed_error(cl: ClosedLoop, u_error: Any, box: Interval) -> torch.Tensor:
+    """Per box and state component: a bound on |f(x, u_deployed) - f(x, sat(pi(x)))| over the box,
+    for a deployed controller within u_error of sat(pi) (:func:`certify.float32.deployed_error`)."""
+    from certify.float32 import deployed_error as bound
+
+    lo, hi = box.lo.reshape(-1, box.shape[-1]), box.hi.reshape(-1, box.shape[-1])
+    e = bound(cl.system, cl.xi_point.numpy(), cl.u_low.numpy(), cl.u_high.numpy(), u_error, lo.numpy(), hi.numpy())
+    return torch.as_tensor(e, dtype=DTYPE).reshape(box.shape)
+
+
+def deployed_slack(cl: ClosedLoop, u_error: Any, box: Interval, weight: Interval) -> torch.Tensor:
+    """sum_i sup |weight_i| * deployed_error_i over each box, rounded up (the slack a bound gains)."""
+    w = torch.maximum(weight.lo.abs(), weight.hi.abs())
+    return (w * deployed_error(cl, u_error, box)).sum(-1) * (1 + 1e-12) + 1e-300
+
+
 def _amax(iv: Interval) -> Interval:
     """max over the last dimension (exact)."""
     return Interval(iv.lo.amax(-1), iv.hi.amax(-1))
@@ -42,9 +58,13 @@ class Decrease:
 
     ``cl.xi`` may be an Interval of parameters (then the claim holds for every xi in it;
     counterexamples are checked at its midpoint). ``domain`` defaults to the loop's box.
+    ``u_error`` (per input; continuous time): the claim is about the deployed controller, which
+    may differ from sat(pi(x)) by up to u_error (float32 rounding, :mod:`certify.float32`); each
+    box's bound of Vdot gains sum_i sup |dV/dx_i| |f_i(x, u_deployed) - f_i(x, sat(pi(x)))|.
     """
 
-    def __init__(self, cl: ClosedLoop, kappa: float = 0.0, domain: tuple[torch.Tensor, torch.Tensor] | Interval | None = None):
+    def __init__(self, cl: ClosedLoop, kappa: float = 0.0, domain: tuple[torch.Tensor, torch.Tensor] | Interval | None = None,
+                 u_error: Any = None):
         if kappa < 0:
             raise ValueError("kappa must be >= 0")
         if cl.V is None:
@@ -54,6 +74,9 @@ class Decrease:
         dom = cl.box if domain is None else domain
         self.domain = dom if isinstance(dom, Interval) else as_box(*dom)
         self.V, self.pi, self.V64, self.pi64 = cl.V, cl.pi, cl.V64, cl.pi64
+        if u_error is not None and (cl.time != "continuous" or isinstance(cl.xi, Interval)):
+            raise ValueError("a deployed controller's error bound needs continuous time and a point xi")
+        self.u_error = u_error
 
     @property
     def n_x(self) -> int:
@@ -67,7 +90,10 @@ class Decrease:
         """Enclosures (V(X), g(X)) for a batch of boxes X (B, n)."""
         check_method(method)
         if self.time == "continuous":
-            return self._continuous(box, method)
+            V, F = self._continuous(box, method)
+            if self.u_error is not None:
+                F = Interval(F.lo, F.hi + deployed_slack(self.cl, self.u_error, box, self.V(Jet.seed(box, 1)).grad))
+            return V, F
         return self._discrete(box, method)
 
     def _continuous(self, X: Interval, method: str) -> tuple[Interval, Interval]:

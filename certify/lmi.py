@@ -60,6 +60,9 @@ class LMISettings:
     hessian_splits: int = 4
     #: E's bounding box may use at most this fraction of the distance to the box faces
     box_fraction: float = 0.95
+    #: per state, a bound on |f_deployed(x) - f_cl(x)| over the box (a controller deployed in float32,
+    #: certify.float32), added to the offset |f_cl(0)|: the same argument covers any bounded perturbation
+    f_error: tuple | None = None
 
 
 @dataclass
@@ -178,7 +181,9 @@ def local_certificate(cl: ClosedLoop, settings: LMISettings = LMISettings(), P_x
     s = 0.5 * (hi - lo)
     S, Sinv = np.diag(s), np.diag(1.0 / s)
     f0_abs = torch.maximum(f0.lo.abs(), f0.hi.abs()).numpy()
-    exact = bool(((f0.lo == 0) & (f0.hi == 0)).all())
+    exact = bool(((f0.lo == 0) & (f0.hi == 0)).all()) and not settings.f_error
+    if settings.f_error:
+        f0_abs = f0_abs + np.asarray(settings.f_error, dtype=np.float64) * (1 + _FP_SLACK)
     delta = 0.0 if exact else float(np.linalg.norm(f0_abs / s)) * (1 + _FP_SLACK)
     Az = Sinv @ A_mid @ S
     a_rad = float(np.linalg.norm(Sinv @ A_rad @ S) * (1 + _FP_SLACK))

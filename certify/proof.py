@@ -50,7 +50,7 @@ def proof_of(roa: RoAResult, arithmetic: dict | None = None) -> tuple[dict, dict
                      "ultimate_c": lmi.ultimate_c, "time": lmi.time}
     if roa.inner is not None and roa.inner.method == CORE:
         missing.append("roa.rho0 lies in the proven core (certify.core), whose box proof is not recorded")
-    n = _leaves(arrays, "inner", roa.inner)
+    n = None if roa.inner is None or roa.inner.method == CORE else _leaves(arrays, "inner", roa.inner)
     if n is not None:
         claims["inner"] = {"n_leaves": n, "level": "x^T P x (P: lmi.P)", "rho0_bab": roa.inner.rho0,
                            "method": roa.inner.method, "margin": roa.inner.margin}
@@ -72,4 +72,4 @@ def proof_of(roa: RoAResult, arithmetic: dict | None = None) -> tuple[dict, dict
             faces.append({"key": f"face{k}", "dim": int(d), "value": float(value), "n_leaves": m, "margin": r.margin})
         claims["faces"] = faces
     return {"format": FORMAT, "rules": dict(LEAF_RULES), "claims": claims, "not_recorded": missing,
-            "arithmetic": arithmetic or {"pi": "float64", "V": "float64"}}, arrays
+            "arithmetic": arithmetic or {"pi": "real", "V": "real"}}, arrays

@@ -49,7 +49,7 @@ from certify import ipopt
 from certify.bab import BaBResult, BaBSettings, branch_and_bound
 from certify.bounds import bounds as net_bounds
 from certify.bounds import graph
-from certify.decrease import Decrease
+from certify.decrease import Decrease, deployed_error
 from certify.intervals import DTYPE, Interval, as_box
 from certify.jets import Jet, NotSmooth, mean_value
 from certify.closedloop import ClosedLoop, TracedV, traced
@@ -104,6 +104,9 @@ class RoASettings:
     region: str = "invariant"
     #: the proven core (:mod:`certify.core`) tried as rho0's ellipsoid; None: the LMI's only
     core: CoreSettings | None = CoreSettings()
+    #: per input, a bound on |u_deployed - sat(pi(x))| over the box (pi in float32 as deployed:
+    #: certify.float32; continuous time, with core=None and lmi.f_error set); None: pi as computed
+    u_error: tuple | None = None
 
     def __post_init__(self) -> None:
         if self.region not in REGIONS:
@@ -193,9 +196,10 @@ class InflowOrAbove(AboveOnFace):
     g = min(rho - V(x), s f_dim(x)) with s = +1 on the upper face, -1 on the lower one; g < 0 on a
     box says one of the two holds on all of it (level identically 0)."""
 
-    def __init__(self, cl: ClosedLoop, lo: torch.Tensor, hi: torch.Tensor, dim: int, value: float, rho: float, upper: bool):
+    def __init__(self, cl: ClosedLoop, lo: torch.Tensor, hi: torch.Tensor, dim: int, value: float, rho: float, upper: bool,
+                 u_error: Any = None):
         super().__init__(cl, lo, hi, dim, value, rho)
-        self.cl, self.sign = cl, 1.0 if upper else -1.0
+        self.cl, self.sign, self.u_error = cl, 1.0 if upper else -1.0, u_error
 
     def _flow(self, X: Interval, method: str) -> Interval:
         """An enclosure of s f_dim over the embedded boxes X (mean-value form where f is smooth)."""
@@ -207,7 +211,11 @@ class InflowOrAbove(AboveOnFace):
                 F = F.intersect(mean_value(Fj, self.cl.f(Interval.point(c))[..., self.dim], X, c))
             except NotSmooth:  # a kink (saturation, ReLU) inside some box: the interval enclosure
                 pass
-        return F * self.sign
+        F = F * self.sign
+        if self.u_error is not None:  # the deployed controller's error moves the flow by up to this
+            e = deployed_error(self.cl, self.u_error, X)[..., self.dim] * (1 + 1e-12) + 1e-300
+            F = Interval(F.lo - e, F.hi + e)
+        return F
 
     def bounds(self, box: Interval, method: str = "mean_value") -> tuple[Interval, Interval]:
         X = Interval(self.embed(box.lo), self.embed(box.hi))
@@ -513,7 +521,8 @@ def boundary_inside(V: nn.Module | TracedV | ClosedLoop, domain: Interval, rho: 
     return BoundaryCheck("undecided" if undecided else "verified", rho, n_boxes, perf_counter() - t0)
 
 
-def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettings, record: bool = False) -> BoundaryCheck:
+def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettings, record: bool = False,
+               u_error: Any = None) -> BoundaryCheck:
     """The face condition of S = {x in box : V <= rho} (module docstring): none in discrete time;
     in continuous time, on every face V > rho or the flow points strictly into the box. A face on
     which V > rho is proven in closed form (quadratic V) needs no boxes."""
@@ -526,7 +535,7 @@ def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettin
     for d, value in _faces(lo, hi):
         if Q is not None and quadratic_above_on_hyperplane(Q.S, d, value, rho, Q.err):
             continue
-        prop = InflowOrAbove(cl, lo, hi, d, value, rho, upper=value == float(hi[d]))
+        prop = InflowOrAbove(cl, lo, hi, d, value, rho, upper=value == float(hi[d]), u_error=u_error)
         r = branch_and_bound(prop, 1.0, -1.0, settings, record=record)
         proofs.append((d, value, r))
         n_boxes += r.n_boxes
@@ -550,7 +559,7 @@ def region_boundary(prop: Decrease, rho: float, settings: BaBSettings, region: s
     face proofs' leaves, continuous time, region "invariant")."""
     if region == "inside":
         return boundary_inside(prop.cl, prop.domain, rho, settings)
-    return faces_hold(prop.cl, prop.domain, rho, settings, record)
+    return faces_hold(prop.cl, prop.domain, rho, settings, record, prop.u_error)
 
 
 def _restricted(prop: Decrease, rho: float) -> Decrease:
@@ -691,7 +700,7 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
     t0 = perf_counter()
     gen = torch.Generator().manual_seed(settings.seed)
     dom, time = cl.box, cl.time
-    prop = Decrease(cl, kappa=settings.kappa)
+    prop = Decrease(cl, kappa=settings.kappa, u_error=settings.u_error)
     progress("roa: LMI on the closed-loop linearisation")
     local = local_certificate(cl, settings.lmi)
     res = RoAResult("undecided", "", time, None, None, None, None, local, region=settings.region)

@@ -52,6 +52,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fast", dest="quick", action="store_true", help=argparse.SUPPRESS)  # deprecated alias of --quick
     p.add_argument("--no-time-limits", action="store_true",
                    help="bound the work by box and step counts only, so the result does not depend on machine speed")
+    p.add_argument("--no-core", action="store_true", help="rho0 from the LMI ellipsoid only, not the proven core (whose "
+                   "box proof is not stored, so certify.check can replay the whole certificate)")
+    p.add_argument("--deploy-dtype", choices=("float64", "float32"), default="float64",
+                   help="the arithmetic pi runs in on the robot: float32 encloses its rounding error in every bound "
+                        "(continuous time; implies --no-core); default float64 (pi in real arithmetic)")
     add_common_arguments(p)
     return p
 
@@ -78,7 +83,28 @@ def settings_from_args(args: argparse.Namespace) -> CertifySettings:
     if args.no_time_limits:
         roa = dataclasses.replace(roa, time_budget=NO_LIMIT, bab=dataclasses.replace(roa.bab, time_limit=NO_LIMIT))
         margins = dataclasses.replace(margins, time_limit=NO_LIMIT)
+    if args.no_core:
+        roa = dataclasses.replace(roa, core=None)
     return CertifySettings(roa=roa, margins=None if args.no_margins else margins)
+
+
+def deployed(settings: CertifySettings, cl, pi) -> CertifySettings:
+    """The settings for pi deployed in float32: its error bound (certify.float32) over the box in
+    the decrease and face proofs and in the LMI offset; no core (its argument has no such slack)."""
+    from certify.float32 import deployed_error, pi_error
+
+    if cl.time != "continuous":
+        raise UsageError("--deploy-dtype float32 is supported in continuous time only")
+    lo, hi = cl.box.lo.reshape(-1).numpy(), cl.box.hi.reshape(-1).numpy()
+    try:
+        u_err = pi_error(pi, lo, hi)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    f_err = deployed_error(cl.system, cl.xi_point.numpy(), cl.u_low.numpy(), cl.u_high.numpy(), u_err, lo[None], hi[None])[0]
+    roa = settings.roa
+    roa = dataclasses.replace(roa, core=None, u_error=tuple(map(float, u_err)),
+                              lmi=dataclasses.replace(roa.lmi, f_error=tuple(map(float, f_err))))
+    return dataclasses.replace(settings, roa=roa)
 
 
 def parse_xi_arg(text: str) -> dict[str, float]:
@@ -124,6 +150,8 @@ def _run(args: argparse.Namespace) -> int:
              "seed": ckpt.meta.get("seed"), "code_version": ckpt.meta.get("code_version"),
              "xi": None if ckpt.xi is None else ckpt.xi.tolist()}
     cl = closed_loop(ckpt.V, ckpt.pi, sysm, xi, time=args.time, dt=args.dt)
+    if args.deploy_dtype == "float32":
+        settings = deployed(settings, cl, ckpt.pi)
     cert = certify_loop(cl, D=ckpt.D, settings=settings, checkpoint=ident, progress=progress)
     cert.save(out)
     rho, vol = cert.figure(Name.RHO), cert.figure(Name.VOLUME)

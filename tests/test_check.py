@@ -172,3 +172,42 @@ def test_the_checker_imports_none_of_the_search():
             elif isinstance(node, ast.ImportFrom):
                 mods |= {node.module or ""} | {f"{node.module}.{a.name}" for a in node.names}
         assert not (mods & SEARCH), (name, mods & SEARCH)
+
+
+def test_float32_bound_contains_float32_evaluations():
+    """pi as deployed (float32 state, float32 layers) stays within the a-priori bound at dense samples."""
+    import copy
+
+    from certify import float32
+    from train import lqr
+
+    ck = load(CKPT)
+    lo, hi = (b.to(torch.float64) for b in ck.system.box)
+    g = torch.linspace(0, 1, 301, dtype=torch.float64)
+    grid = torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    rand = torch.rand(100_000, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    x = lo + (hi - lo) * torch.cat([grid, rand])
+    lin, _ = lqr.controller(ck.system, ck.xi)
+    for pi in (ck.pi, lin):
+        bound = float32.pi_error(pi, lo.numpy(), hi.numpy())
+        with torch.no_grad():
+            err = (pi.float()(x.float()).double() - copy.deepcopy(pi).double()(x)).abs().amax(0).numpy()
+        assert np.all(err <= bound), (type(pi).__name__, err, bound)
+        assert np.all(err > 0) and np.all(bound < 1e-2 * (ck.system.u_high - ck.system.u_low).numpy())
+
+
+def test_float32_as_deployed_certificate_is_checked(tmp_path):
+    from certify.run import deployed
+
+    ck = load(CKPT)
+    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
+    settings = deployed(SETTINGS, cl, ck.pi)
+    assert settings.roa.u_error[0] > 0 and settings.roa.core is None
+    cert = certify_loop(cl, settings=settings, checkpoint={"path": str(CKPT), "sha256": ck.meta["sha256"]})
+    path = tmp_path / "f32.json"
+    cert.save(path)
+    assert cert.identity["arithmetic"]["pi"] == "float32"
+    assert cert.evidence(Name.RHO).value == "verified" and cert.value(Name.LMI_ULTIMATE) > 0
+    rep = check.check(path)
+    assert rep.status == "valid", rep.text()
+    assert "checked  pi in float32 as deployed" in rep.text()
