@@ -17,6 +17,7 @@ COMMANDS = {
     "adapt": ("train.adapt", "adapt a checkpoint to a new task with K' D-learning iterations"),
     "certify": ("certify.run", "certify a checkpoint's closed loop and write the certificate (JSON)"),
     "gate": ("certify.gate", "fail when a candidate certificate is weaker than the baseline"),
+    "check": ("certify.check", "replay a certificate's stored proof without the search code"),
     "report": ("reports.certificate", "one self-contained HTML report of a certificate"),
     "paper": ("reports.paper", "rerun the paper's experiments and write one HTML report, ours beside the paper's"),
     "compare": ("reports.compare", "several certificates side by side in one HTML page"),

@@ -4,8 +4,10 @@ Example:
   python -m certify.gate --baseline configs/ci/baseline.json --candidate cert.json --tolerance 0.02
 A regression is: the certified volume fraction or the certified rho below (1 - tolerance) x the
 baseline's (relative), or any baseline figure whose evidence level dropped in the candidate
-(verified > sampled > undecided > falsified) or that the candidate lacks. Exit 0: no regression;
-1: regression (the table says which); 2: bad input.
+(verified > sampled > undecided > falsified) or that the candidate lacks. ``--check`` first replays
+the candidate's stored proof with ``certify.check`` (optionally against ``--ckpt``) and fails unless
+it is ``valid``. Exit 0: no regression; 1: regression or a candidate whose proof does not check (the
+output says which); 2: bad input.
 """
 
 from __future__ import annotations
@@ -84,6 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--baseline", required=True, help="the baseline certificate (JSON)")
     p.add_argument("--candidate", required=True, help="the certificate to check against it (JSON)")
     p.add_argument("--tolerance", type=float, default=0.02, help="relative shrink allowed, in [0, 1) (default 0.02)")
+    p.add_argument("--check", action="store_true", help="replay the candidate's stored proof (certify.check) before comparing")
+    p.add_argument("--ckpt", help="with --check: the candidate's checkpoint (default: the path it records)")
     add_common_arguments(p, progress=False)
     return p
 
@@ -98,6 +102,14 @@ def _gate(args: argparse.Namespace) -> int:
     if not 0.0 <= args.tolerance < 1.0:  # (NaN fails too)
         raise CertificateError(f"--tolerance must be in [0, 1); got {args.tolerance}")
     base, cand = load_certificate(args.baseline), load_certificate(args.candidate)
+    if args.check:
+        from certify.check import check  # the independent checker (a command may use it)
+
+        rep = check(args.candidate, args.ckpt)
+        print(rep.text())
+        if rep.status != "valid":
+            print(f"gate: FAIL (the candidate's proof is {rep.status})")
+            return 1
     bs, cs = base.identity.get("system"), cand.identity.get("system")
     if bs != cs:
         raise CertificateError(f"the certificates are for different systems ({bs} vs {cs})")

@@ -211,3 +211,16 @@ def test_float32_as_deployed_certificate_is_checked(tmp_path):
     rep = check.check(path)
     assert rep.status == "valid", rep.text()
     assert "checked  pi in float32 as deployed" in rep.text()
+
+
+def test_gate_check_replays_the_candidate(cert_file, tmp_path, capsys):
+    from certify import gate
+
+    args = ["--baseline", str(cert_file), "--candidate", str(cert_file), "--check"]
+    assert gate.main(args) == 0
+    assert "valid" in capsys.readouterr().out
+    bad = copy(cert_file, tmp_path)
+    edit_json(bad, lambda d: d["figures"][Name.RHO].update(value=d["figures"][Name.RHO]["value"] * 1.01))
+    assert gate.main(["--baseline", str(cert_file), "--candidate", str(bad), "--check"]) == 1
+    assert "gate: FAIL (the candidate's proof is invalid)" in capsys.readouterr().out
+    assert gate.main(["--baseline", str(cert_file), "--candidate", str(bad)]) == 0  # without --check: larger is fine

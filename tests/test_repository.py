@@ -31,7 +31,7 @@ LAYERS = {
 }
 #: command-line entry points: they wire the layers together (certify.run reads checkpoints and
 #: renders reports, the report commands load checkpoints), so they may import across
-CLIS = {"certify.run", "certify.gate", "train.run", "train.adapt", "train.experiments", "reports.certificate",
+CLIS = {"certify.run", "certify.gate", "certify.check", "train.run", "train.adapt", "train.experiments", "reports.certificate",
         "reports.compare", "reports.paper", "systems.__main__", "adaptcert.cli", "adaptcert.__main__"}
 OURS = {"adaptcert", "systems", "train", "certify", "reports", "experiments", "benchmarks"}
 
