@@ -22,9 +22,12 @@ checked; Proposition 2's verified bounds, the proven core and a quadratic V's cl
 named as not re-checked, and a certificate whose rho needs one of them is ``incomplete``.
 Exit status 0 valid, 1 invalid or incomplete, 2 bad input (one line on stderr).
 
-The checker imports none of the search modules (roa, bab, bounds, graph, ops, intervals, jets,
-core, ...; tests/test_check.py checks its imports); it uses systems/ for the plant's dynamics
-(through its own interval backend) and the checkpoint loader for the weights.
+The checker's modules (this one, :mod:`certify.check_arith`, :mod:`certify.float32`) import none
+of the search modules (roa, bab, bounds, graph, ops, intervals, jets, core, ...); importing the
+package ``certify`` still loads them (``certify/__init__.py``), but none of their code runs in a
+check (tests/test_check.py: both). It uses systems/ for the plant's dynamics (through its own
+interval backend), the checkpoint loader for the weights, and re-implements V and pi for the
+network types of train.nets (another module type is refused, naming it).
 """
 
 from __future__ import annotations
@@ -452,7 +455,9 @@ def load_loop(cert: Certificate, cert_path: pathlib.Path, ckpt: str | None) -> L
     if sysm.name != ident.get("system"):
         raise UsageError(f"the checkpoint is for {sysm.name}, the certificate for {ident.get('system')}")
     xi = np.array([float(ident["xi"][k]) for k in sysm.params.names])
-    return Loop(sysm, network(ck.V, "V"), network(ck.pi, "pi"), xi, ident["u_bounds"])
+    loop = Loop(sysm, network(ck.V, "V"), network(ck.pi, "pi"), xi, ident["u_bounds"])
+    loop.pi_module = ck.pi  # for the float32 error bound, which reads its layers
+    return loop
 
 
 def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
@@ -473,7 +478,7 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
         rep.unchecked.append(f"{Name.CORE_C} (the proven core's box proof is not recorded)")
     arith = ident.get("arithmetic") or meta.get("arithmetic") or {}
     if arith.get("pi") == "float32":
-        loop.u_err = float32.pi_error(loop_pi_module(ckpt, cert, cert_path), lo, hi)
+        loop.u_err = float32.pi_error(loop.pi_module, lo, hi)
         rep.ok("pi in float32 as deployed", f"a-priori error bound |u_32 - u| <= {', '.join(f'{e:.3g}' for e in loop.u_err)} "
                                             "recomputed; every bound below includes it")
     rho, rho0, c = _figure(cert, Name.RHO), _figure(cert, Name.RHO0), _figure(cert, Name.LMI_C)
@@ -519,17 +524,6 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
     if rep.status == "valid" and any(u.startswith((Name.RHO, Name.LMI_C)) or u.startswith("roa.rho") for u in rep.unchecked):
         rep.status = "incomplete"
     return _done(rep, t0)
-
-
-def loop_pi_module(ckpt: str | None, cert: Certificate, cert_path: pathlib.Path):
-    """pi as a torch module (for the float32 error bound, which reads its layers)."""
-    from train.checkpoint import load
-
-    rec = cert.identity.get("checkpoint") or {}
-    p = pathlib.Path(ckpt or rec.get("path"))
-    if not p.is_file() and (cert_path.parent / p).is_file():
-        p = cert_path.parent / p
-    return load(p).pi
 
 
 def _done(rep: Report, t0: float) -> Report:

@@ -224,3 +224,17 @@ def test_gate_check_replays_the_candidate(cert_file, tmp_path, capsys):
     assert gate.main(["--baseline", str(cert_file), "--candidate", str(bad), "--check"]) == 1
     assert "gate: FAIL (the candidate's proof is invalid)" in capsys.readouterr().out
     assert gate.main(["--baseline", str(cert_file), "--candidate", str(bad)]) == 0  # without --check: larger is fine
+
+
+def test_no_search_code_runs_in_a_check(cert_file, monkeypatch):
+    """The search's bound objects and tracer refuse to be built: the check still runs to `valid`."""
+    import importlib
+
+    def refuse(*a, **k):
+        raise AssertionError("the checker used the search's code")
+
+    mod = importlib.import_module  # (certify.graph the attribute is a function of certify/__init__)
+    for name, cls in (("certify.intervals", "Interval"), ("certify.jets", "Jet"), ("certify.graph", "BoundGraph")):
+        monkeypatch.setattr(getattr(mod(name), cls), "__init__", refuse)
+    monkeypatch.setattr(mod("certify.bab"), "branch_and_bound", refuse)
+    assert check.check(cert_file).status == "valid"
