@@ -142,7 +142,9 @@ def network(module, what: str) -> Callable[[Jet], Jet]:
         return lambda x: (trim + scale * (_run(g, x * inv) - g0)).clamp(lo, hi)
     if kind == "QuadraticV":
         P = _np(module.P)
-        return lambda x: (x.linear(P.T) * x).sum()
+        V = lambda x: (x.linear(P.T) * x).sum()  # noqa: E731 (x^T P x on jets)
+        V.S = 0.5 * P + 0.5 * P.T  # its symmetric matrix (within 2**-53 |S| entrywise), for the closed forms
+        return V
     if kind == "LinearPolicy":
         K, trim, lo, hi = (_np(getattr(module, k)) for k in ("K", "u_trim", "u_low", "u_high"))
         return lambda x: (trim - x.linear(K)).clamp(lo, hi)
@@ -336,6 +338,21 @@ def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimat
     return True
 
 
+def pd_margin(M: np.ndarray, err: float = 0.0) -> float:
+    """A lower bound of lambda_min(M) minus ``err`` (the rounding of M): > 0 proves M positive definite."""
+    Ms = 0.5 * (M + M.T)
+    return float(np.linalg.eigvalsh(Ms)[0] - SLACK * (np.linalg.norm(Ms) + 1e-300) - err)
+
+
+def above_on_hyperplane(S: np.ndarray, d: int, value: float, rho: float) -> float:
+    """> 0 proves x^T S x > rho wherever x_d = value (value != 0): S - (rho / value^2) e_d e_d^T
+    positive definite (then x^T S x - rho = x^T (that) x > 0 on the hyperplane)."""
+    t = rho / (value * value) * (1 + 1e-12)
+    M = S.copy()
+    M[d, d] -= t
+    return pd_margin(M, 4 * 2.0**-53 * (np.linalg.norm(S) + t))
+
+
 def check_partition(rep: Report, claim: str, lo: np.ndarray, hi: np.ndarray, rule: np.ndarray, blo: np.ndarray,
                     bhi: np.ndarray, judge: Callable[[Iv, np.ndarray], np.ndarray], embed=None) -> bool:
     """Tiling, then ``judge(boxes, rules) -> ok per leaf`` over batches; the first failure is reported."""
@@ -497,7 +514,17 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
         ok = check_lmi(loop, P, c, claims["lmi"], _figure(cert, Name.LMI_ULTIMATE), lo, hi, rep)
     else:
         rep.unchecked.append(f"{Name.LMI_C}: no LMI record")
-    if "inner" in claims and rho0 is not None and c is not None and P is not None:
+    S = getattr(loop.V, "S", None)  # a quadratic V's matrix: closed forms
+    inner = claims.get("inner") or {}
+    if inner.get("closed_form") and S is not None and rho0 is not None and c is not None and P is not None:
+        m = pd_margin(c * S - rho0 * P, 4 * 2.0**-53 * (c * np.linalg.norm(S) + rho0 * np.linalg.norm(P)))
+        name = f"{Name.RHO0} = {rho0:.6g} ({{V <= rho0}} inside E, closed form)"
+        if m > 0:
+            rep.ok(name, f"c S - rho0 P positive definite (lambda_min >= {m:.3g})")
+        else:
+            ok = False
+            rep.fail(name, f"c S - rho0 P is not proven positive definite (margin {m:.3g})")
+    elif "inner" in claims and rho0 is not None and c is not None and P is not None and "inner.lo" in arrays:
         ok &= check_partition(rep, f"{Name.RHO0} = {rho0:.6g} ({{V <= rho0}} inside E)", arrays["inner.lo"], arrays["inner.hi"],
                               arrays["inner.rule"], lo, hi, _inner_judge(loop, P, c, rho0))
     else:
@@ -508,6 +535,14 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
             for value, upper in ((float(lo[d]), False), (float(hi[d]), True)):
                 f = faces.get((d, value))
                 name = f"{Name.RHO} = {rho:.6g}: face x_{d} = {value:.6g}"
+                if f is None and S is not None:  # proven in closed form: V > rho on the whole hyperplane
+                    m = above_on_hyperplane(S, d, value, rho)
+                    if m > 0:
+                        rep.ok(name, f"closed form: V > rho on the hyperplane (lambda_min >= {m:.3g})")
+                    else:
+                        ok = False
+                        rep.fail(name, f"no partition stored and V > rho on the face is not proven in closed form ({m:.3g})")
+                    continue
                 if f is None:
                     rep.unchecked.append(f"{name} (no partition stored)")
                     continue
@@ -516,14 +551,36 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
                 ok &= check_partition(rep, name, arrays[f"{k}.lo"], arrays[f"{k}.hi"], arrays[f"{k}.rule"], lo[keep],
                                       hi[keep], judge, embed)
         if "decrease" in claims:
-            ok &= check_partition(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}}", arrays["decrease.lo"],
-                                  arrays["decrease.hi"], arrays["decrease.rule"], lo, hi,
-                                  _decrease_judge(loop, rho, rho0, kappa))
+            dlo, dhi = _decrease_domain(rep, arrays, lo, hi, S, rho)
+            if dlo is not None:
+                ok &= check_partition(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}}", arrays["decrease.lo"],
+                                      arrays["decrease.hi"], arrays["decrease.rule"], dlo, dhi,
+                                      _decrease_judge(loop, rho, rho0, kappa))
         else:
             rep.unchecked.append(f"{Name.RHO}: the decrease partition is not stored")
     if rep.status == "valid" and any(u.startswith((Name.RHO, Name.LMI_C)) or u.startswith("roa.rho") for u in rep.unchecked):
         rep.status = "incomplete"
     return _done(rep, t0)
+
+
+def _decrease_domain(rep: Report, arrays: dict, lo: np.ndarray, hi: np.ndarray, S: np.ndarray | None, rho: float):
+    """The box the decrease partition must tile: the region's box, or (a quadratic V in continuous
+    time) a smaller box around {V <= rho}, each of whose sides inside the box is proven in closed
+    form not to meet {V <= rho}; (None, None) after a failure."""
+    dlo, dhi = arrays["decrease.lo"].min(0), arrays["decrease.hi"].max(0)
+    if np.array_equal(dlo, lo) and np.array_equal(dhi, hi):
+        return lo, hi
+    name = f"{Name.RHO} = {rho:.6g}: {{V <= rho}} inside the decrease proof's box"
+    if S is None or np.any(dlo < lo) or np.any(dhi > hi) or not (np.all(dlo < 0) and np.all(dhi > 0)):
+        rep.fail(name, "the leaves do not tile the region's box (and V is not a quadratic whose level set a smaller box holds)")
+        return None, None
+    for d in range(lo.size):
+        for side, edge in ((dlo[d], lo[d]), (dhi[d], hi[d])):
+            if side != edge and not above_on_hyperplane(S, d, float(side), rho) > 0:
+                rep.fail(name, f"{{V <= rho}} may reach x_{d} = {side:.9g}, outside the partition")
+                return None, None
+    rep.ok(name, "closed form: V > rho on every side of the partition's box inside the region's box")
+    return dlo, dhi
 
 
 def _done(rep: Report, t0: float) -> Report:

@@ -5,8 +5,9 @@ codes of :data:`certify.bab.LEAF_RULES`); the LMI step is its matrix P (x coordi
 margins it checked. The arrays go into a compressed ``.npz`` beside the certificate (plain numeric
 arrays, read back with ``allow_pickle=False``); ``details.proof`` in the certificate names the
 file, its sha256 and, per claim, what the arrays mean. Recorded for states of dimension up to
-``RoASettings.record_max_dim`` (the decrease, face and rho0 partitions); the proven core and the
-closed forms of a quadratic V are listed as not recorded, so the checker says it did not check them.
+``RoASettings.record_max_dim`` (the decrease, face and rho0 partitions; a quadratic V's closed
+forms need only its matrix, which the checker takes from the checkpoint); the proven core is listed
+as not recorded, so the checker says it did not check it.
 
 Format 1 (``details.proof``)::
 
@@ -20,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from certify.bab import LEAF_RULES, BaBResult
-from certify.roa import CORE, RoAResult
+from certify.roa import CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult
 
 FORMAT = 1
 
@@ -54,6 +55,8 @@ def proof_of(roa: RoAResult, arithmetic: dict | None = None) -> tuple[dict, dict
     if n is not None:
         claims["inner"] = {"n_leaves": n, "level": "x^T P x (P: lmi.P)", "rho0_bab": roa.inner.rho0,
                            "method": roa.inner.method, "margin": roa.inner.margin}
+    elif roa.inner is not None and roa.inner.method in (CLOSED_FORM, OWN_ELLIPSOID):
+        claims["inner"] = {"closed_form": roa.inner.method, "level": "x^T P x (P: lmi.P)"}
     elif roa.inner is not None and roa.inner.method != CORE:
         missing.append(f"roa.rho0: proven by {roa.inner.method}, not recorded as a partition")
     if roa.decrease is not None:

@@ -238,3 +238,28 @@ def test_no_search_code_runs_in_a_check(cert_file, monkeypatch):
         monkeypatch.setattr(getattr(mod(name), cls), "__init__", refuse)
     monkeypatch.setattr(mod("certify.bab"), "branch_and_bound", refuse)
     assert check.check(cert_file).status == "valid"
+
+
+def test_lqr_certificate_closed_forms_are_rechecked(tmp_path):
+    """A quadratic V: rho0, the faces and the decrease proof's smaller box are closed forms, re-checked
+    from V's matrix; raising rho0 or rho breaks one of them."""
+    import systems
+    from train import lqr
+    from train.checkpoint import Checkpoint
+
+    s = systems.get("pendulum")
+    xi = s.xi(m=3, L=1, b=1)
+    pi, V = lqr.controller(s, xi, design_xi=xi)
+    Checkpoint(V=V, D=None, pi=pi, system=s, xi=xi, meta={"method": "lqr", "seed": 0}).save(tmp_path / "lqr.pt")
+    ck = load(tmp_path / "lqr.pt")
+    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
+    cert = certify_loop(cl, settings=SETTINGS, checkpoint={"path": str(tmp_path / "lqr.pt"), "sha256": ck.meta["sha256"]})
+    path = tmp_path / "lqr.json"
+    cert.save(path)
+    rep = check.check(path)
+    assert rep.status == "valid", rep.text()
+    assert "inside E, closed form): c S - rho0 P positive definite" in rep.text()
+    assert rep.text().count("closed form: V > rho on the hyperplane") == 4
+    edit_json(path, lambda d: d["figures"][Name.RHO0].update(value=d["figures"][Name.RHO0]["value"] * 1.01))
+    rep = check.check(path)
+    assert rep.status == "invalid" and "c S - rho0 P is not proven positive definite" in rep.failure
