@@ -261,7 +261,7 @@ def _batches(n: int, size: int = 2048):
 
 # ---- the claims --------------------------------------------------------------------------------------
 def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimate: float | None, lo: np.ndarray,
-              hi: np.ndarray, rep: Report, splits: int = 4) -> bool:
+              hi: np.ndarray, rep: Report) -> bool:
     """The LMI step (certify.lmi's argument, recomputed): E = {x^T P x <= c} inside the box and
     invariant, its ultimate set no larger than claimed, the stored margins no larger than recomputed."""
     claim = f"{Name.LMI_C} = {c:.6g}"
@@ -272,7 +272,11 @@ def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimat
     s = 0.5 * (hi - lo)
     S, Sinv = np.diag(s), np.diag(1.0 / s)
     zero = Iv(np.zeros((1, n)))
-    F0 = loop.f(Jet.seed(zero, 1))
+    try:
+        F0 = loop.f(Jet.seed(zero, 1))
+    except ArithmeticError as err:
+        rep.fail(claim, f"the checker cannot enclose the closed loop's Jacobian at 0 ({err})")
+        return False
     A_lo, A_hi = F0.g.lo[0], F0.g.hi[0]
     A_mid = 0.5 * A_lo + 0.5 * A_hi
     A_rad = np.nextafter(np.maximum(A_hi - A_mid, A_mid - A_lo), np.inf)
@@ -297,6 +301,7 @@ def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimat
     if np.any(zbox >= np.minimum(-lo, hi) / s):
         rep.fail(claim, "the ellipsoid is not inside the box")
         return False
+    splits = 4 if n <= 3 else (2 if n <= 6 else 1)  # sub-boxes per side for the Hessian bound
     edges = [np.linspace(-zb, zb, splits + 1) for zb in zbox]
     idx = np.stack(np.meshgrid(*[np.arange(splits)] * n, indexing="ij"), -1).reshape(-1, n)
     xlo = np.nextafter(np.stack([edges[j][idx[:, j]] for j in range(n)], -1) * s, -np.inf)
@@ -305,6 +310,9 @@ def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimat
         H = loop.f(Jet.seed(Iv(xlo, xhi), 2)).h
     except Kink:
         rep.fail(claim, "the closed loop is not twice differentiable on the ellipsoid's box (a saturation)")
+        return False
+    except ArithmeticError as err:
+        rep.fail(claim, f"the checker cannot enclose the closed loop's Hessian on the ellipsoid's box ({err})")
         return False
     mag = H.mag().max(0)  # (n_out, n, n)
     Hz = mag * s[None, :, None] * s[None, None, :] / s[:, None, None]
@@ -364,7 +372,11 @@ def check_partition(rep: Report, claim: str, lo: np.ndarray, hi: np.ndarray, rul
         rep.fail(claim, "one rule per leaf is required")
         return False
     for sl in _batches(lo.shape[0]):
-        ok = judge(Iv(lo[sl], hi[sl]), rule[sl])
+        try:
+            ok = judge(Iv(lo[sl], hi[sl]), rule[sl])
+        except ArithmeticError as err:  # (division by an interval holding 0, tan at a pole, ...)
+            rep.fail(claim, f"leaves {sl.start}-{sl.stop - 1} cannot be bounded by the checker ({err})")
+            return False
         i = _first(~ok)
         if i is not None:
             k = sl.start + i

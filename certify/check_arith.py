@@ -7,7 +7,7 @@ Soundness, operation by operation (``Iv(lo, hi)`` encloses a real number per ele
 - ``+ - * /`` are correctly rounded (IEEE 754, error <= 1/2 ulp): each bound moves one ulp outward
   (``nextafter``), which encloses the exact result (subnormals included: the move is one
   subnormal ulp, at least the error);
-- ``tanh sin cos`` come from libm, accurate to a few ulps: their bounds move outward by a relative
+- ``tanh sin cos tan`` come from libm, accurate to a few ulps: their bounds move outward by a relative
   ``2**-40`` plus ``2**-1000`` and are clipped to the function's range; sin and cos take +-1
   wherever an extremum may lie in the interval (tested with a margin, so never missed);
 - dot products with a point matrix (``linear``) and sums use the a-priori bound
@@ -173,6 +173,14 @@ def _periodic(fn, x: Iv, top: float, bottom: float) -> Iv:
     return Iv(np.where(_hits(x.lo, x.hi, bottom), -1.0, out.lo), np.where(_hits(x.lo, x.hi, top), 1.0, out.hi))
 
 
+def tan(x: Iv) -> Iv:
+    """tan on intervals inside (-pi/2, pi/2) (monotone there); ArithmeticError otherwise."""
+    edge = 0.5 * math.pi - 1e-9
+    if not bool(np.all((x.lo > -edge) & (x.hi < edge))):
+        raise ArithmeticError("tan of an interval reaching +-pi/2")
+    return _func(np.tan(x.lo), np.tan(x.hi), -np.inf, np.inf)
+
+
 def sin(x: Iv) -> Iv:
     return _periodic(np.sin, x, 0.5 * math.pi, -0.5 * math.pi)
 
@@ -289,6 +297,11 @@ class Jet:
         s, c = sin(self.v), cos(self.v)
         return self._unary(c, -s, -c)
 
+    def tan(self) -> "Jet":
+        t = tan(self.v)
+        d1 = 1.0 + t.sqr()
+        return self._unary(t, d1, 2.0 * t * d1)
+
     def clamp(self, a: np.ndarray, b: np.ndarray) -> "Jet":
         v = self.v
         inside = (v.lo >= a) & (v.hi <= b)
@@ -360,7 +373,7 @@ class JetOps:
 
     @staticmethod
     def tan(a: Any) -> Jet:
-        raise NotImplementedError("the checker has no tan")
+        return Jet.of(a).tan()
 
 
 systems.register_backend(lambda v: isinstance(v, Jet), JetOps())
