@@ -120,6 +120,12 @@ def identity_block(cert: Certificate) -> str:
             ["created", esc(ident.get("created"))],
             ["wall time", num(ident.get("wall_time"), "identity.wall_time", 3) + " s"],
             ["schema", esc(f"{KIND} v{cert.schema_version}")]]
+    if isinstance(ident.get("arithmetic"), dict):
+        rows.insert(5, ["arithmetic covered", esc(ident["arithmetic"].get("text", ""))])
+    proof = cert.details.get("proof")
+    if isinstance(proof, dict) and proof.get("file"):
+        rows.append(["stored proof", esc(f"{proof['file']} (sha256 {proof.get('sha256')}); replay it with "
+                                         "python -m certify.check")])
     import json
 
     settings = esc(json.dumps(ident.get("settings"), indent=1))
