@@ -9,7 +9,7 @@ outward rounding, plus the mean-value rule), every claim the certified level rho
 
 1. the LMI step: A = Df_cl(0) enclosed again, gamma = -lambda_max(A_z^T P + P A_z) and the Taylor
    remainder's Hessian bound recomputed, decay > 0 on E = {x^T P x <= c} inside the box, the
-   ultimate set no larger than claimed, the stored margins no larger than recomputed;
+   ultimate set no larger than claimed, the stored decay margin no larger than recomputed (to 1e-4);
 2. roa.rho0: the stored leaves tile the box exactly (a sweep over the partition) and on each
    x^T P x < c (inside E) or V > rho0;
 3. the faces at rho (continuous time, S = {x in box : V <= rho}): on each face's leaves V > rho or
@@ -289,15 +289,19 @@ def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimat
     fro = np.linalg.norm(Pz)
     ev = np.linalg.eigvalsh(Pz)
     p_min, p_max = ev[0] - SLACK * fro, ev[-1] + SLACK * fro
-    if not p_min > 0 or np.linalg.cond(Pz) > 1e8:
-        rep.fail(claim, "P is not (well-conditioned) positive definite")
+    if not p_min > 0:
+        rep.fail(claim, "P is not positive definite")
         return False
     Az = Sinv @ A_mid @ S
     N = Az.T @ Pz + Pz @ Az
     N = 0.5 * (N + N.T)
     gamma_ = -(np.linalg.eigvalsh(N)[-1] + SLACK * (np.linalg.norm(N) + 2 * np.linalg.norm(Az) * fro))
     a = float(np.linalg.norm(Sinv @ A_rad @ S)) * (1 + SLACK)
-    zbox = np.sqrt(c * np.diag(np.linalg.inv(Pz))) * (1 + SLACK)
+    # E's bounding box, proven: E (convex, around 0) meets no hyperplane z_i = +-zbox_i (closed form)
+    zbox = np.sqrt(c * np.diag(np.linalg.inv(Pz))) * (1 + 1e-6)
+    if not all(above_on_hyperplane(Pz, i, float(zbox[i]), c) > 0 for i in range(n)):
+        rep.fail(claim, "the ellipsoid's bounding box is not proven (P too ill-conditioned)")
+        return False
     if np.any(zbox >= np.minimum(-lo, hi) / s):
         rep.fail(claim, "the ellipsoid is not inside the box")
         return False
@@ -331,8 +335,8 @@ def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimat
         if ultimate > 0.25 * c:
             rep.fail(claim, f"the offset's ultimate set {ultimate:.3g} is not far inside E")
             return False
-    v = stored.get("decay")
-    if v is not None and v > decay * (1 + 1e-6):
+    v = stored.get("decay")  # (to 1e-4 relative: the checker's own bounds, e.g. E's box, are a little wider)
+    if v is not None and v > decay * (1 + 1e-4):
         rep.fail(claim, f"the stored margin decay = {v:.9g} exceeds the recomputed {decay:.9g}")
         return False
     rep.ok(claim, f"decay {decay:.4g} > 0 (gamma {gamma_:.4g}, Taylor remainder M {M:.4g} on {splits ** n} boxes), "
@@ -417,7 +421,7 @@ def _decrease_judge(loop: Loop, rho: float, rho0: float, kappa: float):
         v, g = decrease_bounds(loop, X, kappa)
         if loop.u_err is not None:  # Vdot of the deployed loop: grad V . (f(x, u_deployed) - f(x, sat(pi(x))))
             grad = loop.V(Jet.seed(X, 1)).g
-            g = g + (grad.mag() * deployed_error(loop, X)).sum(-1)
+            g = g + (grad.mag() * deployed_error(loop, X)).sum(-1) * (1 + 1e-12)
         return (((rule == ABOVE) & (v.lo > rho)) | ((rule == BELOW) & (v.hi < rho0))
                 | ((rule == PROVEN) & (g.hi < 0)))
 

@@ -98,4 +98,4 @@ def deployed_error(system, xi: np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray, u
     Ub = Iv(np.broadcast_to(np.asarray(u_lo, dtype=np.float64), (B, m)), np.broadcast_to(np.asarray(u_hi, dtype=np.float64), (B, m)))
     Uj = Jet(Ub, Iv(np.broadcast_to(np.eye(m), (B, m, m))), None, 1)
     G = system.f(Jet(X), Uj, Jet(Iv(np.asarray(xi, dtype=np.float64)))).g  # (B, n, m)
-    return (G.mag() * np.asarray(u_err, dtype=np.float64)).sum(-1)
+    return (G.mag() * np.asarray(u_err, dtype=np.float64)).sum(-1) * (1 + 1e-12)  # (covers this product's rounding)
