@@ -76,7 +76,9 @@ class Report:
     def text(self) -> str:
         out = list(self.lines)
         out += [f"not re-checked: {u}" for u in self.unchecked]
-        if self.status == "valid":
+        if self.status == "valid" and self.unchecked:
+            out.append("valid (the claims marked 'checked'; those listed as not re-checked rest on the search's word)")
+        elif self.status == "valid":
             out.append("valid")
         elif self.status == "invalid":
             out.append(f"invalid: {self.failure}")
@@ -345,8 +347,8 @@ def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimat
         if ultimate <= claimed_ultimate * (1 + 1e-6):
             rep.ok(f"{Name.LMI_ULTIMATE} = {claimed_ultimate:.6g}", f"recomputed {ultimate:.6g}")
         else:  # the checker's own enclosure of f_cl(0) is wider than the search's: a weaker bound only
-            rep.unchecked.append(f"{Name.LMI_ULTIMATE} = {claimed_ultimate:.6g} (the checker proves only {ultimate:.3g}, "
-                                 "its own enclosure of f_cl(0) being wider; E's invariance does not depend on it)")
+            rep.unchecked.append(f"{Name.LMI_ULTIMATE} = {claimed_ultimate:.6g} (the checker's own, wider bounds prove "
+                                 f"{ultimate:.6g}: trajectories in E end in that set; E's invariance does not depend on it)")
     return True
 
 

@@ -74,7 +74,7 @@ def test_untampered_certificate_is_valid(cert_file, capsys):
     for claim in (Name.LMI_C, Name.RHO0, "V decreases", "face x_0", "face x_1"):
         assert f"checked  {claim}" in text or claim in text
     assert check.main([str(cert_file)]) == 0
-    assert capsys.readouterr().out.strip().splitlines()[-2] == "valid"
+    assert capsys.readouterr().out.strip().splitlines()[-2].startswith("valid")
 
 
 @pytest.mark.parametrize("tamper", ["rho_up_1pct", "leaf_removed", "leaf_moved", "rule_changed", "box_widened",
