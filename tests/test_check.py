@@ -263,3 +263,11 @@ def test_lqr_certificate_closed_forms_are_rechecked(tmp_path):
     edit_json(path, lambda d: d["figures"][Name.RHO0].update(value=d["figures"][Name.RHO0]["value"] * 1.01))
     rep = check.check(path)
     assert rep.status == "invalid" and "c S - rho0 P is not proven positive definite" in rep.failure
+
+
+def test_deploy_dtype_float32_needs_continuous_time(tmp_path, capsys):
+    from certify import run
+
+    args = ["--ckpt", str(CKPT), "--out", str(tmp_path / "c.json"), "--deploy-dtype", "float32", "--time", "discrete"]
+    assert run.main(args) == 2
+    assert "continuous time only" in capsys.readouterr().err and not (tmp_path / "c.json").exists()
