@@ -5,11 +5,13 @@ For the nominal LQR loops of the pendulum and the PVTOL (``train.lqr``) and the 
 UAV LQR checkpoints (docs/results/certificates), in continuous time: the core
 (:func:`certify.core.core_certificate`, default CoreSettings unless changed below) in V's own
 quadratic form S, from the interval Jacobian alone (``taylor = False``: congruence-weighted
-interval enclosures) and with the first-order model (``taylor = True``, the default). Each line
+interval enclosures), with the first-order model (``taylor = True``, the default), and with the
+face condition that lets E_c reach past the box (``faces``: the proven set is then the box's part
+of E_c, as in the certificates). Each line
 has the level c, its ratio to the sampled level of the committed certificate where one exists,
 the boxes of the last proven level, the seconds, and the audit: ``--audit`` states drawn uniformly
 from E_c (in the box), simulated with RK4 on the true plant for ``--horizon`` seconds; the
-fraction that stays in E_c throughout and the largest final x^T S x / c (should be ~0).
+fraction that stays in E_c and the box throughout and the largest final x^T S x / c (should be ~0).
 
   python benchmarks/core_levels.py [--plants pendulum pvtol car uav] [--budget 15] [--audit 300]
 """
@@ -31,6 +33,7 @@ from adaptcert.plumbing import set_threads
 from certify.api import closed_loop
 from certify.core import CoreSettings, core_certificate
 from certify.quadratic import quadratic_form
+from certify.roa import RoASettings, own_faces
 from train import lqr
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -71,7 +74,7 @@ def audit(cl, S: np.ndarray, c: float, n: int, horizon: float, seed: int = 0) ->
     with torch.no_grad():
         for _ in range(int(horizon / dt)):
             x = cl.system.step_rk4(x, cl.u64(x), cl.xi_point, dt)
-            stays &= W(x) <= c * (1 + 1e-9)
+            stays &= (W(x) <= c * (1 + 1e-9)) & ((x >= lo) & (x <= hi)).all(-1)
     return {"audit_n": len(stays), "audit_stays": float(stays.double().mean()),
             "audit_final_W_over_c": float(W(x).max() / c)}
 
@@ -87,11 +90,12 @@ def main() -> None:
     for name in args.plants:
         cl, sampled = plant_loop(name)
         Q = quadratic_form(cl)
-        for taylor in (False, True):
+        for taylor, faces in ((False, False), (True, False), (True, True)):
             settings = dataclasses.replace(CoreSettings(), taylor=taylor, time_budget=args.budget)
             t0 = time.perf_counter()
-            core = core_certificate(cl, Q.S, 1e-4, settings)
-            line = {"figure": "core_level", "plant": name, "n_x": cl.n_x, "taylor": taylor, "status": core.status.value,
+            core = core_certificate(cl, Q.S, 1e-4, settings, faces=own_faces(cl, Q, cl.box, RoASettings().bab) if faces else None)
+            line = {"figure": "core_level", "plant": name, "n_x": cl.n_x, "taylor": taylor, "faces": faces,
+                    "clipped": core.clipped, "status": core.status.value,
                     "c": core.c if core.status.value == "verified" else None, "reason": core.reason,
                     "decay": core.decay, "sampled_level": sampled, "wall_s": round(time.perf_counter() - t0, 1)}
             if line["c"] and sampled:

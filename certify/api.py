@@ -241,7 +241,8 @@ def roa_figures(r: RoAResult) -> dict[str, Figure]:
         figs[Name.RHO] = Figure(
             r.rho, Evidence.VERIFIED,
             f"bisection; each level: {REGION_TEXT[(r.region, r.time)]}, by branch-and-bound with sound float64 bounds and "
-            f"zero undecided volume; {{V <= rho0}} inside the proven ellipsoid E ({'the core' if in_core else 'the LMI'}'s), so every "
+            f"zero undecided volume; {{V <= rho0}} inside the proven ellipsoid E ({'the core' if in_core else 'the LMI'}'s; the core's "
+            "E is clipped to the box where core.ellipsoid_c says so), so every "
             f"state of S = {{x in box : V(x) <= rho}} {stays} and ends in the ultimate set {{x^T P x <= {ultimate}}} of E",
             extra={"margin": None if bab is None else bab.margin, "bab_method": None if bab is None else bab.method,
                    "region": "S = {x in box : V(x) <= rho}", "conditions": REGION_TEXT[(r.region, r.time)],
@@ -287,7 +288,12 @@ def _core_figures(core) -> dict[str, Figure]:
               "enclosed Jacobian with rounding margins; E invariant and attractive (certify.core; P in details.core)")
     if core.status != Evidence.VERIFIED:
         return {Name.CORE_C: Figure(None, Evidence.UNDECIDED, method, extra={"reason": core.reason})}
-    return {Name.CORE_C: Figure(core.c, Evidence.VERIFIED, method, extra={"boxes": core.reason}),
+    if core.clipped:
+        method = method.replace("E invariant and attractive", "E reaches past the box faces: the proven set is "
+                                "K = {x in box : x^T P x <= c}, covered by boxes inside the box; on every box face the flow "
+                                "points into the box wherever x^T P x <= c (branch-and-bound of the faces); K invariant "
+                                "and attractive")
+    return {Name.CORE_C: Figure(core.c, Evidence.VERIFIED, method, extra={"boxes": core.reason, "clipped": core.clipped}),
             Name.CORE_ULTIMATE: Figure(core.ultimate_c, Evidence.VERIFIED,
                                        "trajectories in the core end in {x^T P x <= core.ultimate_c}: the sound bound on "
                                        "|f_cl(0)| enters as an offset; 0 means convergence to x = 0 itself")}

@@ -34,7 +34,7 @@ do boxes need splitting, and E_c may be most of the certified region. c is bisec
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Callable
 from dataclasses import dataclass, replace
 from time import perf_counter
 
@@ -65,7 +65,7 @@ class CoreSettings:
     box_fraction: float = 0.999
     #: seconds for the whole search of one P (checked between levels and within one); the best
     #: level proven by then is kept
-    time_budget: float = 15.0
+    time_budget: float = 30.0
     #: clip pi's affine nodes to their range over the ellipsoid (:func:`ellipsoid_refinement`)
     refine: bool = True
     #: where the Jacobian's interval fails a box, try its first-order model (continuous time,
@@ -307,14 +307,19 @@ def _split_dim(cl: ClosedLoop, X: Interval, P: torch.Tensor, refine: dict | None
 
 
 def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings = CoreSettings(),
-                deadline: float = math.inf) -> CoreCheck:
+                deadline: float = math.inf, clip: bool = False) -> CoreCheck:
     """Branch-and-bound of the matrix condition over boxes covering E_c = {x^T P x <= c} (module
-    docstring); undecided when the box budget or the ``deadline`` (perf_counter) runs out."""
+    docstring), or with ``clip`` its part in the loop's box (convex and holding 0 as well, so the
+    mean-value argument is unchanged); undecided when the box budget or the ``deadline``
+    (perf_counter) runs out."""
     Pt = torch.as_tensor(P, dtype=DTYPE)
     half = torch.as_tensor(np.sqrt(c * np.diag(np.linalg.inv(P))) * (1 + 1e-6), dtype=DTYPE)
     refine = ellipsoid_refinement(cl, P, c) if settings.refine else None
     ell = ellipsoid_factor(P) if settings.taylor else None
-    lo_s, hi_s = [-half.unsqueeze(0)], [half.unsqueeze(0)]
+    lo0, hi0 = -half.unsqueeze(0), half.unsqueeze(0)
+    if clip:
+        lo0, hi0 = torch.maximum(lo0, cl.box.lo.reshape(1, -1)), torch.minimum(hi0, cl.box.hi.reshape(1, -1))
+    lo_s, hi_s = [lo0], [hi0]
     gamma, n_boxes = math.inf, 0
     while lo_s:
         lo, hi = torch.cat(lo_s), torch.cat(hi_s)
@@ -373,12 +378,17 @@ def ultimate_level(time: str, gamma: float, p_max: float, delta: float, dt: floa
 
 
 def core_certificate(cl: ClosedLoop, P: np.ndarray, c_start: float, settings: CoreSettings = CoreSettings(),
-                     eigenvalues: list | None = None) -> LocalCertificate:
+                     eigenvalues: list | None = None, faces: Callable[[float], bool] | None = None) -> LocalCertificate:
     """The largest c found with E_c = {x^T P x <= c} inside the box and proven invariant and
     attractive by :func:`prove_level`: from ``c_start`` (halved until proven), doubled until a level
     fails, then bisected, first with one box per level, then with splitting above the level found
     while the time budget lasts; as a LocalCertificate (status VERIFIED, or UNDECIDED with the reason), so
-    the rest of the pipeline uses it like the LMI's ellipsoid."""
+    the rest of the pipeline uses it like the LMI's ellipsoid.
+
+    ``faces(c)`` (continuous time only) proves that on every face of the box the flow points into
+    the box wherever x^T P x <= c; with it, levels past the box are tried: the proven set is then
+    K = {x in box : x^T P x <= c} (``clipped``), invariant as the flow enters K through the faces
+    and W decreases at its ellipsoidal boundary."""
     t0 = perf_counter()
     P = _exact_symmetric(np.asarray(P, dtype=np.float64))
     eig = list(eigenvalues or [])
@@ -401,13 +411,24 @@ def core_certificate(cl: ClosedLoop, P: np.ndarray, c_start: float, settings: Co
     delta = _offset(cl)
     deadline = t0 + settings.time_budget
 
+    if faces is not None and cl.time != "continuous":
+        raise ValueError("the face condition replaces E_c inside the box only in continuous time")
+    c_hi = c_top if faces is None else math.inf
+
     def check(c: float, cap: int) -> CoreCheck:
         if perf_counter() > deadline:
             return CoreCheck(False, math.nan, 0, f"time budget of {settings.time_budget:g} s spent")
-        r = prove_level(cl, P, c, replace(settings, max_boxes=cap), deadline)
-        if r.proven and delta > 0 and ultimate_level(cl.time, r.gamma, p_max, delta, cl.dt) > 0.25 * c:
+        clip = c > c_top
+        r = prove_level(cl, P, c, replace(settings, max_boxes=cap), deadline, clip=clip)
+        if r.proven and delta > 0 and ultimate_level(cl.time, r.gamma, p_max, delta, cl.dt) > 0.25 * c_small(c):
             return CoreCheck(False, r.gamma, r.n_boxes, "the offset's ultimate set is not far inside E_c")
+        if r.proven and clip and not faces(c):
+            return CoreCheck(False, r.gamma, r.n_boxes, "the flow was not proven to enter the box on its faces")
         return r
+
+    def c_small(c: float) -> float:
+        """A level whose ellipsoid lies in the box and in E_c: the ultimate set must lie far inside it."""
+        return min(c, c_top)
 
     def search(c: float, cap: int, good: tuple | None, bad: float | None) -> tuple:
         """Halve from c until proven (without a good level yet), double until a level fails, then
@@ -421,8 +442,8 @@ def core_certificate(cl: ClosedLoop, P: np.ndarray, c_start: float, settings: Co
             bad, c = c, 0.5 * c
         if good is None:
             return None, bad, last
-        while (bad is None or bad > 2.0 * good[0]) and good[0] < c_top:
-            c = min(2.0 * good[0], c_top)
+        while (bad is None or bad > 2.0 * good[0]) and good[0] < c_hi:
+            c = min(2.0 * good[0], c_top) if good[0] < c_top else 2.0 * good[0]  # the box's level first
             last = check(c, cap)
             if last.proven:
                 good = (c, last)
@@ -443,11 +464,11 @@ def core_certificate(cl: ClosedLoop, P: np.ndarray, c_start: float, settings: Co
     if good is None:
         good, bad, last = search(min(c_start, c_top), settings.max_boxes, None, None)
     elif bad is not None and perf_counter() < deadline:
-        good, bad, _ = search(good[0], settings.max_boxes, good, min(4.0 * good[0], c_top))
+        good, bad, _ = search(good[0], settings.max_boxes, good, min(4.0 * good[0], c_hi))
     if good is None:
         return undecided(last.reason if last is not None and last.reason else "the matrix condition fails on every level tried")
     c, r = good
     return LocalCertificate(Evidence.VERIFIED, f"core: Jacobian enclosures over {r.n_boxes} boxes", cl.time, P=P, c=c,
                             decay=r.gamma, eigenvalues=eig, remainder_M=None,
                             ultimate_c=ultimate_level(cl.time, r.gamma, p_max, delta, cl.dt), offset=delta,
-                            wall_time=perf_counter() - t0)
+                            wall_time=perf_counter() - t0, clipped=c > c_top)

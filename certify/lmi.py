@@ -82,6 +82,9 @@ class LocalCertificate:
     #: sound bound on |f_cl(0)| in scaled coordinates (0 for an exact equilibrium)
     offset: float = 0.0
     wall_time: float = 0.0
+    #: the proven set is box-clipped, B and E = {x in B : x^T P x <= c}, E reaching past the box
+    #: faces, where the flow was proven to point into the box (the proven core only)
+    clipped: bool = False
 
     def W(self, x: torch.Tensor) -> torch.Tensor:
         """x^T P x in float64."""
@@ -94,7 +97,7 @@ class LocalCertificate:
             "P": None if self.P is None else np.asarray(self.P).tolist(), "c": self.c, "decay": self.decay,
             "eigenvalues": [[float(np.real(e)), float(np.imag(e))] for e in self.eigenvalues],
             "remainder_M": self.remainder_M, "ultimate_c": self.ultimate_c, "offset": self.offset,
-            "wall_time": self.wall_time,
+            "wall_time": self.wall_time, "clipped": self.clipped,
         }
 
 

@@ -667,6 +667,22 @@ def empirical_roa(cl: ClosedLoop, domain: Interval, settings: RoASettings, gen: 
 
 
 # ---- the pipeline -------------------------------------------------------------------------------------
+def own_faces(cl: ClosedLoop, Q: QuadraticForm, dom: Interval, bab: BaBSettings):
+    """c -> whether the flow provably enters the box on its faces wherever x^T S x <= c (S: V's own
+    float matrix, V = x^T S_true x with ||S_true - S|| <= err): the face condition of
+    :func:`faces_hold` for V at rho_f = c (1 + err / lambda_min(S)) (x^T S x <= c gives
+    V <= c + err |x|^2 <= rho_f), so every face point of that ellipsoid has inflow."""
+    lam = float(np.linalg.eigvalsh(0.5 * (Q.S + Q.S.T))[0]) * (1 - 1e-9) - 1e-12 * float(np.linalg.norm(Q.S))
+    if not lam > 0:
+        return lambda c: False
+
+    def faces(c: float) -> bool:
+        rho_f = c * (1 + Q.err / lam) * (1 + 1e-9)
+        return faces_hold(cl, dom, rho_f, replace(bab, time_limit=min(bab.time_limit, 5.0))).status == "verified"
+
+    return faces
+
+
 def _core_level(cl: ClosedLoop, local: LocalCertificate, Q: QuadraticForm | None, rho0: float | None, dom: Interval,
                 settings: RoASettings, gen: torch.Generator, progress: Progress, lmi_P: bool = True):
     """The proven core (certify.core) in the LMI's P (unless ``lmi_P`` is False: already tried),
@@ -677,7 +693,9 @@ def _core_level(cl: ClosedLoop, local: LocalCertificate, Q: QuadraticForm | None
         candidates.append(("V's own S", Q.S, rho0 or local.c))
     best: tuple = (None, None, None, [])
     for what, P, c0 in candidates:
-        core = core_certificate(cl, P, c0, settings.core, local.eigenvalues)
+        own = Q is not None and P is Q.S and cl.time == "continuous"
+        core = core_certificate(cl, P, c0, settings.core, local.eigenvalues,
+                                faces=own_faces(cl, Q, dom, settings.bab) if own else None)
         progress(f"roa: core in {what}: {core.status.value}" + (f", c = {core.c:.4g}" if core.status == "verified" else ""))
         if core.status != "verified":
             best = best if best[0] is not None else (core, None, None, [])

@@ -185,3 +185,41 @@ def test_the_taylor_rate_is_below_the_pointwise_margin_at_the_states_of_box_and_
         true = _margin(_jacobians(cl, pts), Pt, "continuous", cl.dt)
         assert float(gb[b]) <= float(true.min()) + 1e-12, (b, float(gb[b]), float(true.min()))
     assert checked >= 24 and bool((gb > 0).any())
+
+
+def test_a_core_clipped_to_the_box_holds_on_its_states_and_its_faces():
+    """With the face condition, the core's ellipsoid may reach past the box (here the pendulum's box
+    cut to |omega| <= 1): the proven set K = {x in box : x^T S x <= c} holds the matrix condition at
+    sampled states, the flow enters the box at sampled face points of K, trajectories from K stay in
+    K and converge; a face check that fails keeps the core inside the box."""
+    from certify.api import closed_loop
+    from certify.quadratic import quadratic_form
+    from certify.roa import RoASettings, own_faces
+
+    s = systems.get("pendulum")
+    xi = s.params.nominal
+    pi, V = lqr.controller(s, xi)
+    cl = closed_loop(V, pi, s, xi, box=([-math.pi, -1.0], [math.pi, 1.0]))
+    Q = quadratic_form(cl)
+    inside = core_certificate(cl, Q.S, 1e-4, SETTINGS)
+    core = core_certificate(cl, Q.S, 1e-4, SETTINGS, faces=own_faces(cl, Q, cl.box, RoASettings().bab))
+    assert core.status == "verified" and core.clipped and not inside.clipped and core.c > 2 * inside.c
+    refused = core_certificate(cl, Q.S, 1e-4, SETTINGS, faces=lambda c: False)
+    assert not refused.clipped and refused.c <= inside.c * (1 + 1e-9)
+    P = torch.as_tensor(core.P)
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(20000, 2, generator=g, dtype=D64) * torch.tensor([2 * math.pi, 2.0], dtype=D64) - torch.tensor([math.pi, 1.0], dtype=D64)
+    x = x[((x @ P) * x).sum(-1) <= core.c][:2000]
+    assert len(x) > 500 and float(x[:, 1].abs().max()) > 0.9  # K reaches the faces omega = +-1
+    assert float(_margin(_jacobians(cl, x[:300]), P, "continuous", cl.dt).min()) > 0
+    for w in (-1.0, 1.0):  # face points of K: the flow points into the box
+        theta = torch.linspace(-math.pi, math.pi, 4001, dtype=D64)
+        face = torch.stack([theta, torch.full_like(theta, w)], -1)
+        face = face[((face @ P) * face).sum(-1) <= core.c]
+        assert len(face) > 0 and bool((cl.f64(face)[:, 1] * w < 0).all())
+    with torch.no_grad():
+        W0 = ((x @ P) * x).sum(-1)
+        for _ in range(2000):
+            x = s.step_rk4(x, cl.u64(x), cl.xi_point, 0.002)
+            assert bool((((x @ P) * x).sum(-1) <= core.c * (1 + 1e-9)).all()) and bool((x[:, 1].abs() <= 1.0).all())
+        assert float(((x @ P) * x).sum(-1).max()) < 0.05 * float(W0.max())
