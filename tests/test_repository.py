@@ -23,15 +23,17 @@ def test_ci_runs_the_readme_test_command():
 #: certificate -> reports; the plumbing module sits below everything, experiments above.
 LAYERS = {
     "adaptcert.plumbing": {"adaptcert"},
+    # where jobs run (process pool or Ray): plumbing-level, imports none of the packages either
+    "adaptcert.executors": {"adaptcert.plumbing"},
     "systems": {"systems", "adaptcert.plumbing"},
     "train": {"train", "systems", "adaptcert.plumbing"},
     "certify": {"certify", "systems", "adaptcert.plumbing"},
     "reports": {"reports", "certify", "systems", "adaptcert.plumbing"},
-    "experiments": {"experiments", "reports", "train", "certify", "systems", "adaptcert.plumbing"},
+    "experiments": {"experiments", "reports", "train", "certify", "systems", "adaptcert.plumbing", "adaptcert.executors"},
 }
 #: command-line entry points: they wire the layers together (certify.run reads checkpoints and
 #: renders reports, the report commands load checkpoints), so they may import across
-CLIS = {"certify.run", "certify.gate", "train.run", "train.adapt", "train.experiments", "reports.certificate",
+CLIS = {"certify.run", "certify.gate", "certify.sweep", "train.run", "train.adapt", "train.experiments", "reports.certificate",
         "reports.compare", "reports.paper", "systems.__main__", "adaptcert.cli", "adaptcert.__main__"}
 OURS = {"adaptcert", "systems", "train", "certify", "reports", "experiments", "benchmarks"}
 
