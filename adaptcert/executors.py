@@ -214,15 +214,15 @@ class Pool:
 
 
 class Estimate:
-    """Progress lines with a time estimate from the jobs' expected seconds, refined by the time
-    the finished ones actually took (their ratio to the expected)."""
+    """Progress lines with a time estimate: the jobs' expected seconds up front, then the wall time
+    so far scaled by the expected work left over the expected work done."""
 
     def __init__(self, jobs: Sequence[Job], workers: int):
         self.total = len(jobs)
         self.left = {j.name: j.expected for j in jobs}
         self.workers = max(1, workers)
         self.done = 0
-        self.spent = self.expected_spent = 0.0
+        self.expected_spent = 0.0
         self.t0 = time.perf_counter()
 
     def plan(self) -> str:
@@ -232,11 +232,11 @@ class Estimate:
     def finished(self, outcome: Outcome) -> str:
         self.done += 1
         self.expected_spent += self.left.pop(outcome.name, 0.0)
-        self.spent += outcome.seconds
-        scale = self.spent / self.expected_spent if self.expected_spent > 0 and self.spent > 0 else 1.0
-        left = scale * sum(self.left.values()) / max(1, min(self.workers, len(self.left) or 1))
+        elapsed = time.perf_counter() - self.t0
+        # the pace so far (wall clock: process starts and a loaded machine included) times the expected work left
+        left = elapsed * sum(self.left.values()) / self.expected_spent if self.expected_spent > 0 else 0.0
         what = "done" if outcome.ok else f"FAILED ({outcome.error})"
-        return (f"[{_duration(time.perf_counter() - self.t0)}] {outcome.name} {what} in {outcome.seconds:.1f} s "
+        return (f"[{_duration(elapsed)}] {outcome.name} {what} in {outcome.seconds:.1f} s "
                 f"({self.done}/{self.total}); about {_duration(left)} left")
 
 

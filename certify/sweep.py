@@ -338,4 +338,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from certify import sweep  # the tasks' function and types by their importable name, for the workers
+
+    sys.exit(sweep.main())

@@ -4,23 +4,24 @@ A *unit* (one system and seed, or the cost table) is computed by ``experiments.p
 process and cached under OUT/cache as ``<unit>.json``, keyed by the unit and its settings
 (``unit_key``), with the hash of every source file of systems/, train/ and certify/ the unit ran
 (``loaded_sources``): an entry is reused only while all of them are unchanged (``load_entry``).
-``run_units`` computes the units that are not cached, ``jobs`` at a time, a unit that reads
-another's outputs (``paper.NEEDS``) after it.
+``run_units`` computes the units that are not cached, ``jobs`` at a time, each in a fresh worker
+process of ``adaptcert.executors`` (a local process pool, or Ray: no shared file system is assumed,
+a unit's files come back to the driver and a unit that reads another's outputs (``paper.NEEDS``)
+runs after it, with those files sent along).
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import dataclasses
 import datetime
 import hashlib
 import json
-import multiprocessing
 import pathlib
 import sys
 import time
 
-from adaptcert.plumbing import set_threads, sha256, write_text
+import adaptcert.executors as executors
+from adaptcert.plumbing import sha256, write_text
 from experiments.paper import EXPECTED, NEEDS, RUNNERS, SYSTEMS, unit_settings
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -90,22 +91,26 @@ def plan(system: str, seeds: list[int], quick: bool) -> list[Unit]:
     return units
 
 
-def _work(unit: Unit, cache: str, key: str, upstream: str | None) -> tuple[str, float]:
-    """Worker: compute one unit and write its cache entry atomically; returns (name, seconds)."""
-    set_threads()  # --threads, passed on by the parent (default 1)
+def _work(workdir: pathlib.Path, unit: Unit, key: str, upstream: str | None) -> dict:
+    """Worker (a fresh process, ``adaptcert.executors``): compute one unit in ``workdir`` (which holds
+    its upstream unit's entry and files) and write its entry there as ``<unit>.json``; the driver
+    copies every file written into the cache. Returns the entry."""
+    inputs = {p.name for p in workdir.iterdir()}
     before = tree_sources()  # the code as this process imports it (one fresh process per unit)
     t0 = time.perf_counter()
-    result = RUNNERS[unit.system](unit, pathlib.Path(cache))
+    result = RUNNERS[unit.system](unit, workdir)
     seconds = time.perf_counter() - t0
     after = tree_sources()
     # the cost unit's subprocesses (train.cost) use systems/ and train/
     used = tree_sources(("systems", "train")) if unit.system == "cost" else loaded_sources()
     # a file edited while the unit ran gets no hash, so the entry is never reused
     sources = {f: (before.get(f) if before.get(f) == after.get(f) else None) for f in used}
+    files = sorted(p.name for p in workdir.iterdir() if p.is_file() and p.name not in inputs)
     entry = {"unit": dataclasses.asdict(unit), "key": key, "upstream": upstream, "sources": sources, "seconds": seconds,
-             "result": result, "finished": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
-    write_text(pathlib.Path(cache) / f"{unit.name}.json", json.dumps(entry, indent=1, default=str))
-    return unit.name, seconds
+             "result": result, "files": files,
+             "finished": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
+    write_text(workdir / f"{unit.name}.json", json.dumps(entry, indent=1, default=str))
+    return entry
 
 
 def _upstream(unit: Unit) -> Unit | None:
@@ -131,10 +136,23 @@ def load_entry(cache: pathlib.Path, unit: Unit) -> dict | None:
     return entry
 
 
-def run_units(units: list[Unit], cache: pathlib.Path, jobs: int, force: bool, log) -> dict[str, dict]:
-    """Compute the units not cached (all with ``force``), ``jobs`` processes at a time, one fresh
-    process per unit; ``log`` gets the plan, the expected time and each finished unit. Returns
-    every unit's cache entry (None where it could not be loaded)."""
+def _inputs(cache: pathlib.Path, unit: Unit) -> dict[str, bytes]:
+    """What a unit's worker needs from the cache (no shared file system): its upstream's entry and files."""
+    up = _upstream(unit)
+    if up is None:
+        return {}
+    entry = json.loads((cache / f"{up.name}.json").read_text())
+    names = entry.get("files") or [p.name for p in cache.glob(f"{up.name}_*") if p.is_file()]
+    return {f"{up.name}.json": (cache / f"{up.name}.json").read_bytes(), **{n: (cache / n).read_bytes() for n in names}}
+
+
+def run_units(units: list[Unit], cache: pathlib.Path, jobs: int, force: bool, log,
+              executor: executors.ExecutorSettings | None = None) -> dict[str, dict]:
+    """Compute the units not cached (all with ``force``), ``jobs`` at a time, one fresh process per
+    unit (``executor``: a local process pool by default, or Ray); ``log`` gets the plan, the expected
+    time and each finished unit. A unit that fails is logged and the others finish (a unit that reads
+    its outputs is skipped). Returns every unit's cache entry (None where it could not be loaded)."""
+    ex = executors.check(dataclasses.replace(executor or executors.ExecutorSettings(), workers=jobs))
     todo = [u for u in units if force or load_entry(cache, u) is None]
     # a unit whose upstream is recomputed is recomputed too
     names = {u.name for u in todo}
@@ -145,28 +163,38 @@ def run_units(units: list[Unit], cache: pathlib.Path, jobs: int, force: bool, lo
         f"with {jobs} job(s) ({est / 60:.0f} min of one core)")
     if not todo:
         return {u.name: load_entry(cache, u) for u in units}
-    t0 = time.perf_counter()
-    left = est
-    ctx = multiprocessing.get_context("spawn")
     waiting = [u for u in todo if _upstream(u) is not None and _upstream(u) in todo]
-    ready = [u for u in todo if u not in waiting]
-    done = 0
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, max_tasks_per_child=1) as pool:
-        def submit(u: Unit):
+    by_name = {u.name: u for u in todo}
+    progress = executors.Estimate([executors.Job(u.name, _work, expected=EXPECTED[u.quick][u.system]) for u in todo], jobs)
+    failed: list[str] = []
+    with executors.Pool(ex) as pool:
+        def submit(u: Unit) -> None:
             up = _upstream(u)
             up_stamp = None if up is None else json.loads((cache / f"{up.name}.json").read_text())["finished"]
-            return pool.submit(_work, u, str(cache), unit_key(u), up_stamp)
+            pool.submit(executors.Job(u.name, _work, (u, unit_key(u), up_stamp), _inputs(cache, u)))
 
-        futures = {submit(u): u for u in ready}
-        while futures:
-            fut = next(cf.as_completed(futures))
-            u = futures.pop(fut)
-            name, seconds = fut.result()
-            done += 1
-            left -= EXPECTED[u.quick][u.system]
-            log(f"[{(time.perf_counter() - t0) / 60:5.1f} min] {name} done in {seconds:.0f} s ({done}/{len(todo)}); "
-                f"about {max(left, 0) / max(1, min(jobs, len(todo) - done or 1)) / 60:.0f} min left")
+        for u in todo:
+            if u not in waiting:
+                submit(u)
+        while len(pool):
+            outcome = pool.next_done()
+            u = by_name[outcome.name]
+            log(progress.finished(outcome))
+            if outcome.ok:
+                executors.save_files(outcome, cache)
+                if load_entry(cache, u) is None:  # e.g. a cluster worker that runs other code than this checkout
+                    outcome.error = "its source files differ from this checkout's (hash check); the entry will not be reused"
+                    log(f"{u.name}: {outcome.error}")
+            if not outcome.ok:
+                failed.append(u.name)
+                log(outcome.detail.rstrip())
             for w in [w for w in waiting if _upstream(w) == u]:
                 waiting.remove(w)
-                futures[submit(w)] = w
+                if outcome.ok:
+                    submit(w)
+                else:
+                    failed.append(w.name)
+                    log(f"{w.name} skipped: it reads {u.name}, which failed")
+    if failed:
+        log(f"failed: {', '.join(failed)}")
     return {u.name: load_entry(cache, u) for u in units}

@@ -29,6 +29,7 @@ import time
 import systems
 from adaptcert.plumbing import (UsageError, add_common_arguments, add_jobs_argument, code_version, jobs, make_parser,
                                 progress_printer, set_threads)
+from adaptcert import executors
 from experiments import schedule
 from experiments.paper import SYSTEMS
 
@@ -384,6 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds (default 0 1 2)")
     p.add_argument("--quick", action="store_true", help="tiny sizes, one seed: minutes; the figures are meaningless")
     add_jobs_argument(p)
+    executors.add_executor_arguments(p)
     p.add_argument("--force", action="store_true", help="recompute even the cached units")
     p.add_argument("--render-only", action="store_true", help="write the report from whatever is cached; compute nothing")
     p.add_argument("--units", nargs="+", metavar="NAME", help="only these units (e.g. pendulum_s0 car_s1); the report shows the cached rest")
@@ -433,7 +435,8 @@ def main(argv: list[str] | None = None) -> int:
     argv_line = "python -m reports.paper " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
         n_jobs = jobs(args.jobs)
-        set_threads(args.threads, children=True)  # the units' worker processes read it
+        threads = set_threads(args.threads, children=True)  # the units' worker processes get it
+        ex = executors.check(executors.ExecutorSettings(args.executor, n_jobs, args.address, threads))
         log = progress_printer(not args.no_progress)
         out = pathlib.Path(args.out)
         cache = _cache_folder(out)
@@ -442,11 +445,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.render_only:
             entries = _cached(units, cache, log)
         else:
-            entries = schedule.run_units(units, cache, n_jobs, args.force, log)
+            entries = schedule.run_units(units, cache, n_jobs, args.force, log, executor=ex)
+        missing = [k for k, v in entries.items() if v is None]
         entries = {k: v for k, v in entries.items() if v is not None}
         path = render(entries, argv_line, time.perf_counter() - t0, out)
-        print(f"wrote {path}")
-        return 0
+        print(f"wrote {path}" + (f" (without the failed unit(s) {', '.join(missing)})" if missing else ""))
+        return 1 if missing and not args.render_only else 0
     except UsageError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

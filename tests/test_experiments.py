@@ -83,7 +83,7 @@ def test_the_plants_own_metric_wins(monkeypatch):
 def test_jobs_zero_means_every_core(monkeypatch, tmp_path):
     seen = []
 
-    def run_units(units, cache, jobs, force, log):
+    def run_units(units, cache, jobs, force, log, **kw):
         seen.append(jobs)
         return {}
 

@@ -23,8 +23,9 @@ import time
 
 import systems
 from train import learn, lqr, metrics
-from adaptcert.plumbing import (add_common_arguments, atomic_write, check_number, check_output, make_parser,
-                                progress_printer, run_main)
+from adaptcert import executors
+from adaptcert.plumbing import (add_common_arguments, add_jobs_argument, atomic_write, check_number, check_output, jobs,
+                                make_parser, progress_printer, run_main, set_threads)
 from train.settings import TrainSettings
 
 CHECKPOINTS_AT = (1, 2, 5, 10, 20)
@@ -216,6 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds, each >= 0 (default 0 1 2)")
     p.add_argument("--quick", action="store_true", help="tiny sizes (for a smoke test; figures are meaningless)")
     p.add_argument("--out", help="JSON results file (required except for summary)")
+    add_jobs_argument(p, "seeds")
+    executors.add_executor_arguments(p)
     add_common_arguments(p)
     return p
 
@@ -250,45 +253,79 @@ def _run(args: argparse.Namespace) -> int:
         if merged["ood"]:
             print(summarise_ood(merged["ood"]))
         return 0
+    keys = _result_keys(args)
+    ex = executors.check(executors.ExecutorSettings(args.executor, jobs(args.jobs), args.address, set_threads(args.threads)))
+    steps = tuple(args.steps) if args.steps else None
+    expected = 30.0 if args.quick else 1000.0 * (2 if args.experiment == "both" else 1)
+    work = [executors.Job(f"seed {seed}", seed_unit, (args.experiment, seed, args.quick, keys, steps), expected=expected)
+            for seed in args.seeds]
+    per_seed: dict[int, dict] = {}
+    failed = []
+    for outcome in executors.run(work, ex, say):
+        seed = int(outcome.name.split()[-1])
+        if not outcome.ok:
+            failed.append(outcome.name)
+            say(outcome.detail.rstrip())
+            continue
+        per_seed[seed] = outcome.value
+        # in seed order, whatever order the units finished in: the same file from any executor
+        out = {k: [per_seed[s][k] for s in args.seeds if k in per_seed.get(s, {})] for k in _file_keys(args, keys)}
+        atomic_write(args.out, lambda tmp: pathlib.Path(tmp).write_text(json.dumps(out, indent=1, default=str)))
+    if not per_seed:
+        say(f"every unit failed ({', '.join(failed)}); nothing written")
+        return 1
+    out = json.loads(pathlib.Path(args.out).read_text())  # JSON keys, as a rerun of summary reads them
     if args.experiment in ("car", "uav"):
-        sysm = systems.get(args.experiment)
-        keys = [args.xi] if args.xi else list(sysm.params.ood)
-        out: dict[str, list] = {k: [] for k in keys}
-        for seed in args.seeds:
-            from train.settings import for_system, quick as quick_preset
-
-            st = for_system(args.experiment, seed=seed)
-            t0 = time.perf_counter()
-            meta = learn.meta_train(quick_preset(st) if args.quick else st)
-            meta_seconds = time.perf_counter() - t0
-            for k in keys:
-                r = adaptation(args.experiment, k, seed, args.quick, meta=meta, steps=tuple(args.steps) if args.steps else None)
-                r["meta_seconds"] = meta_seconds
-                out[k].append(r)
-            atomic_write(args.out, lambda tmp: pathlib.Path(tmp).write_text(json.dumps(out, indent=1, default=str)))
-            say(f"seed {seed} done ({time.perf_counter() - t0:.0f} s)")
         for k in keys:
             print(summarise_adaptation(out[k]))
-        return 0
-    results: dict[str, list] = {"table2": [], "ood": []}
-    for seed in args.seeds:
+    if out.get("table2"):
+        print(summarise_table2(out["table2"]))
+    if out.get("ood"):
+        print(summarise_ood(out["ood"]))
+    if failed:
+        say(f"failed: {', '.join(failed)} (the others are in {args.out})")
+    return 1 if failed else 0
+
+
+def _result_keys(args: argparse.Namespace) -> list[str]:
+    """The result file's keys: the test configurations (car, uav) or the pendulum experiments."""
+    if args.experiment in ("car", "uav"):
+        return [args.xi] if args.xi else list(systems.get(args.experiment).params.ood)
+    return [k for k in ("table2", "ood") if args.experiment in (k, "both")]
+
+
+def _file_keys(args: argparse.Namespace, keys: list[str]) -> list[str]:
+    """The pendulum's result file always holds both lists (one may stay empty), as before."""
+    return keys if args.experiment in ("car", "uav") else ["table2", "ood"]
+
+
+def seed_unit(_workdir, experiment: str, seed: int, quick: bool, keys: list[str], steps: tuple | None) -> dict:
+    """One seed of an experiment (in a fresh worker process): meta-train, then {result key: entry}."""
+    if experiment in ("car", "uav"):
+        from train.settings import for_system, quick as quick_preset
+
+        st = for_system(experiment, seed=seed)
         t0 = time.perf_counter()
-        meta = learn.meta_train(_settings(seed, args.quick))
+        meta = learn.meta_train(quick_preset(st) if quick else st)
         meta_seconds = time.perf_counter() - t0
-        if args.experiment in ("table2", "both"):
-            r = table2(seed, quick=args.quick, meta=meta)
-            r["meta_seconds"] = meta_seconds
-            results["table2"].append(r)
-        if args.experiment in ("ood", "both"):
-            results["ood"].append(ood(seed, quick=args.quick, meta=meta))
-        atomic_write(args.out, lambda tmp: pathlib.Path(tmp).write_text(json.dumps(results, indent=1)))
-        say(f"seed {seed} done ({time.perf_counter() - t0:.0f} s, meta-training {meta_seconds:.0f} s)")
-    if results["table2"]:
-        print(summarise_table2(results["table2"]))
-    if results["ood"]:
-        print(summarise_ood(results["ood"]))
-    return 0
+        out = {}
+        for k in keys:
+            out[k] = adaptation(experiment, k, seed, quick, meta=meta, steps=steps)
+            out[k]["meta_seconds"] = meta_seconds
+        return out
+    t0 = time.perf_counter()
+    meta = learn.meta_train(_settings(seed, quick))
+    meta_seconds = time.perf_counter() - t0
+    out = {}
+    if "table2" in keys:
+        out["table2"] = table2(seed, quick=quick, meta=meta)
+        out["table2"]["meta_seconds"] = meta_seconds
+    if "ood" in keys:
+        out["ood"] = ood(seed, quick=quick, meta=meta)
+    return out
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from train import experiments  # the units' functions by their importable name, for the workers
+
+    sys.exit(experiments.main())
