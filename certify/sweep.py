@@ -255,7 +255,7 @@ def _map_axes(text: str | None, grid: dict | None, names) -> tuple[str, str]:
     return ranked[0], ranked[1]
 
 
-def _run(args: argparse.Namespace) -> int:
+def _run(args: argparse.Namespace, argv: list[str]) -> int:
     from train.checkpoint import load  # a CLI may read checkpoints; certify's library code never does
 
     certify_run.check_numbers(args)
@@ -303,7 +303,7 @@ def _run(args: argparse.Namespace) -> int:
     by_id = {t.id: t for t in tasks}
     t0 = time.perf_counter()
     failed = 0
-    summary = {"command": "certify.sweep", "argv": sys.argv[1:], "system": sysm.name, "names": list(names),
+    summary = {"command": "certify.sweep", "argv": argv, "system": sysm.name, "names": list(names),
                "checkpoint": {"path": str(args.ckpt), "sha256": ckpt_sha}, "settings": dataclasses.asdict(settings),
                "seed": args.seed, "code_version": code_version(), "grid": grid, "map_axes": list(axes),
                "training_box": {n: [float(lo), float(hi)] for n, lo, hi in zip(names, sysm.params.low, sysm.params.high)},
@@ -333,8 +333,9 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
-    return run_main(lambda: _run(args), errors=(UnsupportedOperation,), threads=args.threads, out_arg=args.out)
+    return run_main(lambda: _run(args, argv), errors=(UnsupportedOperation,), threads=args.threads, out_arg=args.out)
 
 
 if __name__ == "__main__":

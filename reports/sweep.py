@@ -56,8 +56,7 @@ def _panel(ax, plt, summary: dict, key: str, title: str, vmax: float):
     x, y = summary["map_axes"]
     rows = summary["rows"]
     xs, ys, val, marks = cells(rows, x, y, key)
-    cmap = plt.get_cmap("viridis").copy()
-    cmap.set_bad("#d9d9d9")
+    cmap = plt.get_cmap("viridis").with_extremes(bad="#d9d9d9")
     mesh = None
     if xs and ys:
         arr = np.ma.masked_invalid(np.array([[np.nan if v is None else v for v in r] for r in val], dtype=float))

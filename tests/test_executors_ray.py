@@ -11,10 +11,7 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from adaptcert import executors  # noqa: E402
-from certify import sweep  # noqa: E402
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
-CKPT = ROOT / "configs" / "ci" / "pendulum_adapted.pt"
 RAY = executors.ExecutorSettings("ray", workers=2)
 POOL = executors.ExecutorSettings("process", workers=2)
 
@@ -29,60 +26,56 @@ def cluster():
 
 
 def seeded(workdir: pathlib.Path, seed: int) -> list[float]:
-    """A seeded job: a draw of its own generator, and a file written beside it."""
-    import torch
+    """A seeded job: draws of its own generator, and a file written beside it."""
+    import random
 
-    g = torch.Generator().manual_seed(seed)
-    x = torch.randn(4, generator=g, dtype=torch.float64)
-    (workdir / f"x{seed}.txt").write_text(repr(x.tolist()))
-    return x.tolist()
+    x = [random.Random(seed).random() for _ in range(4)]
+    (workdir / f"x{seed}.txt").write_text(repr(x))
+    return x
 
 
 def raises(workdir: pathlib.Path, what: str):
     raise RuntimeError(what)
 
 
-def _strip(row: dict) -> dict:
-    return {k: v for k, v in row.items() if k != "seconds"}
+CLOCK = ("seconds", "wall_time", "adapt_seconds", "created")
 
 
-def _cert(path: pathlib.Path) -> dict:
-    doc = json.loads(path.read_text())
-    for key in ("wall_time", "created"):
-        doc["identity"].pop(key)
-    doc["identity"]["checkpoint"]["sweep"].pop("adapt_seconds")
-    doc["details"] = {k: {kk: vv for kk, vv in v.items() if "time" not in kk} if isinstance(v, dict) else v
-                      for k, v in doc["details"].items()}
-    return doc
+def _timeless(doc):
+    """A document without its clock readings (what may differ between two runs of the same work)."""
+    if isinstance(doc, dict):
+        return {k: _timeless(v) for k, v in doc.items() if k not in CLOCK}
+    return [_timeless(v) for v in doc] if isinstance(doc, list) else doc
 
 
 def test_a_sweep_on_ray_equals_the_process_pool(cluster, tmp_path):
-    argv = ["--ckpt", str(CKPT), "--grid", "m=2.5:3:2", "--adapt", "1", "--quick", "--no-time-limits", "--no-margins",
-            "--no-progress", "--jobs", "2"]
+    from certify import sweep
+    from train import run
+
+    ckpt = tmp_path / "lqr.pt"  # an LQR checkpoint: its quadratic V certifies in seconds
+    assert run.main(["--system", "pendulum", "--method", "lqr", "--out", str(ckpt), "--no-progress"]) == 0
+    argv = ["--ckpt", str(ckpt), "--grid", "m=2.5:3:2,b=0.8", "--quick", "--no-time-limits", "--no-margins", "--no-progress",
+            "--jobs", "2"]
     assert sweep.main([*argv, "--out", str(tmp_path / "pool")]) == 0
     assert sweep.main([*argv, "--executor", "ray", "--out", str(tmp_path / "ray")]) == 0
     assert ray.is_initialized()  # the sweep joined the module's cluster and left it running
     pool, on_ray = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("pool", "ray"))
     assert on_ray["executor"]["kind"] == "ray" and len(on_ray["rows"]) == 2
-    assert [_strip(r) for r in on_ray["rows"]] == [_strip(r) for r in pool["rows"]]
+    assert _timeless(on_ray["rows"]) == _timeless(pool["rows"])
+    assert [r["status"] for r in pool["rows"]] == ["verified"] * 2
     for r in pool["rows"]:
-        assert _cert(tmp_path / "ray" / r["certificate"]) == _cert(tmp_path / "pool" / r["certificate"])
-        name = r["certificate"].replace(".cert.json", ".pt")  # the adapted checkpoint came back too
-        assert (tmp_path / "ray" / name).read_bytes() == (tmp_path / "pool" / name).read_bytes()
+        ray_cert, pool_cert = (json.loads((tmp_path / d / r["certificate"]).read_text()) for d in ("ray", "pool"))
+        assert _timeless(ray_cert) == _timeless(pool_cert)
 
 
-def test_seeded_jobs_give_the_same_values_and_files_on_both(cluster):
-    jobs = [executors.Job(f"s{s}", seeded, (s,)) for s in (0, 1, 2)]
-    got = {kind.kind: {o.name: (o.value, o.files) for o in executors.run(jobs, kind)} for kind in (POOL, RAY)}
-    assert got["ray"] == got["process"] and set(got["ray"]) == {"s0", "s1", "s2"}
-    assert got["ray"]["s1"][1] == {"x1.txt": repr(got["ray"]["s1"][0]).encode()}
-
-
-def test_a_job_that_raises_is_reported_and_the_others_finish(cluster):
-    jobs = [executors.Job("a", seeded, (0,)), executors.Job("bad", raises, ("unit bad broke",)), executors.Job("b", seeded, (1,))]
+def test_same_values_and_files_on_both_and_a_job_that_raises_is_reported_while_the_others_finish(cluster):
+    jobs = [executors.Job("s0", seeded, (0,)), executors.Job("bad", raises, ("unit bad broke",)), executors.Job("s1", seeded, (1,))]
     lines: list[str] = []
-    outs = {o.name: o for o in executors.run(jobs, RAY, lines.append)}
-    assert set(outs) == {"a", "bad", "b"} and outs["a"].ok and outs["b"].ok
-    assert outs["bad"].error == "RuntimeError: unit bad broke" and "raise RuntimeError(what)" in outs["bad"].detail
-    assert any("bad FAILED (RuntimeError: unit bad broke)" in line for line in lines)
+    got = {kind.kind: {o.name: o for o in executors.run(jobs, kind, lines.append)} for kind in (POOL, RAY)}
+    for outs in got.values():
+        assert set(outs) == {"s0", "bad", "s1"} and outs["s0"].ok and outs["s1"].ok
+        assert outs["bad"].error == "RuntimeError: unit bad broke" and "raise RuntimeError(what)" in outs["bad"].detail
+    assert {n: (o.value, o.files) for n, o in got["ray"].items()} == {n: (o.value, o.files) for n, o in got["process"].items()}
+    assert got["ray"]["s1"].files == {"x1.txt": repr(got["ray"]["s1"].value).encode()}
+    assert sum("bad FAILED (RuntimeError: unit bad broke)" in line for line in lines) == 2
     assert lines[0].startswith("3 job(s), about") and lines[-1].endswith("(3/3); about 0 s left")

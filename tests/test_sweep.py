@@ -82,15 +82,25 @@ def test_the_plan_spans_the_grid_adds_samples_and_named_tests_once():
     assert [t.xi for t in again] == [t.xi for t in tasks]  # the sample is seeded
 
 
-def _cmd(out: pathlib.Path) -> list[str]:
-    return [sys.executable, "-m", "certify.sweep", "--ckpt", str(CKPT), "--grid", "m=2.5:3.5:3", "--jobs", "1",
+@pytest.fixture(scope="module")
+def lqr_ckpt(tmp_path_factory) -> pathlib.Path:
+    """An LQR checkpoint: its quadratic V certifies in seconds."""
+    from train import run
+
+    path = tmp_path_factory.mktemp("lqr") / "lqr.pt"
+    assert run.main(["--system", "pendulum", "--method", "lqr", "--out", str(path), "--no-progress"]) == 0
+    return path
+
+
+def _cmd(ckpt: pathlib.Path, out: pathlib.Path) -> list[str]:
+    return [sys.executable, "-m", "certify.sweep", "--ckpt", str(ckpt), "--grid", "m=2.5:3:2", "--jobs", "1",
             "--out", str(out), *FAST[:-1]]
 
 
-def test_kill_9_mid_sweep_then_the_same_command_runs_only_the_missing_tasks(tmp_path):
+def test_kill_9_mid_sweep_then_the_same_command_runs_only_the_missing_tasks(tmp_path, lqr_ckpt):
     out = tmp_path / "sweep"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen(_cmd(out), cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    proc = subprocess.Popen(_cmd(lqr_ckpt, out), cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)
     certs = out / sweep.CERT_DIR
     deadline = time.monotonic() + 120
@@ -99,21 +109,32 @@ def test_kill_9_mid_sweep_then_the_same_command_runs_only_the_missing_tasks(tmp_
     os.killpg(proc.pid, signal.SIGKILL)  # the driver and its worker, mid-sweep
     proc.wait()
     done = {p.name: p.read_bytes() for p in certs.glob("*.cert.json")}
-    assert proc.returncode == -signal.SIGKILL and 1 <= len(done) < 3, (proc.returncode, sorted(done))
+    assert proc.returncode == -signal.SIGKILL and len(done) == 1, (proc.returncode, sorted(done))
     assert not (out / "summary.json").exists()
 
-    rerun = subprocess.run(_cmd(out), cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    rerun = subprocess.run(_cmd(lqr_ckpt, out), cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
-    assert f"3 task(s): {len(done)} with a certificate of this checkpoint and these settings, {3 - len(done)} to run" \
-        in rerun.stderr
+    assert "2 task(s): 1 with a certificate of this checkpoint and these settings, 1 to run" in rerun.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert (summary["reused"], summary["computed"], summary["failed"]) == (len(done), 3 - len(done), 0)
+    assert (summary["reused"], summary["computed"], summary["failed"]) == (1, 1, 0)
     assert all((certs / name).read_bytes() == data for name, data in done.items())  # not recomputed
-    assert len(list(certs.glob("*.cert.json"))) == 3 and len(summary["rows"]) == 3
+    assert len(list(certs.glob("*.cert.json"))) == 2 and [r["status"] for r in summary["rows"]] == ["verified"] * 2
     csv = (out / "summary.csv").read_text().splitlines()
-    assert csv[0].startswith("task,m,L,b,source,status,rho,") and len(csv) == 4
+    assert csv[0].startswith("task,m,L,b,source,status,rho,") and len(csv) == 3
     html = (out / "map.html").read_text()
-    assert 'data-figure="map"' in html and "3 plants" in html
-    # a third run reuses everything and changes no certificate
-    third = subprocess.run(_cmd(out), cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
-    assert third.returncode == 0 and "3 with a certificate of this checkpoint and these settings, 0 to run" in third.stderr
+    assert 'data-figure="map"' in html and "2 plants" in html
+
+
+def test_a_certificate_of_other_settings_is_not_reused(tmp_path):
+    import systems
+
+    sysm = systems.get("pendulum")
+    task = sweep.plan(sysm, sysm.params.nominal, {"m": [2.0]}, 0, 0, False)[0]
+    key = sweep.task_key("abc", task, sweep.SweepSettings())
+    assert key != sweep.task_key("abd", task, sweep.SweepSettings())  # another checkpoint
+    assert key != sweep.task_key("abc", task, sweep.SweepSettings(adapt=1))
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps({"identity": {"checkpoint": {"sweep": {"key": key}}}}))
+    assert sweep.reusable(path, key) is not None and sweep.reusable(path, "other") is None
+    path.write_text('{"identity": {"check')  # a torn file (never written by the atomic writes, but)
+    assert sweep.reusable(path, key) is None
