@@ -155,7 +155,7 @@ def render(summary: dict) -> str:
                        f'<a href="{esc(r["certificate"])}">certificate</a>']
         cells_.append(num(r.get("seconds"), digits=3))
         table_rows.append(cells_)
-    tab = table(["task", "from", *names, "certified ρ", "ρ", "certified volume", "simulated RoA", "ρ / upper ρ",
+    tab = table(["task", "from", *names, "evidence of ρ", "certified ρ", "certified volume", "simulated RoA", "ρ / upper ρ",
                  "file / error", "seconds"], table_rows, [False, False, *[True] * len(names), False, True, True, True, True,
                                                          False, True])
     return page(f"certificate map: {summary['system']}", "\n".join([*head, fig, "<h2>Tasks</h2>", tab]))
