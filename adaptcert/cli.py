@@ -16,7 +16,7 @@ COMMANDS = {
     "train": ("train.run", "meta-train (Reptile-D-learning), train plain D-learning, or design LQR"),
     "adapt": ("train.adapt", "adapt a checkpoint to a new task with K' D-learning iterations"),
     "certify": ("certify.run", "certify a checkpoint's closed loop and write the certificate (JSON)"),
-    "sweep": ("certify.sweep", "certify one checkpoint over a family of plants: a certificate each, a summary, a map"),
+    "sweep": ("certify.sweep", "certify one checkpoint over a family of plants (a certificate per task, a summary, a map)"),
     "gate": ("certify.gate", "fail when a candidate certificate is weaker than the baseline"),
     "report": ("reports.certificate", "one self-contained HTML report of a certificate"),
     "paper": ("reports.paper", "rerun the paper's experiments and write one HTML report, ours beside the paper's"),

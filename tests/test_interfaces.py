@@ -147,5 +147,5 @@ def test_pyproject_declares_the_console_script_and_ruff():
 
 def test_ci_runs_ruff_after_the_install_and_before_the_tests():
     ci = (ROOT / ".ci" / "run").read_text()
-    install, ruff, tests = (ci.index(s) for s in ("pip install -e '.[test]'", ".venv/bin/ruff check .", "-m pytest"))
+    install, ruff, tests = (ci.index(s) for s in ("pip install -e '.[test,ray]'", ".venv/bin/ruff check .", "-m pytest"))
     assert install < ruff < tests
