@@ -8,6 +8,8 @@
           initialisation, D-learning from scratch and transfer-and-finetune (D-learning on the
           nominal plant, then fine-tuned).
 Results go to a JSON file (one entry per seed) and a summary (mean and spread over seeds) is printed.
+Each seed runs in a fresh worker process, --jobs N at a time (--executor ray: on Ray, a local cluster or
+--address HOST:PORT); a seed that fails is reported, the others finish (exit status 1).
 """
 
 from __future__ import annotations
