@@ -15,14 +15,20 @@ outward rounding, plus the mean-value rule), every claim the certified level rho
 3. the faces at rho (continuous time, S = {x in box : V <= rho}): on each face's leaves V > rho or
    the flow points strictly into the box;
 4. the decrease on {rho0 <= V <= rho}: the leaves tile the box; on each V > rho, V < rho0, or
-   Vdot + kappa V < -margin.
+   Vdot + kappa V < -margin;
+5. the proven core (continuous time, :func:`check_core`): its boxes tile a box inside the region's
+   that holds E_c = {x^T P x <= c} (closed form), each 'outside' box misses E_c, on each other box
+   the Jacobian's enclosure (or its first-order model, 'taylor') meets the matrix condition
+   lambda_max(A^T P + P A) < 0 by the checker's own rules (:mod:`certify.check_core`), the
+   ultimate level from the checker's |f(0)|; rho0's inclusion is then checked in that ellipsoid.
 It prints one line per claim and then ``valid``, or ``invalid`` with the first failing leaf and a
 state in it. It never says ``valid`` for a claim it did not re-check: the lines say which were
-checked; Proposition 2's verified bounds, the proven core and a quadratic V's closed forms are
-named as not re-checked, and a certificate whose rho needs one of them is ``incomplete``.
+checked; Proposition 2's verified bounds (and a core or partition not stored) are named as not
+re-checked, and a certificate whose rho needs one of them is ``incomplete``.
 Exit status 0 valid, 1 invalid or incomplete, 2 bad input (one line on stderr).
 
-The checker's modules (this one, :mod:`certify.check_arith`, :mod:`certify.float32`) import none
+The checker's modules (this one, :mod:`certify.check_arith`, :mod:`certify.check_core`,
+:mod:`certify.float32`) import none
 of the search modules (roa, bab, bounds, graph, ops, intervals, jets, core, ...); importing the
 package ``certify`` still loads them (``certify/__init__.py``), but none of their code runs in a
 check (tests/test_check.py: both). It uses systems/ for the plant's dynamics (through its own
@@ -45,11 +51,16 @@ import numpy as np
 import systems
 from adaptcert.plumbing import UsageError, add_common_arguments, make_parser, run_main, sha256
 from certify.certificate import Certificate, Name, load_certificate, proof_path
+from certify import check_core as cc
 from certify import float32
 from certify.check_arith import Iv, Jet, Kink, mean_value
 
 #: leaf rule codes of the proof file (details.proof.rules gives them too)
 ABOVE, BELOW, PROVEN = 0, 1, 2
+#: the proven core's box rules (details.proof.claims.core.rules)
+OUTSIDE, INTERVAL, TAYLOR = 0, 1, 2
+CORE_RULE_TEXT = {OUTSIDE: "'outside': x^T P x > c on the box", INTERVAL: "'interval': the matrix condition on the "
+                  "Jacobian's enclosure", TAYLOR: "'taylor': the matrix condition on the Jacobian's first-order model"}
 RULE_TEXT = {ABOVE: "'above': level > rho", BELOW: "'below': level < rho0", PROVEN: "'proven': the claim's bound < 0"}
 #: relative slack on float64 eigenvalues and norms (rounding is of order n 2**-52)
 SLACK = 1e-9
@@ -117,6 +128,14 @@ def _run(layers: list, x: Jet) -> Jet:
     return x
 
 
+def _clip(z: Jet, bounds: tuple[np.ndarray, np.ndarray]) -> Jet:
+    """z with its value interval clipped to [L, U] (never inverted), its derivatives kept: sound at
+    the states where the node's value is known to lie in [L, U] (the core's ellipsoid)."""
+    L, U = bounds
+    v = Iv(np.minimum(np.maximum(z.v.lo, L), U), np.maximum(np.minimum(z.v.hi, U), L))
+    return Jet(v, z.g, z.h, z.order)
+
+
 def _const(v: np.ndarray) -> Jet:
     return Jet(Iv(v[None, :]))
 
@@ -141,7 +160,17 @@ def network(module, what: str) -> Callable[[Jet], Jet]:
         g, inv, zero = _layers(module.g), _np(module.inv_scale), _np(module.zero)
         trim, scale, lo, hi = (_np(getattr(module, k)) for k in ("u_trim", "u_scale", "u_low", "u_high"))
         g0 = _run(g, _const(zero * inv))
-        return lambda x: (trim + scale * (_run(g, x * inv) - g0)).clamp(lo, hi)
+        if not g or g[0][0] != "linear":
+            return lambda x, bounds=None: (trim + scale * (_run(g, x * inv) - g0)).clamp(lo, hi)
+        W, b = g[0][1], g[0][2]
+
+        def pi(x: Jet, bounds=None) -> Jet:
+            z = (x * inv).linear(W, b)
+            return (trim + scale * (_run(g[1:], z if bounds is None else _clip(z, bounds)) - g0)).clamp(lo, hi)
+
+        # its first affine node W (x inv) + b as A x + b (A rounded: the range adds 2 eps |A| |x|)
+        pi.affine = (W * inv[None, :], np.zeros(W.shape[0]) if b is None else b, True)
+        return pi
     if kind == "QuadraticV":
         P = _np(module.P)
         V = lambda x: (x.linear(P.T) * x).sum()  # noqa: E731 (x^T P x on jets)
@@ -149,7 +178,13 @@ def network(module, what: str) -> Callable[[Jet], Jet]:
         return V
     if kind == "LinearPolicy":
         K, trim, lo, hi = (_np(getattr(module, k)) for k in ("K", "u_trim", "u_low", "u_high"))
-        return lambda x: (trim - x.linear(K)).clamp(lo, hi)
+
+        def lin(x: Jet, bounds=None) -> Jet:
+            z = trim - x.linear(K)
+            return (z if bounds is None else _clip(z, bounds)).clamp(lo, hi)
+
+        lin.affine = (-K, trim, False)  # trim - K x, exact
+        return lin
     raise UsageError(f"the checker has no rule for a {what} of type {kind}")
 
 
@@ -164,8 +199,9 @@ class Loop:
         #: a sound bound on |u_deployed(x) - sat(pi(x))| per input (0: pi in real arithmetic)
         self.u_err: np.ndarray | None = None
 
-    def f(self, x: Jet) -> Jet:
-        u = self.pi(x).clamp(self.u_lo, self.u_hi)
+    def f(self, x: Jet, bounds=None) -> Jet:
+        """The closed loop; ``bounds``: pi's first affine node clipped there (:func:`core_bounds`)."""
+        u = (self.pi(x) if bounds is None else self.pi(x, bounds)).clamp(self.u_lo, self.u_hi)
         return self.system.f(x, u, self.xi)
 
 
@@ -352,6 +388,137 @@ def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimat
     return True
 
 
+# ---- the proven core ---------------------------------------------------------------------------------
+def core_bounds(loop: Loop, ell: tuple, c: float, xmax: np.ndarray):
+    """(L, U) of pi's first affine node over E_c = {x^T P x <= c}: b -+ max a_i^T x (the support
+    function, :func:`certify.check_core.support`), widened for a rounded A by 2 eps |A| xmax
+    (|x| <= xmax on E_c); None when pi has no such node."""
+    aff = getattr(loop.pi, "affine", None)
+    if aff is None:
+        return None
+    A, b, rounded = aff
+    r = cc.support(A, ell, c)
+    if rounded:
+        r = r + 2 * cc.EPS * (np.abs(A) @ xmax) * (1 + SLACK)
+    r = np.nextafter(r + np.abs(b) * 4 * cc.EPS, np.inf)
+    return np.nextafter(b - r, -np.inf), np.nextafter(b + r, np.inf)
+
+
+def _core_rates(loop: Loop, X: Iv, rule: np.ndarray, P: np.ndarray, c: float, bounds, ell) -> np.ndarray:
+    """Per box of X (none 'outside'): the checker's own gamma_b (> 0 proven; NaN or <= 0 not)."""
+    J = loop.f(Jet.seed(X, 1), bounds).g
+    rate = cc.interval_rate(J.lo, J.hi, P)
+    todo = np.nonzero(~(rate > 0) & (rule == TAYLOR))[0]
+    if todo.size:
+        Y = X[todo]
+        xc = _centre(Y)
+        w = np.einsum("bi,ij,bj->b", xc, P, xc)
+        scale = np.where(w > 0, np.sqrt(c / np.maximum(w, 1e-300)) * (1 - 1e-6), 1.0).clip(max=1.0)
+        p = np.clip(xc * scale[:, None], Y.lo, Y.hi)
+        Ip = Jet(Iv(p))
+        inside = (Ip.linear(P.T) * Ip).sum().v.hi <= c  # p in E_c, proven
+        try:
+            H = loop.f(Jet.seed(Y, 2), bounds).h
+        except Kink:
+            return rate
+        Jp = loop.f(Jet.seed(Iv(p), 1), bounds).g
+        gt = cc.taylor_rate(Jp.lo, Jp.hi, H.lo, H.hi, p, Y.lo, Y.hi, P, c, ell)
+        rate[todo] = np.where(inside & (gt > 0), gt, rate[todo])
+    return rate
+
+
+def check_core(loop: Loop, arrays: dict, meta: dict, c: float, details_P, claimed_ultimate: float | None,
+               lo: np.ndarray, hi: np.ndarray, rep: Report) -> bool:
+    """The proven core (certify.core's argument, re-checked): its boxes tile a box inside the
+    region's that holds E_c (closed form), every 'outside' box misses E_c, on every other box the
+    checker's own Jacobian enclosure (pi's first affine node clipped to its range over E_c when
+    the proof did so) meets the matrix condition by its own rule; E_c is then invariant, and
+    trajectories in it end in {x^T P x <= ultimate}, recomputed from the checker's |f(0)|."""
+    claim = f"{Name.CORE_C} = {c:.6g}"
+    P = np.asarray(arrays["core.P"], dtype=np.float64)
+    blo, bhi, rule = arrays["core.lo"], arrays["core.hi"], arrays["core.rule"]
+    n = lo.size
+    if P.shape != (n, n) or not np.array_equal(P, P.T):
+        rep.fail(claim, "the core's P is not an exactly symmetric n x n matrix")
+        return False
+    if details_P is not None and not np.array_equal(np.asarray(details_P, dtype=np.float64), P):
+        rep.fail(claim, "the proof's P is not the certificate's (details.core.P)")
+        return False
+    if not pd_margin(P) > 0:
+        rep.fail(claim, "P is not proven positive definite")
+        return False
+    if meta.get("c") != c:
+        rep.fail(claim, f"the proof is of the level {meta.get('c')!r}, not {c!r}")
+        return False
+    if blo.ndim != 2 or blo.shape[1] != n or rule.shape != (blo.shape[0],) or not np.isin(rule, list(CORE_RULE_TEXT)).all():
+        rep.fail(claim, "malformed boxes or rules")
+        return False
+    Blo, Bhi = blo.min(0), bhi.max(0)
+    if not (np.all(Blo < 0) and np.all(Bhi > 0) and np.all(Blo >= lo) and np.all(Bhi <= hi)):
+        rep.fail(claim, "the boxes' box is not inside the region's box around x = 0")
+        return False
+    for d in range(n):
+        for v in (float(Blo[d]), float(Bhi[d])):
+            if not above_on_hyperplane(P, d, v, c) > 0:
+                rep.fail(claim, f"E_c is not proven inside the boxes (it may reach x_{d} = {v:.9g})")
+                return False
+    try:
+        ell = cc.ellipsoid_factor(P)
+    except (ArithmeticError, np.linalg.LinAlgError):
+        rep.fail(claim, "P is not positive definite enough for the ellipsoid factor")
+        return False
+    bounds = core_bounds(loop, ell, c, np.maximum(-Blo, Bhi)) if meta.get("refine") else None
+    W = lambda x: (x.linear(P.T) * x).sum()  # noqa: E731 (x^T P x on jets)
+    rates: list[float] = []
+
+    def judge(X: Iv, r: np.ndarray) -> np.ndarray:
+        ok = np.zeros(r.shape, dtype=bool)
+        out = r == OUTSIDE
+        if out.any():
+            Xo = X[out]
+            cx = _centre(Xo)
+            ok[out] = mean_value(W(Jet.seed(Xo, 1)), W(Jet(Iv(cx))).v, Xo, cx).lo > c
+        if (~out).any():
+            rate = _core_rates(loop, X[~out], r[~out], P, c, bounds, ell)
+            ok[~out] = rate > 0
+            rates.extend(rate[rate > 0].tolist())
+        return ok
+
+    if not check_partition(rep, f"{claim}: the matrix condition on its boxes", blo, bhi, rule, Blo, Bhi, judge,
+                           rules=CORE_RULE_TEXT, batch=512):
+        return False
+    gamma, counts = min(rates, default=math.nan), np.bincount(rule.astype(np.int64), minlength=3)
+    if not (gamma > 0 and math.isfinite(gamma)):
+        rep.fail(claim, "no box meets E_c")
+        return False
+    try:
+        f0 = loop.f(Jet(Iv(np.zeros((1, n))))).v[0].mag()
+    except ArithmeticError as err:
+        rep.fail(claim, f"the checker cannot enclose f_cl(0) ({err})")
+        return False
+    if loop.u_err is not None:
+        f0 = f0 + deployed_error(loop, Iv(Blo[None, :], Bhi[None, :]))[0]
+    delta = 0.0 if not np.any(f0) else float(np.linalg.norm(f0)) * (1 + SLACK)
+    p_max = float(np.linalg.eigvalsh(P)[-1] + SLACK * np.linalg.norm(P)) * (1 + SLACK)
+    ultimate = 0.0
+    if delta > 0:  # Wdot <= -gamma |x|^2 + 2 ||P|| delta |x| < 0 for |x| > r
+        r = 2.0 * p_max * delta / gamma * (1 + SLACK)
+        ultimate = p_max * r * r * (1 + SLACK)
+        if not ultimate <= 0.25 * c:
+            rep.fail(claim, f"the offset's ultimate set {ultimate:.3g} is not far inside E_c")
+            return False
+    rep.ok(claim, f"E_c invariant: its {blo.shape[0]} boxes ({counts[OUTSIDE]} outside E_c, {counts[INTERVAL]} by the "
+                  f"Jacobian's interval, {counts[TAYLOR]} by its first-order model{', pi clipped to E_c' if bounds else ''}); "
+                  f"rate gamma {gamma:.4g}, ultimate level {ultimate:.3g}")
+    if claimed_ultimate is not None:
+        if ultimate <= claimed_ultimate * (1 + 1e-6):
+            rep.ok(f"{Name.CORE_ULTIMATE} = {claimed_ultimate:.6g}", f"recomputed {ultimate:.6g}")
+        else:
+            rep.unchecked.append(f"{Name.CORE_ULTIMATE} = {claimed_ultimate:.6g} (the checker's own, wider bounds prove "
+                                 f"{ultimate:.6g}: trajectories in E_c end in that set; E_c's invariance does not depend on it)")
+    return True
+
+
 def pd_margin(M: np.ndarray, err: float = 0.0) -> float:
     """A lower bound of lambda_min(M) minus ``err`` (the rounding of M): > 0 proves M positive definite."""
     Ms = 0.5 * (M + M.T)
@@ -368,7 +535,8 @@ def above_on_hyperplane(S: np.ndarray, d: int, value: float, rho: float) -> floa
 
 
 def check_partition(rep: Report, claim: str, lo: np.ndarray, hi: np.ndarray, rule: np.ndarray, blo: np.ndarray,
-                    bhi: np.ndarray, judge: Callable[[Iv, np.ndarray], np.ndarray], embed=None) -> bool:
+                    bhi: np.ndarray, judge: Callable[[Iv, np.ndarray], np.ndarray], embed=None, rules: dict = RULE_TEXT,
+                    batch: int = 2048) -> bool:
     """Tiling, then ``judge(boxes, rules) -> ok per leaf`` over batches; the first failure is reported."""
     why = tiling_error(lo, hi, blo, bhi)
     if why is not None:
@@ -377,7 +545,7 @@ def check_partition(rep: Report, claim: str, lo: np.ndarray, hi: np.ndarray, rul
     if rule.shape != (lo.shape[0],):
         rep.fail(claim, "one rule per leaf is required")
         return False
-    for sl in _batches(lo.shape[0]):
+    for sl in _batches(lo.shape[0], batch):
         try:
             ok = judge(Iv(lo[sl], hi[sl]), rule[sl])
         except ArithmeticError as err:  # (division by an interval holding 0, tan at a pole, ...)
@@ -386,7 +554,7 @@ def check_partition(rep: Report, claim: str, lo: np.ndarray, hi: np.ndarray, rul
         i = _first(~ok)
         if i is not None:
             k = sl.start + i
-            rep.fail(claim, f"{_leaf_text(lo, hi, k, embed)} is not closed by its rule {RULE_TEXT.get(int(rule[k]), int(rule[k]))}")
+            rep.fail(claim, f"{_leaf_text(lo, hi, k, embed)} is not closed by its rule {rules.get(int(rule[k]), int(rule[k]))}")
             return False
     rep.ok(claim, f"{lo.shape[0]} leaves tile the box, each closed by its rule")
     return True
@@ -509,8 +677,6 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
     rep.unchecked += [f"{k} (Proposition 2's bound: no partition stored)" for k, f in cert.figures.items()
                       if k.startswith("margins.") and f.evidence.value == "verified"]
     rep.unchecked += list(meta.get("not_recorded") or [])
-    if cert.figure(Name.CORE_C) is not None and cert.figure(Name.CORE_C).evidence.value == "verified":
-        rep.unchecked.append(f"{Name.CORE_C} (the proven core's box proof is not recorded)")
     arith = ident.get("arithmetic") or meta.get("arithmetic") or {}
     if arith.get("pi") == "float32":
         loop.u_err = float32.pi_error(loop.pi_module, lo, hi)
@@ -532,8 +698,20 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
         ok = check_lmi(loop, P, c, claims["lmi"], _figure(cert, Name.LMI_ULTIMATE), lo, hi, rep)
     else:
         rep.unchecked.append(f"{Name.LMI_C}: no LMI record")
+    core_c = _figure(cert, Name.CORE_C)
+    core_ok = False
+    if core_c is not None and "core" in claims and "core.P" in arrays:
+        core_ok = check_core(loop, arrays, claims["core"], core_c, (cert.details.get("core") or {}).get("P"),
+                             _figure(cert, Name.CORE_ULTIMATE), lo, hi, rep)
+        ok &= core_ok
+    elif core_c is not None:
+        rep.unchecked.append(f"{Name.CORE_C} (the proven core's box proof is not recorded)")
     S = getattr(loop.V, "S", None)  # a quadratic V's matrix: closed forms
     inner = claims.get("inner") or {}
+    if inner.get("ellipsoid") == "core":  # rho0 inside the proven core's ellipsoid
+        P, c = (arrays["core.P"], core_c) if core_ok else (None, None)
+        if not core_ok:
+            rep.unchecked.append(f"{Name.RHO0}: its ellipsoid, the proven core, is not proven")
     if inner.get("closed_form") and S is not None and rho0 is not None and c is not None and P is not None:
         m = pd_margin(c * S - rho0 * P, 4 * 2.0**-53 * (c * np.linalg.norm(S) + rho0 * np.linalg.norm(P)))
         name = f"{Name.RHO0} = {rho0:.6g} ({{V <= rho0}} inside E, closed form)"
@@ -576,7 +754,8 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
                                       _decrease_judge(loop, rho, rho0, kappa))
         else:
             rep.unchecked.append(f"{Name.RHO}: the decrease partition is not stored")
-    if rep.status == "valid" and any(u.startswith((Name.RHO, Name.LMI_C)) or u.startswith("roa.rho") for u in rep.unchecked):
+    needs = (Name.RHO, "roa.rho", Name.CORE_C if inner.get("ellipsoid") == "core" else Name.LMI_C)  # what rho stands on
+    if rep.status == "valid" and any(u.startswith(needs) for u in rep.unchecked):
         rep.status = "incomplete"
     return _done(rep, t0)
 

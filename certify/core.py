@@ -81,6 +81,8 @@ class CoreCheck:
     gamma: float
     n_boxes: int
     reason: str = ""
+    #: the boxes of the proof when recorded (:func:`prove_level`'s ``record``)
+    record: dict | None = None
 
 
 def _exact_symmetric(P: np.ndarray) -> np.ndarray:
@@ -306,10 +308,17 @@ def _split_dim(cl: ClosedLoop, X: Interval, P: torch.Tensor, refine: dict | None
     return torch.where((score > 0).any(-1), score.argmax(-1), w.argmax(-1))
 
 
+#: the rule that closed a core box in a recorded proof (certify.proof, certify.check)
+CORE_RULES = {"outside": 0, "interval": 1, "taylor": 2}
+
+
 def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings = CoreSettings(),
-                deadline: float = math.inf) -> CoreCheck:
+                deadline: float = math.inf, record: list | None = None) -> CoreCheck:
     """Branch-and-bound of the matrix condition over boxes covering E_c = {x^T P x <= c} (module
-    docstring); undecided when the box budget or the ``deadline`` (perf_counter) runs out."""
+    docstring); undecided when the box budget or the ``deadline`` (perf_counter) runs out.
+    ``record``: a list that receives (lo, hi, rule, rate) per batch of closed boxes (rules
+    :data:`CORE_RULES`; rate: gamma_b, 0 for an outside box); a proven level's CoreCheck also
+    holds them concatenated (``record``)."""
     Pt = torch.as_tensor(P, dtype=DTYPE)
     half = torch.as_tensor(np.sqrt(c * np.diag(np.linalg.inv(P))) * (1 + 1e-6), dtype=DTYPE)
     refine = ellipsoid_refinement(cl, P, c) if settings.refine else None
@@ -326,18 +335,26 @@ def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings 
                 return CoreCheck(False, gamma, n_boxes, f"undecided after {n_boxes} boxes")
             W = ((X @ Pt) * X).sum(-1)  # interval enclosure of x^T P x
             meets = ~(W.lo > c)  # boxes wholly outside E_c need nothing
+            if record is not None and bool((~meets).any()):
+                out = ~meets
+                record.append((X.lo[out], X.hi[out], torch.full((int(out.sum()),), CORE_RULES["outside"]),
+                               torch.zeros(int(out.sum()), dtype=DTYPE)))
             if not bool(meets.any()):
                 continue
             X = Interval(X.lo[meets], X.hi[meets])
             A = cl.f(Jet.seed(X, 1), refine=refine).grad  # (B, n, n): Df enclosed over each box (at its states in E_c)
             gb = _gamma_continuous(A, Pt) if cl.time == "continuous" else _gamma_discrete(A, Pt, cl.dt)
             ok = gb > 0  # NaN (an unbounded enclosure) is never ok
+            rule = torch.full(ok.shape, CORE_RULES["interval"])
             if settings.taylor and cl.time == "continuous" and bool((~ok).any()):
                 idx = (~ok).nonzero().squeeze(-1)
                 gt = _gamma_continuous_taylor(cl, Interval(X.lo[idx], X.hi[idx]), Pt, c, refine, ell)
                 gb = gb.clone()
                 gb[idx] = torch.where(gt > 0, gt, gb[idx])
+                rule[idx[gt > 0]] = CORE_RULES["taylor"]
                 ok = gb > 0
+            if record is not None and bool(ok.any()):
+                record.append((X.lo[ok], X.hi[ok], rule[ok], gb[ok]))
             if bool(ok.any()):
                 gamma = min(gamma, float(gb[ok].min()))
             if bool((~ok).any()):
@@ -348,7 +365,13 @@ def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings 
                 m = 0.5 * (Y.lo.gather(-1, d) + Y.hi.gather(-1, d))
                 lo_s += [Y.lo, Y.lo.scatter(-1, d, m)]
                 hi_s += [Y.hi.scatter(-1, d, m), Y.hi]
-    return CoreCheck(gamma > 0 and math.isfinite(gamma), gamma, n_boxes)
+    proven = gamma > 0 and math.isfinite(gamma)
+    rec = None
+    if record is not None and proven:
+        rec = {"lo": torch.cat([r[0] for r in record]), "hi": torch.cat([r[1] for r in record]),
+               "rule": torch.cat([r[2] for r in record]), "rate": torch.cat([r[3] for r in record]),
+               "refine": settings.refine, "taylor": settings.taylor and cl.time == "continuous"}
+    return CoreCheck(proven, gamma, n_boxes, record=rec)
 
 
 def _offset(cl: ClosedLoop) -> float:
@@ -404,7 +427,7 @@ def core_certificate(cl: ClosedLoop, P: np.ndarray, c_start: float, settings: Co
     def check(c: float, cap: int) -> CoreCheck:
         if perf_counter() > deadline:
             return CoreCheck(False, math.nan, 0, f"time budget of {settings.time_budget:g} s spent")
-        r = prove_level(cl, P, c, replace(settings, max_boxes=cap), deadline)
+        r = prove_level(cl, P, c, replace(settings, max_boxes=cap), deadline, record=[])
         if r.proven and delta > 0 and ultimate_level(cl.time, r.gamma, p_max, delta, cl.dt) > 0.25 * c:
             return CoreCheck(False, r.gamma, r.n_boxes, "the offset's ultimate set is not far inside E_c")
         return r
@@ -450,4 +473,4 @@ def core_certificate(cl: ClosedLoop, P: np.ndarray, c_start: float, settings: Co
     return LocalCertificate(Evidence.VERIFIED, f"core: Jacobian enclosures over {r.n_boxes} boxes", cl.time, P=P, c=c,
                             decay=r.gamma, eigenvalues=eig, remainder_M=None,
                             ultimate_c=ultimate_level(cl.time, r.gamma, p_max, delta, cl.dt), offset=delta,
-                            wall_time=perf_counter() - t0)
+                            wall_time=perf_counter() - t0, proof=r.record)

@@ -82,6 +82,8 @@ class LocalCertificate:
     #: sound bound on |f_cl(0)| in scaled coordinates (0 for an exact equilibrium)
     offset: float = 0.0
     wall_time: float = 0.0
+    #: the proven core's boxes, rules and rates (certify.core.prove_level's record; None otherwise)
+    proof: dict | None = None
 
     def W(self, x: torch.Tensor) -> torch.Tensor:
         """x^T P x in float64."""

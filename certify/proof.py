@@ -6,13 +6,16 @@ margins it checked. The arrays go into a compressed ``.npz`` beside the certific
 arrays, read back with ``allow_pickle=False``); ``details.proof`` in the certificate names the
 file, its sha256 and, per claim, what the arrays mean. Recorded for states of dimension up to
 ``RoASettings.record_max_dim`` (the decrease, face and rho0 partitions; a quadratic V's closed
-forms need only its matrix, which the checker takes from the checkpoint); the proven core is listed
-as not recorded, so the checker says it did not check it.
+forms need only its matrix, which the checker takes from the checkpoint). The proven core
+(certify.core, any dimension) is its matrix P, and its boxes with the rule that closed each
+(:data:`certify.core.CORE_RULES`: 'outside' E_c, the Jacobian's 'interval', its first-order
+'taylor' model) and the rate gamma_b; the record says whether pi's affine nodes were clipped to
+their range over E_c (``refine``).
 
 Format 1 (``details.proof``)::
 
     {"format": 1, "file": "cert.proof.npz", "sha256": "...", "arithmetic": {...},
-     "claims": {"lmi": {...}, "inner": {...}, "faces": [{...}, ...], "decrease": {...}},
+     "claims": {"lmi": {...}, "core": {...}, "inner": {...}, "faces": [{...}, ...], "decrease": {...}},
      "not_recorded": ["why", ...]}
 """
 
@@ -21,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from certify.bab import LEAF_RULES, BaBResult
+from certify.core import CORE_RULES
 from certify.roa import CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult
 
 FORMAT = 1
@@ -49,16 +53,32 @@ def proof_of(roa: RoAResult, arithmetic: dict | None = None) -> tuple[dict, dict
     arrays["lmi.P"] = np.asarray(lmi.P, dtype=np.float64)
     claims["lmi"] = {"c": lmi.c, "decay": lmi.decay, "remainder_M": lmi.remainder_M, "offset": lmi.offset,
                      "ultimate_c": lmi.ultimate_c, "time": lmi.time}
-    if roa.inner is not None and roa.inner.method == CORE:
+    core = roa.core
+    if core is not None and core.status == "verified" and core.proof is not None:
+        rec = core.proof
+        arrays["core.P"] = np.asarray(core.P, dtype=np.float64)
+        arrays["core.lo"] = rec["lo"].numpy().astype(np.float64)
+        arrays["core.hi"] = rec["hi"].numpy().astype(np.float64)
+        arrays["core.rule"] = rec["rule"].numpy().astype(np.int8)
+        arrays["core.rate"] = rec["rate"].numpy().astype(np.float64)
+        claims["core"] = {"c": core.c, "gamma": core.decay, "ultimate_c": core.ultimate_c, "offset": core.offset,
+                          "time": core.time, "n_boxes": int(rec["lo"].shape[0]), "rules": dict(CORE_RULES),
+                          "refine": bool(rec["refine"]), "taylor": bool(rec["taylor"])}
+    in_core = roa.inner is not None and roa.inner.method == CORE
+    if in_core and "core" not in claims:
         missing.append("roa.rho0 lies in the proven core (certify.core), whose box proof is not recorded")
-    n = None if roa.inner is None or roa.inner.method == CORE else _leaves(arrays, "inner", roa.inner)
-    if n is not None:
-        claims["inner"] = {"n_leaves": n, "level": "x^T P x (P: lmi.P)", "rho0_bab": roa.inner.rho0,
-                           "method": roa.inner.method, "margin": roa.inner.margin}
-    elif roa.inner is not None and roa.inner.method in (CLOSED_FORM, OWN_ELLIPSOID):
-        claims["inner"] = {"closed_form": roa.inner.method, "level": "x^T P x (P: lmi.P)"}
-    elif roa.inner is not None and roa.inner.method != CORE:
-        missing.append(f"roa.rho0: proven by {roa.inner.method}, not recorded as a partition")
+    ell = "core" if in_core else "lmi"
+    if roa.inner is not None and in_core and "core" not in claims:
+        pass  # (listed as missing above)
+    elif roa.inner is not None:
+        n = _leaves(arrays, "inner", roa.inner)
+        if n is not None:
+            claims["inner"] = {"n_leaves": n, "level": f"x^T P x (P: {ell}.P)", "ellipsoid": ell, "rho0_bab": roa.inner.rho0,
+                               "method": roa.inner.method, "margin": roa.inner.margin}
+        elif roa.inner.method in (CLOSED_FORM, OWN_ELLIPSOID) or (in_core and roa.inner.n_boxes == 0):
+            claims["inner"] = {"closed_form": roa.inner.method, "level": f"x^T P x (P: {ell}.P)", "ellipsoid": ell}
+        else:
+            missing.append(f"roa.rho0: proven by {roa.inner.method}, not recorded as a partition")
     if roa.decrease is not None:
         n = _leaves(arrays, "decrease", roa.decrease)
         if n is None:

@@ -52,8 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fast", dest="quick", action="store_true", help=argparse.SUPPRESS)  # deprecated alias of --quick
     p.add_argument("--no-time-limits", action="store_true",
                    help="bound the work by box and step counts only, so the result does not depend on machine speed")
-    p.add_argument("--no-core", action="store_true", help="rho0 from the LMI ellipsoid only, not the proven core (whose "
-                   "box proof is not stored, so certify.check can replay the whole certificate)")
+    p.add_argument("--no-core", action="store_true", help="rho0 from the LMI ellipsoid only, not the proven core")
     p.add_argument("--deploy-dtype", choices=("float64", "float32"), default="float64",
                    help="the arithmetic pi runs in on the robot: float32 encloses its rounding error in every bound "
                         "(continuous time; implies --no-core); default float64 (pi in real arithmetic)")

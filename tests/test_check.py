@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import dataclasses
 import json
 import pathlib
 import shutil
@@ -16,6 +17,7 @@ from certify import check
 from certify.api import CertifySettings, certify_loop, closed_loop
 from certify.bab import BaBSettings
 from certify.certificate import Name, proof_path
+from certify.core import CoreSettings
 from certify.decrease import Decrease
 from certify.intervals import Interval
 from certify.roa import RoASettings
@@ -30,10 +32,10 @@ SETTINGS = CertifySettings(margins=None, roa=RoASettings(
     sim_samples=16, surface_samples=256, time_budget=1e9))
 
 
-def certificate(out: pathlib.Path) -> pathlib.Path:
+def certificate(out: pathlib.Path, settings: CertifySettings = SETTINGS) -> pathlib.Path:
     ck = load(CKPT)
     cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
-    cert = certify_loop(cl, settings=SETTINGS, checkpoint={"path": str(CKPT), "sha256": ck.meta["sha256"]})
+    cert = certify_loop(cl, settings=settings, checkpoint={"path": str(CKPT), "sha256": ck.meta["sha256"]})
     cert.save(out)
     return out
 
@@ -163,7 +165,7 @@ SEARCH = {"certify.roa", "certify.bab", "certify.bounds", "certify.graph", "cert
 
 
 def test_the_checker_imports_none_of_the_search():
-    for name in ("check", "check_arith", "float32"):
+    for name in ("check", "check_arith", "check_core", "float32"):
         tree = ast.parse((ROOT / "certify" / f"{name}.py").read_text())
         mods = set()
         for node in ast.walk(tree):
@@ -271,3 +273,86 @@ def test_deploy_dtype_float32_needs_continuous_time(tmp_path, capsys):
     args = ["--ckpt", str(CKPT), "--out", str(tmp_path / "c.json"), "--deploy-dtype", "float32", "--time", "discrete"]
     assert run.main(args) == 2
     assert "continuous time only" in capsys.readouterr().err and not (tmp_path / "c.json").exists()
+
+
+# ---- the proven core -------------------------------------------------------------------------------------
+#: the default pendulum certificate's rho0 comes from the core; small effort (one bisection step of
+#: the core's level, no level above rho0, a short IPOPT run)
+CORE_SETTINGS = dataclasses.replace(SETTINGS, roa=dataclasses.replace(
+    SETTINGS.roa, core=CoreSettings(time_budget=1e9, max_boxes=128, refine_steps=1), max_bisections=0, n_starts=2,
+    ipopt_iter=10))
+
+
+@pytest.fixture(scope="module")
+def core_file(tmp_path_factory) -> pathlib.Path:
+    return certificate(tmp_path_factory.mktemp("core") / "core.json", CORE_SETTINGS)
+
+
+def test_core_certificate_is_valid(core_file):
+    doc = json.loads(core_file.read_text())
+    assert "ellipsoid" in doc["details"]["proof"]["claims"]["inner"] and not doc["details"]["proof"]["not_recorded"]
+    rep = check.check(core_file)
+    assert rep.status == "valid", rep.text()
+    assert f"checked  {Name.CORE_C}" in rep.text() and f"checked  {Name.RHO0}" in rep.text()
+
+
+@pytest.mark.parametrize("tamper", ["box_removed", "c_raised_1pct", "P_altered", "P_swapped", "rule_to_outside"])
+def test_tampered_core_is_rejected(core_file, tmp_path, tamper):
+    path = copy(core_file, tmp_path)
+    if tamper == "box_removed":
+        edit_proof(path, lambda a: a.update({f"core.{k}": np.delete(a[f"core.{k}"], 1, axis=0) for k in ("lo", "hi", "rule", "rate")}))
+    elif tamper == "c_raised_1pct":  # the figure and the proof's record both
+        def raise_c(d):
+            c = d["figures"][Name.CORE_C]["value"] * 1.01
+            d["figures"][Name.CORE_C]["value"] = c
+            d["details"]["proof"]["claims"]["core"]["c"] = c
+        edit_json(path, raise_c)
+    elif tamper == "P_altered":  # P scaled down (a larger ellipsoid) in the proof and in details.core
+        edit_proof(path, lambda a: a.update({"core.P": a["core.P"] * 0.98}))
+        edit_json(path, lambda d: d["details"]["core"].update(P=(np.array(d["details"]["core"]["P"]) * 0.98).tolist()))
+    elif tamper == "P_swapped":  # the proof's P only: not the certificate's
+        edit_proof(path, lambda a: a.update({"core.P": a["core.P"] * 1.0001}))
+    elif tamper == "rule_to_outside":  # a box that meets E_c relabelled 'outside'
+        def relabel(a):
+            i = int(np.nonzero(a["core.rule"] != check.OUTSIDE)[0][0])
+            a["core.rule"][i] = check.OUTSIDE
+        edit_proof(path, relabel)
+    rep = check.check(path)
+    assert rep.status == "invalid", rep.text()
+    assert rep.failure.startswith(Name.CORE_C), rep.failure
+
+
+def test_planted_core_bug_is_caught(tmp_path, monkeypatch):
+    """A core whose rate claims every box (a bug in its matrix rule) certifies a larger ellipsoid; the checker
+    rejects it at a box."""
+    from certify import core
+
+    monkeypatch.setattr(core, "_gamma_continuous", lambda A, P: torch.ones(A.lo.shape[0], dtype=torch.float64))
+    path = certificate(tmp_path / "bug.json", CORE_SETTINGS)
+    monkeypatch.undo()
+    doc = json.loads(path.read_text())
+    assert doc["figures"][Name.CORE_C]["evidence"] == "verified"
+    rep = check.check(path)
+    assert rep.status == "invalid", rep.text()
+    assert rep.failure.startswith(Name.CORE_C) and "is not closed by its rule 'interval'" in rep.failure
+    assert "state x = (" in rep.failure
+
+
+def test_the_checkers_core_rate_is_below_every_enclosed_jacobians_margin():
+    """certify.check_core.interval_rate: gamma_b <= -lambda_max(A^T P + P A) for A sampled in the enclosure."""
+    from certify import check_core
+
+    rng = np.random.default_rng(0)
+    n, B = 3, 64
+    L = rng.normal(size=(n, n))
+    P = L @ L.T + n * np.eye(n)
+    A0 = -2 * np.eye(n) + 0.3 * rng.normal(size=(n, n))
+    rad = 0.05 * rng.random((B, n, n))
+    Alo, Ahi = A0 - rad, A0 + rad
+    rate = check_core.interval_rate(Alo, Ahi, P)
+    assert (rate > 0).all()
+    for _ in range(50):
+        A = Alo + (Ahi - Alo) * rng.random((B, n, n))
+        N = np.swapaxes(A, -1, -2) @ P + P @ A
+        assert (rate <= -np.linalg.eigvalsh(N)[:, -1]).all()
+    assert not (check_core.interval_rate(Alo + 5.0, Ahi + 5.0, P) > 0).any()  # an unstable centre: nothing proven
