@@ -431,8 +431,8 @@ def check_core(loop: Loop, arrays: dict, meta: dict, c: float, details_P, claime
                lo: np.ndarray, hi: np.ndarray, rep: Report) -> bool:
     """The proven core (certify.core's argument, re-checked): its boxes tile a box inside the
     region's that holds E_c (closed form), every 'outside' box misses E_c, on every other box the
-    checker's own Jacobian enclosure (pi's first affine node clipped to its range over E_c when
-    the proof did so) meets the matrix condition by its own rule; E_c is then invariant, and
+    checker's own Jacobian enclosure (pi's first affine node clipped to its range over E_c, which
+    the search's record ``refine`` says it did too) meets the matrix condition by its own rule; E_c is then invariant, and
     trajectories in it end in {x^T P x <= ultimate}, recomputed from the checker's |f(0)|."""
     claim = f"{Name.CORE_C} = {c:.6g}"
     P = np.asarray(arrays["core.P"], dtype=np.float64)
@@ -467,7 +467,8 @@ def check_core(loop: Loop, arrays: dict, meta: dict, c: float, details_P, claime
     except (ArithmeticError, np.linalg.LinAlgError):
         rep.fail(claim, "P is not positive definite enough for the ellipsoid factor")
         return False
-    bounds = core_bounds(loop, ell, c, np.maximum(-Blo, Bhi)) if meta.get("refine") else None
+    # (sound whatever the search did: the matrix condition is only needed at the states of E_c)
+    bounds = core_bounds(loop, ell, c, np.maximum(-Blo, Bhi))
     W = lambda x: (x.linear(P.T) * x).sum()  # noqa: E731 (x^T P x on jets)
     rates: list[float] = []
 
