@@ -356,3 +356,32 @@ def test_the_checkers_core_rate_is_below_every_enclosed_jacobians_margin():
         N = np.swapaxes(A, -1, -2) @ P + P @ A
         assert (rate <= -np.linalg.eigvalsh(N)[:, -1]).all()
     assert not (check_core.interval_rate(Alo + 5.0, Ahi + 5.0, P) > 0).any()  # an unstable centre: nothing proven
+
+
+def test_the_checkers_taylor_rate_is_below_the_margin_at_the_states_of_box_and_ellipsoid():
+    """certify.check_core.taylor_rate for f(x) = A0 x + q(x, x)/2 (Df(x) = A0 + q . x, Hessian q): gamma_b <=
+    -lambda_max(Df(x)^T P + P Df(x)) at sampled x in the box and E_c."""
+    from certify import check_core
+
+    rng = np.random.default_rng(1)
+    n = 2
+    P = np.array([[2.0, 0.3], [0.3, 1.0]])
+    c = 1.0
+    A0 = np.array([[-1.0, 0.8], [-0.6, -1.5]])
+    q = 0.4 * rng.normal(size=(n, n, n))
+    q = 0.5 * (q + np.swapaxes(q, -1, -2))  # q[i, j, k] = d^2 f_i / dx_j dx_k
+    g = np.linspace(-0.6, 0.6, 4)
+    lo = np.array([[a, b] for a in g[:-1] for b in g[:-1]])
+    hi = lo + (g[1] - g[0])
+    p = np.clip(0.5 * (lo + hi), lo, hi)
+    assert (np.einsum("bi,ij,bj->b", p, P, p) <= c).all()
+    Jp = A0 + np.einsum("ijk,bk->bij", q, p)
+    H = np.broadcast_to(q, (lo.shape[0], n, n, n))
+    rate = check_core.taylor_rate(Jp - 1e-12, Jp + 1e-12, H, H, p, lo, hi, P, c, check_core.ellipsoid_factor(P))
+    assert (rate > 0).all()
+    for _ in range(200):
+        x = lo + (hi - lo) * rng.random(lo.shape)
+        inside = np.einsum("bi,ij,bj->b", x, P, x) <= c
+        J = A0 + np.einsum("ijk,bk->bij", q, x)
+        margin = -np.linalg.eigvalsh(np.swapaxes(J, -1, -2) @ P + P @ J)[:, -1]
+        assert (rate[inside] <= margin[inside]).all()
