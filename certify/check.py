@@ -435,10 +435,13 @@ def check_core(loop: Loop, arrays: dict, meta: dict, c: float, details_P, claime
     the search's record ``refine`` says it did too) meets the matrix condition by its own rule; E_c is then invariant, and
     trajectories in it end in {x^T P x <= ultimate}, recomputed from the checker's |f(0)|."""
     claim = f"{Name.CORE_C} = {c:.6g}"
+    if not all(f"core.{k}" in arrays for k in ("P", "lo", "hi", "rule")):
+        rep.fail(claim, "the proof file lacks the core's P, boxes or rules")
+        return False
     P = np.asarray(arrays["core.P"], dtype=np.float64)
-    blo, bhi, rule = arrays["core.lo"], arrays["core.hi"], arrays["core.rule"]
+    blo, bhi, rule = (np.asarray(arrays[f"core.{k}"]) for k in ("lo", "hi", "rule"))
     n = lo.size
-    if P.shape != (n, n) or not np.array_equal(P, P.T):
+    if P.shape != (n, n) or not np.isfinite(P).all() or not np.array_equal(P, P.T):
         rep.fail(claim, "the core's P is not an exactly symmetric n x n matrix")
         return False
     if details_P is not None and not np.array_equal(np.asarray(details_P, dtype=np.float64), P):
