@@ -85,6 +85,8 @@ class LocalCertificate:
     #: the proven set is box-clipped, B and E = {x in B : x^T P x <= c}, E reaching past the box
     #: faces, where the flow was proven to point into the box (the proven core only)
     clipped: bool = False
+    #: the proven core's boxes, rules and rates (certify.core.prove_level's record; None otherwise)
+    proof: dict | None = None
 
     def W(self, x: torch.Tensor) -> torch.Tensor:
         """x^T P x in float64."""
