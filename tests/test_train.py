@@ -11,8 +11,8 @@ import torch
 import systems
 from train import learn, losses, lqr, metrics
 from train.checkpoint import CheckpointError, load
-from train.dlearning import Family, iteration, rollout_success, safeguard, sample_states, stack
-from train.settings import SettingsError, TrainSettings, apply_overrides, from_dict, quick
+from train.dlearning import Adam, Family, iteration, rollout_success, safeguard, sample_states, stack
+from train.settings import SettingsError, TrainSettings, apply_overrides, for_system, from_dict, quick
 
 t = torch.tensor
 
@@ -349,3 +349,47 @@ def test_same_seed_same_checkpoint_different_seed_different():
         for (name, x), y, z in zip(getattr(a, net).state_dict().items(), getattr(b, net).state_dict().values(), getattr(c, net).state_dict().values()):
             torch.testing.assert_close(x, y, rtol=0, atol=0, msg=f"{net}.{name}")
     assert any(not torch.equal(x, z) for x, z in zip(a.V.state_dict().values(), c.V.state_dict().values()))
+
+
+@pytest.mark.parametrize("name, N, changes", [
+    ("pendulum", 1, {}),
+    ("pendulum", 2, {}),
+    ("car", 1, {"nets.v_form": "plain", "nets.d_form": "affine", "dlearning.v_loss": "paper", "dlearning.pi_check_steps": 20}),
+    ("uav", 1, {"dlearning.pi_effort": 0.1, "dlearning.pi_prox": 0.5, "dlearning.pi_loss": "sharp", "dlearning.v_loss": "rate"}),
+])
+def test_fast_iteration_equals_the_reference_path_bitwise(name, N, changes):
+    """The default path (N = 1: module copies without vmap; foreach Adam) gives bit for bit the
+    parameters and losses of the reference path (vmap, torch.optim.Adam), over two iterations."""
+    settings = quick(for_system(name, seed=0))
+    for key, value in changes.items():
+        section, field = key.split(".")
+        setattr(getattr(settings, section), field, value)
+    settings.dlearning = dataclasses.replace(settings.dlearning, v_steps=12, d_steps=12, pi_steps=6)
+    fam, state = learn.initial_state(settings)
+    xi = fam.system.params.sample(N, torch.Generator().manual_seed(1))
+    runs = []
+    for reference in (True, False):
+        T, gen = stack(state.theta, N), torch.Generator().manual_seed(5)
+        stats = [iteration(fam, T, xi, fam.system.u_eq(xi), settings.dlearning, gen, reference=reference) for _ in range(2)]
+        runs.append((T, stats))
+    (T_ref, s_ref), (T_new, s_new) = runs
+    for net in T_ref:
+        for k in T_ref[net]:
+            assert torch.equal(T_new[net][k], T_ref[net][k]), (net, k)
+    assert [(s.loss_V, s.loss_D, s.loss_pi) for s in s_new] == [(s.loss_V, s.loss_D, s.loss_pi) for s in s_ref]
+    assert T_new["V"][next(iter(T_new["V"]))].shape[0] == N
+
+
+def test_foreach_adam_equals_torch_adam_bitwise():
+    torch.manual_seed(0)
+    w0 = [torch.randn(5, 3), torch.randn(3)]
+    ours = [w.clone().requires_grad_(True) for w in w0]
+    theirs = [w.clone().requires_grad_(True) for w in w0]
+    opt, ref = Adam(ours, 3e-3), torch.optim.Adam(theirs, lr=3e-3)
+    x = torch.randn(7, 5)
+    for _ in range(25):
+        opt.step(list(torch.autograd.grad(torch.tanh(x @ ours[0] + ours[1]).pow(2).sum(), ours)))
+        ref.zero_grad()
+        torch.tanh(x @ theirs[0] + theirs[1]).pow(2).sum().backward()
+        ref.step()
+    assert all(torch.equal(a, b) for a, b in zip(ours, theirs))

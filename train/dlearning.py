@@ -4,13 +4,19 @@ Parameters live in plain dicts ``Theta = {"V": {...}, "D": {...}, "pi": {...}}``
 Theta has a leading task dimension N on every tensor, and the networks are evaluated on it with
 ``torch.func.functional_call`` under ``vmap``. Because the tasks' losses are summed and Adam acts
 elementwise, one Adam over the stacked tensors is exactly N independent D-learning runs. Plain
-D-learning is the N = 1 case.
+D-learning is the N = 1 case, which :func:`iteration` runs on plain module copies instead (no
+vmap, no functional_call), with the same arithmetic and so bitwise the same result; its Adam is a
+``torch._foreach`` transcription of ``torch.optim.Adam``'s default step, also bitwise the same.
+``iteration(..., reference=True)`` keeps the earlier path (vmap at every N, ``torch.optim.Adam``)
+for ``benchmarks/dlearning_iteration.py`` and the equality tests.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Callable
+
+import time
 
 import torch
 from torch.func import functional_call, vmap
@@ -109,7 +115,46 @@ class IterationStats:
     accepted: torch.Tensor | None = None
 
 
+class Adam:
+    """``torch.optim.Adam`` with its defaults (betas 0.9, 0.999, eps 1e-8, no weight decay), step
+    for step and bit for bit, in a few ``torch._foreach`` calls on gradients handed over directly
+    (no ``.grad``, no per-tensor Python loop): the same operations in the same order as
+    ``torch.optim.Adam``'s single-tensor step, which is what it runs on CPU."""
+
+    def __init__(self, params: list[torch.Tensor], lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+        self.params, self.lr, self.eps = params, lr, eps
+        self.beta1, self.beta2 = betas
+        self.exp_avg = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in params]
+        self.exp_avg_sq = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in params]
+        self.t = 0
+
+    @torch.no_grad()
+    def step(self, grads: list[torch.Tensor]) -> None:
+        self.t += 1
+        step = float(self.t)
+        torch._foreach_lerp_(self.exp_avg, grads, 1 - self.beta1)
+        torch._foreach_mul_(self.exp_avg_sq, self.beta2)
+        torch._foreach_addcmul_(self.exp_avg_sq, grads, grads, 1 - self.beta2)
+        step_size = self.lr / (1 - self.beta1**step)
+        denom = torch._foreach_sqrt(self.exp_avg_sq)
+        torch._foreach_div_(denom, (1 - self.beta2**step) ** 0.5)
+        torch._foreach_add_(denom, self.eps)
+        torch._foreach_addcdiv_(self.params, self.exp_avg, denom, -step_size)
+
+
 def _adam_steps(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn: Callable[[], torch.Tensor]) -> float:
+    """``steps`` Adam steps on ``loss_fn().sum()`` (in place on ``params``); returns the last loss."""
+    tensors = list(params.values())
+    opt = Adam(tensors, lr)
+    value = torch.zeros(())
+    for _ in range(steps):
+        value = loss_fn().sum()
+        opt.step(list(torch.autograd.grad(value, tensors)))
+    return float(value.detach())
+
+
+def _adam_steps_reference(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn: Callable[[], torch.Tensor]) -> float:
+    """:func:`_adam_steps` with ``torch.optim.Adam`` and ``backward`` (the earlier path)."""
     opt = torch.optim.Adam(list(params.values()), lr=lr)
     value = torch.zeros(())
     for _ in range(steps):
@@ -120,6 +165,66 @@ def _adam_steps(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn:
     return float(value.detach())
 
 
+class _Stacked:
+    """The networks on a stacked theta, evaluated with vmap(functional_call) (any N); Adam acts on
+    theta's own leaf tensors."""
+
+    def __init__(self, fam: Family, theta: Theta, buf: dict):
+        self.fam, self.theta, self.buf = fam, theta, buf
+
+    def params(self, net: str) -> dict[str, torch.Tensor]:
+        return self.theta[net]
+
+    def __call__(self, net: str, *args: torch.Tensor) -> torch.Tensor:
+        return self.fam.call(net, self.theta[net], self.buf[net], *args)
+
+    def freeze(self, net: str) -> "_Stacked":
+        """The same networks with ``net``'s parameters detached (no gradient to them)."""
+        return type(self)(self.fam, {**self.theta, net: {k: v.detach() for k, v in self.theta[net].items()}}, self.buf)
+
+
+class _TaskLinear(torch.nn.Module):
+    """``nn.Linear`` on a task dimension of 1 (weight (1, out, in), bias (1, out)), with the
+    operations vmap runs for it: bmm, then the bias added. Inputs (1, M, in) or (1, in)."""
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor):
+        super().__init__()
+        self.weight, self.bias = weight, bias
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 2:  # one vector per task (phi(0), g(0))
+            return torch.bmm(x[:, None, :], self.weight.transpose(1, 2))[:, 0, :] + self.bias
+        return torch.bmm(x, self.weight.transpose(1, 2)) + self.bias[:, None, :]
+
+
+class _Single(_Stacked):
+    """N = 1 without vmap: module copies whose Linear layers are :class:`_TaskLinear` on theta's
+    own stacked leaf tensors and whose buffers are the task's (shape (1, ...)), called directly on
+    the (1, M, n) inputs. Broadcasting a (1, n) buffer against (1, M, n) is right only because
+    N = 1. The operations are vmap's, so the values are bitwise the same."""
+
+    def __init__(self, fam: Family, theta: Theta, buf: dict):
+        super().__init__(fam, theta, buf)
+        self.modules = {net: self._copy(fam.modules[net], theta[net], buf[net]) for net in NETS}
+
+    @staticmethod
+    def _copy(module: torch.nn.Module, params: dict, buffers: dict) -> torch.nn.Module:
+        import copy
+
+        m = copy.deepcopy(module)
+        for name, sub in list(m.named_modules()):
+            if isinstance(sub, torch.nn.Linear):
+                parent, _, leaf = name.rpartition(".")
+                setattr(m.get_submodule(parent), leaf, _TaskLinear(params[f"{name}.weight"], params[f"{name}.bias"]))
+        for name, b in buffers.items():
+            parent, _, leaf = name.rpartition(".")
+            setattr(m.get_submodule(parent), leaf, b)
+        return m
+
+    def __call__(self, net: str, *args: torch.Tensor) -> torch.Tensor:
+        return self.modules[net](*args)
+
+
 def iteration(
     fam: Family,
     theta: Theta,
@@ -127,6 +232,8 @@ def iteration(
     u_trim: torch.Tensor,
     s: DLearningSettings,
     gen: torch.Generator,
+    times: dict[str, float] | None = None,
+    reference: bool = False,
 ) -> IterationStats:
     """One D-learning iteration on N tasks, in place on the stacked leaf tensors of ``theta``.
 
@@ -135,49 +242,67 @@ def iteration(
     separate batch of states, only pi's parameters updated (with the optional effort term and
     proximal term); then, if settings.pi_check_steps > 0, :func:`safeguard` keeps, halves or drops
     the policy step per task.
+
+    ``times``, if given, receives the seconds of each phase ("data", "V", "D", "pi", "safeguard").
+    ``reference=True`` runs the earlier path (vmap at N = 1 too, ``torch.optim.Adam``); the
+    default path gives bitwise the same parameters (tests/test_train.py checks it).
     """
     sysm, dt = fam.system, fam.system.dt
     N = xi.shape[0]
     buf = fam.buffers(u_trim)
     xi32 = xi.float()[:, None, :]
+    nets = _Single(fam, theta, buf) if N == 1 and not reference else _Stacked(fam, theta, buf)
+    adam_steps = _adam_steps_reference if reference else _adam_steps
+    clock = [time.perf_counter()]
+
+    def lap(phase: str) -> None:
+        now = time.perf_counter()
+        if times is not None:
+            times[phase] = times.get(phase, 0.0) + now - clock[0]
+        clock[0] = now
 
     x = sample_states(sysm, N, s.samples, gen, 1.0, s.near_fraction, s.near_scale)
     with torch.no_grad():
-        a = fam.call("pi", theta["pi"], buf["pi"], x)
+        a = nets("pi", x)
         a = a + s.noise * fam.u_scale * torch.randn(a.shape, generator=gen)
         a = sysm.saturate(a)
         x_next = sysm.step(x, a, xi32)
     zero = torch.zeros(N, 1, sysm.n_x)
     u0 = u_trim.float()[:, None, :]
     z2 = fam.z2(x)
+    M = x.shape[1]
+    x_V = torch.cat([x, x_next, zero], dim=1)
+    x_D, a_D = torch.cat([x, zero], 1), torch.cat([a, u0], 1)
+    lap("data")
 
     def l_V():
-        V_all = fam.call("V", theta["V"], buf["V"], torch.cat([x, x_next, zero], dim=1))
-        M = x.shape[1]
+        V_all = nets("V", x_V)
         return losses.loss_V(V_all[:, :M], V_all[:, M : 2 * M], V_all[:, -1], dt, s.v_loss, s.v_margin, s.v_w0, s.v_wneg, s.v_rate)
 
-    lv = _adam_steps(theta["V"], s.v_lr, s.v_steps, l_V)
+    lv = adam_steps(nets.params("V"), s.v_lr, s.v_steps, l_V)
 
     with torch.no_grad():
-        V_all = fam.call("V", theta["V"], buf["V"], torch.cat([x, x_next], dim=1))
-        target = losses.vdot(V_all[:, : x.shape[1]], V_all[:, x.shape[1] :], dt)
+        V_all = nets("V", x_V[:, : 2 * M])
+        target = losses.vdot(V_all[:, :M], V_all[:, M:], dt)
+    lap("V")
 
     def l_D():
-        D_all = fam.call("D", theta["D"], buf["D"], torch.cat([x, zero], 1), torch.cat([a, u0], 1))
+        D_all = nets("D", x_D, a_D)
         return losses.loss_D(D_all[:, :-1], target, D_all[:, -1], z2, s.lam)
 
-    ld = _adam_steps(theta["D"], s.d_lr, s.d_steps, l_D)
+    ld = adam_steps(nets.params("D"), s.d_lr, s.d_steps, l_D)
+    lap("D")
 
     x_pi = sample_states(sysm, N, s.policy_samples, gen, s.policy_box_scale, s.near_fraction, s.near_scale)
     z2_pi = fam.z2(x_pi)
-    D_frozen = {k: v.detach() for k, v in theta["D"].items()}
+    frozen = nets.freeze("D")
 
     with torch.no_grad():
-        u_before = fam.call("pi", theta["pi"], buf["pi"], x_pi)
+        u_before = nets("pi", x_pi)
 
     def l_pi():
-        u = fam.call("pi", theta["pi"], buf["pi"], x_pi)
-        L = losses.loss_pi(fam.call("D", D_frozen, buf["D"], x_pi, u), z2_pi, s.lam_pi, s.pi_loss)
+        u = nets("pi", x_pi)
+        L = losses.loss_pi(frozen("D", x_pi, u), z2_pi, s.lam_pi, s.pi_loss)
         if s.pi_effort > 0:
             L = L + s.pi_effort * losses.effort((u - u0) / fam.u_scale, z2_pi, s.lam_pi)
         if s.pi_prox > 0:
@@ -185,10 +310,12 @@ def iteration(
         return L
 
     pi_before = {k: v.detach().clone() for k, v in theta["pi"].items()} if s.pi_check_steps > 0 else None
-    lp = _adam_steps(theta["pi"], s.pi_lr, s.pi_steps, l_pi)
+    lp = adam_steps(nets.params("pi"), s.pi_lr, s.pi_steps, l_pi)
+    lap("pi")
     accepted = None
     if pi_before is not None:
         accepted = safeguard(fam, theta, pi_before, buf["pi"], xi32, s, gen)
+        lap("safeguard")
     return IterationStats(lv, ld, lp, accepted)
 
 
