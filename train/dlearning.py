@@ -165,24 +165,6 @@ def _adam_steps_reference(params: dict[str, torch.Tensor], lr: float, steps: int
     return float(value.detach())
 
 
-class _Stacked:
-    """The networks on a stacked theta, evaluated with vmap(functional_call) (any N); Adam acts on
-    theta's own leaf tensors."""
-
-    def __init__(self, fam: Family, theta: Theta, buf: dict):
-        self.fam, self.theta, self.buf = fam, theta, buf
-
-    def params(self, net: str) -> dict[str, torch.Tensor]:
-        return self.theta[net]
-
-    def __call__(self, net: str, *args: torch.Tensor) -> torch.Tensor:
-        return self.fam.call(net, self.theta[net], self.buf[net], *args)
-
-    def freeze(self, net: str) -> "_Stacked":
-        """The same networks with ``net``'s parameters detached (no gradient to them)."""
-        return type(self)(self.fam, {**self.theta, net: {k: v.detach() for k, v in self.theta[net].items()}}, self.buf)
-
-
 class _TaskLinear(torch.nn.Module):
     """``nn.Linear`` on a task dimension of 1 (weight (1, out, in), bias (1, out)), with the
     operations vmap runs for it: bmm, then the bias added. Inputs (1, M, in) or (1, in)."""
@@ -197,32 +179,41 @@ class _TaskLinear(torch.nn.Module):
         return torch.bmm(x, self.weight.transpose(1, 2)) + self.bias[:, None, :]
 
 
-class _Single(_Stacked):
-    """N = 1 without vmap: module copies whose Linear layers are :class:`_TaskLinear` on theta's
-    own stacked leaf tensors and whose buffers are the task's (shape (1, ...)), called directly on
-    the (1, M, n) inputs. Broadcasting a (1, n) buffer against (1, M, n) is right only because
-    N = 1. The operations are vmap's, so the values are bitwise the same."""
+def _bind(fam: Family, net: str, params: dict, buffers: dict, vmapped: bool = False) -> Callable[..., torch.Tensor]:
+    """Network ``net`` on stacked parameters and buffers (leading task dimension N) as one callable
+    of stacked inputs. N > 1 (or ``vmapped``): :meth:`Family.call`. N = 1: a copy of the module
+    whose Linear layers are :class:`_TaskLinear` on the given tensors and whose buffers are the
+    task's (shape (1, ...)), called directly: vmap's operations without vmap, so bitwise the same
+    values (broadcasting a (1, n) buffer against (1, M, n) is right only because N = 1)."""
+    if vmapped or next(iter(params.values())).shape[0] != 1:
+        return lambda *args: fam.call(net, params, buffers, *args)
+    import copy
 
-    def __init__(self, fam: Family, theta: Theta, buf: dict):
-        super().__init__(fam, theta, buf)
-        self.modules = {net: self._copy(fam.modules[net], theta[net], buf[net]) for net in NETS}
-
-    @staticmethod
-    def _copy(module: torch.nn.Module, params: dict, buffers: dict) -> torch.nn.Module:
-        import copy
-
-        m = copy.deepcopy(module)
-        for name, sub in list(m.named_modules()):
-            if isinstance(sub, torch.nn.Linear):
-                parent, _, leaf = name.rpartition(".")
-                setattr(m.get_submodule(parent), leaf, _TaskLinear(params[f"{name}.weight"], params[f"{name}.bias"]))
-        for name, b in buffers.items():
+    m = copy.deepcopy(fam.modules[net])
+    for name, sub in list(m.named_modules()):
+        if isinstance(sub, torch.nn.Linear):
             parent, _, leaf = name.rpartition(".")
-            setattr(m.get_submodule(parent), leaf, b)
-        return m
+            setattr(m.get_submodule(parent), leaf, _TaskLinear(params[f"{name}.weight"], params[f"{name}.bias"]))
+    for name, b in buffers.items():
+        parent, _, leaf = name.rpartition(".")
+        setattr(m.get_submodule(parent), leaf, b)
+    return m
+
+
+class _Nets:
+    """V, D and pi bound to a stacked theta for one iteration (see :func:`_bind`); Adam acts on
+    theta's own leaf tensors, so the iteration updates theta in place either way."""
+
+    def __init__(self, fam: Family, theta: Theta, buf: dict, vmapped: bool):
+        self.fam, self.theta, self.buf, self.vmapped = fam, theta, buf, vmapped
+        self.nets = {net: _bind(fam, net, theta[net], buf[net], vmapped) for net in NETS}
 
     def __call__(self, net: str, *args: torch.Tensor) -> torch.Tensor:
-        return self.modules[net](*args)
+        return self.nets[net](*args)
+
+    def freeze(self, net: str) -> "_Nets":
+        """The same networks with ``net``'s parameters detached (no gradient to them)."""
+        return _Nets(self.fam, {**self.theta, net: {k: v.detach() for k, v in self.theta[net].items()}}, self.buf, self.vmapped)
 
 
 def iteration(
@@ -251,7 +242,7 @@ def iteration(
     N = xi.shape[0]
     buf = fam.buffers(u_trim)
     xi32 = xi.float()[:, None, :]
-    nets = _Single(fam, theta, buf) if N == 1 and not reference else _Stacked(fam, theta, buf)
+    nets = _Nets(fam, theta, buf, vmapped=reference)
     adam_steps = _adam_steps_reference if reference else _adam_steps
     clock = [time.perf_counter()]
 
@@ -279,7 +270,7 @@ def iteration(
         V_all = nets("V", x_V)
         return losses.loss_V(V_all[:, :M], V_all[:, M : 2 * M], V_all[:, -1], dt, s.v_loss, s.v_margin, s.v_w0, s.v_wneg, s.v_rate)
 
-    lv = adam_steps(nets.params("V"), s.v_lr, s.v_steps, l_V)
+    lv = adam_steps(theta["V"], s.v_lr, s.v_steps, l_V)
 
     with torch.no_grad():
         V_all = nets("V", x_V[:, : 2 * M])
@@ -290,7 +281,7 @@ def iteration(
         D_all = nets("D", x_D, a_D)
         return losses.loss_D(D_all[:, :-1], target, D_all[:, -1], z2, s.lam)
 
-    ld = adam_steps(nets.params("D"), s.d_lr, s.d_steps, l_D)
+    ld = adam_steps(theta["D"], s.d_lr, s.d_steps, l_D)
     lap("D")
 
     x_pi = sample_states(sysm, N, s.policy_samples, gen, s.policy_box_scale, s.near_fraction, s.near_scale)
@@ -310,30 +301,32 @@ def iteration(
         return L
 
     pi_before = {k: v.detach().clone() for k, v in theta["pi"].items()} if s.pi_check_steps > 0 else None
-    lp = adam_steps(nets.params("pi"), s.pi_lr, s.pi_steps, l_pi)
+    lp = adam_steps(theta["pi"], s.pi_lr, s.pi_steps, l_pi)
     lap("pi")
     accepted = None
     if pi_before is not None:
-        accepted = safeguard(fam, theta, pi_before, buf["pi"], xi32, s, gen)
+        accepted = safeguard(fam, theta, pi_before, buf["pi"], xi32, s, gen, reference)
         lap("safeguard")
     return IterationStats(lv, ld, lp, accepted)
 
 
-def rollout_success(fam: Family, pi_params: dict, buf_pi: dict, x0: torch.Tensor, xi32: torch.Tensor, steps: int) -> torch.Tensor:
+def rollout_success(fam: Family, pi_params: dict, buf_pi: dict, x0: torch.Tensor, xi32: torch.Tensor, steps: int,
+                    vmapped: bool = False) -> torch.Tensor:
     """Per task, the fraction of Euler rollouts x_{k+1} = x_k + dt f(x_k, sat(pi(x_k)); xi) from x0
     (N, B, n_x) that stay finite and end with |z_steps| < |z_0|; shape (N,)."""
     sysm = fam.system
     x = x0
     with torch.no_grad():
+        pi = _bind(fam, "pi", pi_params, buf_pi, vmapped)
         for _ in range(steps):
-            x = sysm.step(x, sysm.saturate(fam.call("pi", pi_params, buf_pi, x)), xi32)
+            x = sysm.step(x, sysm.saturate(pi(x)), xi32)
             x = torch.nan_to_num(x, nan=1e6, posinf=1e6, neginf=-1e6).clamp(-1e6, 1e6)
         ok = fam.z2(x) < fam.z2(x0)
     return ok.float().mean(-1)
 
 
 def safeguard(fam: Family, theta: Theta, pi_before: dict, buf_pi: dict, xi32: torch.Tensor, s: DLearningSettings,
-              gen: torch.Generator) -> torch.Tensor:
+              gen: torch.Generator, vmapped: bool = False) -> torch.Tensor:
     """Keep, halve or drop each task's policy step (settings.pi_check_*), in place on theta["pi"].
 
     Candidates phi_before + alpha (phi_after - phi_before), alpha = 1, 1/2, .., 2^-backtracks, are
@@ -343,13 +336,13 @@ def safeguard(fam: Family, theta: Theta, pi_before: dict, buf_pi: dict, xi32: to
     N = xi32.shape[0]
     x0 = sample_states(fam.system, N, s.pi_check_states, gen, s.pi_check_scale)
     after = {k: v.detach().clone() for k, v in theta["pi"].items()}
-    base = rollout_success(fam, pi_before, buf_pi, x0, xi32, s.pi_check_steps)
+    base = rollout_success(fam, pi_before, buf_pi, x0, xi32, s.pi_check_steps, vmapped)
     alpha = torch.zeros(N)
     pending = torch.ones(N, dtype=torch.bool)
     for j in range(s.pi_check_backtracks + 1):
         a = 0.5**j
         cand = {k: pi_before[k] + a * (after[k] - pi_before[k]) for k in after}
-        good = pending & (rollout_success(fam, cand, buf_pi, x0, xi32, s.pi_check_steps) >= base)
+        good = pending & (rollout_success(fam, cand, buf_pi, x0, xi32, s.pi_check_steps, vmapped) >= base)
         alpha = torch.where(good, torch.full_like(alpha, a), alpha)
         pending &= ~good
         if not bool(pending.any()):
@@ -369,14 +362,14 @@ def pretrain_policy(fam: Family, theta: Theta, K: torch.Tensor, steps: int, gen:
     if steps <= 0:
         return 0.0
     sysm = fam.system
-    params = {k: v.detach().clone().requires_grad_(True) for k, v in theta["pi"].items()}
-    buf = fam.buffers(fam.u_nominal[None])["pi"]
+    params = {k: v.detach()[None].clone().requires_grad_(True) for k, v in theta["pi"].items()}
+    pi = _bind(fam, "pi", params, fam.buffers(fam.u_nominal[None])["pi"])
     x = sample_states(sysm, 1, 4096, gen)
     target = sysm.saturate(fam.u_nominal - x @ K.float().T)
 
     def loss():
-        return (((fam.call("pi", {k: v[None] for k, v in params.items()}, buf, x) - target) / fam.u_scale) ** 2).mean()
+        return (((pi(x) - target) / fam.u_scale) ** 2).mean()
 
     value = _adam_steps(params, lr, steps, loss)
-    theta["pi"] = {k: v.detach() for k, v in params.items()}
+    theta["pi"] = {k: v.detach()[0] for k, v in params.items()}
     return value
