@@ -6,7 +6,8 @@ Sizes are the D-learning authors' public code's: 2000 states, V and D hidden 64-
 alternately in one process on one torch thread, ``--repeats`` times; the figures are medians.
 The floor of a phase is the matmul FLOPs of its steps (forward and backward, counted by
 ``torch.utils.flop_counter`` on one step) over the matmul throughput measured here at the phase's
-largest matmul shape; elementwise work (tanh, the losses, Adam) is not in it.
+largest matmul shape (best of 10 bursts, operands hot in cache); elementwise work (tanh, ReLU,
+the bias additions, the losses, Adam) and memory traffic are not in it, so it is a lower bound.
 
   python benchmarks/dlearning_iteration.py [--system pendulum] [--repeats 3] [--scale 1.0]
 """
@@ -68,7 +69,7 @@ def matmul_gflops(rows: int, k: int, n: int, repeats: int = 200) -> float:
     for _ in range(20):
         torch.bmm(a, b)
     best = float("inf")
-    for _ in range(5):
+    for _ in range(10):
         t0 = time.perf_counter()
         for _ in range(repeats):
             torch.bmm(a, b)

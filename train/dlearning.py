@@ -4,19 +4,18 @@ Parameters live in plain dicts ``Theta = {"V": {...}, "D": {...}, "pi": {...}}``
 Theta has a leading task dimension N on every tensor, and the networks are evaluated on it with
 ``torch.func.functional_call`` under ``vmap``. Because the tasks' losses are summed and Adam acts
 elementwise, one Adam over the stacked tensors is exactly N independent D-learning runs. Plain
-D-learning is the N = 1 case, which :func:`iteration` runs on plain module copies instead (no
-vmap, no functional_call), with the same arithmetic and so bitwise the same result; its Adam is a
-``torch._foreach`` transcription of ``torch.optim.Adam``'s default step, also bitwise the same.
+D-learning is the N = 1 case, which :func:`iteration` runs without vmap on module copies that
+do what vmap does for a task dimension of 1 (:func:`_bind`), so bitwise the same result; its Adam
+is a ``torch._foreach`` transcription of ``torch.optim.Adam``'s default step, also bitwise the same.
 ``iteration(..., reference=True)`` keeps the earlier path (vmap at every N, ``torch.optim.Adam``)
 for ``benchmarks/dlearning_iteration.py`` and the equality tests.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Callable
-
-import time
 
 import torch
 from torch.func import functional_call, vmap
@@ -190,10 +189,12 @@ def _bind(fam: Family, net: str, params: dict, buffers: dict, vmapped: bool = Fa
     import copy
 
     m = copy.deepcopy(fam.modules[net])
-    for name, sub in list(m.named_modules()):
-        if isinstance(sub, torch.nn.Linear):
-            parent, _, leaf = name.rpartition(".")
-            setattr(m.get_submodule(parent), leaf, _TaskLinear(params[f"{name}.weight"], params[f"{name}.bias"]))
+    linears = [name for name, sub in m.named_modules() if isinstance(sub, torch.nn.Linear)]
+    if {f"{name}.{p}" for name in linears for p in ("weight", "bias")} != set(params):
+        return lambda *args: fam.call(net, params, buffers, *args)  # parameters outside Linear layers
+    for name in linears:
+        parent, _, leaf = name.rpartition(".")
+        setattr(m.get_submodule(parent), leaf, _TaskLinear(params[f"{name}.weight"], params[f"{name}.bias"]))
     for name, b in buffers.items():
         parent, _, leaf = name.rpartition(".")
         setattr(m.get_submodule(parent), leaf, b)
