@@ -354,6 +354,7 @@ def test_same_seed_same_checkpoint_different_seed_different():
 @pytest.mark.parametrize("name, N, changes", [
     ("pendulum", 1, {}),
     ("pendulum", 2, {}),
+    ("pendulum", 1, {"nets.v_hidden": (64, 64), "nets.v_features": 16, "nets.d_hidden": (64, 64), "nets.pi_hidden": (32,)}),
     ("car", 1, {"nets.v_form": "plain", "nets.d_form": "affine", "dlearning.v_loss": "paper", "dlearning.pi_check_steps": 20}),
     ("uav", 1, {"dlearning.pi_effort": 0.1, "dlearning.pi_prox": 0.5, "dlearning.pi_loss": "sharp", "dlearning.v_loss": "rate"}),
 ])
