@@ -4,11 +4,16 @@ Parameters live in plain dicts ``Theta = {"V": {...}, "D": {...}, "pi": {...}}``
 Theta has a leading task dimension N on every tensor, and the networks are evaluated on it with
 ``torch.func.functional_call`` under ``vmap``. Because the tasks' losses are summed and Adam acts
 elementwise, one Adam over the stacked tensors is exactly N independent D-learning runs. Plain
-D-learning is the N = 1 case.
+D-learning is the N = 1 case, which :func:`iteration` runs without vmap on module copies that
+do what vmap does for a task dimension of 1 (:func:`_bind`), so bitwise the same result; its Adam
+is a ``torch._foreach`` transcription of ``torch.optim.Adam``'s default step, also bitwise the same.
+``iteration(..., reference=True)`` keeps the earlier path (vmap at every N, ``torch.optim.Adam``)
+for ``benchmarks/dlearning_iteration.py`` and the equality tests.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Callable
 
@@ -109,7 +114,46 @@ class IterationStats:
     accepted: torch.Tensor | None = None
 
 
+class Adam:
+    """``torch.optim.Adam`` with its defaults (betas 0.9, 0.999, eps 1e-8, no weight decay), step
+    for step and bit for bit, in a few ``torch._foreach`` calls on gradients handed over directly
+    (no ``.grad``, no per-tensor Python loop): the same operations in the same order as
+    ``torch.optim.Adam``'s single-tensor step, which is what it runs on CPU."""
+
+    def __init__(self, params: list[torch.Tensor], lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+        self.params, self.lr, self.eps = params, lr, eps
+        self.beta1, self.beta2 = betas
+        self.exp_avg = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in params]
+        self.exp_avg_sq = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in params]
+        self.t = 0
+
+    @torch.no_grad()
+    def step(self, grads: list[torch.Tensor]) -> None:
+        self.t += 1
+        step = float(self.t)
+        torch._foreach_lerp_(self.exp_avg, grads, 1 - self.beta1)
+        torch._foreach_mul_(self.exp_avg_sq, self.beta2)
+        torch._foreach_addcmul_(self.exp_avg_sq, grads, grads, 1 - self.beta2)
+        step_size = self.lr / (1 - self.beta1**step)
+        denom = torch._foreach_sqrt(self.exp_avg_sq)
+        torch._foreach_div_(denom, (1 - self.beta2**step) ** 0.5)
+        torch._foreach_add_(denom, self.eps)
+        torch._foreach_addcdiv_(self.params, self.exp_avg, denom, -step_size)
+
+
 def _adam_steps(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn: Callable[[], torch.Tensor]) -> float:
+    """``steps`` Adam steps on ``loss_fn().sum()`` (in place on ``params``); returns the last loss."""
+    tensors = list(params.values())
+    opt = Adam(tensors, lr)
+    value = torch.zeros(())
+    for _ in range(steps):
+        value = loss_fn().sum()
+        opt.step(list(torch.autograd.grad(value, tensors)))
+    return float(value.detach())
+
+
+def _adam_steps_reference(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn: Callable[[], torch.Tensor]) -> float:
+    """:func:`_adam_steps` with ``torch.optim.Adam`` and ``backward`` (the earlier path)."""
     opt = torch.optim.Adam(list(params.values()), lr=lr)
     value = torch.zeros(())
     for _ in range(steps):
@@ -120,6 +164,59 @@ def _adam_steps(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn:
     return float(value.detach())
 
 
+class _TaskLinear(torch.nn.Module):
+    """``nn.Linear`` on a task dimension of 1 (weight (1, out, in), bias (1, out)), with the
+    operations vmap runs for it: bmm, then the bias added. Inputs (1, M, in) or (1, in)."""
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor):
+        super().__init__()
+        self.weight, self.bias = weight, bias
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 2:  # one vector per task (phi(0), g(0))
+            return torch.bmm(x[:, None, :], self.weight.transpose(1, 2))[:, 0, :] + self.bias
+        return torch.bmm(x, self.weight.transpose(1, 2)) + self.bias[:, None, :]
+
+
+def _bind(fam: Family, net: str, params: dict, buffers: dict, vmapped: bool = False) -> Callable[..., torch.Tensor]:
+    """Network ``net`` on stacked parameters and buffers (leading task dimension N) as one callable
+    of stacked inputs. N > 1 (or ``vmapped``): :meth:`Family.call`. N = 1: a copy of the module
+    whose Linear layers are :class:`_TaskLinear` on the given tensors and whose buffers are the
+    task's (shape (1, ...)), called directly: vmap's operations without vmap, so bitwise the same
+    values (broadcasting a (1, n) buffer against (1, M, n) is right only because N = 1)."""
+    if vmapped or next(iter(params.values())).shape[0] != 1:
+        return lambda *args: fam.call(net, params, buffers, *args)
+    import copy
+
+    m = copy.deepcopy(fam.modules[net])
+    linears = [name for name, sub in m.named_modules() if isinstance(sub, torch.nn.Linear)]
+    if {f"{name}.{p}" for name in linears for p in ("weight", "bias")} != set(params):
+        return lambda *args: fam.call(net, params, buffers, *args)  # parameters outside Linear layers
+    for name in linears:
+        parent, _, leaf = name.rpartition(".")
+        setattr(m.get_submodule(parent), leaf, _TaskLinear(params[f"{name}.weight"], params[f"{name}.bias"]))
+    for name, b in buffers.items():
+        parent, _, leaf = name.rpartition(".")
+        setattr(m.get_submodule(parent), leaf, b)
+    return m
+
+
+class _Nets:
+    """V, D and pi bound to a stacked theta for one iteration (see :func:`_bind`); Adam acts on
+    theta's own leaf tensors, so the iteration updates theta in place either way."""
+
+    def __init__(self, fam: Family, theta: Theta, buf: dict, vmapped: bool):
+        self.fam, self.theta, self.buf, self.vmapped = fam, theta, buf, vmapped
+        self.nets = {net: _bind(fam, net, theta[net], buf[net], vmapped) for net in NETS}
+
+    def __call__(self, net: str, *args: torch.Tensor) -> torch.Tensor:
+        return self.nets[net](*args)
+
+    def freeze(self, net: str) -> "_Nets":
+        """The same networks with ``net``'s parameters detached (no gradient to them)."""
+        return _Nets(self.fam, {**self.theta, net: {k: v.detach() for k, v in self.theta[net].items()}}, self.buf, self.vmapped)
+
+
 def iteration(
     fam: Family,
     theta: Theta,
@@ -127,6 +224,8 @@ def iteration(
     u_trim: torch.Tensor,
     s: DLearningSettings,
     gen: torch.Generator,
+    times: dict[str, float] | None = None,
+    reference: bool = False,
 ) -> IterationStats:
     """One D-learning iteration on N tasks, in place on the stacked leaf tensors of ``theta``.
 
@@ -135,49 +234,67 @@ def iteration(
     separate batch of states, only pi's parameters updated (with the optional effort term and
     proximal term); then, if settings.pi_check_steps > 0, :func:`safeguard` keeps, halves or drops
     the policy step per task.
+
+    ``times``, if given, receives the seconds of each phase ("data", "V", "D", "pi", "safeguard").
+    ``reference=True`` runs the earlier path (vmap at N = 1 too, ``torch.optim.Adam``); the
+    default path gives bitwise the same parameters (tests/test_train.py checks it).
     """
     sysm, dt = fam.system, fam.system.dt
     N = xi.shape[0]
     buf = fam.buffers(u_trim)
     xi32 = xi.float()[:, None, :]
+    nets = _Nets(fam, theta, buf, vmapped=reference)
+    adam_steps = _adam_steps_reference if reference else _adam_steps
+    clock = [time.perf_counter()]
+
+    def lap(phase: str) -> None:
+        now = time.perf_counter()
+        if times is not None:
+            times[phase] = times.get(phase, 0.0) + now - clock[0]
+        clock[0] = now
 
     x = sample_states(sysm, N, s.samples, gen, 1.0, s.near_fraction, s.near_scale)
     with torch.no_grad():
-        a = fam.call("pi", theta["pi"], buf["pi"], x)
+        a = nets("pi", x)
         a = a + s.noise * fam.u_scale * torch.randn(a.shape, generator=gen)
         a = sysm.saturate(a)
         x_next = sysm.step(x, a, xi32)
     zero = torch.zeros(N, 1, sysm.n_x)
     u0 = u_trim.float()[:, None, :]
     z2 = fam.z2(x)
+    M = x.shape[1]
+    x_V = torch.cat([x, x_next, zero], dim=1)
+    x_D, a_D = torch.cat([x, zero], 1), torch.cat([a, u0], 1)
+    lap("data")
 
     def l_V():
-        V_all = fam.call("V", theta["V"], buf["V"], torch.cat([x, x_next, zero], dim=1))
-        M = x.shape[1]
+        V_all = nets("V", x_V)
         return losses.loss_V(V_all[:, :M], V_all[:, M : 2 * M], V_all[:, -1], dt, s.v_loss, s.v_margin, s.v_w0, s.v_wneg, s.v_rate)
 
-    lv = _adam_steps(theta["V"], s.v_lr, s.v_steps, l_V)
+    lv = adam_steps(theta["V"], s.v_lr, s.v_steps, l_V)
 
     with torch.no_grad():
-        V_all = fam.call("V", theta["V"], buf["V"], torch.cat([x, x_next], dim=1))
-        target = losses.vdot(V_all[:, : x.shape[1]], V_all[:, x.shape[1] :], dt)
+        V_all = nets("V", x_V[:, : 2 * M])
+        target = losses.vdot(V_all[:, :M], V_all[:, M:], dt)
+    lap("V")
 
     def l_D():
-        D_all = fam.call("D", theta["D"], buf["D"], torch.cat([x, zero], 1), torch.cat([a, u0], 1))
+        D_all = nets("D", x_D, a_D)
         return losses.loss_D(D_all[:, :-1], target, D_all[:, -1], z2, s.lam)
 
-    ld = _adam_steps(theta["D"], s.d_lr, s.d_steps, l_D)
+    ld = adam_steps(theta["D"], s.d_lr, s.d_steps, l_D)
+    lap("D")
 
     x_pi = sample_states(sysm, N, s.policy_samples, gen, s.policy_box_scale, s.near_fraction, s.near_scale)
     z2_pi = fam.z2(x_pi)
-    D_frozen = {k: v.detach() for k, v in theta["D"].items()}
+    frozen = nets.freeze("D")
 
     with torch.no_grad():
-        u_before = fam.call("pi", theta["pi"], buf["pi"], x_pi)
+        u_before = nets("pi", x_pi)
 
     def l_pi():
-        u = fam.call("pi", theta["pi"], buf["pi"], x_pi)
-        L = losses.loss_pi(fam.call("D", D_frozen, buf["D"], x_pi, u), z2_pi, s.lam_pi, s.pi_loss)
+        u = nets("pi", x_pi)
+        L = losses.loss_pi(frozen("D", x_pi, u), z2_pi, s.lam_pi, s.pi_loss)
         if s.pi_effort > 0:
             L = L + s.pi_effort * losses.effort((u - u0) / fam.u_scale, z2_pi, s.lam_pi)
         if s.pi_prox > 0:
@@ -185,28 +302,32 @@ def iteration(
         return L
 
     pi_before = {k: v.detach().clone() for k, v in theta["pi"].items()} if s.pi_check_steps > 0 else None
-    lp = _adam_steps(theta["pi"], s.pi_lr, s.pi_steps, l_pi)
+    lp = adam_steps(theta["pi"], s.pi_lr, s.pi_steps, l_pi)
+    lap("pi")
     accepted = None
     if pi_before is not None:
-        accepted = safeguard(fam, theta, pi_before, buf["pi"], xi32, s, gen)
+        accepted = safeguard(fam, theta, pi_before, buf["pi"], xi32, s, gen, reference)
+        lap("safeguard")
     return IterationStats(lv, ld, lp, accepted)
 
 
-def rollout_success(fam: Family, pi_params: dict, buf_pi: dict, x0: torch.Tensor, xi32: torch.Tensor, steps: int) -> torch.Tensor:
+def rollout_success(fam: Family, pi_params: dict, buf_pi: dict, x0: torch.Tensor, xi32: torch.Tensor, steps: int,
+                    vmapped: bool = False) -> torch.Tensor:
     """Per task, the fraction of Euler rollouts x_{k+1} = x_k + dt f(x_k, sat(pi(x_k)); xi) from x0
     (N, B, n_x) that stay finite and end with |z_steps| < |z_0|; shape (N,)."""
     sysm = fam.system
     x = x0
     with torch.no_grad():
+        pi = _bind(fam, "pi", pi_params, buf_pi, vmapped)
         for _ in range(steps):
-            x = sysm.step(x, sysm.saturate(fam.call("pi", pi_params, buf_pi, x)), xi32)
+            x = sysm.step(x, sysm.saturate(pi(x)), xi32)
             x = torch.nan_to_num(x, nan=1e6, posinf=1e6, neginf=-1e6).clamp(-1e6, 1e6)
         ok = fam.z2(x) < fam.z2(x0)
     return ok.float().mean(-1)
 
 
 def safeguard(fam: Family, theta: Theta, pi_before: dict, buf_pi: dict, xi32: torch.Tensor, s: DLearningSettings,
-              gen: torch.Generator) -> torch.Tensor:
+              gen: torch.Generator, vmapped: bool = False) -> torch.Tensor:
     """Keep, halve or drop each task's policy step (settings.pi_check_*), in place on theta["pi"].
 
     Candidates phi_before + alpha (phi_after - phi_before), alpha = 1, 1/2, .., 2^-backtracks, are
@@ -216,13 +337,13 @@ def safeguard(fam: Family, theta: Theta, pi_before: dict, buf_pi: dict, xi32: to
     N = xi32.shape[0]
     x0 = sample_states(fam.system, N, s.pi_check_states, gen, s.pi_check_scale)
     after = {k: v.detach().clone() for k, v in theta["pi"].items()}
-    base = rollout_success(fam, pi_before, buf_pi, x0, xi32, s.pi_check_steps)
+    base = rollout_success(fam, pi_before, buf_pi, x0, xi32, s.pi_check_steps, vmapped)
     alpha = torch.zeros(N)
     pending = torch.ones(N, dtype=torch.bool)
     for j in range(s.pi_check_backtracks + 1):
         a = 0.5**j
         cand = {k: pi_before[k] + a * (after[k] - pi_before[k]) for k in after}
-        good = pending & (rollout_success(fam, cand, buf_pi, x0, xi32, s.pi_check_steps) >= base)
+        good = pending & (rollout_success(fam, cand, buf_pi, x0, xi32, s.pi_check_steps, vmapped) >= base)
         alpha = torch.where(good, torch.full_like(alpha, a), alpha)
         pending &= ~good
         if not bool(pending.any()):
@@ -242,14 +363,14 @@ def pretrain_policy(fam: Family, theta: Theta, K: torch.Tensor, steps: int, gen:
     if steps <= 0:
         return 0.0
     sysm = fam.system
-    params = {k: v.detach().clone().requires_grad_(True) for k, v in theta["pi"].items()}
-    buf = fam.buffers(fam.u_nominal[None])["pi"]
+    params = {k: v.detach()[None].clone().requires_grad_(True) for k, v in theta["pi"].items()}
+    pi = _bind(fam, "pi", params, fam.buffers(fam.u_nominal[None])["pi"])
     x = sample_states(sysm, 1, 4096, gen)
     target = sysm.saturate(fam.u_nominal - x @ K.float().T)
 
     def loss():
-        return (((fam.call("pi", {k: v[None] for k, v in params.items()}, buf, x) - target) / fam.u_scale) ** 2).mean()
+        return (((pi(x) - target) / fam.u_scale) ** 2).mean()
 
     value = _adam_steps(params, lr, steps, loss)
-    theta["pi"] = {k: v.detach() for k, v in params.items()}
+    theta["pi"] = {k: v.detach()[0] for k, v in params.items()}
     return value
