@@ -2,7 +2,8 @@
 # CI gate: re-certify the committed quick-trained pendulum checkpoint and compare it with the
 # committed baseline certificate; fails (exit 1) when the certified volume fraction or rho shrank
 # by more than 2% or an evidence level dropped. Deterministic: fixed seeds and box/step budgets
-# only (--no-time-limits), so the result does not depend on the machine's speed.
+# only (--no-time-limits), so the result does not depend on the machine's speed. The candidate's
+# stored proof is replayed by certify.check (independent of the search code) before the comparison.
 # Usage: certify/ci_gate.sh            (PYTHON=.venv/bin/python certify/ci_gate.sh in CI)
 #        certify/ci_gate.sh --rebaseline   (rewrite configs/ci/baseline.json after an intended change)
 set -euo pipefail
@@ -18,4 +19,4 @@ fi
 tmp="$(mktemp -d)"
 trap 'rm -rf "$tmp"' EXIT
 "$PY" -m certify.run "${ARGS[@]}" --out "$tmp/candidate.json"
-"$PY" -m certify.gate --baseline "$BASELINE" --candidate "$tmp/candidate.json" --tolerance 0.02
+"$PY" -m certify.gate --check --baseline "$BASELINE" --candidate "$tmp/candidate.json" --tolerance 0.02

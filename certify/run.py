@@ -82,6 +82,8 @@ def settings_from_args(args: argparse.Namespace) -> CertifySettings:
     if args.no_time_limits:
         roa = dataclasses.replace(roa, time_budget=NO_LIMIT, bab=dataclasses.replace(roa.bab, time_limit=NO_LIMIT))
         margins = dataclasses.replace(margins, time_limit=NO_LIMIT)
+        if roa.core is not None:  # the core's level search is bounded by its box and step counts alone
+            roa = dataclasses.replace(roa, core=dataclasses.replace(roa.core, time_budget=NO_LIMIT))
     if args.no_core:
         roa = dataclasses.replace(roa, core=None)
     return CertifySettings(roa=roa, margins=None if args.no_margins else margins)
