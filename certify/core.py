@@ -135,19 +135,25 @@ def _gamma_continuous(A: Interval, P: torch.Tensor) -> torch.Tensor:
     T ~ (-N_c)^(-1/2) the perturbation is weighed against N_c's own negativity in each direction
     (Weyl's lambda_max(N_c) + ||P Delta + Delta^T P|| charges all of it to the least negative
     one): T^T N T = T^T N_c T + T^T P Delta T + (.)^T, |T^T P Delta T| <= |T^T P| D |T|."""
-    n = P.shape[0]
     Ac, D = _centre_radius(A)
-    Pa = P.abs()
-    M = P @ Ac
-    g = n * EPS / (1 - n * EPS)
-    T = _congruence(M + M.transpose(-1, -2))
+    T, TtP, U, K, g = _continuous_centre(P, Ac)
     Ta = T.abs()
-    TtP = T.transpose(-1, -2) @ P
-    U = TtP.abs() + g * (Ta.transpose(-1, -2) @ Pa)  # >= |T^T P|
-    Y = (TtP @ Ac) @ T  # T^T N_c T = Y + Y^T exactly, with Y = T^T P A_c T (three roundings)
-    K = Y + Y.transpose(-1, -2)
     Z = ((4 * g) * ((U @ Ac.abs()) @ Ta) + (U @ D) @ Ta) * (1 + 8 * g)
     return _congruence_rate(T, K, Z)
+
+
+def _continuous_centre(P: torch.Tensor, Ac: torch.Tensor) -> tuple:
+    """The continuous-time congruence at the centre A_c: (T, fl(T^T P), U >= |T^T P|, K = the
+    float T^T N_c T, g = gamma_n). T^T N_c T = Y + Y^T exactly with Y = T^T P A_c T, formed with
+    three roundings (each caller charges 4 g |T^T P| |A_c| |T| for them)."""
+    n = P.shape[0]
+    g = n * EPS / (1 - n * EPS)
+    M = P @ Ac
+    T = _congruence(M + M.transpose(-1, -2))
+    TtP = T.transpose(-1, -2) @ P
+    U = TtP.abs() + g * (T.abs().transpose(-1, -2) @ P.abs())
+    Y = (TtP @ Ac) @ T
+    return T, TtP, U, Y + Y.transpose(-1, -2), g
 
 
 def ellipsoid_factor(P: np.ndarray) -> tuple[torch.Tensor, float]:
@@ -213,15 +219,8 @@ def _gamma_continuous_taylor(cl: ClosedLoop, X: Interval, P: torch.Tensor, c: fl
     Hc, Hr = _centre_radius(H)
     h = torch.maximum(X.hi - p, p - X.lo) * (1 + 4 * EPS)  # |t_k| <= h_k
     D = (Dp + torch.einsum("bojk,bk->boj", Hr, h)) * (1 + 2 * n * EPS)
-    Pa = P.abs()
-    g = n * EPS / (1 - n * EPS)
-    M = P @ Ac
-    T = _congruence(M + M.transpose(-1, -2))
+    T, TtP, U, K, g = _continuous_centre(P, Ac)
     Ta = T.abs()
-    TtP = T.transpose(-1, -2) @ P
-    U = TtP.abs() + g * (Ta.transpose(-1, -2) @ Pa)  # >= |T^T P|
-    Y = (TtP @ Ac) @ T
-    K = Y + Y.transpose(-1, -2)
     Yk = torch.einsum("bio,bojk,bjm->bkim", TtP, Hc, T)  # T^T P Hc_k T, (B, k, n, n)
     S = Yk + Yk.transpose(-1, -2)
     Hca = Hc.abs()
@@ -442,15 +441,12 @@ def core_certificate(cl: ClosedLoop, P: np.ndarray, c_start: float, settings: Co
             return CoreCheck(False, math.nan, 0, f"time budget of {settings.time_budget:g} s spent")
         clip = c > c_top
         r = prove_level(cl, P, c, replace(settings, max_boxes=cap), deadline, clip=clip, record=[])
-        if r.proven and delta > 0 and ultimate_level(cl.time, r.gamma, p_max, delta, cl.dt) > 0.25 * c_small(c):
+        if r.proven and delta > 0 and ultimate_level(cl.time, r.gamma, p_max, delta, cl.dt) > 0.25 * min(c, c_top):
+            # (far inside the part of E_c in the box, whose largest inscribed ellipsoid level is c_top)
             return CoreCheck(False, r.gamma, r.n_boxes, "the offset's ultimate set is not far inside E_c")
         if r.proven and clip and not faces(c):
             return CoreCheck(False, r.gamma, r.n_boxes, "the flow was not proven to enter the box on its faces")
         return r
-
-    def c_small(c: float) -> float:
-        """A level whose ellipsoid lies in the box and in E_c: the ultimate set must lie far inside it."""
-        return min(c, c_top)
 
     def search(c: float, cap: int, good: tuple | None, bad: float | None) -> tuple:
         """Halve from c until proven (without a good level yet), double until a level fails, then

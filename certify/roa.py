@@ -678,7 +678,7 @@ def own_faces(cl: ClosedLoop, Q: QuadraticForm, dom: Interval, bab: BaBSettings)
 
     def faces(c: float) -> bool:
         rho_f = c * (1 + Q.err / lam) * (1 + 1e-9)
-        return faces_hold(cl, dom, rho_f, replace(bab, time_limit=min(bab.time_limit, 5.0))).status == "verified"
+        return faces_hold(cl, dom, rho_f, bab).status == "verified"
 
     return faces
 
