@@ -265,11 +265,11 @@ def local_certificate(cl: ClosedLoop, settings: LMISettings = LMISettings(), P_x
         c *= 0.5
     if good is None:
         # the P found (x coordinates) stays on the undecided record: the proven core may still use it
-        fail_P = lambda reason, eig: replace(fail(reason, eig), P=0.5 * (Sinv @ P @ Sinv + (Sinv @ P @ Sinv).T))  # noqa: E731
-        if delta > 0:
-            return fail_P(f"x = 0 is not an equilibrium of the closed loop (|f_cl(0)| up to {float(f0_abs.max()):.3g}) and no "
-                        "ellipsoid holds the offset's ultimate bound", eig)
-        return fail_P("the Taylor remainder bound beats the linear decay on every ellipsoid tried", eig)
+        Px = Sinv @ P @ Sinv
+        why = (f"x = 0 is not an equilibrium of the closed loop (|f_cl(0)| up to {float(f0_abs.max()):.3g}) and no ellipsoid "
+               "holds the offset's ultimate bound" if delta > 0 else
+               "the Taylor remainder bound beats the linear decay on every ellipsoid tried")
+        return replace(fail(why, eig), P=0.5 * (Px + Px.T))
     hi_c = 2.0 * good if good < float(np.min(zmax**2 / Pinv_diag)) else good
     for _ in range(settings.refine_steps if hi_c > good else 0):
         mid = 0.5 * (good + hi_c)
