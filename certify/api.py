@@ -25,7 +25,9 @@ from certify.closedloop import TIMES, ClosedLoop
 from certify.intervals import DTYPE
 from certify.margins import MarginSettings, Margins, proposition2
 from certify.proof import proof_of
-from certify.roa import CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult, RoASettings, bab_summary, region_of_attraction
+from certify.reach import ReachResult, ReachSettings, reach_boxes, target_of
+from certify.roa import (CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult, RoASettings, bab_summary, clopper_pearson,
+                         region_of_attraction)
 
 
 @dataclass(frozen=True)
@@ -34,6 +36,8 @@ class CertifySettings:
 
     roa: RoASettings = RoASettings()
     margins: MarginSettings | None = MarginSettings()
+    #: reach, then Lyapunov (certify.reach; None: off)
+    reach: ReachSettings | None = None
 
 
 def _system(system: systems.System | str) -> systems.System:
@@ -118,6 +122,14 @@ def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySe
         margins = proposition2(cl, D, settings.margins)
     say("roa: region of attraction")
     roa = region_of_attraction(cl, settings.roa, say)
+    reach = None
+    if settings.reach is not None:
+        target = target_of(roa)
+        if target is None:
+            reach = ReachResult("skipped", f"no certified invariant set to reach ({roa.reason})", "")
+        else:
+            say(f"reach: boxes whose trajectories enter {target.description} within {settings.reach.horizon:g} s")
+            reach = reach_boxes(cl, target, settings.reach, say)
     identity = {
         "system": sysm.name,
         "xi": dict(zip(sysm.params.names, xi_t.tolist())),
@@ -142,12 +154,51 @@ def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySe
                      "mean_dynamics": margins.mean_dynamics, "ball_radius": margins.radius, "domain": margins.domain,
                      "time": "continuous (Proposition 2 is stated for Vdot)", "wall_time": margins.wall_time}},
     )
+    if reach is not None:
+        cert.figures.update(reach_figures(cl, roa, reach, settings.roa))
+        cert.details["reach"] = reach_details(reach)
     identity["arithmetic"] = arithmetic(settings)
     proof = proof_of(roa, identity["arithmetic"])
     if proof is not None:
         cert.details["proof"], cert.proof_arrays = proof
     cert.identity["wall_time"] = perf_counter() - t0
     return cert
+
+
+def reach_figures(cl: ClosedLoop, roa: RoAResult, reach: ReachResult, rs: RoASettings) -> dict[str, Figure]:
+    """``reach.boxes`` (verified: each box's trajectories enter the certified invariant set T) and
+    ``reach.volume_fraction`` (Monte Carlo fraction of the box in T or a proven box)."""
+    if reach.status != "verified":
+        ev = Evidence.UNDECIDED
+        return {Name.REACH_BOXES: Figure(0, ev, reach.reason), Name.REACH_VOLUME: Figure(None, ev, reach.reason)}
+    target = target_of(roa)
+    how = ("first-order zonotope enclosures of the reach set (outward-rounded intervals; continuous time: Picard "
+           f"a-priori enclosures and the (h^2/2) Df(Y) f(Y) remainder, h = {reach.h:g} s), until the enclosure lies in the "
+           f"state box and in T = {target.description}, which the certificate proves invariant; every trajectory from a "
+           "proven box enters T within the horizon and converges with it (boxes in details.reach)")
+    gen = torch.Generator().manual_seed(rs.seed + 17)
+    lo, hi = cl.box.lo.reshape(-1), cl.box.hi.reshape(-1)
+    x = lo + (hi - lo) * torch.rand(rs.volume_samples, lo.numel(), generator=gen, dtype=DTYPE)
+    with torch.no_grad():
+        if target.kind == "V":
+            inT = cl.V64(x) <= target.level
+        else:
+            P = torch.as_tensor(target.P, dtype=DTYPE)
+            inT = ((x @ P) * x).sum(-1) <= target.level
+    k = int((inT | reach.contains(x)).sum())
+    frac = clopper_pearson(k, rs.volume_samples, rs.beta)
+    return {Name.REACH_BOXES: Figure(len(reach.boxes), Evidence.VERIFIED, how, extra={"undecided": reach.undecided}),
+            Name.REACH_VOLUME: _fraction(frac, "Monte Carlo fraction of the box in T or in a proven reach box (the "
+                                               "certified region with reach), Clopper-Pearson interval", rs.beta)}
+
+
+def reach_details(reach: ReachResult) -> dict:
+    """The reach step's record; the boxes exactly (JSON floats round-trip)."""
+    d = reach.to_dict()
+    d["lo"] = reach.boxes[:, 0].tolist() if len(reach.boxes) else []
+    d["hi"] = reach.boxes[:, 1].tolist() if len(reach.boxes) else []
+    d["steps"] = reach.steps.tolist()
+    return d
 
 
 def arithmetic(settings: CertifySettings) -> dict:

@@ -79,6 +79,9 @@ class Name:
     VOLUME = "roa.volume_fraction"
     EMPIRICAL = "roa.empirical_fraction"
     RATIO = "roa.ratio"  # derived: RHO / RHO_UPPER
+    #: reach, then Lyapunov (certify.reach): boxes proven to enter the certified invariant set
+    REACH_BOXES = "reach.boxes"
+    REACH_VOLUME = "reach.volume_fraction"
     #: Proposition 2's quantities; each has a sampled and a verified figure (:meth:`margin`)
     MARGIN_QUANTITIES = ("eta0", "c_delta", "L_V", "eps_delta")
     VERDICT = "margins.verdict"

@@ -26,6 +26,7 @@ from certify.certificate import Name
 from certify.bab import BaBSettings
 from certify.graph import UnsupportedOperation
 from certify.margins import MarginSettings
+from certify.reach import ReachSettings
 from certify.roa import RoASettings
 
 #: stands in for "no time limit": the box and step budgets alone bound the work (deterministic)
@@ -56,6 +57,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--deploy-dtype", choices=("float64", "float32"), default="float64",
                    help="the arithmetic pi runs in on the robot: float32 encloses its rounding error in every bound "
                         "(continuous time; implies --no-core); default float64 (pi in real arithmetic)")
+    p.add_argument("--reach", type=float, metavar="SECONDS",
+                   help="reach, then Lyapunov: also prove boxes of states whose trajectories enter the certified set "
+                        "within SECONDS (sound reach-set enclosures; reported as reach.volume_fraction beside roa's)")
+    p.add_argument("--reach-boxes", type=int, default=ReachSettings.max_boxes, metavar="N",
+                   help=f"boxes the reach step may try (default {ReachSettings.max_boxes})")
     add_common_arguments(p)
     return p
 
@@ -67,6 +73,11 @@ def check_numbers(args: argparse.Namespace) -> None:
     check_number("--margins-scale", args.margins_scale, 0, 1, strict=True)
     if args.dt is not None:
         check_number("--dt", args.dt, 0, strict=True)
+    if args.reach is not None:
+        check_number("--reach", args.reach, 0, strict=True)
+        check_number("--reach-boxes", args.reach_boxes, 1)
+        if args.deploy_dtype == "float32":
+            raise UsageError("--reach is about pi in real arithmetic; it cannot be combined with --deploy-dtype float32")
 
 
 def settings_from_args(args: argparse.Namespace) -> CertifySettings:
@@ -86,7 +97,11 @@ def settings_from_args(args: argparse.Namespace) -> CertifySettings:
             roa = dataclasses.replace(roa, core=dataclasses.replace(roa.core, time_budget=NO_LIMIT))
     if args.no_core:
         roa = dataclasses.replace(roa, core=None)
-    return CertifySettings(roa=roa, margins=None if args.no_margins else margins)
+    reach = None
+    if args.reach is not None:
+        reach = ReachSettings(horizon=args.reach, max_boxes=args.reach_boxes,
+                              time_limit=0.0 if args.no_time_limits else ReachSettings.time_limit)
+    return CertifySettings(roa=roa, margins=None if args.no_margins else margins, reach=reach)
 
 
 def deployed(settings: CertifySettings, cl, pi) -> CertifySettings:
@@ -158,6 +173,10 @@ def _run(args: argparse.Namespace) -> int:
     rho, vol = cert.figure(Name.RHO), cert.figure(Name.VOLUME)
     print(f"wrote {out}: rho = {rho.value} ({rho.evidence}), certified volume fraction {vol.value:.4g} "
           f"({vol.evidence}), {cert.identity['wall_time']:.1f} s")
+    if Name.REACH_VOLUME in cert.figures:
+        rv, rb = cert.figure(Name.REACH_VOLUME), cert.figure(Name.REACH_BOXES)
+        print(f"reach: {rb.value} boxes ({rb.evidence}) enter the certified set within {args.reach:g} s; with them the "
+              f"certified volume fraction is {rv.value if rv.value is None else format(rv.value, '.4g')} ({rv.evidence})")
     if html is not None:
         from reports.certificate import write_report  # a CLI may render; certify's library code never does
 

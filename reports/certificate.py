@@ -61,6 +61,12 @@ def verdict_block(cert: Certificate) -> str:
                          f"({100 * (1 - vol.get('beta', 0.001)):.1f}% interval {num(ci[0])}–{num(ci[1])}, n = {vol.get('n')}) {evidence(vol['evidence'])}.")
     elif rho is not None:
         lines.append(f"No region of attraction was proven (ρ: {num(rho.get('value'), 'roa.rho')} {evidence(rho.get('evidence'))}).")
+    rv, rb = _f(cert, Name.REACH_VOLUME), _f(cert, Name.REACH_BOXES)
+    if good and rv is not None and rv.get("value") is not None:
+        ci = rv.get("ci") or [None, None]
+        lines.append(f"Reach, then Lyapunov: {rb['value']} boxes of states are proven to enter that set "
+                     f"{evidence(rb['evidence'])}; with them the certified region fills {num(rv['value'], Name.REACH_VOLUME)} of "
+                     f"the box (interval {num(ci[0])}–{num(ci[1])}, n = {rv.get('n')}) {evidence(rv['evidence'])}.")
     samp = _f(cert, "roa.rho_sampled")
     if samp is not None and samp.get("value") is not None and (not good or samp["value"] > rho["value"] * 1.0001):
         lines.append(f"Sampled level ρ = {num(samp['value'], 'roa.rho_sampled', 6)}: V decreased at all n = {samp.get('n')} uniform "
@@ -237,6 +243,15 @@ def roa_figures(cert: Certificate, model: ClosedLoop, plt) -> str:
                 for k in range(starts.shape[0]):
                     ax.plot(roll.x[:, k, i].numpy(), roll.x[:, k, j].numpy(), color="#553c9a", lw=0.9, alpha=0.8)
                 ax.plot([], [], color="#553c9a", label="trajectories from the certified level")
+        reach = cert.details.get("reach") if isinstance(cert.details, dict) else None
+        if reach and reach.get("lo") and sysm.n_x == 2:
+            from matplotlib.patches import Rectangle
+
+            for blo, bhi in zip(reach["lo"], reach["hi"]):
+                ax.add_patch(Rectangle((blo[i], blo[j]), bhi[i] - blo[i], bhi[j] - blo[j], facecolor="#38a169",
+                                       edgecolor="#276749", lw=0.3, alpha=0.25))
+            ax.plot([], [], color="#38a169", lw=6, alpha=0.4,
+                    label=f"reach boxes: enter S within {reach.get('horizon', 0):g} s ({len(reach['lo'])})")
         ax.set_xlabel(names[i])
         ax.set_ylabel(names[j])
         lo, hi = sysm.box
