@@ -111,6 +111,13 @@ class ReachResult:
     horizon: float = 0.0
     h: float = 0.0
     wall_time: float = 0.0
+    #: the target's kind ("V" or "ellipsoid"), level and matrix (ellipsoid), for the checker
+    kind: str = ""
+    level: float = 0.0
+    P: np.ndarray | None = None
+    stay_in_box: bool = True
+    #: the integration steps allowed (the horizon's)
+    max_steps: int = 0
 
     def contains(self, x: torch.Tensor) -> torch.Tensor:
         """Whether each state (N, n) lies in a proven reach box."""
@@ -123,7 +130,9 @@ class ReachResult:
     def to_dict(self) -> dict:
         return {"status": self.status, "reason": self.reason, "target": self.target, "proven_boxes": int(len(self.boxes)),
                 "tried": self.tried, "undecided": self.undecided, "horizon": self.horizon, "h": self.h,
-                "volume_fraction_boxes": None, "wall_time": self.wall_time}
+                "wall_time": self.wall_time, "kind": self.kind, "level": self.level,
+                "P": None if self.P is None else np.asarray(self.P).tolist(), "stay_in_box": self.stay_in_box,
+                "max_steps": self.max_steps}
 
 
 def _point(v: torch.Tensor) -> Interval:
@@ -345,4 +354,5 @@ def reach_boxes(cl: ClosedLoop, target: Target, settings: ReachSettings = ReachS
     status = "verified" if len(boxes) else "undecided"
     reason = (f"{len(boxes)} boxes proven to enter {target.description} within {settings.horizon:g} s"
               f" ({undecided} undecided, {tried} tried)")
-    return ReachResult(status, reason, target.description, boxes, ks, tried, undecided, settings.horizon, h, wall)
+    return ReachResult(status, reason, target.description, boxes, ks, tried, undecided, settings.horizon, h, wall,
+                       target.kind, target.level, target.P, settings.stay_in_box, steps)
