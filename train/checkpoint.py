@@ -7,11 +7,19 @@ The file is a ``torch.save`` of plain data (dicts, lists, strings, numbers, tens
 with ``torch.load(weights_only=True)``, so loading never unpickles arbitrary objects. Networks are
 stored as (type name, constructor config, state dict) and rebuilt from ``train.nets.REGISTRY``.
 Writes are atomic: a temporary file in the target folder, then a rename.
+
+A checkpoint may carry its certificate (``meta["certificate"]``, :func:`attach_certificate`): the
+certificate's JSON as a string, its proof arrays as tensors, and the :func:`model_sha256` of the
+V, pi, system and xi it was computed for, so a reader can tell a stale certificate (one of other
+networks) from the checkpoint's own (:func:`embedded_certificate`). Checkpoints without one load
+as before.
 """
 
 from __future__ import annotations
 
 import datetime
+import hashlib
+import json
 import math
 import os
 import pathlib
@@ -26,6 +34,9 @@ from train.nets import REGISTRY
 
 SCHEMA_VERSION = 1
 KIND = "adaptcert-checkpoint"
+#: the embedded certificate record (meta["certificate"]) and the newest version of it this code reads
+EMBEDDED_KIND = "adaptcert-embedded-certificate"
+EMBEDDED_SCHEMA = 1
 
 
 #: keys a checkpoint file takes from the Checkpoint itself, never from its meta
@@ -147,3 +158,65 @@ def load(path: str | os.PathLike, system: str | None = None) -> Checkpoint:
     meta = {k: v for k, v in data.items() if k not in ("nets",)}
     meta["sha256"] = sha256(path)
     return Checkpoint(V=V, D=D, pi=pi, system=sysm, xi=xi, meta=meta)
+
+
+def model_sha256(ckpt: Checkpoint) -> str:
+    """sha256 of what a certificate is about: the system's name, xi, and V's and pi's type, config
+    and parameters (names, dtypes, shapes and bytes, in sorted order); D, the history and the
+    settings do not enter (a certificate never relies on them)."""
+    h = hashlib.sha256()
+
+    def feed(tag: str, value: Any) -> None:
+        if isinstance(value, torch.Tensor):
+            t = value.detach().cpu().contiguous()
+            h.update(f"{tag}:{t.dtype}:{tuple(t.shape)}:".encode())
+            h.update(t.numpy().tobytes())
+        elif isinstance(value, dict):
+            for k in sorted(value):
+                feed(f"{tag}.{k}", value[k])
+        elif isinstance(value, (list, tuple)):
+            for i, v in enumerate(value):
+                feed(f"{tag}[{i}]", v)
+        else:
+            h.update(f"{tag}={value!r};".encode())
+
+    feed("system", ckpt.system.name)
+    feed("xi", None if ckpt.xi is None else [float(v) for v in ckpt.xi])
+    for name, module in (("V", ckpt.V), ("pi", ckpt.pi)):
+        feed(name, net_record(module))
+    return h.hexdigest()
+
+
+def attach_certificate(ckpt: Checkpoint, document: dict, proof: dict | None = None) -> None:
+    """Embed a certificate document (and its proof arrays, numpy or tensors) in ``ckpt.meta``,
+    bound to the checkpoint's networks by :func:`model_sha256`."""
+    ckpt.meta["certificate"] = {
+        "kind": EMBEDDED_KIND, "schema": EMBEDDED_SCHEMA, "model_sha256": model_sha256(ckpt),
+        "document": json.dumps(document, allow_nan=False),
+        "proof": {k: torch.as_tensor(v) for k, v in (proof or {}).items()},
+    }
+
+
+def embedded_certificate(ckpt: Checkpoint) -> tuple[dict, dict]:
+    """The embedded certificate of a checkpoint as (JSON document, proof arrays as numpy);
+    CheckpointError when there is none, it is malformed, or it is stale (its model_sha256 is not
+    that of the checkpoint's V, pi, system and xi)."""
+    rec = ckpt.meta.get("certificate")
+    if rec is None:
+        raise CheckpointError("the checkpoint carries no certificate (train.adapt --certify writes one)")
+    if not isinstance(rec, dict) or rec.get("kind") != EMBEDDED_KIND:
+        raise CheckpointError("the checkpoint's embedded certificate is malformed")
+    schema = rec.get("schema")
+    if not isinstance(schema, int) or schema > EMBEDDED_SCHEMA:
+        raise CheckpointError(f"embedded certificate schema {schema!r}; this adaptcert reads up to {EMBEDDED_SCHEMA}")
+    if rec.get("model_sha256") != model_sha256(ckpt):
+        raise CheckpointError("the embedded certificate is stale: it was computed for other networks than the "
+                              "checkpoint's V and pi (model sha256 differs); refused")
+    try:
+        document = json.loads(rec["document"])
+    except (KeyError, TypeError, ValueError):
+        raise CheckpointError("the checkpoint's embedded certificate is not valid JSON") from None
+    proof = rec.get("proof") or {}
+    if not isinstance(proof, dict) or not all(isinstance(v, torch.Tensor) for v in proof.values()):
+        raise CheckpointError("the checkpoint's embedded proof arrays are malformed")
+    return document, {k: v.numpy() for k, v in proof.items()}

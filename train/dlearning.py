@@ -226,6 +226,7 @@ def iteration(
     gen: torch.Generator,
     times: dict[str, float] | None = None,
     reference: bool = False,
+    extra_states: torch.Tensor | None = None,
 ) -> IterationStats:
     """One D-learning iteration on N tasks, in place on the stacked leaf tensors of ``theta``.
 
@@ -238,6 +239,9 @@ def iteration(
     ``times``, if given, receives the seconds of each phase ("data", "V", "D", "pi", "safeguard").
     ``reference=True`` runs the earlier path (vmap at N = 1 too, ``torch.optim.Adam``); the
     default path gives bitwise the same parameters (tests/test_train.py checks it).
+    ``extra_states`` (N, k, n_x), if given, is appended to both sampled batches (the evaluation's
+    x_i and the improvement's states): the hook through which certified adaptation
+    (train/certified.py) trains on the certifier's counterexamples. None leaves the iteration as is.
     """
     sysm, dt = fam.system, fam.system.dt
     N = xi.shape[0]
@@ -253,7 +257,7 @@ def iteration(
             times[phase] = times.get(phase, 0.0) + now - clock[0]
         clock[0] = now
 
-    x = sample_states(sysm, N, s.samples, gen, 1.0, s.near_fraction, s.near_scale)
+    x = _with(sample_states(sysm, N, s.samples, gen, 1.0, s.near_fraction, s.near_scale), extra_states)
     with torch.no_grad():
         a = nets("pi", x)
         a = a + s.noise * fam.u_scale * torch.randn(a.shape, generator=gen)
@@ -285,7 +289,7 @@ def iteration(
     ld = adam_steps(theta["D"], s.d_lr, s.d_steps, l_D)
     lap("D")
 
-    x_pi = sample_states(sysm, N, s.policy_samples, gen, s.policy_box_scale, s.near_fraction, s.near_scale)
+    x_pi = _with(sample_states(sysm, N, s.policy_samples, gen, s.policy_box_scale, s.near_fraction, s.near_scale), extra_states)
     z2_pi = fam.z2(x_pi)
     frozen = nets.freeze("D")
 
@@ -309,6 +313,11 @@ def iteration(
         accepted = safeguard(fam, theta, pi_before, buf["pi"], xi32, s, gen, reference)
         lap("safeguard")
     return IterationStats(lv, ld, lp, accepted)
+
+
+def _with(x: torch.Tensor, extra: torch.Tensor | None) -> torch.Tensor:
+    """The sampled states x (N, M, n_x) followed by the extra ones (N, k, n_x), if any."""
+    return x if extra is None else torch.cat([x, extra.to(x.dtype)], dim=1)
 
 
 def rollout_success(fam: Family, pi_params: dict, buf_pi: dict, x0: torch.Tensor, xi32: torch.Tensor, steps: int,

@@ -1,0 +1,194 @@
+"""Certified volume fraction and simulated RoA fraction against adaptation steps, with and without
+``train.adapt --certify``, on the OOD pendulum (m, L, b) = (3, 1, 1), over seeds (mean and spread).
+
+Per seed S: a Reptile meta-checkpoint (``python -m train.run --system pendulum --method reptile
+--quick --seed S``, trained here into --meta-dir when missing), then
+- plain:     ``learn.adapt`` (K' D-learning iterations, seed S), the closed loop certified after
+             each reported step;
+- certified: ``train.certified.certified_adapt`` (seed S), whose kept certificate is reported.
+Both use the same certifier settings (certify.run --quick, no Proposition 2; --no-core and
+--no-time-limits by default here, so the figures do not depend on the machine's speed). The
+figures: ``roa.volume_fraction`` (the Monte Carlo volume of the verified set S = {V <= rho}) and
+``roa.empirical_fraction`` (RK4 simulations of the true plant from uniform box states).
+
+  nice -n 10 python benchmarks/certified_adaptation.py [--seeds 0,1,2] [--steps 0,1,2,5,10]
+
+Prints the table, writes docs/results/certified_adaptation_<date>.json and .png (atomic writes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import pathlib
+import statistics
+import sys
+import time
+
+import torch
+
+from adaptcert.plumbing import atomic_write, set_threads, write_text
+from train import learn
+from train.certified import certified_adapt, certify_settings, certify_theta, volume
+from train.checkpoint import load
+from train import run as train_run
+from certify.certificate import Name
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+MODES = ("plain", "certified")
+
+
+def meta_checkpoint(folder: pathlib.Path, seed: int) -> pathlib.Path:
+    """The seed's quick Reptile meta-checkpoint (trained as train.run --quick would, if missing)."""
+    path = folder / f"meta_s{seed}.pt"
+    if not path.exists():
+        code = train_run.main(["--system", "pendulum", "--method", "reptile", "--quick", "--seed", str(seed),
+                               "--out", str(path), "--no-progress", "--threads", "1"])
+        if code != 0:
+            raise SystemExit(code)
+    return path
+
+
+def figures(cert) -> dict:
+    return {"volume_fraction": volume(cert), "empirical_fraction": cert.value(Name.EMPIRICAL),
+            "rho": cert.value(Name.RHO), "rho_evidence": cert.evidence(Name.RHO).value}
+
+
+def run_seed(meta: pathlib.Path, seed: int, xi_values: dict, steps: list[int], cs, say) -> dict:
+    ckpt = load(meta)
+    xi = ckpt.system.xi(**xi_values)
+    fam, _ = learn.family_of(ckpt)
+    K = max(steps)
+    out = {"plain": {}, "certified": {}, "certified_log": []}
+    t0 = time.perf_counter()
+    out["plain"][0] = figures(certify_theta(fam, learn.theta_of(fam, ckpt), xi, cs))
+
+    def plain_unit(state, _rec):
+        if state.done in steps:
+            out["plain"][state.done] = figures(certify_theta(fam, state.theta, xi, cs))
+            say(f"seed {seed} plain step {state.done}: {out['plain'][state.done]}")
+
+    learn.adapt(ckpt, xi, K, seed, on_unit=plain_unit)
+    out["plain_seconds"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+
+    def cert_unit(k, _theta, cert, rec):
+        out["certified_log"].append({key: rec[key] for key in ("unit", "kept", "chosen", "volume_fraction")})
+        if k in steps:
+            out["certified"][k] = figures(cert)
+            say(f"seed {seed} certified step {k}: {out['certified'][k]} ({rec['chosen']})")
+
+    certified_adapt(ckpt, xi, K, seed, cert_settings=cs, on_unit=cert_unit)
+    out["certified_seconds"] = time.perf_counter() - t0
+    return out
+
+
+def summary(runs: dict, steps: list[int]) -> dict:
+    """Per mode, step and figure: mean, population standard deviation, min, max over the seeds."""
+    table = {}
+    for mode in MODES:
+        for k in steps:
+            for fig in ("volume_fraction", "empirical_fraction"):
+                vals = [float(r[mode][k][fig] or 0.0) for r in runs.values()]
+                table[f"{mode}|{k}|{fig}"] = {"mean": statistics.fmean(vals), "std": statistics.pstdev(vals),
+                                              "min": min(vals), "max": max(vals), "n": len(vals)}
+    return table
+
+
+def print_table(table: dict, steps: list[int]) -> str:
+    lines = [f"{'mode':<10} {'step':>4}  {'certified volume fraction':>28}  {'simulated RoA fraction':>26}"]
+    for mode in MODES:
+        for k in steps:
+            v, e = table[f"{mode}|{k}|volume_fraction"], table[f"{mode}|{k}|empirical_fraction"]
+            lines.append(f"{mode:<10} {k:>4}  {v['mean']:>8.3f} +- {v['std']:.3f} [{v['min']:.3f}, {v['max']:.3f}]"
+                         f"  {e['mean']:>8.3f} +- {e['std']:.3f} [{e['min']:.3f}, {e['max']:.3f}]")
+    return "\n".join(lines)
+
+
+def plot(table: dict, steps: list[int], path: pathlib.Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharex=True)
+    for ax, what, label in zip(axes, ("volume_fraction", "empirical_fraction"),
+                               ("certified volume fraction", "simulated RoA fraction")):
+        for mode, style in zip(MODES, ("o--", "s-")):
+            mean = [table[f"{mode}|{k}|{what}"]["mean"] for k in steps]
+            lo = [table[f"{mode}|{k}|{what}"]["min"] for k in steps]
+            hi = [table[f"{mode}|{k}|{what}"]["max"] for k in steps]
+            ax.plot(steps, mean, style, label=f"{mode} (mean)")
+            ax.fill_between(steps, lo, hi, alpha=0.2)
+        ax.set_xlabel("adaptation steps K'")
+        ax.set_ylabel(label + " (band: min-max over seeds)")
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=120))
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="benchmarks/certified_adaptation.py", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--steps", default="0,1,2,5,10")
+    p.add_argument("--xi", default="m=3,L=1,b=1")
+    p.add_argument("--meta-dir", default="/tmp/certified_adaptation_meta", help="where the meta-checkpoints are kept")
+    p.add_argument("--out-dir", default=str(ROOT / "docs" / "results"))
+    p.add_argument("--date", default=datetime.date.today().isoformat())
+    p.add_argument("--core", action="store_true", help="let the certifier use the proven core (slower)")
+    p.add_argument("--time-limits", action="store_true", help="the certifier's time limits (results depend on machine speed)")
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+    try:
+        seeds = [int(s) for s in args.seeds.split(",")]
+        steps = sorted({int(s) for s in args.steps.split(",")} | {0})
+        xi_values = {k: float(v) for k, v in (pair.split("=") for pair in args.xi.split(","))}
+    except ValueError:
+        print("error: --seeds and --steps take integers, --xi name=value pairs", file=sys.stderr)
+        return 2
+    if min(seeds) < 0 or min(steps) < 0:
+        print("error: seeds and steps must be >= 0", file=sys.stderr)
+        return 2
+    set_threads(args.threads)
+    torch.set_num_threads(args.threads)
+    meta_dir = pathlib.Path(args.meta_dir)
+    meta_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = pathlib.Path(args.out_dir)
+    cs = certify_settings(0, quick=True, no_core=not args.core, no_time_limits=not args.time_limits)
+    t0 = time.perf_counter()
+
+    def say(msg: str) -> None:
+        print(f"[{time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
+
+    runs = {}
+    for seed in seeds:
+        meta = meta_checkpoint(meta_dir, seed)
+        runs[seed] = run_seed(meta, seed, xi_values, steps, cs, say)
+    table = summary(runs, steps)
+    text = print_table(table, steps)
+    print(text)
+    load_avg = open("/proc/loadavg").read().split()[:3] if pathlib.Path("/proc/loadavg").exists() else None
+    record = {"benchmark": "certified_adaptation", "system": "pendulum", "xi": xi_values, "seeds": seeds, "steps": steps,
+              "meta": "train.run --system pendulum --method reptile --quick --seed S (nets V 16-16 (8 features), "
+                      "D 16-16, pi 16; 3 meta-iterations of 3 tasks x 2 inner; adaptation 256 samples, 30 V, 30 D, "
+                      "15 pi Adam steps per iteration)",
+              "certifier": {"preset": "certify.run --quick --no-margins", "core": args.core, "time_limits": args.time_limits},
+              "summary": table, "runs": {str(s): r for s, r in runs.items()}, "wall_seconds": time.perf_counter() - t0,
+              "load_average_end": load_avg, "torch_threads": args.threads}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = out_dir / f"certified_adaptation_{args.date}"
+    write_text(stem.with_suffix(".json"), json.dumps(record, indent=2, default=str))
+    plot(table, steps, stem.with_suffix(".png"),
+         f"OOD pendulum {args.xi}: {len(seeds)} seeds, with and without train.adapt --certify")
+    print(f"wrote {stem}.json and {stem}.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
