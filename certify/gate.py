@@ -163,17 +163,15 @@ def is_checkpoint(path: str) -> bool:
 def embedded(args: argparse.Namespace, base: Certificate) -> tuple[Certificate, str]:
     """The candidate checkpoint's certificate, checked as the options ask; (certificate, problem)
     with problem "" when it may be compared."""
-    from train.checkpoint import CheckpointError, embedded_certificate, load  # a command may read checkpoints
+    from train.checkpoint import StaleCertificate, embedded_certificate, load  # a command may read checkpoints
 
     if args.ckpt:
         raise CertificateError("--ckpt is for a JSON candidate; a checkpoint candidate is its own checkpoint")
     ckpt = load(args.candidate)
     try:
         document, proof = embedded_certificate(ckpt)
-    except CheckpointError as err:
-        if "stale" in str(err):
-            return None, str(err)
-        raise
+    except StaleCertificate as err:
+        return None, str(err)
     cert = Certificate.from_document(document, f"{args.candidate} (embedded certificate)")
     print(f"embedded certificate bound to the checkpoint's V and pi (model sha256 {ckpt.meta['certificate']['model_sha256'][:12]}...)")
     if args.check:

@@ -130,7 +130,9 @@ def test_gate_recertify_refuses_inflated_figures(run, tmp_path, capsys):
     # the binding alone cannot see it (same networks): the gate passes on the inflated figures...
     assert gate.main(["--baseline", str(base), "--candidate", str(tmp_path / "inflated.pt")]) == 0
     capsys.readouterr()
-    # ...re-certification does, and fails the gate
+    # ...re-certification does, and fails the gate; the untampered checkpoint re-certifies to its own figures
+    assert gate.main(["--baseline", str(base), "--candidate", str(d / "adapted.pt"), "--recertify"]) == 0
+    assert "gate: pass" in capsys.readouterr().out
     assert gate.main(["--baseline", str(base), "--candidate", str(tmp_path / "inflated.pt"), "--recertify"]) == 1
     text = capsys.readouterr().out
     assert "claims more than re-certification gives" in text and Name.VOLUME in text
@@ -225,3 +227,20 @@ def test_gate_refuses_a_checkpoint_without_certificate(capsys):
     code = gate.main(["--baseline", base, "--candidate", str(CKPT)])
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and "carries no certificate" in err, err
+
+
+def test_adapt_certify_cli_writes_a_checkpoint_the_gate_accepts(tmp_path, capsys):
+    """--iterations 0: the start certified, embedded, written beside it (--cert-out) and gated."""
+    out, cert = tmp_path / "a.pt", tmp_path / "a.json"
+    code = adapt_cli.main(["--ckpt", str(CKPT), "--xi", "m=3,L=1,b=1", "--iterations", "0", "--certify", "--certify-no-core",
+                           "--certify-no-time-limits", "--cert-out", str(cert), "--out", str(out), "--no-progress"])
+    text = capsys.readouterr().out
+    assert code == 0 and "certified volume fraction" in text
+    doc = json.loads(cert.read_text())
+    from adaptcert.plumbing import sha256
+
+    assert doc["identity"]["checkpoint"]["sha256"] == sha256(out)
+    assert doc["identity"]["checkpoint"]["model_sha256"] == model_sha256(load(out))
+    assert doc["figures"][Name.VOLUME]["value"] > 0.3
+    assert gate.main(["--baseline", str(cert), "--candidate", str(out)]) == 0
+    assert json.loads(out.with_name("a.pt.json").read_text())["certified_adaptation"][0]["chosen"] == "start"

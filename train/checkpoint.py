@@ -47,6 +47,10 @@ class CheckpointError(UsageError):
     """A checkpoint that cannot be used (reported to the user without a traceback)."""
 
 
+class StaleCertificate(CheckpointError):
+    """An embedded certificate computed for other networks than the checkpoint's."""
+
+
 def net_record(module: torch.nn.Module | None) -> dict | None:
     if module is None:
         return None
@@ -210,7 +214,7 @@ def embedded_certificate(ckpt: Checkpoint) -> tuple[dict, dict]:
     if not isinstance(schema, int) or schema > EMBEDDED_SCHEMA:
         raise CheckpointError(f"embedded certificate schema {schema!r}; this adaptcert reads up to {EMBEDDED_SCHEMA}")
     if rec.get("model_sha256") != model_sha256(ckpt):
-        raise CheckpointError("the embedded certificate is stale: it was computed for other networks than the "
+        raise StaleCertificate("the embedded certificate is stale: it was computed for other networks than the "
                               "checkpoint's V and pi (model sha256 differs); refused")
     try:
         document = json.loads(rec["document"])
