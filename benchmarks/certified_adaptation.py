@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import importlib
 import json
 import pathlib
 import statistics
@@ -30,10 +31,11 @@ import torch
 
 from adaptcert.plumbing import atomic_write, set_threads, write_text
 from train import learn
-from train.certified import certified_adapt, certify_settings, certify_theta, volume
+from train.certified import certified_adapt, certify_theta
 from train.checkpoint import load
 from train import run as train_run
-from certify.certificate import Name
+
+adapt_cli = importlib.import_module("train.adapt")  # the module (train.adapt is also the function)
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 MODES = ("plain", "certified")
@@ -50,9 +52,10 @@ def meta_checkpoint(folder: pathlib.Path, seed: int) -> pathlib.Path:
     return path
 
 
-def figures(cert) -> dict:
-    return {"volume_fraction": volume(cert), "empirical_fraction": cert.value(Name.EMPIRICAL),
-            "rho": cert.value(Name.RHO), "rho_evidence": cert.evidence(Name.RHO).value}
+def figures(verdict) -> dict:
+    f = verdict.figures
+    return {"volume_fraction": verdict.volume, "empirical_fraction": f["empirical_fraction"], "rho": f["rho"],
+            "rho_evidence": f["rho_evidence"]}
 
 
 def run_seed(meta: pathlib.Path, seed: int, xi_values: dict, steps: list[int], cs, say) -> dict:
@@ -79,7 +82,7 @@ def run_seed(meta: pathlib.Path, seed: int, xi_values: dict, steps: list[int], c
             out["certified"][k] = figures(cert)
             say(f"seed {seed} certified step {k}: {out['certified'][k]} ({rec['chosen']})")
 
-    certified_adapt(ckpt, xi, K, seed, cert_settings=cs, on_unit=cert_unit)
+    certified_adapt(ckpt, xi, K, cs, seed, on_unit=cert_unit)
     out["certified_seconds"] = time.perf_counter() - t0
     return out
 
@@ -160,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     meta_dir = pathlib.Path(args.meta_dir)
     meta_dir.mkdir(parents=True, exist_ok=True)
     out_dir = pathlib.Path(args.out_dir)
-    cs = certify_settings(0, quick=True, no_core=not args.core, no_time_limits=not args.time_limits)
+    cs = adapt_cli.certifier(adapt_cli.certify_settings(0, quick=True, no_core=not args.core, no_time_limits=not args.time_limits))
     t0 = time.perf_counter()
 
     def say(msg: str) -> None:

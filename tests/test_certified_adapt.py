@@ -16,12 +16,11 @@ import random
 import pytest
 import torch
 
-import train.certified as certified
 from certify import gate
-from certify.certificate import Figure, Name
+from certify.certificate import Name
 import importlib
 from train import learn
-from train.certified import CertifiedSettings, certified_adapt, certify_settings, extra_batch, volume
+from train.certified import CertifiedSettings, Verdict, certified_adapt, extra_batch
 from train.checkpoint import CheckpointError, embedded_certificate, load, model_sha256
 from train.dlearning import iteration, stack
 
@@ -51,8 +50,8 @@ def run(tmp_path_factory):
     ckpt = load(CKPT)
     xi = ckpt.system.xi(**OOD)
     steps = []
-    cs = certify_settings(0, no_core=True, no_time_limits=True)
-    out = certified_adapt(ckpt, xi, 1, 0, small(ckpt), cs, CertifiedSettings(candidates=("adapted", "previous")),
+    cs = adapt_cli.certifier(adapt_cli.certify_settings(0, no_core=True, no_time_limits=True))
+    out = certified_adapt(ckpt, xi, 1, cs, 0, small(ckpt), CertifiedSettings(candidates=("adapted", "previous")),
                           on_unit=lambda k, theta, cert, rec: steps.append((k, {n: dict(v) for n, v in theta.items()}, cert, rec)))
     out.save(d / "adapted.pt")
     return d, out, steps
@@ -60,7 +59,7 @@ def run(tmp_path_factory):
 
 def test_certified_volume_never_decreases_along_a_real_run(run):
     _, out, steps = run
-    vols = [volume(cert) for _, _, cert, _ in steps]
+    vols = [v.volume for _, _, v, _ in steps]
     assert len(vols) == 2
     for k in range(1, len(vols)):
         assert vols[k] >= vols[k - 1], (k, vols)
@@ -71,9 +70,10 @@ def test_certified_volume_never_decreases_along_a_real_run(run):
     assert vols[0] > 0.3  # the start itself certifies: the assertion above is not about zeros
     # each step's certificate is about that step's own V and pi
     fam, _ = learn.family_of(out)
-    for _, theta, cert, _ in steps:
+    for _, theta, v, _ in steps:
         ck = learn.to_checkpoint(fam, theta, small(out), "adapted", out.xi, [])
-        assert cert.identity["checkpoint"]["model_sha256"] == model_sha256(ck)
+        assert v.document["identity"]["checkpoint"]["model_sha256"] == model_sha256(ck)
+        assert v.document["figures"][Name.VOLUME]["value"] == v.volume
     assert [r["volume_fraction"] for r in out.meta["certified_adaptation"]] == vols
 
 
@@ -82,7 +82,7 @@ def test_embedded_certificate_matches_its_checkpoint(run):
     saved = load(d / "adapted.pt")
     document, proof = embedded_certificate(saved)
     assert saved.meta["certificate"]["model_sha256"] == model_sha256(saved) == model_sha256(out)
-    assert document["figures"][Name.VOLUME]["value"] == volume(steps[-1][2])
+    assert document["figures"][Name.VOLUME]["value"] == steps[-1][2].volume
     assert document["identity"]["checkpoint"]["model_sha256"] == model_sha256(saved)
     assert "lmi.P" in proof  # the proof arrays travel with it
     old = load(CKPT)  # a checkpoint without one still loads, and says so when asked
@@ -138,26 +138,21 @@ def test_gate_recertify_refuses_inflated_figures(run, tmp_path, capsys):
     assert "claims more than re-certification gives" in text and Name.VOLUME in text
 
 
-def test_keep_or_reject_over_many_steps_with_a_stand_in_certifier(monkeypatch):
+def test_keep_or_reject_over_many_steps_with_a_stand_in_certifier():
     """Whatever the candidates certify, the kept volume never decreases; a rejected step leaves
     theta (V, D and pi) unchanged, a kept one takes the best candidate's theta."""
     real = load(CKPT)
-    start = certified.Certificate(identity={"system": "pendulum"}, figures={})
+    fam, _ = learn.family_of(real)
     rng = random.Random(3)
     calls = []
 
-    def stand_in(fam, theta, xi, settings):
+    def stand_in(ck):
         v = 0.4 if not calls else rng.choice([0.0, 0.2, 0.35, 0.4, 0.45, 0.6, rng.random()])
-        cert = dataclasses.replace(start, figures={Name.VOLUME: Figure(v, "sampled", "stand-in", n=1, beta=0.5),
-                                                   Name.RHO: Figure(v, "verified", "stand-in")},
-                                   counterexamples=[{"claim": "c", "x": [0.1 * len(calls), -0.2]}])
-        calls.append(({n: dict(p) for n, p in theta.items()}, v))
-        return cert
+        calls.append((learn.theta_of(fam, ck), v))
+        return Verdict(v, [[0.1 * len(calls), -0.2]], {"identity": {}, "figures": {}})
 
-    monkeypatch.setattr(certified, "certify_theta", stand_in)
-    monkeypatch.setattr(certified, "attach_certificate", lambda ck, doc, proof: None)
     seen = []
-    out = certified_adapt(real, real.system.xi(**OOD), 8, 1, small(real), cert_settings=object(),
+    out = certified_adapt(real, real.system.xi(**OOD), 8, stand_in, 1, small(real),
                           on_unit=lambda k, theta, cert, rec: seen.append(({n: dict(p) for n, p in theta.items()}, rec)))
     vols = [rec["volume_fraction"] for _, rec in seen]
     assert all(b >= a for a, b in zip(vols, vols[1:])), vols
@@ -174,8 +169,8 @@ def test_keep_or_reject_over_many_steps_with_a_stand_in_certifier(monkeypatch):
             assert max(v for _, v in per_step[k - 1]) < seen[k - 1][1]["volume_fraction"]
     # counterexamples went into the next iterations' data: 16 states per witness
     assert seen[-1][1]["extra_states"] % 16 == 0 and seen[-1][1]["extra_states"] >= 16
-    fam, _ = learn.family_of(real)
     assert thetas_equal(learn.theta_of(fam, out), seen[-1][0])
+    assert out.meta["certificate"]["model_sha256"] == model_sha256(out)
 
 
 def test_extra_states_hook_enters_the_data_and_none_changes_nothing():

@@ -19,11 +19,51 @@ import sys
 import time
 
 from train import learn
-from train.certified import CANDIDATES, CertifiedSettings, certified_adapt, certify_settings
-from train.checkpoint import embedded_certificate, load
+from train.certified import CANDIDATES, CertifiedSettings, Certifier, Verdict, certified_adapt
+from train.checkpoint import Checkpoint, embedded_certificate, load, model_sha256
 from adaptcert.plumbing import UsageError, add_common_arguments, check_number, check_output, make_parser, sha256
 from train.cli import main_guard, parse_xi, write_record
 from train.settings import apply_overrides, to_dict
+
+
+def certify_settings(seed: int = 0, quick: bool = True, budget: float = 45.0, no_core: bool = False,
+                     no_time_limits: bool = False, margins: bool = False):
+    """The CertifySettings ``python -m certify.run`` uses for the same options (``--quick`` by
+    default, Proposition 2 off unless ``margins``)."""
+    from certify.run import settings_from_args
+
+    args = argparse.Namespace(seed=seed, budget=budget, margins_scale=1.0, quick=quick, no_time_limits=no_time_limits,
+                              no_core=no_core, no_margins=not margins)
+    return settings_from_args(args)
+
+
+def verdict_of(cert) -> Verdict:
+    """What certified adaptation reads from a :class:`certify.Certificate`."""
+    from certify.certificate import Name
+
+    vol = cert.value(Name.VOLUME)
+    states = []
+    for c in cert.counterexamples:
+        x = c.get("x")
+        if isinstance(x, list) and x and all(isinstance(v, (int, float)) for v in x):
+            states.append([float(v) for v in x])
+    figures = {"rho": cert.value(Name.RHO), "rho_evidence": cert.evidence(Name.RHO).value,
+               "empirical_fraction": cert.value(Name.EMPIRICAL), "seconds": cert.identity.get("wall_time")}
+    return Verdict(float(vol) if isinstance(vol, (int, float)) else 0.0, states, cert.document, cert.proof_arrays, figures)
+
+
+def certifier(settings) -> Certifier:
+    """certify.certify on a checkpoint's V and pi (its xi, continuous time, the system's box and
+    input bounds) as a :data:`train.certified.Certifier`; the certificate names the checkpoint by
+    its model sha256."""
+    from certify.api import certify
+
+    def run(ck: Checkpoint) -> Verdict:
+        cert = certify(ck.V, ck.pi, ck.system, ck.xi, D=ck.D, settings=settings)
+        cert.identity["checkpoint"] = {"model_sha256": model_sha256(ck), "method": ck.meta.get("method")}
+        return verdict_of(cert)
+
+    return run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -90,7 +130,7 @@ def _run(args: argparse.Namespace) -> int:
         cs = certify_settings(args.seed, quick=not args.certify_full, budget=args.certify_budget, no_core=args.certify_no_core,
                               no_time_limits=args.certify_no_time_limits, margins=args.certify_margins)
         say = None if args.no_progress else (lambda m: print(f"[{time.perf_counter() - t0:6.1f} s] {m}", file=sys.stderr, flush=True))
-        adapted = certified_adapt(ckpt, xi, args.iterations, args.seed, settings, cs, options, progress=say)
+        adapted = certified_adapt(ckpt, xi, args.iterations, certifier(cs), args.seed, settings, options, progress=say)
     else:
         adapted = learn.adapt(ckpt, xi, args.iterations, args.seed, settings, progress=not args.no_progress)
     wall = time.perf_counter() - t0

@@ -17,6 +17,10 @@ iteration is followed by certification of the true closed loop xdot = f(x, sat(p
              then theta <- (V_c*, D', pi') and the certificate is c*'s; else theta and the certificate
              stay as they were (a rejected step). So vol_0 <= vol_1 <= ... <= vol_K' by construction.
 
+The certifier is handed in (a :data:`Certifier`: checkpoint -> :class:`Verdict`), so this module
+stays on the train side of the layering; ``train.adapt`` wires in ``certify.certify``
+(:func:`train.adapt.certifier`).
+
 Counterexamples: every certificate's stored states (the witnesses of failed claims, the state
 attaining the upper limit rho_upper) are kept in a buffer of the most recent ``max_witnesses``;
 each enters the next iteration's data with ``witness_copies - 1`` Gaussian neighbours
@@ -25,16 +29,13 @@ each enters the next iteration's data with ``witness_copies - 1`` Gaussian neigh
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import time
-from dataclasses import dataclass
-from typing import Callable
+from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import torch
 
-from certify.api import CertifySettings, certify
-from certify.certificate import Certificate, Name
 from train.checkpoint import Checkpoint, attach_certificate, model_sha256
 from train.dlearning import Family, Theta, iteration, stack, unstack
 from train.learn import family_of, theta_of, to_checkpoint
@@ -42,6 +43,25 @@ from train.settings import TrainSettings
 
 #: the candidate V's, in the order ties are broken (the first of equal volume is kept)
 CANDIDATES = ("adapted", "refit", "previous")
+
+
+@dataclass
+class Verdict:
+    """What certified adaptation reads from one certificate of a closed loop."""
+
+    #: the certified volume fraction of the box (0 when no level is certified)
+    volume: float
+    #: the states the certificate stores (counterexamples, the upper limit's state)
+    states: list[list[float]]
+    #: the certificate's JSON document, and its proof arrays (embedded in the checkpoint)
+    document: dict
+    proof: dict | None = None
+    #: a few figures for the log (rho, its evidence, the simulated RoA fraction)
+    figures: dict = field(default_factory=dict)
+
+
+#: certifies a checkpoint's closed loop (its V and pi on its xi)
+Certifier = Callable[[Checkpoint], Verdict]
 
 
 @dataclass(frozen=True)
@@ -63,37 +83,15 @@ class CertifiedSettings:
             raise ValueError("witness_copies >= 1, max_witnesses >= 0 and witness_spread >= 0 are required")
 
 
-def certify_settings(seed: int = 0, quick: bool = True, budget: float = 45.0, no_core: bool = False,
-                     no_time_limits: bool = False, margins: bool = False) -> CertifySettings:
-    """The settings ``python -m certify.run`` uses for the same options (``--quick`` by default,
-    Proposition 2 off unless ``margins``)."""
-    from certify.run import settings_from_args
-
-    args = argparse.Namespace(seed=seed, budget=budget, margins_scale=1.0, quick=quick, no_time_limits=no_time_limits,
-                              no_core=no_core, no_margins=not margins)
-    return settings_from_args(args)
-
-
-def volume(cert: Certificate) -> float:
-    """The certified volume fraction (0 when no level is certified)."""
-    v = cert.value(Name.VOLUME)
-    return float(v) if isinstance(v, (int, float)) else 0.0
-
-
 def checkpoint_of(fam: Family, theta: Theta, settings: TrainSettings, xi: torch.Tensor, history: list,
                   extra: dict | None = None) -> Checkpoint:
     """The adapted checkpoint of theta (pi trimmed for xi)."""
     return to_checkpoint(fam, theta, settings, "adapted", xi, history, extra)
 
 
-def certify_theta(fam: Family, theta: Theta, xi: torch.Tensor, settings: CertifySettings) -> Certificate:
-    """The certificate of the closed loop of theta's V and pi on task xi (continuous time, the
-    system's box and input bounds)."""
-    ck = Checkpoint(V=fam.module("V", theta["V"]), D=fam.module("D", theta["D"]),
-                    pi=fam.module("pi", theta["pi"], fam.system.u_eq(xi)), system=fam.system, xi=xi.clone())
-    cert = certify(ck.V, ck.pi, fam.system, xi, D=ck.D, settings=settings)
-    cert.identity["checkpoint"] = {"model_sha256": model_sha256(ck), "method": "adapted"}
-    return cert
+def certify_theta(fam: Family, theta: Theta, xi: torch.Tensor, certifier: Certifier) -> Verdict:
+    """The verdict on the closed loop of theta's V and pi on task xi."""
+    return certifier(checkpoint_of(fam, theta, TrainSettings(), xi, []))
 
 
 def refit_V(fam: Family, theta: Theta, V: dict, xi: torch.Tensor, settings: TrainSettings, steps: int,
@@ -104,17 +102,6 @@ def refit_V(fam: Family, theta: Theta, V: dict, xi: torch.Tensor, settings: Trai
     T = stack({**theta, "V": V}, 1)
     iteration(fam, T, xi[None], fam.system.u_eq(xi)[None], dl, gen, extra_states=extra)
     return {**theta, "V": unstack(T, 0)["V"]}
-
-
-def witness_states(certs: list[Certificate]) -> list[list[float]]:
-    """The states a list of certificates stores (counterexamples, the upper limit's state), in order."""
-    out = []
-    for cert in certs:
-        for c in cert.counterexamples:
-            x = c.get("x")
-            if isinstance(x, list) and x and all(isinstance(v, (int, float)) for v in x) and x not in out:
-                out.append([float(v) for v in x])
-    return out
 
 
 def extra_batch(fam: Family, states: list[list[float]], opts: CertifiedSettings, gen: torch.Generator) -> torch.Tensor | None:
@@ -129,44 +116,47 @@ def extra_batch(fam: Family, states: list[list[float]], opts: CertifiedSettings,
     return torch.max(torch.min(near, hi), lo)[None]
 
 
-def _record(name: str, cert: Certificate) -> dict:
-    return {"V": name, "volume_fraction": volume(cert), "rho": cert.value(Name.RHO),
-            "rho_evidence": cert.evidence(Name.RHO).value, "empirical_fraction": cert.value(Name.EMPIRICAL),
-            "seconds": cert.identity.get("wall_time")}
+def _remember(buffer: list, verdicts: list[Verdict], limit: int) -> list:
+    """The most recent ``limit`` distinct witness states of the buffer and the verdicts, in order."""
+    fresh = [tuple(x) for x in buffer + [x for v in verdicts for x in v.states]]
+    return [list(x) for x in dict.fromkeys(fresh)][-limit:] if limit else []
+
+
+def _record(name: str, v: Verdict) -> dict:
+    return {"V": name, "volume_fraction": v.volume, **v.figures}
 
 
 def certified_adapt(
     ckpt: Checkpoint,
     xi: torch.Tensor,
     iterations: int,
+    certifier: Certifier,
     seed: int = 0,
     settings: TrainSettings | None = None,
-    cert_settings: CertifySettings | None = None,
     options: CertifiedSettings = CertifiedSettings(),
-    on_unit: Callable[[int, Theta, Certificate, dict], None] | None = None,
+    on_unit: Callable[[int, Theta, Verdict, dict], None] | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> Checkpoint:
     """K' certified D-learning iterations on task xi from a checkpoint (module docstring).
 
     Returns the adapted checkpoint with its certificate embedded (:func:`attach_certificate`);
     ``meta["certified_adaptation"]`` lists, per iteration, the candidates' figures, the chosen V and
-    whether the step was kept. ``on_unit(k, theta, certificate, record)`` is called after step 0 (the
+    whether the step was kept. ``on_unit(k, theta, verdict, record)`` is called after step 0 (the
     start) and after every iteration.
     """
     fam, base = family_of(ckpt)
     settings = settings or dataclasses.replace(base, seed=seed)
-    cert_settings = cert_settings or certify_settings(seed)
     say = progress or (lambda _m: None)
     gen = torch.Generator().manual_seed(seed)
     refit_steps = settings.dlearning.v_steps if options.refit_steps is None else options.refit_steps
     theta = theta_of(fam, ckpt)
-    cert = certify_theta(fam, theta, xi, cert_settings)
-    log = [{"unit": 0, "kept": True, "chosen": "start", "volume_fraction": volume(cert), "rho": cert.value(Name.RHO),
-            "empirical_fraction": cert.value(Name.EMPIRICAL), "candidates": [_record("start", cert)]}]
-    say(f"step 0: certified volume fraction {volume(cert):.4g}")
+    cert = certify_theta(fam, theta, xi, certifier)
+    log = [{"unit": 0, "kept": True, "chosen": "start", "volume_fraction": cert.volume, **cert.figures,
+            "candidates": [_record("start", cert)]}]
+    say(f"step 0: certified volume fraction {cert.volume:.4g}")
     if on_unit is not None:
         on_unit(0, theta, cert, log[-1])
-    buffer = witness_states([cert])[-options.max_witnesses:] if options.max_witnesses else []
+    buffer = _remember([], [cert], options.max_witnesses)
     history = []
     for k in range(1, iterations + 1):
         t0 = time.perf_counter()
@@ -177,29 +167,28 @@ def certified_adapt(
         proposals = {"adapted": lambda: adapted, "previous": lambda: {**adapted, "V": theta["V"]},
                      "refit": lambda: refit_V(fam, adapted, theta["V"], xi, settings, refit_steps, gen, extra)}
         cands = {name: proposals[name]() for name in options.candidates}
-        certs = {name: certify_theta(fam, c, xi, cert_settings) for name, c in cands.items()}
-        best = max(options.candidates, key=lambda n: (volume(certs[n]), -options.candidates.index(n)))
-        kept = volume(certs[best]) >= volume(cert)
+        verdicts = {name: certify_theta(fam, c, xi, certifier) for name, c in cands.items()}
+        best = max(options.candidates, key=lambda n: (verdicts[n].volume, -options.candidates.index(n)))
+        kept = verdicts[best].volume >= cert.volume
         if kept:
-            theta, cert = cands[best], certs[best]
-        if options.max_witnesses:
-            fresh = [tuple(x) for x in buffer + witness_states([cert, *certs.values()])]
-            buffer = [list(x) for x in dict.fromkeys(fresh)][-options.max_witnesses:]
-        rec = {"unit": k, "kept": kept, "chosen": best if kept else "previous step", "volume_fraction": volume(cert),
-               "rho": cert.value(Name.RHO), "empirical_fraction": cert.value(Name.EMPIRICAL),
-               "candidates": [_record(n, c) for n, c in certs.items()], "extra_states": 0 if extra is None else extra.shape[1],
+            theta, cert = cands[best], verdicts[best]
+        buffer = _remember(buffer, [cert, *verdicts.values()], options.max_witnesses)
+        rec = {"unit": k, "kept": kept, "chosen": best if kept else "previous step", "volume_fraction": cert.volume,
+               **cert.figures, "candidates": [_record(n, v) for n, v in verdicts.items()],
+               "extra_states": 0 if extra is None else extra.shape[1],
                "loss_V": s.loss_V, "loss_D": s.loss_D, "loss_pi": s.loss_pi, "seconds": time.perf_counter() - t0}
         log.append(rec)
         history.append({key: rec[key] for key in ("unit", "loss_V", "loss_D", "loss_pi", "seconds")})
-        say(f"step {k}: {'kept ' + best if kept else 'rejected'}; certified volume fraction {volume(cert):.4g} "
-            f"(candidates {', '.join(f'{n} {volume(c):.4g}' for n, c in certs.items())}; {rec['seconds']:.1f} s)")
+        say(f"step {k}: {'kept ' + best if kept else 'rejected'}; certified volume fraction {cert.volume:.4g} "
+            f"(candidates {', '.join(f'{n} {v.volume:.4g}' for n, v in verdicts.items())}; {rec['seconds']:.1f} s)")
         if on_unit is not None:
             on_unit(k, theta, cert, rec)
     extra_meta = {"adapted_from": ckpt.meta.get("method"), "source_sha256": ckpt.meta.get("sha256"),
                   "adapt_iterations": iterations, "certified_adaptation": log,
                   "certified_options": dataclasses.asdict(options)}
     out = checkpoint_of(fam, theta, settings, xi, ckpt.meta.get("history", []) + history, extra_meta)
-    cert.identity["checkpoint"] = {"model_sha256": model_sha256(out), "method": "adapted", "seed": seed,
-                                   "source_sha256": ckpt.meta.get("sha256")}
-    attach_certificate(out, cert.document, cert.proof_arrays)
+    document: dict[str, Any] = dict(cert.document)
+    document["identity"] = {**document["identity"], "checkpoint": {
+        "model_sha256": model_sha256(out), "method": "adapted", "seed": seed, "source_sha256": ckpt.meta.get("sha256")}}
+    attach_certificate(out, document, cert.proof)
     return out
