@@ -125,14 +125,18 @@ def plot(table: dict, steps: list[int], path: pathlib.Path, title: str) -> None:
             ax.plot(steps, mean, style, label=f"{mode} (mean)")
             ax.fill_between(steps, lo, hi, alpha=0.2)
         ax.set_xlabel("adaptation steps K'")
-        ax.set_ylabel(label + " (band: min-max over seeds)")
+        ax.set_ylabel(label)
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
         ax.legend()
-    fig.suptitle(title)
+    fig.suptitle(title + " (mean; band: min-max over seeds)")
     fig.tight_layout()
     atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=120))
     plt.close(fig)
+
+
+def title(xi: dict, n_seeds: int) -> str:
+    return f"OOD pendulum ({', '.join(f'{k}={v:g}' for k, v in xi.items())}), {n_seeds} seeds, with and without --certify"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -147,7 +151,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--core", action="store_true", help="let the certifier use the proven core (slower)")
     p.add_argument("--time-limits", action="store_true", help="the certifier's time limits (results depend on machine speed)")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--replot", metavar="JSON", help="only redraw the PNG beside a results file of this script")
     args = p.parse_args(argv)
+    if args.replot:
+        rec = json.loads(pathlib.Path(args.replot).read_text())
+        png = pathlib.Path(args.replot).with_suffix(".png")
+        plot(rec["summary"], rec["steps"], png, title(rec["xi"], len(rec["seeds"])))
+        print(f"wrote {png}")
+        return 0
     try:
         seeds = [int(s) for s in args.seeds.split(",")]
         steps = sorted({int(s) for s in args.steps.split(",")} | {0})
@@ -187,8 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = out_dir / f"certified_adaptation_{args.date}"
     write_text(stem.with_suffix(".json"), json.dumps(record, indent=2, default=str))
-    plot(table, steps, stem.with_suffix(".png"),
-         f"OOD pendulum {args.xi}: {len(seeds)} seeds, with and without train.adapt --certify")
+    plot(table, steps, stem.with_suffix(".png"), title(xi_values, len(seeds)))
     print(f"wrote {stem}.json and {stem}.png")
     return 0
 
