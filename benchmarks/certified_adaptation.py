@@ -77,7 +77,7 @@ def run_seed(meta: pathlib.Path, seed: int, xi_values: dict, steps: list[int], c
     t0 = time.perf_counter()
 
     def cert_unit(k, _theta, cert, rec):
-        out["certified_log"].append({key: rec[key] for key in ("unit", "kept", "chosen", "volume_fraction")})
+        out["certified_log"].append({key: rec[key] for key in ("unit", "kept", "chosen", "volume_fraction", "candidates")})
         if k in steps:
             out["certified"][k] = figures(cert)
             say(f"seed {seed} certified step {k}: {out['certified'][k]} ({rec['chosen']})")
