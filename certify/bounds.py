@@ -1,7 +1,8 @@
 """Sound bounds of networks over boxes: V, pi, D, grad V, and any module BoundGraph can trace.
 
 ``method="interval"`` is the natural interval extension; ``method="mean_value"`` intersects it
-with the centred form F(c) + J(X)(X - c) from forward-mode interval AD (:mod:`certify.jets`).
+with the centred form F(c) + J(X)(X - c) from forward-mode interval AD (:mod:`certify.jets`);
+``method="linear"`` bounds every node by affine functions of the box's input (:mod:`certify.linear`).
 Boxes are :class:`~certify.intervals.Interval` objects of shape (B..., n): thousands of boxes in one
 call. Modules may be given as ``nn.Module`` (traced on each call) or as a prebuilt
 :class:`~certify.graph.BoundGraph` (traced once; use this in loops).
@@ -17,7 +18,7 @@ from certify.graph import BoundGraph
 from certify.intervals import Interval
 from certify.jets import Jet, NotSmooth, mean_value
 
-METHODS = ("interval", "mean_value")
+METHODS = ("interval", "mean_value", "linear")
 
 
 def graph(module: nn.Module | BoundGraph) -> BoundGraph:
@@ -46,6 +47,10 @@ def bounds(module: nn.Module | BoundGraph, *boxes: Interval, method: str = "mean
     g = graph(module)
     if method == "interval":
         return g(*boxes)
+    if method == "linear":
+        from certify.linear import linear_bounds
+
+        return linear_bounds(g, *boxes)
     try:
         F = g(*Jet.seed(list(boxes), 1))
     except NotSmooth:  # e.g. a norm at 0: no derivative bound, the interval form stands
@@ -59,12 +64,18 @@ def grad_bounds(V: nn.Module | BoundGraph, box: Interval, method: str = "interva
     """Enclosure of grad V(x) over x in box, shape (B..., n) for scalar V (B...,).
 
     "mean_value" intersects with grad V(c) + H(X)(X - c) (second-order Jets); where V is not
-    twice differentiable on a box (a kink inside) it falls back to the interval form.
+    twice differentiable on a box (a kink inside) it falls back to the interval form. "linear"
+    bounds grad V by affine functions of x (first-order jets with Affine parts, certify.linear).
     """
     check_method(method)
     g = graph(V)
     if method == "interval":
         return g(Jet.seed(box, 1)).grad
+    if method == "linear":
+        from certify.linear import affine_jet
+
+        grad = g(affine_jet(box)).grad
+        return grad if isinstance(grad, Interval) else grad.interval()
     try:
         J2 = g(Jet.seed(box, 2))
     except NotSmooth:

@@ -12,6 +12,10 @@ u = sat(pi(x)), level = V:
   g(x) = max(V(x+) - V(x) + kappa V(x), e(x+)),  e(y) = max_i max(y_i - hi_i, lo_i - y_i),
   so g < 0 also says that x+ stays inside the domain.
 
+Methods: "interval", "mean_value" (centred forms from jets, with a Taylor form in discrete
+time) and "linear" (every node, grad V included, bounded by affine functions of x:
+:mod:`certify.linear`).
+
 :class:`Positivity` is V(x) > 0 away from the origin: level = |x|_inf, g = -V(x).
 """
 
@@ -41,6 +45,11 @@ def deployed_slack(cl: ClosedLoop, u_error: Any, box: Interval, weight: Interval
     """sum_i sup |weight_i| * deployed_error_i over each box, rounded up (the slack a bound gains)."""
     w = torch.maximum(weight.lo.abs(), weight.hi.abs())
     return (w * deployed_error(cl, u_error, box)).sum(-1) * (1 + 1e-12) + 1e-300
+
+
+def _enclosure(v: Any) -> Interval:
+    """An Affine value's enclosure over its box (an Interval stays itself)."""
+    return v if isinstance(v, Interval) else v.interval()
 
 
 def _amax(iv: Interval) -> Interval:
@@ -97,6 +106,8 @@ class Decrease:
         return self._discrete(box, method)
 
     def _continuous(self, X: Interval, method: str) -> tuple[Interval, Interval]:
+        if method == "linear":
+            return self._continuous_linear(X)
         if method == "mean_value":
             try:
                 return self._continuous_mean_value(X)
@@ -122,8 +133,23 @@ class Decrease:
         Fc = (Vc.grad * self._f(C)).sum(-1) + k * Vc.val
         return mean_value(V1, Vc.val, X, c), mean_value(Fj, Fc, X, c)
 
+    def _continuous_linear(self, X: Interval) -> tuple[Interval, Interval]:
+        """Vdot + kappa V with V, grad V (jets with Affine parts) and f bounded by affine functions
+        of x; grad V . f by the product rule of :mod:`certify.linear`."""
+        from certify.linear import Affine, affine_jet
+
+        try:
+            Vj = self.V(affine_jet(X))
+        except NotSmooth:  # grad V unbounded somewhere (a norm at 0): as the interval method
+            return self._continuous(X, "interval")
+        f = self._f(Affine.seed(X))
+        F = (Vj.grad * f).sum(-1) + self.kappa * Vj.val
+        return _enclosure(Vj.val), _enclosure(F)
+
     def _discrete(self, X: Interval, method: str) -> tuple[Interval, Interval]:
         k, dt = self.kappa, self.dt
+        if method == "linear":
+            return self._discrete_linear(X)
         if method == "mean_value":
             try:
                 return self._discrete_mean_value(X)
@@ -150,6 +176,18 @@ class Decrease:
         Xp = mean_value(xpj, Cp, X, c)
         F = F.intersect(self._taylor(X, Xp, fj, fc, C, c))
         return mean_value(Vj, Vc, X, c), F.maximum(_excursion(Xp, self.domain))
+
+    def _discrete_linear(self, X: Interval) -> tuple[Interval, Interval]:
+        """V(x+) - (1 - kappa) V(x) with x, x+ = x + dt f(x) and both V values bounded by affine
+        functions of x (their common linear part cancels in the difference)."""
+        from certify.linear import Affine
+
+        k, dt = self.kappa, self.dt
+        x = Affine.seed(X)
+        xp = x + dt * self._f(x)
+        V = self.V(x)
+        F = self.V(xp) - (1.0 - k) * V
+        return _enclosure(V), _enclosure(F).maximum(_excursion(_enclosure(xp), self.domain))
 
     def _taylor(self, X, Xp, fj, fc, C, c) -> Interval:
         """F(x) in [dt grad V(x) . f(x) + kappa V(x)] + dt^2/2 f(x)^T H(xi) f(x), xi in hull(X, X+).

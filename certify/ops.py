@@ -5,7 +5,8 @@ A :class:`BoundOp` is the single place that knows an elementary operation:
 - ``rules``: one rule per bound kind (:data:`KINDS`), ``rule(*args, **kwargs) -> bound value``.
   ``"interval"`` is the natural interval extension (:mod:`certify.intervals`, outward rounded);
   ``"jet"`` is forward-mode interval AD (:mod:`certify.jets`), the mean-value form's derivative
-  enclosures. Each rule returns an enclosure of the exact image of its operands, which is what
+  enclosures; ``"linear"`` bounds by affine functions of the box's input (:mod:`certify.linear`).
+  Each rule returns an enclosure of the exact image of its operands, which is what
   makes the composed bounds sound; the arguments are in the module docstrings of those two files.
   A kind the operation cannot bound has a :class:`Refusal` (raises :class:`UnsupportedOperation`).
 - ``functions`` / ``methods`` / ``modules`` / ``attributes``: the torch functions (``torch.*``,
@@ -34,9 +35,11 @@ from torch import nn
 
 from certify.intervals import DTYPE, Interval
 from certify.jets import Jet
+from certify.linear import Affine
 
-#: Bound kinds, highest priority first: a call with any Jet operand uses the Jet rule.
-KINDS: dict[str, type] = {"jet": Jet, "interval": Interval}
+#: Bound kinds, highest priority first: a call with any Jet operand uses the Jet rule (a Jet may
+#: hold Affine parts: certify.linear.affine_jet), one with an Affine operand the linear rule.
+KINDS: dict[str, type] = {"jet": Jet, "linear": Affine, "interval": Interval}
 BOUND_TYPES = tuple(KINDS.values())
 
 
@@ -184,23 +187,30 @@ def register_op(
     modules: Mapping[type, Callable[[nn.Module], tuple]] | None = None,
     attributes: tuple[str, ...] = (),
     exact: Callable[..., Any] | None = None,
+    linear: Callable[..., Any] | None = None,
 ) -> BoundOp:
     """Register a bound operation (cf. auto_LiRPA's ``register_custom_op``).
 
     ``interval(*args)`` must enclose the exact image of the operation over Interval operands and
-    ``jet(*args)`` its value and derivatives over Jet operands (or be a :class:`Refusal`); the
+    ``jet(*args)`` its value and derivatives over Jet operands (or be a :class:`Refusal`);
+    ``linear(*args)`` bounds it over :class:`~certify.linear.Affine` operands. Without ``linear``,
+    a rule written once for every kind (``interval is jet``: code composed of the operands' own
+    operations) serves the linear kind too; otherwise the linear kind is refused. The
     tracer then accepts every spelling listed. A registered plain Python function (not from
     torch) is recorded by torch.fx as one call instead of being traced into, and a registered
     module class is a leaf of the trace.
     """
-    op = BoundOp(name, {"interval": interval, "jet": jet}, tuple(functions), tuple(methods), dict(modules or {}),
+    if linear is None:
+        linear = interval if interval is jet else Refusal(f"{name} has no linear-relaxation rule")
+    op = BoundOp(name, {"interval": interval, "jet": jet, "linear": linear}, tuple(functions), tuple(methods),
+                 dict(modules or {}),
                  tuple(attributes), exact)
     return REGISTRY.add(op)
 
 
 def _both(fn: Callable[..., Any]) -> dict[str, Callable[..., Any]]:
-    """The rule of an operation whose code is the operands' own (Interval and Jet overload it)."""
-    return {"interval": fn, "jet": fn}
+    """The rule of an operation whose code is the operands' own (Interval, Jet and Affine overload it)."""
+    return {"interval": fn, "jet": fn, "linear": fn}
 
 
 def _bound_op(name: str, fn: Callable[..., Any], **spellings: Any) -> None:
@@ -412,6 +422,11 @@ def _silu(x, inplace=False):
     return x * x.sigmoid()
 
 
+def _silu_linear(x, inplace=False):
+    """SiLU relaxed as one smooth function (its jets by the product rule), not as a product."""
+    return x.smooth(_silu, _silu)
+
+
 def _hardtanh(x, min_val=-1.0, max_val=1.0, inplace=False):
     return _clamp(x, min_val, max_val)
 
@@ -469,7 +484,8 @@ _bound_op("identity", lambda x: x, modules={nn.Identity: lambda m: ()})
 _bound_op("hardtanh", _hardtanh, functions=(F.hardtanh,))
 _bound_op("softplus", _softplus, functions=(F.softplus,), modules={nn.Softplus: _module_args("beta", "threshold")})
 _bound_op("elu", _elu, functions=(F.elu,), modules={nn.ELU: _module_args("alpha")})
-_bound_op("silu", _silu, functions=(F.silu,), modules={nn.SiLU: lambda m: ()})
+REGISTRY.add(BoundOp("silu", {"interval": _silu, "jet": _silu, "linear": _silu_linear}, functions=(F.silu,),
+                     modules={nn.SiLU: lambda m: ()}))
 _bound_op("einsum", _einsum, functions=(torch.einsum,))
 # shapes and constants built from them: exact, so both kinds share the plain torch code
 _bound_op("metadata", _metadata, attributes=("shape", "ndim", "dtype", "device"), exact=getattr)
@@ -483,16 +499,18 @@ _bound_op("reshape", _reshape, functions=(torch.reshape,), methods=("reshape", "
 _bound_op("flatten", _flatten, functions=(torch.flatten,), methods=("flatten",), exact=torch.flatten,
           modules={nn.Flatten: lambda m: (m.start_dim, m.end_dim)})
 _bound_op("permute", _permute, functions=(torch.permute,), methods=("permute",), exact=_permute)
-REGISTRY.add(BoundOp("cat", {"interval": _joiner(Interval.cat), "jet": _joiner(Jet.cat)},
+REGISTRY.add(BoundOp("cat", {"interval": _joiner(Interval.cat), "jet": _joiner(Jet.cat), "linear": _joiner(Affine.cat)},
                      functions=(torch.cat, torch.concat, torch.concatenate), exact=torch.cat))
-REGISTRY.add(BoundOp("stack", {"interval": _joiner(Interval.stack), "jet": _joiner(Jet.stack)},
+REGISTRY.add(BoundOp("stack", {"interval": _joiner(Interval.stack), "jet": _joiner(Jet.stack),
+                               "linear": _joiner(Affine.stack)},
                      functions=(torch.stack,), exact=torch.stack))
 _bound_op("T", Refusal("transpose of a bounded value"), attributes=("T", "mT"), exact=_transpose_exact)
 
 
 def _elementwise(name: str, functions: tuple = (), modules: tuple[type, ...] = (), exact: Callable | None = None) -> None:
-    """f(x) with the Interval and Jet methods of the same name as its two rules."""
-    REGISTRY.add(BoundOp(name, {"interval": getattr(Interval, name), "jet": getattr(Jet, name)},
+    """f(x) with the Interval, Jet and Affine methods of the same name as its rules."""
+    REGISTRY.add(BoundOp(name, {"interval": getattr(Interval, name), "jet": getattr(Jet, name),
+                                "linear": getattr(Affine, name)},
                          functions=(getattr(torch, name), *functions), methods=(name,),
                          modules={cls: (lambda m: ()) for cls in modules}, exact=exact))
 
