@@ -22,6 +22,7 @@ from typing import Any, Protocol
 
 import torch
 
+from certify.bounds import check_method
 from certify.closedloop import ClosedLoop
 from certify.decrease import Decrease
 from certify.intervals import DTYPE, Interval
@@ -37,7 +38,9 @@ class Property(Protocol):
 
 @dataclass(frozen=True)
 class BaBSettings:
-    """Budgets and search effort. ``margin`` >= 0 is required of a proof: sup g(X) < -margin."""
+    """Budgets and search effort. ``margin`` >= 0 is required of a proof: sup g(X) < -margin.
+    ``method``: the bounds of each box, one of :data:`certify.bounds.METHODS` ("interval",
+    "mean_value", "linear": certify.linear)."""
 
     method: str = "mean_value"
     margin: float = 0.0
@@ -50,6 +53,9 @@ class BaBSettings:
     n_samples: int = 4096
     attack_boxes: int = 64
     attack_steps: int = 8
+
+    def __post_init__(self) -> None:
+        check_method(self.method)
 
 
 @dataclass
@@ -76,8 +82,9 @@ class BaBResult:
     leaves: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = field(default=None, repr=False)
 
 
-#: why branch-and-bound closed a leaf: level(X) > rho, level(X) < rho0, or sup g(X) < -margin
-LEAF_RULES = {"above": 0, "below": 1, "proven": 2}
+#: why branch-and-bound closed a leaf: level(X) > rho, level(X) < rho0, or sup g(X) < -margin;
+#: "linear": any of the three, by the linear-relaxation bounds (method "linear", certify.linear)
+LEAF_RULES = {"above": 0, "below": 1, "proven": 2, "linear": 3}
 
 
 def _volume(lo: torch.Tensor, hi: torch.Tensor, scale: torch.Tensor) -> float:
@@ -194,6 +201,8 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
             closed = outside | proven
             rule = torch.where(level.lo > rho, LEAF_RULES["above"],
                                torch.where(level.hi < rho0, LEAF_RULES["below"], LEAF_RULES["proven"]))
+            if settings.method == "linear":  # re-checking needs the linear rules (certify.check: not yet)
+                rule = torch.full_like(rule, LEAF_RULES["linear"])
             leaf_lo.append(lo[closed])
             leaf_hi.append(hi[closed])
             leaf_rule.append(rule[closed].to(torch.int8))

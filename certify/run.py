@@ -24,6 +24,7 @@ from adaptcert.plumbing import UsageError, add_common_arguments, check_number, c
 from certify.api import CertifySettings, certify_loop, closed_loop
 from certify.certificate import Name
 from certify.bab import BaBSettings
+from certify.bounds import METHODS
 from certify.graph import UnsupportedOperation
 from certify.margins import MarginSettings
 from certify.roa import RoASettings
@@ -53,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-time-limits", action="store_true",
                    help="bound the work by box and step counts only, so the result does not depend on machine speed")
     p.add_argument("--no-core", action="store_true", help="rho0 from the LMI ellipsoid only, not the proven core")
+    p.add_argument("--bounds", choices=METHODS, default=BaBSettings.method,
+                   help="bounds of each box in the region-of-attraction proofs: interval, mean_value (default) or linear "
+                        "(linear relaxations; a stored proof's leaves are then not re-checked by certify.check)")
     p.add_argument("--deploy-dtype", choices=("float64", "float32"), default="float64",
                    help="the arithmetic pi runs in on the robot: float32 encloses its rounding error in every bound "
                         "(continuous time; implies --no-core); default float64 (pi in real arithmetic)")
@@ -71,7 +75,7 @@ def check_numbers(args: argparse.Namespace) -> None:
 
 def settings_from_args(args: argparse.Namespace) -> CertifySettings:
     """The certification settings of the command line (--quick: the smaller CI sizes)."""
-    bab = BaBSettings(time_limit=10.0, batch_size=4096, n_samples=2048, seed=args.seed)
+    bab = BaBSettings(method=args.bounds, time_limit=10.0, batch_size=4096, n_samples=2048, seed=args.seed)
     roa = RoASettings(bab=bab, time_budget=args.budget, seed=args.seed)
     margins = MarginSettings(seed=args.seed, domain_scale=args.margins_scale)
     if args.quick:
