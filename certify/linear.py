@@ -77,21 +77,27 @@ def _t(v: Any) -> torch.Tensor:
     return torch.as_tensor(v, dtype=DTYPE)
 
 
-def _slack(b: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+def _abs_sum(A: torch.Tensor) -> torch.Tensor:
+    """sum_i |A_i| over the coefficient dim (float: the callers allow for its rounding)."""
+    return A.abs().sum(-1)
+
+
+def _slack(b: torch.Tensor, A: torch.Tensor, sA: torch.Tensor | None = None) -> torch.Tensor:
     """An upper bound on sum_i (2^-52 |A_i| + 2^-1000) + 2^-52 |b| + 2^-1000: what entries computed
-    with one rounding each can move the form a . t + b over t in [-1, 1]^n."""
+    with one rounding each can move the form a . t + b over t in [-1, 1]^n (sA: sum |A_i| if known)."""
     n = A.shape[-1]
-    e = (A.abs().sum(-1) * (1.0 + gamma(n)) + b.abs()) * _REL + (n + 2) * _TINY
+    sA = _abs_sum(A) if sA is None else sA
+    e = (sA * (1.0 + gamma(n)) + b.abs()) * _REL + (n + 2) * _TINY
     return up(e * (1.0 + 2.0**-50))
 
 
-def _down(b: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+def _down(b: torch.Tensor, A: torch.Tensor, sA: torch.Tensor | None = None) -> torch.Tensor:
     """A lower constant for the form (A, b) whose entries each carry one rounding."""
-    return down(b - _slack(b, A))
+    return down(b - _slack(b, A, sA))
 
 
-def _up(b: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
-    return up(b + _slack(b, A))
+def _up(b: torch.Tensor, A: torch.Tensor, sA: torch.Tensor | None = None) -> torch.Tensor:
+    return up(b + _slack(b, A, sA))
 
 
 def _lift(o: Any) -> Interval | None:
@@ -124,10 +130,11 @@ class Affine:
     __array_ufunc__ = None
 
     def __init__(self, lA: torch.Tensor, lb: torch.Tensor, uA: torch.Tensor, ub: torch.Tensor,
-                 iv: Interval | None = None, concretise: bool = True):
+                 iv: Interval | None = None, concretise: bool = True, sums: tuple | None = None):
+        """``sums``: (sum |lA|, sum |uA|) over the coefficient dim when the caller has them."""
         self.lA, self.lb, self.uA, self.ub = lA, lb, uA, ub
         if concretise or iv is None:
-            box = self.concretise()
+            box = self.concretise(sums)
             iv = box if iv is None else box.intersect(iv)
         self.iv = iv
 
@@ -192,12 +199,13 @@ class Affine:
     def hi(self) -> torch.Tensor:
         return self.iv.hi
 
-    def concretise(self) -> Interval:
+    def concretise(self, sums: tuple | None = None) -> Interval:
         """The forms' range over the box: lb - sum |lA| .. ub + sum |uA|, rounded outward."""
         n = self.n
         g = 1.0 + gamma(n)
-        sl = up(self.lA.abs().sum(-1) * g + n * _TINY)
-        su = up(self.uA.abs().sum(-1) * g + n * _TINY)
+        sl, su = (_abs_sum(self.lA), _abs_sum(self.uA)) if sums is None else sums
+        sl = up(sl * g + n * _TINY)
+        su = up(su * g + n * _TINY)
         return Interval(down(self.lb - sl), up(self.ub + su))
 
     def interval(self) -> Interval:
@@ -208,27 +216,28 @@ class Affine:
         return f"Affine(shape={tuple(self.shape)}, n={self.n})"
 
     # ---- composition primitives ----------------------------------------------------------------
-    def _side(self, s: torch.Tensor, lower: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    def _side(self, s: torch.Tensor, lower: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """A lower (or upper) form of s * y for a float tensor s: s >= 0 scales y's own side, s < 0
-        the other one. Each entry is one product (the other term is 0), so one rounding."""
-        sp, sn = s.clamp(min=0.0), s.clamp(max=0.0)
+        the other one; each entry is one product, so one rounding. Returns (A, b, sum |A|)."""
         A1, b1, A2, b2 = (self.lA, self.lb, self.uA, self.ub) if lower else (self.uA, self.ub, self.lA, self.lb)
-        A = sp.unsqueeze(-1) * A1 + sn.unsqueeze(-1) * A2
-        b = sp * b1 + sn * b2
-        return A, (_down(b, A) if lower else _up(b, A))
+        own = s >= 0
+        A = torch.where(own.unsqueeze(-1), A1, A2) * s.unsqueeze(-1)
+        b = torch.where(own, b1, b2) * s
+        sA = _abs_sum(A)
+        return A, (_down(b, A, sA) if lower else _up(b, A, sA)), sA
 
     def _scale(self, s: Any) -> "Affine":
         """s * y for an exact float tensor (or number) s."""
         s = _t(s)
-        lA, lb = self._side(s, True)
-        uA, ub = self._side(s, False)
-        return Affine(lA, lb, uA, ub, self.iv * Interval.point(s))
+        lA, lb, sl = self._side(s, True)
+        uA, ub, su = self._side(s, False)
+        return Affine(lA, lb, uA, ub, self.iv * Interval.point(s), sums=(sl, su))
 
     def _relax(self, al: torch.Tensor, bl: torch.Tensor, au: torch.Tensor, bu: torch.Tensor, iv: Interval) -> "Affine":
         """f(y) with al y + bl <= f(y) <= au y + bu on y's range (bl, bu sound), f(y) in iv."""
-        lA, lb = self._side(al, True)
-        uA, ub = self._side(au, False)
-        return Affine(lA, down(lb + bl), uA, up(ub + bu), iv)
+        lA, lb, sl = self._side(al, True)
+        uA, ub, su = self._side(au, False)
+        return Affine(lA, down(lb + bl), uA, up(ub + bu), iv, sums=(sl, su))
 
     # ---- arithmetic ------------------------------------------------------------------------
     def __neg__(self) -> "Affine":
@@ -240,7 +249,8 @@ class Affine:
     def __add__(self, o: Any) -> "Affine":
         if isinstance(o, Affine):
             lA, uA = self.lA + o.lA, self.uA + o.uA
-            return Affine(lA, _down(self.lb + o.lb, lA), uA, _up(self.ub + o.ub, uA), self.iv + o.iv)
+            sl, su = _abs_sum(lA), _abs_sum(uA)
+            return Affine(lA, _down(self.lb + o.lb, lA, sl), uA, _up(self.ub + o.ub, uA, su), self.iv + o.iv, sums=(sl, su))
         c = _lift(o)
         if c is None:
             return NotImplemented

@@ -513,7 +513,7 @@ def _caught_by_suite() -> bool:
     return False
 
 
-def _no_slack(b, A):
+def _no_slack(b, A, sA=None):
     return torch.zeros_like(b)
 
 
@@ -524,11 +524,9 @@ def _broken_product(self, o):  # the remainder (x - xm)(y - ym) dropped
 
 
 def _flipped_side(self, s, lower):  # the sign split inverted: negative slopes take y's own side
-    sp, sn = s.clamp(min=0.0), s.clamp(max=0.0)
-    A1, b1, A2, b2 = (self.lA, self.lb, self.uA, self.ub) if lower else (self.uA, self.ub, self.lA, self.lb)
-    A = sp.unsqueeze(-1) * A1 + sn.unsqueeze(-1) * A1
-    b = sp * b1 + sn * b1
-    return A, (lin._down(b, A) if lower else lin._up(b, A))
+    A1, b1 = (self.lA, self.lb) if lower else (self.uA, self.ub)
+    A, b = A1 * s.unsqueeze(-1), b1 * s
+    return A, (lin._down(b, A) if lower else lin._up(b, A)), lin._abs_sum(A)
 
 
 def _taylor_without_curvature(Y, fn):  # f'' dropped from the pieces' Taylor form
