@@ -3,7 +3,8 @@
 For each plant (pendulum, PVTOL, car, UAV; LQR checkpoints: the pendulum's is made with
 ``python -m train.run --system pendulum --method lqr`` into --ckpt-dir when missing, the others are
 docs/results/certificates/*_lqr.pt) and each method (interval, mean_value, linear) it measures, on
-the decrease condition g = Vdot + kappa V (or V(x+) - V(x) in discrete time) of the quadratic V:
+the decrease condition g = Vdot + kappa V (``--times discrete``: V(x+) - (1 - kappa) V(x), with the
+excursion of x+) of the quadratic V:
 
 1. ``throughput``: boxes per second of ``Decrease.bounds`` on a batch of random boxes (1% of the
    level set's bounding box, inside it);
@@ -12,7 +13,9 @@ the decrease condition g = Vdot + kappa V (or V(x+) - V(x) in discrete time) of 
 3. ``bab``: branch-and-bound on one fixed claim, the decrease on the shell
    {shell_lo L <= V <= shell_hi L} with L the system's level (``--level``; by default the
    certified level of docs/results/certificates/<system>_lqr.cert.json, 0.02 for the pendulum),
-   over the level set's bounding box: status, boxes needed, seconds, boxes per second.
+   over the level set's bounding box: status, boxes needed, seconds, boxes per second; and
+   ``bab_patch``: the same shell within a box around the fixed state of 2. (``--patch`` times the
+   level set's box; a claim small enough for every method to prove, so boxes needed compare).
 
 One JSON line per figure on stdout and in docs/results/bound_methods_<date>.jsonl (``--out``), and
 a table at the end. Single-threaded; wall times depend on the machine's load (reported per row).
@@ -54,7 +57,7 @@ class Settings:
     systems: tuple[str, ...] = SYSTEMS
     methods: tuple[str, ...] = METHODS
     figures: tuple[str, ...] = ("throughput", "width", "bab")
-    time: str = "continuous"
+    times: tuple[str, ...] = ("continuous",)
     kappa: float = 0.0
     #: throughput: boxes per batch, timed repetitions, box size relative to the level set's box
     batch: int = 1024
@@ -66,6 +69,8 @@ class Settings:
     shell_lo: float = 1.0
     shell_hi: float = 1.5
     level: tuple[float, ...] = ()
+    #: the patch claim: the same shell within a box of this relative half-width around the fixed state
+    patch: float = 0.05
     bab_time: float = 60.0
     bab_boxes: int = 2_000_000
     bab_batch: int = 2048
@@ -124,12 +129,26 @@ def shell_state(S: torch.Tensor, level: float, gen: torch.Generator) -> torch.Te
     return d * math.sqrt(level / float(d @ S @ d))
 
 
-def run_system(name: str, st: Settings, sink: list) -> list[dict]:
+class Within:
+    """A property searched over a smaller domain (the claim's own domain, e.g. the excursion target
+    of discrete time, stays the property's)."""
+
+    def __init__(self, prop, domain: Interval):
+        self.prop, self.domain = prop, domain
+
+    def bounds(self, box: Interval, method: str):
+        return self.prop.bounds(box, method)
+
+    def evaluate(self, x: torch.Tensor, create_graph: bool = False):
+        return self.prop.evaluate(x, create_graph)
+
+
+def run_system(name: str, time_: str, st: Settings, sink: list) -> list[dict]:
     from train.checkpoint import load  # a benchmark reads checkpoints; certify's library code never does
 
     ckpt = load(checkpoint(name, Path(st.ckpt_dir)), system=name)
     xi = ckpt.xi if ckpt.xi is not None else ckpt.system.params.nominal
-    cl = closed_loop(ckpt.V, ckpt.pi, ckpt.system, xi, time=st.time)
+    cl = closed_loop(ckpt.V, ckpt.pi, ckpt.system, xi, time=time_)
     Q = quadratic_form(cl)
     if Q is None:
         raise SystemExit(f"{name}: the checkpoint's V is not quadratic")
@@ -140,7 +159,7 @@ def run_system(name: str, st: Settings, sink: list) -> list[dict]:
     prop = Decrease(cl, kappa=st.kappa, domain=region)
     gen = torch.Generator().manual_seed(st.seed)
     rows = []
-    common = {"system": name, "n_x": cl.n_x, "time": st.time, "threads": torch.get_num_threads()}
+    common = {"system": name, "n_x": cl.n_x, "time": time_, "threads": torch.get_num_threads()}
     # 1. throughput
     box = random_boxes(region, st.batch, st.rel_width, gen)
     for method in st.methods if "throughput" in st.figures else ():
@@ -165,15 +184,19 @@ def run_system(name: str, st: Settings, sink: list) -> list[dict]:
             width = float(G.hi[0] - G.lo[0])
             emit({**common, "figure": "width", "method": method, "rel_half_width": w, "g_width": width,
                   "sampled_range": seen, "ratio": width / seen if seen > 0 else None}, sink)
-    # 3. branch-and-bound on the shell
-    for method in st.methods if "bab" in st.figures else ():
+    # 3. branch-and-bound on the shell, and on a patch of it (a box around the fixed state)
+    patch = Interval(torch.maximum(x0 - st.patch * half_region, region.lo.reshape(-1)),
+                     torch.minimum(x0 + st.patch * half_region, region.hi.reshape(-1)))
+    claims = [("bab", prop), ("bab_patch", Within(prop, patch))]
+    for (figure, claim), method in ((c, m) for c in claims for m in st.methods if c[0].split("_")[0] in st.figures):
         bab = BaBSettings(method=method, time_limit=st.bab_time, max_boxes=st.bab_boxes, batch_size=st.bab_batch,
                           seed=st.seed)
-        r = branch_and_bound(prop, rho, rho0, bab)
-        row = {**common, "figure": "bab", "method": method, "rho0": rho0, "rho": rho, "status": r.status,
+        r = branch_and_bound(claim, rho, rho0, bab)
+        row = {**common, "figure": figure, "method": method, "rho0": rho0, "rho": rho, "status": r.status,
                "boxes": r.n_boxes, "seconds": round(r.wall_time, 2), "boxes_per_s": round(r.n_boxes / max(r.wall_time, 1e-9), 1),
                "undecided_fraction": r.undecided_fraction, "proven_fraction": r.proven_fraction,
-               "time_limit": st.bab_time, "max_boxes": st.bab_boxes, "load_avg": load_average()}
+               "time_limit": st.bab_time, "max_boxes": st.bab_boxes, "load_avg": load_average(),
+               **({"patch": st.patch} if figure == "bab_patch" else {})}
         emit(row, sink)
         rows.append(row)
     return rows
@@ -181,15 +204,18 @@ def run_system(name: str, st: Settings, sink: list) -> list[dict]:
 
 def table(lines: list[str]) -> str:
     rows = [json.loads(s) for s in lines]
-    out = ["system  method      boxes/s(batch)   BaB status   boxes      s       BaB boxes/s  width ratio (per rel. half-width)"]
-    for name in dict.fromkeys(r["system"] for r in rows):
+    out = ["system   time  method      claim     boxes/s(batch)   BaB status   boxes      s       BaB boxes/s  undecided  "
+           "width ratio (per rel. half-width)"]
+    for name, time_ in dict.fromkeys((r["system"], r["time"]) for r in rows):
         for m in dict.fromkeys(r["method"] for r in rows if r["system"] == name):
-            pick = [r for r in rows if r["system"] == name and r["method"] == m]
+            pick = [r for r in rows if r["system"] == name and r["method"] == m and r["time"] == time_]
             tp = next((r["boxes_per_s"] for r in pick if r["figure"] == "throughput"), None)
-            bab = next((r for r in pick if r["figure"] == "bab"), None)
             ratios = " ".join(f"{r['rel_half_width']:g}:{r['ratio']:.3g}" for r in pick if r["figure"] == "width" and r["ratio"])
-            b = (f"{bab['status']:<11}  {bab['boxes']:<9}  {bab['seconds']:<6}  {bab['boxes_per_s']:<11}" if bab else "-")
-            out.append(f"{name:<7} {m:<11} {tp!s:<16} {b}  {ratios}")
+            for fig in ("bab", "bab_patch"):
+                bab = next((r for r in pick if r["figure"] == fig), None)
+                b = (f"{bab['status']:<11}  {bab['boxes']:<9}  {bab['seconds']:<6}  {bab['boxes_per_s']:<11}  "
+                     f"{bab['undecided_fraction']:<9.3g}" if bab else "-")
+                out.append(f"{name:<8} {time_[:4]:<5} {m:<11} {fig:<9} {tp!s:<16} {b}  {ratios if fig == 'bab' else ''}")
     return "\n".join(out)
 
 
@@ -206,8 +232,9 @@ def parse(argv: list[str] | None) -> Settings:
     args = vars(p.parse_args(argv))
     st = Settings(**{k: tuple(v) if isinstance(v, list) else v for k, v in args.items()})
     bad = [s for s in st.systems if s not in SYSTEMS] + [m for m in st.methods if m not in METHODS]
-    if bad or st.time not in ("continuous", "discrete"):
-        p.exit(2, f"bound_methods: unknown system, method or time {bad or [st.time]}\n")
+    bad += [t for t in st.times if t not in ("continuous", "discrete")]
+    if bad:
+        p.exit(2, f"bound_methods: unknown system, method or time {bad}\n")
     return st
 
 
@@ -216,8 +243,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     out = Path(st.out) if st.out else ROOT / "docs" / "results" / f"bound_methods_{datetime.date.today():%Y-%m-%d}.jsonl"
     sink: list[str] = []
-    for name in st.systems:
-        run_system(name, st, sink)
+    for time_ in st.times:
+        for name in st.systems:
+            run_system(name, time_, st, sink)
     tmp = out.with_suffix(out.suffix + ".tmp")
     tmp.write_text("\n".join(sink) + "\n")
     os.replace(tmp, out)  # atomic

@@ -488,6 +488,20 @@ def test_branch_and_bound_with_linear_bounds_records_linear_leaves():
         BaBSettings(method="affine")
 
 
+def test_certify_run_bounds_option():
+    from certify.run import build_parser, settings_from_args
+
+    def bab_method(*extra):
+        args = build_parser().parse_args(["--ckpt", "c.pt", "--out", "o.json", *extra])
+        return settings_from_args(args).roa.bab.method
+
+    assert bab_method() == "mean_value"  # the default is unchanged
+    assert bab_method("--bounds", "linear") == "linear"
+    with pytest.raises(SystemExit) as e:
+        bab_method("--bounds", "affine")
+    assert e.value.code == 2
+
+
 # ---- deliberate breaks: each must be caught -----------------------------------------------------
 def _caught_by_suite() -> bool:
     """True when some check of this file's kinds finds a violation (exact oracle, samples, arb)."""
