@@ -345,27 +345,6 @@ class Affine:
             return self._relax(z, iv.lo, z, iv.hi, iv)
         return self._relax(*coeffs, iv)
 
-    def tanh(self) -> "Affine":
-        return self.smooth(Jet.tanh, Interval.tanh)
-
-    def sigmoid(self) -> "Affine":
-        return self.smooth(Jet.sigmoid, Interval.sigmoid)
-
-    def exp(self) -> "Affine":
-        return self.smooth(Jet.exp, Interval.exp)
-
-    def sin(self) -> "Affine":
-        return self.smooth(Jet.sin, Interval.sin)
-
-    def cos(self) -> "Affine":
-        return self.smooth(Jet.cos, Interval.cos)
-
-    def tan(self) -> "Affine":
-        return self.smooth(Jet.tan, Interval.tan)
-
-    def sqrt(self) -> "Affine":
-        return self.smooth(Jet.sqrt, Interval.sqrt)
-
     def softplus(self, beta: float = 1.0, threshold: float = 20.0) -> "Affine":
         return self.smooth(lambda J: J.softplus(beta, threshold), lambda Y: Y.softplus(beta, threshold))
 
@@ -595,6 +574,24 @@ class Affine:
         return Affine(torch.stack([p.lA for p in parts], d), torch.stack([p.lb for p in parts], d),
                       torch.stack([p.uA for p in parts], d), torch.stack([p.ub for p in parts], d),
                       Interval.stack([p.iv for p in parts], d), concretise=False)
+
+
+def _smooth_method(name: str) -> Callable[[Affine], Affine]:
+    """Affine.<name>: the smooth rule with the Jet and Interval methods of the same name."""
+
+    def method(self: Affine) -> Affine:
+        return self.smooth(getattr(Jet, name), getattr(Interval, name))
+
+    method.__name__ = method.__qualname__ = name
+    method.__doc__ = f"{name}(y) by the smooth rule (module docstring)."
+    return method
+
+
+#: the smooth elementwise functions (tanh, sigmoid, exp, sin, cos, tan, sqrt)
+SMOOTH = ("tanh", "sigmoid", "exp", "sin", "cos", "tan", "sqrt")
+for _name in SMOOTH:
+    setattr(Affine, _name, _smooth_method(_name))
+del _name
 
 
 def _const(v: Any) -> torch.Tensor:
