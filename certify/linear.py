@@ -123,6 +123,21 @@ def _pick(cands: list[torch.Tensor], scores: list[torch.Tensor], values: list[to
     return a, v
 
 
+def _lines(cands: list[torch.Tensor], m: torch.Tensor, offsets: Callable[[torch.Tensor], Interval]):
+    """(al, bl, au, bu): per element, the candidate slope whose lower line is highest at m and the one
+    whose upper line is lowest there. ``offsets(a)`` encloses g = f(y) - a y on each piece (or at each
+    candidate point) of y's range along the last dim, so its min / max are sound offsets for slope a."""
+    los, his, sl, su = [], [], [], []
+    for a in cands:
+        G = offsets(a)
+        bl, bu = G.lo.amin(-1), G.hi.amax(-1)
+        los.append(bl)
+        his.append(bu)
+        sl.append(a * m + bl)
+        su.append(a * m + bu)
+    return (*_pick(cands, sl, los, True), *_pick(cands, su, his, False))
+
+
 class Affine:
     """lA . t + lb <= y <= uA . t + ub for t in [-1, 1]^n, and y in iv (module docstring)."""
 
@@ -361,18 +376,8 @@ class Affine:
         chord = torch.where(u > l, (fu - fl) / (u - l), torch.zeros_like(l))
         chord = torch.nan_to_num(chord, nan=0.0, posinf=0.0, neginf=0.0)
         cands = [chord] + [torch.full(l.shape, float(s), dtype=DTYPE) for s in slopes]
-        m = Y.mid
-        los, his, sl, su = [], [], [], []
-        for a in cands:
-            G = FP - P * a.unsqueeze(-1)
-            bl, bu = G.lo.amin(-1), G.hi.amax(-1)
-            los.append(bl)
-            his.append(bu)
-            sl.append(a * m + bl)
-            su.append(a * m + bu)
-        al, bl = _pick(cands, sl, los, True)
-        au, bu = _pick(cands, su, his, False)
-        return self._relax(al, bl, au, bu, fn_iv(Y))
+        lines = _lines(cands, Y.mid, lambda a: FP - P * a.unsqueeze(-1))
+        return self._relax(*lines, fn_iv(Y))
 
     def relu(self) -> "Affine":
         return self._pwl(Interval.relu, [0.0], [0.0, 1.0])
@@ -647,23 +652,14 @@ def _smooth_lines(Y: Interval, fn: Callable[[Jet], Jet]):
     cands = [chord, dm, torch.zeros_like(l)]
     hh = Interval(-h, h)
     h2 = Interval(torch.zeros_like(h), up(h * h))
-    los, his, sl, su = [], [], [], []
-    for a in cands:
+
+    def offsets(a: torch.Tensor) -> Interval:
         ak = a.unsqueeze(-1)
         g = Fp - Interval.point(p) * ak
-        if H is not None:
-            G = g + (Dp - ak) * hh + (0.5 * H) * h2
-        else:
-            G = g + (DP - ak) * hh
-        G = G.intersect(FP - P * ak)
-        bl, bu = G.lo.amin(-1), G.hi.amax(-1)
-        los.append(bl)
-        his.append(bu)
-        sl.append(a * m + bl)
-        su.append(a * m + bu)
-    al, bl = _pick(cands, sl, los, True)
-    au, bu = _pick(cands, su, his, False)
-    return al, bl, au, bu
+        G = g + (Dp - ak) * hh + (0.5 * H) * h2 if H is not None else g + (DP - ak) * hh
+        return G.intersect(FP - P * ak)
+
+    return _lines(cands, m, offsets)
 
 
 # ---- entry points ---------------------------------------------------------------------------------
