@@ -700,7 +700,9 @@ def linear_bounds(fn: Any, *boxes: Any) -> Any:
 
 def affine_jet(box: Interval) -> Jet:
     """A first-order jet of the inputs whose value is :meth:`Affine.seed` (derivative: identity),
-    so that a module run on it bounds its value and its gradient by Affine forms."""
+    so that a module run on it bounds its value and its gradient by Affine forms. Its frame is
+    ``Affine.frame(box)``, the same as ``Affine.seed(box)``'s, so the two may be combined (forms of
+    different boxes or frames must never be: their t are different variables)."""
     x = Affine.seed(box)
     n = box.shape[-1]
     eye = torch.eye(n, dtype=DTYPE).expand(*box.shape[:-1], n, n)
