@@ -26,6 +26,7 @@ from certify.intervals import DTYPE
 from certify.margins import MarginSettings, Margins, proposition2
 from certify.proof import proof_of
 from certify.roa import CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult, RoASettings, bab_summary, region_of_attraction
+from certify.shell import METHOD as SHELL_METHOD
 
 
 @dataclass(frozen=True)
@@ -204,6 +205,16 @@ REGION_TEXT = {
 }
 
 
+def _decrease_how(bab: BaBResult | None) -> str:
+    """How the decrease at the certified level was proven (the shell proof or boxes in x)."""
+    if bab is not None and bab.method == SHELL_METHOD:
+        return ("the decrease by the shell-ratio proof (certify.shell: whitened coordinates x = W z with V = z^T G z, "
+                "|G - I| <= delta; z-boxes covering the shell, each with the quadratic part of the decrease bounded "
+                "exactly per coordinate and the remainder f - A x by mean-value or second-order forms, sound float64 "
+                "bounds and zero undecided volume), the face condition by branch-and-bound")
+    return "by branch-and-bound with sound float64 bounds and zero undecided volume"
+
+
 def roa_figures(r: RoAResult) -> dict[str, Figure]:
     """The region-of-attraction figures of a certificate, each with its evidence and method."""
     beta = RoASettings.beta if r.volume is None else r.volume.beta
@@ -240,8 +251,7 @@ def roa_figures(r: RoAResult) -> dict[str, Figure]:
         stays = "stays in S" if r.rho > r.rho0 else "stays in E (S itself is not proven invariant at rho = rho0)"
         figs[Name.RHO] = Figure(
             r.rho, Evidence.VERIFIED,
-            f"bisection; each level: {REGION_TEXT[(r.region, r.time)]}, by branch-and-bound with sound float64 bounds and "
-            f"zero undecided volume; {{V <= rho0}} inside the proven ellipsoid E ({'the core' if in_core else 'the LMI'}'s; the core's "
+            f"bisection; each level: {REGION_TEXT[(r.region, r.time)]}, {_decrease_how(bab)}; {{V <= rho0}} inside the proven ellipsoid E ({'the core' if in_core else 'the LMI'}'s; the core's "
             "E is clipped to the box where core.ellipsoid_c says so), so every "
             f"state of S = {{x in box : V(x) <= rho}} {stays} and ends in the ultimate set {{x^T P x <= {ultimate}}} of E",
             extra={"margin": None if bab is None else bab.margin, "bab_method": None if bab is None else bab.method,

@@ -56,6 +56,7 @@ from certify.closedloop import ClosedLoop, TracedV, traced
 from certify.core import CoreSettings, core_certificate
 from certify.instability import InstabilityProof, prove_unstable
 from certify.lmi import LMISettings, LocalCertificate, local_certificate
+from certify.shell import ShellProblem, ShellSettings, prove_shell
 from certify.quadratic import (QuadraticForm, proven_positive_definite, quadratic_above_on_hyperplane,  # noqa: F401
                                quadratic_form, quadratic_inner_level, quadratic_matrix, quadratic_region_box)
 
@@ -107,6 +108,9 @@ class RoASettings:
     #: per input, a bound on |u_deployed - sat(pi(x))| over the box (pi in float32 as deployed:
     #: certify.float32; continuous time, with core=None and lmi.f_error set); None: pi as computed
     u_error: tuple | None = None
+    #: the shell proof of the decrease for a quadratic V and more than two states (certify.shell),
+    #: tried at each level before branch-and-bound over x-boxes; None: branch-and-bound only
+    shell: ShellSettings | None = ShellSettings()
 
     def __post_init__(self) -> None:
         if self.region not in REGIONS:
@@ -576,12 +580,39 @@ def _restricted(prop: Decrease, rho: float) -> Decrease:
     return out
 
 
+def shell_problem(prop: Decrease, settings: RoASettings) -> ShellProblem | None:
+    """The shell proof's whitening (certify.shell) where it applies: a quadratic V, more than two
+    states, pi as computed (no deployed-error bound), ``settings.shell`` set; else None."""
+    if settings.shell is None or prop.n_x <= 2 or prop.u_error is not None or isinstance(prop.cl.xi, Interval):
+        return None
+    Q = quadratic_form(prop.cl)
+    if Q is None:
+        return None
+    try:
+        return ShellProblem(prop, Q)
+    except ValueError:  # (not positive definite, a kink at 0, an inaccurate whitening)
+        return None
+
+
+def decrease_proof(prop: Decrease, rho: float, rho0: float, bab: BaBSettings, shell: ShellProblem | None = None,
+                   shell_settings: ShellSettings | None = None, record: bool = False) -> BaBResult:
+    """V decreasing on {rho0 <= V <= rho}: the shell proof first when ``shell`` is given (its result,
+    method ``shell-ratio``, unless undecided and ``shell_settings.fallback``), then branch-and-bound
+    over x-boxes."""
+    if shell is not None and shell_settings is not None:
+        r = prove_shell(prop, rho, rho0, shell_settings, record, shell)
+        if r.status != "undecided" or not shell_settings.fallback:
+            return r
+    return branch_and_bound(_restricted(prop, rho), rho, rho0, bab, record=record)
+
+
 def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoASettings,
                     progress: Progress = _quiet) -> tuple[float, BaBResult | None, BoundaryCheck | None, list, list]:
     """Bisection: the largest rho in [rho0, rho_upper) found with both checks verified."""
     t0 = perf_counter()
     lo, hi = rho0, rho_upper
     best_dec, best_bnd, log, witnesses = None, None, [], []
+    shell = shell_problem(prop, settings)
     rho = rho_upper * (1.0 - 0.5 * settings.gap_tol)  # the upper limit is often nearly attained
     for step in range(settings.max_bisections):
         if hi - lo <= settings.gap_tol * hi or perf_counter() - t0 > settings.time_budget:
@@ -590,7 +621,12 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
         bs = replace(settings.bab, time_limit=budget, seed=settings.bab.seed + step)
         record = prop.n_x <= settings.record_max_dim
         bnd = region_boundary(prop, rho, bs, settings.region, record)
-        dec = branch_and_bound(_restricted(prop, rho), rho, rho0, bs, record=record) if bnd.status == "verified" else None
+        if bnd.status == "verified":
+            shell_bs = replace(settings.shell, time_limit=max(1.0, min(settings.shell.time_limit, settings.time_budget - (perf_counter() - t0))),
+                               seed=settings.shell.seed + step) if shell is not None else None
+            dec = decrease_proof(prop, rho, rho0, bs, shell, shell_bs, record)
+        else:
+            dec = None
         ok = bnd.status == "verified" and dec is not None and dec.status == "verified"
         entry = {"rho": rho, "boundary": bnd.status, "decrease": None if dec is None else dec.status,
                  "n_boxes": bnd.n_boxes + (0 if dec is None else dec.n_boxes),

@@ -1,0 +1,555 @@
+"""The decrease of a quadratic V on the shell {rho0 <= V <= rho}, proven in whitened coordinates.
+
+For V(x) = x^T S_true x (recognised by :mod:`certify.quadratic`: float S with |S_true - S|_2 <= err)
+and the closed loop written as f_cl(x) = A x + r(x) with A a float matrix (the midpoint of the
+Jacobian enclosure at 0; any A is sound, because r is bounded as f_cl - A x with that same A):
+
+**Coordinates.** W solves the generalised symmetric eigenproblem of (N, S) in float64, so that
+W^T S W ~ I and W^T N W ~ diag(lambda), with N = S A + A^T S (continuous time) or
+N = A_d^T S A_d - S, A_d = I + dt A (discrete time, the Euler step). States are x = W z, an exact
+linear bijection for the float matrix W (only its products are rounded, outward). V = z^T G z
+with G = W^T S_true W; |G - I|_2 <= delta is bounded soundly (interval products plus err |W|_F^2),
+so the shell lies in {r0 <= |z|^2 <= r1}, r0 = rho0 / (1 + delta), r1 = rho / (1 - delta).
+
+**The decrease on a z-box Z** (only the states x = W z inside the state box B count):
+
+- continuous time: Vdot = 2 x^T S_true f(x) = z^T M z + 2 z . p(z) + e, with M = W^T N W
+  (enclosed by interval products), p(z) = W^T S r(W z), |e| <= 2 err |x| |f(x)|;
+- discrete time (fused): V(x+) - V(x) = (x+ - x)^T S_true (x+ + x) with x+ = A_d x + r_d(x), equal to
+  z^T M z + 2 z . p(z) + r_d^T S r_d + e, p(z) = W^T A_d^T S r_d(W z), |e| <= err (|x+|^2 + |x|^2);
+  and x+ must lie in B (its enclosure A_d W Z + r_d is checked).
+
+M <= diag(m) with m_i = sup M_ii + |offdiag(M)|_F (Weyl), and p(z) lies in the interval P given by
+the mean-value form of r about a centre x_c in X = (W Z) cap B: r(x) = r(x_c) + J (x - x_c), J in
+Dr(X) = Df_cl(X) - A (first-order jets), x - x_c = W (z - z_c) + (W z_c - x_c). As Dr = O(|x|), P's
+radius is O(|x| w), against V ~ |z|^2: the ratio Vdot / V has an error O(w) that does not grow near 0,
+so boxes need not shrink towards the inner sphere. With an S-procedure multiplier nu (nu >= 0:
+|z|^2 >= r0 on the shell; nu <= 0: |z|^2 <= r1), each box proves
+
+    sup_{z in Z, x = W z in B, r0 <= |z|^2 <= r1} [Vdot + kappa V]
+        <= sum_i sup_{z_i in Z_i, p_i in P_i} [(m_i + kappa (1 + delta) + nu) z_i^2 + 2 z_i p_i] - nu r_nu + e_max < 0,
+
+each one-dimensional supremum in closed form (a concave or convex parabola on an interval, at the
+end points or at its vertex), rounded outward; the best of a few nu is kept. Boxes are also
+contracted to the states of B (interval constraint propagation through the rows of x = W z): a box
+whose contraction is empty holds no state of B.
+
+**The partition.** Branch-and-bound over z-boxes covering [-sqrt(r1), sqrt(r1)]^n: a box is closed
+when min |z|^2 > r1 (rule ``above``), max |z|^2 < r0 (``below``), its contraction to B is empty
+(``outside``) or the inequality above holds (``proven``); else it is bisected along the coordinate
+with the largest slack contribution (coefficient x width), not the widest. ``verified`` only when
+every box closed; a box's centre (and random states in undecided ones) are evaluated in float64,
+and a state of the shell inside B with Vdot >= 0 ends the search ``falsified``.
+
+The bounds of one batch of boxes come from :meth:`ShellProblem.bound` alone (one place to swap in
+another enclosure of Dr and r, e.g. linear relaxations).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from time import perf_counter
+
+import numpy as np
+import scipy.linalg
+import torch
+
+from certify.bab import BaBResult
+from certify.closedloop import ClosedLoop
+from certify.decrease import Decrease
+from certify.intervals import DTYPE, Interval, up
+from certify.jets import Jet, NotSmooth
+from certify.quadratic import QuadraticForm, quadratic_form
+
+#: the name of this proof in certificates (BaBResult.method)
+METHOD = "shell-ratio"
+#: why a leaf (a z-box) was closed
+SHELL_RULES = {"above": 0, "below": 1, "proven": 2, "outside": 3}
+
+
+@dataclass(frozen=True)
+class ShellSettings:
+    """Budgets of one shell proof; ``nu`` are the S-procedure multipliers tried, as fractions of
+    |max_i m_i| (the slowest decay rate of the quadratic part)."""
+
+    max_boxes: int = 400_000
+    time_limit: float = 120.0
+    batch_size: int = 2048
+    nu: tuple = (0.0, 0.5, 0.9, -0.5)
+    contract_rounds: int = 2
+    #: boxes narrower than this fraction of sqrt(r1) on every side are not split further
+    min_width: float = 1e-6
+    seed: int = 0
+    #: random float64 states tried per batch in the most suspicious undecided boxes
+    attack_boxes: int = 32
+    #: when undecided, let the certifier run its branch-and-bound over x-boxes after it
+    fallback: bool = True
+
+
+@dataclass
+class ShellResult(BaBResult):
+    """A BaB result with the whitening it stands on. With ``record``, ``z_leaves`` holds every closed
+    z-box (lo, hi, rule code of :data:`SHELL_RULES`; the boxes before contraction, so they tile the
+    root box [-sqrt(r1), sqrt(r1)]^n) for a checker to replay; ``leaves`` (x-boxes) stays None."""
+
+    W: np.ndarray | None = field(default=None, repr=False)
+    z_leaves: tuple | None = field(default=None, repr=False)
+    delta: float = 0.0
+    r0: float = 0.0
+    r1: float = 0.0
+
+
+def _fro_up(a: torch.Tensor) -> float:
+    """An upper bound on the Frobenius norm of a (float rounding covered by a relative 1e-12)."""
+    return float(torch.sqrt((a * a).sum())) * (1 + 1e-12) + 1e-300
+
+
+def _ipoint(a) -> Interval:
+    return Interval.point(torch.as_tensor(np.asarray(a), dtype=DTYPE))
+
+
+def _imatmul(a: Interval, b: Interval) -> Interval:
+    """Interval matrix product a @ b over the last two dimensions (outward rounded)."""
+    return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
+
+
+def parabola_sup(a: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, p_lo: torch.Tensor, p_hi: torch.Tensor) -> torch.Tensor:
+    """An upper bound (rounded up) on sup a t^2 + 2 t p over t in [lo, hi], p in [p_lo, p_hi].
+
+    Linear in p: t >= 0 takes p_hi, t <= 0 takes p_lo. For a fixed p the parabola on an interval
+    peaks at an end point or, when a < 0 and the vertex -p / a may lie inside, at the vertex with
+    value p^2 / (-a) (which bounds the whole parabola)."""
+    out = torch.full(lo.shape, -math.inf, dtype=DTYPE)
+    Ai = Interval.point(a)
+    concave = a < 0
+    safe = Interval.point(torch.where(concave, a, torch.full_like(a, -1.0)))
+    for s, t, p in ((lo.clamp(min=0.0), hi, p_hi), (lo, hi.clamp(max=0.0), p_lo)):
+        P = Interval.point(p)
+        best = torch.full(lo.shape, -math.inf, dtype=DTYPE)
+        for e in (s, t):
+            E = Interval.point(e)
+            best = torch.maximum(best, (Ai * E.square() + 2.0 * E * P).hi)
+        v = -P / safe  # the vertex, enclosed
+        vertex_in = concave & (v.hi >= s) & (v.lo <= t)
+        peak = (P.square() / -safe).hi
+        best = torch.where(vertex_in, torch.maximum(best, peak), best)
+        out = torch.where(s <= t, torch.maximum(out, best), out)
+    return out
+
+
+class ShellProblem:
+    """The whitening, the split f = A x + r and the bounds of one closed loop (module docstring).
+
+    Raises ValueError when the construction does not apply (V not quadratic or not positive
+    definite, a kink at 0, delta >= 1)."""
+
+    def __init__(self, prop: Decrease, Q: QuadraticForm | None = None):
+        cl: ClosedLoop = prop.cl
+        Q = quadratic_form(cl) if Q is None else Q
+        if Q is None:
+            raise ValueError("V is not a quadratic form")
+        self.prop, self.cl, self.Q, self.time = prop, cl, Q, prop.time
+        self.kappa, self.dt = prop.kappa, prop.dt
+        self.domain = Interval(prop.domain.lo.reshape(-1), prop.domain.hi.reshape(-1))
+        n = cl.n_x
+        S = 0.5 * (Q.S + Q.S.T)
+        self.S = S
+        try:
+            Jz, _ = cl.jacobian_at_zero()
+        except NotSmooth as e:
+            raise ValueError(f"the closed loop kinks at 0: {e}") from None
+        A = Jz.mid.numpy()
+        if self.time == "discrete":
+            A = np.eye(n) + self.dt * A  # A_d: x+ = A_d x + r_d(x)
+            N = A.T @ S @ A - S
+        else:
+            N = S @ A + A.T @ S
+        self.A = A
+        try:
+            lam, W = scipy.linalg.eigh(0.5 * (N + N.T), S)
+        except (np.linalg.LinAlgError, ValueError) as e:
+            raise ValueError(f"no whitening: {e}") from None
+        self.W = W
+        self.Wt = torch.as_tensor(W, dtype=DTYPE)
+        Si, Ai, Wi = _ipoint(S), _ipoint(A), _ipoint(W)
+        WT = _ipoint(W.T)
+        # delta >= |W^T S_true W - I|_2
+        G = _imatmul(_imatmul(WT, Si), Wi) - Interval.point(torch.eye(n, dtype=DTYPE))
+        Wf = _fro_up(self.Wt)
+        self.delta = _fro_up(torch.maximum(G.lo.abs(), G.hi.abs())) + Q.err * Wf * Wf * (1 + 1e-12)
+        if not self.delta < 0.5:
+            raise ValueError(f"whitening too inaccurate (delta = {self.delta:.3g})")
+        if self.time == "discrete":
+            Ni = _imatmul(_imatmul(_ipoint(A.T), Si), Ai) - Si
+            self.K = _imatmul(_imatmul(WT, _ipoint(A.T)), Si)  # W^T A_d^T S
+            self.AW = _imatmul(Ai, Wi)  # x+ = (A_d W) z + r_d
+        else:
+            Ni = _imatmul(Si, Ai) + _imatmul(_ipoint(A.T), Si)
+            self.K = _imatmul(WT, Si)  # W^T S
+        M = _imatmul(_imatmul(WT, Ni), Wi)
+        off = torch.maximum(M.lo.abs(), M.hi.abs())
+        off.fill_diagonal_(0.0)
+        m = up(torch.diagonal(M.hi) + _fro_up(off))
+        if self.kappa:
+            m = up(m + self.kappa * (1 + self.delta) * (1 + 1e-12))
+        self.m = m
+        self.lam = lam
+        self.rate = float(-m.max())  # the slowest proven decay of the quadratic part per unit |z|^2
+
+    # ---- geometry -----------------------------------------------------------------------------
+    def radii(self, rho: float, rho0: float) -> tuple[float, float]:
+        """(r0, r1): the shell {rho0 <= V <= rho} lies in {r0 <= |z|^2 <= r1}."""
+        d = Interval.point(torch.tensor(self.delta, dtype=DTYPE))
+        return float((rho0 / (1 + d)).lo), float((rho / (1 - d)).hi)
+
+    def x_box(self, Z: Interval) -> Interval:
+        """An enclosure of W Z (states of the z-boxes)."""
+        return Z.linear(self.Wt)
+
+    def contract(self, Z: Interval, rounds: int) -> tuple[Interval, torch.Tensor]:
+        """Z shrunk to boxes still holding every z of Z with W z in B; and a mask of empty ones.
+
+        Row i of x = W z gives W_ij z_j = x_i - sum_{k != j} W_ik z_k with x_i in B_i; z_j is
+        intersected with that interval divided by W_ij (outward rounded; rows with |W_ij| tiny
+        relative to the row skipped)."""
+        n = Z.shape[-1]
+        blo, bhi = self.domain.lo, self.domain.hi
+        lo, hi = Z.lo.clone(), Z.hi.clone()
+        W = self.Wt
+        rowmax = W.abs().amax(-1, keepdim=True)
+        empty = torch.zeros(Z.shape[0], dtype=torch.bool)
+        for _ in range(rounds):
+            for j in range(n):
+                Wj = W.clone()
+                Wj[:, j] = 0.0
+                rest = Interval(lo, hi).linear(Wj)  # (B, n): sum_{k != j} W_ik z_k
+                col = W[:, j]
+                use = col.abs() > 1e-3 * rowmax.squeeze(-1)
+                if not bool(use.any()):
+                    continue
+                t = (Interval(blo, bhi) - rest)[..., use] / Interval.point(col[use])
+                nlo = torch.maximum(lo[:, j], t.lo.amax(-1))
+                nhi = torch.minimum(hi[:, j], t.hi.amin(-1))
+                gone = nlo > nhi  # no z of the box maps into B: closed, and kept frozen from here
+                empty = empty | gone
+                ok = ~empty & (nlo <= nhi)  # (a NaN never contracts)
+                lo[:, j] = torch.where(ok, nlo, lo[:, j])
+                hi[:, j] = torch.where(ok, nhi, hi[:, j])
+        return Interval(torch.where(empty.unsqueeze(-1), Z.lo, lo), torch.where(empty.unsqueeze(-1), Z.hi, hi)), empty
+
+    # ---- the bound ------------------------------------------------------------------------------
+    def bound(self, Z: Interval, r0: float, r1: float, nu: tuple = ShellSettings().nu) -> tuple[torch.Tensor, torch.Tensor]:
+        """(sup bound of Vdot + kappa V (discrete: V(x+) - V(x) + kappa V) over the z-boxes Z
+        restricted to B and the shell, or +inf where x+ may leave B; the slack score per
+        coordinate (coefficient x width) for branching). The one place the enclosures are made."""
+        B, n = Z.shape
+        X = self.x_box(Z).intersect(self.domain)
+        X = Interval(torch.minimum(X.lo, X.hi), torch.maximum(X.lo, X.hi))  # (empty ones were dropped)
+        xc = X.mid
+        zc = Z.mid
+        fj = self.cl.f(Jet.seed(X, 1))
+        Ai = _ipoint(self.A)
+        if self.time == "discrete":
+            eye = Interval.point(torch.eye(n, dtype=DTYPE))
+            J = eye + self.dt * fj.grad - Ai  # D r_d = I + dt Df - A_d
+            C = Interval.point(xc)
+            rc = C + self.dt * self.cl.f(C) - C.linear(self.A)
+        else:
+            J = fj.grad - Ai
+            C = Interval.point(xc)
+            rc = self.cl.f(C) - C.linear(self.A)
+        off = Interval.point(zc).linear(self.Wt) - xc  # W z_c - x_c
+        dz = Z - zc
+        JW = J.matmul(self.Wt)  # (B, n, n)
+        # r over the box: r_c + (J W)(z - z_c) + J (W z_c - x_c)
+        y = rc + (JW * dz.unsqueeze(-2)).sum(-1) + (J * off.unsqueeze(-2)).sum(-1)
+        KJ = _imatmul(self.K, J)
+        KJW = KJ.matmul(self.Wt)
+        # (i) p as one interval P per box (the first-order mean-value form)
+        P1 = (self.K * rc.unsqueeze(-2)).sum(-1) + (KJW * dz.unsqueeze(-2)).sum(-1) + (KJ * off.unsqueeze(-2)).sum(-1)
+        # (ii) p = c0 + L dz + E with the fixed matrix L = K J_c W (J_c the centre of J) kept as a
+        # quadratic form in z and E bounded by |K| J_r |x - x_c| (J_r the radius of J)
+        Jc = J.mid
+        Jr = up(torch.maximum(J.hi - Jc, Jc - J.lo))
+        KJc = _imatmul(self.K, Interval.point(Jc))
+        L = KJc.matmul(self.Wt)
+        c0 = (self.K * rc.unsqueeze(-2)).sum(-1) + (KJc * off.unsqueeze(-2)).sum(-1)
+        dx = up(torch.maximum(X.hi - xc, xc - X.lo))
+        v = (Interval.point(Jr) * dx.unsqueeze(-2)).sum(-1).hi
+        Kabs = torch.maximum(self.K.lo.abs(), self.K.hi.abs())
+        e = (Interval.point(v).unsqueeze(-2) * Kabs).sum(-1).hi
+        models = self._linear_models(L, c0 + Interval(-e, e), zc, Z)
+        # (iii) the second-order model in z about z_2 = W^-1 x_c: p = K r(W z_2) + K Dr W dz + K E2,
+        # E2_k = dz^T (W^T H_k W) dz / 2 with H_k enclosed over X (second-order jets seeded in z)
+        models += self._second_order(X, xc, Z)
+        err = self.Q.err
+        xs = torch.maximum(X.lo.abs(), X.hi.abs())
+        if self.time == "discrete":
+            Xp = self._apply(self.AW, Z) + y
+            extra = ((y.unsqueeze(-2) * _ipoint(self.S)).sum(-1) * y).sum(-1).hi  # r_d^T S r_d
+            xps = torch.maximum(Xp.lo.abs(), Xp.hi.abs())
+            extra = up(extra + err * ((xps * xps).sum(-1) + (xs * xs).sum(-1)) * (1 + 1e-12))
+            leaves = ~((Xp.lo >= self.domain.lo) & (Xp.hi <= self.domain.hi)).all(-1)
+        else:
+            fs = torch.maximum(fj.val.lo.abs(), fj.val.hi.abs())
+            extra = up(2 * err * torch.sqrt((xs * xs).sum(-1)) * torch.sqrt((fs * fs).sum(-1)) * (1 + 1e-12))
+            leaves = torch.zeros(B, dtype=torch.bool)
+        scale = max(self.rate, float(self.m.abs().max()) * 1e-3)
+        best = torch.full((B,), math.inf, dtype=DTYPE)
+        for frac in nu:
+            nuv = frac * scale
+            shift = Interval.point(torch.tensor(nuv, dtype=DTYPE)) * (r0 if nuv >= 0 else r1)
+            for a, P, const in ((up(self.m + nuv).expand(B, n), P1, None), *((up(self.m + lc + nuv), Pm, cm) for lc, Pm, cm in models)):
+                phi = parabola_sup(a, Z.lo, Z.hi, P.lo, P.hi)
+                tot = Interval(phi, phi).sum(-1)
+                if const is not None:
+                    tot = tot + Interval.point(const)
+                best = torch.minimum(best, (tot - shift).hi)
+        best = up(best + extra)
+        best = torch.where(leaves | torch.isnan(best), torch.full_like(best, math.inf), best)
+        # slack per coordinate j (coefficient x width): with P fixed, halving Z_j cannot lower the
+        # worst child's bound (one child holds the maximiser); the gain is E's and the cross terms'
+        # share, 2 sum_i |z_i| (|K| J_r |W|)_ij h_j + sum_i |Ls_ij| h_i h_j
+        zabs = torch.maximum(Z.lo.abs(), Z.hi.abs())
+        h = 0.5 * (Z.hi - Z.lo)
+        KJrW = (Kabs @ Jr) @ self.Wt.abs()
+        Lm = L.mid.abs()
+        score = h * (2 * (zabs.unsqueeze(-1) * KJrW).sum(-2) + ((Lm + Lm.transpose(-1, -2)) * h.unsqueeze(-1)).sum(-2))
+        score = score + 1e-9 * score.amax(-1, keepdim=True) + 1e-300 * h
+        return best, score
+
+    def _linear_models(self, L: Interval, P: Interval, zc: torch.Tensor, Z: Interval) -> list:
+        """The per-coordinate forms of z^T M z + 2 z . (L (z - z_c) + p), p in P, over the boxes Z.
+
+        2 z^T L dz = 2 gamma . dz + dz^T Ls dz (gamma = L^T z_c, Ls = L + L^T, dz = z - z_c), and
+        dz^T Ls dz <= sum_i l_i dz_i^2 with l_i = Ls_ii + s_i, O <= diag(s) for the off-diagonal part
+        O of Ls, by one of: s_i = sum_{j != i} |Ls_ij| h_j / h_i (AM-GM, |dz_j| <= h_j);
+        s_i = lambda_max(H O H) / h_i^2 (H = diag(h): the box's shape); s_i = lambda_max(Q O Q) / q_i^2
+        with q_i = (-(m_i + Ls_ii))^(-1/2) (each coordinate's own decay); every lambda_max bounded
+        by Weyl with the interval's radius and a backward-error margin for eigvalsh. Then coordinate i contributes (m_i + l_i) z_i^2 + 2 z_i (p_i + gamma_i - l_i z_c,i)
+        plus the constant l_i z_c,i^2 - 2 gamma_i z_c,i. Returns [(l, P', sum of the constants)]."""
+        n = Z.shape[-1]
+        offd = 1 - torch.eye(n, dtype=DTYPE)
+        h = up(torch.maximum(Z.hi - zc, zc - Z.lo))  # |z_i - z_c,i| <= h_i
+        gam = (L.transpose(-1, -2) * zc.unsqueeze(-2)).sum(-1)
+        Ls = L + L.transpose(-1, -2)
+        Ofd = torch.maximum(Ls.lo.abs(), Ls.hi.abs()) * offd
+        hs = torch.where(h > 0, h, torch.ones_like(h))
+        cross = ((Interval.point(Ofd) * h.unsqueeze(-2)).sum(-1) / Interval.point(hs)).hi
+        cross = torch.where((h > 0) | (cross == 0), cross, torch.full_like(cross, math.inf))
+        Oi = Interval.point(h.unsqueeze(-1)) * Interval(Ls.lo * offd, Ls.hi * offd) * h.unsqueeze(-2)
+        lam_o = _lambda_max_up(Oi)
+        eig = (Interval.point(lam_o.unsqueeze(-1)) / Interval.point(hs * hs)).hi
+        eig = torch.where(h > 0, eig, torch.full_like(eig, math.inf))
+        dLs = torch.diagonal(Ls.hi, dim1=-2, dim2=-1)
+        # or by concavity (a congruence): with q_i = (-(m_i + Ls_ii))^(-1/2) where that is negative,
+        # O <= diag(sigma / q_i^2) for sigma >= lambda_max(Q O Q): the cross terms are charged to
+        # the coordinates in proportion to their own decay, not equally
+        conc = -(self.m + dLs)
+        q = torch.where(conc > 0, conc, torch.full_like(conc, 1e-3 * float(self.m.abs().max()) + 1e-300)).rsqrt()
+        Ci = Interval.point(q.unsqueeze(-1)) * Interval(Ls.lo * offd, Ls.hi * offd) * q.unsqueeze(-2)
+        sig = _lambda_max_up(Ci)
+        congr = (Interval.point(sig.unsqueeze(-1)) / Interval.point(q * q)).hi
+        out = []
+        for cr in (cross, eig, congr):
+            lcoef = up(dLs + cr)
+            lcoef = torch.where(torch.isfinite(lcoef), lcoef, torch.full_like(lcoef, 1e300))
+            Lz = Interval.point(lcoef) * zc
+            const = (Lz * zc - 2.0 * gam * zc).sum(-1).hi
+            out.append((lcoef, P + gam - Lz, const))
+        return out
+
+    def _second_order(self, X: Interval, xc: torch.Tensor, Z: Interval) -> list:
+        """:meth:`_linear_models` for the second-order model in z (bound docstring, (iii)); [] where
+        it does not apply (a kink in some box: no second derivative)."""
+        B, n = Z.shape
+        z2 = torch.linalg.solve(self.Wt, xc.unsqueeze(-1)).squeeze(-1)
+        X2 = Interval.point(z2).linear(self.Wt)  # W z_2, enclosed
+        inside = ((X2.lo >= X.lo) & (X2.hi <= X.hi)).all(-1)
+        if not bool(inside.any()):
+            return []
+        if not bool(inside.all()):
+            sub = self._second_order(X[inside], xc[inside], Z[inside])
+            return [tuple(_scatter(t, inside, fill) for t, fill in zip(mod, (1e300, math.inf, math.inf))) for mod in sub]
+        grad = Interval.point(self.Wt.expand(B, n, n))
+        zeros = Interval.point(torch.zeros(B, n, n, n, dtype=DTYPE))
+        try:
+            F2 = self.cl.f(Jet(X, grad, zeros))  # d/dz, d2/dz2 of f(W z) over X
+            F1 = self.cl.f(Jet(X2, grad))  # at W z_2
+        except NotSmooth:
+            # a kink (the saturation) inside some boxes: the model on the boxes where sat(pi) is smooth
+            u = self.cl.pi(X)
+            kink = ((u.lo < self.cl.u_low) & (u.hi > self.cl.u_low)) | ((u.lo < self.cl.u_high) & (u.hi > self.cl.u_high))
+            smooth = ~kink.any(-1)
+            if bool(smooth.all()) or not bool(smooth.any()):
+                return []
+            sub = self._second_order(X[smooth], xc[smooth], Z[smooth])
+            return [tuple(_scatter(t, smooth, fill) for t, fill in zip(mod, (1e300, math.inf, math.inf))) for mod in sub]
+        AW = _ipoint(self.A).matmul(self.Wt)
+        if self.time == "discrete":
+            H = self.dt * F2.hess
+            D = grad + self.dt * F1.grad - AW
+            r2 = X2 + self.dt * F1.val - X2.linear(self.A)
+        else:
+            H = F2.hess
+            D = F1.grad - AW
+            r2 = F1.val - X2.linear(self.A)
+        L = _imatmul(self.K, D)
+        c0 = (self.K * r2.unsqueeze(-2)).sum(-1)
+        # K E2: (K E2)_m = dz^T (sum_k K_mk H_k) dz / 2, bounded by sum_ij |.|_ij h_i h_j / 2
+        KH = (self.K.unsqueeze(-1).unsqueeze(-1) * H.unsqueeze(-4)).sum(-3)  # (B, n, n, n)
+        KHa = torch.maximum(KH.lo.abs(), KH.hi.abs())
+        h = up(torch.maximum(Z.hi - z2, z2 - Z.lo))
+        hh = Interval.point(h.unsqueeze(-1)) * h.unsqueeze(-2)  # h_i h_j
+        e = (0.5 * (Interval.point(KHa) * hh.unsqueeze(-3))).sum((-2, -1)).hi
+        e = torch.where(inside.unsqueeze(-1), e, torch.full_like(e, math.inf))
+        return self._linear_models(L, c0 + Interval(-e, e), z2, Z)
+
+    @staticmethod
+    def _apply(Mi: Interval, Z: Interval) -> Interval:
+        """(Mi Z) per box for an interval matrix Mi (n, n)."""
+        return (Mi * Z.unsqueeze(-2)).sum(-1)
+
+
+
+def _lambda_max_up(Mi: Interval) -> torch.Tensor:
+    """Per batch element, an upper bound on max(0, lambda_max) of every symmetric matrix in the
+    interval matrix Mi (..., n, n): the computed lambda_max of the symmetrised centre, plus a
+    backward-error margin 1e3 n eps |centre|_F (the eigensolver is backward stable), plus the
+    radius' Frobenius norm (Weyl). +inf where the centre is not finite or eigvalsh fails."""
+    n = Mi.shape[-1]
+    C = Mi.mid
+    C = 0.5 * (C + C.transpose(-1, -2))
+    rad = up(torch.maximum(Mi.hi - Mi.mid, Mi.mid - Mi.lo))
+    fro_c = torch.sqrt((C * C).sum((-2, -1)))
+    fro_r = torch.sqrt((rad * rad).sum((-2, -1)))
+    ok = torch.isfinite(fro_c) & torch.isfinite(fro_r)
+    lam = torch.full(fro_c.shape, math.inf, dtype=DTYPE)
+    if bool(ok.any()):
+        try:
+            lam[ok] = torch.linalg.eigvalsh(C[ok])[..., -1]
+        except RuntimeError:  # (torch's LinAlgError): no eigenvalues, no bound
+            return torch.full(fro_c.shape, math.inf, dtype=DTYPE)
+    return up(lam.clamp(min=0.0) + (1e3 * n * 2.0**-52 * fro_c + fro_r) * (1 + 1e-12))
+
+
+def _scatter(t, mask: torch.Tensor, fill: float):
+    """A per-box value t computed on the boxes of ``mask`` spread back to all boxes (``fill``
+    elsewhere: a bound that proves nothing)."""
+    if isinstance(t, Interval):
+        lo = torch.full((mask.shape[0], *t.shape[1:]), -fill, dtype=DTYPE)
+        hi = torch.full((mask.shape[0], *t.shape[1:]), fill, dtype=DTYPE)
+        lo[mask], hi[mask] = t.lo, t.hi
+        return Interval(lo, hi)
+    out = torch.full((mask.shape[0], *t.shape[1:]), fill, dtype=DTYPE)
+    out[mask] = t
+    return out
+
+
+def _check(prop: Decrease, x: torch.Tensor, rho: float, rho0: float) -> tuple[torch.Tensor, float] | None:
+    """A state of x in B with rho0 <= V <= rho and g >= 0 (plain float64), or None."""
+    if x.shape[0] == 0:
+        return None
+    lo, hi = prop.domain.lo.reshape(-1), prop.domain.hi.reshape(-1)
+    x = x[((x >= lo) & (x <= hi)).all(-1)]
+    if x.shape[0] == 0:
+        return None
+    with torch.no_grad():
+        v, g = prop.evaluate(x)
+    ok = (v >= rho0) & (v <= rho) & (g >= 0)
+    if not bool(ok.any()):
+        return None
+    i = int(torch.where(ok, g, -torch.inf).argmax())
+    return x[i].clone(), float(g[i])
+
+
+def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings = ShellSettings(),
+                record: bool = False, problem: ShellProblem | None = None) -> ShellResult:
+    """Prove or refute Vdot + kappa V < 0 (discrete: the fused V(x+) - V(x) + kappa V < 0 with x+
+    in B) on {x in B : rho0 <= V(x) <= rho} for a quadratic V (module docstring). ValueError
+    when the whitening does not apply."""
+    t0 = perf_counter()
+    sp = ShellProblem(prop) if problem is None else problem
+    gen = torch.Generator().manual_seed(settings.seed)
+    n = prop.cl.n_x
+    r0, r1 = sp.radii(rho, rho0)
+    R = math.sqrt(r1) * (1 + 1e-12)
+    leaf_lo, leaf_hi, leaf_rule = [], [], []
+    n_boxes = 0
+    stack_lo = torch.full((1, n), -R, dtype=DTYPE)
+    stack_hi = torch.full((1, n), R, dtype=DTYPE)
+    stuck: list[Interval] = []
+
+    def result(status: str, hit=None, undecided=None) -> ShellResult:
+        und = 0.0
+        if undecided is not None and undecided.shape[0]:
+            und = float(((undecided.hi - undecided.lo) / (2 * R)).prod(-1).sum())
+        cat = (lambda xs: torch.cat(xs)) if leaf_lo else None
+        return ShellResult(status=status, counterexample=None if hit is None else hit[0],
+                           counterexample_g=None if hit is None else hit[1], n_boxes=n_boxes,
+                           undecided_fraction=und, proven_fraction=1.0 - und if status != "falsified" else 0.0,
+                           wall_time=perf_counter() - t0, margin=0.0, method=METHOD, rho=rho, rho0=rho0,
+                           undecided=undecided,
+                           z_leaves=(cat(leaf_lo), cat(leaf_hi), cat(leaf_rule)) if record and cat else None,
+                           W=sp.W, delta=sp.delta, r0=r0, r1=r1)
+
+    def close(lo, hi, mask, rule):
+        if record and bool(mask.any()):
+            leaf_lo.append(lo[mask])
+            leaf_hi.append(hi[mask])
+            leaf_rule.append(torch.full((int(mask.sum()),), SHELL_RULES[rule], dtype=torch.int8))
+
+    while stack_lo.shape[0] > 0:
+        if n_boxes >= settings.max_boxes or perf_counter() - t0 > settings.time_limit:
+            break
+        b = min(settings.batch_size, stack_lo.shape[0])
+        lo, hi = stack_lo[-b:], stack_hi[-b:]
+        stack_lo, stack_hi = stack_lo[:-b], stack_hi[:-b]
+        n_boxes += b
+        # (leaves are recorded as the boxes before contraction: they tile the root box)
+        Z, empty = sp.contract(Interval(lo, hi), settings.contract_rounds)
+        olo, ohi, lo, hi = lo, hi, Z.lo, Z.hi
+        close(olo, ohi, empty, "outside")
+        zmin = Interval.point(torch.where(lo > 0, lo, torch.where(hi < 0, -hi, torch.zeros_like(lo)))).square().sum(-1).lo
+        zmax = Interval.point(torch.maximum(lo.abs(), hi.abs())).square().sum(-1).hi
+        above = ~empty & (zmin > r1 * (1 + 1e-12))
+        below = ~empty & ~above & (zmax < r0 * (1 - 1e-12))
+        close(olo, ohi, above, "above")
+        close(olo, ohi, below, "below")
+        live = ~(empty | above | below)
+        lo, hi, olo, ohi = lo[live], hi[live], olo[live], ohi[live]
+        if lo.shape[0] == 0:
+            continue
+        ub, score = sp.bound(Interval(lo, hi), r0, r1, settings.nu)
+        proven = ub < 0  # (a NaN never proves)
+        close(olo, ohi, proven, "proven")
+        lo, hi, ub, score = lo[~proven], hi[~proven], ub[~proven], score[~proven]
+        if lo.shape[0] == 0:
+            continue
+        # falsify: the centres, and random states in the most suspicious boxes
+        zs = [0.5 * (lo + hi)]
+        k = min(settings.attack_boxes, lo.shape[0])
+        worst = torch.argsort(torch.nan_to_num(ub, nan=math.inf), descending=True)[:k]
+        zs.append(lo[worst] + (hi[worst] - lo[worst]) * torch.rand(k, n, generator=gen, dtype=DTYPE))
+        hit = _check(prop, torch.cat(zs) @ sp.Wt.T, rho, rho0)
+        if hit is not None:
+            return result("falsified", hit, Interval(torch.cat([stack_lo, lo]), torch.cat([stack_hi, hi])))
+        small = (hi - lo).amax(-1) < settings.min_width * R
+        if bool(small.any()):
+            stuck.append(Interval(lo[small], hi[small]))
+            lo, hi, score = lo[~small], hi[~small], score[~small]
+        d = score.argmax(-1, keepdim=True)
+        a, z = lo.gather(-1, d), hi.gather(-1, d)
+        mid = (0.5 * a + 0.5 * z).clamp(a, z)
+        ok = ((mid > a) & (mid < z)).squeeze(-1)
+        if bool((~ok).any()):
+            stuck.append(Interval(lo[~ok], hi[~ok]))
+            lo, hi, d, mid = lo[ok], hi[ok], d[ok], mid[ok]
+        stack_lo = torch.cat([stack_lo, lo, lo.scatter(-1, d, mid)])
+        stack_hi = torch.cat([stack_hi, hi.scatter(-1, d, mid), hi])
+    parts = [Interval(stack_lo, stack_hi), *stuck]
+    und = Interval(torch.cat([p.lo for p in parts]), torch.cat([p.hi for p in parts]))
+    if und.shape[0] == 0:
+        return result("verified")
+    return result("undecided", None, und)
