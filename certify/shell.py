@@ -60,7 +60,7 @@ from certify.closedloop import ClosedLoop
 from certify.decrease import Decrease
 from certify.intervals import DTYPE, Interval, up
 from certify.jets import Jet, NotSmooth
-from certify.quadratic import QuadraticForm, quadratic_form
+from certify.quadratic import QuadraticForm, affine_nodes, quadratic_form
 
 #: the name of this proof in certificates (BaBResult.method)
 METHOD = "shell-ratio"
@@ -195,6 +195,13 @@ class ShellProblem:
             m = up(m + self.kappa * (1 + self.delta) * (1 + 1e-12))
         self.m = m
         self.lam = lam
+        # pi's nodes that are affine in x, value A x + b (float A, b within eps relative of the
+        # exact ones): clipped per box to their range over W Z (the saturation the box never reaches)
+        self.affine = {}
+        for name, (An, bn) in affine_nodes(cl.pi.gm, n).items():
+            Af = np.vectorize(float, otypes=[np.float64])(An)
+            bf = np.vectorize(float, otypes=[np.float64])(bn)
+            self.affine[name] = (_imatmul(_ipoint(Af), Wi), torch.as_tensor(Af, dtype=DTYPE), torch.as_tensor(bf, dtype=DTYPE))
         self.rate = float(-m.max())  # the slowest proven decay of the quadratic part per unit |z|^2
 
     # ---- geometry -----------------------------------------------------------------------------
@@ -360,13 +367,26 @@ class ShellProblem:
             out.append((lcoef, P + gam - Lz, const))
         return out
 
+    def refinement(self, Z: Interval, X: Interval) -> dict:
+        """{node of pi: clip}: each affine node A x + b clipped to its range over x = W z, z in Z
+        ((A W) Z + b, interval products, widened by 2^-51 (|A| |x| + |b|) for the rounding of A and
+        b). Valid for the states W Z only (so only for expansions whose segments stay in W Z)."""
+        xs = torch.maximum(X.lo.abs(), X.hi.abs())
+        out = {}
+        for name, (AW, Af, bf) in self.affine.items():
+            v = (AW * Z.unsqueeze(-2)).sum(-1) + bf
+            slack = up((xs @ Af.abs().T + bf.abs()) * 2.0**-51 + 1e-300)
+            out[name] = _clip(Interval(v.lo - slack, v.hi + slack))
+        return out
+
     def _second_order(self, X: Interval, xc: torch.Tensor, Z: Interval) -> list:
         """:meth:`_linear_models` for the second-order model in z (bound docstring, (iii)); [] where
         it does not apply (a kink in some box: no second derivative)."""
         B, n = Z.shape
         z2 = torch.linalg.solve(self.Wt, xc.unsqueeze(-1)).squeeze(-1)
         X2 = Interval.point(z2).linear(self.Wt)  # W z_2, enclosed
-        inside = ((X2.lo >= X.lo) & (X2.hi <= X.hi)).all(-1)
+        # W z_2 in X = (W Z) cap B and z_2 in Z: the segments from W z_2 stay in W Z cap B
+        inside = ((X2.lo >= X.lo) & (X2.hi <= X.hi)).all(-1) & ((z2 >= Z.lo) & (z2 <= Z.hi)).all(-1)
         if not bool(inside.any()):
             return []
         if not bool(inside.all()):
@@ -375,11 +395,11 @@ class ShellProblem:
         grad = Interval.point(self.Wt.expand(B, n, n))
         zeros = Interval.point(torch.zeros(B, n, n, n, dtype=DTYPE))
         try:
-            F2 = self.cl.f(Jet(X, grad, zeros))  # d/dz, d2/dz2 of f(W z) over X
+            F2 = self.cl.f(Jet(X, grad, zeros), refine=self.refinement(Z, X))  # d/dz, d2/dz2 of f(W z) over W Z cap B
             F1 = self.cl.f(Jet(X2, grad))  # at W z_2
         except NotSmooth:
             # a kink (the saturation) inside some boxes: the model on the boxes where sat(pi) is smooth
-            u = self.cl.pi(X)
+            u = self.cl.pi(X, refine=self.refinement(Z, X))
             kink = ((u.lo < self.cl.u_low) & (u.hi > self.cl.u_low)) | ((u.lo < self.cl.u_high) & (u.hi > self.cl.u_high))
             smooth = ~kink.any(-1)
             if bool(smooth.all()) or not bool(smooth.any()):
@@ -432,6 +452,22 @@ def _lambda_max_up(Mi: Interval) -> torch.Tensor:
         except RuntimeError:  # (torch's LinAlgError): no eigenvalues, no bound
             return torch.full(fro_c.shape, math.inf, dtype=DTYPE)
     return up(lam.clamp(min=0.0) + (1e3 * n * 2.0**-52 * fro_c + fro_r) * (1 + 1e-12))
+
+
+def _clip(rng: Interval):
+    """v -> v with its value clipped to the per-box range rng (never inverted: a box whose value
+    range misses rng holds no state of W Z, so any value is sound for it)."""
+
+    def clip(iv: Interval) -> Interval:
+        lo, hi = rng.lo.reshape(iv.lo.shape), rng.hi.reshape(iv.hi.shape)
+        return Interval(torch.minimum(torch.maximum(iv.lo, lo), hi), torch.maximum(torch.minimum(iv.hi, hi), lo))
+
+    def fn(v):
+        if isinstance(v, Jet):
+            return Jet(clip(v.val), v.grad, v.hess)
+        return clip(v) if isinstance(v, Interval) else v
+
+    return fn
 
 
 def _scatter(t, mask: torch.Tensor, fill: float):
