@@ -643,7 +643,9 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
                 x = dec.counterexample
                 v, g = prop.evaluate(x.unsqueeze(0))
                 witnesses.append(Witness(DECREASE_CLAIM, x.tolist(), float(v[0]), float(g[0])))
-        rho = 0.5 * (lo + hi)
+        # (with the shell proof, whose failed levels cost its time limit, a wide bracket is halved
+        # geometrically: the levels it can prove may lie orders of magnitude below the upper limit)
+        rho = math.sqrt(lo * hi) if shell is not None and hi > 4 * lo > 0 else 0.5 * (lo + hi)
     return lo, best_dec, best_bnd, log, witnesses
 
 
