@@ -1,0 +1,114 @@
+"""The shell proof's certified level per LQR checkpoint, with a Monte Carlo audit; one JSON line each.
+
+For the car, UAV and PVTOL LQR checkpoints (docs/results/certificates/{car,uav,pvtol}_lqr.pt), in
+continuous time: the bisection of :func:`certify.roa.certified_level` (the face condition and, for
+the decrease on {rho0 <= V <= rho}, the shell proof of :mod:`certify.shell`, no fallback to
+branch-and-bound over x-boxes) between the committed certificate's rho0 (a verified figure: the
+proven core's level) and its upper limit. Each line: the verified level, its ratio to the sampled
+level and to the upper limit, the boxes and seconds of the last proven level, the bisection log,
+and the audit: ``--audit`` states drawn uniformly from the certified set S = {x in box : V <= rho}
+(uniform in the ellipsoid, kept in the box), simulated with RK4 on the true plant
+(:func:`certify.roa.converges`); the fraction that stays in the box and converges.
+
+  python benchmarks/shell_levels.py [--plants car uav pvtol] [--budget 300] [--level-limit 120] [--audit 300]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import os
+import pathlib
+import time
+
+import numpy as np
+import torch
+
+from adaptcert.plumbing import set_threads
+from certify.api import closed_loop
+from certify.bab import BaBSettings
+from certify.decrease import Decrease
+from certify.intervals import DTYPE
+from certify.quadratic import quadratic_form
+from certify.roa import RoASettings, certified_level, converges
+from certify.shell import ShellSettings
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+DOCS = ROOT / "docs" / "results" / "certificates"
+
+
+def plant(name: str):
+    """(closed loop, committed certificate's figures) of the plant's LQR checkpoint."""
+    from train.checkpoint import load  # a benchmark may read checkpoints, like the CLIs
+
+    ck = load(DOCS / f"{name}_lqr.pt")
+    cert = json.loads((DOCS / f"{name}_lqr.cert.json").read_text())
+    return closed_loop(ck.V, ck.pi, ck.system, ck.xi), cert["figures"]
+
+
+def audit(cl, rho: float, n: int, seed: int = 0) -> dict:
+    """States uniform in {x^T S x <= rho} (kept in the box), RK4 on the true plant."""
+    Q = quadratic_form(cl)
+    g = torch.Generator().manual_seed(seed)
+    d = cl.n_x
+    L = np.linalg.cholesky(0.5 * (Q.S + Q.S.T))
+    u = torch.randn(20 * n, d, generator=g, dtype=DTYPE)
+    u = u / u.norm(dim=-1, keepdim=True) * torch.rand(20 * n, 1, generator=g, dtype=DTYPE) ** (1.0 / d)
+    x = torch.as_tensor(np.linalg.solve(L.T, (math.sqrt(rho) * u.numpy()).T).T)
+    lo, hi = cl.box.lo.reshape(-1), cl.box.hi.reshape(-1)
+    x = x[((x >= lo) & (x <= hi)).all(-1)][:n]
+    ok = converges(cl, x)
+    return {"audit_n": int(x.shape[0]), "audit_converged": float(ok.double().mean()) if x.shape[0] else None}
+
+
+def run(name: str, args) -> dict:
+    cl, figs = plant(name)
+    prop = Decrease(cl)
+    rho0 = float(figs["roa.rho0"]["value"])
+    upper = float(figs["roa.rho_upper"]["value"])
+    sampled = figs["roa.rho_sampled"]["value"]
+    settings = RoASettings(bab=BaBSettings(time_limit=10.0, batch_size=4096, n_samples=2048), time_budget=args.budget,
+                           max_bisections=args.bisections, gap_tol=args.gap,
+                           shell=ShellSettings(time_limit=args.level_limit, max_boxes=args.max_boxes, fallback=False))
+    t0 = time.perf_counter()
+    rho, dec, bnd, log, wits = certified_level(prop, rho0, upper, settings)
+    wall = time.perf_counter() - t0
+    row = {"plant": name, "time": "continuous", "rho0": rho0, "rho": rho, "rho_upper": upper, "rho_sampled": sampled,
+           "ratio_sampled": rho / sampled if sampled else None, "ratio_upper": rho / upper,
+           "rho_committed": figs["roa.rho"]["value"], "improved": rho > rho0,
+           "n_boxes": None if dec is None else dec.n_boxes, "level_seconds": None if dec is None else dec.wall_time,
+           "face_boxes": None if bnd is None else bnd.n_boxes, "seconds": wall, "bisection": log,
+           "witnesses": [w.to_dict() for w in wits], "load_average": os.getloadavg()[0]}
+    if args.audit > 0:
+        row.update(audit(cl, rho, args.audit))
+    return row
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--plants", nargs="+", default=["car", "uav", "pvtol"], choices=["car", "uav", "pvtol"])
+    p.add_argument("--budget", type=float, default=300.0, help="seconds of bisection per plant")
+    p.add_argument("--level-limit", type=float, default=120.0, help="seconds of the shell proof per level")
+    p.add_argument("--max-boxes", type=int, default=400_000)
+    p.add_argument("--bisections", type=int, default=12)
+    p.add_argument("--gap", type=float, default=0.02)
+    p.add_argument("--audit", type=int, default=300)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default=str(ROOT / "docs" / "results" / f"shell_levels_{datetime.date.today():%Y-%m-%d}.jsonl"))
+    args = p.parse_args()
+    set_threads(args.threads)
+    lines = []
+    for name in args.plants:
+        row = run(name, args)
+        print(json.dumps({k: v for k, v in row.items() if k not in ("bisection", "witnesses")}), flush=True)
+        lines.append(json.dumps(row))
+    out = pathlib.Path(args.out)
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, out)
+
+
+if __name__ == "__main__":
+    main()
