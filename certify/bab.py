@@ -20,6 +20,7 @@ from time import perf_counter
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+import numpy as np
 import torch
 
 from certify.closedloop import ClosedLoop
@@ -71,13 +72,62 @@ class BaBResult:
     #: with ``record=True``: the proven boxes and the sound upper bound sup g over each (for maps)
     proven: Interval | None = field(default=None, repr=False)
     proven_g: torch.Tensor | None = field(default=None, repr=False)
-    #: with ``record=True``: every closed leaf (lo, hi, rule), rule one of :data:`LEAF_RULES`'s codes:
-    #: the partition of the domain a "verified" result stands on (the proof file, certify.check)
-    leaves: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = field(default=None, repr=False)
+    #: with ``record=True`` and "verified": the bisection tree the result stands on (the proof file,
+    #: certify.check) as (root lo, root hi, codes): one uint8 per node in breadth-first order, left
+    #: child before right; code d < LEAF_BASE splits the node along x_d at 0.5 lo_d + 0.5 hi_d,
+    #: LEAF_BASE + rule closes a leaf by the rule (:data:`LEAF_RULES`)
+    tree: tuple[torch.Tensor, torch.Tensor, "np.ndarray"] | None = field(default=None, repr=False)
 
 
 #: why branch-and-bound closed a leaf: level(X) > rho, level(X) < rho0, or sup g(X) < -margin
 LEAF_RULES = {"above": 0, "below": 1, "proven": 2}
+#: the first leaf code of a recorded tree (codes below it are split dimensions)
+LEAF_BASE = 250
+
+
+class TreeRecord:
+    """The bisection tree of a search, node by node: every box carries an id; a split records its
+    dimension and its children's ids (left, left + 1), a closed box its leaf code."""
+
+    def __init__(self) -> None:
+        self.next_id = 1
+        self.ids: list[torch.Tensor] = []
+        self.codes: list[torch.Tensor] = []
+        self.parents: list[torch.Tensor] = []
+        self.children: list[torch.Tensor] = []
+
+    def close(self, ids: torch.Tensor, rule: torch.Tensor) -> None:
+        self.ids.append(ids)
+        self.codes.append(rule.to(torch.int64) + LEAF_BASE)
+
+    def split(self, ids: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Record the split of boxes ``ids`` along ``d``; the ids of their (left, right) children."""
+        k = ids.numel()
+        left = self.next_id + 2 * torch.arange(k, dtype=torch.int64)
+        self.next_id += 2 * k
+        self.ids.append(ids)
+        self.codes.append(d.reshape(-1).to(torch.int64))
+        self.parents.append(ids)
+        self.children.append(left)
+        return left, left + 1
+
+    def breadth_first(self) -> "np.ndarray":
+        """The codes in breadth-first order (every node must have been closed or split)."""
+        n = self.next_id
+        code = np.full(n, -1, dtype=np.int64)
+        code[torch.cat(self.ids).numpy()] = torch.cat(self.codes).numpy()
+        child = np.full(n, -1, dtype=np.int64)
+        if self.parents:
+            child[torch.cat(self.parents).numpy()] = torch.cat(self.children).numpy()
+        if (code < 0).any():
+            raise ValueError("a node of the tree was neither closed nor split")
+        out, level = [], np.zeros(1, dtype=np.int64)
+        while level.size:
+            c = code[level]
+            out.append(c)
+            inner = child[level[c < LEAF_BASE]]
+            level = np.stack([inner, inner + 1], -1).reshape(-1)
+        return np.concatenate(out).astype(np.uint8)
 
 
 def _volume(lo: torch.Tensor, hi: torch.Tensor, scale: torch.Tensor) -> float:
@@ -123,11 +173,12 @@ class _Search:
 
 
 def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: BaBSettings = BaBSettings(),
-                     record: bool = False) -> BaBResult:
+                     record: bool | str = False) -> BaBResult:
     """Prove or refute g < 0 on {x in prop.domain : rho0 <= level(x) <= rho} (module docstring).
 
-    ``record`` keeps every proven box with its bound sup g(X), and every closed leaf with the rule
-    that closed it (``leaves``; memory grows with the box count)."""
+    ``record`` keeps the bisection tree with the rule that closed each leaf (``tree``: a few bytes
+    per box) and, unless it is ``"tree"``, every proven box with its bound sup g(X) (``proven``,
+    for maps; memory grows with the box count)."""
     t0 = perf_counter()
     gen = torch.Generator().manual_seed(settings.seed)
     dom = prop.domain
@@ -152,16 +203,14 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
             undecided=undecided,
             proven=Interval(torch.cat(kept_lo), torch.cat(kept_hi)) if record and kept_lo else None,
             proven_g=torch.cat(kept_g) if record and kept_g else None,
-            leaves=(torch.cat(leaf_lo), torch.cat(leaf_hi), torch.cat(leaf_rule)) if record and leaf_lo else None,
+            tree=(dlo.clone(), dhi.clone(), tree.breadth_first()) if record and status == "verified" else None,
         )
 
     proven_vol = 0.0
     kept_lo: list[torch.Tensor] = []
     kept_hi: list[torch.Tensor] = []
     kept_g: list[torch.Tensor] = []
-    leaf_lo: list[torch.Tensor] = []
-    leaf_hi: list[torch.Tensor] = []
-    leaf_rule: list[torch.Tensor] = []
+    tree = TreeRecord()
     # falsify first: a false claim should fail fast
     x0 = dlo + scale * torch.rand(settings.n_samples, dlo.numel(), generator=gen, dtype=DTYPE)
     hit = search.check(x0)
@@ -172,6 +221,7 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
         return result("falsified", hit)
 
     lo_stack, hi_stack = dlo.unsqueeze(0), dhi.unsqueeze(0)
+    id_stack = torch.zeros(1, dtype=torch.int64)  # (the tree's node ids, with record)
     stuck_lo, stuck_hi = [], []
     n_boxes = 0
     while lo_stack.shape[0] > 0:
@@ -180,6 +230,7 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
         b = min(settings.batch_size, lo_stack.shape[0])
         lo, hi = lo_stack[-b:], hi_stack[-b:]
         lo_stack, hi_stack = lo_stack[:-b], hi_stack[:-b]
+        ids, id_stack = id_stack[-b:], id_stack[:-b]
         n_boxes += b
         level, g = prop.bounds(Interval(lo, hi), settings.method)
         # written as positive comparisons: a NaN bound never discards or proves a box
@@ -188,16 +239,16 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
         open_ = ~(outside | proven)
         proven_vol += _volume(lo[proven], hi[proven], scale)
         if record:
-            kept_lo.append(lo[proven])
-            kept_hi.append(hi[proven])
-            kept_g.append(g.hi[proven])
+            if record != "tree":
+                kept_lo.append(lo[proven])
+                kept_hi.append(hi[proven])
+                kept_g.append(g.hi[proven])
             closed = outside | proven
             rule = torch.where(level.lo > rho, LEAF_RULES["above"],
                                torch.where(level.hi < rho0, LEAF_RULES["below"], LEAF_RULES["proven"]))
-            leaf_lo.append(lo[closed])
-            leaf_hi.append(hi[closed])
-            leaf_rule.append(rule[closed].to(torch.int8))
+            tree.close(ids[closed], rule[closed])
         lo, hi, g_hi = lo[open_], hi[open_], g.hi[open_]
+        ids = ids[open_] if record else ids
         if lo.shape[0] == 0:
             continue
         hit = search.check(0.5 * lo + 0.5 * hi)
@@ -214,6 +265,7 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
             stuck_lo.append(lo[small])
             stuck_hi.append(hi[small])
             lo, hi, rel = lo[~small], hi[~small], rel[~small]
+            ids = ids[~small] if record else ids
         d = rel.argmax(-1, keepdim=True)
         a, z = lo.gather(-1, d), hi.gather(-1, d)
         m = (0.5 * a + 0.5 * z).clamp(a, z)
@@ -222,10 +274,14 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
             stuck_lo.append(lo[stuck])
             stuck_hi.append(hi[stuck])
             lo, hi, d, m = lo[~stuck], hi[~stuck], d[~stuck], m[~stuck]
+            ids = ids[~stuck] if record else ids
         left_hi = hi.scatter(-1, d, m)
         right_lo = lo.scatter(-1, d, m)
         lo_stack = torch.cat([lo_stack, lo, right_lo])
         hi_stack = torch.cat([hi_stack, left_hi, hi])
+        if record:
+            left, right = tree.split(ids, d)
+            id_stack = torch.cat([id_stack, left, right])
 
     und_lo = torch.cat([lo_stack, *stuck_lo]) if stuck_lo else lo_stack
     und_hi = torch.cat([hi_stack, *stuck_hi]) if stuck_hi else hi_stack

@@ -279,6 +279,92 @@ def _sweep(lo, hi, blo, bhi, d) -> str | None:
     return None
 
 
+#: the first leaf code of a stored bisection tree (codes below it are split dimensions; certify.bab)
+LEAF_BASE = 250
+
+
+def tree_leaves(root: np.ndarray, codes: np.ndarray):
+    """The leaves of a stored bisection tree, level by level: yields (lo, hi, rule) arrays.
+
+    ``root`` is [lo, hi] of the tree's box, ``codes`` one uint8 per node in breadth-first order (left
+    child first): d < LEAF_BASE splits the node's box along x_d at m = 0.5 lo_d + 0.5 hi_d into
+    [lo_d, m] and [m, hi_d] (lo_d < m < hi_d is required), LEAF_BASE + rule closes a leaf. The
+    leaves tile the root box exactly by construction (each split tiles its node), so coverage needs
+    no trust in the search; ValueError when the codes are not such a tree."""
+    root = np.asarray(root, dtype=np.float64)
+    codes = np.asarray(codes)
+    if root.ndim != 2 or root.shape[0] != 2 or not (root[0] < root[1]).all() or codes.ndim != 1:
+        raise ValueError("malformed tree (its root box or codes)")
+    n = root.shape[1]
+    lo, hi = root[:1].copy(), root[1:].copy()
+    pos = 0
+    while lo.shape[0]:
+        k = lo.shape[0]
+        if pos + k > codes.size:
+            raise ValueError(f"the tree's codes end inside level of {k} nodes (a node has no code)")
+        c = codes[pos:pos + k].astype(np.int64)
+        pos += k
+        leaf = c >= LEAF_BASE
+        if leaf.any():
+            yield lo[leaf], hi[leaf], c[leaf] - LEAF_BASE
+        inner = ~leaf
+        d = c[inner]
+        if (d >= n).any():
+            raise ValueError(f"a split along x_{int(d[d >= n][0])} of a {n}-dimensional box")
+        a, b = lo[inner], hi[inner]
+        rows = np.arange(d.size)
+        m = 0.5 * a[rows, d] + 0.5 * b[rows, d]
+        if not ((a[rows, d] < m) & (m < b[rows, d])).all():
+            raise ValueError("a split at a point that is not strictly inside its box")
+        left_hi, right_lo = b.copy(), a.copy()
+        left_hi[rows, d] = m
+        right_lo[rows, d] = m
+        lo = np.stack([a, right_lo], 1).reshape(-1, n)  # left, right per parent: the breadth-first order
+        hi = np.stack([left_hi, b], 1).reshape(-1, n)
+    if pos != codes.size:
+        raise ValueError(f"{codes.size - pos} codes after the tree's last level")
+
+
+def check_stored(rep: "Report", claim: str, arrays: dict, key: str, blo: np.ndarray, bhi: np.ndarray,
+                 judge: Callable[[Iv, np.ndarray], np.ndarray], embed=None, rules: dict | None = None,
+                 batch: int = 2048) -> bool:
+    """A stored partition ``key`` re-checked: a bisection tree (``key.root``, ``key.tree``) whose
+    root must be the box [blo, bhi], or explicit leaves (``key.lo``, ``key.hi``, ``key.rule``: the
+    sweep of :func:`tiling_error`); then every leaf by ``judge``."""
+    rules = RULE_TEXT if rules is None else rules
+    if f"{key}.tree" not in arrays:
+        if f"{key}.lo" not in arrays:
+            rep.fail(claim, "the proof file lacks its partition")
+            return False
+        return check_partition(rep, claim, arrays[f"{key}.lo"], arrays[f"{key}.hi"], arrays[f"{key}.rule"], blo, bhi, judge,
+                               embed, rules, batch)
+    root = np.asarray(arrays.get(f"{key}.root"), dtype=np.float64)
+    if root.shape != (2, blo.size) or not (np.array_equal(root[0], blo) and np.array_equal(root[1], bhi)):
+        rep.fail(claim, "the tree's root is not the region's box")
+        return False
+    count = 0
+    try:
+        for lo, hi, rule in tree_leaves(root, arrays[f"{key}.tree"]):
+            for sl in _batches(lo.shape[0], batch):
+                try:
+                    ok = judge(Iv(lo[sl], hi[sl]), rule[sl])
+                except ArithmeticError as err:
+                    rep.fail(claim, f"leaves {count + sl.start}-{count + sl.stop - 1} cannot be bounded by the checker ({err})")
+                    return False
+                i = _first(~ok)
+                if i is not None:
+                    k = sl.start + i
+                    rep.fail(claim, f"{_leaf_text(lo, hi, k, embed).replace(f'leaf {k}', f'leaf {count + k}', 1)} is not "
+                                    f"closed by its rule {rules.get(int(rule[k]), int(rule[k]))}")
+                    return False
+            count += lo.shape[0]
+    except ValueError as err:
+        rep.fail(claim, f"the stored tree is not a bisection of the box: {err}")
+        return False
+    rep.ok(claim, f"{count} leaves of a bisection tree of the box (tiling by construction), each closed by its rule")
+    return True
+
+
 def _leaf_text(lo: np.ndarray, hi: np.ndarray, i: int, embed=None) -> str:
     c = _centre(Iv(lo[i], hi[i]))
     if embed is not None:
@@ -727,9 +813,10 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
         else:
             ok = False
             rep.fail(name, f"c S - rho0 P is not proven positive definite (margin {m:.3g})")
-    elif "inner" in claims and rho0 is not None and c is not None and P is not None and "inner.lo" in arrays:
-        ok &= check_partition(rep, f"{Name.RHO0} = {rho0:.6g} ({{V <= rho0}} inside E)", arrays["inner.lo"], arrays["inner.hi"],
-                              arrays["inner.rule"], lo, hi, _inner_judge(loop, P, c, rho0))
+    elif "inner" in claims and rho0 is not None and c is not None and P is not None and (
+            "inner.lo" in arrays or "inner.tree" in arrays):
+        ok &= check_stored(rep, f"{Name.RHO0} = {rho0:.6g} ({{V <= rho0}} inside E)", arrays, "inner", lo, hi,
+                           _inner_judge(loop, P, c, rho0))
     else:
         rep.unchecked.append(f"{Name.RHO0}: no partition stored")
     if rho > (rho0 or 0.0):
@@ -750,15 +837,12 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
                     rep.unchecked.append(f"{name} (no partition stored)")
                     continue
                 judge, embed, keep = _inflow_face(loop, loop.V, d, value, upper, rho, lo, hi)
-                k = f["key"]
-                ok &= check_partition(rep, name, arrays[f"{k}.lo"], arrays[f"{k}.hi"], arrays[f"{k}.rule"], lo[keep],
-                                      hi[keep], judge, embed)
+                ok &= check_stored(rep, name, arrays, f["key"], lo[keep], hi[keep], judge, embed)
         if "decrease" in claims:
             dlo, dhi = _decrease_domain(rep, arrays, lo, hi, S, rho)
             if dlo is not None:
-                ok &= check_partition(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}}", arrays["decrease.lo"],
-                                      arrays["decrease.hi"], arrays["decrease.rule"], dlo, dhi,
-                                      _decrease_judge(loop, rho, rho0, kappa))
+                ok &= check_stored(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}}", arrays, "decrease",
+                                   dlo, dhi, _decrease_judge(loop, rho, rho0, kappa))
         else:
             rep.unchecked.append(f"{Name.RHO}: the decrease partition is not stored")
     needs = (Name.RHO, "roa.rho", Name.CORE_C if inner.get("ellipsoid") == "core" else Name.LMI_C)  # what rho stands on
@@ -771,7 +855,10 @@ def _decrease_domain(rep: Report, arrays: dict, lo: np.ndarray, hi: np.ndarray, 
     """The box the decrease partition must tile: the region's box, or (a quadratic V in continuous
     time) a smaller box around {V <= rho}, each of whose sides inside the box is proven in closed
     form not to meet {V <= rho}; (None, None) after a failure."""
-    dlo, dhi = arrays["decrease.lo"].min(0), arrays["decrease.hi"].max(0)
+    if "decrease.root" in arrays:
+        dlo, dhi = (np.asarray(b, dtype=np.float64) for b in arrays["decrease.root"])
+    else:
+        dlo, dhi = arrays["decrease.lo"].min(0), arrays["decrease.hi"].max(0)
     if np.array_equal(dlo, lo) and np.array_equal(dhi, hi):
         return lo, hi
     name = f"{Name.RHO} = {rho:.6g}: {{V <= rho}} inside the decrease proof's box"

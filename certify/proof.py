@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from certify.bab import LEAF_RULES, BaBResult
+from certify.bab import LEAF_BASE, LEAF_RULES, BaBResult
 from certify.core import CORE_RULES
 from certify.roa import CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult
 
@@ -31,14 +31,15 @@ FORMAT = 1
 
 
 def _leaves(arrays: dict, key: str, r: BaBResult | None) -> int | None:
-    """Store r's leaves under ``key``; their count, or None when r recorded none."""
-    if r is None or r.leaves is None or r.status != "verified":
+    """Store r's bisection tree under ``key`` (``key.root``: its box as [lo, hi], ``key.tree``: the
+    uint8 codes of :attr:`certify.bab.BaBResult.tree`); the number of leaves, or None when r
+    recorded none."""
+    if r is None or r.tree is None or r.status != "verified":
         return None
-    lo, hi, rule = r.leaves
-    arrays[f"{key}.lo"] = lo.reshape(lo.shape[0], -1).numpy().astype(np.float64)
-    arrays[f"{key}.hi"] = hi.reshape(hi.shape[0], -1).numpy().astype(np.float64)
-    arrays[f"{key}.rule"] = rule.numpy().astype(np.int8)
-    return int(lo.shape[0])
+    lo, hi, codes = r.tree
+    arrays[f"{key}.root"] = np.stack([lo.reshape(-1).numpy(), hi.reshape(-1).numpy()]).astype(np.float64)
+    arrays[f"{key}.tree"] = np.asarray(codes, dtype=np.uint8)
+    return int((arrays[f"{key}.tree"] >= LEAF_BASE).sum())
 
 
 def proof_of(roa: RoAResult, arithmetic: dict | None = None) -> tuple[dict, dict[str, np.ndarray]] | None:

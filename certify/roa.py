@@ -96,7 +96,8 @@ class RoASettings:
     sim_radius: float = 0.3
     beta: float = 1e-3
     seed: int = 0
-    #: the decrease proof keeps its proven boxes (for the report's margin map) up to this many states
+    #: the decrease proof keeps its proven boxes (for the report's margin map) up to this many
+    #: states; every branch-and-bound proof keeps its bisection tree (the proof file) in any dimension
     record_max_dim: int = 2
     #: the certified set (module docstring): "invariant" (S = {x in box : V <= rho} with the
     #: conditions of its time setting) or "inside" ({V <= rho} strictly inside the box: V > rho on
@@ -369,7 +370,7 @@ def inner_level(cl: ClosedLoop, local: LocalCertificate, domain: Interval, setti
         if not rho0 > 0:
             break
         last = branch_and_bound(AboveOutside(cl, local.P, rho0, domain), math.inf, local.c, settings.bab,
-                                record=cl.n_x <= settings.record_max_dim)
+                                record=True if cl.n_x <= settings.record_max_dim else "tree")
         if last.status == "verified":
             return rho0, last, witnesses
         if last.counterexample is not None:
@@ -588,7 +589,7 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
             break
         budget = max(1.0, min(settings.bab.time_limit, settings.time_budget - (perf_counter() - t0)))
         bs = replace(settings.bab, time_limit=budget, seed=settings.bab.seed + step)
-        record = prop.n_x <= settings.record_max_dim
+        record = True if prop.n_x <= settings.record_max_dim else "tree"
         bnd = region_boundary(prop, rho, bs, settings.region, record)
         dec = branch_and_bound(_restricted(prop, rho), rho, rho0, bs, record=record) if bnd.status == "verified" else None
         ok = bnd.status == "verified" and dec is not None and dec.status == "verified"

@@ -85,19 +85,19 @@ def test_tampered_certificate_is_rejected(cert_file, tmp_path, tamper):
     path = copy(cert_file, tmp_path)
     if tamper == "rho_up_1pct":
         edit_json(path, lambda d: d["figures"][Name.RHO].update(value=d["figures"][Name.RHO]["value"] * 1.01))
-    elif tamper == "leaf_removed":
+    elif tamper == "leaf_removed":  # one leaf's code dropped from the tree
         def drop(a):
-            for k in ("lo", "hi", "rule"):
-                a[f"decrease.{k}"] = np.delete(a[f"decrease.{k}"], 7, axis=0)
+            i = int(np.nonzero(a["decrease.tree"] >= check.LEAF_BASE)[0][7])
+            a["decrease.tree"] = np.delete(a["decrease.tree"], i)
         edit_proof(path, drop)
-    elif tamper == "leaf_moved":  # one leaf's bound altered: it no longer meets its neighbour
+    elif tamper == "leaf_moved":  # the tree's box altered: its leaves no longer cover the region's box
         def move(a):
-            a["decrease.hi"][3, 1] = 0.5 * (a["decrease.lo"][3, 1] + a["decrease.hi"][3, 1])
+            a["decrease.root"][1, 1] *= 0.99
         edit_proof(path, move)
     elif tamper == "rule_changed":  # a leaf closed as "proven" relabelled "above rho"
         def relabel(a):
-            i = int(np.nonzero(a["decrease.rule"] == check.PROVEN)[0][0])
-            a["decrease.rule"][i] = check.ABOVE
+            i = int(np.nonzero(a["decrease.tree"] == check.LEAF_BASE + check.PROVEN)[0][0])
+            a["decrease.tree"][i] = check.LEAF_BASE + check.ABOVE
         edit_proof(path, relabel)
     elif tamper == "box_widened":
         edit_json(path, lambda d: d["identity"]["box"][1].__setitem__(1, d["identity"]["box"][1][1] * 1.05))
