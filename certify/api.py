@@ -143,7 +143,7 @@ def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySe
                      "time": "continuous (Proposition 2 is stated for Vdot)", "wall_time": margins.wall_time}},
     )
     identity["arithmetic"] = arithmetic(settings)
-    proof = proof_of(roa, identity["arithmetic"])
+    proof = proof_of(roa, identity["arithmetic"], margins)
     if proof is not None:
         cert.details["proof"], cert.proof_arrays = proof
     cert.identity["wall_time"] = perf_counter() - t0

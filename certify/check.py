@@ -198,6 +198,8 @@ class Loop:
         self.u_lo, self.u_hi = (np.asarray(b, dtype=np.float64) for b in u_bounds)
         #: a sound bound on |u_deployed(x) - sat(pi(x))| per input (0: pi in real arithmetic)
         self.u_err: np.ndarray | None = None
+        #: the certificate's time setting and Euler step (discrete: x+ = x + dt f(x))
+        self.time, self.dt = "continuous", 0.0
 
     def f(self, x: Jet, bounds=None) -> Jet:
         """The closed loop; ``bounds``: pi's first affine node clipped there (:func:`core_bounds`)."""
@@ -229,6 +231,41 @@ def decrease_bounds(loop: Loop, X: Iv, kappa: float) -> tuple[Iv, Iv]:
     except Kink:  # V not twice differentiable in some box: the natural enclosure of grad V . f
         V1 = loop.V(Jet.seed(X, 1))
         return V1.v, (V1.g * loop.f(Jet(X)).v).sum(-1) + kappa * V1.v
+
+
+def discrete_decrease_bounds(loop: Loop, X: Iv, kappa: float, lo: np.ndarray, hi: np.ndarray) -> tuple[Iv, Iv, np.ndarray]:
+    """(V, F = V(x+) - (1 - kappa) V(x), whether x+ = x + dt f(x) lies strictly inside the box
+    [lo, hi]) over the boxes X, discrete time. F is enclosed two ways and intersected: the
+    mean-value form of the composition, and the Taylor form along the segment [x, x+] (inside the
+    hull of X and its image's enclosure): F = dt grad V(x) . f(x) + kappa V(x) + (dt^2 / 2) f^T H(y) f,
+    the bracket by its mean-value form, H by V's second-order jet over the hull."""
+    dt = loop.dt
+    c = _centre(X)
+    C = Iv(c)
+    xj = Jet.seed(X, 1)
+    fj = loop.f(xj)
+    xp = xj + dt * fj
+    fc = loop.f(Jet(C)).v
+    Cp = C + dt * fc
+    Vj = loop.V(xj)
+    Vc = loop.V(Jet(C)).v
+    F = mean_value(loop.V(xp) - (1.0 - kappa) * Vj, loop.V(Jet(Cp)).v - (1.0 - kappa) * Vc, X, c)
+    Xp = mean_value(xp, Cp, X, c)
+    try:
+        V2 = loop.V(Jet.seed(X, 2))
+        hull = Iv(np.minimum(X.lo, Xp.lo), np.maximum(X.hi, Xp.hi))
+        H = loop.V(Jet.seed(hull, 2)).h
+        grad = Jet(V2.g, V2.h, None, 1)
+        G = dt * (grad * fj).sum() + kappa * Jet(V2.v, V2.g, None, 1)
+        Vc1 = loop.V(Jet.seed(C, 1))
+        Gc = dt * (Vc1.g * fc).sum(-1) + kappa * Vc1.v
+        f = fj.v
+        R = (0.5 * dt * dt) * ((f[..., :, None] * f[..., None, :]) * H).sum(-1).sum(-1)
+        F = F.intersect(mean_value(G, Gc, X, c) + R)
+    except Kink:  # V not twice differentiable on some box: the mean-value form alone
+        pass
+    inside = (Xp.lo > lo).all(-1) & (Xp.hi < hi).all(-1)
+    return mean_value(Vj, Vc, X, c), F, inside
 
 
 # ---- partitions --------------------------------------------------------------------------------------
@@ -417,9 +454,19 @@ def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimat
         rep.fail(claim, "P is not positive definite")
         return False
     Az = Sinv @ A_mid @ S
-    N = Az.T @ Pz + Pz @ Az
-    N = 0.5 * (N + N.T)
-    gamma_ = -(np.linalg.eigvalsh(N)[-1] + SLACK * (np.linalg.norm(N) + 2 * np.linalg.norm(Az) * fro))
+    discrete = loop.time == "discrete"
+    if discrete:  # A_d = I + dt A_z: lambda_max(A_d^T P A_d - P) <= -gamma
+        dt = loop.dt
+        Ad = np.eye(n) + dt * Az
+        N = Ad.T @ Pz @ Ad - Pz
+        N = 0.5 * (N + N.T)
+        gamma_ = -(np.linalg.eigvalsh(N)[-1] + SLACK * (np.linalg.norm(N) + np.linalg.norm(Ad) ** 2 * fro + fro))
+        adp = float(np.linalg.norm(Ad.T @ Pz, 2)) * (1 + SLACK) + SLACK * np.linalg.norm(Ad) * fro
+        ad_norm = float(np.linalg.norm(Ad, 2)) * (1 + SLACK)
+    else:
+        N = Az.T @ Pz + Pz @ Az
+        N = 0.5 * (N + N.T)
+        gamma_ = -(np.linalg.eigvalsh(N)[-1] + SLACK * (np.linalg.norm(N) + 2 * np.linalg.norm(Az) * fro))
     a = float(np.linalg.norm(Sinv @ A_rad @ S)) * (1 + SLACK)
     # E's bounding box, proven: E (convex, around 0) meets no hyperplane z_i = +-zbox_i (closed form)
     zbox = np.sqrt(c * np.diag(np.linalg.inv(Pz))) * (1 + 1e-6)
@@ -448,19 +495,32 @@ def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimat
     lam = np.linalg.eigvalsh(Hs)[:, -1] + SLACK * np.sqrt((Hs**2).sum(axis=(1, 2)))
     M = float(np.sqrt((lam**2).sum())) * (1 + SLACK)
     R = math.sqrt(c / p_min) * (1 + SLACK)
-    decay = gamma_ - 2.0 * p_max * (a + 0.5 * M * R)
+    q = (a + 0.5 * M * R) * (1 + SLACK)  # |r(z)| <= q |z| on E
+    if discrete:  # W(z+) - W(z) <= -gamma |z|^2 + 2 dt |A_d^T P| q |z|^2 + dt^2 |P| q^2 |z|^2 (+ the offset's terms)
+        decay = gamma_ - 2.0 * dt * adp * q - dt * dt * p_max * q * q
+    else:
+        decay = gamma_ - 2.0 * p_max * q
     if not decay > 0:
         rep.fail(claim, f"recomputed decay {decay:.6g} <= 0 (gamma {gamma_:.6g}, remainder M {M:.6g})")
         return False
     ultimate = 0.0
-    if delta > 0:
+    if delta > 0 and discrete:  # decrease for |z| > r (the positive root); a step from |z| <= r reaches |z+| <= reach
+        b = 2.0 * dt * delta * (adp + dt * p_max * q)
+        c0 = dt * dt * p_max * delta * delta
+        r = (b + math.sqrt(b * b + 4.0 * decay * c0)) / (2.0 * decay) * (1 + SLACK)
+        reach = (ad_norm * r + dt * (q * r + delta)) * (1 + SLACK)
+        ultimate = p_max * max(r, reach) ** 2 * (1 + 1e-6)
+    elif delta > 0:
         r = 2.0 * p_max * delta / decay
         ultimate = p_max * r * r * (1 + SLACK)
+    if delta > 0:
         if ultimate > 0.25 * c:
             rep.fail(claim, f"the offset's ultimate set {ultimate:.3g} is not far inside E")
             return False
-    v = stored.get("decay")  # (to 1e-4 relative: the checker's own bounds, e.g. E's box, are a little wider)
-    if v is not None and v > decay * (1 + 1e-4):
+    # (to 1e-4 of the linear rate gamma: the checker's own bounds, e.g. E's box and q, are a little wider,
+    # and in discrete time the decay is a small difference of such terms)
+    v = stored.get("decay")
+    if v is not None and v > decay + 1e-4 * gamma_:
         rep.fail(claim, f"the stored margin decay = {v:.9g} exceeds the recomputed {decay:.9g}")
         return False
     rep.ok(claim, f"decay {decay:.4g} > 0 (gamma {gamma_:.4g}, Taylor remainder M {M:.4g} on {splits ** n} boxes), "
@@ -493,6 +553,8 @@ def core_bounds(loop: Loop, ell: tuple, c: float, xmax: np.ndarray):
 def _core_rates(loop: Loop, X: Iv, rule: np.ndarray, P: np.ndarray, c: float, bounds, ell) -> np.ndarray:
     """Per box of X (none 'outside'): the checker's own gamma_b (> 0 proven; NaN or <= 0 not)."""
     J = loop.f(Jet.seed(X, 1), bounds).g
+    if loop.time == "discrete":  # (the search's 'taylor' rule is continuous time only)
+        return np.where(rule == INTERVAL, cc.discrete_rate(J.lo, J.hi, P, loop.dt), np.nan)
     rate = cc.interval_rate(J.lo, J.hi, P)
     todo = np.nonzero(~(rate > 0) & (rule == TAYLOR))[0]
     if todo.size:
@@ -546,8 +608,11 @@ def check_core(loop: Loop, arrays: dict, meta: dict, c: float, details_P, claime
     if not (np.all(Blo < 0) and np.all(Bhi > 0) and np.all(Blo >= lo) and np.all(Bhi <= hi)):
         rep.fail(claim, "the boxes' box is not inside the region's box around x = 0")
         return False
+    clipped = bool(meta.get("clipped"))
     for d in range(n):
-        for v in (float(Blo[d]), float(Bhi[d])):
+        for v, edge in ((float(Blo[d]), float(lo[d])), (float(Bhi[d]), float(hi[d]))):
+            if clipped and v == edge:  # K = E_c in the box is clipped by the region's face here (faces below)
+                continue
             if not above_on_hyperplane(P, d, v, c) > 0:
                 rep.fail(claim, f"E_c is not proven inside the boxes (it may reach x_{d} = {v:.9g})")
                 return False
@@ -591,12 +656,21 @@ def check_core(loop: Loop, arrays: dict, meta: dict, c: float, details_P, claime
     delta = 0.0 if not np.any(f0) else float(np.linalg.norm(f0)) * (1 + SLACK)
     p_max = float(np.linalg.eigvalsh(P)[-1] + SLACK * np.linalg.norm(P)) * (1 + SLACK)
     ultimate = 0.0
-    if delta > 0:  # Wdot <= -gamma |x|^2 + 2 ||P|| delta |x| < 0 for |x| > r
+    if delta > 0 and loop.time == "discrete":  # sqrt W(x+) <= q sqrt W(x) + dt sqrt(||P||) delta, q = sqrt(1 - gamma / ||P||)
+        qd = math.sqrt(max(0.0, 1.0 - gamma / p_max * (1 - SLACK))) * (1 + SLACK)
+        b = loop.dt * math.sqrt(p_max) * delta * (1 + SLACK)
+        ultimate = (b / (1.0 - qd)) ** 2 * (1 + 1e-6) if qd < 1 else math.inf
+    elif delta > 0:  # Wdot <= -gamma |x|^2 + 2 ||P|| delta |x| < 0 for |x| > r
         r = 2.0 * p_max * delta / gamma * (1 + SLACK)
         ultimate = p_max * r * r * (1 + SLACK)
-        if not ultimate <= 0.25 * c:
+        far = ultimate <= 0.25 * c
+        if clipped:  # far inside K too: {x^T P x <= 4 ultimate} meets no face of the region's box
+            far = far and all(above_on_hyperplane(P, d, v, 4 * ultimate) > 0 for d in range(n) for v in (lo[d], hi[d]))
+        if not far:
             rep.fail(claim, f"the offset's ultimate set {ultimate:.3g} is not far inside E_c")
             return False
+    if clipped and not check_core_faces(loop, P, c, meta.get("faces"), arrays, lo, hi, rep):
+        return False
     rep.ok(claim, f"E_c invariant: its {blo.shape[0]} boxes ({counts[OUTSIDE]} outside E_c, {counts[INTERVAL]} by the "
                   f"Jacobian's interval, {counts[TAYLOR]} by its first-order model{', pi clipped to E_c' if bounds else ''}); "
                   f"rate gamma {gamma:.4g}, ultimate level {ultimate:.3g}")
@@ -607,6 +681,167 @@ def check_core(loop: Loop, arrays: dict, meta: dict, c: float, details_P, claime
             rep.unchecked.append(f"{Name.CORE_ULTIMATE} = {claimed_ultimate:.6g} (the checker's own, wider bounds prove "
                                  f"{ultimate:.6g}: trajectories in E_c end in that set; E_c's invariance does not depend on it)")
     return True
+
+
+def check_core_faces(loop: Loop, P: np.ndarray, c: float, faces: dict | None, arrays: dict, lo: np.ndarray,
+                     hi: np.ndarray, rep: Report) -> bool:
+    """K = {x in box : x^T P x <= c} is entered through the box's faces: E_c inside {V <= rho_f}
+    (closed form: rho_f P - c S positive definite, S V's matrix) and, on each face x_d = b, E_c
+    misses the hyperplane (closed form in P), or V > rho_f there (closed form in S), or the stored
+    partition proves V > rho_f or the flow strictly into the box on every leaf."""
+    claim = f"{Name.CORE_C} = {c:.6g}: the flow enters K = E_c in the box on its faces"
+    S = getattr(loop.V, "S", None)
+    if not isinstance(faces, dict) or S is None:
+        rep.fail(claim, "a core clipped to the box needs its face proofs and a quadratic V (none stored)")
+        return False
+    rho_f = float(faces.get("rho_f"))
+    m = pd_margin(rho_f * P - c * S, 4 * 2.0**-53 * (rho_f * np.linalg.norm(P) + c * np.linalg.norm(S)))
+    if not m > 0:
+        rep.fail(claim, f"E_c is not proven inside {{V <= rho_f = {rho_f:.6g}}} (rho_f P - c S: margin {m:.3g})")
+        return False
+    stored = {(f["dim"], f["value"]): f for f in faces.get("faces", [])}
+    n_part = 0
+    for d in range(lo.size):
+        for value, upper in ((float(lo[d]), False), (float(hi[d]), True)):
+            name = f"{claim}: x_{d} = {value:.6g}"
+            if above_on_hyperplane(P, d, value, c) > 0 or above_on_hyperplane(S, d, value, rho_f) > 0:
+                continue  # closed form: E_c misses the face, or V > rho_f on all of it
+            f = stored.get((d, value))
+            if f is None:
+                rep.fail(name, "no partition stored and neither closed form holds")
+                return False
+            judge, embed, keep = _inflow_face(loop, loop.V, d, value, upper, rho_f, lo, hi)
+            if not check_stored(rep, name, arrays, f["key"], lo[keep], hi[keep], judge, embed):
+                return False
+            n_part += 1
+    rep.ok(claim, f"E_c inside {{V <= {rho_f:.6g}}} (lambda_min >= {m:.3g}); {n_part} faces by partitions, the others "
+                  "in closed form")
+    return True
+
+
+# ---- Proposition 2 ------------------------------------------------------------------------------------
+#: the leaf rules of a sup's tree (details.proof.claims.margins.rules)
+BOUNDED, BALL = 0, 1
+#: each sup of Proposition 2: its figure, and the sign that turns the sup into the figure
+SUP_FIGURES = {"minus_eta0": ("eta0", -1.0), "c_delta": ("c_delta", 1.0), "L_V": ("L_V", 1.0), "eps_delta": ("eps_delta", 1.0)}
+
+
+def _norm(v: Iv) -> Iv:
+    return v.sqr().sum(-1).sqrt()
+
+
+def margin_uppers(loop: Loop, xis: np.ndarray, w: np.ndarray, X: Iv, q: str) -> np.ndarray:
+    """Per box of X (none holding 0 in every coordinate), an upper bound of the sup q's function
+    (certify.margins): fbar = sum_k w_k f(x, u; xi_k), delta = f(x, u; xi) - fbar, u = sat(pi(x)), and
+    minus_eta0: grad V . fbar / |x|^2, c_delta: |grad V . delta| / |x|^2, L_V: |grad V|, eps_delta:
+    |delta|; mean-value forms (the ratios' own, intersected with the ratio of the enclosures), or the
+    natural enclosures where V is not twice differentiable."""
+    def parts(x: Jet) -> tuple[Jet, Jet]:
+        u = loop.pi(x).clamp(loop.u_lo, loop.u_hi)
+        fbar = None
+        for k in range(xis.shape[0]):
+            term = loop.system.f(x, u, Jet(Iv(xis[k]))) * float(w[k])
+            fbar = term if fbar is None else fbar + term
+        return fbar, loop.system.f(x, u, loop.xi) - fbar
+
+    c = _centre(X)
+    C = Iv(c)
+    try:
+        V2 = loop.V(Jet.seed(X, 2))
+    except Kink:
+        V2 = None
+    if V2 is None:  # natural enclosures
+        grad = loop.V(Jet.seed(X, 1)).g
+        fbar, delta = (p.v for p in parts(Jet(X)))
+        nsq = X.sqr().sum(-1)
+        val = {"L_V": lambda: _norm(grad), "eps_delta": lambda: _norm(delta),
+               "minus_eta0": lambda: (grad * fbar).sum(-1) / nsq, "c_delta": lambda: (grad * delta).sum(-1) / nsq}[q]()
+    else:
+        G, Vc = Jet(V2.g, V2.h, None, 1), loop.V(Jet.seed(C, 1))
+        if q == "L_V":
+            val = _norm(mean_value(G, Vc.g, X, c))
+        else:
+            xj = Jet.seed(X, 1)
+            fbar_j, delta_j = parts(xj)
+            fbar_c, delta_c = (p.v for p in parts(Jet(C)))
+            if q == "eps_delta":
+                val = _norm(mean_value(delta_j, delta_c, X, c))
+            else:
+                Fj, Fc = (fbar_j, fbar_c) if q == "minus_eta0" else (delta_j, delta_c)
+                nsq_j, nsq_c = (xj * xj).sum(), C.sqr().sum(-1)
+                qj, qc = (G * Fj).sum(), (Vc.g * Fc).sum(-1)
+                key = mean_value(qj, qc, X, c)
+                val = mean_value(qj / nsq_j, qc / nsq_c, X, c).intersect(key / nsq_j.v)
+    return val.mag() if q == "c_delta" else val.hi
+
+
+def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: Report) -> None:
+    """Proposition 2's verified figures re-proven: each sup's tree has the domain as its root, its
+    'ball' leaves lie in the open ball |x| < r, and the checker's own upper bound over every
+    'bounded' leaf is at most the figure's bound (its max is what the checker proves); then the
+    verdict c_delta < eta0 and the coarse bound L_V eps_delta / r^2 from the checked values."""
+    dlo, dhi = (np.asarray(b, dtype=np.float64) for b in meta["domain"])
+    r = float(meta["radius"])
+    xis, w = np.asarray(arrays.get("margins.xis")), np.asarray(arrays.get("margins.w"))
+    r2 = Iv(r).sqr().lo
+    proven: dict[str, float] = {}
+    for q, (fig, sign) in SUP_FIGURES.items():
+        name = Name.margin(fig, "verified")
+        value = _figure(cert, name)
+        if value is None:
+            continue
+        s = (meta.get("sups") or {}).get(q)
+        if s is None or xis.ndim != 2 or w.shape != (xis.shape[0],):
+            rep.unchecked.append(f"{name} (Proposition 2's bound: no tree stored)")
+            continue
+        claimed = sign * value  # the sup's upper bound
+        worst: list[float] = []
+
+        def judge(X: Iv, rule: np.ndarray, q=q, worst=worst) -> np.ndarray:
+            ok = np.zeros(rule.shape, dtype=bool)
+            ball = rule == BALL
+            if ball.any():
+                ok[ball] = Iv(X[ball].mag()).sqr().sum(-1).hi < r2
+            b = rule == BOUNDED
+            if b.any():
+                ub = margin_uppers(loop, xis, w, X[b], q)
+                ok[b] = ub <= claimed
+                worst.append(float(np.max(np.where(np.isnan(ub), np.inf, ub))))
+            return ok
+
+        sub = Report()
+        if check_stored(sub, name, arrays, s["key"], dlo, dhi, judge, rules={BOUNDED: f"'bounded': its bound <= {claimed:.9g}",
+                                                                           BALL: "'ball': inside |x| < r"}):
+            proven[q] = claimed
+            rep.lines += sub.lines
+            continue
+        # a leaf above the figure: by how much (the checker's own bounds are a little wider than the search's)
+        top = max(worst, default=math.inf)
+        if math.isfinite(top) and top <= claimed + 1e-6 * abs(claimed) and "is not closed by its rule 'bounded'" in (sub.failure or ""):
+            rep.unchecked.append(f"{name} = {value:.9g} (the checker's own, slightly wider bounds prove {sign * top:.9g} on the "
+                                 "first leaves it could not match)")
+            continue
+        rep.lines += sub.lines
+        rep.fail(name, sub.failure.split(": ", 1)[1] if sub.failure else "not re-proven")
+    eta, cd, lv, ed = (proven.get(k) for k in ("minus_eta0", "c_delta", "L_V", "eps_delta"))
+    verdict = cert.figure(Name.VERDICT)
+    if verdict is not None and verdict.evidence.value == "verified":
+        if eta is not None and cd is not None and cd < -eta:
+            rep.ok(f"{Name.VERDICT}", f"c_delta <= {cd:.6g} < eta0 >= {-eta:.6g}")
+        elif "minus_eta0" in proven and "c_delta" in proven:
+            rep.fail(Name.VERDICT, f"c_delta <= {cd:.6g} is not below eta0 >= {-eta:.6g}")
+        else:
+            rep.unchecked.append(f"{Name.VERDICT} (its bounds are not re-checked)")
+    coarse = _figure(cert, Name.C_DELTA_COARSE)
+    if coarse is not None:
+        if lv is not None and ed is not None:
+            bound = (Iv(lv) * Iv(ed) / Iv(r).sqr()).hi
+            if bound <= coarse:
+                rep.ok(Name.C_DELTA_COARSE, f"L_V eps_delta / r^2 <= {bound:.6g}")
+            else:
+                rep.unchecked.append(f"{Name.C_DELTA_COARSE} = {coarse:.9g} (from the re-checked bounds: {bound:.9g})")
+        else:
+            rep.unchecked.append(f"{Name.C_DELTA_COARSE} (L_V or eps_delta not re-checked)")
 
 
 def pd_margin(M: np.ndarray, err: float = 0.0) -> float:
@@ -676,8 +911,12 @@ def _inflow_face(loop: Loop, V, d: int, value: float, upper: bool, rho: float, l
     return judge, embed, keep
 
 
-def _decrease_judge(loop: Loop, rho: float, rho0: float, kappa: float):
+def _decrease_judge(loop: Loop, rho: float, rho0: float, kappa: float, lo: np.ndarray, hi: np.ndarray):
     def judge(X: Iv, rule: np.ndarray) -> np.ndarray:
+        if loop.time == "discrete":  # V(x+) - (1 - kappa) V(x) < 0 and x+ strictly inside the box
+            v, g, inside = discrete_decrease_bounds(loop, X, kappa, lo, hi)
+            return (((rule == ABOVE) & (v.lo > rho)) | ((rule == BELOW) & (v.hi < rho0))
+                    | ((rule == PROVEN) & (g.hi < 0) & inside))
         v, g = decrease_bounds(loop, X, kappa)
         if loop.u_err is not None:  # Vdot of the deployed loop: grad V . (f(x, u_deployed) - f(x, sat(pi(x))))
             grad = loop.V(Jet.seed(X, 1)).g
@@ -764,9 +1003,12 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
     ident = cert.identity
     lo, hi = (np.asarray(b, dtype=np.float64) for b in ident["box"])
     claims = meta.get("claims") or {}
-    rep.unchecked += [f"{k} (Proposition 2's bound: no partition stored)" for k, f in cert.figures.items()
-                      if k.startswith("margins.") and f.evidence.value == "verified"]
     rep.unchecked += list(meta.get("not_recorded") or [])
+    if "margins" in claims:
+        check_margins(loop, cert, claims["margins"], arrays, rep)
+    else:
+        rep.unchecked += [f"{k} (Proposition 2's bound: no tree stored)" for k, f in cert.figures.items()
+                          if k.startswith("margins.") and f.evidence.value == "verified"]
     arith = ident.get("arithmetic") or meta.get("arithmetic") or {}
     if arith.get("pi") == "float32":
         loop.u_err = float32.pi_error(loop.pi_module, lo, hi)
@@ -777,10 +1019,11 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
         rep.status = "incomplete"
         rep.unchecked.append(f"{Name.RHO}: not verified in the certificate; nothing to check")
         return _done(rep, t0)
-    if ident.get("time") != "continuous" or (cert.figure(Name.RHO).get("region") is None):
+    if ident.get("time") not in ("continuous", "discrete") or (cert.figure(Name.RHO).get("region") is None):
         rep.status = "incomplete"
-        rep.unchecked.append("this checker replays continuous-time certificates of the region S only")
+        rep.unchecked.append("this checker replays certificates of the region S only")
         return _done(rep, t0)
+    loop.time, loop.dt = ident["time"], float(ident.get("dt") or 0.0)
     kappa = float(((ident.get("settings") or {}).get("roa") or {}).get("kappa") or 0.0)
     P = arrays.get("lmi.P")
     ok = P is not None and c is not None and "lmi" in claims
@@ -791,8 +1034,9 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
     core_c = _figure(cert, Name.CORE_C)
     core_ok = False
     clipped = bool((cert.details.get("core") or {}).get("clipped"))
-    if core_c is not None and clipped:  # K = box and E_c: invariant by face proofs, which are not stored
-        rep.unchecked.append(f"{Name.CORE_C} (clipped to the box: the face proofs that make it invariant are not recorded)")
+    if core_c is not None and clipped and not (claims.get("core") or {}).get("clipped"):
+        rep.fail(Name.CORE_C, "the certificate's core is clipped to the box, its proof is not")
+        ok = False
     elif core_c is not None and "core" in claims and "core.P" in arrays:
         core_ok = check_core(loop, arrays, claims["core"], core_c, (cert.details.get("core") or {}).get("P"),
                              _figure(cert, Name.CORE_ULTIMATE), lo, hi, rep)
@@ -821,7 +1065,7 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
         rep.unchecked.append(f"{Name.RHO0}: no partition stored")
     if rho > (rho0 or 0.0):
         faces = {(f["dim"], f["value"]): f for f in claims.get("faces", [])}
-        for d in range(lo.size):
+        for d in range(lo.size if loop.time == "continuous" else 0):  # (discrete: x+ in the box, in the decrease)
             for value, upper in ((float(lo[d]), False), (float(hi[d]), True)):
                 f = faces.get((d, value))
                 name = f"{Name.RHO} = {rho:.6g}: face x_{d} = {value:.6g}"
@@ -842,7 +1086,7 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
             dlo, dhi = _decrease_domain(rep, arrays, lo, hi, S, rho)
             if dlo is not None:
                 ok &= check_stored(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}}", arrays, "decrease",
-                                   dlo, dhi, _decrease_judge(loop, rho, rho0, kappa))
+                                   dlo, dhi, _decrease_judge(loop, rho, rho0, kappa, lo, hi))
         else:
             rep.unchecked.append(f"{Name.RHO}: the decrease partition is not stored")
     needs = (Name.RHO, "roa.rho", Name.CORE_C if inner.get("ellipsoid") == "core" else Name.LMI_C)  # what rho stands on

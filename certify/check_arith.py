@@ -118,6 +118,10 @@ class Iv:
         lo = np.where((self.lo <= 0) & (self.hi >= 0), 0.0, np.maximum(_dn(np.minimum(a, b)), 0.0))
         return Iv(lo, _up(np.maximum(a, b)))
 
+    def sqrt(self) -> "Iv":
+        """sqrt of the nonnegative part (np.sqrt is correctly rounded: one ulp outward encloses it)."""
+        return Iv(np.maximum(_dn(np.sqrt(np.maximum(self.lo, 0.0))), 0.0), _up(np.sqrt(np.maximum(self.hi, 0.0))))
+
     def intersect(self, o: "Iv") -> "Iv":
         return Iv(np.maximum(self.lo, o.lo), np.minimum(self.hi, o.hi))
 

@@ -12,6 +12,11 @@ lambda_max(A^T P + P A) <= -gamma_b for every Jacobian A = Df(x), x in B and E_c
   lambda_max(T^T N T) >= 0 <= mu.)
 - :func:`interval_rate` ('interval' boxes): A = A_c + Delta, |Delta| <= D from the Jacobian's
   interval; |T^T P Delta T| <= |T^T P| D |T|.
+- :func:`discrete_rate` ('interval' boxes, discrete time): lambda_max(A_d^T P A_d - P) <= -gamma_b
+  for A_d = I + dt A, A in the enclosure: A_d = A_dc + E with |E| <= dt D (plus A_dc's rounding),
+  T^T N T = T^T N_c T + (T^T A_dc^T P)(E T) + (.)^T + (E T)^T P (E T), the last two bounded
+  entrywise by |T^T A_dc^T P| |E| |T| (one triangle) and (|E| |T|)^T |P| (|E| |T|) / 2 (half of it,
+  as Z + Z^T is charged).
 - :func:`taylor_rate` ('taylor' boxes): with p in B and E_c and t = x - p,
   Df(x) = Df(p) + sum_k t_k H_k (H_k the Hessian slices averaged along [p, x], inside their
   enclosure Hc_k +- Hr_k); the signed terms S_k = sym(T^T P Hc_k T) are kept together:
@@ -167,3 +172,26 @@ def taylor_rate(Jlo: np.ndarray, Jhi: np.ndarray, Hlo: np.ndarray, Hhi: np.ndarr
     s_ell = _map_norm(S, C) * np.sqrt(c * scale) * (1 + SLACK) + _norm2(Sp) + sp_err
     extra = np.minimum(s_box, s_ell) * (1 + 4 * n * EPS)
     return congruence_rate(T, K, Z, extra)
+
+
+def discrete_rate(Alo: np.ndarray, Ahi: np.ndarray, P: np.ndarray, dt: float) -> np.ndarray:
+    """gamma_b per box for the Jacobian enclosures [Alo, Ahi] (B, n, n) of f, discrete time with the
+    Euler map x + dt f(x) ('interval' rule; module docstring)."""
+    n = P.shape[0]
+    g = _g(2 * n + 2)
+    Ac, D = centre_radius(Alo, Ahi)
+    Adc = np.eye(n) + dt * Ac
+    E = (dt * D + 2 * EPS * (1 + dt * np.abs(Ac))) * (1 + 4 * EPS)  # |A_d - A_dc|, A_dc's rounding included
+    Pa, Ada = np.abs(P), np.abs(Adc)
+    AtP = np.swapaxes(Adc, -1, -2) @ P
+    Nc = _sym(AtP @ Adc - P)
+    RN = g * (np.swapaxes(Ada, -1, -2) @ Pa @ Ada + Pa) * (1 + 2 * g)  # |fl(N_c) - N_c| entrywise
+    T = congruence(Nc)
+    Ta, Tt = np.abs(T), np.swapaxes(T, -1, -2)
+    W = Tt @ AtP
+    U = (np.abs(W) + 2 * g * (np.swapaxes(Ta, -1, -2) @ np.swapaxes(Ada, -1, -2) @ Pa)) * (1 + 2 * g)  # >= |T^T A_dc^T P|
+    K = Tt @ Nc @ T
+    ET = E @ Ta
+    round_K = 3 * g * (np.swapaxes(Ta, -1, -2) @ np.abs(Nc) @ Ta)  # the two products forming K
+    Z = (np.swapaxes(Ta, -1, -2) @ RN @ Ta + round_K + U @ ET + 0.5 * np.swapaxes(ET, -1, -2) @ Pa @ ET) * (1 + 8 * g)
+    return congruence_rate(T, K, Z)

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from certify.bab import TreeRecord
 from certify.certificate import Evidence
 from certify.closedloop import ClosedLoop, float64_copy
 from certify.intervals import DTYPE, Interval, IntervalError, as_box
@@ -203,6 +204,9 @@ class Sup:
     n_samples: int
     n_boxes: int
     wall_time: float
+    #: the bisection tree of the boxes (root lo, root hi, codes as :attr:`certify.bab.BaBResult.tree`,
+    #: leaf rules :data:`SUP_RULES`): what ``verified`` is the max over (the proof file, certify.check)
+    tree: tuple | None = None
 
 
 def _region_samples(domain: Interval, r: float, n: int, gen: torch.Generator) -> torch.Tensor:
@@ -210,6 +214,9 @@ def _region_samples(domain: Interval, r: float, n: int, gen: torch.Generator) ->
     x = lo + (hi - lo) * torch.rand(4 * n, lo.numel(), generator=gen, dtype=DTYPE)
     return x[x.norm(dim=-1) >= r][:n]
 
+
+#: why a box of a sup's tree was closed: kept with its upper bound, or wholly inside the open ball |x| < r
+SUP_RULES = {"bounded": 0, "ball": 1}
 
 #: each sup of Proposition 2: (the point quantity, the box enclosure, and how h is read from them)
 SUPS = {
@@ -251,17 +258,28 @@ class _Tree:
     elapsed: float = 0.0
     bound: float = math.inf
     done: bool = False
+    #: the node id of each box and the bisection tree so far (certify.bab.TreeRecord)
+    ids: torch.Tensor | None = None
+    record: TreeRecord | None = None
 
     @staticmethod
     def start(domain: Interval, hs: torch.Tensor, xs: torch.Tensor) -> "_Tree":
         i = int(torch.nan_to_num(hs, nan=-math.inf).argmax())
         return _Tree(domain.lo.reshape(1, -1).clone(), domain.hi.reshape(1, -1).clone(),
-                     torch.full((1,), math.inf, dtype=DTYPE), torch.ones(1, dtype=torch.bool), float(hs[i]), xs[i])
+                     torch.full((1,), math.inf, dtype=DTYPE), torch.ones(1, dtype=torch.bool), float(hs[i]), xs[i],
+                     ids=torch.zeros(1, dtype=torch.int64), record=TreeRecord())
+
+    def tree(self, domain: Interval) -> tuple:
+        """The finished tree: every box still kept is a leaf bounded by ``ub`` (rule 'bounded')."""
+        self.record.close(self.ids, torch.full(self.ids.shape, SUP_RULES["bounded"]))
+        return domain.lo.reshape(-1).clone(), domain.hi.reshape(-1).clone(), self.record.breadth_first()
 
     def prune(self, r: float) -> None:
         """Drop the boxes wholly inside the open ball (outside Omega); the bound is the max over the rest."""
         far = torch.maximum(self.lo.abs(), self.hi.abs()).norm(dim=-1)
         keep = ~(far < r)
+        self.record.close(self.ids[~keep], torch.full((int((~keep).sum()),), SUP_RULES["ball"]))
+        self.ids = self.ids[keep]
         self.lo, self.hi, self.ub, self.fresh = self.lo[keep], self.hi[keep], self.ub[keep], self.fresh[keep]
         self.bound = float(self.ub.max()) if self.ub.numel() else -math.inf
 
@@ -280,6 +298,8 @@ class _Tree:
         left_hi, right_lo = hi.scatter(-1, d, m), lo.scatter(-1, d, m)
         rest = torch.ones(self.ub.numel(), dtype=torch.bool)
         rest[worst] = False
+        left_id, right_id = self.record.split(self.ids[worst], d)
+        self.ids = torch.cat([self.ids[rest], left_id, right_id])
         self.lo = torch.cat([self.lo[rest], lo, right_lo])
         self.hi = torch.cat([self.hi[rest], left_hi, hi])
         self.ub = torch.cat([self.ub[rest], torch.full((2 * k,), math.inf, dtype=DTYPE)])
@@ -386,7 +406,7 @@ def sup_over_region(
             else:
                 centres[q] = t.split(scale, settings)
         _see_centres(active, centres, point_fn, r)
-    return {q: Sup(t.best, t.best_x.tolist(), t.bound, int(x_samples.shape[0]), t.n_boxes, t.elapsed)
+    return {q: Sup(t.best, t.best_x.tolist(), t.bound, int(x_samples.shape[0]), t.n_boxes, t.elapsed, t.tree(domain))
             for q, t in trees.items()}
 
 
@@ -421,6 +441,9 @@ class Margins:
     radius: float
     domain: list
     wall_time: float
+    #: the quadrature of fbar: nodes xi_k (K, p) and weights w_k (the proof file)
+    xis: Any = None
+    weights: Any = None
 
     @property
     def eta0(self) -> tuple[float, float]:
@@ -466,7 +489,7 @@ def proposition2(cl: ClosedLoop, D: nn.Module | None = None, settings: MarginSet
     coarse = sups["L_V"].verified * sups["eps_delta"].verified / r**2
     fit = d_fit(cl, D, xs) if D is not None else None
     return Margins(sups, N, settings.beta, m, verdict, margin, coarse if math.isfinite(coarse) else None, fit, desc, r,
-                   [dom.lo.tolist(), dom.hi.tolist()], perf_counter() - t0)
+                   [dom.lo.tolist(), dom.hi.tolist()], perf_counter() - t0, xis.numpy(), w.numpy())
 
 
 def d_fit(cl: ClosedLoop, D: nn.Module, xs: torch.Tensor) -> DFit:

@@ -42,14 +42,42 @@ def _leaves(arrays: dict, key: str, r: BaBResult | None) -> int | None:
     return int((arrays[f"{key}.tree"] >= LEAF_BASE).sum())
 
 
-def proof_of(roa: RoAResult, arithmetic: dict | None = None) -> tuple[dict, dict[str, np.ndarray]] | None:
-    """(the ``details.proof`` entry without file and sha256, the arrays), or None when the region of
-    attraction verified nothing."""
-    if roa.status != "verified" or roa.local is None or roa.local.P is None:
-        return None
+def _margins(arrays: dict, claims: dict, margins) -> None:
+    """Proposition 2's verified sups: per sup its bisection tree over the domain (leaves 'bounded',
+    or 'ball': inside |x| < r), the bound (the max of the leaves' upper bounds), and the quadrature
+    nodes xi_k and weights w_k of fbar (certify.margins)."""
+    from certify.margins import SUPS, SUP_RULES
+
+    sups = {}
+    for q in SUPS:
+        s = margins.sups[q]
+        if s.tree is None or not np.isfinite(s.verified):
+            continue
+        lo, hi, codes = s.tree
+        arrays[f"margins.{q}.root"] = np.stack([lo.numpy(), hi.numpy()]).astype(np.float64)
+        arrays[f"margins.{q}.tree"] = np.asarray(codes, dtype=np.uint8)
+        sups[q] = {"key": f"margins.{q}", "bound": s.verified, "n_leaves": int((codes >= LEAF_BASE).sum())}
+    if not sups:
+        return
+    arrays["margins.xis"] = np.asarray(margins.xis, dtype=np.float64)
+    arrays["margins.w"] = np.asarray(margins.weights, dtype=np.float64)
+    claims["margins"] = {"sups": sups, "rules": dict(SUP_RULES), "domain": margins.domain, "radius": margins.radius,
+                         "method": margins.method, "mean_dynamics": margins.mean_dynamics}
+
+
+def proof_of(roa: RoAResult, arithmetic: dict | None = None, margins=None) -> tuple[dict, dict[str, np.ndarray]] | None:
+    """(the ``details.proof`` entry without file and sha256, the arrays), or None when neither the
+    region of attraction nor Proposition 2 (``margins``, certify.margins.Margins) verified anything."""
     arrays: dict[str, np.ndarray] = {}
     claims: dict = {}
     missing: list[str] = []
+    if margins is not None:
+        _margins(arrays, claims, margins)
+    if roa.status != "verified" or roa.local is None or roa.local.P is None:
+        if not claims:
+            return None
+        return {"format": FORMAT, "rules": dict(LEAF_RULES), "claims": claims, "not_recorded": missing,
+                "arithmetic": arithmetic or {"pi": "real", "V": "real"}}, arrays
     lmi = roa.local
     arrays["lmi.P"] = np.asarray(lmi.P, dtype=np.float64)
     claims["lmi"] = {"c": lmi.c, "decay": lmi.decay, "remainder_M": lmi.remainder_M, "offset": lmi.offset,
@@ -64,7 +92,21 @@ def proof_of(roa: RoAResult, arithmetic: dict | None = None) -> tuple[dict, dict
         arrays["core.rate"] = rec["rate"].numpy().astype(np.float64)
         claims["core"] = {"c": core.c, "gamma": core.decay, "ultimate_c": core.ultimate_c, "offset": core.offset,
                           "time": core.time, "n_boxes": int(rec["lo"].shape[0]), "rules": dict(CORE_RULES),
-                          "refine": bool(rec["refine"]), "taylor": bool(rec["taylor"])}
+                          "refine": bool(rec["refine"]), "taylor": bool(rec["taylor"]), "clipped": bool(core.clipped)}
+        if core.clipped:  # K = {x in box : x^T P x <= c}: invariant by the face proofs at rho_f
+            faces_rec = rec.get("faces")
+            if faces_rec is None:
+                missing.append("core.ellipsoid_c: clipped to the box, but its face proofs are not recorded")
+            else:
+                rho_f, bnd = faces_rec
+                stored = []
+                for k, (d, value, r) in enumerate(bnd.proofs):
+                    m = _leaves(arrays, f"core.face{k}", r)
+                    if m is None:
+                        missing.append(f"core.ellipsoid_c: the face x_{d} = {value} proof is not recorded")
+                        continue
+                    stored.append({"key": f"core.face{k}", "dim": int(d), "value": float(value), "n_leaves": m})
+                claims["core"]["faces"] = {"rho_f": rho_f, "faces": stored}
     in_core = roa.inner is not None and roa.inner.method == CORE
     if in_core and "core" not in claims:
         missing.append("roa.rho0 lies in the proven core (certify.core), whose box proof is not recorded")

@@ -679,8 +679,12 @@ def own_faces(cl: ClosedLoop, Q: QuadraticForm, dom: Interval, bab: BaBSettings)
 
     def faces(c: float) -> bool:
         rho_f = c * (1 + Q.err / lam) * (1 + 1e-9)
-        return faces_hold(cl, dom, rho_f, bab).status == "verified"
+        bnd = faces_hold(cl, dom, rho_f, bab, record="tree")
+        if bnd.status == "verified":  # (the proof file stores the proven level's faces: certify.proof)
+            faces.proofs[c] = (rho_f, bnd)
+        return bnd.status == "verified"
 
+    faces.proofs = {}
     return faces
 
 
@@ -695,8 +699,10 @@ def _core_level(cl: ClosedLoop, local: LocalCertificate, Q: QuadraticForm | None
     best: tuple = (None, None, None, [])
     for what, P, c0 in candidates:
         own = Q is not None and P is Q.S and cl.time == "continuous"
-        core = core_certificate(cl, P, c0, settings.core, local.eigenvalues,
-                                faces=own_faces(cl, Q, dom, settings.bab) if own else None)
+        faces = own_faces(cl, Q, dom, settings.bab) if own else None
+        core = core_certificate(cl, P, c0, settings.core, local.eigenvalues, faces=faces)
+        if core.clipped and core.proof is not None:
+            core.proof["faces"] = getattr(faces, "proofs", {}).get(core.c)
         progress(f"roa: core in {what}: {core.status.value}" + (f", c = {core.c:.4g}" if core.status == "verified" else ""))
         if core.status != "verified":
             best = best if best[0] is not None else (core, None, None, [])
