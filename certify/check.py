@@ -94,7 +94,8 @@ class Report:
         elif self.status == "invalid":
             out.append(f"invalid: {self.failure}")
         else:
-            out.append("incomplete: the certified level rests on claims the checker did not re-check (listed above)")
+            out.append("incomplete: the certified level rests on claims the checker did not re-check, or the certificate "
+                       "holds claims it has no rule for (listed above)")
         return "\n".join(out)
 
 
@@ -810,7 +811,7 @@ def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: 
             return ok
 
         sub = Report()
-        if check_stored(sub, name, arrays, s["key"], dlo, dhi, judge, rules={BOUNDED: f"'bounded': its bound <= {claimed:.9g}",
+        if check_stored(sub, f"{name} = {value:.9g}", arrays, s["key"], dlo, dhi, judge, rules={BOUNDED: f"'bounded': its bound <= {claimed:.9g}",
                                                                            BALL: "'ball': inside |x| < r"}):
             proven[q] = claimed
             rep.lines += sub.lines
@@ -1090,9 +1091,26 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
         else:
             rep.unchecked.append(f"{Name.RHO}: the decrease partition is not stored")
     needs = (Name.RHO, "roa.rho", Name.CORE_C if inner.get("ellipsoid") == "core" else Name.LMI_C)  # what rho stands on
-    if rep.status == "valid" and any(u.startswith(needs) for u in rep.unchecked):
+    unknown = _unknown(cert, claims, rep)
+    if rep.status == "valid" and (unknown or any(u.startswith(needs) for u in rep.unchecked)):
         rep.status = "incomplete"
     return _done(rep, t0)
+
+
+#: the proof file's claims and the verified figures this checker has rules for; any other makes it
+#: say ``incomplete``, naming it (nothing is skipped silently)
+KNOWN_CLAIMS = frozenset({"lmi", "core", "inner", "faces", "decrease", "margins"})
+KNOWN_FIGURES = frozenset({Name.LMI_C, Name.LMI_ULTIMATE, Name.CORE_C, Name.CORE_ULTIMATE, Name.RHO, Name.RHO0, Name.VERDICT,
+                           Name.C_DELTA_COARSE, *(Name.margin(q, "verified") for q, _ in SUP_FIGURES.values())})
+
+
+def _unknown(cert: Certificate, claims: dict, rep: Report) -> bool:
+    """Name every stored claim and verified figure the checker has no rule for; whether there was one."""
+    names = [f"{k}: a claim of the proof file this checker has no rule for" for k in claims if k not in KNOWN_CLAIMS]
+    names += [f"{k}: a verified figure this checker has no rule for" for k, f in cert.figures.items()
+              if f.evidence.value == "verified" and k not in KNOWN_FIGURES]
+    rep.unchecked += names
+    return bool(names)
 
 
 def _decrease_domain(rep: Report, arrays: dict, lo: np.ndarray, hi: np.ndarray, S: np.ndarray | None, rho: float):

@@ -215,6 +215,8 @@ def _region_samples(domain: Interval, r: float, n: int, gen: torch.Generator) ->
     return x[x.norm(dim=-1) >= r][:n]
 
 
+#: the relative margin of a verified sup above the max of its boxes' bounds (sup_over_region)
+PAD = 1e-9
 #: why a box of a sup's tree was closed: kept with its upper bound, or wholly inside the open ball |x| < r
 SUP_RULES = {"bounded": 0, "ball": 1}
 
@@ -406,8 +408,11 @@ def sup_over_region(
             else:
                 centres[q] = t.split(scale, settings)
         _see_centres(active, centres, point_fn, r)
-    return {q: Sup(t.best, t.best_x.tolist(), t.bound, int(x_samples.shape[0]), t.n_boxes, t.elapsed, t.tree(domain))
-            for q, t in trees.items()}
+    # the bound is stated a relative PAD above the max of the boxes' bounds (still an upper bound of
+    # the sup), so that an independent checker, whose own rounding is a little wider (certify.check:
+    # about 1e-10 relative), can confirm it
+    return {q: Sup(t.best, t.best_x.tolist(), t.bound + PAD * abs(t.bound), int(x_samples.shape[0]), t.n_boxes, t.elapsed,
+                   t.tree(domain)) for q, t in trees.items()}
 
 
 @dataclass
@@ -486,7 +491,7 @@ def proposition2(cl: ClosedLoop, D: nn.Module | None = None, settings: MarginSet
         verdict = Evidence.FALSIFIED
     else:
         verdict = Evidence.SAMPLED
-    coarse = sups["L_V"].verified * sups["eps_delta"].verified / r**2
+    coarse = sups["L_V"].verified * sups["eps_delta"].verified / r**2 * (1 + 1e-12)  # (its three roundings, upward)
     fit = d_fit(cl, D, xs) if D is not None else None
     return Margins(sups, N, settings.beta, m, verdict, margin, coarse if math.isfinite(coarse) else None, fit, desc, r,
                    [dom.lo.tolist(), dom.hi.tolist()], perf_counter() - t0, xis.numpy(), w.numpy())
