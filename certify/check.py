@@ -470,7 +470,11 @@ def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimat
         gamma_ = -(np.linalg.eigvalsh(N)[-1] + SLACK * (np.linalg.norm(N) + 2 * np.linalg.norm(Az) * fro))
     a = float(np.linalg.norm(Sinv @ A_rad @ S)) * (1 + SLACK)
     # E's bounding box, proven: E (convex, around 0) meets no hyperplane z_i = +-zbox_i (closed form)
-    zbox = np.sqrt(c * np.diag(np.linalg.inv(Pz))) * (1 + 1e-6)
+    # (widened until the closed form proves it: an ill-conditioned P needs more than 1e-6 of slack)
+    for widen in (1e-6, 1e-5, 1e-4):
+        zbox = np.sqrt(c * np.diag(np.linalg.inv(Pz))) * (1 + widen)
+        if all(above_on_hyperplane(Pz, i, float(zbox[i]), c) > 0 for i in range(n)):
+            break
     if not all(above_on_hyperplane(Pz, i, float(zbox[i]), c) > 0 for i in range(n)):
         rep.fail(claim, "the ellipsoid's bounding box is not proven (P too ill-conditioned)")
         return False
@@ -1030,7 +1034,7 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
     ok = P is not None and c is not None and "lmi" in claims
     if ok:
         ok = check_lmi(loop, P, c, claims["lmi"], _figure(cert, Name.LMI_ULTIMATE), lo, hi, rep)
-    else:
+    elif c is not None:
         rep.unchecked.append(f"{Name.LMI_C}: no LMI record")
     core_c = _figure(cert, Name.CORE_C)
     core_ok = False

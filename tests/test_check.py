@@ -385,3 +385,280 @@ def test_the_checkers_taylor_rate_is_below_the_margin_at_the_states_of_box_and_e
         J = A0 + np.einsum("ijk,bk->bij", q, x)
         margin = -np.linalg.eigvalsh(np.swapaxes(J, -1, -2) @ P + P @ J)[:, -1]
         assert (rate[inside] <= margin[inside]).all()
+
+
+# ---- bisection trees in any dimension -------------------------------------------------------------------
+def test_tree_leaves_tile_the_root_and_malformed_trees_are_refused():
+    B = check.LEAF_BASE
+    root = np.array([[0.0, 0.0, 0.0], [1.0, 2.0, 4.0]])
+    codes = np.array([2, 0, B + 0, B + 1, 1, B + 2, B + 1], dtype=np.uint8)  # x_2 split, then x_0 left, leaves, x_1 ...
+    leaves = list(check.tree_leaves(root, codes))
+    lo = np.concatenate([a for a, _, _ in leaves])
+    hi = np.concatenate([b for _, b, _ in leaves])
+    assert lo.shape == (4, 3) and check.tiling_error(lo, hi, root[0], root[1]) is None
+    assert sorted(np.concatenate([r for _, _, r in leaves]).tolist()) == [0, 1, 1, 2]
+    for bad, why in ((codes[:-1], "end inside"), (np.append(codes, B), "after the tree"), (np.array([5], dtype=np.uint8), "split along")):
+        with pytest.raises(ValueError, match=why):
+            list(check.tree_leaves(root, bad))
+
+
+class _Shell:
+    """A toy claim in n dimensions: g = max(0.05 - |x|^2, |x|^2 - 1.5) < 0 on {0.1 <= |x|^2 <= 1} in [-1, 1]^n (splits, all three rules)."""
+
+    def __init__(self, n: int):
+        self.domain = Interval(-torch.ones(n, dtype=torch.float64), torch.ones(n, dtype=torch.float64))
+
+    def bounds(self, box: Interval, method: str = "mean_value"):
+        level = (box * box).sum(-1)
+        return level, (0.05 - level).maximum(level - 1.5)
+
+    def evaluate(self, x: torch.Tensor, create_graph: bool = False):
+        level = (x * x).sum(-1)
+        return level, torch.maximum(0.05 - level, level - 1.5)
+
+
+@pytest.mark.parametrize("n", [3, 4])
+def test_branch_and_bound_records_its_tree_in_n_dimensions(n):
+    """The recorded tree decodes (by the checker's own code) to leaves that tile the domain (the independent
+    sweep agrees) and carry the rules the search closed them with."""
+    from certify.bab import branch_and_bound
+
+    r = branch_and_bound(_Shell(n), 1.0, 0.1, BaBSettings(time_limit=1e9, n_samples=64, attack_steps=0, batch_size=256),
+                         record="tree")
+    assert r.status == "verified" and r.proven is None
+    lo_r, hi_r, codes = r.tree
+    leaves = list(check.tree_leaves(np.stack([lo_r.numpy(), hi_r.numpy()]), codes))
+    lo = np.concatenate([a for a, _, _ in leaves])
+    hi = np.concatenate([b for _, b, _ in leaves])
+    rule = np.concatenate([c for _, _, c in leaves])
+    assert check.tiling_error(lo, hi, -np.ones(n), np.ones(n)) is None
+    assert lo.shape[0] == (codes >= check.LEAF_BASE).sum() and codes.size == 2 * lo.shape[0] - 1
+    assert set(rule.tolist()) == {check.ABOVE, check.BELOW, check.PROVEN}
+    level = Interval(torch.as_tensor(lo), torch.as_tensor(hi))
+    level = (level * level).sum(-1)
+    assert bool((level.lo[torch.as_tensor(rule == check.ABOVE)] > 1.0).all())
+    assert bool((level.hi[torch.as_tensor(rule == check.BELOW)] < 0.1).all())
+    assert codes.nbytes <= 2 * lo.shape[0]  # one byte per node, whatever n
+
+
+# ---- discrete time: the decrease with x+ in the box, the discrete core and LMI ------------------------------
+DISCRETE_SETTINGS = dataclasses.replace(CORE_SETTINGS, roa=dataclasses.replace(CORE_SETTINGS.roa, max_bisections=2))
+
+
+def discrete_certificate(out: pathlib.Path, settings: CertifySettings = DISCRETE_SETTINGS) -> pathlib.Path:
+    ck = load(CKPT)
+    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi, time="discrete")
+    cert = certify_loop(cl, settings=settings, checkpoint={"path": str(CKPT), "sha256": ck.meta["sha256"]})
+    cert.save(out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def discrete_file(tmp_path_factory) -> pathlib.Path:
+    return discrete_certificate(tmp_path_factory.mktemp("discrete") / "d.json")
+
+
+def test_discrete_certificate_is_valid(discrete_file):
+    doc = json.loads(discrete_file.read_text())
+    assert doc["identity"]["time"] == "discrete" and not doc["details"]["proof"]["not_recorded"]
+    assert {"core", "decrease", "inner", "lmi"} <= set(doc["details"]["proof"]["claims"])
+    rep = check.check(discrete_file)
+    assert rep.status == "valid", rep.text()
+    for claim in (Name.LMI_C, Name.CORE_C, Name.RHO0):
+        assert f"checked  {claim}" in rep.text()
+    assert any(line.startswith(f"checked  {Name.RHO} = ") and "V decreases on" in line for line in rep.lines)
+    assert "face x_" not in rep.text()  # (discrete time: no face condition; x+ in the box is part of the decrease)
+
+
+@pytest.mark.parametrize("tamper", ["rho_up_1pct", "leaf_removed", "rule_changed", "core_c_raised_1pct", "core_box_removed",
+                                    "lmi_c_raised"])
+def test_tampered_discrete_certificate_is_rejected(discrete_file, tmp_path, tamper):
+    path = copy(discrete_file, tmp_path)
+    if tamper == "rho_up_1pct":
+        edit_json(path, lambda d: d["figures"][Name.RHO].update(value=d["figures"][Name.RHO]["value"] * 1.01))
+    elif tamper == "leaf_removed":
+        edit_proof(path, lambda a: a.update({"decrease.tree": np.delete(a["decrease.tree"], -1)}))
+    elif tamper == "rule_changed":
+        def relabel(a):
+            i = int(np.nonzero(a["decrease.tree"] == check.LEAF_BASE + check.PROVEN)[0][-1])
+            a["decrease.tree"][i] = check.LEAF_BASE + check.BELOW
+        edit_proof(path, relabel)
+    elif tamper == "core_c_raised_1pct":
+        def raise_c(d):
+            c = d["figures"][Name.CORE_C]["value"] * 1.01
+            d["figures"][Name.CORE_C]["value"] = c
+            d["details"]["proof"]["claims"]["core"]["c"] = c
+        edit_json(path, raise_c)
+    elif tamper == "core_box_removed":
+        edit_proof(path, lambda a: a.update({f"core.{k}": np.delete(a[f"core.{k}"], 0, axis=0) for k in ("lo", "hi", "rule", "rate")}))
+    elif tamper == "lmi_c_raised":
+        edit_json(path, lambda d: d["figures"][Name.LMI_C].update(value=d["figures"][Name.LMI_C]["value"] * 4))
+    rep = check.check(path)
+    assert rep.status == "invalid", rep.text()
+
+
+def test_planted_discrete_core_bug_is_caught(tmp_path, monkeypatch):
+    """A discrete core whose matrix rule claims every box certifies a larger ellipsoid; the checker's own
+    discrete rule (check_core.discrete_rate) rejects a box."""
+    from certify import core
+
+    monkeypatch.setattr(core, "_gamma_discrete", lambda A, P, dt: torch.ones(A.lo.shape[0], dtype=torch.float64))
+    path = discrete_certificate(tmp_path / "bug.json", CORE_SETTINGS)
+    monkeypatch.undo()
+    assert json.loads(path.read_text())["figures"][Name.CORE_C]["evidence"] == "verified"
+    rep = check.check(path)
+    assert rep.status == "invalid", rep.text()
+    assert rep.failure.startswith(Name.CORE_C) and "is not closed by its rule 'interval'" in rep.failure
+
+
+def test_the_checkers_discrete_rate_is_below_every_enclosed_jacobians_margin():
+    """certify.check_core.discrete_rate: gamma_b <= -lambda_max(A_d^T P A_d - P), A_d = I + dt A, A sampled in the enclosure."""
+    from certify import check_core
+
+    rng = np.random.default_rng(2)
+    n, B, dt = 3, 64, 0.05
+    L = rng.normal(size=(n, n))
+    P = L @ L.T + n * np.eye(n)
+    A0 = -2 * np.eye(n) + 0.3 * rng.normal(size=(n, n))
+    rad = 0.05 * rng.random((B, n, n))
+    rate = check_core.discrete_rate(A0 - rad, A0 + rad, P, dt)
+    assert (rate > 0).all()
+    for _ in range(50):
+        A = A0 - rad + 2 * rad * rng.random((B, n, n))
+        Ad = np.eye(n) + dt * A
+        N = np.swapaxes(Ad, -1, -2) @ P @ Ad - P
+        assert (rate <= -np.linalg.eigvalsh(N)[:, -1]).all()
+    assert not (check_core.discrete_rate(A0 + 5.0 - rad, A0 + 5.0 + rad, P, dt) > 0).any()
+
+
+# ---- Proposition 2's verified bounds ------------------------------------------------------------------------
+from certify.margins import MarginSettings  # noqa: E402
+
+#: verified sups on the half-size box within a few thousand boxes (deterministic: no time limit)
+MARGIN_SETTINGS = dataclasses.replace(SETTINGS, margins=MarginSettings(n_samples=256, max_boxes=3000, time_limit=1e9, rel_tol=0.05,
+                                                                         domain_scale=0.5),
+                                      roa=dataclasses.replace(SETTINGS.roa, max_bisections=0))
+
+
+@pytest.fixture(scope="module")
+def margins_file(tmp_path_factory) -> pathlib.Path:
+    return certificate(tmp_path_factory.mktemp("margins") / "m.json", MARGIN_SETTINGS)
+
+
+def test_margins_certificate_is_valid(margins_file):
+    rep = check.check(margins_file)
+    assert rep.status == "valid", rep.text()
+    assert rep.text().splitlines()[-1] != "valid" or not rep.unchecked
+    for q in ("eta0", "c_delta", "L_V", "eps_delta"):
+        assert f"checked  {Name.margin(q, 'verified')}" in rep.text(), rep.text()
+    assert f"checked  {Name.C_DELTA_COARSE}" in rep.text()
+
+
+@pytest.mark.parametrize("tamper", ["eta0_up_1pct", "c_delta_down_1pct", "leaf_removed", "rule_to_ball", "root_shrunk"])
+def test_tampered_margins_are_rejected(margins_file, tmp_path, tamper):
+    path = copy(margins_file, tmp_path)
+    figs = lambda q: Name.margin(q, "verified")  # noqa: E731
+    if tamper == "eta0_up_1pct":  # eta0 < 0 here: raised by 1% of its size
+        edit_json(path, lambda d: d["figures"][figs("eta0")].update(value=d["figures"][figs("eta0")]["value"] * 0.99))
+    elif tamper == "c_delta_down_1pct":
+        edit_json(path, lambda d: d["figures"][figs("c_delta")].update(value=d["figures"][figs("c_delta")]["value"] * 0.99))
+    elif tamper == "leaf_removed":
+        edit_proof(path, lambda a: a.update({"margins.L_V.tree": np.delete(a["margins.L_V.tree"], -1)}))
+    elif tamper == "rule_to_ball":  # a bounded leaf outside the ball relabelled 'inside the ball'
+        def relabel(a):
+            i = int(np.nonzero(a["margins.eps_delta.tree"] == check.LEAF_BASE + check.BOUNDED)[0][0])
+            a["margins.eps_delta.tree"][i] = check.LEAF_BASE + check.BALL
+        edit_proof(path, relabel)
+    elif tamper == "root_shrunk":
+        edit_proof(path, lambda a: a["margins.c_delta.root"].__setitem__((1, 0), a["margins.c_delta.root"][1, 0] * 0.9))
+    rep = check.check(path)
+    assert rep.status == "invalid", rep.text()
+    assert rep.failure.startswith("margins."), rep.failure
+
+
+def test_planted_margin_bug_is_caught(tmp_path, monkeypatch):
+    """A search whose box bounds of |grad V| are half the true ones claims a smaller L_V; the checker rejects it."""
+    from certify import margins
+
+    honest = margins._box_uppers
+
+    def buggy(terms, X, method, names):
+        out = honest(terms, X, method, names)
+        return {q: (0.5 * v if q == "L_V" else v) for q, v in out.items()}
+
+    monkeypatch.setattr(margins, "_box_uppers", buggy)
+    path = certificate(tmp_path / "bug.json", MARGIN_SETTINGS)
+    monkeypatch.undo()
+    assert json.loads(path.read_text())["figures"][Name.margin("L_V", "verified")]["evidence"] == "verified"
+    rep = check.check(path)
+    assert rep.status == "invalid" and rep.failure.startswith(Name.margin("L_V", "verified")), rep.text()
+    assert "is not closed by its rule 'bounded'" in rep.failure
+
+
+# ---- a core clipped to the box: its face proofs ---------------------------------------------------------
+@pytest.fixture(scope="module")
+def clipped_file(tmp_path_factory) -> pathlib.Path:
+    """Pendulum LQR on a box thin in theta_dot (|theta_dot| <= 0.3): the core in V's own S reaches past the
+    box and is clipped to it (the LMI is made to give up, so that the core is searched in S with its faces)."""
+    import systems
+    from certify.lmi import LMISettings
+    from train import lqr
+    from train.checkpoint import Checkpoint
+
+    tmp = tmp_path_factory.mktemp("clipped")
+    s = systems.get("pendulum")
+    xi = s.xi(m=1, L=1, b=1)
+    pi, V = lqr.controller(s, xi, design_xi=xi)
+    Checkpoint(V=V, D=None, pi=pi, system=s, xi=xi, meta={"method": "lqr", "seed": 0}).save(tmp / "lqr.pt")
+    ck = load(tmp / "lqr.pt")
+    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi, box=([-3.14159, -0.3], [3.14159, 0.3]))
+    settings = dataclasses.replace(CORE_SETTINGS, roa=dataclasses.replace(CORE_SETTINGS.roa, lmi=LMISettings(max_halvings=0)))
+    cert = certify_loop(cl, settings=settings, checkpoint={"path": str(tmp / "lqr.pt"), "sha256": ck.meta["sha256"]})
+    cert.save(tmp / "clipped.json")
+    return tmp / "clipped.json"
+
+
+def test_clipped_core_is_checked_with_its_faces(clipped_file):
+    doc = json.loads(clipped_file.read_text())
+    assert doc["details"]["core"]["clipped"] and doc["details"]["proof"]["claims"]["core"]["faces"]["faces"]
+    rep = check.check(clipped_file)
+    assert rep.status == "valid", rep.text()
+    assert "the flow enters K = E_c in the box on its faces" in rep.text() and f"checked  {Name.RHO0}" in rep.text()
+
+
+@pytest.mark.parametrize("tamper", ["face_leaf_removed", "face_rule_changed", "rho_f_lowered", "faces_dropped", "c_raised_1pct"])
+def test_tampered_clipped_core_is_rejected(clipped_file, tmp_path, tamper):
+    path = copy(clipped_file, tmp_path)
+    if tamper == "face_leaf_removed":
+        edit_proof(path, lambda a: a.update({"core.face0.tree": np.delete(a["core.face0.tree"], -1)}))
+    elif tamper == "face_rule_changed":
+        def relabel(a):
+            i = int(np.nonzero(a["core.face0.tree"] >= check.LEAF_BASE)[0][0])
+            a["core.face0.tree"][i] = check.LEAF_BASE + check.ABOVE
+        edit_proof(path, relabel)
+    elif tamper == "rho_f_lowered":  # E_c is no longer inside {V <= rho_f}
+        edit_json(path, lambda d: d["details"]["proof"]["claims"]["core"]["faces"].update(
+            rho_f=d["details"]["proof"]["claims"]["core"]["faces"]["rho_f"] * 0.99))
+    elif tamper == "faces_dropped":
+        edit_json(path, lambda d: d["details"]["proof"]["claims"]["core"]["faces"].update(faces=[]))
+    elif tamper == "c_raised_1pct":
+        def raise_c(d):
+            c = d["figures"][Name.CORE_C]["value"] * 1.01
+            d["figures"][Name.CORE_C]["value"] = c
+            d["details"]["proof"]["claims"]["core"]["c"] = c
+        edit_json(path, raise_c)
+    rep = check.check(path)
+    assert rep.status == "invalid", rep.text()
+    assert rep.failure.startswith(Name.CORE_C), rep.failure
+
+
+# ---- nothing is skipped silently --------------------------------------------------------------------------
+def test_an_unknown_claim_or_verified_figure_makes_it_incomplete(cert_file, tmp_path):
+    path = copy(cert_file, tmp_path)
+    edit_json(path, lambda d: d["details"]["proof"]["claims"].update(shell={"rho": 1.0}))
+    rep = check.check(path)
+    assert rep.status == "incomplete" and "shell: a claim of the proof file this checker has no rule for" in rep.text()
+    path = copy(cert_file, tmp_path)
+    edit_json(path, lambda d: d["figures"].update({"roa.shell_rho": dict(d["figures"][Name.RHO])}))
+    rep = check.check(path)
+    assert rep.status == "incomplete" and "roa.shell_rho: a verified figure this checker has no rule for" in rep.text()
