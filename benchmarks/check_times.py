@@ -1,14 +1,19 @@
 """Checking time beside proving time, and float64 beside float32-as-deployed, for the pendulum.
 
-Certifies the CI checkpoint (configs/ci/pendulum_adapted.pt, continuous time, no Proposition 2,
-no time limits: deterministic) three ways: the default (rho0 from the proven core, whose boxes the
-checker re-proves), ``--no-core`` (pi in real arithmetic) and ``--deploy-dtype float32`` (pi as
-deployed), then replays each with ``certify.check``; ``--larger`` also the car and UAV LQR
-checkpoints of docs/results/certificates (default settings, a few minutes each). One JSON line per
-certificate: prove and check wall seconds, the number of leaves and core boxes checked, the
-checker's verdict, rho, rho0, the LMI and core levels and ultimate levels, the float32 error bound of pi.
+Certifies the CI checkpoint (configs/ci/pendulum_adapted.pt, no time limits: deterministic) in
+continuous time three ways: the default (rho0 from the proven core, whose boxes the checker
+re-proves), ``--no-core`` (pi in real arithmetic) and ``--deploy-dtype float32`` (pi as deployed),
+and in discrete time (the Euler step: the discrete core and the decrease with x+ in the box), all
+without Proposition 2, and once with it (``--margins-scale 0.5``, its four verified sups re-proven
+by the checker); then replays each with ``certify.check``; ``--larger`` also re-certifies the car,
+UAV and PVTOL LQR checkpoints of docs/results/certificates (default settings, minutes each);
+``--recorded`` only re-checks their stored certificates (prove time: the certificate's recorded
+wall time, measured when it was made). One JSON line per certificate: prove and check wall
+seconds, the load average (1 min) when checked, the proof file's size, the number of tree leaves
+and core boxes checked, the checker's verdict, rho, rho0, the LMI and core levels and ultimate
+levels, the float32 error bound of pi, what was not re-checked.
 
-  python benchmarks/check_times.py [--quick] [--larger] [--out-dir DIR]
+  python benchmarks/check_times.py [--quick] [--larger | --recorded] [--out-dir DIR]
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import argparse
 import contextlib
 import io
 import json
+import os
 import pathlib
 import tempfile
 import time
@@ -27,30 +33,49 @@ from certify.certificate import Name, load_certificate
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 CKPT = ROOT / "configs" / "ci" / "pendulum_adapted.pt"
-VARIANTS = {"float64, core": [], "float64, no core": ["--no-core"], "float32 as deployed": ["--deploy-dtype", "float32"]}
+VARIANTS = {"float64, core": ["--no-margins"], "float64, no core": ["--no-margins", "--no-core"],
+            "float32 as deployed": ["--no-margins", "--deploy-dtype", "float32"],
+            "discrete, core": ["--no-margins", "--time", "discrete"], "float64, core, Proposition 2": ["--margins-scale", "0.5"]}
 CERTS = ROOT / "docs" / "results" / "certificates"
-LARGER = {"car LQR": ["--ckpt", str(CERTS / "car_lqr.pt"), "--system", "car"],
-          "UAV LQR": ["--ckpt", str(CERTS / "uav_lqr.pt"), "--system", "uav"]}
+LARGER = {"car LQR": ["--ckpt", str(CERTS / "car_lqr.pt"), "--system", "car", "--no-margins"],
+          "UAV LQR": ["--ckpt", str(CERTS / "uav_lqr.pt"), "--system", "uav", "--no-margins"],
+          "PVTOL LQR": ["--ckpt", str(CERTS / "pvtol_lqr.pt"), "--system", "pvtol", "--no-margins"]}
+RECORDED = {"car LQR": CERTS / "car_lqr.cert.json", "UAV LQR": CERTS / "uav_lqr.cert.json",
+            "PVTOL LQR": CERTS / "pvtol_lqr.cert.json"}
 
 
 def one(name: str, extra: list[str], out: pathlib.Path, quick: bool) -> dict:
     base = ["--ckpt", str(CKPT), "--no-time-limits"] if "--ckpt" not in extra else []
-    args = [*base, "--out", str(out), "--no-margins", "--no-progress", *extra]
+    args = [*base, "--out", str(out), "--no-progress", *extra]
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()):
         assert run.main(args + (["--quick"] if quick else [])) == 0
-    prove = time.perf_counter() - t0
+    return checked(name, out, time.perf_counter() - t0)
+
+
+def _leaves(claims: dict) -> int:
+    """The tree leaves of every stored partition (rho0, faces, decrease, the clipped core's faces, the sups)."""
+    parts = [claims.get("inner") or {}, claims.get("decrease") or {}, *claims.get("faces", [])]
+    parts += ((claims.get("core") or {}).get("faces") or {}).get("faces", [])
+    parts += list(((claims.get("margins") or {}).get("sups") or {}).values())
+    return sum(c.get("n_leaves", 0) for c in parts)
+
+
+def checked(name: str, out: pathlib.Path, prove: float) -> dict:
+    """Replay the certificate ``out`` with certify.check: one JSON record beside its prove time."""
     t0 = time.perf_counter()
     rep = check.check(out)
-    checked = time.perf_counter() - t0
+    check_s = time.perf_counter() - t0
     cert = load_certificate(out)
     proof = cert.details.get("proof") or {}
     claims = proof.get("claims") or {}
-    n_leaves = sum(c.get("n_leaves", 0) for c in [claims.get("inner") or {}, claims.get("decrease") or {}, *claims.get("faces", [])])
     core = claims.get("core") or {}
-    return {"figure": "certificate: prove vs check", "variant": name, "core_boxes": core.get("n_boxes"),
+    return {"figure": "certificate: prove vs check", "variant": name, "time": cert.identity.get("time"),
+            "n_x": len(cert.identity["box"][0]), "proof_bytes": (out.parent / proof["file"]).stat().st_size if proof else None,
+            "core_boxes": core.get("n_boxes"), "core_clipped": core.get("clipped"),
             "core_c": cert.value(Name.CORE_C), "core_ultimate_c": cert.value(Name.CORE_ULTIMATE), "prove_s": round(prove, 2),
-            "check_s": round(checked, 3), "check_fraction": round(checked / prove, 4), "leaves": n_leaves,
+            "check_s": round(check_s, 3), "check_fraction": round(check_s / prove, 4), "leaves": _leaves(claims),
+            "load_1min": round(os.getloadavg()[0], 2),
             "verdict": rep.status, "rho": cert.value(Name.RHO), "rho0": cert.value(Name.RHO0),
             "lmi_c": cert.value(Name.LMI_C), "lmi_ultimate_c": cert.value(Name.LMI_ULTIMATE),
             "pi_arithmetic": cert.identity.get("arithmetic", {}).get("pi"),
@@ -60,10 +85,15 @@ def one(name: str, extra: list[str], out: pathlib.Path, quick: bool) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="certify.run --quick")
-    p.add_argument("--larger", action="store_true", help="also the car and UAV LQR certificates")
+    p.add_argument("--larger", action="store_true", help="also re-certify the car, UAV and PVTOL LQR checkpoints")
+    p.add_argument("--recorded", action="store_true", help="only re-check the stored car, UAV and PVTOL LQR certificates")
     p.add_argument("--out-dir", help="keep the certificates here (default: a temporary folder)")
     a = p.parse_args()
     set_threads(1)
+    if a.recorded:
+        for name, path in RECORDED.items():
+            print(json.dumps(checked(name, path, float(load_certificate(path).identity["wall_time"]))), flush=True)
+        return
     with tempfile.TemporaryDirectory() as tmp:
         d = pathlib.Path(a.out_dir or tmp)
         d.mkdir(parents=True, exist_ok=True)
