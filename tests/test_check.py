@@ -32,9 +32,9 @@ SETTINGS = CertifySettings(margins=None, roa=RoASettings(
     sim_samples=16, surface_samples=256, time_budget=1e9))
 
 
-def certificate(out: pathlib.Path, settings: CertifySettings = SETTINGS) -> pathlib.Path:
+def certificate(out: pathlib.Path, settings: CertifySettings = SETTINGS, time: str = "continuous") -> pathlib.Path:
     ck = load(CKPT)
-    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
+    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi, time=time)
     cert = certify_loop(cl, settings=settings, checkpoint={"path": str(CKPT), "sha256": ck.meta["sha256"]})
     cert.save(out)
     return out
@@ -67,6 +67,13 @@ def edit_proof(path: pathlib.Path, fn) -> None:
     with open(npz, "wb") as fh:
         np.savez_compressed(fh, **arrays)
     edit_json(path, lambda d: d["details"]["proof"].update(sha256=sha256(npz)))
+
+
+def raise_core_c(d: dict) -> None:
+    """The core's level raised 1%: the figure and the proof's record both."""
+    c = d["figures"][Name.CORE_C]["value"] * 1.01
+    d["figures"][Name.CORE_C]["value"] = c
+    d["details"]["proof"]["claims"]["core"]["c"] = c
 
 
 def test_untampered_certificate_is_valid(cert_file, capsys):
@@ -302,11 +309,7 @@ def test_tampered_core_is_rejected(core_file, tmp_path, tamper):
     if tamper == "box_removed":
         edit_proof(path, lambda a: a.update({f"core.{k}": np.delete(a[f"core.{k}"], 1, axis=0) for k in ("lo", "hi", "rule", "rate")}))
     elif tamper == "c_raised_1pct":  # the figure and the proof's record both
-        def raise_c(d):
-            c = d["figures"][Name.CORE_C]["value"] * 1.01
-            d["figures"][Name.CORE_C]["value"] = c
-            d["details"]["proof"]["claims"]["core"]["c"] = c
-        edit_json(path, raise_c)
+        edit_json(path, raise_core_c)
     elif tamper == "P_altered":  # P scaled down (a larger ellipsoid) in the proof and in details.core
         edit_proof(path, lambda a: a.update({"core.P": a["core.P"] * 0.98}))
         edit_json(path, lambda d: d["details"]["core"].update(P=(np.array(d["details"]["core"]["P"]) * 0.98).tolist()))
@@ -445,17 +448,9 @@ def test_branch_and_bound_records_its_tree_in_n_dimensions(n):
 DISCRETE_SETTINGS = dataclasses.replace(CORE_SETTINGS, roa=dataclasses.replace(CORE_SETTINGS.roa, max_bisections=2))
 
 
-def discrete_certificate(out: pathlib.Path, settings: CertifySettings = DISCRETE_SETTINGS) -> pathlib.Path:
-    ck = load(CKPT)
-    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi, time="discrete")
-    cert = certify_loop(cl, settings=settings, checkpoint={"path": str(CKPT), "sha256": ck.meta["sha256"]})
-    cert.save(out)
-    return out
-
-
 @pytest.fixture(scope="module")
 def discrete_file(tmp_path_factory) -> pathlib.Path:
-    return discrete_certificate(tmp_path_factory.mktemp("discrete") / "d.json")
+    return certificate(tmp_path_factory.mktemp("discrete") / "d.json", DISCRETE_SETTINGS, "discrete")
 
 
 def test_discrete_certificate_is_valid(discrete_file):
@@ -484,11 +479,7 @@ def test_tampered_discrete_certificate_is_rejected(discrete_file, tmp_path, tamp
             a["decrease.tree"][i] = check.LEAF_BASE + check.BELOW
         edit_proof(path, relabel)
     elif tamper == "core_c_raised_1pct":
-        def raise_c(d):
-            c = d["figures"][Name.CORE_C]["value"] * 1.01
-            d["figures"][Name.CORE_C]["value"] = c
-            d["details"]["proof"]["claims"]["core"]["c"] = c
-        edit_json(path, raise_c)
+        edit_json(path, raise_core_c)
     elif tamper == "core_box_removed":
         edit_proof(path, lambda a: a.update({f"core.{k}": np.delete(a[f"core.{k}"], 0, axis=0) for k in ("lo", "hi", "rule", "rate")}))
     elif tamper == "lmi_c_raised":
@@ -503,7 +494,7 @@ def test_planted_discrete_core_bug_is_caught(tmp_path, monkeypatch):
     from certify import core
 
     monkeypatch.setattr(core, "_gamma_discrete", lambda A, P, dt: torch.ones(A.lo.shape[0], dtype=torch.float64))
-    path = discrete_certificate(tmp_path / "bug.json", CORE_SETTINGS)
+    path = certificate(tmp_path / "bug.json", CORE_SETTINGS, "discrete")
     monkeypatch.undo()
     assert json.loads(path.read_text())["figures"][Name.CORE_C]["evidence"] == "verified"
     rep = check.check(path)
@@ -641,11 +632,7 @@ def test_tampered_clipped_core_is_rejected(clipped_file, tmp_path, tamper):
     elif tamper == "faces_dropped":
         edit_json(path, lambda d: d["details"]["proof"]["claims"]["core"]["faces"].update(faces=[]))
     elif tamper == "c_raised_1pct":
-        def raise_c(d):
-            c = d["figures"][Name.CORE_C]["value"] * 1.01
-            d["figures"][Name.CORE_C]["value"] = c
-            d["details"]["proof"]["claims"]["core"]["c"] = c
-        edit_json(path, raise_c)
+        edit_json(path, raise_core_c)
     rep = check.check(path)
     assert rep.status == "invalid", rep.text()
     assert rep.failure.startswith(Name.CORE_C), rep.failure
