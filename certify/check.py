@@ -780,6 +780,28 @@ def margin_uppers(loop: Loop, xis: np.ndarray, w: np.ndarray, X: Iv, q: str) -> 
     return val.mag() if q == "c_delta" else val.hi
 
 
+def _quadrature_error(loop: Loop, settings: dict, xis: np.ndarray, w: np.ndarray) -> str | None:
+    """None when the stored nodes and weights of fbar are the certificate's quadrature (tensor
+    Gauss-Legendre with ``nodes`` points per parameter on the training box, recomputed here; seeded
+    uniform samples are taken as stored, with weights 1 / K), else why not."""
+    if xis.ndim != 2 or w.shape != (xis.shape[0],) or not (np.isfinite(xis).all() and np.isfinite(w).all()):
+        return "the proof's quadrature nodes or weights are malformed"
+    lo, hi = (loop.system.params.low.double().numpy(), loop.system.params.high.double().numpy())
+    if settings.get("quadrature") == "gauss":
+        t, wt = np.polynomial.legendre.leggauss(int(settings["nodes"]))
+        t, wt = 0.5 * (t + 1.0), 0.5 * wt
+        pts = np.array(np.meshgrid(*[t] * lo.size, indexing="ij")).reshape(lo.size, -1).T
+        wts = np.prod(np.array(np.meshgrid(*[wt] * lo.size, indexing="ij")).reshape(lo.size, -1).T, axis=1)
+        if not (xis.shape == pts.shape and np.allclose(xis, lo + (hi - lo) * pts, rtol=1e-14, atol=0.0)
+                and np.allclose(w, wts, rtol=1e-14, atol=0.0)):
+            return "the proof's quadrature is not the certificate's Gauss-Legendre rule"
+        return None
+    if settings.get("quadrature") == "samples":
+        inside = ((xis >= lo) & (xis <= hi)).all()
+        return None if inside and np.array_equal(w, np.full(w.shape, 1.0 / w.size)) else "the proof's samples are not uniform weights in the training box"
+    return f"unknown quadrature {settings.get('quadrature')!r}"
+
+
 def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: Report) -> None:
     """Proposition 2's verified figures re-proven: each sup's tree has the domain as its root, its
     'ball' leaves lie in the open ball |x| < r, and the checker's own upper bound over every
@@ -789,6 +811,14 @@ def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: 
     r = float(meta["radius"])
     xis, w = np.asarray(arrays.get("margins.xis")), np.asarray(arrays.get("margins.w"))
     r2 = Iv(r).sqr().lo
+    stated = cert.details.get("margins") or {}
+    if stated.get("domain") != meta["domain"] or stated.get("ball_radius") != meta["radius"]:
+        rep.fail("margins", "the proof's region is not the certificate's (details.margins: domain, ball_radius)")
+        return
+    why = _quadrature_error(loop, (cert.identity.get("settings") or {}).get("margins") or {}, xis, w)
+    if why is not None:
+        rep.fail("margins", why)
+        return
     proven: dict[str, float] = {}
     for q, (fig, sign) in SUP_FIGURES.items():
         name = Name.margin(fig, "verified")
