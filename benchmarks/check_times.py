@@ -8,7 +8,8 @@ without Proposition 2, and once with it (``--margins-scale 0.5``, its four verif
 by the checker); then replays each with ``certify.check``; ``--larger`` also re-certifies the car,
 UAV and PVTOL LQR checkpoints of docs/results/certificates (default settings, minutes each);
 ``--recorded`` only re-checks their stored certificates (prove time: the certificate's recorded
-wall time, measured when it was made). One JSON line per certificate: prove and check wall
+wall time, measured when it was made) and measures the checker's cost per leaf in their 6, 7 and 12
+dimensions (its decrease rule on 4096 random boxes, and a tree's bytes per leaf). One JSON line per certificate: prove and check wall
 seconds, the load average (1 min) when checked, the proof file's size, the number of tree leaves
 and core boxes checked, the checker's verdict, rho, rho0, the LMI and core levels and ultimate
 levels, the float32 error bound of pi, what was not re-checked.
@@ -82,6 +83,32 @@ def checked(name: str, out: pathlib.Path, prove: float) -> dict:
             "u_error": cert.identity.get("arithmetic", {}).get("u_error"), "not_rechecked": rep.unchecked}
 
 
+def per_leaf(name: str, path: pathlib.Path, n_leaves: int = 4096, seed: int = 0) -> dict:
+    """The checker's cost per leaf in n dimensions: its decrease rule (continuous time, V's mean-value
+    form) on ``n_leaves`` random boxes of 1% of the certificate's box, and what a tree of that many
+    leaves costs in the proof file (one uint8 per node, compressed)."""
+    import numpy as np
+
+    cert = load_certificate(path)
+    loop = check.load_loop(cert, path, None)
+    lo, hi = (np.asarray(b, dtype=np.float64) for b in cert.identity["box"])
+    rng = np.random.default_rng(seed)
+    w = 0.01 * (hi - lo)
+    blo = lo + (hi - lo - w) * rng.random((n_leaves, lo.size))
+    judge = check._decrease_judge(loop, 1.0, 0.0, 0.0, lo, hi)
+    t0 = time.perf_counter()
+    for s in range(0, n_leaves, 2048):
+        judge(check.Iv(blo[s:s + 2048], blo[s:s + 2048] + w), np.full(min(2048, n_leaves - s), check.PROVEN))
+    dt = time.perf_counter() - t0
+    splits = rng.integers(0, lo.size, n_leaves - 1).astype(np.uint8)  # random split dimensions, in random order
+    codes = rng.permutation(np.concatenate([splits, np.full(n_leaves, check.LEAF_BASE + check.PROVEN, dtype=np.uint8)]))
+    buf = io.BytesIO()
+    np.savez_compressed(buf, tree=codes)  # (harder to compress than a real tree, whose levels repeat)
+    return {"figure": "checker cost per leaf", "variant": name, "n_x": int(lo.size), "leaves": n_leaves,
+            "check_s_per_1000_leaves": round(1000 * dt / n_leaves, 4), "tree_bytes_per_leaf": round(buf.getbuffer().nbytes / n_leaves, 3),
+            "load_1min": round(os.getloadavg()[0], 2)}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="certify.run --quick")
@@ -93,6 +120,8 @@ def main() -> None:
     if a.recorded:
         for name, path in RECORDED.items():
             print(json.dumps(checked(name, path, float(load_certificate(path).identity["wall_time"]))), flush=True)
+        for name, path in RECORDED.items():
+            print(json.dumps(per_leaf(name, path)), flush=True)
         return
     with tempfile.TemporaryDirectory() as tmp:
         d = pathlib.Path(a.out_dir or tmp)
