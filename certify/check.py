@@ -5,26 +5,32 @@ Example:
 Reads the certificate, its proof file (``details.proof``: the ``.proof.npz`` beside it, sha256
 checked) and the checkpoint (``--ckpt`` or the recorded path; refused when its sha256 is not the
 certificate's), then re-checks, with its own float64 interval arithmetic (:mod:`certify.check_arith`,
-outward rounding, plus the mean-value rule), every claim the certified level rho stands on:
+outward rounding, plus the mean-value rule), every claim the certificate marks verified. Stored
+partitions are bisection trees (:func:`tree_leaves`): the checker rebuilds their leaves, which tile
+the tree's box by construction, requires that box to be the claim's, and re-bounds every leaf:
 
-1. the LMI step: A = Df_cl(0) enclosed again, gamma = -lambda_max(A_z^T P + P A_z) and the Taylor
-   remainder's Hessian bound recomputed, decay > 0 on E = {x^T P x <= c} inside the box, the
-   ultimate set no larger than claimed, the stored decay margin no larger than recomputed (to 1e-4);
-2. roa.rho0: the stored leaves tile the box exactly (a sweep over the partition) and on each
-   x^T P x < c (inside E) or V > rho0;
+1. the LMI step: A = Df_cl(0) enclosed again, gamma = -lambda_max(A_z^T P + P A_z) (discrete:
+   -lambda_max(A_d^T P A_d - P), A_d = I + dt A_z) and the Taylor remainder's Hessian bound
+   recomputed, decay > 0 on E = {x^T P x <= c} inside the box, the ultimate set no larger than
+   claimed, the stored decay margin no larger than recomputed (to 1e-4 gamma);
+2. roa.rho0: on each leaf x^T P x < c (inside E) or V > rho0, or closed forms for a quadratic V;
 3. the faces at rho (continuous time, S = {x in box : V <= rho}): on each face's leaves V > rho or
    the flow points strictly into the box;
-4. the decrease on {rho0 <= V <= rho}: the leaves tile the box; on each V > rho, V < rho0, or
-   Vdot + kappa V < -margin;
-5. the proven core (continuous time, :func:`check_core`): its boxes tile a box inside the region's
-   that holds E_c = {x^T P x <= c} (closed form), each 'outside' box misses E_c, on each other box
-   the Jacobian's enclosure (or its first-order model, 'taylor') meets the matrix condition
-   lambda_max(A^T P + P A) < 0 by the checker's own rules (:mod:`certify.check_core`), the
-   ultimate level from the checker's |f(0)|; rho0's inclusion is then checked in that ellipsoid.
+4. the decrease on {rho0 <= V <= rho}: on each leaf V > rho, V < rho0, or Vdot + kappa V < 0
+   (discrete: V(x+) - (1 - kappa) V(x) < 0 and x+ strictly inside the box, :func:`discrete_decrease_bounds`);
+5. the proven core (:func:`check_core`): its boxes tile a box inside the region's that holds E_c =
+   {x^T P x <= c} (closed form), each 'outside' box misses E_c, on each other box the Jacobian's
+   enclosure (or its first-order model, 'taylor') meets the matrix condition by the checker's own
+   rules (:mod:`certify.check_core`; discrete time: :func:`certify.check_core.discrete_rate`), the
+   ultimate level from the checker's |f(0)|; a core clipped to the box also needs its faces
+   (:func:`check_core_faces`); rho0's inclusion is then checked in that ellipsoid;
+6. Proposition 2 (:func:`check_margins`): the checker's own bound of each sup over every leaf of
+   its tree is at most the figure, then the verdict and the coarse bound.
 It prints one line per claim and then ``valid``, or ``invalid`` with the first failing leaf and a
 state in it. It never says ``valid`` for a claim it did not re-check: the lines say which were
-checked; Proposition 2's verified bounds (and a core or partition not stored) are named as not
-re-checked, and a certificate whose rho needs one of them is ``incomplete``.
+checked; a figure it proves only more weakly (the ultimate levels) is named as not re-checked, and
+a certificate whose rho needs an unchecked claim, or that holds a claim or a verified figure the
+checker has no rule for, is ``incomplete``.
 Exit status 0 valid, 1 invalid or incomplete, 2 bad input (one line on stderr).
 
 The checker's modules (this one, :mod:`certify.check_arith`, :mod:`certify.check_core`,

@@ -1,21 +1,27 @@
 """The proof file of a certificate: what its ``verified`` claims stand on, for :mod:`certify.check`.
 
-Branch-and-bound proofs are partitions: every closed leaf box and the rule that closed it (the
-codes of :data:`certify.bab.LEAF_RULES`); the LMI step is its matrix P (x coordinates) and the
-margins it checked. The arrays go into a compressed ``.npz`` beside the certificate (plain numeric
-arrays, read back with ``allow_pickle=False``); ``details.proof`` in the certificate names the
-file, its sha256 and, per claim, what the arrays mean. Recorded for states of dimension up to
-``RoASettings.record_max_dim`` (the decrease, face and rho0 partitions; a quadratic V's closed
-forms need only its matrix, which the checker takes from the checkpoint). The proven core
-(certify.core, any dimension) is its matrix P, and its boxes with the rule that closed each
+Branch-and-bound proofs are partitions, stored in any dimension as their bisection tree
+(``key.root``: the tree's box [lo, hi]; ``key.tree``: one uint8 per node, breadth-first, a split
+dimension or LEAF_BASE + the rule that closed the leaf, :data:`certify.bab.LEAF_RULES`): the
+checker rebuilds the leaves, which tile the root by construction. Stored so: the decrease on
+{rho0 <= V <= rho} (continuous or discrete time), each box face at rho, {V <= rho0} inside E, the
+faces of a core clipped to the box (at V's level rho_f), and each of Proposition 2's verified sups
+(leaf rules :data:`certify.margins.SUP_RULES`, with the quadrature nodes and weights of fbar). The
+LMI step is its matrix P (x coordinates) and the margins it checked; a quadratic V's closed forms
+need only its matrix, which the checker takes from the checkpoint. The proven core (certify.core,
+continuous or discrete) is its matrix P, and its boxes with the rule that closed each
 (:data:`certify.core.CORE_RULES`: 'outside' E_c, the Jacobian's 'interval', its first-order
 'taylor' model) and the rate gamma_b; the record says whether pi's affine nodes were clipped to
-their range over E_c (``refine``).
+their range over E_c (``refine``) and whether the core is clipped to the box. The arrays go into a
+compressed ``.npz`` beside the certificate (plain numeric arrays, read back with
+``allow_pickle=False``); ``details.proof`` names the file, its sha256 and, per claim, what the
+arrays mean.
 
 Format 1 (``details.proof``)::
 
     {"format": 1, "file": "cert.proof.npz", "sha256": "...", "arithmetic": {...},
-     "claims": {"lmi": {...}, "core": {...}, "inner": {...}, "faces": [{...}, ...], "decrease": {...}},
+     "claims": {"lmi": {...}, "core": {..., "faces": {"rho_f": ..., "faces": [...]}}, "inner": {...},
+                "faces": [{...}, ...], "decrease": {...}, "margins": {"sups": {...}, ...}},
      "not_recorded": ["why", ...]}
 """
 
@@ -125,7 +131,7 @@ def proof_of(roa: RoAResult, arithmetic: dict | None = None, margins=None) -> tu
     if roa.decrease is not None:
         n = _leaves(arrays, "decrease", roa.decrease)
         if n is None:
-            missing.append("roa.rho: the decrease partition is not recorded (more states than record_max_dim)")
+            missing.append(f"roa.rho: the decrease proof ({roa.decrease.method}) is not recorded as a tree")
         else:
             claims["decrease"] = {"n_leaves": n, "rho": roa.decrease.rho, "rho0": roa.decrease.rho0,
                                   "method": roa.decrease.method, "margin": roa.decrease.margin}
