@@ -215,8 +215,10 @@ def _region_samples(domain: Interval, r: float, n: int, gen: torch.Generator) ->
     return x[x.norm(dim=-1) >= r][:n]
 
 
-#: the relative margin of a verified sup above the max of its boxes' bounds (sup_over_region)
-PAD = 1e-9
+#: the relative margin of a verified sup above the max of its boxes' bounds (sup_over_region): the
+#: checker's own bounds came out up to 1.4e-9 relative above the search's on the pendulum (its libm
+#: widening, 2^-40 against 2^-44, carried through V's second-order jets and the division by |x|^2)
+PAD = 1e-7
 #: why a box of a sup's tree was closed: kept with its upper bound, or wholly inside the open ball |x| < r
 SUP_RULES = {"bounded": 0, "ball": 1}
 
@@ -409,8 +411,8 @@ def sup_over_region(
                 centres[q] = t.split(scale, settings)
         _see_centres(active, centres, point_fn, r)
     # the bound is stated a relative PAD above the max of the boxes' bounds (still an upper bound of
-    # the sup), so that an independent checker, whose own rounding is a little wider (certify.check:
-    # about 1e-10 relative), can confirm it
+    # the sup), so that an independent checker, whose own rounding is a little wider (certify.check),
+    # can confirm it
     return {q: Sup(t.best, t.best_x.tolist(), t.bound + PAD * abs(t.bound), int(x_samples.shape[0]), t.n_boxes, t.elapsed,
                    t.tree(domain)) for q, t in trees.items()}
 
