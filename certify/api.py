@@ -159,7 +159,7 @@ def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySe
         cert.figures.update(reach_figures(cl, roa, reach, settings.roa))
         cert.details["reach"] = reach_details(reach)
     identity["arithmetic"] = arithmetic(settings)
-    proof = proof_of(roa, identity["arithmetic"])
+    proof = proof_of(roa, identity["arithmetic"], margins)
     if proof is not None:
         cert.details["proof"], cert.proof_arrays = proof
     cert.identity["wall_time"] = perf_counter() - t0

@@ -5,26 +5,32 @@ Example:
 Reads the certificate, its proof file (``details.proof``: the ``.proof.npz`` beside it, sha256
 checked) and the checkpoint (``--ckpt`` or the recorded path; refused when its sha256 is not the
 certificate's), then re-checks, with its own float64 interval arithmetic (:mod:`certify.check_arith`,
-outward rounding, plus the mean-value rule), every claim the certified level rho stands on:
+outward rounding, plus the mean-value rule), every claim the certificate marks verified. Stored
+partitions are bisection trees (:func:`tree_leaves`): the checker rebuilds their leaves, which tile
+the tree's box by construction, requires that box to be the claim's, and re-bounds every leaf:
 
-1. the LMI step: A = Df_cl(0) enclosed again, gamma = -lambda_max(A_z^T P + P A_z) and the Taylor
-   remainder's Hessian bound recomputed, decay > 0 on E = {x^T P x <= c} inside the box, the
-   ultimate set no larger than claimed, the stored decay margin no larger than recomputed (to 1e-4);
-2. roa.rho0: the stored leaves tile the box exactly (a sweep over the partition) and on each
-   x^T P x < c (inside E) or V > rho0;
+1. the LMI step: A = Df_cl(0) enclosed again, gamma = -lambda_max(A_z^T P + P A_z) (discrete:
+   -lambda_max(A_d^T P A_d - P), A_d = I + dt A_z) and the Taylor remainder's Hessian bound
+   recomputed, decay > 0 on E = {x^T P x <= c} inside the box, the ultimate set no larger than
+   claimed, the stored decay margin no larger than recomputed (to 1e-4 gamma);
+2. roa.rho0: on each leaf x^T P x < c (inside E) or V > rho0, or closed forms for a quadratic V;
 3. the faces at rho (continuous time, S = {x in box : V <= rho}): on each face's leaves V > rho or
    the flow points strictly into the box;
-4. the decrease on {rho0 <= V <= rho}: the leaves tile the box; on each V > rho, V < rho0, or
-   Vdot + kappa V < -margin;
-5. the proven core (continuous time, :func:`check_core`): its boxes tile a box inside the region's
-   that holds E_c = {x^T P x <= c} (closed form), each 'outside' box misses E_c, on each other box
-   the Jacobian's enclosure (or its first-order model, 'taylor') meets the matrix condition
-   lambda_max(A^T P + P A) < 0 by the checker's own rules (:mod:`certify.check_core`), the
-   ultimate level from the checker's |f(0)|; rho0's inclusion is then checked in that ellipsoid.
+4. the decrease on {rho0 <= V <= rho}: on each leaf V > rho, V < rho0, or Vdot + kappa V < 0
+   (discrete: V(x+) - (1 - kappa) V(x) < 0 and x+ strictly inside the box, :func:`discrete_decrease_bounds`);
+5. the proven core (:func:`check_core`): its boxes tile a box inside the region's that holds E_c =
+   {x^T P x <= c} (closed form), each 'outside' box misses E_c, on each other box the Jacobian's
+   enclosure (or its first-order model, 'taylor') meets the matrix condition by the checker's own
+   rules (:mod:`certify.check_core`; discrete time: :func:`certify.check_core.discrete_rate`), the
+   ultimate level from the checker's |f(0)|; a core clipped to the box also needs its faces
+   (:func:`check_core_faces`); rho0's inclusion is then checked in that ellipsoid;
+6. Proposition 2 (:func:`check_margins`): the checker's own bound of each sup over every leaf of
+   its tree is at most the figure, then the verdict and the coarse bound.
 It prints one line per claim and then ``valid``, or ``invalid`` with the first failing leaf and a
 state in it. It never says ``valid`` for a claim it did not re-check: the lines say which were
-checked; Proposition 2's verified bounds (and a core or partition not stored) are named as not
-re-checked, and a certificate whose rho needs one of them is ``incomplete``.
+checked; a figure it proves only more weakly (the ultimate levels) is named as not re-checked, and
+a certificate whose rho needs an unchecked claim, or that holds a claim or a verified figure the
+checker has no rule for, is ``incomplete``.
 Exit status 0 valid, 1 invalid or incomplete, 2 bad input (one line on stderr).
 
 The checker's modules (this one, :mod:`certify.check_arith`, :mod:`certify.check_core`,
@@ -94,7 +100,8 @@ class Report:
         elif self.status == "invalid":
             out.append(f"invalid: {self.failure}")
         else:
-            out.append("incomplete: the certified level rests on claims the checker did not re-check (listed above)")
+            out.append("incomplete: the certified level rests on claims the checker did not re-check, or the certificate "
+                       "holds claims it has no rule for (listed above)")
         return "\n".join(out)
 
 
@@ -198,6 +205,8 @@ class Loop:
         self.u_lo, self.u_hi = (np.asarray(b, dtype=np.float64) for b in u_bounds)
         #: a sound bound on |u_deployed(x) - sat(pi(x))| per input (0: pi in real arithmetic)
         self.u_err: np.ndarray | None = None
+        #: the certificate's time setting and Euler step (discrete: x+ = x + dt f(x))
+        self.time, self.dt = "continuous", 0.0
 
     def f(self, x: Jet, bounds=None) -> Jet:
         """The closed loop; ``bounds``: pi's first affine node clipped there (:func:`core_bounds`)."""
@@ -229,6 +238,41 @@ def decrease_bounds(loop: Loop, X: Iv, kappa: float) -> tuple[Iv, Iv]:
     except Kink:  # V not twice differentiable in some box: the natural enclosure of grad V . f
         V1 = loop.V(Jet.seed(X, 1))
         return V1.v, (V1.g * loop.f(Jet(X)).v).sum(-1) + kappa * V1.v
+
+
+def discrete_decrease_bounds(loop: Loop, X: Iv, kappa: float, lo: np.ndarray, hi: np.ndarray) -> tuple[Iv, Iv, np.ndarray]:
+    """(V, F = V(x+) - (1 - kappa) V(x), whether x+ = x + dt f(x) lies strictly inside the box
+    [lo, hi]) over the boxes X, discrete time. F is enclosed two ways and intersected: the
+    mean-value form of the composition, and the Taylor form along the segment [x, x+] (inside the
+    hull of X and its image's enclosure): F = dt grad V(x) . f(x) + kappa V(x) + (dt^2 / 2) f^T H(y) f,
+    the bracket by its mean-value form, H by V's second-order jet over the hull."""
+    dt = loop.dt
+    c = _centre(X)
+    C = Iv(c)
+    xj = Jet.seed(X, 1)
+    fj = loop.f(xj)
+    xp = xj + dt * fj
+    fc = loop.f(Jet(C)).v
+    Cp = C + dt * fc
+    Vj = loop.V(xj)
+    Vc = loop.V(Jet(C)).v
+    F = mean_value(loop.V(xp) - (1.0 - kappa) * Vj, loop.V(Jet(Cp)).v - (1.0 - kappa) * Vc, X, c)
+    Xp = mean_value(xp, Cp, X, c)
+    try:
+        V2 = loop.V(Jet.seed(X, 2))
+        hull = Iv(np.minimum(X.lo, Xp.lo), np.maximum(X.hi, Xp.hi))
+        H = loop.V(Jet.seed(hull, 2)).h
+        grad = Jet(V2.g, V2.h, None, 1)
+        G = dt * (grad * fj).sum() + kappa * Jet(V2.v, V2.g, None, 1)
+        Vc1 = loop.V(Jet.seed(C, 1))
+        Gc = dt * (Vc1.g * fc).sum(-1) + kappa * Vc1.v
+        f = fj.v
+        R = (0.5 * dt * dt) * ((f[..., :, None] * f[..., None, :]) * H).sum(-1).sum(-1)
+        F = F.intersect(mean_value(G, Gc, X, c) + R)
+    except Kink:  # V not twice differentiable on some box: the mean-value form alone
+        pass
+    inside = (Xp.lo > lo).all(-1) & (Xp.hi < hi).all(-1)
+    return mean_value(Vj, Vc, X, c), F, inside
 
 
 # ---- partitions --------------------------------------------------------------------------------------
@@ -277,6 +321,92 @@ def _sweep(lo, hi, blo, bhi, d) -> str | None:
         if msg is not None:
             return f"x_{d} in [{float(cuts[k])!r}, {float(cuts[k + 1])!r}]: {msg}"
     return None
+
+
+#: the first leaf code of a stored bisection tree (codes below it are split dimensions; certify.bab)
+LEAF_BASE = 250
+
+
+def tree_leaves(root: np.ndarray, codes: np.ndarray):
+    """The leaves of a stored bisection tree, level by level: yields (lo, hi, rule) arrays.
+
+    ``root`` is [lo, hi] of the tree's box, ``codes`` one uint8 per node in breadth-first order (left
+    child first): d < LEAF_BASE splits the node's box along x_d at m = 0.5 lo_d + 0.5 hi_d into
+    [lo_d, m] and [m, hi_d] (lo_d < m < hi_d is required), LEAF_BASE + rule closes a leaf. The
+    leaves tile the root box exactly by construction (each split tiles its node), so coverage needs
+    no trust in the search; ValueError when the codes are not such a tree."""
+    root = np.asarray(root, dtype=np.float64)
+    codes = np.asarray(codes)
+    if root.ndim != 2 or root.shape[0] != 2 or not (root[0] < root[1]).all() or codes.ndim != 1:
+        raise ValueError("malformed tree (its root box or codes)")
+    n = root.shape[1]
+    lo, hi = root[:1].copy(), root[1:].copy()
+    pos = 0
+    while lo.shape[0]:
+        k = lo.shape[0]
+        if pos + k > codes.size:
+            raise ValueError(f"the tree's codes end inside level of {k} nodes (a node has no code)")
+        c = codes[pos:pos + k].astype(np.int64)
+        pos += k
+        leaf = c >= LEAF_BASE
+        if leaf.any():
+            yield lo[leaf], hi[leaf], c[leaf] - LEAF_BASE
+        inner = ~leaf
+        d = c[inner]
+        if (d >= n).any():
+            raise ValueError(f"a split along x_{int(d[d >= n][0])} of a {n}-dimensional box")
+        a, b = lo[inner], hi[inner]
+        rows = np.arange(d.size)
+        m = 0.5 * a[rows, d] + 0.5 * b[rows, d]
+        if not ((a[rows, d] < m) & (m < b[rows, d])).all():
+            raise ValueError("a split at a point that is not strictly inside its box")
+        left_hi, right_lo = b.copy(), a.copy()
+        left_hi[rows, d] = m
+        right_lo[rows, d] = m
+        lo = np.stack([a, right_lo], 1).reshape(-1, n)  # left, right per parent: the breadth-first order
+        hi = np.stack([left_hi, b], 1).reshape(-1, n)
+    if pos != codes.size:
+        raise ValueError(f"{codes.size - pos} codes after the tree's last level")
+
+
+def check_stored(rep: "Report", claim: str, arrays: dict, key: str, blo: np.ndarray, bhi: np.ndarray,
+                 judge: Callable[[Iv, np.ndarray], np.ndarray], embed=None, rules: dict | None = None,
+                 batch: int = 2048) -> bool:
+    """A stored partition ``key`` re-checked: a bisection tree (``key.root``, ``key.tree``) whose
+    root must be the box [blo, bhi], or explicit leaves (``key.lo``, ``key.hi``, ``key.rule``: the
+    sweep of :func:`tiling_error`); then every leaf by ``judge``."""
+    rules = RULE_TEXT if rules is None else rules
+    if f"{key}.tree" not in arrays:
+        if f"{key}.lo" not in arrays:
+            rep.fail(claim, "the proof file lacks its partition")
+            return False
+        return check_partition(rep, claim, arrays[f"{key}.lo"], arrays[f"{key}.hi"], arrays[f"{key}.rule"], blo, bhi, judge,
+                               embed, rules, batch)
+    root = np.asarray(arrays.get(f"{key}.root"), dtype=np.float64)
+    if root.shape != (2, blo.size) or not (np.array_equal(root[0], blo) and np.array_equal(root[1], bhi)):
+        rep.fail(claim, "the tree's root is not the region's box")
+        return False
+    count = 0
+    try:
+        for lo, hi, rule in tree_leaves(root, arrays[f"{key}.tree"]):
+            for sl in _batches(lo.shape[0], batch):
+                try:
+                    ok = judge(Iv(lo[sl], hi[sl]), rule[sl])
+                except ArithmeticError as err:
+                    rep.fail(claim, f"leaves {count + sl.start}-{count + sl.stop - 1} cannot be bounded by the checker ({err})")
+                    return False
+                i = _first(~ok)
+                if i is not None:
+                    k = sl.start + i
+                    rep.fail(claim, f"{_leaf_text(lo, hi, k, embed).replace(f'leaf {k}', f'leaf {count + k}', 1)} is not "
+                                    f"closed by its rule {rules.get(int(rule[k]), int(rule[k]))}")
+                    return False
+            count += lo.shape[0]
+    except ValueError as err:
+        rep.fail(claim, f"the stored tree is not a bisection of the box: {err}")
+        return False
+    rep.ok(claim, f"{count} leaves of a bisection tree of the box (tiling by construction), each closed by its rule")
+    return True
 
 
 def _leaf_text(lo: np.ndarray, hi: np.ndarray, i: int, embed=None) -> str:
@@ -331,12 +461,26 @@ def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimat
         rep.fail(claim, "P is not positive definite")
         return False
     Az = Sinv @ A_mid @ S
-    N = Az.T @ Pz + Pz @ Az
-    N = 0.5 * (N + N.T)
-    gamma_ = -(np.linalg.eigvalsh(N)[-1] + SLACK * (np.linalg.norm(N) + 2 * np.linalg.norm(Az) * fro))
+    discrete = loop.time == "discrete"
+    if discrete:  # A_d = I + dt A_z: lambda_max(A_d^T P A_d - P) <= -gamma
+        dt = loop.dt
+        Ad = np.eye(n) + dt * Az
+        N = Ad.T @ Pz @ Ad - Pz
+        N = 0.5 * (N + N.T)
+        gamma_ = -(np.linalg.eigvalsh(N)[-1] + SLACK * (np.linalg.norm(N) + np.linalg.norm(Ad) ** 2 * fro + fro))
+        adp = float(np.linalg.norm(Ad.T @ Pz, 2)) * (1 + SLACK) + SLACK * np.linalg.norm(Ad) * fro
+        ad_norm = float(np.linalg.norm(Ad, 2)) * (1 + SLACK)
+    else:
+        N = Az.T @ Pz + Pz @ Az
+        N = 0.5 * (N + N.T)
+        gamma_ = -(np.linalg.eigvalsh(N)[-1] + SLACK * (np.linalg.norm(N) + 2 * np.linalg.norm(Az) * fro))
     a = float(np.linalg.norm(Sinv @ A_rad @ S)) * (1 + SLACK)
     # E's bounding box, proven: E (convex, around 0) meets no hyperplane z_i = +-zbox_i (closed form)
-    zbox = np.sqrt(c * np.diag(np.linalg.inv(Pz))) * (1 + 1e-6)
+    # (widened until the closed form proves it: an ill-conditioned P needs more than 1e-6 of slack)
+    for widen in (1e-6, 1e-5, 1e-4):
+        zbox = np.sqrt(c * np.diag(np.linalg.inv(Pz))) * (1 + widen)
+        if all(above_on_hyperplane(Pz, i, float(zbox[i]), c) > 0 for i in range(n)):
+            break
     if not all(above_on_hyperplane(Pz, i, float(zbox[i]), c) > 0 for i in range(n)):
         rep.fail(claim, "the ellipsoid's bounding box is not proven (P too ill-conditioned)")
         return False
@@ -362,19 +506,32 @@ def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimat
     lam = np.linalg.eigvalsh(Hs)[:, -1] + SLACK * np.sqrt((Hs**2).sum(axis=(1, 2)))
     M = float(np.sqrt((lam**2).sum())) * (1 + SLACK)
     R = math.sqrt(c / p_min) * (1 + SLACK)
-    decay = gamma_ - 2.0 * p_max * (a + 0.5 * M * R)
+    q = (a + 0.5 * M * R) * (1 + SLACK)  # |r(z)| <= q |z| on E
+    if discrete:  # W(z+) - W(z) <= -gamma |z|^2 + 2 dt |A_d^T P| q |z|^2 + dt^2 |P| q^2 |z|^2 (+ the offset's terms)
+        decay = gamma_ - 2.0 * dt * adp * q - dt * dt * p_max * q * q
+    else:
+        decay = gamma_ - 2.0 * p_max * q
     if not decay > 0:
         rep.fail(claim, f"recomputed decay {decay:.6g} <= 0 (gamma {gamma_:.6g}, remainder M {M:.6g})")
         return False
     ultimate = 0.0
-    if delta > 0:
+    if delta > 0 and discrete:  # decrease for |z| > r (the positive root); a step from |z| <= r reaches |z+| <= reach
+        b = 2.0 * dt * delta * (adp + dt * p_max * q)
+        c0 = dt * dt * p_max * delta * delta
+        r = (b + math.sqrt(b * b + 4.0 * decay * c0)) / (2.0 * decay) * (1 + SLACK)
+        reach = (ad_norm * r + dt * (q * r + delta)) * (1 + SLACK)
+        ultimate = p_max * max(r, reach) ** 2 * (1 + 1e-6)
+    elif delta > 0:
         r = 2.0 * p_max * delta / decay
         ultimate = p_max * r * r * (1 + SLACK)
+    if delta > 0:
         if ultimate > 0.25 * c:
             rep.fail(claim, f"the offset's ultimate set {ultimate:.3g} is not far inside E")
             return False
-    v = stored.get("decay")  # (to 1e-4 relative: the checker's own bounds, e.g. E's box, are a little wider)
-    if v is not None and v > decay * (1 + 1e-4):
+    # (to 1e-4 of the linear rate gamma: the checker's own bounds, e.g. E's box and q, are a little wider,
+    # and in discrete time the decay is a small difference of such terms)
+    v = stored.get("decay")
+    if v is not None and v > decay + 1e-4 * gamma_:
         rep.fail(claim, f"the stored margin decay = {v:.9g} exceeds the recomputed {decay:.9g}")
         return False
     rep.ok(claim, f"decay {decay:.4g} > 0 (gamma {gamma_:.4g}, Taylor remainder M {M:.4g} on {splits ** n} boxes), "
@@ -407,6 +564,8 @@ def core_bounds(loop: Loop, ell: tuple, c: float, xmax: np.ndarray):
 def _core_rates(loop: Loop, X: Iv, rule: np.ndarray, P: np.ndarray, c: float, bounds, ell) -> np.ndarray:
     """Per box of X (none 'outside'): the checker's own gamma_b (> 0 proven; NaN or <= 0 not)."""
     J = loop.f(Jet.seed(X, 1), bounds).g
+    if loop.time == "discrete":  # (the search's 'taylor' rule is continuous time only)
+        return np.where(rule == INTERVAL, cc.discrete_rate(J.lo, J.hi, P, loop.dt), np.nan)
     rate = cc.interval_rate(J.lo, J.hi, P)
     todo = np.nonzero(~(rate > 0) & (rule == TAYLOR))[0]
     if todo.size:
@@ -460,8 +619,11 @@ def check_core(loop: Loop, arrays: dict, meta: dict, c: float, details_P, claime
     if not (np.all(Blo < 0) and np.all(Bhi > 0) and np.all(Blo >= lo) and np.all(Bhi <= hi)):
         rep.fail(claim, "the boxes' box is not inside the region's box around x = 0")
         return False
+    clipped = bool(meta.get("clipped"))
     for d in range(n):
-        for v in (float(Blo[d]), float(Bhi[d])):
+        for v, edge in ((float(Blo[d]), float(lo[d])), (float(Bhi[d]), float(hi[d]))):
+            if clipped and v == edge:  # K = E_c in the box is clipped by the region's face here (faces below)
+                continue
             if not above_on_hyperplane(P, d, v, c) > 0:
                 rep.fail(claim, f"E_c is not proven inside the boxes (it may reach x_{d} = {v:.9g})")
                 return False
@@ -505,12 +667,21 @@ def check_core(loop: Loop, arrays: dict, meta: dict, c: float, details_P, claime
     delta = 0.0 if not np.any(f0) else float(np.linalg.norm(f0)) * (1 + SLACK)
     p_max = float(np.linalg.eigvalsh(P)[-1] + SLACK * np.linalg.norm(P)) * (1 + SLACK)
     ultimate = 0.0
-    if delta > 0:  # Wdot <= -gamma |x|^2 + 2 ||P|| delta |x| < 0 for |x| > r
+    if delta > 0 and loop.time == "discrete":  # sqrt W(x+) <= q sqrt W(x) + dt sqrt(||P||) delta, q = sqrt(1 - gamma / ||P||)
+        qd = math.sqrt(max(0.0, 1.0 - gamma / p_max * (1 - SLACK))) * (1 + SLACK)
+        b = loop.dt * math.sqrt(p_max) * delta * (1 + SLACK)
+        ultimate = (b / (1.0 - qd)) ** 2 * (1 + 1e-6) if qd < 1 else math.inf
+    elif delta > 0:  # Wdot <= -gamma |x|^2 + 2 ||P|| delta |x| < 0 for |x| > r
         r = 2.0 * p_max * delta / gamma * (1 + SLACK)
         ultimate = p_max * r * r * (1 + SLACK)
-        if not ultimate <= 0.25 * c:
+        far = ultimate <= 0.25 * c
+        if clipped:  # far inside K too: {x^T P x <= 4 ultimate} meets no face of the region's box
+            far = far and all(above_on_hyperplane(P, d, v, 4 * ultimate) > 0 for d in range(n) for v in (lo[d], hi[d]))
+        if not far:
             rep.fail(claim, f"the offset's ultimate set {ultimate:.3g} is not far inside E_c")
             return False
+    if clipped and not check_core_faces(loop, P, c, meta.get("faces"), arrays, lo, hi, rep):
+        return False
     rep.ok(claim, f"E_c invariant: its {blo.shape[0]} boxes ({counts[OUTSIDE]} outside E_c, {counts[INTERVAL]} by the "
                   f"Jacobian's interval, {counts[TAYLOR]} by its first-order model{', pi clipped to E_c' if bounds else ''}); "
                   f"rate gamma {gamma:.4g}, ultimate level {ultimate:.3g}")
@@ -521,6 +692,197 @@ def check_core(loop: Loop, arrays: dict, meta: dict, c: float, details_P, claime
             rep.unchecked.append(f"{Name.CORE_ULTIMATE} = {claimed_ultimate:.6g} (the checker's own, wider bounds prove "
                                  f"{ultimate:.6g}: trajectories in E_c end in that set; E_c's invariance does not depend on it)")
     return True
+
+
+def check_core_faces(loop: Loop, P: np.ndarray, c: float, faces: dict | None, arrays: dict, lo: np.ndarray,
+                     hi: np.ndarray, rep: Report) -> bool:
+    """K = {x in box : x^T P x <= c} is entered through the box's faces: E_c inside {V <= rho_f}
+    (closed form: rho_f P - c S positive definite, S V's matrix) and, on each face x_d = b, E_c
+    misses the hyperplane (closed form in P), or V > rho_f there (closed form in S), or the stored
+    partition proves V > rho_f or the flow strictly into the box on every leaf."""
+    claim = f"{Name.CORE_C} = {c:.6g}: the flow enters K = E_c in the box on its faces"
+    S = getattr(loop.V, "S", None)
+    if not isinstance(faces, dict) or S is None:
+        rep.fail(claim, "a core clipped to the box needs its face proofs and a quadratic V (none stored)")
+        return False
+    rho_f = float(faces.get("rho_f"))
+    m = pd_margin(rho_f * P - c * S, 4 * 2.0**-53 * (rho_f * np.linalg.norm(P) + c * np.linalg.norm(S)))
+    if not m > 0:
+        rep.fail(claim, f"E_c is not proven inside {{V <= rho_f = {rho_f:.6g}}} (rho_f P - c S: margin {m:.3g})")
+        return False
+    stored = {(f["dim"], f["value"]): f for f in faces.get("faces", [])}
+    n_part = 0
+    for d in range(lo.size):
+        for value, upper in ((float(lo[d]), False), (float(hi[d]), True)):
+            name = f"{claim}: x_{d} = {value:.6g}"
+            if above_on_hyperplane(P, d, value, c) > 0 or above_on_hyperplane(S, d, value, rho_f) > 0:
+                continue  # closed form: E_c misses the face, or V > rho_f on all of it
+            f = stored.get((d, value))
+            if f is None:
+                rep.fail(name, "no partition stored and neither closed form holds")
+                return False
+            judge, embed, keep = _inflow_face(loop, loop.V, d, value, upper, rho_f, lo, hi)
+            if not check_stored(rep, name, arrays, f["key"], lo[keep], hi[keep], judge, embed):
+                return False
+            n_part += 1
+    rep.ok(claim, f"E_c inside {{V <= {rho_f:.6g}}} (lambda_min >= {m:.3g}); {n_part} faces by partitions, the others "
+                  "in closed form")
+    return True
+
+
+# ---- Proposition 2 ------------------------------------------------------------------------------------
+#: the leaf rules of a sup's tree (details.proof.claims.margins.rules)
+BOUNDED, BALL = 0, 1
+#: each sup of Proposition 2: its figure, and the sign that turns the sup into the figure
+SUP_FIGURES = {"minus_eta0": ("eta0", -1.0), "c_delta": ("c_delta", 1.0), "L_V": ("L_V", 1.0), "eps_delta": ("eps_delta", 1.0)}
+
+
+def _norm(v: Iv) -> Iv:
+    return v.sqr().sum(-1).sqrt()
+
+
+def margin_uppers(loop: Loop, xis: np.ndarray, w: np.ndarray, X: Iv, q: str) -> np.ndarray:
+    """Per box of X (none holding 0 in every coordinate), an upper bound of the sup q's function
+    (certify.margins): fbar = sum_k w_k f(x, u; xi_k), delta = f(x, u; xi) - fbar, u = sat(pi(x)), and
+    minus_eta0: grad V . fbar / |x|^2, c_delta: |grad V . delta| / |x|^2, L_V: |grad V|, eps_delta:
+    |delta|; mean-value forms (the ratios' own, intersected with the ratio of the enclosures), or the
+    natural enclosures where V is not twice differentiable."""
+    def parts(x: Jet) -> tuple[Jet, Jet]:
+        u = loop.pi(x).clamp(loop.u_lo, loop.u_hi)
+        fbar = None
+        for k in range(xis.shape[0]):
+            term = loop.system.f(x, u, Jet(Iv(xis[k]))) * float(w[k])
+            fbar = term if fbar is None else fbar + term
+        return fbar, loop.system.f(x, u, loop.xi) - fbar
+
+    c = _centre(X)
+    C = Iv(c)
+    try:
+        V2 = loop.V(Jet.seed(X, 2))
+    except Kink:
+        V2 = None
+    if V2 is None:  # natural enclosures
+        grad = loop.V(Jet.seed(X, 1)).g
+        fbar, delta = (p.v for p in parts(Jet(X)))
+        nsq = X.sqr().sum(-1)
+        val = {"L_V": lambda: _norm(grad), "eps_delta": lambda: _norm(delta),
+               "minus_eta0": lambda: (grad * fbar).sum(-1) / nsq, "c_delta": lambda: (grad * delta).sum(-1) / nsq}[q]()
+    else:
+        G, Vc = Jet(V2.g, V2.h, None, 1), loop.V(Jet.seed(C, 1))
+        if q == "L_V":
+            val = _norm(mean_value(G, Vc.g, X, c))
+        else:
+            xj = Jet.seed(X, 1)
+            fbar_j, delta_j = parts(xj)
+            fbar_c, delta_c = (p.v for p in parts(Jet(C)))
+            if q == "eps_delta":
+                val = _norm(mean_value(delta_j, delta_c, X, c))
+            else:
+                Fj, Fc = (fbar_j, fbar_c) if q == "minus_eta0" else (delta_j, delta_c)
+                nsq_j, nsq_c = (xj * xj).sum(), C.sqr().sum(-1)
+                qj, qc = (G * Fj).sum(), (Vc.g * Fc).sum(-1)
+                key = mean_value(qj, qc, X, c)
+                val = mean_value(qj / nsq_j, qc / nsq_c, X, c).intersect(key / nsq_j.v)
+    return val.mag() if q == "c_delta" else val.hi
+
+
+def _quadrature_error(loop: Loop, settings: dict, xis: np.ndarray, w: np.ndarray) -> str | None:
+    """None when the stored nodes and weights of fbar are the certificate's quadrature (tensor
+    Gauss-Legendre with ``nodes`` points per parameter on the training box, recomputed here; seeded
+    uniform samples are taken as stored, with weights 1 / K), else why not."""
+    if xis.ndim != 2 or w.shape != (xis.shape[0],) or not (np.isfinite(xis).all() and np.isfinite(w).all()):
+        return "the proof's quadrature nodes or weights are malformed"
+    lo, hi = (loop.system.params.low.double().numpy(), loop.system.params.high.double().numpy())
+    if settings.get("quadrature") == "gauss":
+        t, wt = np.polynomial.legendre.leggauss(int(settings["nodes"]))
+        t, wt = 0.5 * (t + 1.0), 0.5 * wt
+        pts = np.array(np.meshgrid(*[t] * lo.size, indexing="ij")).reshape(lo.size, -1).T
+        wts = np.prod(np.array(np.meshgrid(*[wt] * lo.size, indexing="ij")).reshape(lo.size, -1).T, axis=1)
+        if not (xis.shape == pts.shape and np.allclose(xis, lo + (hi - lo) * pts, rtol=1e-14, atol=0.0)
+                and np.allclose(w, wts, rtol=1e-14, atol=0.0)):
+            return "the proof's quadrature is not the certificate's Gauss-Legendre rule"
+        return None
+    if settings.get("quadrature") == "samples":
+        inside = ((xis >= lo) & (xis <= hi)).all()
+        return None if inside and np.array_equal(w, np.full(w.shape, 1.0 / w.size)) else "the proof's samples are not uniform weights in the training box"
+    return f"unknown quadrature {settings.get('quadrature')!r}"
+
+
+def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: Report) -> None:
+    """Proposition 2's verified figures re-proven: each sup's tree has the domain as its root, its
+    'ball' leaves lie in the open ball |x| < r, and the checker's own upper bound over every
+    'bounded' leaf is at most the figure's bound (its max is what the checker proves); then the
+    verdict c_delta < eta0 and the coarse bound L_V eps_delta / r^2 from the checked values."""
+    dlo, dhi = (np.asarray(b, dtype=np.float64) for b in meta["domain"])
+    r = float(meta["radius"])
+    xis, w = np.asarray(arrays.get("margins.xis")), np.asarray(arrays.get("margins.w"))
+    r2 = Iv(r).sqr().lo
+    stated = cert.details.get("margins") or {}
+    if stated.get("domain") != meta["domain"] or stated.get("ball_radius") != meta["radius"]:
+        rep.fail("margins", "the proof's region is not the certificate's (details.margins: domain, ball_radius)")
+        return
+    why = _quadrature_error(loop, (cert.identity.get("settings") or {}).get("margins") or {}, xis, w)
+    if why is not None:
+        rep.fail("margins", why)
+        return
+    proven: dict[str, float] = {}
+    for q, (fig, sign) in SUP_FIGURES.items():
+        name = Name.margin(fig, "verified")
+        value = _figure(cert, name)
+        if value is None:
+            continue
+        s = (meta.get("sups") or {}).get(q)
+        if s is None or xis.ndim != 2 or w.shape != (xis.shape[0],):
+            rep.unchecked.append(f"{name} (Proposition 2's bound: no tree stored)")
+            continue
+        claimed = sign * value  # the sup's upper bound
+        worst: list[float] = []
+
+        def judge(X: Iv, rule: np.ndarray, q=q, worst=worst) -> np.ndarray:
+            ok = np.zeros(rule.shape, dtype=bool)
+            ball = rule == BALL
+            if ball.any():
+                ok[ball] = Iv(X[ball].mag()).sqr().sum(-1).hi < r2
+            b = rule == BOUNDED
+            if b.any():
+                ub = margin_uppers(loop, xis, w, X[b], q)
+                ok[b] = ub <= claimed
+                worst.append(float(np.max(np.where(np.isnan(ub), np.inf, ub))))
+            return ok
+
+        sub = Report()
+        if check_stored(sub, f"{name} = {value:.9g}", arrays, s["key"], dlo, dhi, judge, rules={BOUNDED: f"'bounded': its bound <= {claimed:.9g}",
+                                                                           BALL: "'ball': inside |x| < r"}):
+            proven[q] = claimed
+            rep.lines += sub.lines
+            continue
+        # a leaf above the figure: by how much (the checker's own bounds are a little wider than the search's)
+        top = max(worst, default=math.inf)
+        if math.isfinite(top) and top <= claimed + 1e-6 * abs(claimed) and "is not closed by its rule 'bounded'" in (sub.failure or ""):
+            rep.unchecked.append(f"{name} = {value:.9g} (the checker's own, slightly wider bounds prove {sign * top:.9g} on the "
+                                 "first leaves it could not match)")
+            continue
+        rep.lines += sub.lines
+        rep.fail(name, sub.failure.split(": ", 1)[1] if sub.failure else "not re-proven")
+    eta, cd, lv, ed = (proven.get(k) for k in ("minus_eta0", "c_delta", "L_V", "eps_delta"))
+    verdict = cert.figure(Name.VERDICT)
+    if verdict is not None and verdict.evidence.value == "verified":
+        if eta is not None and cd is not None and cd < -eta:
+            rep.ok(f"{Name.VERDICT}", f"c_delta <= {cd:.6g} < eta0 >= {-eta:.6g}")
+        elif "minus_eta0" in proven and "c_delta" in proven:
+            rep.fail(Name.VERDICT, f"c_delta <= {cd:.6g} is not below eta0 >= {-eta:.6g}")
+        else:
+            rep.unchecked.append(f"{Name.VERDICT} (its bounds are not re-checked)")
+    coarse = _figure(cert, Name.C_DELTA_COARSE)
+    if coarse is not None:
+        if lv is not None and ed is not None:
+            bound = (Iv(lv) * Iv(ed) / Iv(r).sqr()).hi
+            if bound <= coarse:
+                rep.ok(Name.C_DELTA_COARSE, f"L_V eps_delta / r^2 <= {bound:.6g}")
+            else:
+                rep.unchecked.append(f"{Name.C_DELTA_COARSE} = {coarse:.9g} (from the re-checked bounds: {bound:.9g})")
+        else:
+            rep.unchecked.append(f"{Name.C_DELTA_COARSE} (L_V or eps_delta not re-checked)")
 
 
 def pd_margin(M: np.ndarray, err: float = 0.0) -> float:
@@ -590,8 +952,12 @@ def _inflow_face(loop: Loop, V, d: int, value: float, upper: bool, rho: float, l
     return judge, embed, keep
 
 
-def _decrease_judge(loop: Loop, rho: float, rho0: float, kappa: float):
+def _decrease_judge(loop: Loop, rho: float, rho0: float, kappa: float, lo: np.ndarray, hi: np.ndarray):
     def judge(X: Iv, rule: np.ndarray) -> np.ndarray:
+        if loop.time == "discrete":  # V(x+) - (1 - kappa) V(x) < 0 and x+ strictly inside the box
+            v, g, inside = discrete_decrease_bounds(loop, X, kappa, lo, hi)
+            return (((rule == ABOVE) & (v.lo > rho)) | ((rule == BELOW) & (v.hi < rho0))
+                    | ((rule == PROVEN) & (g.hi < 0) & inside))
         v, g = decrease_bounds(loop, X, kappa)
         if loop.u_err is not None:  # Vdot of the deployed loop: grad V . (f(x, u_deployed) - f(x, sat(pi(x))))
             grad = loop.V(Jet.seed(X, 1)).g
@@ -678,9 +1044,12 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
     ident = cert.identity
     lo, hi = (np.asarray(b, dtype=np.float64) for b in ident["box"])
     claims = meta.get("claims") or {}
-    rep.unchecked += [f"{k} (Proposition 2's bound: no partition stored)" for k, f in cert.figures.items()
-                      if k.startswith("margins.") and f.evidence.value == "verified"]
     rep.unchecked += list(meta.get("not_recorded") or [])
+    if "margins" in claims:
+        check_margins(loop, cert, claims["margins"], arrays, rep)
+    else:
+        rep.unchecked += [f"{k} (Proposition 2's bound: no tree stored)" for k, f in cert.figures.items()
+                          if k.startswith("margins.") and f.evidence.value == "verified"]
     arith = ident.get("arithmetic") or meta.get("arithmetic") or {}
     if arith.get("pi") == "float32":
         loop.u_err = float32.pi_error(loop.pi_module, lo, hi)
@@ -691,22 +1060,24 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
         rep.status = "incomplete"
         rep.unchecked.append(f"{Name.RHO}: not verified in the certificate; nothing to check")
         return _done(rep, t0)
-    if ident.get("time") != "continuous" or (cert.figure(Name.RHO).get("region") is None):
+    if ident.get("time") not in ("continuous", "discrete") or (cert.figure(Name.RHO).get("region") is None):
         rep.status = "incomplete"
-        rep.unchecked.append("this checker replays continuous-time certificates of the region S only")
+        rep.unchecked.append("this checker replays certificates of the region S only")
         return _done(rep, t0)
+    loop.time, loop.dt = ident["time"], float(ident.get("dt") or 0.0)
     kappa = float(((ident.get("settings") or {}).get("roa") or {}).get("kappa") or 0.0)
     P = arrays.get("lmi.P")
     ok = P is not None and c is not None and "lmi" in claims
     if ok:
         ok = check_lmi(loop, P, c, claims["lmi"], _figure(cert, Name.LMI_ULTIMATE), lo, hi, rep)
-    else:
+    elif c is not None:
         rep.unchecked.append(f"{Name.LMI_C}: no LMI record")
     core_c = _figure(cert, Name.CORE_C)
     core_ok = False
     clipped = bool((cert.details.get("core") or {}).get("clipped"))
-    if core_c is not None and clipped:  # K = box and E_c: invariant by face proofs, which are not stored
-        rep.unchecked.append(f"{Name.CORE_C} (clipped to the box: the face proofs that make it invariant are not recorded)")
+    if core_c is not None and clipped and not (claims.get("core") or {}).get("clipped"):
+        rep.fail(Name.CORE_C, "the certificate's core is clipped to the box, its proof is not")
+        ok = False
     elif core_c is not None and "core" in claims and "core.P" in arrays:
         core_ok = check_core(loop, arrays, claims["core"], core_c, (cert.details.get("core") or {}).get("P"),
                              _figure(cert, Name.CORE_ULTIMATE), lo, hi, rep)
@@ -727,14 +1098,15 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
         else:
             ok = False
             rep.fail(name, f"c S - rho0 P is not proven positive definite (margin {m:.3g})")
-    elif "inner" in claims and rho0 is not None and c is not None and P is not None and "inner.lo" in arrays:
-        ok &= check_partition(rep, f"{Name.RHO0} = {rho0:.6g} ({{V <= rho0}} inside E)", arrays["inner.lo"], arrays["inner.hi"],
-                              arrays["inner.rule"], lo, hi, _inner_judge(loop, P, c, rho0))
+    elif "inner" in claims and rho0 is not None and c is not None and P is not None and (
+            "inner.lo" in arrays or "inner.tree" in arrays):
+        ok &= check_stored(rep, f"{Name.RHO0} = {rho0:.6g} ({{V <= rho0}} inside E)", arrays, "inner", lo, hi,
+                           _inner_judge(loop, P, c, rho0))
     else:
         rep.unchecked.append(f"{Name.RHO0}: no partition stored")
     if rho > (rho0 or 0.0):
         faces = {(f["dim"], f["value"]): f for f in claims.get("faces", [])}
-        for d in range(lo.size):
+        for d in range(lo.size if loop.time == "continuous" else 0):  # (discrete: x+ in the box, in the decrease)
             for value, upper in ((float(lo[d]), False), (float(hi[d]), True)):
                 f = faces.get((d, value))
                 name = f"{Name.RHO} = {rho:.6g}: face x_{d} = {value:.6g}"
@@ -750,28 +1122,45 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
                     rep.unchecked.append(f"{name} (no partition stored)")
                     continue
                 judge, embed, keep = _inflow_face(loop, loop.V, d, value, upper, rho, lo, hi)
-                k = f["key"]
-                ok &= check_partition(rep, name, arrays[f"{k}.lo"], arrays[f"{k}.hi"], arrays[f"{k}.rule"], lo[keep],
-                                      hi[keep], judge, embed)
+                ok &= check_stored(rep, name, arrays, f["key"], lo[keep], hi[keep], judge, embed)
         if "decrease" in claims:
             dlo, dhi = _decrease_domain(rep, arrays, lo, hi, S, rho)
             if dlo is not None:
-                ok &= check_partition(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}}", arrays["decrease.lo"],
-                                      arrays["decrease.hi"], arrays["decrease.rule"], dlo, dhi,
-                                      _decrease_judge(loop, rho, rho0, kappa))
+                ok &= check_stored(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}}", arrays, "decrease",
+                                   dlo, dhi, _decrease_judge(loop, rho, rho0, kappa, lo, hi))
         else:
             rep.unchecked.append(f"{Name.RHO}: the decrease partition is not stored")
     needs = (Name.RHO, "roa.rho", Name.CORE_C if inner.get("ellipsoid") == "core" else Name.LMI_C)  # what rho stands on
-    if rep.status == "valid" and any(u.startswith(needs) for u in rep.unchecked):
+    unknown = _unknown(cert, claims, rep)
+    if rep.status == "valid" and (unknown or any(u.startswith(needs) for u in rep.unchecked)):
         rep.status = "incomplete"
     return _done(rep, t0)
+
+
+#: the proof file's claims and the verified figures this checker has rules for; any other makes it
+#: say ``incomplete``, naming it (nothing is skipped silently)
+KNOWN_CLAIMS = frozenset({"lmi", "core", "inner", "faces", "decrease", "margins"})
+KNOWN_FIGURES = frozenset({Name.LMI_C, Name.LMI_ULTIMATE, Name.CORE_C, Name.CORE_ULTIMATE, Name.RHO, Name.RHO0, Name.VERDICT,
+                           Name.C_DELTA_COARSE, *(Name.margin(q, "verified") for q, _ in SUP_FIGURES.values())})
+
+
+def _unknown(cert: Certificate, claims: dict, rep: Report) -> bool:
+    """Name every stored claim and verified figure the checker has no rule for; whether there was one."""
+    names = [f"{k}: a claim of the proof file this checker has no rule for" for k in claims if k not in KNOWN_CLAIMS]
+    names += [f"{k}: a verified figure this checker has no rule for" for k, f in cert.figures.items()
+              if f.evidence.value == "verified" and k not in KNOWN_FIGURES]
+    rep.unchecked += names
+    return bool(names)
 
 
 def _decrease_domain(rep: Report, arrays: dict, lo: np.ndarray, hi: np.ndarray, S: np.ndarray | None, rho: float):
     """The box the decrease partition must tile: the region's box, or (a quadratic V in continuous
     time) a smaller box around {V <= rho}, each of whose sides inside the box is proven in closed
     form not to meet {V <= rho}; (None, None) after a failure."""
-    dlo, dhi = arrays["decrease.lo"].min(0), arrays["decrease.hi"].max(0)
+    if "decrease.root" in arrays:
+        dlo, dhi = (np.asarray(b, dtype=np.float64) for b in arrays["decrease.root"])
+    else:
+        dlo, dhi = arrays["decrease.lo"].min(0), arrays["decrease.hi"].max(0)
     if np.array_equal(dlo, lo) and np.array_equal(dhi, hi):
         return lo, hi
     name = f"{Name.RHO} = {rho:.6g}: {{V <= rho}} inside the decrease proof's box"

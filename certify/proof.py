@@ -1,21 +1,27 @@
 """The proof file of a certificate: what its ``verified`` claims stand on, for :mod:`certify.check`.
 
-Branch-and-bound proofs are partitions: every closed leaf box and the rule that closed it (the
-codes of :data:`certify.bab.LEAF_RULES`); the LMI step is its matrix P (x coordinates) and the
-margins it checked. The arrays go into a compressed ``.npz`` beside the certificate (plain numeric
-arrays, read back with ``allow_pickle=False``); ``details.proof`` in the certificate names the
-file, its sha256 and, per claim, what the arrays mean. Recorded for states of dimension up to
-``RoASettings.record_max_dim`` (the decrease, face and rho0 partitions; a quadratic V's closed
-forms need only its matrix, which the checker takes from the checkpoint). The proven core
-(certify.core, any dimension) is its matrix P, and its boxes with the rule that closed each
+Branch-and-bound proofs are partitions, stored in any dimension as their bisection tree
+(``key.root``: the tree's box [lo, hi]; ``key.tree``: one uint8 per node, breadth-first, a split
+dimension or LEAF_BASE + the rule that closed the leaf, :data:`certify.bab.LEAF_RULES`): the
+checker rebuilds the leaves, which tile the root by construction. Stored so: the decrease on
+{rho0 <= V <= rho} (continuous or discrete time), each box face at rho, {V <= rho0} inside E, the
+faces of a core clipped to the box (at V's level rho_f), and each of Proposition 2's verified sups
+(leaf rules :data:`certify.margins.SUP_RULES`, with the quadrature nodes and weights of fbar). The
+LMI step is its matrix P (x coordinates) and the margins it checked; a quadratic V's closed forms
+need only its matrix, which the checker takes from the checkpoint. The proven core (certify.core,
+continuous or discrete) is its matrix P, and its boxes with the rule that closed each
 (:data:`certify.core.CORE_RULES`: 'outside' E_c, the Jacobian's 'interval', its first-order
 'taylor' model) and the rate gamma_b; the record says whether pi's affine nodes were clipped to
-their range over E_c (``refine``).
+their range over E_c (``refine``) and whether the core is clipped to the box. The arrays go into a
+compressed ``.npz`` beside the certificate (plain numeric arrays, read back with
+``allow_pickle=False``); ``details.proof`` names the file, its sha256 and, per claim, what the
+arrays mean.
 
 Format 1 (``details.proof``)::
 
     {"format": 1, "file": "cert.proof.npz", "sha256": "...", "arithmetic": {...},
-     "claims": {"lmi": {...}, "core": {...}, "inner": {...}, "faces": [{...}, ...], "decrease": {...}},
+     "claims": {"lmi": {...}, "core": {..., "faces": {"rho_f": ..., "faces": [...]}}, "inner": {...},
+                "faces": [{...}, ...], "decrease": {...}, "margins": {"sups": {...}, ...}},
      "not_recorded": ["why", ...]}
 """
 
@@ -23,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from certify.bab import LEAF_RULES, BaBResult
+from certify.bab import LEAF_BASE, LEAF_RULES, BaBResult
 from certify.core import CORE_RULES
 from certify.roa import CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult
 
@@ -31,24 +37,53 @@ FORMAT = 1
 
 
 def _leaves(arrays: dict, key: str, r: BaBResult | None) -> int | None:
-    """Store r's leaves under ``key``; their count, or None when r recorded none."""
-    if r is None or r.leaves is None or r.status != "verified":
+    """Store r's bisection tree under ``key`` (``key.root``: its box as [lo, hi], ``key.tree``: the
+    uint8 codes of :attr:`certify.bab.BaBResult.tree`); the number of leaves, or None when r
+    recorded none."""
+    if r is None or r.tree is None or r.status != "verified":
         return None
-    lo, hi, rule = r.leaves
-    arrays[f"{key}.lo"] = lo.reshape(lo.shape[0], -1).numpy().astype(np.float64)
-    arrays[f"{key}.hi"] = hi.reshape(hi.shape[0], -1).numpy().astype(np.float64)
-    arrays[f"{key}.rule"] = rule.numpy().astype(np.int8)
-    return int(lo.shape[0])
+    lo, hi, codes = r.tree
+    arrays[f"{key}.root"] = np.stack([lo.reshape(-1).numpy(), hi.reshape(-1).numpy()]).astype(np.float64)
+    arrays[f"{key}.tree"] = np.asarray(codes, dtype=np.uint8)
+    return int((arrays[f"{key}.tree"] >= LEAF_BASE).sum())
 
 
-def proof_of(roa: RoAResult, arithmetic: dict | None = None) -> tuple[dict, dict[str, np.ndarray]] | None:
-    """(the ``details.proof`` entry without file and sha256, the arrays), or None when the region of
-    attraction verified nothing."""
-    if roa.status != "verified" or roa.local is None or roa.local.P is None:
-        return None
+def _margins(arrays: dict, claims: dict, margins) -> None:
+    """Proposition 2's verified sups: per sup its bisection tree over the domain (leaves 'bounded',
+    or 'ball': inside |x| < r), the bound (the max of the leaves' upper bounds), and the quadrature
+    nodes xi_k and weights w_k of fbar (certify.margins)."""
+    from certify.margins import SUPS, SUP_RULES
+
+    sups = {}
+    for q in SUPS:
+        s = margins.sups[q]
+        if s.tree is None or not np.isfinite(s.verified):
+            continue
+        lo, hi, codes = s.tree
+        arrays[f"margins.{q}.root"] = np.stack([lo.numpy(), hi.numpy()]).astype(np.float64)
+        arrays[f"margins.{q}.tree"] = np.asarray(codes, dtype=np.uint8)
+        sups[q] = {"key": f"margins.{q}", "bound": s.verified, "n_leaves": int((codes >= LEAF_BASE).sum())}
+    if not sups:
+        return
+    arrays["margins.xis"] = np.asarray(margins.xis, dtype=np.float64)
+    arrays["margins.w"] = np.asarray(margins.weights, dtype=np.float64)
+    claims["margins"] = {"sups": sups, "rules": dict(SUP_RULES), "domain": margins.domain, "radius": margins.radius,
+                         "method": margins.method, "mean_dynamics": margins.mean_dynamics}
+
+
+def proof_of(roa: RoAResult, arithmetic: dict | None = None, margins=None) -> tuple[dict, dict[str, np.ndarray]] | None:
+    """(the ``details.proof`` entry without file and sha256, the arrays), or None when neither the
+    region of attraction nor Proposition 2 (``margins``, certify.margins.Margins) verified anything."""
     arrays: dict[str, np.ndarray] = {}
     claims: dict = {}
     missing: list[str] = []
+    if margins is not None:
+        _margins(arrays, claims, margins)
+    if roa.status != "verified" or roa.local is None or roa.local.P is None:
+        if not claims:
+            return None
+        return {"format": FORMAT, "rules": dict(LEAF_RULES), "claims": claims, "not_recorded": missing,
+                "arithmetic": arithmetic or {"pi": "real", "V": "real"}}, arrays
     lmi = roa.local
     arrays["lmi.P"] = np.asarray(lmi.P, dtype=np.float64)
     claims["lmi"] = {"c": lmi.c, "decay": lmi.decay, "remainder_M": lmi.remainder_M, "offset": lmi.offset,
@@ -63,7 +98,21 @@ def proof_of(roa: RoAResult, arithmetic: dict | None = None) -> tuple[dict, dict
         arrays["core.rate"] = rec["rate"].numpy().astype(np.float64)
         claims["core"] = {"c": core.c, "gamma": core.decay, "ultimate_c": core.ultimate_c, "offset": core.offset,
                           "time": core.time, "n_boxes": int(rec["lo"].shape[0]), "rules": dict(CORE_RULES),
-                          "refine": bool(rec["refine"]), "taylor": bool(rec["taylor"])}
+                          "refine": bool(rec["refine"]), "taylor": bool(rec["taylor"]), "clipped": bool(core.clipped)}
+        if core.clipped:  # K = {x in box : x^T P x <= c}: invariant by the face proofs at rho_f
+            faces_rec = rec.get("faces")
+            if faces_rec is None:
+                missing.append("core.ellipsoid_c: clipped to the box, but its face proofs are not recorded")
+            else:
+                rho_f, bnd = faces_rec
+                stored = []
+                for k, (d, value, r) in enumerate(bnd.proofs):
+                    m = _leaves(arrays, f"core.face{k}", r)
+                    if m is None:
+                        missing.append(f"core.ellipsoid_c: the face x_{d} = {value} proof is not recorded")
+                        continue
+                    stored.append({"key": f"core.face{k}", "dim": int(d), "value": float(value), "n_leaves": m})
+                claims["core"]["faces"] = {"rho_f": rho_f, "faces": stored}
     in_core = roa.inner is not None and roa.inner.method == CORE
     if in_core and "core" not in claims:
         missing.append("roa.rho0 lies in the proven core (certify.core), whose box proof is not recorded")
@@ -82,7 +131,7 @@ def proof_of(roa: RoAResult, arithmetic: dict | None = None) -> tuple[dict, dict
     if roa.decrease is not None:
         n = _leaves(arrays, "decrease", roa.decrease)
         if n is None:
-            missing.append("roa.rho: the decrease partition is not recorded (more states than record_max_dim)")
+            missing.append(f"roa.rho: the decrease proof ({roa.decrease.method}) is not recorded as a tree")
         else:
             claims["decrease"] = {"n_leaves": n, "rho": roa.decrease.rho, "rho0": roa.decrease.rho0,
                                   "method": roa.decrease.method, "margin": roa.decrease.margin}

@@ -97,7 +97,8 @@ class RoASettings:
     sim_radius: float = 0.3
     beta: float = 1e-3
     seed: int = 0
-    #: the decrease proof keeps its proven boxes (for the report's margin map) up to this many states
+    #: the decrease proof keeps its proven boxes (for the report's margin map) up to this many
+    #: states; every branch-and-bound proof keeps its bisection tree (the proof file) in any dimension
     record_max_dim: int = 2
     #: the certified set (module docstring): "invariant" (S = {x in box : V <= rho} with the
     #: conditions of its time setting) or "inside" ({V <= rho} strictly inside the box: V > rho on
@@ -373,7 +374,7 @@ def inner_level(cl: ClosedLoop, local: LocalCertificate, domain: Interval, setti
         if not rho0 > 0:
             break
         last = branch_and_bound(AboveOutside(cl, local.P, rho0, domain), math.inf, local.c, settings.bab,
-                                record=cl.n_x <= settings.record_max_dim)
+                                record=True if cl.n_x <= settings.record_max_dim else "tree")
         if last.status == "verified":
             return rho0, last, witnesses
         if last.counterexample is not None:
@@ -619,7 +620,7 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
             break
         budget = max(1.0, min(settings.bab.time_limit, settings.time_budget - (perf_counter() - t0)))
         bs = replace(settings.bab, time_limit=budget, seed=settings.bab.seed + step)
-        record = prop.n_x <= settings.record_max_dim
+        record = True if prop.n_x <= settings.record_max_dim else "tree"
         bnd = region_boundary(prop, rho, bs, settings.region, record)
         if bnd.status == "verified":
             shell_bs = replace(settings.shell, time_limit=max(1.0, min(settings.shell.time_limit, settings.time_budget - (perf_counter() - t0))),
@@ -716,8 +717,12 @@ def own_faces(cl: ClosedLoop, Q: QuadraticForm, dom: Interval, bab: BaBSettings)
 
     def faces(c: float) -> bool:
         rho_f = c * (1 + Q.err / lam) * (1 + 1e-9)
-        return faces_hold(cl, dom, rho_f, bab).status == "verified"
+        bnd = faces_hold(cl, dom, rho_f, bab, record="tree")
+        if bnd.status == "verified":  # (the proof file stores the proven level's faces: certify.proof)
+            faces.proofs[c] = (rho_f, bnd)
+        return bnd.status == "verified"
 
+    faces.proofs = {}
     return faces
 
 
@@ -732,8 +737,10 @@ def _core_level(cl: ClosedLoop, local: LocalCertificate, Q: QuadraticForm | None
     best: tuple = (None, None, None, [])
     for what, P, c0 in candidates:
         own = Q is not None and P is Q.S and cl.time == "continuous"
-        core = core_certificate(cl, P, c0, settings.core, local.eigenvalues,
-                                faces=own_faces(cl, Q, dom, settings.bab) if own else None)
+        faces = own_faces(cl, Q, dom, settings.bab) if own else None
+        core = core_certificate(cl, P, c0, settings.core, local.eigenvalues, faces=faces)
+        if core.clipped and core.proof is not None:
+            core.proof["faces"] = getattr(faces, "proofs", {}).get(core.c)
         progress(f"roa: core in {what}: {core.status.value}" + (f", c = {core.c:.4g}" if core.status == "verified" else ""))
         if core.status != "verified":
             best = best if best[0] is not None else (core, None, None, [])
