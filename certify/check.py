@@ -60,14 +60,64 @@ from certify.certificate import Certificate, Name, load_certificate, proof_path
 from certify import check_core as cc
 from certify import float32
 from certify.check_arith import Iv, Jet, Kink, mean_value
+from certify.check_reach import check_reach
 
 #: leaf rule codes of the proof file (details.proof.rules gives them too)
-ABOVE, BELOW, PROVEN = 0, 1, 2
+ABOVE, BELOW, PROVEN, LINEAR = 0, 1, 2, 3
 #: the proven core's box rules (details.proof.claims.core.rules)
 OUTSIDE, INTERVAL, TAYLOR = 0, 1, 2
 CORE_RULE_TEXT = {OUTSIDE: "'outside': x^T P x > c on the box", INTERVAL: "'interval': the matrix condition on the "
                   "Jacobian's enclosure", TAYLOR: "'taylor': the matrix condition on the Jacobian's first-order model"}
-RULE_TEXT = {ABOVE: "'above': level > rho", BELOW: "'below': level < rho0", PROVEN: "'proven': the claim's bound < 0"}
+RULE_TEXT = {ABOVE: "'above': level > rho", BELOW: "'below': level < rho0", PROVEN: "'proven': the claim's bound < 0",
+             LINEAR: "'linear': closed by the search's linear relaxations; re-proven here by the checker's own rules, "
+                     "bisecting the leaf where they need it"}
+#: bisection depth the checker may use below a leaf closed by the linear relaxations
+LINEAR_DEPTH = 10
+
+
+def _any_rule(judge: Callable[[Iv, np.ndarray], np.ndarray], X: Iv, depth: int) -> np.ndarray:
+    """Whether each box of X is closed by one of the checker's rules ('above', 'below', 'proven'),
+    itself or, bisected along its widest side, through all its parts (down to ``depth``)."""
+    n = X.lo.shape[0]
+    ok = np.zeros(n, dtype=bool)
+    for r in (ABOVE, BELOW, PROVEN):
+        todo = ~ok
+        if todo.any():
+            ok[todo] = judge(X[todo], np.full(int(todo.sum()), r))
+    if depth == 0 or ok.all():
+        return ok
+    bad = np.nonzero(~ok)[0]
+    lo, hi = X.lo[bad], X.hi[bad]
+    d = np.argmax(hi - lo, axis=-1)
+    rows = np.arange(bad.size)
+    m = 0.5 * lo[rows, d] + 0.5 * hi[rows, d]
+    if not ((lo[rows, d] < m) & (m < hi[rows, d])).all():
+        return ok
+    left_hi, right_lo = hi.copy(), lo.copy()
+    left_hi[rows, d] = m
+    right_lo[rows, d] = m
+    parts = _any_rule(judge, Iv(np.concatenate([lo, right_lo]), np.concatenate([left_hi, hi])), depth - 1)
+    ok[bad] = parts[: bad.size] & parts[bad.size:]
+    return ok
+
+
+def _with_linear(judge: Callable[[Iv, np.ndarray], np.ndarray], rules: dict) -> Callable[[Iv, np.ndarray], np.ndarray]:
+    """``judge`` with the 'linear' leaves re-proven by :func:`_any_rule` (the checker has no linear
+    relaxations of its own: a leaf passes only if its own interval and mean-value rules close it)."""
+    if rules is not RULE_TEXT:
+        return judge
+
+    def wrapped(X: Iv, rule: np.ndarray) -> np.ndarray:
+        lin = rule == LINEAR
+        if not lin.any():
+            return judge(X, rule)
+        ok = np.zeros(rule.shape, dtype=bool)
+        if (~lin).any():
+            ok[~lin] = judge(X[~lin], rule[~lin])
+        ok[lin] = _any_rule(judge, X[lin], LINEAR_DEPTH)
+        return ok
+
+    return wrapped
 #: relative slack on float64 eigenvalues and norms (rounding is of order n 2**-52)
 SLACK = 1e-9
 
@@ -376,6 +426,7 @@ def check_stored(rep: "Report", claim: str, arrays: dict, key: str, blo: np.ndar
     root must be the box [blo, bhi], or explicit leaves (``key.lo``, ``key.hi``, ``key.rule``: the
     sweep of :func:`tiling_error`); then every leaf by ``judge``."""
     rules = RULE_TEXT if rules is None else rules
+    judge = _with_linear(judge, rules)
     if f"{key}.tree" not in arrays:
         if f"{key}.lo" not in arrays:
             rep.fail(claim, "the proof file lacks its partition")
@@ -904,6 +955,7 @@ def check_partition(rep: Report, claim: str, lo: np.ndarray, hi: np.ndarray, rul
                     bhi: np.ndarray, judge: Callable[[Iv, np.ndarray], np.ndarray], embed=None, rules: dict = RULE_TEXT,
                     batch: int = 2048) -> bool:
     """Tiling, then ``judge(boxes, rules) -> ok per leaf`` over batches; the first failure is reported."""
+    judge = _with_linear(judge, rules)
     why = tiling_error(lo, hi, blo, bhi)
     if why is not None:
         rep.fail(claim, f"the leaves do not tile the region's box: {why}")
@@ -1130,6 +1182,12 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
                                    dlo, dhi, _decrease_judge(loop, rho, rho0, kappa, lo, hi))
         else:
             rep.unchecked.append(f"{Name.RHO}: the decrease partition is not stored")
+    reach, rb = cert.details.get("reach"), cert.figure(Name.REACH_BOXES)
+    if reach and rb is not None and rb.evidence.value == "verified":
+        passed, text, _ = check_reach(loop, reach, cert.figures, cert.details, lo, hi, loop.time, loop.dt,
+                                      lambda H: level_bounds(loop.V, H))
+        (rep.ok if passed else rep.fail)(f"{Name.REACH_BOXES} = {rb.value}", text)
+        ok &= passed
     needs = (Name.RHO, "roa.rho", Name.CORE_C if inner.get("ellipsoid") == "core" else Name.LMI_C)  # what rho stands on
     unknown = _unknown(cert, claims, rep)
     if rep.status == "valid" and (unknown or any(u.startswith(needs) for u in rep.unchecked)):
@@ -1141,6 +1199,7 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
 #: say ``incomplete``, naming it (nothing is skipped silently)
 KNOWN_CLAIMS = frozenset({"lmi", "core", "inner", "faces", "decrease", "margins"})
 KNOWN_FIGURES = frozenset({Name.LMI_C, Name.LMI_ULTIMATE, Name.CORE_C, Name.CORE_ULTIMATE, Name.RHO, Name.RHO0, Name.VERDICT,
+                           Name.REACH_BOXES,
                            Name.C_DELTA_COARSE, *(Name.margin(q, "verified") for q, _ in SUP_FIGURES.values())})
 
 

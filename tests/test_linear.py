@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from fractions import Fraction
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -25,7 +26,7 @@ from torch import nn
 import certify  # noqa: F401  (registers the dynamics backend)
 import certify.linear as lin
 import systems
-from certify.bab import LEAF_RULES, BaBSettings, branch_and_bound
+from certify.bab import LEAF_BASE, LEAF_RULES, BaBSettings, branch_and_bound
 from certify.bounds import bounds, grad_bounds
 from certify.closedloop import ClosedLoop
 from certify.decrease import Decrease
@@ -483,9 +484,51 @@ def test_branch_and_bound_with_linear_bounds_records_linear_leaves():
     settings_ = BaBSettings(method="linear", time_limit=60.0, max_boxes=200_000)
     r = branch_and_bound(prop, rho=0.05, rho0=0.001, settings=settings_, record=True)
     assert r.status == "verified" and r.method == "linear"
-    assert r.leaves is not None and bool((r.leaves[2] == LEAF_RULES["linear"]).all())
+    codes = np.asarray(r.tree[2])
+    leaves = codes[codes >= LEAF_BASE]
+    assert leaves.size > 0 and bool((leaves == LEAF_BASE + LEAF_RULES["linear"]).all())
     with pytest.raises(ValueError):
         BaBSettings(method="affine")
+
+
+def test_checker_reproves_linear_leaves_its_own_way():
+    """certify.check has no linear relaxations: a 'linear' leaf passes only when the checker's own rules
+    close it, on the leaf or on its bisected parts."""
+    from certify.check import LINEAR, RULE_TEXT, _with_linear
+    from certify.check_arith import Iv
+
+    def narrow(X, rule):  # a judge that closes only boxes narrower than 0.1 (with any rule)
+        return (X.hi - X.lo).max(-1) < 0.1
+
+    judge = _with_linear(narrow, RULE_TEXT)
+    X = Iv(np.array([[0.0, 0.0], [0.0, 0.0]]), np.array([[0.05, 0.05], [0.5, 0.5]]))
+    assert judge(X, np.array([LINEAR, LINEAR])).all()  # the wide leaf is bisected until it closes
+    assert not judge(X, np.array([LINEAR, 2])).all()  # a non-linear rule is judged as recorded: no bisection
+    never = _with_linear(lambda X, rule: np.zeros(X.lo.shape[0], dtype=bool), RULE_TEXT)
+    assert not never(X, np.array([LINEAR, LINEAR])).any()
+
+
+def test_certify_check_accepts_a_certificate_proven_by_linear_bounds(tmp_path):
+    from certify.api import CertifySettings, certify_loop
+    from certify.check import check
+    from certify.roa import RoASettings
+    from train import learn
+    from train.checkpoint import load
+    from train.settings import TrainSettings
+
+    learn.lqr_checkpoint(TrainSettings(system="pendulum", xi={"m": 1.0, "L": 1.0, "b": 0.5})).save(tmp_path / "lqr.pt")
+    ck = load(tmp_path / "lqr.pt")
+    from certify.api import closed_loop
+
+    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
+    bab = BaBSettings(method="linear", time_limit=30.0, n_samples=512)
+    roa = RoASettings(bab=bab, time_budget=30.0, n_samples=1024, n_starts=3, face_samples=64, max_bisections=4,
+                      volume_samples=2000, sim_samples=20, surface_samples=128, core=None)
+    cert = certify_loop(cl, settings=CertifySettings(roa=roa, margins=None),
+                        checkpoint={"path": str(tmp_path / "lqr.pt"), "sha256": ck.meta["sha256"]})
+    cert.save(tmp_path / "cert.json")
+    rep = check(tmp_path / "cert.json")
+    assert rep.status == "valid", rep.text()
 
 
 def test_certify_run_bounds_option():

@@ -162,22 +162,76 @@ def test_cli_refuses_bad_reach_options(tmp_path, capsys, extra):
     assert code == 2 and "Traceback" not in err and "reach" in err and not out.exists()
 
 
-def test_certificate_records_reach_boxes():
-    """The pipeline end to end on a quadratic V (closed forms keep it fast): the reach figures sit
-    beside the region's, the boxes in details.reach, and the region with reach holds S."""
+@pytest.fixture(scope="module")
+def reach_certificate(tmp_path_factory):
+    """A pendulum LQR checkpoint and its certificate with reach boxes, saved (closed forms keep it fast)."""
     from certify.api import CertifySettings, certify_loop
     from certify.bab import BaBSettings
     from certify.roa import RoASettings
+    from train import learn
+    from train.checkpoint import load
+    from train.settings import TrainSettings
 
-    cl = _pendulum_lqr()
+    d = tmp_path_factory.mktemp("reach")
+    learn.lqr_checkpoint(TrainSettings(system="pendulum", xi={"m": 1.0, "L": 1.0, "b": 0.5})).save(d / "lqr.pt")
+    ck = load(d / "lqr.pt")
+    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
     roa = RoASettings(bab=BaBSettings(time_limit=20.0, n_samples=512), time_budget=20.0, n_samples=1024, n_starts=3,
                       face_samples=64, max_bisections=4, volume_samples=4000, sim_samples=50, surface_samples=128, core=None)
     cert = certify_loop(cl, settings=CertifySettings(roa=roa, margins=None,
                                                      reach=ReachSettings(horizon=1.0, grid=4, max_depth=2, max_boxes=64,
-                                                                         time_limit=0)))
-    doc = json.loads(cert.to_json())
+                                                                         time_limit=0)),
+                        checkpoint={"path": str(d / "lqr.pt"), "sha256": ck.meta["sha256"]})
+    cert.save(d / "cert.json")
+    return d / "cert.json"
+
+
+def test_certificate_records_reach_boxes(reach_certificate):
+    """The reach figures sit beside the region's, the boxes in details.reach, and the region with
+    reach holds S."""
+    doc = json.loads(reach_certificate.read_text())
     rb, rv, vol = (doc["figures"][k] for k in ("reach.boxes", "reach.volume_fraction", "roa.volume_fraction"))
     d = doc["details"]["reach"]
     assert doc["figures"]["roa.rho"]["evidence"] == "verified"
     assert rb["evidence"] == "verified" and rb["value"] == len(d["lo"]) == len(d["steps"]) > 0
     assert rv["evidence"] == "sampled" and rv["value"] >= vol["value"]
+
+
+def _tampered(src, tmp_path, edit):
+    import shutil
+
+    doc = json.loads(src.read_text())
+    edit(doc)
+    out = tmp_path / "cert.json"
+    out.write_text(json.dumps(doc))
+    for f in src.parent.iterdir():
+        if f.name.startswith("cert.proof"):
+            shutil.copy(f, tmp_path / f.name)
+    return out
+
+
+def test_checker_replays_the_reach_boxes_and_rejects_tampering(reach_certificate, tmp_path):
+    from certify.check import check
+
+    rep = check(reach_certificate)
+    assert rep.status == "valid", rep.text()
+    assert any(line.startswith("checked  reach.boxes") for line in rep.lines)
+    lo = np.array(json.loads(reach_certificate.read_text())["identity"]["box"][0])
+
+    def widen(doc):  # one box stretched to the box's lower corner: states that do not enter S in time
+        doc["details"]["reach"]["lo"][0] = lo.tolist()
+
+    def level(doc):  # a target other than the certified level set
+        doc["details"]["reach"]["level"] = doc["details"]["reach"]["level"] * 1.01
+
+    def horizon(doc):  # more steps than the horizon stated
+        doc["details"]["reach"]["max_steps"] = doc["details"]["reach"]["max_steps"] * 4
+
+    def count(doc):
+        doc["figures"]["reach.boxes"]["value"] += 1
+
+    for edit in (widen, level, horizon, count):
+        sub = tmp_path / edit.__name__
+        sub.mkdir()
+        rep = check(_tampered(reach_certificate, sub, edit))
+        assert rep.status == "invalid" and "reach" in rep.failure, (edit.__name__, rep.text())
