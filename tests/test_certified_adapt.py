@@ -238,4 +238,6 @@ def test_adapt_certify_cli_writes_a_checkpoint_the_gate_accepts(tmp_path, capsys
     assert doc["identity"]["checkpoint"]["model_sha256"] == model_sha256(load(out))
     assert doc["figures"][Name.VOLUME]["value"] > 0.3
     assert gate.main(["--baseline", str(cert), "--candidate", str(out)]) == 0
+    assert gate.main(["--baseline", str(cert), "--candidate", str(out), "--check"]) == 0  # the embedded proof replays
+    assert "valid" in capsys.readouterr().out
     assert json.loads(out.with_name("a.pt.json").read_text())["certified_adaptation"][0]["chosen"] == "start"

@@ -30,11 +30,12 @@ def certify_settings(seed: int = 0, quick: bool = True, budget: float = 45.0, no
                      no_time_limits: bool = False, margins: bool = False):
     """The CertifySettings ``python -m certify.run`` uses for the same options (``--quick`` by
     default, Proposition 2 off unless ``margins``)."""
-    from certify.run import settings_from_args
+    from certify.run import build_parser, settings_from_args
 
-    args = argparse.Namespace(seed=seed, budget=budget, margins_scale=1.0, quick=quick, no_time_limits=no_time_limits,
-                              no_core=no_core, no_margins=not margins)
-    return settings_from_args(args)
+    argv = ["--ckpt", "-", "--out", "-", "--seed", str(seed), "--budget", str(budget)]
+    argv += [flag for flag, on in (("--quick", quick), ("--no-time-limits", no_time_limits), ("--no-core", no_core),
+                                   ("--no-margins", not margins)) if on]
+    return settings_from_args(build_parser().parse_args(argv))  # certify.run's own defaults for every other option
 
 
 def verdict_of(cert) -> Verdict:
