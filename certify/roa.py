@@ -56,6 +56,7 @@ from certify.closedloop import ClosedLoop, TracedV, traced
 from certify.core import CoreSettings, core_certificate
 from certify.instability import InstabilityProof, prove_unstable
 from certify.lmi import LMISettings, LocalCertificate, local_certificate
+from certify.faces import FaceSettings, prove_face
 from certify.shell import ShellProblem, ShellSettings, prove_shell
 from certify.quadratic import (QuadraticForm, proven_positive_definite, quadratic_above_on_hyperplane,  # noqa: F401
                                quadratic_form, quadratic_inner_level, quadratic_matrix, quadratic_region_box)
@@ -529,16 +530,33 @@ def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettin
                u_error: Any = None) -> BoundaryCheck:
     """The face condition of S = {x in box : V <= rho} (module docstring): none in discrete time;
     in continuous time, on every face V > rho or the flow points strictly into the box. A face on
-    which V > rho is proven in closed form (quadratic V) needs no boxes."""
+    which V > rho is proven in closed form (quadratic V) needs no boxes; for a quadratic V and more
+    than two states (pi as computed) the proof on the face's ellipsoid slice (certify.faces) comes
+    first, branch-and-bound over x-boxes of the face when it is undecided."""
     t0, n_boxes = perf_counter(), 0
     if cl.time == "discrete":
         return BoundaryCheck("verified", rho, 0, perf_counter() - t0)
     lo, hi = domain.lo.reshape(-1), domain.hi.reshape(-1)
     Q = quadratic_form(cl)
     undecided, proofs = False, []
+    slice_ok = Q is not None and cl.n_x > 2 and u_error is None and not isinstance(cl.xi, Interval)
     for d, value in _faces(lo, hi):
         if Q is not None and quadratic_above_on_hyperplane(Q.S, d, value, rho, Q.err):
             continue
+        if slice_ok:  # first the proof on the face's ellipsoid slice (certify.faces), else the boxes below
+            try:
+                r = prove_face(cl, Q, lo, hi, d, value, rho, FaceSettings(time_limit=settings.time_limit, seed=settings.seed))
+            except ValueError:
+                r = None
+            if r is not None and r.status == "falsified":
+                x = r.counterexample
+                w = Witness(FACE_CLAIM, x.tolist(), float(cl.V64(x.unsqueeze(0))[0]), float(r.counterexample_g))
+                return BoundaryCheck("falsified", rho, n_boxes + r.n_boxes, perf_counter() - t0, w)
+            if r is not None:
+                n_boxes += r.n_boxes
+                if r.status == "verified":
+                    proofs.append((d, value, r))
+                    continue
         prop = InflowOrAbove(cl, lo, hi, d, value, rho, upper=value == float(hi[d]), u_error=u_error)
         r = branch_and_bound(prop, 1.0, -1.0, settings, record=record)
         proofs.append((d, value, r))
