@@ -531,15 +531,16 @@ def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettin
     """The face condition of S = {x in box : V <= rho} (module docstring): none in discrete time;
     in continuous time, on every face V > rho or the flow points strictly into the box. A face on
     which V > rho is proven in closed form (quadratic V) needs no boxes; for a quadratic V and more
-    than two states (pi as computed) the proof on the face's ellipsoid slice (certify.faces) comes
-    first, branch-and-bound over x-boxes of the face when it is undecided."""
+    than two states (pi as computed, no ``record``) the proof on the face's ellipsoid slice
+    (certify.faces) comes first, branch-and-bound over x-boxes of the face when it is undecided."""
     t0, n_boxes = perf_counter(), 0
     if cl.time == "discrete":
         return BoundaryCheck("verified", rho, 0, perf_counter() - t0)
     lo, hi = domain.lo.reshape(-1), domain.hi.reshape(-1)
     Q = quadratic_form(cl)
     undecided, proofs = False, []
-    slice_ok = Q is not None and cl.n_x > 2 and u_error is None and not isinstance(cl.xi, Interval)
+    # (not when recording: certify.check replays x-box partitions of the face, not the slice's z-boxes)
+    slice_ok = Q is not None and cl.n_x > 2 and u_error is None and not isinstance(cl.xi, Interval) and not record
     for d, value in _faces(lo, hi):
         if Q is not None and quadratic_above_on_hyperplane(Q.S, d, value, rho, Q.err):
             continue

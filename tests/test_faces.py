@@ -145,6 +145,11 @@ def test_outflow_inside_the_ellipsoid_is_never_proven():
             xw = r.counterexample.unsqueeze(0)
             assert float(xw[0, d]) == b and bool(((xw >= lo) & (xw <= hi)).all())
             assert float(cl.V64(xw)[0]) <= rho and float(fp.sign * cl.f64(xw)[0, d]) >= 0
+        bnd = faces_hold(cl, cl.box, rho, BaBSettings(time_limit=5.0, max_boxes=50_000))
+        assert bnd.status != "verified"
+        if bnd.witness is not None:
+            xw = torch.tensor([bnd.witness.x], dtype=DTYPE)
+            assert bnd.witness.V <= rho and bool(((xw >= lo) & (xw <= hi)).all())
     assert tried > 0
 
 
