@@ -80,7 +80,7 @@ def check_numbers(args: argparse.Namespace) -> None:
     if args.reach is not None:
         check_number("--reach", args.reach, 0, strict=True)
         check_number("--reach-boxes", args.reach_boxes, 1)
-        if args.deploy_dtype == "float32":
+        if getattr(args, "deploy_dtype", "float64") == "float32":
             raise UsageError("--reach is about pi in real arithmetic; it cannot be combined with --deploy-dtype float32")
 
 
