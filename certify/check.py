@@ -1158,10 +1158,14 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
         rep.unchecked.append(f"{Name.RHO0}: no partition stored")
     if rho > (rho0 or 0.0):
         faces = {(f["dim"], f["value"]): f for f in claims.get("faces", [])}
+        unrecorded = {(f["dim"], f["value"]): f for f in claims.get("faces_unrecorded", [])}
         for d in range(lo.size if loop.time == "continuous" else 0):  # (discrete: x+ in the box, in the decrease)
             for value, upper in ((float(lo[d]), False), (float(hi[d]), True)):
                 f = faces.get((d, value))
                 name = f"{Name.RHO} = {rho:.6g}: face x_{d} = {value:.6g}"
+                if f is None and (d, value) in unrecorded:  # proven by a search whose partition is not stored
+                    rep.unchecked.append(f"{name} (proven by {unrecorded[(d, value)].get('method')}, not recorded)")
+                    continue
                 if f is None and S is not None:  # proven in closed form: V > rho on the whole hyperplane
                     m = above_on_hyperplane(S, d, value, rho)
                     if m > 0:
@@ -1197,7 +1201,7 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
 
 #: the proof file's claims and the verified figures this checker has rules for; any other makes it
 #: say ``incomplete``, naming it (nothing is skipped silently)
-KNOWN_CLAIMS = frozenset({"lmi", "core", "inner", "faces", "decrease", "margins"})
+KNOWN_CLAIMS = frozenset({"lmi", "core", "inner", "faces", "faces_unrecorded", "decrease", "margins"})
 KNOWN_FIGURES = frozenset({Name.LMI_C, Name.LMI_ULTIMATE, Name.CORE_C, Name.CORE_ULTIMATE, Name.RHO, Name.RHO0, Name.VERDICT,
                            Name.REACH_BOXES,
                            Name.C_DELTA_COARSE, *(Name.margin(q, "verified") for q, _ in SUP_FIGURES.values())})

@@ -139,7 +139,8 @@ def proof_of(roa: RoAResult, arithmetic: dict | None = None, margins=None) -> tu
         for k, (d, value, r) in enumerate(roa.boundary.proofs if roa.boundary is not None else []):
             m = _leaves(arrays, f"face{k}", r)
             if m is None:
-                missing.append(f"roa.rho: the face x_{d} = {value} proof is not recorded")
+                missing.append(f"roa.rho: the face x_{d} = {value} proof ({r.method}) is not recorded")
+                claims.setdefault("faces_unrecorded", []).append({"dim": int(d), "value": float(value), "method": r.method})
                 continue
             faces.append({"key": f"face{k}", "dim": int(d), "value": float(value), "n_leaves": m, "margin": r.margin})
         claims["faces"] = faces

@@ -527,21 +527,24 @@ def boundary_inside(V: nn.Module | TracedV | ClosedLoop, domain: Interval, rho: 
     return BoundaryCheck("undecided" if undecided else "verified", rho, n_boxes, perf_counter() - t0)
 
 
-def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettings, record: bool = False,
-               u_error: Any = None) -> BoundaryCheck:
+def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettings, record: bool | str = False,
+               u_error: Any = None, slices: bool = True) -> BoundaryCheck:
     """The face condition of S = {x in box : V <= rho} (module docstring): none in discrete time;
     in continuous time, on every face V > rho or the flow points strictly into the box. A face on
     which V > rho is proven in closed form (quadratic V) needs no boxes; for a quadratic V and more
     than two states (pi as computed, no ``record``) the proof on the face's ellipsoid slice
-    (certify.faces) comes first, branch-and-bound over x-boxes of the face when it is undecided."""
+    (certify.faces) comes first (unless ``slices`` is False: the clipped core's faces, whose
+    partitions the checker must replay), branch-and-bound over x-boxes of the face when it is undecided."""
     t0, n_boxes = perf_counter(), 0
     if cl.time == "discrete":
         return BoundaryCheck("verified", rho, 0, perf_counter() - t0)
     lo, hi = domain.lo.reshape(-1), domain.hi.reshape(-1)
     Q = quadratic_form(cl)
     undecided, proofs = False, []
-    # (not when recording: certify.check replays x-box partitions of the face, not the slice's z-boxes)
-    slice_ok = Q is not None and cl.n_x > 2 and u_error is None and not isinstance(cl.xi, Interval) and not record
+    # (certify.check replays x-box partitions of a face, not the slice's z-boxes: a face proven on its
+    # slice is listed as not recorded, and the checker says so; with record=True, the 2-D path, never)
+    slice_ok = Q is not None and cl.n_x > 2 and u_error is None and not isinstance(cl.xi, Interval) and record is not True \
+        and slices
     for d, value in _faces(lo, hi):
         if Q is not None and quadratic_above_on_hyperplane(Q.S, d, value, rho, Q.err):
             continue
@@ -736,7 +739,7 @@ def own_faces(cl: ClosedLoop, Q: QuadraticForm, dom: Interval, bab: BaBSettings)
 
     def faces(c: float) -> bool:
         rho_f = c * (1 + Q.err / lam) * (1 + 1e-9)
-        bnd = faces_hold(cl, dom, rho_f, bab, record="tree")
+        bnd = faces_hold(cl, dom, rho_f, bab, record="tree", slices=False)
         if bnd.status == "verified":  # (the proof file stores the proven level's faces: certify.proof)
             faces.proofs[c] = (rho_f, bnd)
         return bnd.status == "verified"
