@@ -7,6 +7,9 @@
   car              mean tracking error at -50% and +50% parameters vs adaptation iterations, LQR beside
   uav              success rate and settle time at 1.5x mass and inertia vs adaptation iterations
                    (1..50), and the mass-shift robustness sweep
+  pendulum_sweep   difficulty sweeps of the OOD pendulum (torque limit, mass), every method at k = 0..10,
+                   the default level by the LQR rule (``train.difficulty``)
+  uav_sweep        difficulty sweeps of the UAV (mass/inertia factor, box of initial states)
   cost             Reptile vs MAML: peak memory and time of one meta-gradient vs K (``train.cost``)
 
 Each ``run_*(unit, cache)`` computes one unit (``experiments.schedule.Unit``) and returns its
@@ -27,8 +30,10 @@ if TYPE_CHECKING:
 
 SYSTEMS = ("pendulum", "car", "uav")
 #: measured seconds per unit at one torch thread on the 2-core project machine (for the ETA)
-EXPECTED = {False: {"pendulum": 950, "pendulum_roa": 150, "pendulum_growth": 650, "car": 1300, "uav": 1700, "cost": 90},
-            True: {"pendulum": 30, "pendulum_roa": 10, "pendulum_growth": 15, "car": 40, "uav": 45, "cost": 30}}
+EXPECTED = {False: {"pendulum": 950, "pendulum_roa": 150, "pendulum_growth": 650, "car": 1300, "uav": 1700, "cost": 90,
+                    "pendulum_sweep": 1300, "uav_sweep": 1000},
+            True: {"pendulum": 30, "pendulum_roa": 10, "pendulum_growth": 15, "car": 40, "uav": 45, "cost": 30,
+                   "pendulum_sweep": 20, "uav_sweep": 30}}
 UAV_SHIFTS = (0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0)
 UAV_SHIFT_ITERATIONS = 5
 COST_K = (1, 2, 5, 10)
@@ -44,6 +49,9 @@ def unit_settings(unit: Unit) -> Any:
         return {"K": COST_K}
     if unit.system == "pendulum_roa":
         return {"iterations": PENDULUM_ROA_ITERATIONS}
+    if unit.system in SWEEPS:
+        return {"sweep": dataclasses.asdict(_sweep_settings(unit)),
+                "train": to_dict(_settings(SWEEPS[unit.system], unit.seed, unit.quick))}
     if unit.system == "pendulum_growth":
         return {"steps": GROWTH_STEPS, "train": to_dict(_settings("pendulum", unit.seed, unit.quick))}
     return to_dict(_settings(unit.system, unit.seed, unit.quick))
@@ -187,6 +195,27 @@ def run_growth(unit: Unit, cache: pathlib.Path) -> dict:
     return {"rows": rows}
 
 
+#: the sweep units and the plant each sweeps
+SWEEPS = {"pendulum_sweep": "pendulum", "uav_sweep": "uav"}
+
+
+def _sweep_settings(unit: Unit):
+    from train.difficulty import SweepSettings
+
+    return SweepSettings(system=SWEEPS[unit.system], quick=unit.quick)
+
+
+def run_sweep(unit: Unit, cache: pathlib.Path) -> dict:
+    """One seed of a difficulty sweep: the rule (LQR alone, the same in every seed's unit) first, then
+    every method at every level (``train.difficulty.sweep_seed``)."""
+    from train import difficulty
+
+    s = _sweep_settings(unit)
+    rules = difficulty.rules(s)
+    seed = difficulty.sweep_seed(unit.seed, s, {k: r["default"] for k, r in rules.items()})
+    return {"rules": rules, "seed": seed, "meta_seconds": seed["meta_seconds"]}
+
+
 def run_cost(unit: Unit, cache: pathlib.Path) -> dict:
     """Reptile vs MAML: peak memory and time of one meta-gradient on the pendulum vs K."""
     from train.cost import compare
@@ -197,7 +226,7 @@ def run_cost(unit: Unit, cache: pathlib.Path) -> dict:
 
 
 RUNNERS = {"pendulum": run_pendulum, "pendulum_roa": run_pendulum_roa, "pendulum_growth": run_growth, "car": run_adaptation,
-           "uav": run_adaptation, "cost": run_cost}
+           "uav": run_adaptation, "cost": run_cost, "pendulum_sweep": run_sweep, "uav_sweep": run_sweep}
 #: units that read another unit's outputs, computed after it
 NEEDS = {"pendulum_roa": "pendulum"}
 

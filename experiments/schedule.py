@@ -32,7 +32,7 @@ FINGERPRINT_DIRS = ("systems", "train", "certify")
 class Unit:
     """One cached piece of the paper's experiments: a system (or an experiment on it) and a seed."""
 
-    system: str  # pendulum | pendulum_roa | pendulum_growth | car | uav | cost
+    system: str  # pendulum | pendulum_roa | pendulum_growth | pendulum_sweep | car | uav | uav_sweep | cost
     seed: int | None
     quick: bool
 
@@ -80,12 +80,13 @@ def unit_key(unit: Unit) -> str:
 
 def plan(system: str, seeds: list[int], quick: bool) -> list[Unit]:
     """The units of one run: ``system`` (or "all", with the cost table) for each seed, the pendulum's
-    RoA units after it and its RoA-growth unit (first seed)."""
+    RoA units after it and its RoA-growth unit (first seed), and the difficulty sweeps (pendulum, UAV) per seed."""
     systems_ = SYSTEMS if system == "all" else (system,)
     units = [Unit(s, seed, quick) for s in systems_ for seed in seeds]
     units += [Unit("pendulum_roa", seed, quick) for seed in seeds if "pendulum" in systems_]
     if "pendulum" in systems_:
         units.append(Unit("pendulum_growth", seeds[0], quick))
+    units += [Unit(f"{s}_sweep", seed, quick) for s in ("pendulum", "uav") if s in systems_ for seed in seeds]
     if system == "all":
         units.append(Unit("cost", None, quick))
     return units

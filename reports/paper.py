@@ -4,7 +4,10 @@ The experiments are the units of ``experiments.paper`` (../shared/DESIGN.md sect
 pendulum (Table II, OOD adaptation curves, the RoA comparison of Reptile-adapted, D-learning and LQR
 on the OOD plant, and the RoA growth with adaptation), the car (tracking error at -50% and +50%
 parameters vs adaptation iterations) and the UAV (success rate and settle time at 1.5x mass and
-inertia vs adaptation iterations, and the mass-shift sweep), plus the Reptile vs MAML cost table.
+inertia vs adaptation iterations, and the mass-shift sweep), the difficulty sweeps of the pendulum and
+the UAV (every method at k = 0..10 against the torque limit, the OOD mass, the mass/inertia factor
+and the box of initial states, with the default level by a rule computed from LQR alone:
+``train.difficulty``), plus the Reptile vs MAML cost table.
 The ablation figure (D-learning vs Reptile across the three systems) is drawn from the same data.
 This module only renders; ``experiments.schedule`` computes and caches the units.
 
@@ -31,6 +34,7 @@ from adaptcert.plumbing import (UsageError, add_common_arguments, add_jobs_argum
                                 progress_printer, set_threads)
 from adaptcert import executors
 from experiments import schedule
+from reports import difficulty
 from experiments.paper import SYSTEMS
 
 #: the paper's reported figures (LaTeX source, Table II and the text of section IV)
@@ -370,6 +374,10 @@ def render(entries: dict[str, dict], args_line: str, wall: float, out: pathlib.P
     for s in ("car", "uav"):
         if by_system.get(s):
             body.append(section_adaptation(s, by_system[s], plt))
+    for name in ("pendulum_sweep", "uav_sweep"):
+        if by_system.get(name):
+            body.append(difficulty.section(difficulty.merge([e["result"] for e in by_system[name]]), plt,
+                                           f"Difficulty sweeps: {name.split('_')[0]} (a protocol that discriminates)"))
     body.append(section_ablation(by_system, plt))
     if by_system.get("cost"):
         body.append(section_cost(by_system["cost"][0]))

@@ -7,6 +7,7 @@ else here (Euler and RK4 steps, closed-loop rollouts, linearisation, the summary
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
@@ -184,6 +185,19 @@ class System:
                     raise ValueError(f"{self.name}: {what} must have last dimension {n}, got shape {tuple(v.shape)}")
         parts = self.dynamics(ops.unstack(x), ops.unstack(u), ops.unstack(xi), ops)
         return ops.stack(parts)
+
+    def with_input_limits(self, u_low: Any = None, u_high: Any = None) -> "System":
+        """This plant with other actuator limits ``[u_low, u_high]`` (None keeps a side); every other
+        field, the dynamics and this System itself unchanged. For difficulty sweeps (a weaker motor):
+        ``saturate`` and ``rollout`` clip to the new limits. Raises ValueError unless u_low < u_high,
+        both finite, of shape (n_u,)."""
+        lo = self.u_low if u_low is None else torch.as_tensor(u_low, dtype=DTYPE).reshape(-1).clone()
+        hi = self.u_high if u_high is None else torch.as_tensor(u_high, dtype=DTYPE).reshape(-1).clone()
+        if lo.shape != (self.n_u,) or hi.shape != (self.n_u,):
+            raise ValueError(f"{self.name}: input limits must have {self.n_u} component(s)")
+        if not (torch.isfinite(lo).all() and torch.isfinite(hi).all() and (lo < hi).all()):
+            raise ValueError(f"{self.name}: input limits must be finite with u_low < u_high, got {lo.tolist()}, {hi.tolist()}")
+        return dataclasses.replace(self, u_low=lo, u_high=hi)
 
     def saturate(self, u: torch.Tensor) -> torch.Tensor:
         """Clip u to [u_low, u_high] componentwise."""

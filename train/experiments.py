@@ -7,6 +7,13 @@
           |theta|, |theta_dot| <= 2 after 1, 2, 5, 10, 20 adaptation iterations, for Reptile
           initialisation, D-learning from scratch and transfer-and-finetune (D-learning on the
           nominal plant, then fine-tuned).
+  sweep-pendulum, sweep-uav
+          difficulty sweeps (``train.difficulty``): success and steps of every method at k = 0, 1,
+          2, 5, 10 adaptation iterations against the torque limit and the OOD mass (pendulum), the
+          mass/inertia factor and the box of initial states (UAV); the default level by a rule
+          computed from LQR alone first. ``--levels AXIS=V,V,...`` replaces an axis's levels,
+          ``--meta-iterations N`` Reptile's meta-iterations, ``--set KEY=VALUE`` a training setting;
+          beside the JSON a summary ``*_summary.txt``.
 Results go to a JSON file (one entry per seed) and a summary (mean and spread over seeds) is printed.
 Each seed runs in a fresh worker process, --jobs N at a time (--executor ray: on Ray, a local cluster or
 --address HOST:PORT); a seed that fails is reported, the others finish (exit status 1).
@@ -24,9 +31,9 @@ import sys
 import time
 
 import systems
-from train import learn, lqr, metrics
+from train import difficulty, learn, lqr, metrics
 from adaptcert import executors
-from adaptcert.plumbing import (add_common_arguments, add_jobs_argument, atomic_write, check_number, check_output, jobs,
+from adaptcert.plumbing import (UsageError, add_common_arguments, add_jobs_argument, atomic_write, check_number, check_output, jobs,
                                 make_parser, progress_printer, run_main, set_threads)
 from train.settings import TrainSettings
 
@@ -211,11 +218,16 @@ def summarise_ood(results: list[dict]) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     p = make_parser("python -m train.experiments", __doc__)
-    p.add_argument("experiment", choices=("table2", "ood", "both", "car", "uav", "summary"),
+    p.add_argument("experiment", choices=("table2", "ood", "both", "car", "uav", "sweep-pendulum", "sweep-uav", "summary"),
                    help="what to run; 'summary' prints the mean and spread over the --inputs result files")
     p.add_argument("--inputs", nargs="+", help="summary: result files of earlier runs (pendulum table2/ood)")
     p.add_argument("--steps", type=int, nargs="+", help="car/uav: adaptation iterations to evaluate at, each > 0 (default per system)")
     p.add_argument("--xi", help="car/uav: the named test configuration (default: every OOD entry of the system)")
+    p.add_argument("--levels", nargs="+", metavar="AXIS=V,V,...", help="sweeps: an axis's levels for the learned methods "
+                   "(pendulum: torque, mass; uav: factor, box)")
+    p.add_argument("--meta-iterations", type=int, help="sweeps: Reptile meta-iterations (default: the protocol's)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="sweeps: override one training setting, e.g. --set dlearning.d_steps=500 (repeatable)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds, each >= 0 (default 0 1 2)")
     p.add_argument("--quick", action="store_true", help="tiny sizes (for a smoke test; figures are meaningless)")
     p.add_argument("--out", help="JSON results file (required except for summary)")
@@ -241,10 +253,15 @@ def _run(args: argparse.Namespace) -> int:
     if args.out:
         check_output(args.out)
     say = progress_printer(not args.no_progress)
+    if args.experiment.startswith("sweep-"):
+        return _run_sweep(args, say)
     if args.experiment == "summary":
         merged: dict[str, list] = {"table2": [], "ood": []}
         for path in args.inputs or []:
             data = json.loads(pathlib.Path(path).read_text())
+            if "rules" in data:  # a difficulty sweep
+                print(difficulty.summarise(data))
+                continue
             for key, rows in data.items():
                 merged.setdefault(key, []).extend(rows)
         for key, rows in merged.items():
@@ -287,6 +304,64 @@ def _run(args: argparse.Namespace) -> int:
     if failed:
         say(f"failed: {', '.join(failed)} (the others are in {args.out})")
     return 1 if failed else 0
+
+
+def sweep_settings(args: argparse.Namespace) -> "difficulty.SweepSettings":
+    """SweepSettings from the command line; UsageError (exit 2) on a bad axis, level or count."""
+    levels = {}
+    for item in args.levels or ():
+        name, sep, values = item.partition("=")
+        try:
+            levels[name.strip()] = tuple(float(v) for v in values.split(",") if v.strip())
+        except ValueError:
+            raise UsageError(f"--levels {item}: levels must be numbers (AXIS=V,V,...)") from None
+        if not sep:
+            raise UsageError(f"--levels {item}: expected AXIS=V,V,...")
+    steps = tuple(sorted({0, *args.steps})) if args.steps else difficulty.STEPS
+    s = difficulty.SweepSettings(system=args.experiment.removeprefix("sweep-"), steps=steps, levels=levels,
+                                 meta_iterations=args.meta_iterations, overrides=tuple(args.overrides), quick=args.quick)
+    try:
+        difficulty.check_settings(s)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    return s
+
+
+def _run_sweep(args: argparse.Namespace, say) -> int:
+    """Rule first (LQR alone, in the driver), then one unit per seed; the file after every seed."""
+    s = sweep_settings(args)
+    ex = executors.check(executors.ExecutorSettings(args.executor, jobs(args.jobs), args.address, set_threads(args.threads)))
+    t0 = time.perf_counter()
+    rules = difficulty.rules(s)
+    defaults = {k: r["default"] for k, r in rules.items()}
+    say(f"rule ({time.perf_counter() - t0:.0f} s, LQR alone): default " + ", ".join(f"{k} = {v}" for k, v in defaults.items()))
+    expected = 20.0 if s.quick else 3000.0
+    work = [executors.Job(f"seed {seed}", sweep_unit, (seed, s, defaults), expected=expected) for seed in args.seeds]
+    per_seed, failed = {}, []
+    out_path = pathlib.Path(args.out)
+    summary_path = out_path.with_name(out_path.stem + "_summary.txt")
+    for outcome in executors.run(work, ex, say):
+        if not outcome.ok:
+            failed.append(outcome.name)
+            say(outcome.detail.rstrip())
+            continue
+        per_seed[int(outcome.name.split()[-1])] = outcome.value
+        data = {"settings": dataclasses.asdict(s), "rules": rules, "seeds": [per_seed[k] for k in args.seeds if k in per_seed]}
+        atomic_write(out_path, lambda tmp: pathlib.Path(tmp).write_text(json.dumps(data, indent=1, default=str)))
+        text = difficulty.summarise(json.loads(out_path.read_text()))
+        atomic_write(summary_path, lambda tmp: pathlib.Path(tmp).write_text(text + "\n"))
+    if not per_seed:
+        say(f"every unit failed ({', '.join(failed)}); nothing written")
+        return 1
+    print(summary_path.read_text(), end="")
+    if failed:
+        say(f"failed: {', '.join(failed)} (the others are in {args.out})")
+    return 1 if failed else 0
+
+
+def sweep_unit(_workdir, seed: int, s: "difficulty.SweepSettings", defaults: dict) -> dict:
+    """One seed of a difficulty sweep (in a fresh worker process)."""
+    return difficulty.sweep_seed(seed, s, defaults, log=progress_printer(True))
 
 
 def _result_keys(args: argparse.Namespace) -> list[str]:
