@@ -80,8 +80,9 @@ def curves_figure(result: dict, axis: str, plt):
                 ax.set_ylabel(ylabel)
             if xs and len(ax0["rows"]) > 1 and ax0["rows"][0]["level"] > ax0["rows"][-1]["level"]:
                 ax.invert_xaxis()  # easy on the left
-    axes[0][0].legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     return fig
 
 

@@ -191,3 +191,33 @@ def test_sweep_settings_from_the_command_line():
     default = experiments.sweep_settings(experiments.build_parser().parse_args(["sweep-pendulum", "--out", "x.json"]))
     assert default.steps == (0, 1, 2, 5, 10) and default.meta_iterations is None
     assert [a.name for a in default.axes()] == ["torque", "mass"]
+
+
+def test_skip_rule_needs_every_axis_and_rules_from_checks_the_grid(tmp_path, capsys):
+    out = str(tmp_path / "s.json")
+    assert experiments.main(["sweep-pendulum", "--quick", "--skip-rule", "--levels", "torque=50", "--out", out]) == 2
+    assert "mass" in capsys.readouterr().err
+    other = tmp_path / "rules.json"
+    other.write_text(json.dumps({"rules": {"torque": {"fine": [{"level": 50.0}], "default": 50.0}}}))
+    assert experiments.main(["sweep-pendulum", "--quick", "--rules-from", str(other), "--out", out]) == 2
+    assert "fine grid differs" in capsys.readouterr().err
+    assert not (tmp_path / "s.json").exists()
+
+
+def test_summary_merges_a_rule_file_and_a_seeds_file(tmp_path, tiny_meta, monkeypatch):
+    """--rules-only and --skip-rule runs combine into one sweep file (the rule from one, the seeds from the other)."""
+    s = difficulty.SweepSettings(system="pendulum", steps=(0, 1), levels={"torque": (50.0,), "mass": (3.0,)}, quick=True,
+                                 meta_iterations=1, grid=3)
+    monkeypatch.setattr(learn, "meta_train", lambda st: tiny_meta)
+    seed = difficulty.sweep_seed(0, s, {})
+    rules = {name: {"axis": name, "rule": difficulty.RULE, "default": level, "fine": [{"level": level, "lqr_true": 1.0}]}
+             for name, level in (("torque", 50.0), ("mass", 3.0))}
+    settings = dataclasses.asdict(s)
+    (tmp_path / "rules.json").write_text(json.dumps({"settings": settings, "rules": rules, "seeds": []}))
+    (tmp_path / "seeds.json").write_text(json.dumps({"settings": settings, "rules": {}, "seeds": [seed, {**seed, "seed": 1}]}))
+    merged = tmp_path / "sweep.json"
+    assert experiments.main(["summary", "--inputs", str(tmp_path / "rules.json"), str(tmp_path / "seeds.json"), "--out", str(merged)]) == 0
+    data = json.loads(merged.read_text())
+    assert data["rules"] == rules and [r["seed"] for r in data["seeds"]] == [0, 1]
+    assert "<- default" in (tmp_path / "sweep_summary.txt").read_text()
+    assert experiments.main(["summary", "--inputs", str(tmp_path / "seeds.json")]) == 2  # seeds without a rule

@@ -309,7 +309,7 @@ def sweep_seed(seed: int, s: SweepSettings, defaults: dict[str, float | None] | 
     axes = {}
     for ax in s.axes():
         rows = [{"level": lv, **lqr_figures(tasks[(ax.name, lv)]), **curves[(ax.name, lv)]} for lv in levels[ax.name]]
-        axes[ax.name] = {"label": ax.label, "default": defaults[ax.name], "rows": rows}
+        axes[ax.name] = {"label": ax.label, "default": defaults.get(ax.name), "rows": rows}
     return {"system": s.system, "seed": seed, "steps": list(s.steps), "meta_iterations": st.reptile.meta_iterations,
             "overrides": list(s.overrides),
             "meta_seconds": meta_seconds, "seconds": time.perf_counter() - t0, "axes": axes}

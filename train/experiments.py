@@ -226,6 +226,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--levels", nargs="+", metavar="AXIS=V,V,...", help="sweeps: an axis's levels for the learned methods "
                    "(pendulum: torque, mass; uav: factor, box)")
     p.add_argument("--meta-iterations", type=int, help="sweeps: Reptile meta-iterations (default: the protocol's)")
+    p.add_argument("--rules-only", action="store_true", help="sweeps: compute the rule (LQR alone) and write it; no learning")
+    p.add_argument("--skip-rule", action="store_true", help="sweeps: compute no rule (give every axis's --levels; merge "
+                   "with a --rules-only file by 'summary --inputs RULES SEEDS --out MERGED')")
+    p.add_argument("--rules-from", metavar="JSON", help="sweeps: take the rule from an earlier sweep or --rules-only file "
+                   "(same axes and fine grids) instead of recomputing it")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="sweeps: override one training setting, e.g. --set dlearning.d_steps=500 (repeatable)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds, each >= 0 (default 0 1 2)")
@@ -257,16 +262,30 @@ def _run(args: argparse.Namespace) -> int:
         return _run_sweep(args, say)
     if args.experiment == "summary":
         merged: dict[str, list] = {"table2": [], "ood": []}
+        sweeps: dict[str, dict] = {}
         for path in args.inputs or []:
             data = json.loads(pathlib.Path(path).read_text())
-            if "rules" in data:  # a difficulty sweep
-                print(difficulty.summarise(data))
+            if "rules" in data:  # a difficulty sweep (or its rule alone): merged per system
+                system = data["settings"]["system"]
+                into = sweeps.setdefault(system, {"settings": data["settings"], "rules": {}, "seeds": []})
+                into["rules"].update(data["rules"])
+                into["seeds"] += data["seeds"]
                 continue
             for key, rows in data.items():
                 merged.setdefault(key, []).extend(rows)
         for key, rows in merged.items():
             if key not in ("table2", "ood") and rows:
                 print(summarise_adaptation(rows))
+        for system, data in sweeps.items():
+            if not data["rules"] or not data["seeds"]:
+                raise UsageError(f"{system} sweep: the inputs hold no {'rule' if not data['rules'] else 'seeds'}")
+            text = difficulty.summarise(data)
+            print(text)
+            if args.out:
+                out = pathlib.Path(args.out)
+                out = out.with_name(f"{out.stem}_{system}{out.suffix}") if len(sweeps) > 1 else out
+                atomic_write(out, lambda tmp: pathlib.Path(tmp).write_text(json.dumps(data, indent=1, default=str)))
+                atomic_write(out.with_name(out.stem + "_summary.txt"), lambda tmp: pathlib.Path(tmp).write_text(text + "\n"))
         if merged["table2"]:
             print(summarise_table2(merged["table2"]))
         if merged["ood"]:
@@ -332,13 +351,24 @@ def _run_sweep(args: argparse.Namespace, say) -> int:
     s = sweep_settings(args)
     ex = executors.check(executors.ExecutorSettings(args.executor, jobs(args.jobs), args.address, set_threads(args.threads)))
     t0 = time.perf_counter()
-    rules = difficulty.rules(s)
+    if args.skip_rule:
+        missing = [ax.name for ax in s.axes() if ax.name not in s.levels]
+        if missing:
+            raise UsageError(f"--skip-rule needs --levels for every axis (missing: {', '.join(missing)})")
+        rules = {}
+    else:
+        rules = _rules_from(args.rules_from, s) if args.rules_from else difficulty.rules(s)
     defaults = {k: r["default"] for k, r in rules.items()}
     say(f"rule ({time.perf_counter() - t0:.0f} s, LQR alone): default " + ", ".join(f"{k} = {v}" for k, v in defaults.items()))
+    out_path = pathlib.Path(args.out)
+    if args.rules_only:
+        data = {"settings": dataclasses.asdict(s), "rules": rules, "seeds": []}
+        atomic_write(out_path, lambda tmp: pathlib.Path(tmp).write_text(json.dumps(data, indent=1, default=str)))
+        print(json.dumps({k: r["default"] for k, r in rules.items()}))
+        return 0
     expected = 20.0 if s.quick else 3000.0
     work = [executors.Job(f"seed {seed}", sweep_unit, (seed, s, defaults), expected=expected) for seed in args.seeds]
     per_seed, failed = {}, []
-    out_path = pathlib.Path(args.out)
     summary_path = out_path.with_name(out_path.stem + "_summary.txt")
     for outcome in executors.run(work, ex, say):
         if not outcome.ok:
@@ -348,15 +378,30 @@ def _run_sweep(args: argparse.Namespace, say) -> int:
         per_seed[int(outcome.name.split()[-1])] = outcome.value
         data = {"settings": dataclasses.asdict(s), "rules": rules, "seeds": [per_seed[k] for k in args.seeds if k in per_seed]}
         atomic_write(out_path, lambda tmp: pathlib.Path(tmp).write_text(json.dumps(data, indent=1, default=str)))
-        text = difficulty.summarise(json.loads(out_path.read_text()))
-        atomic_write(summary_path, lambda tmp: pathlib.Path(tmp).write_text(text + "\n"))
+        if rules:
+            text = difficulty.summarise(json.loads(out_path.read_text()))
+            atomic_write(summary_path, lambda tmp: pathlib.Path(tmp).write_text(text + "\n"))
     if not per_seed:
         say(f"every unit failed ({', '.join(failed)}); nothing written")
         return 1
-    print(summary_path.read_text(), end="")
+    if rules:
+        print(summary_path.read_text(), end="")
     if failed:
         say(f"failed: {', '.join(failed)} (the others are in {args.out})")
     return 1 if failed else 0
+
+
+def _rules_from(path: str, s: "difficulty.SweepSettings") -> dict:
+    """The rule of an earlier file; UsageError unless it has the same axes and fine grids as ``s``."""
+    try:
+        rules = json.loads(pathlib.Path(path).read_text())["rules"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise UsageError(f"--rules-from {path}: not a sweep or rules file ({err})") from None
+    for ax in s.axes():
+        fine = [r.get("level") for r in rules.get(ax.name, {}).get("fine", [])] if isinstance(rules, dict) else []
+        if fine != list(ax.fine):
+            raise UsageError(f"--rules-from {path}: axis {ax.name}'s fine grid differs from this sweep's")
+    return rules
 
 
 def sweep_unit(_workdir, seed: int, s: "difficulty.SweepSettings", defaults: dict) -> dict:
