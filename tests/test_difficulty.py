@@ -150,6 +150,22 @@ def test_tiny_sweep_end_to_end(tiny_meta, monkeypatch):
 
     header, rows = rd.default_rows({"rules": {"torque": {"default": 50.0}}, "seeds": [out]}, "torque")
     assert header == ["method", "k = 0", "k = 1"] and len(rows) == 5
+    # the paper's rendering of per-seed units (each holds the rule and its seed)
+    from reports.html import pyplot
+
+    rules = {"torque": {"default": 50.0, "fine": [], "rule": difficulty.RULE}, "mass": {"default": 3.0, "fine": [], "rule": difficulty.RULE}}
+    html = rd.section(rd.merge([{"rules": rules, "seed": out}, {"rules": rules, "seed": {**out, "seed": 1}}]), pyplot())
+    assert difficulty.RULE in html and html.count("data:image/png;base64") == 2 and "Seeds [0, 1]" in html
+
+
+def test_report_cli_refuses_a_file_that_is_not_a_sweep(tmp_path, capsys):
+    from reports import difficulty as rd
+
+    bad = tmp_path / "x.json"
+    bad.write_text(json.dumps({"table2": []}))
+    assert rd.main([str(bad), "--out", str(tmp_path)]) == 2
+    assert "not a difficulty sweep" in capsys.readouterr().err
+    assert rd.main([str(bad), "--out", str(tmp_path / "nofolder")]) == 2
 
 
 # ----------------------------------------------------------------------------- CLI
