@@ -202,7 +202,8 @@ SWEEPS = {"pendulum_sweep": "pendulum", "uav_sweep": "uav"}
 def _sweep_settings(unit: Unit):
     from train.difficulty import SweepSettings
 
-    return SweepSettings(system=SWEEPS[unit.system], quick=unit.quick)
+    # --quick: k = 0, 1, 2 only (the evaluations, not the learning, dominate a quick sweep)
+    return SweepSettings(system=SWEEPS[unit.system], quick=unit.quick, **({"steps": (0, 1, 2)} if unit.quick else {}))
 
 
 def run_sweep(unit: Unit, cache: pathlib.Path) -> dict:

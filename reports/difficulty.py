@@ -68,7 +68,7 @@ def curves_figure(result: dict, axis: str, plt):
             for base, label, style in BASELINES:
                 if base in ax0["rows"][0]:
                     xs, ms, _ = series(seeds, axis, base, field)
-                    ax.plot(xs, [scale * m for m in ms], ls=style, color="gray" if base != "lqr_scheduled" else "k", label=label)
+                    ax.plot(xs, [scale * m for m in ms], ls=style, marker="x", ms=4, color="gray" if base != "lqr_scheduled" else "k", label=label)
             if default is not None:
                 ax.axvline(default, color="tab:red", lw=0.8, alpha=0.6, label="rule's default")
             if row == 0:
