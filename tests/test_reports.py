@@ -181,13 +181,14 @@ def paper_quick(tmp_path_factory):
 
 def test_paper_quick_report_and_rerun_is_cached(paper_quick):
     d, first = paper_quick
-    assert "3 to compute" in first.stderr
+    assert "4 to compute" in first.stderr  # with the difficulty sweep (pendulum_sweep_s0)
     page = parse(d / "report.html")
-    assert page.external == [] and {"pendulum-ood", "level-overlay", "ablation", "roa-growth"} <= set(page.figures)
+    assert page.external == [] and {"pendulum-ood", "level-overlay", "ablation", "roa-growth", "sweep-pendulum-torque",
+                                     "sweep-pendulum-mass"} <= set(page.figures)
     text = (d / "report.html").read_text()
     assert "115" in text and "58" in text  # the paper's Table II beside ours
     again = _cli("reports.paper", "--system", "pendulum", "--quick", "--out", str(d))
-    assert again.returncode == 0 and "3 cached, 0 to compute" in again.stderr
+    assert again.returncode == 0 and "4 cached, 0 to compute" in again.stderr
 
 
 # ----------------------------------------------------------------------------- real browser
