@@ -22,8 +22,8 @@ import torch
 import systems
 from train import lqr
 from train.checkpoint import Checkpoint
-from train.dlearning import Family, Theta, iteration, pretrain_policy, stack, unstack
-from train.settings import ReptileSettings, TrainSettings, to_dict
+from train.dlearning import Family, Theta, iteration, pretrain_policy, rollout_success, sample_states, stack, unstack
+from train.settings import ReptileSettings, SettingsError, TrainSettings, to_dict
 
 RATES = {"V": "eps_V", "D": "eps_D", "pi": "eps_pi"}
 
@@ -68,6 +68,46 @@ def reptile_update(theta: Theta, adapted: Theta, rates: ReptileSettings) -> Thet
     return out
 
 
+def check_guard(settings: TrainSettings) -> None:
+    """SettingsError unless the guarded meta-update (reptile.guard) has a rollout horizon."""
+    if settings.reptile.guard and settings.dlearning.pi_check_steps <= 0:
+        raise SettingsError("reptile.guard needs dlearning.pi_check_steps > 0 (the rollout horizon)")
+
+
+def guarded_update(fam: Family, theta: Theta, adapted: Theta, xis: torch.Tensor, settings: TrainSettings,
+                   gen: torch.Generator) -> tuple[Theta, float, tuple[int, int]]:
+    """:func:`reptile_update` with the policy's meta-step checked on the sampled tasks (reptile.guard).
+
+    The candidates phi + alpha eps_pi mean_j(phi_j - phi), alpha = 1, 1/2, .., 2^-pi_check_backtracks,
+    are rolled out (``rollout_success``: dlearning.pi_check_steps Euler steps of each task xi_j's
+    plant from the same pi_check_states states in pi_check_scale of the box, per task); the first
+    whose number of successful rollouts, summed over the tasks, is at least the old phi's is kept,
+    else alpha = 0. V and D take their Reptile step either way. Returns the new Theta, alpha and
+    (old successes, kept candidate's successes).
+    """
+    check_guard(settings)
+    s = settings.dlearning
+    new = reptile_update(theta, adapted, settings.reptile)
+    N = len(xis)
+    buf = fam.buffers(fam.system.u_eq(xis))["pi"]
+    xi32 = xis.float()[:, None, :]
+    x0 = sample_states(fam.system, N, s.pi_check_states, gen, s.pi_check_scale)
+
+    def successes(pi: dict[str, torch.Tensor]) -> int:
+        tasks = {k: v.unsqueeze(0).expand(N, *v.shape) for k, v in pi.items()}
+        return int((rollout_success(fam, tasks, buf, x0, xi32, s.pi_check_steps) * s.pi_check_states).round().sum())
+
+    old = theta["pi"]
+    base = successes(old)
+    for j in range(s.pi_check_backtracks + 1):
+        a = 0.5**j
+        cand = new["pi"] if j == 0 else {k: v + a * (new["pi"][k] - v) for k, v in old.items()}
+        got = successes(cand)
+        if got >= base:
+            return {**new, "pi": cand}, a, (base, got)
+    return {**new, "pi": {k: v.clone() for k, v in old.items()}}, 0.0, (base, base)
+
+
 def _inner_loops(fam: Family, theta: Theta, xis: torch.Tensor, settings: TrainSettings, gen: torch.Generator) -> tuple[Theta, list]:
     """K D-learning iterations from theta on each task of xis; batched or one task at a time."""
     dl, K = settings.dlearning, settings.reptile.inner
@@ -90,7 +130,12 @@ def meta_step(fam: Family, state: RunState, settings: TrainSettings) -> dict:
     t0 = time.perf_counter()
     xis = fam.system.params.sample(settings.reptile.tasks, state.generator)
     adapted, stats = _inner_loops(fam, state.theta, xis, settings, state.generator)
-    state.theta = reptile_update(state.theta, adapted, settings.reptile)
+    guard = None
+    if settings.reptile.guard:
+        state.theta, alpha, counts = guarded_update(fam, state.theta, adapted, xis, settings, state.generator)
+        guard = {"pi_meta_step_kept": alpha, "guard_successes": list(counts)}
+    else:
+        state.theta = reptile_update(state.theta, adapted, settings.reptile)
     n = len(stats)
     return {
         "unit": state.done,
@@ -98,6 +143,7 @@ def meta_step(fam: Family, state: RunState, settings: TrainSettings) -> dict:
         "loss_D": sum(s.loss_D for s in stats) / n / len(xis),
         "loss_pi": sum(s.loss_pi for s in stats) / n / len(xis),
         "seconds": time.perf_counter() - t0,
+        **(guard or {}),
     }
 
 
@@ -178,6 +224,7 @@ def family_of(ckpt: Checkpoint) -> tuple[Family, TrainSettings]:
 
 def meta_train(settings: TrainSettings, state: RunState | None = None, on_unit=None, progress: bool = False) -> Checkpoint:
     """Reptile-D-learning meta-training over p(Xi) -> meta checkpoint (nominal trim)."""
+    check_guard(settings)
     fam, fresh = initial_state(settings)
     state = state or fresh
     run_units(state, settings.reptile.meta_iterations, lambda st: meta_step(fam, st, settings), on_unit, progress, "meta-train")

@@ -132,6 +132,13 @@ class ReptileSettings:
     eps_D: float = non_negative(0.5)
     eps_pi: float = non_negative(0.5)
     batched: bool = True  # run the N inner loops as one vmapped computation
+    #: guarded meta-update (off = the plain Reptile average): the averaged policy
+    #: phi + eps_pi alpha mean_j(phi_j - phi) is rolled out on each sampled task's plant the way the
+    #: safeguarded policy step does it (dlearning.pi_check_steps Euler steps from pi_check_states
+    #: fresh states in pi_check_scale of the box; needs pi_check_steps > 0); alpha = 1 is kept if no
+    #: fewer rollouts succeed over all tasks than under the old phi, else alpha = 1/2, ..,
+    #: 2^-pi_check_backtracks is tried, then alpha = 0 (V and D are updated either way)
+    guard: bool = False
 
 
 @dataclass
