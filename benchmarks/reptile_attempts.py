@@ -1,6 +1,6 @@
-"""python benchmarks/car_reptile.py: Reptile's meta-initialisation on the car and its adaptation curve.
+"""python benchmarks/reptile_attempts.py: Reptile settings tried on the car and on Table II.
 
-For each seed: meta-train with the car's defaults (``systems/car.py`` ``train_defaults``) plus the
+``car``: for each seed: meta-train with the car's defaults (``systems/car.py`` ``train_defaults``) plus the
 ``--set`` overrides, evaluate the meta pi on the OOD plants after the meta-iterations in ``--trace``,
 then adapt it for k = 1, 2, 5, 10, 20 D-learning iterations on each OOD plant and evaluate it at each
 k: the figures of ``python -m train.experiments car``'s Reptile column, computed the same way
@@ -9,8 +9,13 @@ without recomputing the D-learning and transfer baselines, which do not depend o
 settings. ``summary`` prints the Reptile column of each result file beside a baseline file's columns
 (a ``train.experiments car`` result file), mean +- sd over seeds.
 
-  python benchmarks/car_reptile.py run --seeds 0 1 2 --set reptile.guard=true --out car_guard.json
-  python benchmarks/car_reptile.py summary --baseline today.json --inputs car_guard.json
+``table2``: for each seed, meta-train on the pendulum with train.settings' defaults plus the
+``--set`` overrides, then ``train.experiments.table2`` with that meta checkpoint (the evaluation and
+the D-learning baseline unchanged); prints the table and Reptile / D-learning at the paper's pairs.
+
+  python benchmarks/reptile_attempts.py car --seeds 0 1 2 --set reptile.guard=true --out car_guard.json
+  python benchmarks/reptile_attempts.py summary --baseline today.json --inputs car_guard.json
+  python benchmarks/reptile_attempts.py table2 --seeds 0 1 2 --set reptile.meta_iterations=40 --out t2.json
 """
 
 from __future__ import annotations
@@ -25,10 +30,13 @@ import torch
 
 import systems
 from adaptcert.plumbing import atomic_write
-from train import learn, metrics
+from train import experiments, learn, metrics
 from train.dlearning import Family
 from train.experiments import _mean_sd
-from train.settings import apply_overrides, for_system, to_dict
+from train.settings import TrainSettings, apply_overrides, for_system, to_dict
+
+#: Table II's pairs as the paper reports them: configuration -> (initial state, D-learning, Reptile steps)
+PAPER_TABLE2 = {"m2": ((2.0, 2.0), 115, 58), "L2": ((-2.0, 2.0), 176, 106), "b0.8": ((2.0, -2.0), 119, 49)}
 
 
 def run_seed(seed: int, overrides: list[str], steps: tuple[int, ...], trace: tuple[int, ...]) -> dict:
@@ -110,17 +118,42 @@ def summary(baseline: dict | None, inputs: list[tuple[str, dict]]) -> str:
     return "\n".join(lines)
 
 
+def table2_seed(seed: int, overrides: list[str]) -> dict:
+    """One seed of Table II with a meta checkpoint trained under the overrides."""
+    settings = apply_overrides(TrainSettings(system="pendulum", seed=seed), overrides)
+    t0 = time.perf_counter()
+    meta = learn.meta_train(settings)
+    out = experiments.table2(seed, meta=meta)
+    out.update(meta_seconds=time.perf_counter() - t0, overrides=overrides)
+    return out
+
+
+def table2_ratios(results: list[dict]) -> str:
+    """Reptile / D-learning steps (ratio of the means over seeds) at the paper's pairs, beside the paper's."""
+    x0s = [tuple(x) for x in systems.get("pendulum").initial_states.tolist()]
+    cells = []
+    for name, (x0, dl_paper, rep_paper) in PAPER_TABLE2.items():
+        i = x0s.index(x0)
+        dl = [r["rows"][name]["dlearning"][i] for r in results]
+        rep = [r["rows"][name]["reptile"][i] for r in results]
+        nc = sum(v is None for v in dl + rep)
+        ok_dl, ok_rep = [v for v in dl if v is not None], [v for v in rep if v is not None]
+        ratio = (sum(ok_rep) / len(ok_rep)) / (sum(ok_dl) / len(ok_dl)) if ok_dl and ok_rep else float("nan")
+        cells.append(f"{name} {ratio:.2f} (paper {rep_paper / dl_paper:.2f}{f', {nc} n.c.' if nc else ''})")
+    return "Reptile / D-learning steps at the paper's pairs: " + ", ".join(cells)
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python benchmarks/car_reptile.py", description=__doc__,
+    p = argparse.ArgumentParser(prog="python benchmarks/reptile_attempts.py", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("mode", choices=("run", "summary"))
+    p.add_argument("mode", choices=("car", "table2", "summary"))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--steps", type=int, nargs="+", default=[1, 2, 5, 10, 20])
     p.add_argument("--trace", type=int, nargs="*", default=[5, 10, 15], help="meta-iterations after which to evaluate the meta pi")
-    p.add_argument("--out", help="run: the JSON results file")
+    p.add_argument("--out", help="car, table2: the JSON results file")
     p.add_argument("--baseline", help="summary: a train.experiments car result file")
-    p.add_argument("--inputs", nargs="+", default=[], metavar="[NAME=]FILE", help="summary: result files of run")
+    p.add_argument("--inputs", nargs="+", default=[], metavar="[NAME=]FILE", help="summary: result files of car or table2")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     if args.mode == "summary":
@@ -129,14 +162,22 @@ def main(argv: list[str] | None = None) -> int:
             name, _, path = item.rpartition("=")
             inputs.append((name or pathlib.Path(path).stem, json.loads(pathlib.Path(path).read_text())))
         baseline = json.loads(pathlib.Path(args.baseline).read_text()) if args.baseline else None
-        print(summary(baseline, inputs))
+        tables = [(name, data["table2"]) for name, data in inputs if "table2" in data]
+        for name, rows in tables:
+            print(f"{name} ({len(rows)} seeds)\n{experiments.summarise_table2(rows)}\n{table2_ratios(rows)}")
+        cars = [(name, data) for name, data in inputs if "table2" not in data]
+        if cars:
+            print(summary(baseline, cars))
         return 0
     if not args.out:
         p.error("--out is required")
     results: dict[str, list] = {}
     for seed in args.seeds:
-        for key, entry in run_seed(seed, args.overrides, tuple(args.steps), tuple(args.trace)).items():
-            results.setdefault(key, []).append(entry)
+        if args.mode == "table2":
+            results.setdefault("table2", []).append(table2_seed(seed, args.overrides))
+        else:
+            for key, entry in run_seed(seed, args.overrides, tuple(args.steps), tuple(args.trace)).items():
+                results.setdefault(key, []).append(entry)
         atomic_write(args.out, lambda tmp: pathlib.Path(tmp).write_text(json.dumps(results, indent=1, default=str)))
         print(f"seed {seed} done", file=sys.stderr, flush=True)
     return 0
