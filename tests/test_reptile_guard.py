@@ -122,3 +122,14 @@ def test_guard_off_is_the_plain_reptile_average():
         for k in expected[net]:
             torch.testing.assert_close(state.theta[net][k], expected[net][k], rtol=0, atol=0)
     assert torch.equal(state.generator.get_state(), gen.get_state())
+
+
+def test_train_run_refuses_the_guard_without_a_rollout_horizon_in_one_line(tmp_path, capsys):
+    """On the pendulum (pi_check_steps = 0 by default) the guard cannot run: exit 2, one line, no file."""
+    from train.run import main
+
+    out = tmp_path / "meta.pt"
+    assert main(["--quick", "--set", "reptile.guard=true", "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "pi_check_steps" in err and "Traceback" not in err
+    assert not out.exists()
