@@ -76,7 +76,7 @@ class FaceResult(BaBResult):
     """A BaB result of one face with its coordinates x = x0 + E z; with ``record``, ``z_leaves``
     holds every closed z-box (lo, hi, rule code of :data:`FACE_RULES`): ``outside`` boxes as split,
     the others as bounded (after contraction, which drops only z with x0 + E z outside B), so the
-    leaves cover every z in [-R, R]^(n-1) with x0 + E z in B. ``leaves`` (x-boxes) stays None."""
+    leaves cover every z in [-R, R]^(n-1) with x0 + E z in B. ``tree`` (x-boxes) stays None."""
 
     x0: np.ndarray | None = field(default=None, repr=False)
     E: np.ndarray | None = field(default=None, repr=False)

@@ -91,7 +91,7 @@ class ShellSettings:
 class ShellResult(BaBResult):
     """A BaB result with the whitening it stands on. With ``record``, ``z_leaves`` holds every closed
     z-box (lo, hi, rule code of :data:`SHELL_RULES`; the boxes before contraction, so they tile the
-    root box [-sqrt(r1), sqrt(r1)]^n) for a checker to replay; ``leaves`` (x-boxes) stays None."""
+    root box [-sqrt(r1), sqrt(r1)]^n) for a checker to replay; ``tree`` (x-boxes) stays None."""
 
     W: np.ndarray | None = field(default=None, repr=False)
     z_leaves: tuple | None = field(default=None, repr=False)

@@ -146,7 +146,7 @@ def test_proves_a_level_of_the_pvtol(time):
     rho = 0.5 * _level(sp)
     r = prove_shell(prop, rho, 0.5 * rho, ShellSettings(max_boxes=20000, time_limit=60), record=True, problem=sp)
     assert r.status == "verified", (r.status, r.n_boxes)
-    assert r.method == shell.METHOD and r.leaves is None
+    assert r.method == shell.METHOD and r.tree is None
     lo, hi, rule = r.z_leaves
     R = math.sqrt(r.r1) * (1 + 1e-12)
     vol = float(((hi - lo) / (2 * R)).prod(-1).sum())
