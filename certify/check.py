@@ -73,6 +73,8 @@ RULE_TEXT = {ABOVE: "'above': level > rho", BELOW: "'below': level < rho0", PROV
                      "bisecting the leaf where they need it"}
 #: bisection depth the checker may use below a leaf closed by the linear relaxations
 LINEAR_DEPTH = 10
+#: bisection depth below a Proposition-2 leaf whose bound the checker's wider arithmetic puts above the figure
+MARGIN_DEPTH = 6
 
 
 def _any_rule(judge: Callable[[Iv, np.ndarray], np.ndarray], X: Iv, depth: int) -> np.ndarray:
@@ -99,6 +101,29 @@ def _any_rule(judge: Callable[[Iv, np.ndarray], np.ndarray], X: Iv, depth: int) 
     parts = _any_rule(judge, Iv(np.concatenate([lo, right_lo]), np.concatenate([left_hi, hi])), depth - 1)
     ok[bad] = parts[: bad.size] & parts[bad.size:]
     return ok
+
+
+def _by_parts(fn: Callable[[Iv], np.ndarray], X: Iv, depth: int) -> np.ndarray:
+    """Whether each box of X (all of which failed ``fn`` whole) passes ``fn`` through its parts: bisected
+    along its widest side, both halves passing, themselves or through their parts, down to ``depth``."""
+    n = X.lo.shape[0]
+    if depth == 0 or n == 0:
+        return np.zeros(n, dtype=bool)
+    lo, hi = X.lo, X.hi
+    d = np.argmax(hi - lo, axis=-1)
+    rows = np.arange(n)
+    m = 0.5 * lo[rows, d] + 0.5 * hi[rows, d]
+    if not ((lo[rows, d] < m) & (m < hi[rows, d])).all():
+        return np.zeros(n, dtype=bool)
+    left_hi, right_lo = hi.copy(), lo.copy()
+    left_hi[rows, d] = m
+    right_lo[rows, d] = m
+    parts = Iv(np.concatenate([lo, right_lo]), np.concatenate([left_hi, hi]))
+    ok = fn(parts)
+    if not ok.all():
+        bad = np.nonzero(~ok)[0]
+        ok[bad] = _by_parts(fn, parts[bad], depth - 1)
+    return ok[:n] & ok[n:]
 
 
 def _with_linear(judge: Callable[[Iv, np.ndarray], np.ndarray], rules: dict) -> Callable[[Iv, np.ndarray], np.ndarray]:
@@ -897,8 +922,11 @@ def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: 
             b = rule == BOUNDED
             if b.any():
                 ub = margin_uppers(loop, xis, w, X[b], q)
-                ok[b] = ub <= claimed
-                worst.append(float(np.max(np.where(np.isnan(ub), np.inf, ub))))
+                okb = ub <= claimed
+                if not okb.all():  # the checker's bounds are wider than the search's: the leaf's parts may pass
+                    okb[~okb] = _by_parts(lambda Y: margin_uppers(loop, xis, w, Y, q) <= claimed, X[b][~okb], MARGIN_DEPTH)
+                ok[b] = okb
+                worst.append(float(np.max(np.where(np.isnan(ub) | okb, -np.inf, ub))) if not okb.all() else -np.inf)
             return ok
 
         sub = Report()

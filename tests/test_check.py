@@ -548,10 +548,13 @@ def test_margins_certificate_is_valid(margins_file):
 def test_tampered_margins_are_rejected(margins_file, tmp_path, tamper):
     path = copy(margins_file, tmp_path)
     figs = lambda q: Name.margin(q, "verified")  # noqa: E731
-    if tamper == "eta0_up_1pct":  # eta0 < 0 here: raised by 1% of its size
-        edit_json(path, lambda d: d["figures"][figs("eta0")].update(value=d["figures"][figs("eta0")]["value"] * 0.99))
+    # a verified figure moved 1% past its sampled value: a state of the box contradicts it, so no sound
+    # check, however fine it bisects, can accept it (1% past the verified figure alone may still be true)
+    sampled = lambda d, q: d["figures"][Name.margin(q, "sampled")]["value"]  # noqa: E731
+    if tamper == "eta0_up_1pct":  # eta0 < 0 here: raised past its sampled value by 1% of its size
+        edit_json(path, lambda d: d["figures"][figs("eta0")].update(value=sampled(d, "eta0") + 0.01 * abs(sampled(d, "eta0"))))
     elif tamper == "c_delta_down_1pct":
-        edit_json(path, lambda d: d["figures"][figs("c_delta")].update(value=d["figures"][figs("c_delta")]["value"] * 0.99))
+        edit_json(path, lambda d: d["figures"][figs("c_delta")].update(value=sampled(d, "c_delta") * 0.99))
     elif tamper == "leaf_removed":
         edit_proof(path, lambda a: a.update({"margins.L_V.tree": np.delete(a["margins.L_V.tree"], -1)}))
     elif tamper == "rule_to_ball":  # a bounded leaf outside the ball relabelled 'inside the ball'
@@ -648,3 +651,14 @@ def test_an_unknown_claim_or_verified_figure_makes_it_incomplete(cert_file, tmp_
     edit_json(path, lambda d: d["figures"].update({"roa.shell_rho": dict(d["figures"][Name.RHO])}))
     rep = check.check(path)
     assert rep.status == "incomplete" and "roa.shell_rho: a verified figure this checker has no rule for" in rep.text()
+
+
+def test_a_leaf_the_checker_bounds_too_widely_passes_through_its_parts():
+    """A Proposition-2 leaf whose bound, in the checker's wider arithmetic, lies above the figure is
+    bisected (check._by_parts): it passes when all its parts pass, and never when some part fails."""
+    from certify.check_arith import Iv
+
+    X = Iv(np.array([[0.0, 0.0]]), np.array([[1.0, 1.0]]))
+    assert check._by_parts(lambda Y: (Y.hi - Y.lo).max(-1) <= 0.25, X, 4).all()
+    assert not check._by_parts(lambda Y: (Y.hi - Y.lo).max(-1) <= 0.25, X, 2).any()  # too shallow to get there
+    assert not check._by_parts(lambda Y: Y.lo[:, 0] > 0.1, X, 6).any()  # the part at x_0 = 0 never passes
