@@ -156,7 +156,7 @@ def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySe
                      "time": "continuous (Proposition 2 is stated for Vdot)", "wall_time": margins.wall_time}},
     )
     if reach is not None:
-        cert.figures.update(reach_figures(cl, roa, reach, settings.roa))
+        cert.figures.update(reach_figures(cl, reach, settings.roa))
         cert.details["reach"] = reach_details(reach)
     identity["arithmetic"] = arithmetic(settings)
     proof = proof_of(roa, identity["arithmetic"], margins)
@@ -166,26 +166,25 @@ def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySe
     return cert
 
 
-def reach_figures(cl: ClosedLoop, roa: RoAResult, reach: ReachResult, rs: RoASettings) -> dict[str, Figure]:
+def reach_figures(cl: ClosedLoop, reach: ReachResult, rs: RoASettings) -> dict[str, Figure]:
     """``reach.boxes`` (verified: each box's trajectories enter the certified invariant set T) and
     ``reach.volume_fraction`` (Monte Carlo fraction of the box in T or a proven box)."""
     if reach.status != "verified":
         ev = Evidence.UNDECIDED
         return {Name.REACH_BOXES: Figure(0, ev, reach.reason), Name.REACH_VOLUME: Figure(None, ev, reach.reason)}
-    target = target_of(roa)
     how = ("first-order zonotope enclosures of the reach set (outward-rounded intervals; continuous time: Picard "
            f"a-priori enclosures and the (h^2/2) Df(Y) f(Y) remainder, h = {reach.h:g} s), until the enclosure lies in the "
-           f"state box and in T = {target.description}, which the certificate proves invariant; every trajectory from a "
+           f"state box and in T = {reach.target}, which the certificate proves invariant; every trajectory from a "
            "proven box enters T within the horizon and converges with it (boxes in details.reach)")
     gen = torch.Generator().manual_seed(rs.seed + 17)
     lo, hi = cl.box.lo.reshape(-1), cl.box.hi.reshape(-1)
     x = lo + (hi - lo) * torch.rand(rs.volume_samples, lo.numel(), generator=gen, dtype=DTYPE)
     with torch.no_grad():
-        if target.kind == "V":
-            inT = cl.V64(x) <= target.level
+        if reach.kind == "V":
+            inT = cl.V64(x) <= reach.level
         else:
-            P = torch.as_tensor(target.P, dtype=DTYPE)
-            inT = ((x @ P) * x).sum(-1) <= target.level
+            P = torch.as_tensor(reach.P, dtype=DTYPE)
+            inT = ((x @ P) * x).sum(-1) <= reach.level
     k = int((inT | reach.contains(x)).sum())
     frac = clopper_pearson(k, rs.volume_samples, rs.beta)
     return {Name.REACH_BOXES: Figure(len(reach.boxes), Evidence.VERIFIED, how, extra={"undecided": reach.undecided}),

@@ -77,32 +77,6 @@ LINEAR_DEPTH = 10
 MARGIN_DEPTH = 6
 
 
-def _any_rule(judge: Callable[[Iv, np.ndarray], np.ndarray], X: Iv, depth: int) -> np.ndarray:
-    """Whether each box of X is closed by one of the checker's rules ('above', 'below', 'proven'),
-    itself or, bisected along its widest side, through all its parts (down to ``depth``)."""
-    n = X.lo.shape[0]
-    ok = np.zeros(n, dtype=bool)
-    for r in (ABOVE, BELOW, PROVEN):
-        todo = ~ok
-        if todo.any():
-            ok[todo] = judge(X[todo], np.full(int(todo.sum()), r))
-    if depth == 0 or ok.all():
-        return ok
-    bad = np.nonzero(~ok)[0]
-    lo, hi = X.lo[bad], X.hi[bad]
-    d = np.argmax(hi - lo, axis=-1)
-    rows = np.arange(bad.size)
-    m = 0.5 * lo[rows, d] + 0.5 * hi[rows, d]
-    if not ((lo[rows, d] < m) & (m < hi[rows, d])).all():
-        return ok
-    left_hi, right_lo = hi.copy(), lo.copy()
-    left_hi[rows, d] = m
-    right_lo[rows, d] = m
-    parts = _any_rule(judge, Iv(np.concatenate([lo, right_lo]), np.concatenate([left_hi, hi])), depth - 1)
-    ok[bad] = parts[: bad.size] & parts[bad.size:]
-    return ok
-
-
 def _by_parts(fn: Callable[[Iv], np.ndarray], X: Iv, depth: int) -> np.ndarray:
     """Whether each box of X (all of which failed ``fn`` whole) passes ``fn`` through its parts: bisected
     along its widest side, both halves passing, themselves or through their parts, down to ``depth``."""
@@ -124,6 +98,23 @@ def _by_parts(fn: Callable[[Iv], np.ndarray], X: Iv, depth: int) -> np.ndarray:
         bad = np.nonzero(~ok)[0]
         ok[bad] = _by_parts(fn, parts[bad], depth - 1)
     return ok[:n] & ok[n:]
+
+
+def _any_rule(judge: Callable[[Iv, np.ndarray], np.ndarray], X: Iv, depth: int) -> np.ndarray:
+    """Whether each box of X is closed by one of the checker's rules ('above', 'below', 'proven'),
+    itself or, bisected (:func:`_by_parts`), through all its parts down to ``depth``."""
+
+    def whole(Y: Iv) -> np.ndarray:
+        ok = np.zeros(Y.lo.shape[0], dtype=bool)
+        for r in (ABOVE, BELOW, PROVEN):
+            if not ok.all():
+                ok[~ok] = judge(Y[~ok], np.full(int((~ok).sum()), r))
+        return ok
+
+    ok = whole(X)
+    if not ok.all():
+        ok[~ok] = _by_parts(whole, X[~ok], depth)
+    return ok
 
 
 def _with_linear(judge: Callable[[Iv, np.ndarray], np.ndarray], rules: dict) -> Callable[[Iv, np.ndarray], np.ndarray]:
@@ -926,7 +917,8 @@ def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: 
                 if not okb.all():  # the checker's bounds are wider than the search's: the leaf's parts may pass
                     okb[~okb] = _by_parts(lambda Y: margin_uppers(loop, xis, w, Y, q) <= claimed, X[b][~okb], MARGIN_DEPTH)
                 ok[b] = okb
-                worst.append(float(np.max(np.where(np.isnan(ub) | okb, -np.inf, ub))) if not okb.all() else -np.inf)
+                if not okb.all():  # the largest bound among the leaves that failed (a NaN bound counts as infinite)
+                    worst.append(float(np.max(np.where(np.isnan(ub), np.inf, ub)[~okb])))
             return ok
 
         sub = Report()
@@ -1219,7 +1211,6 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
         passed, text, _ = check_reach(loop, reach, cert.figures, cert.details, lo, hi, loop.time, loop.dt,
                                       lambda H: level_bounds(loop.V, H))
         (rep.ok if passed else rep.fail)(f"{Name.REACH_BOXES} = {rb.value}", text)
-        ok &= passed
     needs = (Name.RHO, "roa.rho", Name.CORE_C if inner.get("ellipsoid") == "core" else Name.LMI_C)  # what rho stands on
     unknown = _unknown(cert, claims, rep)
     if rep.status == "valid" and (unknown or any(u.startswith(needs) for u in rep.unchecked)):

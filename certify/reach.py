@@ -135,10 +135,6 @@ class ReachResult:
                 "max_steps": self.max_steps}
 
 
-def _point(v: torch.Tensor) -> Interval:
-    return Interval.point(v)
-
-
 def _outward(c: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     lo = torch.nextafter(c - s, torch.full_like(c, -torch.inf))
     hi = torch.nextafter(c + s, torch.full_like(c, torch.inf))
@@ -211,7 +207,7 @@ def _jac(cl: ClosedLoop, X: Interval) -> Interval:
 def _step(cl: ClosedLoop, c, G, r, h: float):
     """One step of the loop's map on zonotopes; returns (c, G, r, ok)."""
     H = hull(c, G, r)
-    C = _point(c)
+    C = Interval.point(c)
     n = c.shape[-1]
     eye = torch.eye(n, dtype=DTYPE)
     if cl.time == "discrete":
@@ -229,6 +225,12 @@ def _step(cl: ClosedLoop, c, G, r, h: float):
     return c2, G2, r2, ok & torch.isfinite(r2).all(-1)
 
 
+def _zonotope(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The boxes [lo, hi] as zonotopes: centre c, generators diag(radius), error radius 0."""
+    c, rad = _recentre(Interval(lo, hi))
+    return c, torch.diag_embed(rad), torch.zeros_like(c)
+
+
 def hull(c: torch.Tensor, G: torch.Tensor, r: torch.Tensor) -> Interval:
     """The box c +- (|G| 1 + r) around a zonotope, rounded outward."""
     return Interval(*_outward(c, up((Interval.point(G.abs()).sum(-1) + Interval.point(r)).hi)))
@@ -238,9 +240,7 @@ def enclosures(cl: ClosedLoop, lo: torch.Tensor, hi: torch.Tensor, steps: int, h
     """For boxes [lo, hi] (B, n): yields (k, H_k, ok_k), k = 1..steps, H_k a box around the states
     reached after k steps (time k h; the loop's own steps in discrete time) from every state of the
     box, valid where ok_k (and ok_j for j < k) holds."""
-    c, rad = _recentre(Interval(lo, hi))
-    G = torch.diag_embed(rad)
-    r = torch.zeros_like(c)
+    c, G, r = _zonotope(lo, hi)
     ok = torch.ones(lo.shape[0], dtype=torch.bool)
     for k in range(1, steps + 1):
         c, G, r, ok_k = _step(cl, c, G, r, h)
@@ -253,9 +253,7 @@ def integrate(cl: ClosedLoop, lo: torch.Tensor, hi: torch.Tensor, target: Target
     """For boxes [lo, hi] (B, n): the first step k in 1..steps at which the enclosure lies in the
     state box and in the target (-1 where none does). Boxes whose enclosure fails stop early, and
     with ``stay_in_box`` so do boxes whose enclosure leaves the state box at any step."""
-    c, rad = _recentre(Interval(lo, hi))
-    G = torch.diag_embed(rad)
-    r = torch.zeros_like(c)
+    c, G, r = _zonotope(lo, hi)
     B = lo.shape[0]
     hit = torch.full((B,), -1, dtype=torch.int64)
     alive = torch.ones(B, dtype=torch.bool)
