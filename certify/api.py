@@ -24,6 +24,7 @@ from certify.certificate import Certificate, Evidence, Figure, Name
 from certify.closedloop import TIMES, ClosedLoop
 from certify.intervals import DTYPE
 from certify.margins import MarginSettings, Margins, proposition2
+from certify.progress import NO_LIMIT, BoxBudget, Meter, metered, stage
 from certify.proof import proof_of
 from certify.reach import ReachResult, ReachSettings, reach_boxes, target_of
 from certify.roa import (CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult, RoASettings, bab_summary, clopper_pearson,
@@ -39,6 +40,20 @@ class CertifySettings:
     margins: MarginSettings | None = MarginSettings()
     #: reach, then Lyapunov (certify.reach; None: off)
     reach: ReachSettings | None = None
+    #: the box budget of the whole certificate (certify.progress; default: none, the stages' own caps)
+    budget: BoxBudget = BoxBudget()
+
+
+def time_limited(settings: CertifySettings) -> bool:
+    """Whether any wall-clock limit of ``settings`` can stop a stage (limits at or above
+    :data:`certify.progress.NO_LIMIT` are none; the reach step's 0 is none)."""
+    r = settings.roa
+    limits = [r.time_budget, r.bab.time_limit]
+    limits += [] if r.core is None else [r.core.time_budget]
+    limits += [] if r.shell is None else [r.shell.time_limit]
+    limits += [] if settings.margins is None else [settings.margins.time_limit]
+    limits += [] if settings.reach is None or not settings.reach.time_limit else [settings.reach.time_limit]
+    return any(t < NO_LIMIT for t in limits)
 
 
 def _system(system: systems.System | str) -> systems.System:
@@ -97,22 +112,36 @@ def certify(
     settings: CertifySettings = CertifySettings(),
     checkpoint: dict | None = None,
     progress: Callable[[str], None] | None = None,
+    bar: bool = False,
 ) -> Certificate:
     """Certify the closed loop xdot = f(x, sat(pi(x)); xi) with Lyapunov candidate V.
 
     ``box`` (lo, hi) defaults to the system's state box, ``u_bounds`` (lo, hi) to its input
     bounds, ``dt`` to its step; ``time`` is "continuous" (Vdot = grad V . f) or "discrete" (the
     Euler step of the training data). V and pi may be any torch modules the tracer supports.
-    ``checkpoint`` (path, sha256, method, ...) goes into the identity as given.
+    ``checkpoint`` (path, sha256, method, ...) goes into the identity as given. ``settings.budget``
+    bounds the boxes of all proofs together (certify.progress); ``bar`` draws a progress bar on
+    stderr (when it is a TTY).
     """
     cl = closed_loop(V, pi, system, xi, box, u_bounds, time, dt)
-    return certify_loop(cl, D, settings, checkpoint, progress)
+    return certify_loop(cl, D, settings, checkpoint, progress, bar)
 
 
 def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySettings = CertifySettings(),
-                 checkpoint: dict | None = None, progress: Callable[[str], None] | None = None) -> Certificate:
+                 checkpoint: dict | None = None, progress: Callable[[str], None] | None = None,
+                 bar: bool = False) -> Certificate:
     """The certificate of a :class:`ClosedLoop` (see :func:`certify`): margins, then the region of
-    attraction, then the typed figures."""
+    attraction, then the typed figures; every box the proofs bound is counted against
+    ``settings.budget`` and the count goes into ``identity.budget``."""
+    meter = Meter(settings.budget, bar=bar)
+    with metered(meter):
+        cert = _certify_loop(cl, D, settings, checkpoint, progress)
+    cert.identity["budget"] = meter.record(time_limited(settings))
+    return cert
+
+
+def _certify_loop(cl: ClosedLoop, D: nn.Module | None, settings: CertifySettings, checkpoint: dict | None,
+                  progress: Callable[[str], None] | None) -> Certificate:
     t0 = perf_counter()
     say = progress or (lambda _m: None)
     sysm, xi_t, lo, hi, dt, time = cl.system, cl.xi, cl.box.lo, cl.box.hi, cl.dt, cl.time
@@ -120,7 +149,8 @@ def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySe
     margins = None
     if settings.margins is not None:
         say("margins: Proposition 2 (sampling and bound propagation)")
-        margins = proposition2(cl, D, settings.margins)
+        with stage("margins"):
+            margins = proposition2(cl, D, settings.margins)
     say("roa: region of attraction")
     roa = region_of_attraction(cl, settings.roa, say)
     reach = None
@@ -130,7 +160,8 @@ def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySe
             reach = ReachResult("skipped", f"no certified invariant set to reach ({roa.reason})", "")
         else:
             say(f"reach: boxes whose trajectories enter {target.description} within {settings.reach.horizon:g} s")
-            reach = reach_boxes(cl, target, settings.reach, say)
+            with stage("reach"):
+                reach = reach_boxes(cl, target, settings.reach, say)
     identity = {
         "system": sysm.name,
         "xi": dict(zip(sysm.params.names, xi_t.tolist())),

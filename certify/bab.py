@@ -11,6 +11,14 @@ counterexample: a state x in the region with g(x) > 0 in plain float64 evaluatio
 
 "verified" is returned only when every part of the domain was discarded or proven; children of a
 split share the split plane exactly, so the boxes always cover the domain.
+
+Budgets: ``max_boxes`` and ``time_limit`` stop one search; the active box budget
+(:mod:`certify.progress`) grants each batch and the search bounds only the boxes it is granted, so it
+never exceeds the budget; a stopped search is "undecided" (its unbounded boxes stay undecided).
+
+Device: every tensor the search creates follows the device of ``prop.domain`` (random states are
+drawn on the CPU from the seeded generator and moved, so a search draws the same states on any
+device); the result's boxes and counterexample are moved to the CPU.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from certify import progress
 from certify.bounds import check_method
 from certify.closedloop import ClosedLoop
 from certify.decrease import Decrease
@@ -110,7 +119,7 @@ class TreeRecord:
     def split(self, ids: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Record the split of boxes ``ids`` along ``d``; the ids of their (left, right) children."""
         k = ids.numel()
-        left = self.next_id + 2 * torch.arange(k, dtype=torch.int64)
+        left = self.next_id + 2 * torch.arange(k, dtype=torch.int64, device=ids.device)
         self.next_id += 2 * k
         self.ids.append(ids)
         self.codes.append(d.reshape(-1).to(torch.int64))
@@ -122,10 +131,10 @@ class TreeRecord:
         """The codes in breadth-first order (every node must have been closed or split)."""
         n = self.next_id
         code = np.full(n, -1, dtype=np.int64)
-        code[torch.cat(self.ids).numpy()] = torch.cat(self.codes).numpy()
+        code[torch.cat(self.ids).cpu().numpy()] = torch.cat(self.codes).cpu().numpy()
         child = np.full(n, -1, dtype=np.int64)
         if self.parents:
-            child[torch.cat(self.parents).numpy()] = torch.cat(self.children).numpy()
+            child[torch.cat(self.parents).cpu().numpy()] = torch.cat(self.children).cpu().numpy()
         if (code < 0).any():
             raise ValueError("a node of the tree was neither closed nor split")
         out, level = [], np.zeros(1, dtype=np.int64)
@@ -139,6 +148,16 @@ class TreeRecord:
 
 def _volume(lo: torch.Tensor, hi: torch.Tensor, scale: torch.Tensor) -> float:
     return float(((hi - lo) / scale).prod(-1).sum())
+
+
+def uniform(shape: tuple, gen: torch.Generator, device: torch.device) -> torch.Tensor:
+    """U[0, 1) float64 numbers drawn on the CPU from ``gen`` and moved to ``device`` (the same
+    numbers on every device)."""
+    return torch.rand(shape, generator=gen, dtype=DTYPE, device="cpu").to(device)
+
+
+def _cpu(iv: Interval | None) -> Interval | None:
+    return None if iv is None else Interval(iv.lo.cpu(), iv.hi.cpu())
 
 
 class _Search:
@@ -161,7 +180,7 @@ class _Search:
 
     def ascend(self, lo: torch.Tensor, hi: torch.Tensor, steps: int) -> tuple[torch.Tensor, float] | None:
         """Sign-gradient ascent on g minus a penalty for leaving the region, projected on [lo, hi]."""
-        x = lo + (hi - lo) * torch.rand(lo.shape, generator=self.gen, dtype=DTYPE)
+        x = lo + (hi - lo) * uniform(lo.shape, self.gen, lo.device)
         step = 0.25 * (hi - lo)
         for _ in range(steps):
             hit = self.check(x)
@@ -190,6 +209,7 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
     gen = torch.Generator().manual_seed(settings.seed)
     dom = prop.domain
     dlo, dhi = dom.lo.reshape(-1), dom.hi.reshape(-1)
+    dev = dlo.device
     scale = dhi - dlo
     search = _Search(prop, rho, rho0, gen)
 
@@ -197,7 +217,7 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
         und = 0.0 if undecided is None else _volume(undecided.lo, undecided.hi, scale)
         return BaBResult(
             status=status,
-            counterexample=None if hit is None else hit[0],
+            counterexample=None if hit is None else hit[0].cpu(),
             counterexample_g=None if hit is None else hit[1],
             n_boxes=n,
             undecided_fraction=und,
@@ -207,19 +227,19 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
             method=settings.method,
             rho=rho,
             rho0=rho0,
-            undecided=undecided,
-            proven=Interval(torch.cat(kept_lo), torch.cat(kept_hi)) if record and kept_lo else None,
-            proven_g=torch.cat(kept_g) if record and kept_g else None,
-            tree=(dlo.clone(), dhi.clone(), tree.breadth_first()) if record and status == "verified" else None,
+            undecided=_cpu(undecided),
+            proven=_cpu(Interval(torch.cat(kept_lo), torch.cat(kept_hi))) if record and kept_lo else None,
+            proven_g=torch.cat(kept_g).cpu() if record and kept_g else None,
+            tree=(dlo.cpu().clone(), dhi.cpu().clone(), tree.breadth_first()) if record and status == "verified" else None,
         )
 
-    proven_vol = 0.0
+    proven_vol = outside_vol = 0.0
     kept_lo: list[torch.Tensor] = []
     kept_hi: list[torch.Tensor] = []
     kept_g: list[torch.Tensor] = []
     tree = TreeRecord()
     # falsify first: a false claim should fail fast
-    x0 = dlo + scale * torch.rand(settings.n_samples, dlo.numel(), generator=gen, dtype=DTYPE)
+    x0 = dlo + scale * uniform((settings.n_samples, dlo.numel()), gen, dev)
     hit = search.check(x0)
     if hit is None and settings.attack_steps > 0:
         n = min(settings.attack_boxes, settings.n_samples)
@@ -228,13 +248,18 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
         return result("falsified", hit)
 
     lo_stack, hi_stack = dlo.unsqueeze(0), dhi.unsqueeze(0)
-    id_stack = torch.zeros(1, dtype=torch.int64)  # (the tree's node ids, with record)
+    id_stack = torch.zeros(1, dtype=torch.int64, device=dev)  # (the tree's node ids, with record)
     stuck_lo, stuck_hi = [], []
     n_boxes = 0
     while lo_stack.shape[0] > 0:
-        if n_boxes >= settings.max_boxes or perf_counter() - t0 > settings.time_limit:
+        if n_boxes >= settings.max_boxes:
             break
-        b = min(settings.batch_size, lo_stack.shape[0])
+        if perf_counter() - t0 > settings.time_limit:
+            progress.time_stop(progress.current_stage())
+            break
+        b = progress.take(min(settings.batch_size, lo_stack.shape[0]))
+        if b == 0:  # the box budget is spent
+            break
         lo, hi = lo_stack[-b:], hi_stack[-b:]
         lo_stack, hi_stack = lo_stack[:-b], hi_stack[:-b]
         ids, id_stack = id_stack[-b:], id_stack[:-b]
@@ -245,6 +270,8 @@ def branch_and_bound(prop: Property, rho: float, rho0: float = 0.0, settings: Ba
         proven = ~outside & (g.hi < -settings.margin)
         open_ = ~(outside | proven)
         proven_vol += _volume(lo[proven], hi[proven], scale)
+        outside_vol += _volume(lo[outside], hi[outside], scale)
+        progress.report(max(0.0, 1.0 - proven_vol - outside_vol))
         if record:
             if record != "tree":
                 kept_lo.append(lo[proven])

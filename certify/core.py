@@ -41,6 +41,7 @@ from time import perf_counter
 import numpy as np
 import torch
 
+from certify import progress
 from certify.certificate import Evidence
 from certify.closedloop import ClosedLoop
 from certify.intervals import DTYPE, Interval
@@ -334,8 +335,9 @@ def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings 
         for s in range(0, lo.shape[0], settings.batch_size):
             X = Interval(lo[s:s + settings.batch_size], hi[s:s + settings.batch_size])
             n_boxes += X.shape[0]
-            if n_boxes > settings.max_boxes or perf_counter() > deadline:
+            if n_boxes > settings.max_boxes or perf_counter() > deadline or not progress.room(X.shape[0]):
                 return CoreCheck(False, gamma, n_boxes, f"undecided after {n_boxes} boxes")
+            progress.take(X.shape[0])  # (the box budget: certify.progress)
             W = ((X @ Pt) * X).sum(-1)  # interval enclosure of x^T P x
             meets = ~(W.lo > c)  # boxes wholly outside E_c need nothing
             if record is not None and bool((~meets).any()):

@@ -43,6 +43,7 @@ from time import perf_counter
 import numpy as np
 import torch
 
+from certify import progress
 from certify.bab import BaBResult
 from certify.closedloop import ClosedLoop
 from certify.intervals import DTYPE, Interval, down, up
@@ -258,7 +259,9 @@ def prove_face(cl: ClosedLoop, Q: QuadraticForm, lo: torch.Tensor, hi: torch.Ten
     while stack_lo.shape[0] > 0:
         if n_boxes >= settings.max_boxes or perf_counter() - t0 > settings.time_limit:
             break
-        nb = min(settings.batch_size, stack_lo.shape[0])
+        nb = progress.take(min(settings.batch_size, stack_lo.shape[0]))  # (the box budget: certify.progress)
+        if nb == 0:
+            break
         olo, ohi = stack_lo[-nb:], stack_hi[-nb:]
         stack_lo, stack_hi = stack_lo[:-nb], stack_hi[:-nb]
         n_boxes += nb

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from certify import progress
 from certify.bab import TreeRecord
 from certify.certificate import Evidence
 from certify.closedloop import ClosedLoop, float64_copy
@@ -400,15 +401,24 @@ def sup_over_region(
         t.elapsed = (perf_counter() - t0) / len(names)
     scale = (domain.hi - domain.lo).reshape(-1)
     active = dict(trees)
+    # (the box budget, certify.progress: a tree splits only when its new boxes fit, so every box
+    # kept is bounded; the boxes are counted per tree, a box two trees share twice)
+    fresh = sum(int(t.fresh.sum()) for t in active.values())
+    if not progress.room(fresh):
+        active = {}
+    progress.take(fresh if active else 0)
     while active:
         _bound_fresh(active, box_fn, settings.batch_size * len(active))
-        centres = {}
+        centres, planned = {}, 0
         for q, t in list(active.items()):
             t.prune(r)
-            if t.finished(settings):
+            new = 2 * min(settings.batch_size // 2 or 1, t.ub.numel())
+            if t.finished(settings) or not progress.room(planned + new):
                 del active[q]
             else:
                 centres[q] = t.split(scale, settings)
+                planned += new
+        progress.take(planned)
         _see_centres(active, centres, point_fn, r)
     # the bound is stated a relative PAD above the max of the boxes' bounds (still an upper bound of
     # the sup), so that an independent checker, whose own rounding is a little wider (certify.check),

@@ -41,6 +41,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from certify import progress as meter
 from certify.bounds import bounds as module_bounds
 from certify.closedloop import ClosedLoop
 from certify.intervals import DTYPE, Interval, up
@@ -313,7 +314,9 @@ def reach_boxes(cl: ClosedLoop, target: Target, settings: ReachSettings = ReachS
     while queue_lo.shape[0] and tried < settings.max_boxes:
         if deadline is not None and _time.perf_counter() > deadline:
             break
-        m = min(settings.batch, queue_lo.shape[0], settings.max_boxes - tried)
+        m = meter.take(min(settings.batch, queue_lo.shape[0], settings.max_boxes - tried))  # (box budget: certify.progress)
+        if m == 0:
+            break
         blo, bhi, bd = queue_lo[:m], queue_hi[:m], depth[:m]
         queue_lo, queue_hi, depth = queue_lo[m:], queue_hi[m:], depth[m:]
         tried += m

@@ -45,11 +45,12 @@ import torch
 from scipy import stats
 from torch import nn
 
-from certify import ipopt
+from certify import ipopt, progress as meter
 from certify.bab import BaBResult, BaBSettings, branch_and_bound
 from certify.bounds import bounds as net_bounds
 from certify.bounds import graph
 from certify.decrease import Decrease, deployed_error
+from certify.device import interval_to, loop_on, placed
 from certify.intervals import DTYPE, Interval, as_box
 from certify.jets import Jet, NotSmooth, mean_value
 from certify.closedloop import ClosedLoop, TracedV, traced
@@ -113,6 +114,8 @@ class RoASettings:
     #: the shell proof of the decrease for a quadratic V and more than two states (certify.shell),
     #: tried at each level before branch-and-bound over x-boxes; None: branch-and-bound only
     shell: ShellSettings | None = ShellSettings()
+    #: where the branch-and-bound searches run (certify.device: "cpu" or "cuda"); the rest stays on the CPU
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         if self.region not in REGIONS:
@@ -257,6 +260,28 @@ class AboveOutside:
         return self.Wm(x), self.rho0 - self.V64(x)
 
 
+def search(make: Callable[[Any, Interval], Any], loop: Any, domain: Interval, rho: float, rho0: float,
+           settings: BaBSettings, record: bool | str = False, on: ClosedLoop | None = None) -> tuple[Any, BaBResult]:
+    """branch_and_bound of the property ``make(loop, domain)``; with ``on`` (the loop on a device,
+    certify.device) of ``make(on, domain on that device)``, run where that device is the default
+    (the result comes back on the CPU). Returns (the property, the result)."""
+    if on is None:
+        prop = make(loop, domain)
+        return prop, branch_and_bound(prop, rho, rho0, settings, record=record)
+    dev = on.box.lo.device
+    with placed(dev):
+        prop = make(on, interval_to(domain, dev))
+        return prop, branch_and_bound(prop, rho, rho0, settings, record=record)
+
+
+def device_loop(cl: ClosedLoop, settings: RoASettings) -> ClosedLoop | None:
+    """The loop on ``settings.device`` for the branch-and-bound searches (None: the CPU, or the
+    deployed-float32 path, whose error bound is computed on the CPU)."""
+    if settings.device == "cpu" or settings.u_error is not None:
+        return None
+    return loop_on(cl, settings.device)
+
+
 # ---- results ------------------------------------------------------------------------------------
 def bab_summary(r: BaBResult | None) -> dict | None:
     """The JSON-able part of a BaB result."""
@@ -356,7 +381,7 @@ def closed_form_result(method: str, c: float, wall_time: float) -> BaBResult:
 
 
 def inner_level(cl: ClosedLoop, local: LocalCertificate, domain: Interval, settings: RoASettings,
-                gen: torch.Generator) -> tuple[float | None, BaBResult | None, list]:
+                gen: torch.Generator, on: ClosedLoop | None = None) -> tuple[float | None, BaBResult | None, list]:
     """rho0 with {V <= rho0} in the box inside E, proven; halved after each failed proof.
     For a quadratic V the inclusion of ellipsoids is decided in closed form (no boxes)."""
     Q = quadratic_form(cl)
@@ -374,8 +399,9 @@ def inner_level(cl: ClosedLoop, local: LocalCertificate, domain: Interval, setti
     for _ in range(settings.rho0_tries):
         if not rho0 > 0:
             break
-        last = branch_and_bound(AboveOutside(cl, local.P, rho0, domain), math.inf, local.c, settings.bab,
-                                record=True if cl.n_x <= settings.record_max_dim else "tree")
+        with meter.stage("rho0"):
+            _, last = search(lambda loop, dom, r=rho0: AboveOutside(loop, local.P, r, dom), cl, domain, math.inf, local.c,
+                             settings.bab, True if cl.n_x <= settings.record_max_dim else "tree", on)
         if last.status == "verified":
             return rho0, last, witnesses
         if last.counterexample is not None:
@@ -502,7 +528,8 @@ def _search_faces(prop: Decrease, lo, hi, settings: RoASettings, gen: torch.Gene
 
 
 # ---- step 4: the certified level ----------------------------------------------------------------
-def boundary_inside(V: nn.Module | TracedV | ClosedLoop, domain: Interval, rho: float, settings: BaBSettings) -> BoundaryCheck:
+def boundary_inside(V: nn.Module | TracedV | ClosedLoop, domain: Interval, rho: float, settings: BaBSettings,
+                    on: ClosedLoop | None = None) -> BoundaryCheck:
     """Prove V > rho on every face of the box (so {x in box : V <= rho} avoids the boundary).
     For a quadratic V in closed form: on the hyperplane x_d = b, min x^T S x = b^2 / (S^-1)_dd."""
     lo, hi = domain.lo.reshape(-1), domain.hi.reshape(-1)
@@ -516,8 +543,8 @@ def boundary_inside(V: nn.Module | TracedV | ClosedLoop, domain: Interval, rho: 
     V64 = V.V64
     undecided = False
     for d, value in _faces(lo, hi):
-        prop = AboveOnFace(V, lo, hi, d, value, rho)
-        r = branch_and_bound(prop, 1.0, -1.0, settings)
+        prop, r = search(lambda loop, dom, d=d, value=value: AboveOnFace(loop, dom.lo, dom.hi, d, value, rho), V,
+                         Interval(lo, hi), 1.0, -1.0, settings, on=on)
         n_boxes += r.n_boxes
         if r.status == "falsified":
             x = prop.embed(r.counterexample.unsqueeze(0))[0]
@@ -528,7 +555,7 @@ def boundary_inside(V: nn.Module | TracedV | ClosedLoop, domain: Interval, rho: 
 
 
 def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettings, record: bool | str = False,
-               u_error: Any = None, slices: bool = True) -> BoundaryCheck:
+               u_error: Any = None, slices: bool = True, on: ClosedLoop | None = None) -> BoundaryCheck:
     """The face condition of S = {x in box : V <= rho} (module docstring): none in discrete time;
     in continuous time, on every face V > rho or the flow points strictly into the box. A face on
     which V > rho is proven in closed form (quadratic V) needs no boxes; for a quadratic V and more
@@ -562,8 +589,10 @@ def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettin
                 if r.status == "verified":
                     proofs.append((d, value, r))
                     continue
-        prop = InflowOrAbove(cl, lo, hi, d, value, rho, upper=value == float(hi[d]), u_error=u_error)
-        r = branch_and_bound(prop, 1.0, -1.0, settings, record=record)
+        upper = value == float(hi[d])
+        prop, r = search(lambda loop, dom, d=d, value=value, upper=upper: InflowOrAbove(loop, dom.lo, dom.hi, d, value, rho,
+                                                                                      upper=upper, u_error=u_error),
+                         cl, Interval(lo, hi), 1.0, -1.0, settings, record, on)
         proofs.append((d, value, r))
         n_boxes += r.n_boxes
         if r.status == "falsified":
@@ -581,12 +610,13 @@ INSIDE_CLAIM = "{V <= rho} lies strictly inside the box"
 STABLE_CLAIM = "the equilibrium next to x = 0 is stable (its unstable linearisation is proven: details.instability)"
 
 
-def region_boundary(prop: Decrease, rho: float, settings: BaBSettings, region: str, record: bool = False) -> BoundaryCheck:
+def region_boundary(prop: Decrease, rho: float, settings: BaBSettings, region: str, record: bool = False,
+                    on: ClosedLoop | None = None) -> BoundaryCheck:
     """The boundary condition of the region definition ``region`` at level rho (``record``: keep the
-    face proofs' leaves, continuous time, region "invariant")."""
+    face proofs' leaves, continuous time, region "invariant"; ``on``: see :func:`search`)."""
     if region == "inside":
-        return boundary_inside(prop.cl, prop.domain, rho, settings)
-    return faces_hold(prop.cl, prop.domain, rho, settings, record, prop.u_error)
+        return boundary_inside(prop.cl, prop.domain, rho, settings, on)
+    return faces_hold(prop.cl, prop.domain, rho, settings, record, prop.u_error, on=on)
 
 
 def _restricted(prop: Decrease, rho: float) -> Decrease:
@@ -618,7 +648,8 @@ def shell_problem(prop: Decrease, settings: RoASettings) -> ShellProblem | None:
 
 
 def decrease_proof(prop: Decrease, rho: float, rho0: float, bab: BaBSettings, shell: ShellProblem | None = None,
-                   shell_settings: ShellSettings | None = None, record: bool = False) -> BaBResult:
+                   shell_settings: ShellSettings | None = None, record: bool = False,
+                   on: ClosedLoop | None = None) -> BaBResult:
     """V decreasing on {rho0 <= V <= rho}: the shell proof first when ``shell`` is given (its result,
     method ``shell-ratio``, unless undecided and ``shell_settings.fallback``), then branch-and-bound
     over x-boxes."""
@@ -626,11 +657,14 @@ def decrease_proof(prop: Decrease, rho: float, rho0: float, bab: BaBSettings, sh
         r = prove_shell(prop, rho, rho0, shell_settings, record, shell)
         if r.status != "undecided" or not shell_settings.fallback:
             return r
-    return branch_and_bound(_restricted(prop, rho), rho, rho0, bab, record=record)
+    p = _restricted(prop, rho)
+    return search(lambda loop, dom: p if loop is p.cl else Decrease(loop, p.kappa, dom, p.u_error), p.cl, p.domain,
+                  rho, rho0, bab, record, on)[1]
 
 
 def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoASettings,
-                    progress: Progress = _quiet) -> tuple[float, BaBResult | None, BoundaryCheck | None, list, list]:
+                    progress: Progress = _quiet,
+                    on: ClosedLoop | None = None) -> tuple[float, BaBResult | None, BoundaryCheck | None, list, list]:
     """Bisection: the largest rho in [rho0, rho_upper) found with both checks verified."""
     t0 = perf_counter()
     lo, hi = rho0, rho_upper
@@ -638,16 +672,23 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
     shell = shell_problem(prop, settings)
     rho = rho_upper * (1.0 - 0.5 * settings.gap_tol)  # the upper limit is often nearly attained
     for step in range(settings.max_bisections):
-        if hi - lo <= settings.gap_tol * hi or perf_counter() - t0 > settings.time_budget:
+        if hi - lo <= settings.gap_tol * hi:
+            break
+        if perf_counter() - t0 > settings.time_budget:
+            meter.time_stop("bisection")
+            break
+        if meter.left() == 0:  # the box budget is spent: no further level can be proven
             break
         budget = max(1.0, min(settings.bab.time_limit, settings.time_budget - (perf_counter() - t0)))
         bs = replace(settings.bab, time_limit=budget, seed=settings.bab.seed + step)
         record = True if prop.n_x <= settings.record_max_dim else "tree"
-        bnd = region_boundary(prop, rho, bs, settings.region, record)
+        with meter.stage("faces"):
+            bnd = region_boundary(prop, rho, bs, settings.region, record, on)
         if bnd.status == "verified":
             shell_bs = replace(settings.shell, time_limit=max(1.0, min(settings.shell.time_limit, settings.time_budget - (perf_counter() - t0))),
                                seed=settings.shell.seed + step) if shell is not None else None
-            dec = decrease_proof(prop, rho, rho0, bs, shell, shell_bs, record)
+            with meter.stage("decrease"):
+                dec = decrease_proof(prop, rho, rho0, bs, shell, shell_bs, record, on)
         else:
             dec = None
         ok = bnd.status == "verified" and dec is not None and dec.status == "verified"
@@ -760,7 +801,8 @@ def _core_level(cl: ClosedLoop, local: LocalCertificate, Q: QuadraticForm | None
     for what, P, c0 in candidates:
         own = Q is not None and P is Q.S and cl.time == "continuous"
         faces = own_faces(cl, Q, dom, settings.bab) if own else None
-        core = core_certificate(cl, P, c0, settings.core, local.eigenvalues, faces=faces)
+        with meter.stage("core"):
+            core = core_certificate(cl, P, c0, settings.core, local.eigenvalues, faces=faces)
         if core.clipped and core.proof is not None:
             core.proof["faces"] = getattr(faces, "proofs", {}).get(core.c)
         progress(f"roa: core in {what}: {core.status.value}" + (f", c = {core.c:.4g}" if core.status == "verified" else ""))
@@ -799,7 +841,8 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
     if local.status != "verified" and local.P is not None and settings.core is not None:
         # the LMI found P but not its Taylor bound (e.g. an offset equilibrium): the core may prove it
         progress("roa: the LMI's ellipsoid is undecided; trying the proven core in its P")
-        rescued = core_certificate(cl, local.P, math.inf, settings.core, local.eigenvalues)
+        with meter.stage("core"):
+            rescued = core_certificate(cl, local.P, math.inf, settings.core, local.eigenvalues)
         res.core = rescued
         progress(f"roa: core in the LMI's P: {rescued.status.value}" + (f", c = {rescued.c:.4g}" if rescued.status == "verified" else ""))
     if local.status != "verified" and (rescued is None or rescued.status != "verified"):
@@ -822,7 +865,8 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
         progress(f"roa: core ellipsoid c = {local.c:.4g}; proving rho0")
     else:
         progress(f"roa: ellipsoid c = {local.c:.4g}; proving rho0")
-    rho0, inner, wits = inner_level(cl, local, dom, settings, gen)
+    on = device_loop(cl, settings)
+    rho0, inner, wits = inner_level(cl, local, dom, settings, gen, on)
     if rescued is not None and inner is not None:
         inner.method = CORE
     Q = quadratic_form(cl)
@@ -861,7 +905,7 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
         # rho0 alone is certified by steps 1-2 ({V <= rho0} inside E, E inside the box)
         res.rho, res.status, res.reason = rho0, "verified", "certified at rho0 only (the upper limit is at rho0)"
     else:
-        rho, dec, bnd, log, wits = certified_level(prop, rho0, rho_upper, settings, progress)
+        rho, dec, bnd, log, wits = certified_level(prop, rho0, rho_upper, settings, progress, on)
         res.bisection, res.decrease, res.boundary = log, dec, bnd
         res.witnesses += wits
         for w in wits:  # a failure found by the verifier below the IPOPT one lowers the upper limit

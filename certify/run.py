@@ -4,6 +4,7 @@ Examples:
   python -m certify.run --ckpt adapted.pt --system pendulum --out cert.json
   python -m certify.run --ckpt meta.pt --system pendulum --xi m=3,L=1,b=1 --time discrete --out cert.json
   python -m certify.run --ckpt ci.pt --out cert.json --no-time-limits   # deterministic (box budgets only)
+  python -m certify.run --ckpt ci.pt --out cert.json --box-budget 2000000   # deterministic, at most 2M boxes in all
   python -m certify.run --ckpt adapted.pt --out cert.json --html report.html   # and its HTML report
   python -m certify.run --ckpt adapted.pt --system myplant.py:make --out cert.json   # a plant of your own
 Exit status 0 when the certificate was written (whatever it proves), 2 on bad input (one line on
@@ -24,14 +25,18 @@ from adaptcert.plumbing import UsageError, add_common_arguments, check_number, c
 from certify.api import CertifySettings, certify_loop, closed_loop
 from certify.certificate import Name
 from certify.bab import BaBSettings
+from certify import progress
 from certify.bounds import METHODS
+from certify.device import DEVICES, resolve_device
 from certify.graph import UnsupportedOperation
 from certify.margins import MarginSettings
 from certify.reach import ReachSettings
 from certify.roa import RoASettings
 
 #: stands in for "no time limit": the box and step budgets alone bound the work (deterministic)
-NO_LIMIT = 1e9
+NO_LIMIT = progress.NO_LIMIT
+#: --budget when not given (seconds of the rho bisection)
+DEFAULT_BUDGET = 45.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,7 +51,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="certificate file to write (JSON)")
     p.add_argument("--html", metavar="PATH", help="also write the certificate's HTML report (self-contained, opens from disk)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random step, >= 0 (default 0)")
-    p.add_argument("--budget", type=float, default=45.0, help="seconds for the rho bisection, > 0 (default 45)")
+    p.add_argument("--budget", type=float, help=f"seconds for the rho bisection, > 0 (default {DEFAULT_BUDGET:g}; with "
+                   "--box-budget: none unless given)")
+    p.add_argument("--box-budget", metavar="N",
+                   help="at most N boxes bounded by all proofs together (margins, core, rho0, faces, decrease, reach), "
+                        "N >= 1; the time limits are then off, so the same checkpoint and settings give the same "
+                        "certificate on any machine and load. With --budget too, both apply and whichever runs out "
+                        "first stops a stage (the certificate's identity.budget says which applied and how many boxes "
+                        "each stage used)")
+    p.add_argument("--stage-budget", metavar="STAGE=N,...",
+                   help=f"box budgets of single stages ({', '.join(progress.STAGES)}), e.g. core=20000,decrease=500000; "
+                        "each stage stops at its own budget or at --box-budget's total, whichever comes first (implies "
+                        "no time limits, as --box-budget)")
+    p.add_argument("--budget-file", metavar="FILE.toml",
+                   help="the box budgets from a TOML file: a [budget] table with boxes = N and a [budget.stages] table "
+                        "of STAGE = N (the options above override it)")
+    p.add_argument("--device", default="cpu", metavar="{" + ",".join(DEVICES) + "}",
+                   help="where the branch-and-bound proofs run: cpu (default), cuda (a one-line error without CUDA) or "
+                        "auto (cuda when available); results and the certificate are on the CPU")
+    p.add_argument("--quiet", dest="no_progress", action="store_true", help="no progress bar or progress lines "
+                   "(as --no-progress; the bar is also off when stderr is not a terminal)")
     p.add_argument("--no-margins", action="store_true", help="skip Proposition 2")
     p.add_argument("--margins-scale", type=float, default=1.0, metavar="S",
                    help="Proposition 2 on the box scaled by S about 0 (default 1: the whole box)")
@@ -73,7 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
 def check_numbers(args: argparse.Namespace) -> None:
     """The numeric options in range (UsageError naming the option otherwise)."""
     check_number("--seed", args.seed, 0)
-    check_number("--budget", args.budget, 0, strict=True)
+    if args.budget is not None:
+        check_number("--budget", args.budget, 0, strict=True)
+    if args.device not in DEVICES:
+        raise UsageError(f"--device must be one of {', '.join(DEVICES)}; got {args.device!r}")
     check_number("--margins-scale", args.margins_scale, 0, 1, strict=True)
     if args.dt is not None:
         check_number("--dt", args.dt, 0, strict=True)
@@ -84,28 +111,84 @@ def check_numbers(args: argparse.Namespace) -> None:
             raise UsageError("--reach is about pi in real arithmetic; it cannot be combined with --deploy-dtype float32")
 
 
+def box_count(name: str, text: str | int | float) -> int:
+    """A box count >= 1 from an option or a TOML value ('2000000', '2e6', 2000000); UsageError otherwise."""
+    if isinstance(text, bool):
+        raise UsageError(f"{name} must be a positive integer number of boxes; got {text!r}")
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise UsageError(f"{name} must be a positive integer number of boxes; got {text!r}") from None
+    if not (value >= 1 and value.is_integer() and value < 2**62):
+        raise UsageError(f"{name} must be a positive integer number of boxes; got {text!r}")
+    return int(value)
+
+
+def box_budget(args: argparse.Namespace) -> progress.BoxBudget:
+    """The box budget of --budget-file, --box-budget and --stage-budget (the options win)."""
+    boxes, stages = None, {}
+    if getattr(args, "budget_file", None):
+        import tomllib
+
+        try:
+            with open(args.budget_file, "rb") as fh:
+                doc = tomllib.load(fh)
+        except FileNotFoundError:
+            raise UsageError(f"budget file not found: {args.budget_file}") from None
+        except (OSError, tomllib.TOMLDecodeError) as err:
+            raise UsageError(f"malformed TOML in {args.budget_file}: {err}") from None
+        table = doc.get("budget")
+        unknown = sorted(set(doc) - {"budget"}) + sorted(set(table or {}) - {"boxes", "stages"})
+        if not isinstance(table, dict) or unknown:
+            raise UsageError(f"{args.budget_file}: expected a [budget] table with boxes and [budget.stages]"
+                             + (f"; unknown: {', '.join(unknown)}" if unknown else ""))
+        if "boxes" in table:
+            boxes = box_count("budget.boxes", table["boxes"])
+        if not isinstance(table.get("stages", {}), dict):
+            raise UsageError(f"{args.budget_file}: budget.stages must be a table of STAGE = N")
+        stages = {k: box_count(f"budget.stages.{k}", v) for k, v in table.get("stages", {}).items()}
+    if getattr(args, "box_budget", None) is not None:
+        boxes = box_count("--box-budget", args.box_budget)
+    if getattr(args, "stage_budget", None):
+        for part in filter(None, (p.strip() for p in args.stage_budget.split(","))):
+            name, sep, value = part.partition("=")
+            if not sep:
+                raise UsageError(f"--stage-budget expects STAGE=N pairs, got {part!r}")
+            stages[name.strip()] = box_count(f"--stage-budget {name.strip()}", value.strip())
+    unknown = sorted(set(stages) - set(progress.STAGES))
+    if unknown:
+        raise UsageError(f"unknown budget stage(s) {', '.join(unknown)}; known: {', '.join(progress.STAGES)}")
+    return progress.BoxBudget(boxes=boxes, stages=stages)
+
+
 def settings_from_args(args: argparse.Namespace) -> CertifySettings:
     """The certification settings of the command line (--quick: the smaller CI sizes)."""
     bab = BaBSettings(method=args.bounds, time_limit=10.0, batch_size=4096, n_samples=2048, seed=args.seed)
-    roa = RoASettings(bab=bab, time_budget=args.budget, seed=args.seed)
+    roa = RoASettings(bab=bab, time_budget=DEFAULT_BUDGET if args.budget is None else args.budget, seed=args.seed)
     margins = MarginSettings(seed=args.seed, domain_scale=args.margins_scale)
     if args.quick:
         bab = dataclasses.replace(bab, max_boxes=200_000, n_samples=1024)
         roa = dataclasses.replace(roa, bab=bab, n_samples=2048, n_starts=6, face_samples=128, max_bisections=6,
                                   gap_tol=0.02, volume_samples=10000, sim_samples=200, surface_samples=512)
         margins = dataclasses.replace(margins, n_samples=1024, max_boxes=20_000, rel_tol=0.05)
-    if args.no_time_limits:
+    # a box budget alone bounds the work (deterministic) unless --budget asks for a time limit too
+    budget = box_budget(args)
+    no_time = args.no_time_limits or (budget.active and args.budget is None)
+    if no_time:
         roa = dataclasses.replace(roa, time_budget=NO_LIMIT, bab=dataclasses.replace(roa.bab, time_limit=NO_LIMIT))
         margins = dataclasses.replace(margins, time_limit=NO_LIMIT)
         if roa.core is not None:  # the core's level search is bounded by its box and step counts alone
             roa = dataclasses.replace(roa, core=dataclasses.replace(roa.core, time_budget=NO_LIMIT))
+        if roa.shell is not None:
+            roa = dataclasses.replace(roa, shell=dataclasses.replace(roa.shell, time_limit=NO_LIMIT))
     if args.no_core:
         roa = dataclasses.replace(roa, core=None)
     reach = None
     if args.reach is not None:
         reach = ReachSettings(horizon=args.reach, max_boxes=args.reach_boxes,
-                              time_limit=0.0 if args.no_time_limits else ReachSettings.time_limit)
-    return CertifySettings(roa=roa, margins=None if args.no_margins else margins, reach=reach)
+                              time_limit=0.0 if no_time else ReachSettings.time_limit)
+    roa = dataclasses.replace(roa, device=resolve_device(args.device))
+    return CertifySettings(roa=roa, margins=None if args.no_margins else margins, reach=reach, budget=budget)
 
 
 def deployed(settings: CertifySettings, cl, pi) -> CertifySettings:
@@ -162,9 +245,11 @@ def _run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     t0 = _time.perf_counter()
 
-    def progress(msg: str) -> None:
+    def say(msg: str) -> None:
         if not args.no_progress:
-            print(f"[{_time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
+            line = f"[{_time.perf_counter() - t0:6.1f} s] {msg}"
+            meter = progress.current()
+            meter.say(line) if meter is not None else print(line, file=sys.stderr, flush=True)
 
     ident = {"path": str(args.ckpt), "sha256": ckpt.meta.get("sha256"), "method": ckpt.meta.get("method"),
              "seed": ckpt.meta.get("seed"), "code_version": ckpt.meta.get("code_version"),
@@ -172,11 +257,14 @@ def _run(args: argparse.Namespace) -> int:
     cl = closed_loop(ckpt.V, ckpt.pi, sysm, xi, time=args.time, dt=args.dt)
     if args.deploy_dtype == "float32":
         settings = deployed(settings, cl, ckpt.pi)
-    cert = certify_loop(cl, D=ckpt.D, settings=settings, checkpoint=ident, progress=progress)
+    cert = certify_loop(cl, D=ckpt.D, settings=settings, checkpoint=ident, progress=say, bar=not args.no_progress)
     cert.save(out)
     rho, vol = cert.figure(Name.RHO), cert.figure(Name.VOLUME)
     print(f"wrote {out}: rho = {rho.value} ({rho.evidence}), certified volume fraction {vol.value:.4g} "
           f"({vol.evidence}), {cert.identity['wall_time']:.1f} s")
+    b = cert.identity["budget"]
+    print(f"boxes bounded: {b['used']}" + (f" of the box budget {b['boxes']}" if b["boxes"] is not None else "")
+          + (f" (spent in {', '.join(b['spent_in'])})" if b["spent_in"] else ""))
     if Name.REACH_VOLUME in cert.figures:
         rv, rb = cert.figure(Name.REACH_VOLUME), cert.figure(Name.REACH_BOXES)
         print(f"reach: {rb.value} boxes ({rb.evidence}) enter the certified set within {args.reach:g} s; with them the "
@@ -184,7 +272,7 @@ def _run(args: argparse.Namespace) -> int:
     if html is not None:
         from reports.certificate import write_report  # a CLI may render; certify's library code never does
 
-        progress("writing the HTML report")
+        say("writing the HTML report")
         write_report(cert, html, cl)
         print(f"wrote {html}: open {html.resolve().as_uri()} in a browser")
     return 0

@@ -57,6 +57,7 @@ import torch
 
 from certify.bab import BaBResult
 from certify.closedloop import ClosedLoop
+from certify import progress
 from certify.decrease import Decrease
 from certify.intervals import DTYPE, Interval, up
 from certify.jets import Jet, NotSmooth
@@ -539,7 +540,9 @@ def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings
     while stack_lo.shape[0] > 0:
         if n_boxes >= settings.max_boxes or perf_counter() - t0 > settings.time_limit:
             break
-        b = min(settings.batch_size, stack_lo.shape[0])
+        b = progress.take(min(settings.batch_size, stack_lo.shape[0]))  # (the box budget: certify.progress)
+        if b == 0:
+            break
         lo, hi = stack_lo[-b:], stack_hi[-b:]
         stack_lo, stack_hi = stack_lo[:-b], stack_hi[:-b]
         n_boxes += b
