@@ -70,6 +70,11 @@ def loop_on(cl: ClosedLoop, device: str | torch.device) -> ClosedLoop:
     (the copy is traced anew on the device)."""
     if on_cpu(device) and cl.box.lo.device.type == "cpu":
         return cl
+    return copy_loop(cl, device)
+
+
+def copy_loop(cl: ClosedLoop, device: str | torch.device) -> ClosedLoop:
+    """A copy of ``cl`` with V, pi, xi, box and input bounds on ``device``, traced anew there."""
     xi = interval_to(cl.xi, device) if isinstance(cl.xi, Interval) else cl.xi.to(device)
     with placed(device):
         V = None if cl.V_module is None else copy.deepcopy(cl.V_module).to(device)

@@ -20,6 +20,7 @@ Progress: with ``bar=True`` the meter draws a tqdm bar on stderr (off when stder
 the stage, boxes done (of the budget), boxes per second, the undecided volume fraction the search
 reports, and the estimated time left, (boxes left in the budget) / (boxes per second so far): the
 time until the budget is spent at the current rate, an upper estimate when the proof closes first.
+Without a box total the estimate is the time left of the level bisection's time budget.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import sys
+from time import perf_counter
 from dataclasses import dataclass, field
 from typing import Iterator
 
@@ -70,6 +72,7 @@ class Meter:
         #: searches a wall-clock limit was seen to stop (branch-and-bound, the bisection)
         self.time_stops: list[str] = []
         self._stage = ["other"]
+        self._deadline: float | None = None
         self._bar = None
         if bar:
             from tqdm import tqdm
@@ -87,8 +90,9 @@ class Meter:
     def stage(self, name: str) -> Iterator[None]:
         """Charge the searches inside the block to stage ``name``."""
         self._stage.append(name)
-        if self._bar is not None:
+        if self._bar is not None:  # (a stage's undecided fraction is its own: cleared on entry)
             self._bar.set_description(name, refresh=False)
+            self._bar.set_postfix_str("", refresh=False)
         try:
             yield
         finally:
@@ -133,10 +137,19 @@ class Meter:
         if what not in self.time_stops:
             self.time_stops.append(what)
 
+    def deadline(self, when: float | None) -> None:
+        """The perf_counter time a time limit ends the work (None: none): without a box total, the
+        bar's estimate of the time left is the time to it."""
+        self._deadline = when
+
     def report(self, undecided: float | None) -> None:
         """The undecided volume fraction of the current search (shown beside the bar)."""
-        if self._bar is not None and undecided is not None:
-            self._bar.set_postfix_str(f"undecided {100.0 * undecided:.3g}%", refresh=False)
+        if self._bar is None or undecided is None:
+            return
+        text = f"undecided {100.0 * undecided:.3g}%"
+        if self.budget.boxes is None and self._deadline is not None:
+            text += f", <= {max(0.0, self._deadline - perf_counter()):.0f} s left"
+        self._bar.set_postfix_str(text, refresh=False)
 
     def say(self, message: str) -> None:
         """A progress line on stderr that does not tear the bar."""
@@ -206,6 +219,13 @@ def left() -> int | None:
 def current_stage() -> str:
     m = _METER.get()
     return "other" if m is None else m.stage_name
+
+
+def deadline(when: float | None) -> None:
+    """:meth:`Meter.deadline` of the active meter."""
+    m = _METER.get()
+    if m is not None:
+        m.deadline(when)
 
 
 def time_stop(what: str) -> None:

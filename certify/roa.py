@@ -670,6 +670,7 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
     lo, hi = rho0, rho_upper
     best_dec, best_bnd, log, witnesses = None, None, [], []
     shell = shell_problem(prop, settings)
+    meter.deadline(t0 + settings.time_budget if settings.time_budget < meter.NO_LIMIT else None)
     rho = rho_upper * (1.0 - 0.5 * settings.gap_tol)  # the upper limit is often nearly attained
     for step in range(settings.max_bisections):
         if hi - lo <= settings.gap_tol * hi:
