@@ -67,8 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the box budgets from a TOML file: a [budget] table with boxes = N and a [budget.stages] table "
                         "of STAGE = N (the options above override it)")
     p.add_argument("--device", default="cpu", metavar="{" + ",".join(DEVICES) + "}",
-                   help="where the branch-and-bound proofs run: cpu (default), cuda (a one-line error without CUDA) or "
-                        "auto (cuda when available); results and the certificate are on the CPU")
+                   help="where the branch-and-bound searches over x-boxes run (the decrease, the faces, rho0): cpu "
+                        "(default), cuda (a one-line error without CUDA) or auto (cuda when available); the shell, core, "
+                        "margins and reach proofs, the results and the certificate stay on the CPU")
     p.add_argument("--quiet", dest="no_progress", action="store_true", help="no progress bar or progress lines "
                    "(as --no-progress; the bar is also off when stderr is not a terminal)")
     p.add_argument("--no-margins", action="store_true", help="skip Proposition 2")

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 import torch
-from torch import nn
 
 import systems
 from certify import BaBSettings, Decrease, branch_and_bound, run
@@ -20,28 +19,11 @@ from certify.closedloop import ClosedLoop
 from certify.progress import BoxBudget, Meter, metered
 from train import lqr as lqr_design
 from train.checkpoint import Checkpoint
+from tests.test_bab import Linear, Quadratic, ellipse_box
 
 D64 = torch.float64
 #: small batches, so a budget can stop a search inside a batch; no time limit
 SETTINGS = BaBSettings(time_limit=math.inf, batch_size=256, max_boxes=200_000)
-
-
-class Quadratic(nn.Module):
-    def __init__(self, P):
-        super().__init__()
-        self.register_buffer("P", torch.as_tensor(P, dtype=D64))
-
-    def forward(self, x):
-        return (x @ self.P * x).sum(-1)
-
-
-class Linear(nn.Module):
-    def __init__(self, K):
-        super().__init__()
-        self.register_buffer("minus_KT", -torch.as_tensor(K, dtype=D64).T)
-
-    def forward(self, x):
-        return x @ self.minus_KT
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +33,7 @@ def loop():
     xi = s.params.nominal
     A, B = s.linearize(xi)
     P = sla.solve_continuous_are(A, B, np.eye(2), np.eye(1))
-    half = torch.as_tensor(np.sqrt(5.0 * np.diag(np.linalg.inv(P))) * 1.02, dtype=D64)
-    return ClosedLoop(s, Quadratic(P), Linear(B.T @ P), xi), (-half, half), P
+    return ClosedLoop(s, Quadratic(P), Linear(B.T @ P), xi), ellipse_box(P, 5.0), P
 
 
 def _prove(loop, budget=None, rho=5.0, stage=None):
@@ -150,14 +131,18 @@ def one_thread():
     torch.set_num_threads(n)
 
 
-@pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
-    d = tmp_path_factory.mktemp("ckpt")
+def task_checkpoint(d):
+    """The pendulum's LQR loop at m = 3, L = 1, b = 1 as a task checkpoint in folder d."""
     s = systems.get("pendulum")
     xi = s.xi(m=3, L=1, b=1)
     pi, V = lqr_design.controller(s, xi, design_xi=xi)
     Checkpoint(V=V, D=None, pi=pi, system=s, xi=xi, meta={"method": "lqr", "seed": 0}).save(d / "task.pt")
     return d / "task.pt"
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    return task_checkpoint(tmp_path_factory.mktemp("ckpt"))
 
 
 QUICK = ["--quick", "--no-margins", "--quiet"]

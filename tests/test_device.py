@@ -27,7 +27,7 @@ from certify.device import copy_loop, loop_on, resolve_device
 from certify.progress import BoxBudget, Meter, metered
 from certify.roa import RoASettings
 from train import lqr as lqr_design
-from train.checkpoint import Checkpoint
+from tests.test_budget import one_thread, task_checkpoint  # noqa: F401  (one_thread: a fixture)
 
 D64 = torch.float64
 FACTORIES = {torch.zeros, torch.ones, torch.full, torch.empty, torch.arange, torch.rand, torch.randn, torch.randint,
@@ -131,21 +131,9 @@ def test_resolve_device():
             resolve_device("cuda")
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory):
-    d = tmp_path_factory.mktemp("ckpt")
-    s = systems.get("pendulum")
-    xi = s.xi(m=3, L=1, b=1)
-    pi, V = lqr_design.controller(s, xi, design_xi=xi)
-    Checkpoint(V=V, D=None, pi=pi, system=s, xi=xi, meta={"method": "lqr", "seed": 0}).save(d / "task.pt")
-    return d / "task.pt"
+    return task_checkpoint(tmp_path_factory.mktemp("ckpt"))
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
