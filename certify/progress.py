@@ -3,7 +3,10 @@
 A box budget counts the boxes the proofs bound (one box = one enclosure of the property over one
 box of the search, whatever its dimension). Counting boxes instead of seconds makes the work, hence
 the certificate, a function of the checkpoint and the settings alone: the same boxes are split in
-the same order on any machine and at any load (torch on one thread, float64).
+the same order on any machine and at any load (the same code and torch build, one thread,
+float64). Boxes are counted where they are bounded: per batch of a branch-and-bound, per box of the
+core's Jacobian enclosures, per box of each of Proposition 2's sups (a box two sups share counts
+twice), per box of the reach step.
 
 The budget ``boxes`` bounds the total over the whole certificate, ``stages[name]`` the total of one
 stage (:data:`STAGES`). A search asks the active meter for each batch, ``take(want)``, and bounds
