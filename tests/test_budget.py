@@ -81,6 +81,41 @@ def test_spent_budget_never_verifies_a_false_claim(loop):
         assert r.status != "verified" and meter.total <= n
 
 
+@pytest.mark.parametrize("n", [1, 200])
+def test_core_margins_and_reach_respect_the_budget_and_stay_sound(n):
+    """Each stage that counts boxes elsewhere (core, Proposition 2's sups, reach) stops within the
+    budget; a sup stopped early is still an upper bound of the true one (or none at all)."""
+    from certify.core import CoreSettings, core_certificate
+    from certify.lmi import local_certificate
+    from certify.margins import proposition2
+    from certify.reach import ReachSettings, Target, reach_boxes
+    from tests.test_margins import SETTINGS as MS, Gain, K, closed_form, linear_family
+    from tests.test_margins import Quadratic as QuadraticM
+
+    s = systems.get("pendulum")
+    xi = s.xi(m=3, L=1, b=1)
+    pi, V = lqr_design.controller(s, xi, design_xi=xi)
+    cl = ClosedLoop(s, V, pi, xi)
+    lmi = local_certificate(cl)
+    with metered(Meter(BoxBudget(boxes=n))) as meter, progress.stage("core"):
+        core = core_certificate(cl, lmi.P, lmi.c, CoreSettings(max_boxes=4096, time_budget=math.inf))
+    assert 0 < meter.total <= n and core.status.value in ("verified", "undecided")
+
+    P, true = closed_form((2.4, 0.5))
+    loop = ClosedLoop(linear_family(), QuadraticM(P), Gain(K), torch.tensor((2.4, 0.5), dtype=D64))
+    with metered(Meter(BoxBudget(stages={"margins": n}))) as meter, progress.stage("margins"):
+        m = proposition2(loop, settings=MS)
+    assert meter.used["margins"] <= n
+    for key in ("c_delta", "L_V", "eps_delta"):
+        assert m.sups[key].verified >= true[key] * (1 - 1e-9), key  # inf when nothing was bounded
+    assert -m.sups["minus_eta0"].verified <= true["eta0"] * (1 + 1e-9)
+
+    target = Target("ellipsoid", 1.0, np.linalg.inv(np.diag([4.0, 50.0])), "test ellipsoid")
+    with metered(Meter(BoxBudget(boxes=n))) as meter, progress.stage("reach"):
+        res = reach_boxes(cl, target, ReachSettings(horizon=0.5, h=0.01, grid=4, max_depth=3, max_boxes=400, time_limit=0))
+    assert res.tried == meter.total <= n
+
+
 @pytest.mark.parametrize("kw", [{"boxes": 0}, {"boxes": -3}, {"boxes": 2.5}, {"boxes": True},
                                 {"stages": {"nowhere": 3}}, {"stages": {"core": 0}}])
 def test_bad_budgets_are_refused(kw):
