@@ -58,6 +58,7 @@ import systems
 from adaptcert.plumbing import UsageError, add_common_arguments, make_parser, run_main, sha256
 from certify.certificate import Certificate, Name, load_certificate, proof_path
 from certify import check_core as cc
+from certify import check_shell as cs
 from certify import float32
 from certify.check_arith import Iv, Jet, Kink, mean_value
 from certify.check_reach import check_reach
@@ -393,21 +394,22 @@ def _sweep(lo, hi, blo, bhi, d) -> str | None:
 LEAF_BASE = 250
 
 
-def tree_leaves(root: np.ndarray, codes: np.ndarray):
+def tree_leaves(root: np.ndarray, codes: np.ndarray, cuts: np.ndarray | None = None):
     """The leaves of a stored bisection tree, level by level: yields (lo, hi, rule) arrays.
 
     ``root`` is [lo, hi] of the tree's box, ``codes`` one uint8 per node in breadth-first order (left
-    child first): d < LEAF_BASE splits the node's box along x_d at m = 0.5 lo_d + 0.5 hi_d into
-    [lo_d, m] and [m, hi_d] (lo_d < m < hi_d is required), LEAF_BASE + rule closes a leaf. The
-    leaves tile the root box exactly by construction (each split tiles its node), so coverage needs
-    no trust in the search; ValueError when the codes are not such a tree."""
+    child first): d < LEAF_BASE splits the node's box along x_d at m = 0.5 lo_d + 0.5 hi_d (or, with
+    ``cuts``, at the next of the stored cuts, one per split node breadth-first) into [lo_d, m] and
+    [m, hi_d] (lo_d < m < hi_d is required), LEAF_BASE + rule closes a leaf. The leaves tile the
+    root box exactly by construction (each split tiles its node), so coverage needs no trust in the
+    search; ValueError when the codes are not such a tree."""
     root = np.asarray(root, dtype=np.float64)
     codes = np.asarray(codes)
     if root.ndim != 2 or root.shape[0] != 2 or not (root[0] < root[1]).all() or codes.ndim != 1:
         raise ValueError("malformed tree (its root box or codes)")
     n = root.shape[1]
     lo, hi = root[:1].copy(), root[1:].copy()
-    pos = 0
+    pos = n_cut = 0
     while lo.shape[0]:
         k = lo.shape[0]
         if pos + k > codes.size:
@@ -423,7 +425,13 @@ def tree_leaves(root: np.ndarray, codes: np.ndarray):
             raise ValueError(f"a split along x_{int(d[d >= n][0])} of a {n}-dimensional box")
         a, b = lo[inner], hi[inner]
         rows = np.arange(d.size)
-        m = 0.5 * a[rows, d] + 0.5 * b[rows, d]
+        if cuts is None:
+            m = 0.5 * a[rows, d] + 0.5 * b[rows, d]
+        else:
+            if n_cut + d.size > cuts.size:
+                raise ValueError("the tree has more splits than stored cuts")
+            m = np.asarray(cuts[n_cut:n_cut + d.size], dtype=np.float64)
+            n_cut += d.size
         if not ((a[rows, d] < m) & (m < b[rows, d])).all():
             raise ValueError("a split at a point that is not strictly inside its box")
         left_hi, right_lo = b.copy(), a.copy()
@@ -433,6 +441,8 @@ def tree_leaves(root: np.ndarray, codes: np.ndarray):
         hi = np.stack([left_hi, b], 1).reshape(-1, n)
     if pos != codes.size:
         raise ValueError(f"{codes.size - pos} codes after the tree's last level")
+    if cuts is not None and n_cut != cuts.size:
+        raise ValueError(f"{cuts.size - n_cut} cuts more than the tree's splits")
 
 
 def check_stored(rep: "Report", claim: str, arrays: dict, key: str, blo: np.ndarray, bhi: np.ndarray,
@@ -1197,9 +1207,15 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
                 if f is None:
                     rep.unchecked.append(f"{name} (no partition stored)")
                     continue
+                if f.get("method") == cs.FACE_SLICE:  # proven on the face's ellipsoid slice (certify.check_shell)
+                    ok &= cs.check_face_slice(rep, name, loop, S, arrays, f, d, value, upper, rho, lo, hi)
+                    continue
                 judge, embed, keep = _inflow_face(loop, loop.V, d, value, upper, rho, lo, hi)
                 ok &= check_stored(rep, name, arrays, f["key"], lo[keep], hi[keep], judge, embed)
-        if "decrease" in claims:
+        if (claims.get("decrease") or {}).get("method") == cs.SHELL_RATIO:  # z-boxes (certify.check_shell)
+            ok &= cs.check_shell_decrease(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}} (shell proof)",
+                                          loop, S, arrays, claims["decrease"], rho, rho0 or 0.0, kappa, lo, hi)
+        elif "decrease" in claims:
             dlo, dhi = _decrease_domain(rep, arrays, lo, hi, S, rho)
             if dlo is not None:
                 ok &= check_stored(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}}", arrays, "decrease",

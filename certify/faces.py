@@ -48,7 +48,7 @@ from certify.closedloop import ClosedLoop
 from certify.intervals import DTYPE, Interval, down, up
 from certify.jets import Jet, NotSmooth
 from certify.quadratic import QuadraticForm
-from certify.shell import ShellProblem, _fro_up, _imatmul, _ipoint
+from certify.shell import ShellProblem, ZTree, _fro_up, _imatmul, _ipoint
 
 #: the name of this proof in certificates (BaBResult.method)
 METHOD = "face-slice"
@@ -74,13 +74,15 @@ class FaceSettings:
 @dataclass
 class FaceResult(BaBResult):
     """A BaB result of one face with its coordinates x = x0 + E z; with ``record``, ``z_leaves``
-    holds every closed z-box (lo, hi, rule code of :data:`FACE_RULES`): ``outside`` boxes as split,
-    the others as bounded (after contraction, which drops only z with x0 + E z outside B), so the
-    leaves cover every z in [-R, R]^(n-1) with x0 + E z in B. ``tree`` (x-boxes) stays None."""
+    holds every closed z-box (lo, hi, rule code of :data:`FACE_RULES`; the tree boxes of
+    :class:`certify.shell.ZTree`, which tile [-R, R]^(n-1)) and, when verified, ``z_tree`` the
+    partition (:meth:`certify.shell.ZTree.result`; None for an empty slice). ``tree`` (x-boxes)
+    stays None."""
 
     x0: np.ndarray | None = field(default=None, repr=False)
     E: np.ndarray | None = field(default=None, repr=False)
     z_leaves: tuple | None = field(default=None, repr=False)
+    z_tree: tuple | None = field(default=None, repr=False)
     delta: float = 0.0
     R: float = 0.0
 
@@ -225,55 +227,54 @@ def prove_face(cl: ClosedLoop, Q: QuadraticForm, lo: torch.Tensor, hi: torch.Ten
                settings: FaceSettings = FaceSettings(), record: bool = False) -> FaceResult:
     """Prove or refute, on the face x_d = b of the box [lo, hi]: V(x) > rho or s f_d(x) < 0 (module
     docstring). The counterexample of a ``falsified`` result is a full state x (n,). ValueError when
-    the slice coordinates do not apply."""
+    the slice coordinates do not apply. ``record``: keep the partition (:class:`certify.shell.ZTree`)."""
     t0 = perf_counter()
     fp = FaceProblem(cl, Q, lo.reshape(-1), hi.reshape(-1), d, b, rho)
     m = cl.n_x - 1
     gen = torch.Generator().manual_seed(settings.seed)
-    leaf_lo, leaf_hi, leaf_rule = [], [], []
     n_boxes = 0
     stuck: list[Interval] = []
+    R = fp.R if math.isfinite(fp.R) else 1.0
+    stack_lo = torch.full((1, m), -R, dtype=DTYPE)
+    stack_hi = torch.full((1, m), R, dtype=DTYPE)
+    tree = ZTree(stack_lo[0], stack_hi[0], bool(record) and not fp.empty)
 
     def result(status: str, hit=None, undecided=None) -> FaceResult:
         und = 0.0
         if undecided is not None and undecided.shape[0]:
             und = float(((undecided.hi - undecided.lo) / (2 * fp.R)).prod(-1).sum())
-        leaves = (torch.cat(leaf_lo), torch.cat(leaf_hi), torch.cat(leaf_rule)) if record and leaf_lo else None
+        done = status == "verified" and tree.on
         return FaceResult(status=status, counterexample=None if hit is None else hit[0],
                           counterexample_g=None if hit is None else hit[1], n_boxes=n_boxes, undecided_fraction=und,
                           proven_fraction=1.0 - und if status != "falsified" else 0.0, wall_time=perf_counter() - t0,
                           margin=0.0, method=METHOD, rho=rho, rho0=0.0, undecided=undecided, x0=fp.x0, E=fp.E,
-                          z_leaves=leaves, delta=fp.delta, R=fp.R)
-
-    def close(a, z, mask, rule):
-        if record and bool(mask.any()):
-            leaf_lo.append(a[mask])
-            leaf_hi.append(z[mask])
-            leaf_rule.append(torch.full((int(mask.sum()),), FACE_RULES[rule], dtype=torch.int8))
+                          z_leaves=tree.leaves() if tree.on else None, z_tree=tree.result() if done else None,
+                          delta=fp.delta, R=fp.R)
 
     if fp.empty:  # no state of the hyperplane has V <= rho
         return result("verified")
-    stack_lo = torch.full((1, m), -fp.R, dtype=DTYPE)
-    stack_hi = torch.full((1, m), fp.R, dtype=DTYPE)
     while stack_lo.shape[0] > 0:
         if n_boxes >= settings.max_boxes or perf_counter() - t0 > settings.time_limit:
             break
         nb = min(settings.batch_size, stack_lo.shape[0])
         olo, ohi = stack_lo[-nb:], stack_hi[-nb:]
         stack_lo, stack_hi = stack_lo[:-nb], stack_hi[:-nb]
+        tree.pop(nb)
         n_boxes += nb
         Z, empty = ShellProblem.contract(fp.rows, Interval(olo, ohi), settings.contract_rounds)
-        close(olo, ohi, empty, "outside")
+        tree.close(empty, FACE_RULES["outside"])
         above = ~empty & (fp.v_lower(Z) > fp.rho)
-        close(Z.lo, Z.hi, above, "above")
+        tree.close(above, FACE_RULES["above"])
         live = ~(empty | above)
         Z, olo, ohi = Z[live], olo[live], ohi[live]
+        tree.keep(live)
         if olo.shape[0] == 0:
             continue
         ub, score = fp.flow_upper(Z)
         proven = ub < 0  # (a NaN never proves)
-        close(Z.lo, Z.hi, proven, "proven")
+        tree.close(proven, FACE_RULES["proven"])
         Z, olo, ohi, ub, score = Z[~proven], olo[~proven], ohi[~proven], ub[~proven], score[~proven]
+        tree.keep(~proven)
         if olo.shape[0] == 0:
             continue
         zs = [Z.mid]
@@ -289,6 +290,7 @@ def prove_face(cl: ClosedLoop, Q: QuadraticForm, lo: torch.Tensor, hi: torch.Ten
         if bool(small.any()):
             stuck.append(Interval(olo[small], ohi[small]))
             lo, hi, score = lo[~small], hi[~small], score[~small]
+            tree.keep(~small)
         j = score.argmax(-1, keepdim=True)
         a, z = lo.gather(-1, j), hi.gather(-1, j)
         mid = (0.5 * a + 0.5 * z).clamp(a, z)
@@ -296,8 +298,10 @@ def prove_face(cl: ClosedLoop, Q: QuadraticForm, lo: torch.Tensor, hi: torch.Ten
         if bool((~ok).any()):
             stuck.append(Interval(lo[~ok], hi[~ok]))
             lo, hi, j, mid = lo[ok], hi[ok], j[ok], mid[ok]
+            tree.keep(ok)
         stack_lo = torch.cat([stack_lo, lo, lo.scatter(-1, j, mid)])
         stack_hi = torch.cat([stack_hi, hi.scatter(-1, j, mid), hi])
+        tree.split(j, mid)
     parts = [Interval(stack_lo, stack_hi), *stuck]
     und = Interval(torch.cat([p.lo for p in parts]), torch.cat([p.hi for p in parts]))
     if und.shape[0] == 0:

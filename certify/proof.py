@@ -7,6 +7,11 @@ checker rebuilds the leaves, which tile the root by construction. Stored so: the
 {rho0 <= V <= rho} (continuous or discrete time), each box face at rho, {V <= rho0} inside E, the
 faces of a core clipped to the box (at V's level rho_f), and each of Proposition 2's verified sups
 (leaf rules :data:`certify.margins.SUP_RULES`, with the quadrature nodes and weights of fbar). The
+shell proof of the decrease (certify.shell) and the faces proven on their ellipsoid slices
+(certify.faces) are z-partitions: their coordinates (``decrease.W``; ``faceK.x0``, ``faceK.E``),
+and a bisection tree of z-boxes whose splits also store their cut (``key.cuts``,
+:class:`certify.shell.ZTree`), with the rules of :data:`certify.shell.SHELL_RULES` and
+:data:`certify.faces.FACE_RULES` (certify.check_shell replays them). The
 LMI step is its matrix P (x coordinates) and the margins it checked; a quadratic V's closed forms
 need only its matrix, which the checker takes from the checkpoint. The proven core (certify.core,
 continuous or discrete) is its matrix P, and its boxes with the rule that closed each
@@ -27,10 +32,15 @@ Format 1 (``details.proof``)::
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from certify.bab import LEAF_BASE, LEAF_RULES, BaBResult
 from certify.core import CORE_RULES
+from certify.faces import FACE_RULES
+from certify.faces import METHOD as FACE_SLICE
+from certify.shell import SHELL_RULES
 from certify.roa import CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult
 
 FORMAT = 1
@@ -46,6 +56,44 @@ def _leaves(arrays: dict, key: str, r: BaBResult | None) -> int | None:
     arrays[f"{key}.root"] = np.stack([lo.reshape(-1).numpy(), hi.reshape(-1).numpy()]).astype(np.float64)
     arrays[f"{key}.tree"] = np.asarray(codes, dtype=np.uint8)
     return int((arrays[f"{key}.tree"] >= LEAF_BASE).sum())
+
+
+def _z_partition(arrays: dict, key: str, z_tree: tuple) -> int:
+    """Store a z-partition (:meth:`certify.shell.ZTree.result`) under ``key``: ``key.root`` its box
+    as [lo, hi], ``key.tree`` the uint8 codes, ``key.cuts`` the float64 cut of each split node
+    (breadth-first); the number of leaves."""
+    lo, hi, codes, cuts = z_tree
+    arrays[f"{key}.root"] = np.stack([np.asarray(lo).reshape(-1), np.asarray(hi).reshape(-1)]).astype(np.float64)
+    arrays[f"{key}.tree"] = np.asarray(codes, dtype=np.uint8)
+    arrays[f"{key}.cuts"] = np.asarray(cuts, dtype=np.float64)
+    return int((arrays[f"{key}.tree"] >= LEAF_BASE).sum())
+
+
+def _shell_decrease(arrays: dict, r) -> dict | None:
+    """The shell proof of the decrease (certify.shell, method shell-ratio): its coordinates x = W z
+    (``decrease.W``) and its z-partition; None when it recorded none."""
+    if getattr(r, "z_tree", None) is None or r.status != "verified":
+        return None
+    arrays["decrease.W"] = np.asarray(r.W, dtype=np.float64)
+    n = _z_partition(arrays, "decrease", r.z_tree)
+    return {"n_leaves": n, "rho": r.rho, "rho0": r.rho0, "method": r.method, "margin": r.margin,
+            "coordinates": "x = W z (decrease.W); the tree's boxes are z-boxes, cut at decrease.cuts",
+            "rules": dict(SHELL_RULES)}
+
+
+def _face_slice(arrays: dict, key: str, d: int, value: float, r) -> dict | None:
+    """A face proven on its ellipsoid slice (certify.faces, method face-slice): its coordinates
+    x = x0 + E z (``key.x0``, ``key.E``) and its z-partition (none for an empty slice); None when
+    it recorded none."""
+    if r.status != "verified" or r.x0 is None or (r.z_tree is None and math.isfinite(r.R)):
+        return None
+    arrays[f"{key}.x0"] = np.asarray(r.x0, dtype=np.float64)
+    arrays[f"{key}.E"] = np.asarray(r.E, dtype=np.float64)
+    entry = {"key": key, "dim": int(d), "value": float(value), "margin": r.margin, "method": r.method,
+             "coordinates": f"x = x0 + E z ({key}.x0, {key}.E)", "rules": dict(FACE_RULES)}
+    if r.z_tree is None:  # the slice {x_d = b, V <= rho} is empty
+        return {**entry, "empty": True, "n_leaves": 0}
+    return {**entry, "n_leaves": _z_partition(arrays, key, r.z_tree)}
 
 
 def _margins(arrays: dict, claims: dict, margins) -> None:
@@ -130,13 +178,21 @@ def proof_of(roa: RoAResult, arithmetic: dict | None = None, margins=None) -> tu
             missing.append(f"roa.rho0: proven by {roa.inner.method}, not recorded as a partition")
     if roa.decrease is not None:
         n = _leaves(arrays, "decrease", roa.decrease)
-        if n is None:
+        shell = _shell_decrease(arrays, roa.decrease) if n is None else None
+        if shell is not None:
+            claims["decrease"] = shell
+        elif n is None:
             missing.append(f"roa.rho: the decrease proof ({roa.decrease.method}) is not recorded as a tree")
         else:
             claims["decrease"] = {"n_leaves": n, "rho": roa.decrease.rho, "rho0": roa.decrease.rho0,
                                   "method": roa.decrease.method, "margin": roa.decrease.margin}
         faces = []
         for k, (d, value, r) in enumerate(roa.boundary.proofs if roa.boundary is not None else []):
+            if r.method == FACE_SLICE:
+                entry = _face_slice(arrays, f"face{k}", d, value, r)
+                if entry is not None:
+                    faces.append(entry)
+                    continue
             m = _leaves(arrays, f"face{k}", r)
             if m is None:
                 missing.append(f"roa.rho: the face x_{d} = {value} proof ({r.method}) is not recorded")

@@ -541,8 +541,8 @@ def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettin
     lo, hi = domain.lo.reshape(-1), domain.hi.reshape(-1)
     Q = quadratic_form(cl)
     undecided, proofs = False, []
-    # (certify.check replays x-box partitions of a face, not the slice's z-boxes: a face proven on its
-    # slice is listed as not recorded, and the checker says so; with record=True, the 2-D path, never)
+    # (with ``record`` a face proven on its slice keeps its z-partition, which certify.check_shell
+    # replays; with record=True, the 2-D path, never)
     slice_ok = Q is not None and cl.n_x > 2 and u_error is None and not isinstance(cl.xi, Interval) and record is not True \
         and slices
     for d, value in _faces(lo, hi):
@@ -550,7 +550,8 @@ def faces_hold(cl: ClosedLoop, domain: Interval, rho: float, settings: BaBSettin
             continue
         if slice_ok:  # first the proof on the face's ellipsoid slice (certify.faces), else the boxes below
             try:
-                r = prove_face(cl, Q, lo, hi, d, value, rho, FaceSettings(time_limit=settings.time_limit, seed=settings.seed))
+                r = prove_face(cl, Q, lo, hi, d, value, rho, FaceSettings(time_limit=settings.time_limit, seed=settings.seed),
+                               record=bool(record))
             except ValueError:
                 r = None
             if r is not None and r.status == "falsified":

@@ -55,7 +55,7 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from certify.bab import BaBResult
+from certify.bab import LEAF_BASE, BaBResult, TreeRecord
 from certify.closedloop import ClosedLoop
 from certify.decrease import Decrease
 from certify.intervals import DTYPE, Interval, up
@@ -90,11 +90,13 @@ class ShellSettings:
 @dataclass
 class ShellResult(BaBResult):
     """A BaB result with the whitening it stands on. With ``record``, ``z_leaves`` holds every closed
-    z-box (lo, hi, rule code of :data:`SHELL_RULES`; the boxes before contraction, so they tile the
-    root box [-sqrt(r1), sqrt(r1)]^n) for a checker to replay; ``tree`` (x-boxes) stays None."""
+    z-box (lo, hi, rule code of :data:`SHELL_RULES`; the tree boxes of :class:`ZTree`, so they tile
+    the root box [-R, R]^n, R = sqrt(r1) (1 + 1e-12)) and, when verified, ``z_tree`` the partition
+    as :meth:`ZTree.result` (the proof file, certify.check_shell); ``tree`` (x-boxes) stays None."""
 
     W: np.ndarray | None = field(default=None, repr=False)
     z_leaves: tuple | None = field(default=None, repr=False)
+    z_tree: tuple | None = field(default=None, repr=False)
     delta: float = 0.0
     r0: float = 0.0
     r1: float = 0.0
@@ -483,6 +485,85 @@ def _scatter(t, mask: torch.Tensor, fill: float):
     return out
 
 
+class ZTree:
+    """The bisection tree of a z-box search whose boxes are contracted before they are bounded and
+    split (this module, :mod:`certify.faces`), for :mod:`certify.check_shell`.
+
+    Each search box has a *tree box* T: the root, or one side of its parent's tree box cut along
+    x_d at the point m where the search split the parent's *contracted* box (m is strictly inside
+    it, hence inside T). The tree boxes tile the root exactly, and every z of a tree box that the
+    contraction keeps (W z in B) lies in the search's box (by induction: the contraction is sound),
+    so a leaf's rule, proven by the search on its contracted box, holds on the states of its tree
+    box. Stored: the root, one uint8 code per node breadth-first (a split dimension, or
+    :data:`certify.bab.LEAF_BASE` + the rule), and one float64 cut per split node, breadth-first.
+    Inactive (``on`` False) every method does nothing."""
+
+    def __init__(self, root_lo: torch.Tensor, root_hi: torch.Tensor, on: bool = True):
+        self.on = on
+        self.root = (root_lo.clone(), root_hi.clone())
+        self.rec = TreeRecord()
+        self.stack = (torch.zeros(1, dtype=torch.int64), root_lo.unsqueeze(0).clone(), root_hi.unsqueeze(0).clone())
+        self.cur = self.stack
+        self.cut_ids: list[torch.Tensor] = []
+        self.cut_vals: list[torch.Tensor] = []
+        self.closed: list[tuple] = []
+
+    def pop(self, b: int) -> None:
+        """The search took the last b boxes of its stack."""
+        if self.on:
+            self.cur = tuple(t[-b:] for t in self.stack)
+            self.stack = tuple(t[:-b] for t in self.stack)
+
+    def keep(self, mask: torch.Tensor) -> None:
+        """The search kept the current boxes of ``mask``."""
+        if self.on:
+            self.cur = tuple(t[mask] for t in self.cur)
+
+    def close(self, mask: torch.Tensor, rule: int) -> None:
+        """The current boxes of ``mask`` are leaves closed by ``rule`` (they stay current)."""
+        if self.on and bool(mask.any()):
+            ids, lo, hi = (t[mask] for t in self.cur)
+            self.rec.close(ids, torch.full(ids.shape, rule, dtype=torch.int64))
+            self.closed.append((lo, hi, torch.full(ids.shape, rule, dtype=torch.int8)))
+
+    def split(self, d: torch.Tensor, mid: torch.Tensor) -> None:
+        """The current boxes were split along d (B, 1) at mid (B, 1); their children pushed (left first)."""
+        if not self.on:
+            return
+        ids, lo, hi = self.cur
+        left, right = self.rec.split(ids, d)
+        self.cut_ids.append(ids)
+        self.cut_vals.append(mid.reshape(-1))
+        sids, slo, shi = self.stack
+        self.stack = (torch.cat([sids, left, right]), torch.cat([slo, lo, lo.scatter(-1, d, mid)]),
+                      torch.cat([shi, hi.scatter(-1, d, mid), hi]))
+
+    def leaves(self) -> tuple | None:
+        """(lo, hi, rule) of the tree boxes closed so far (they tile the root once the search is verified)."""
+        if not self.closed:
+            return None
+        return tuple(torch.cat([c[k] for c in self.closed]) for k in range(3))
+
+    def result(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(root lo, root hi, codes, cuts): codes as :meth:`TreeRecord.breadth_first`, cuts of the
+        split nodes in the same breadth-first order."""
+        codes = self.rec.breadth_first()
+        cut = np.full(self.rec.next_id, np.nan)
+        child = np.full(self.rec.next_id, -1, dtype=np.int64)
+        if self.cut_ids:
+            ids = torch.cat(self.cut_ids).numpy()
+            cut[ids] = torch.cat(self.cut_vals).numpy()
+            child[ids] = torch.cat(self.rec.children).numpy()
+        out, level, pos = [], np.zeros(1, dtype=np.int64), 0
+        while level.size:
+            c = codes[pos:pos + level.size]
+            pos += level.size
+            inner = level[c < LEAF_BASE]
+            out.append(cut[inner])
+            level = np.stack([child[inner], child[inner] + 1], -1).reshape(-1)
+        return (self.root[0].numpy().copy(), self.root[1].numpy().copy(), codes, np.concatenate(out))
+
+
 def _check(prop: Decrease, x: torch.Tensor, rho: float, rho0: float) -> tuple[torch.Tensor, float] | None:
     """A state of x in B with rho0 <= V <= rho and g >= 0 (plain float64), or None."""
     if x.shape[0] == 0:
@@ -504,37 +585,30 @@ def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings
                 record: bool = False, problem: ShellProblem | None = None) -> ShellResult:
     """Prove or refute Vdot + kappa V < 0 (discrete: the fused V(x+) - V(x) + kappa V < 0 with x+
     in B) on {x in B : rho0 <= V(x) <= rho} for a quadratic V (module docstring). ValueError
-    when the whitening does not apply."""
+    when the whitening does not apply. ``record``: keep the partition as a :class:`ZTree`."""
     t0 = perf_counter()
     sp = ShellProblem(prop) if problem is None else problem
     gen = torch.Generator().manual_seed(settings.seed)
     n = prop.cl.n_x
     r0, r1 = sp.radii(rho, rho0)
     R = math.sqrt(r1) * (1 + 1e-12)
-    leaf_lo, leaf_hi, leaf_rule = [], [], []
     n_boxes = 0
     stack_lo = torch.full((1, n), -R, dtype=DTYPE)
     stack_hi = torch.full((1, n), R, dtype=DTYPE)
+    tree = ZTree(stack_lo[0], stack_hi[0], bool(record))
     stuck: list[Interval] = []
 
     def result(status: str, hit=None, undecided=None) -> ShellResult:
         und = 0.0
         if undecided is not None and undecided.shape[0]:
             und = float(((undecided.hi - undecided.lo) / (2 * R)).prod(-1).sum())
-        cat = (lambda xs: torch.cat(xs)) if leaf_lo else None
+        done = status == "verified" and tree.on
         return ShellResult(status=status, counterexample=None if hit is None else hit[0],
                            counterexample_g=None if hit is None else hit[1], n_boxes=n_boxes,
                            undecided_fraction=und, proven_fraction=1.0 - und if status != "falsified" else 0.0,
                            wall_time=perf_counter() - t0, margin=0.0, method=METHOD, rho=rho, rho0=rho0,
-                           undecided=undecided,
-                           z_leaves=(cat(leaf_lo), cat(leaf_hi), cat(leaf_rule)) if record and cat else None,
-                           W=sp.W, delta=sp.delta, r0=r0, r1=r1)
-
-    def close(lo, hi, mask, rule):
-        if record and bool(mask.any()):
-            leaf_lo.append(lo[mask])
-            leaf_hi.append(hi[mask])
-            leaf_rule.append(torch.full((int(mask.sum()),), SHELL_RULES[rule], dtype=torch.int8))
+                           undecided=undecided, z_leaves=tree.leaves() if tree.on else None,
+                           z_tree=tree.result() if done else None, W=sp.W, delta=sp.delta, r0=r0, r1=r1)
 
     while stack_lo.shape[0] > 0:
         if n_boxes >= settings.max_boxes or perf_counter() - t0 > settings.time_limit:
@@ -542,25 +616,27 @@ def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings
         b = min(settings.batch_size, stack_lo.shape[0])
         lo, hi = stack_lo[-b:], stack_hi[-b:]
         stack_lo, stack_hi = stack_lo[:-b], stack_hi[:-b]
+        tree.pop(b)
         n_boxes += b
-        # (leaves are recorded as the boxes before contraction: they tile the root box)
         Z, empty = sp.contract(Interval(lo, hi), settings.contract_rounds)
-        olo, ohi, lo, hi = lo, hi, Z.lo, Z.hi
-        close(olo, ohi, empty, "outside")
+        lo, hi = Z.lo, Z.hi
+        tree.close(empty, SHELL_RULES["outside"])
         zmin = Interval.point(torch.where(lo > 0, lo, torch.where(hi < 0, -hi, torch.zeros_like(lo)))).square().sum(-1).lo
         zmax = Interval.point(torch.maximum(lo.abs(), hi.abs())).square().sum(-1).hi
         above = ~empty & (zmin > r1 * (1 + 1e-12))
         below = ~empty & ~above & (zmax < r0 * (1 - 1e-12))
-        close(olo, ohi, above, "above")
-        close(olo, ohi, below, "below")
+        tree.close(above, SHELL_RULES["above"])
+        tree.close(below, SHELL_RULES["below"])
         live = ~(empty | above | below)
-        lo, hi, olo, ohi = lo[live], hi[live], olo[live], ohi[live]
+        lo, hi = lo[live], hi[live]
+        tree.keep(live)
         if lo.shape[0] == 0:
             continue
         ub, score = sp.bound(Interval(lo, hi), r0, r1, settings.nu)
         proven = ub < 0  # (a NaN never proves)
-        close(olo, ohi, proven, "proven")
+        tree.close(proven, SHELL_RULES["proven"])
         lo, hi, ub, score = lo[~proven], hi[~proven], ub[~proven], score[~proven]
+        tree.keep(~proven)
         if lo.shape[0] == 0:
             continue
         # falsify: the centres, and random states in the most suspicious boxes
@@ -575,6 +651,7 @@ def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings
         if bool(small.any()):
             stuck.append(Interval(lo[small], hi[small]))
             lo, hi, score = lo[~small], hi[~small], score[~small]
+            tree.keep(~small)
         d = score.argmax(-1, keepdim=True)
         a, z = lo.gather(-1, d), hi.gather(-1, d)
         mid = (0.5 * a + 0.5 * z).clamp(a, z)
@@ -582,8 +659,10 @@ def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings
         if bool((~ok).any()):
             stuck.append(Interval(lo[~ok], hi[~ok]))
             lo, hi, d, mid = lo[ok], hi[ok], d[ok], mid[ok]
+            tree.keep(ok)
         stack_lo = torch.cat([stack_lo, lo, lo.scatter(-1, d, mid)])
         stack_hi = torch.cat([stack_hi, hi.scatter(-1, d, mid), hi])
+        tree.split(d, mid)
     parts = [Interval(stack_lo, stack_hi), *stuck]
     und = Interval(torch.cat([p.lo for p in parts]), torch.cat([p.hi for p in parts]))
     if und.shape[0] == 0:

@@ -1,0 +1,454 @@
+"""The checker's rules for the z-partitions (:mod:`certify.check`): the shell proof of the decrease
+(certify.shell, ``shell-ratio``) and the faces proven on their ellipsoid slices (certify.faces,
+``face-slice``), written again from their arguments in the checker's numpy arithmetic
+(:mod:`certify.check_arith`); no search code is imported.
+
+The proof file gives the coordinates (the shell: a float matrix W, x = W z; a face x_d = b: a float
+point x0 and matrix E, x = x0 + E z) and a bisection tree of z-boxes whose splits carry their cut
+(:func:`certify.check.tree_leaves` with ``cuts``): its leaves tile the tree's root box by
+construction. Everything else is recomputed here from the checkpoint's V = x^T S_true x (S_true
+inside the interval matrix S of :func:`interval_matrix`):
+
+- G = W^T S_true W (face: E^T S_true E), by interval products, and delta >= |G - I|_2 (the
+  Frobenius norm of the largest deviations); delta < 1/2 is required, so G is positive definite
+  and W has full rank: every state is W z for one z (a face: every state of the hyperplane
+  x_d = b is x0 + E z, as row d of E is 0 and x0_d = b exactly).
+- The shell {rho0 <= V <= rho} lies in {r0 <= |z|^2 <= r1}, r0 = rho0 / (1 + delta),
+  r1 = rho / (1 - delta) (V = z^T G z); the root box must hold the ball |z|^2 <= r1. A face's slice
+  {V <= rho} has |z| <= R = (|g| + sqrt(|g|^2 + (1 - delta)(rho - c))) / (1 - delta) with
+  V = z^T G z + 2 g.z + c (g = E^T S x0, c = x0^T S x0 enclosed), and the root must hold [-R, R];
+  no real R (the discriminant's upper bound below 0): the slice is empty.
+- Each leaf is first contracted to the states of the box B (interval propagation through the rows
+  of x = W z, up to :data:`ROUNDS` rounds): every z of the leaf with W z in B stays in the
+  contracted box, and an empty one holds no state ('outside'). The tree's boxes are larger than the
+  search's (which split contracted boxes), but the fixed point of the propagation on a tree box lies
+  inside the search's box, so the rounds recover it.
+- 'above': (1 - delta) min |z|^2 > rho (face: (1 - delta) min |z|^2 + sum_i min 2 g_i z_i + c > rho);
+  'below' (shell): (1 + delta) max |z|^2 < rho0.
+- 'proven', the shell (continuous time; the split f_cl(x) = A x + r(x) holds for the checker's own
+  float A, the midpoint of its enclosure of Df_cl(0)): Vdot + kappa V = z^T M z + 2 z.p(z) with
+  M = W^T (S A + A^T S) W + kappa G and p = W^T S r(W z) (S the interval matrix: no error term);
+  discrete time, V(x+) - (1 - kappa) V(x) = z^T M z + 2 z.p + r^T S r with A_d = I + dt A,
+  x+ = A_d x + r(x), M = W^T (A_d^T S A_d - S) W + kappa G, p = W^T A_d^T S r, and x+ strictly inside
+  B. p over the box by the mean-value form about x_c in X = (W Z) cap B (convex, so the segment
+  stays in X): r(x) in r(x_c) + J (W (z - z_c) + (W z_c - x_c)), J = Dr(X) (first-order jets seeded
+  in x). M <= diag(m), m_i = sup M_ii + |offdiag M|_F (Weyl). With an S-procedure multiplier nu
+  (nu >= 0 with |z|^2 >= r0, nu <= 0 with |z|^2 <= r1):
+
+      sup <= sum_i sup_{z_i in Z_i, p_i in P_i} [(m_i + nu) z_i^2 + 2 z_i p_i] - nu r_nu (+ sup r^T S r),
+
+  each one-dimensional sup in closed form (:func:`parabola_sup`); the box passes when the best nu
+  gives < 0.
+- 'proven', a face (sign s = +1 on the upper face): s f_d < 0 over X = (x0 + E Z) cap B, by the
+  natural enclosure intersected with the mean-value form in z (J = Df_d(X)):
+  s f_d(x_c) + s J (E (z - z_c) + (x0 + E z_c - x_c)).
+A leaf its bounds do not close whole is bisected (:func:`certify.check._by_parts`, down to
+:data:`DEPTH` levels); its parts may close by its rule or be empty ('proven' parts: any rule).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from certify.check_arith import TINY, Iv, Jet
+
+#: the methods whose proofs are z-partitions (BaBResult.method of certify.shell and certify.faces)
+SHELL_RATIO, FACE_SLICE = "shell-ratio", "face-slice"
+#: the leaf rules of the shell's and of a face slice's z-partitions (certify.shell, certify.faces)
+SHELL_RULES = {"above": 0, "below": 1, "proven": 2, "outside": 3}
+FACE_RULES = {"above": 0, "outside": 1, "proven": 2}
+#: rounds of the contraction to B of each leaf (stops earlier when a round changes nothing)
+ROUNDS = 12
+#: bisection depth below a leaf the checker's bounds do not close whole
+DEPTH = 8
+#: the S-procedure multipliers tried, as fractions of the slowest decay rate of z^T M z
+NU = (0.0, 0.25, 0.5, 0.75, 0.9, -0.25, -0.5)
+
+
+# ---- interval linear algebra ---------------------------------------------------------------------------
+def interval_matrix(S: np.ndarray) -> Iv:
+    """An interval matrix holding S_true = (P + P^T) / 2 for S = fl(0.5 P + 0.5 P^T) (one rounding:
+    |S_true - S| <= 2^-53 |S| entrywise, charged twice)."""
+    e = np.abs(S) * 2.0**-52 + TINY
+    return Iv(S - e, S + e)
+
+
+def imat(a: Iv, b: Iv) -> Iv:
+    """The interval matrix product a @ b over the last two axes (outward rounded)."""
+    return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
+
+
+def fro_up(m: np.ndarray) -> float:
+    """An upper bound of the Frobenius norm of m (outward rounded)."""
+    v = np.abs(np.asarray(m, dtype=np.float64)).reshape(-1)
+    return float(Iv(v).sqr().sum(-1).sqrt().hi)
+
+
+def deviation(G: Iv) -> float:
+    """delta >= |G - I|_2 for every matrix of the interval matrix G."""
+    return fro_up((G - np.eye(G.shape[-1])).mag())
+
+
+def parabola_sup(a: np.ndarray, lo: np.ndarray, hi: np.ndarray, plo: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """An upper bound (rounded up) of sup a t^2 + 2 t p over t in [lo, hi], p in [plo, phi].
+
+    Linear in p: t >= 0 takes phi, t <= 0 takes plo. On an interval a fixed-p parabola peaks at an
+    end point or, concave (a < 0) with its vertex -p / a possibly inside, at the vertex, value
+    p^2 / (-a), which bounds it everywhere."""
+    a = np.broadcast_to(a, lo.shape)
+    out = np.full(lo.shape, -np.inf)
+    concave = a < 0
+    neg = Iv(np.where(concave, a, -1.0))
+    for s, e, p in ((np.maximum(lo, 0.0), hi, phi), (lo, np.minimum(hi, 0.0), plo)):
+        P = Iv(p)
+        best = np.maximum(*((Iv(a) * Iv(t).sqr() + 2.0 * Iv(t) * P).hi for t in (s, e)))
+        v = -P / neg
+        inside = concave & (v.hi >= s) & (v.lo <= e)
+        best = np.where(inside, np.maximum(best, (P.sqr() / -neg).hi), best)
+        out = np.where(s <= e, np.maximum(out, best), out)
+    return out
+
+
+def contract(lo: np.ndarray, hi: np.ndarray, W: np.ndarray, blo: np.ndarray, bhi: np.ndarray,
+             rounds: int = ROUNDS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(lo, hi, empty): the boxes [lo, hi] of z shrunk to boxes still holding every z with W z in
+    [blo, bhi] (row i: W_ij z_j in [blo_i, bhi_i] - sum_{k != j} W_ik z_k, divided by W_ij where
+    |W_ij| > 1e-3 max_k |W_ik|); ``empty``: no such z in the box."""
+    lo, hi = lo.copy(), hi.copy()
+    n = W.shape[1]
+    use = np.abs(W) > 1e-3 * np.abs(W).max(-1, keepdims=True)
+    empty = np.zeros(lo.shape[0], dtype=bool)
+    B = Iv(blo, bhi)
+    for _ in range(rounds):
+        changed = False
+        for j in range(n):
+            rows = use[:, j]
+            if not rows.any():
+                continue
+            Wj = W[rows].copy()
+            col = Wj[:, j].copy()
+            Wj[:, j] = 0.0
+            t = (B[rows] - Iv(lo, hi).linear(Wj)) / Iv(col)
+            nlo = np.maximum(lo[:, j], t.lo.max(-1))
+            nhi = np.minimum(hi[:, j], t.hi.min(-1))
+            empty |= nlo > nhi  # (a NaN never empties a box)
+            upd = ~empty & (nlo <= nhi) & ((nlo > lo[:, j]) | (nhi < hi[:, j]))
+            changed |= bool(upd.any())
+            lo[:, j] = np.where(upd, nlo, lo[:, j])
+            hi[:, j] = np.where(upd, nhi, hi[:, j])
+        if not changed:
+            break
+    return lo, hi, empty
+
+
+def _zmin_sq(lo: np.ndarray, hi: np.ndarray) -> Iv:
+    """|z|^2 over each box: [min, max] (outward)."""
+    near = np.where(lo > 0, lo, np.where(hi < 0, -hi, 0.0))
+    far = np.maximum(np.abs(lo), np.abs(hi))
+    return Iv(Iv(near).sqr().sum(-1).lo, Iv(far).sqr().sum(-1).hi)
+
+
+def _centre(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    return np.clip(0.5 * lo + 0.5 * hi, lo, hi)
+
+
+# ---- the shell --------------------------------------------------------------------------------------------
+class ShellCheck:
+    """The shell proof's claim recomputed for the float W (module docstring); ``why`` says what
+    failed when the coordinates themselves do not hold (then no leaf can pass)."""
+
+    def __init__(self, loop, S: np.ndarray, W: np.ndarray, rho: float, rho0: float, kappa: float,
+                 blo: np.ndarray, bhi: np.ndarray):
+        n = blo.size
+        self.loop, self.rho, self.rho0, self.kappa, self.blo, self.bhi, self.n = loop, rho, rho0, kappa, blo, bhi, n
+        self.why = None if getattr(loop, "u_err", None) is None else "the shell proof covers pi in real arithmetic only"
+        if self.why is None and (W.shape != (n, n) or not np.isfinite(W).all()):
+            self.why = "the shell's W is not a finite n x n matrix"
+            return
+        self.W = W
+        Si, Wi, WT = interval_matrix(S), Iv(W), Iv(W.T)
+        self.S = Si
+        G = imat(imat(WT, Si), Wi)
+        self.delta = deviation(G)
+        if not self.delta < 0.5:
+            self.why = f"W^T S W is not proven close to I (delta {self.delta:.3g})"
+            return
+        d = Iv(self.delta)
+        self.r0 = (Iv(rho0) / (1.0 + d)).lo
+        self.r1 = float((Iv(rho) / (1.0 - d)).hi)
+        F0 = loop.f(Jet.seed(Iv(np.zeros((1, n))), 1)).g
+        A = 0.5 * F0.lo[0] + 0.5 * F0.hi[0]  # any float A: r = f_cl - A x with that same A
+        self.A = np.nan_to_num(A)
+        Ai = Iv(self.A)
+        if loop.time == "discrete":
+            self.Ad = np.eye(n) + loop.dt * self.A
+            Adi = Iv(self.Ad)
+            N = imat(imat(Iv(self.Ad.T), Si), Adi) - Si
+            self.K = imat(WT, imat(Iv(self.Ad.T), Si))  # W^T A_d^T S
+            self.AdW = imat(Adi, Wi)
+        else:
+            N = imat(Si, Ai) + imat(Iv(self.A.T), Si)
+            self.K = imat(WT, Si)  # W^T S
+        M = imat(imat(WT, N), Wi) + Iv(kappa) * G
+        off = M.mag() * (1.0 - np.eye(n))
+        self.m = Iv(np.diagonal(M.hi)) + fro_up(off)
+        self.m = self.m.hi
+        scale = max(-float(self.m.max()), 1e-3 * float(np.abs(self.m).max()))
+        self.nu = [f * scale for f in NU]
+
+    def root_error(self, root: np.ndarray) -> str | None:
+        """None when the root box holds the ball |z|^2 <= r1 (so every state of {V <= rho} is W z, z in it)."""
+        R = float(Iv(self.r1).sqrt().hi)
+        if root.shape != (2, self.n) or not (np.all(root[0] <= -R) and np.all(root[1] >= R)):
+            return f"the tree's root box does not hold the ball |z| <= {R:.9g} around {{V <= rho}}"
+        return None
+
+    def judge(self, Z: Iv, rule: np.ndarray) -> np.ndarray:
+        """Whether each z-box is closed by its rule (module docstring)."""
+        lo, hi, empty = contract(Z.lo, Z.hi, self.W, self.blo, self.bhi)
+        ok = empty.copy()
+        live = ~empty
+        q = _zmin_sq(lo, hi)
+        d = Iv(self.delta)
+        above = ((1.0 - d) * Iv(q.lo)).lo > self.rho
+        below = ((1.0 + d) * Iv(q.hi)).hi < self.rho0
+        ok |= live & (rule == SHELL_RULES["above"]) & above
+        ok |= live & (rule == SHELL_RULES["below"]) & below
+        pr = live & (rule == SHELL_RULES["proven"]) & ~ok
+        ok |= pr & (above | below)
+        pr &= ~ok
+        if pr.any():
+            ok[pr] = self.decrease_upper(lo[pr], hi[pr]) < 0
+        return ok
+
+    def decrease_upper(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """An upper bound of Vdot + kappa V (discrete: V(x+) - (1 - kappa) V(x), +inf where x+ may
+        leave B or touch its faces) over the states of B in the shell in each z-box [lo, hi]."""
+        loop, W = self.loop, self.W
+        Z = Iv(lo, hi)
+        X = Z.linear(W).intersect(Iv(self.blo, self.bhi))
+        none = (X.lo > X.hi).any(-1)  # no state of B: nothing to prove
+        X = Iv(np.minimum(X.lo, X.hi), np.maximum(X.lo, X.hi))
+        xc, zc = _centre(X.lo, X.hi), _centre(lo, hi)
+        C = Iv(xc)
+        fj = loop.f(Jet.seed(X, 1))
+        fc = loop.f(Jet(C)).v
+        if loop.time == "discrete":
+            J = fj.g * loop.dt + (np.eye(self.n) - self.Ad)
+            rc = C + loop.dt * fc - C.linear(self.Ad)
+        else:
+            J = fj.g - self.A
+            rc = fc - C.linear(self.A)
+        off = Iv(zc).linear(W) - xc  # W z_c - x_c
+        dz = Z - zc
+        K = self.K
+        KJ = imat(K, J)
+        KJW = KJ.linear(W.T)  # (K J) W
+        P = (K * rc[:, None, :]).sum(-1) + (KJW * dz[:, None, :]).sum(-1) + (KJ * off[:, None, :]).sum(-1)
+        extra = np.zeros(lo.shape[0])
+        leaves = np.zeros(lo.shape[0], dtype=bool)
+        if loop.time == "discrete":
+            r = rc + (J * (dz.linear(W) + off)[:, None, :]).sum(-1)  # r(x), x = W z
+            extra = (r * (self.S * r[:, None, :]).sum(-1)).sum(-1).hi
+            Xp = (self.AdW * Z[:, None, :]).sum(-1) + r
+            leaves = ~((Xp.lo > self.blo).all(-1) & (Xp.hi < self.bhi).all(-1))
+        best = np.full(lo.shape[0], np.inf)
+        for nu in self.nu:
+            a = (Iv(self.m) + nu).hi
+            phi = parabola_sup(a, lo, hi, P.lo, P.hi)
+            tot = Iv(phi).sum(-1) - Iv(nu) * (self.r0 if nu >= 0 else self.r1) + extra
+            best = np.minimum(best, tot.hi)
+        best = np.where(leaves | np.isnan(best), np.inf, best)
+        return np.where(none, -np.inf, best)
+
+
+# ---- a face's slice ---------------------------------------------------------------------------------------
+class FaceCheck:
+    """A face x_d = b proven on its slice, recomputed for the float x0, E (module docstring)."""
+
+    def __init__(self, loop, S: np.ndarray, x0: np.ndarray, E: np.ndarray, d: int, b: float, upper: bool, rho: float,
+                 blo: np.ndarray, bhi: np.ndarray):
+        n = blo.size
+        self.loop, self.d, self.b, self.rho, self.blo, self.bhi = loop, d, b, rho, blo, bhi
+        self.sign = 1.0 if upper else -1.0
+        self.why = None
+        x0, E = np.asarray(x0, dtype=np.float64), np.asarray(E, dtype=np.float64)
+        if getattr(loop, "u_err", None) is not None:
+            self.why = "the slice proof covers pi in real arithmetic only"
+            return
+        if x0.shape != (n,) or E.shape != (n, n - 1) or not (np.isfinite(x0).all() and np.isfinite(E).all()):
+            self.why = "the slice coordinates x0, E are malformed"
+            return
+        if x0[d] != b or np.any(E[d] != 0.0):
+            self.why = f"x = x0 + E z does not lie on the face (x0_{d} != {b!r} or row {d} of E is not 0)"
+            return
+        self.x0, self.E = x0, E
+        Si, Ei, xi = interval_matrix(S), Iv(E), Iv(x0)
+        ET_S = imat(Iv(E.T), Si)
+        G = imat(ET_S, Ei)
+        self.delta = deviation(G)
+        if not self.delta < 0.5:
+            self.why = f"E^T S E is not proven close to I (delta {self.delta:.3g})"
+            return
+        self.g = (ET_S * xi[None, :]).sum(-1)
+        self.c = (xi * (Si * xi[None, :]).sum(-1)).sum(-1)
+        self.one = 1.0 - Iv(self.delta)
+        gn = Iv(fro_up(self.g.mag()))
+        disc = gn.sqr() + self.one * (rho - self.c)
+        self.empty = bool(disc.hi < 0)
+        self.R = math.inf if self.empty else float(((gn + Iv(np.maximum(disc.hi, 0.0)).sqrt()) / self.one).hi)
+        k = [i for i in range(n) if i != d]
+        Bk = Iv(blo[k], bhi[k]) - x0[k]  # rows k of x - x0 = E z
+        self.Ek, self.klo, self.khi = E[k], Bk.lo, Bk.hi
+
+    def root_error(self, root: np.ndarray) -> str | None:
+        m = self.E.shape[1]
+        if root.shape != (2, m) or not (np.all(root[0] <= -self.R) and np.all(root[1] >= self.R)):
+            return f"the tree's root box does not hold the slice |z| <= {self.R:.9g}"
+        return None
+
+    def judge(self, Z: Iv, rule: np.ndarray) -> np.ndarray:
+        lo, hi, empty = contract(Z.lo, Z.hi, self.Ek, self.klo, self.khi)
+        ok = empty.copy()
+        live = ~empty
+        q = _zmin_sq(lo, hi)
+        Zc = Iv(lo, hi)
+        vlo = (self.one * Iv(q.lo) + (2.0 * self.g * Zc).sum(-1) + self.c).lo
+        above = vlo > self.rho
+        ok |= live & (rule == FACE_RULES["above"]) & above
+        pr = live & (rule == FACE_RULES["proven"]) & ~ok
+        ok |= pr & above
+        pr &= ~ok
+        if pr.any():
+            ok[pr] = self.flow_upper(lo[pr], hi[pr]) < 0
+        return ok
+
+    def flow_upper(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """An upper bound of s f_d over the states of B in each z-box (module docstring)."""
+        Z = Iv(lo, hi)
+        X = Z.linear(self.E, self.x0).intersect(Iv(self.blo, self.bhi))
+        none = (X.lo > X.hi).any(-1)
+        xlo, xhi = np.minimum(X.lo, X.hi), np.maximum(X.lo, X.hi)
+        xlo[:, self.d] = xhi[:, self.d] = self.b
+        X = Iv(xlo, xhi)
+        xc, zc = _centre(xlo, xhi), _centre(lo, hi)
+        fj = self.loop.f(Jet.seed(X, 1))
+        F = fj.v[:, self.d] * self.sign
+        J = fj.g[:, self.d, :] * self.sign
+        Fc = self.loop.f(Jet(Iv(xc))).v[:, self.d] * self.sign
+        JE = J.linear(self.E.T)  # J E
+        off = Iv(zc).linear(self.E, self.x0) - xc
+        mv = (Fc + (JE * (Z - zc)).sum(-1) + (J * off).sum(-1)).hi
+        ub = np.minimum(F.hi, mv)
+        return np.where(none, -np.inf, np.where(np.isnan(ub), np.inf, ub))
+
+
+# ---- replaying a stored z-partition ------------------------------------------------------------------------
+def _family(judge, rules: dict, rule: np.ndarray):
+    """The test a part of a leaf closed by ``rule`` must pass: the leaf's own rule, or emptiness
+    (which every rule's judge accepts), or, for 'proven' leaves, any rule."""
+    def fn(Y: Iv) -> np.ndarray:
+        ok = judge(Y, np.full(Y.lo.shape[0], rule))
+        if rule == rules["proven"] and not ok.all():
+            for r in rules.values():
+                if r != rule and not ok.all():
+                    ok[~ok] = judge(Y[~ok], np.full(int((~ok).sum()), r))
+        return ok
+    return fn
+
+
+def check_z_partition(rep, claim: str, arrays: dict, key: str, checker, rules: dict, embed, batch: int = 1024) -> bool:
+    """The stored z-partition ``key`` (``key.root``, ``key.tree``, ``key.cuts``) replayed against
+    ``checker`` (:class:`ShellCheck` or :class:`FaceCheck`): its coordinates, its root, then every
+    leaf by its rule, bisected where the checker's bounds need it."""
+    from certify.check import _batches, _by_parts, _first, tree_leaves  # (certify.check imports this module)
+
+    if checker.why is not None:
+        rep.fail(claim, checker.why)
+        return False
+    if f"{key}.tree" not in arrays or f"{key}.cuts" not in arrays or f"{key}.root" not in arrays:
+        rep.fail(claim, "the proof file lacks its z-partition")
+        return False
+    root = np.asarray(arrays[f"{key}.root"], dtype=np.float64)
+    why = checker.root_error(root)
+    if why is not None:
+        rep.fail(claim, why)
+        return False
+    text = {v: k for k, v in rules.items()}
+    count, split = 0, 0
+    try:
+        for lo, hi, rule in tree_leaves(root, arrays[f"{key}.tree"], arrays[f"{key}.cuts"]):
+            if np.any(~np.isin(rule, list(rules.values()))):
+                rep.fail(claim, f"a leaf has an unknown rule code {int(rule[~np.isin(rule, list(rules.values()))][0])}")
+                return False
+            for sl in _batches(lo.shape[0], batch):
+                X, r = Iv(lo[sl], hi[sl]), rule[sl]
+                try:
+                    ok = checker.judge(X, r)
+                    for code in np.unique(r[~ok]):
+                        sel = np.nonzero(~ok & (r == code))[0]
+                        ok[sel] = _by_parts(_family(checker.judge, rules, int(code)), X[sel], DEPTH)
+                        split += sel.size
+                except ArithmeticError as err:
+                    rep.fail(claim, f"leaves {count + sl.start}-{count + sl.stop - 1} cannot be bounded by the checker ({err})")
+                    return False
+                i = _first(~ok)
+                if i is not None:
+                    k = sl.start + i
+                    c = embed(_centre(lo[k], hi[k])[None, :])[0]
+                    box = ", ".join(f"[{a:.9g}, {b:.9g}]" for a, b in zip(lo[k], hi[k]))
+                    rep.fail(claim, f"z-leaf {count + k} {box}, state x = ({', '.join(f'{v:.9g}' for v in c)}) is not "
+                                    f"closed by its rule '{text[int(rule[k])]}'")
+                    return False
+            count += lo.shape[0]
+    except ValueError as err:
+        rep.fail(claim, f"the stored tree is not a bisection of its root box: {err}")
+        return False
+    rep.ok(claim, f"{count} z-leaves of a bisection tree of the root box (tiling by construction), each closed by its "
+                  f"rule ({split} bisected by the checker){'' if not hasattr(checker, 'delta') else f', delta {checker.delta:.3g}'}")
+    return True
+
+
+def _rules_error(stored, rules: dict) -> str | None:
+    if stored is not None and dict(stored) != rules:
+        return f"the proof's rule codes {dict(stored)} are not the checker's {rules}"
+    return None
+
+
+def check_shell_decrease(rep, claim: str, loop, S: np.ndarray | None, arrays: dict, meta: dict, rho: float, rho0: float,
+                         kappa: float, blo: np.ndarray, bhi: np.ndarray) -> bool:
+    """The decrease on {x in B : rho0 <= V <= rho} from the shell proof's z-partition (module docstring)."""
+    if S is None:
+        rep.fail(claim, "a shell proof needs a quadratic V (the checker knows QuadraticV's matrix)")
+        return False
+    why = _rules_error(meta.get("rules"), SHELL_RULES)
+    if why is not None or "decrease.W" not in arrays:
+        rep.fail(claim, why or "the proof file lacks the shell's W")
+        return False
+    W = np.asarray(arrays["decrease.W"], dtype=np.float64)
+    checker = ShellCheck(loop, S, W, rho, rho0, kappa, blo, bhi)
+    return check_z_partition(rep, claim, arrays, "decrease", checker, SHELL_RULES, lambda z: z @ W.T)
+
+
+def check_face_slice(rep, claim: str, loop, S: np.ndarray | None, arrays: dict, meta: dict, d: int, value: float,
+                     upper: bool, rho: float, blo: np.ndarray, bhi: np.ndarray) -> bool:
+    """A face x_d = value from its slice proof: V > rho or the flow strictly into the box on
+    {x in B : x_d = value} (module docstring)."""
+    if S is None:
+        rep.fail(claim, "a face-slice proof needs a quadratic V (the checker knows QuadraticV's matrix)")
+        return False
+    key = meta["key"]
+    why = _rules_error(meta.get("rules"), FACE_RULES)
+    if why is not None or f"{key}.x0" not in arrays or f"{key}.E" not in arrays:
+        rep.fail(claim, why or "the proof file lacks the slice coordinates")
+        return False
+    checker = FaceCheck(loop, S, arrays[f"{key}.x0"], arrays[f"{key}.E"], d, value, upper, rho, blo, bhi)
+    if checker.why is None and checker.empty:
+        rep.ok(claim, "closed form: the slice {x_d = b, V <= rho} is empty")
+        return True
+    if meta.get("empty"):
+        rep.fail(claim, "the slice is stored as empty, which the checker does not prove")
+        return False
+    return check_z_partition(rep, claim, arrays, key, checker, FACE_RULES, lambda z: checker.x0 + z @ checker.E.T)
