@@ -52,7 +52,7 @@ import math
 
 import numpy as np
 
-from certify.check_arith import TINY, Iv, Jet
+from certify.check_arith import TINY, Iv, Jet, Kink
 
 #: the methods whose proofs are z-partitions (BaBResult.method of certify.shell and certify.faces)
 SHELL_RATIO, FACE_SLICE = "shell-ratio", "face-slice"
@@ -254,14 +254,136 @@ class ShellCheck:
             extra = (r * (self.S * r[:, None, :]).sum(-1)).sum(-1).hi
             Xp = (self.AdW * Z[:, None, :]).sum(-1) + r
             leaves = ~((Xp.lo > self.blo).all(-1) & (Xp.hi < self.bhi).all(-1))
+        # (i) p in one interval P per box; (ii) p = c0 + L (z - z_c) + [-e, e] with the point matrix
+        # L = mid(K J_c W) kept as a quadratic form (J_c the centre of J); (iii) the second-order model
+        Jc = J.lo * 0.5 + J.hi * 0.5
+        Jr = np.nextafter(np.maximum(J.hi - Jc, Jc - J.lo), np.inf)
+        KJc = imat(K, Iv(Jc))
+        dx = np.nextafter(np.maximum(X.hi - xc, xc - X.lo), np.inf)
+        e = (Iv(K.mag()) * (Iv(Jr) * dx[:, None, :]).sum(-1).hi[:, None, :]).sum(-1).hi
+        c0 = (K * rc[:, None, :]).sum(-1) + (KJc * off[:, None, :]).sum(-1)
+        models = [(np.zeros_like(lo), P, np.zeros(lo.shape[0])),
+                  _quadratic_model(KJc.linear(W.T), c0, e, zc, lo, hi)]
+        models += self._second_order(X, xc, lo, hi)
+        with np.errstate(invalid="ignore", over="ignore"):  # (the models' 'no bound' entries are inf: NaN -> inf)
+            best = self._best(models, lo, hi, extra)
+        best = np.where(leaves, np.inf, best)
+        return np.where(none, -np.inf, best)
+
+    def _best(self, models: list, lo: np.ndarray, hi: np.ndarray, extra: np.ndarray) -> np.ndarray:
+        """The least bound over the multipliers nu and the models (l, P, const) (module docstring)."""
         best = np.full(lo.shape[0], np.inf)
         for nu in self.nu:
-            a = (Iv(self.m) + nu).hi
-            phi = parabola_sup(a, lo, hi, P.lo, P.hi)
-            tot = Iv(phi).sum(-1) - Iv(nu) * (self.r0 if nu >= 0 else self.r1) + extra
-            best = np.minimum(best, tot.hi)
-        best = np.where(leaves | np.isnan(best), np.inf, best)
-        return np.where(none, -np.inf, best)
+            for l, Pm, const in models:
+                a = (Iv(self.m) + l + nu).hi
+                phi = parabola_sup(a, lo, hi, Pm.lo, Pm.hi)
+                tot = Iv(phi).sum(-1) + const - Iv(nu) * (self.r0 if nu >= 0 else self.r1) + extra
+                best = np.minimum(best, np.where(np.isnan(tot.hi), np.inf, tot.hi))
+        return best
+
+    def _bounds(self, lo: np.ndarray, hi: np.ndarray, xmag: np.ndarray):
+        """(L, U) per box of pi's first affine node a x + b over x = W z, z in the box ((a W) Z + b,
+        interval products; widened by 2 eps |a| |x| + 4 eps |b| where a is rounded); None without one."""
+        aff = getattr(self.loop.pi, "affine", None)
+        if aff is None:
+            return None
+        a, b, rounded = aff
+        aW = imat(Iv(a), Iv(self.W))
+        v = (aW[None, :, :] * Iv(lo, hi)[:, None, :]).sum(-1) + b
+        r = np.abs(b) * 4 * 2.0**-52 + TINY
+        if rounded:
+            r = r + 2 * 2.0**-52 * (xmag @ np.abs(a).T) * (1 + 1e-9)
+        return np.nextafter(v.lo - r, -np.inf), np.nextafter(v.hi + r, np.inf)
+
+    def _second_order(self, X: Iv, xc: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list:
+        """The model (iii) about z_2 = W^-1 x_c: r(W z) = r(x_2) + Dr(x_2) W dz + E2, dz = z - z_2, E2_k =
+        dz^T (W^T H_k W) dz / 2 with the Hessian of f_cl over X (second-order jets seeded in z, pi's
+        first affine node clipped to its range over W Z: valid along the segments [z_2, z] in the box,
+        whose states lie in W Z and, x_2 and x being in the convex X, in X); [] or a model that proves
+        nothing on boxes where it does not apply (z_2 outside the box, x_2 not in X, a kink)."""
+        W, n, B = self.W, self.n, lo.shape[0]
+        z2 = np.linalg.solve(W, xc.T).T
+        X2 = Iv(z2).linear(W)
+        ok = (X2.lo >= X.lo).all(-1) & (X2.hi <= X.hi).all(-1) & (z2 >= lo).all(-1) & (z2 <= hi).all(-1)
+        ok &= np.isfinite(z2).all(-1)
+        idx = np.nonzero(ok)[0]
+        if not idx.size:
+            return []
+        bounds = self._bounds(lo[idx], hi[idx], X[idx].mag())
+        parts = _smooth_parts(lambda sel: self._taylor(X[idx[sel]], X2[idx[sel]], z2[idx[sel]], lo[idx[sel]], hi[idx[sel]],
+                                                        None if bounds is None else (bounds[0][sel], bounds[1][sel])),
+                              idx.size)
+        l = np.full((B, n), 1e300)
+        Plo, Phi, const = np.full((B, n), -np.inf), np.full((B, n), np.inf), np.full(B, np.inf)
+        for sel, (lm, Pm, cm) in parts:
+            k = idx[sel]
+            l[k], Plo[k], Phi[k], const[k] = lm, Pm.lo, Pm.hi, cm
+        return [(l, Iv(Plo, Phi), const)]
+
+    def _taylor(self, X: Iv, X2: Iv, z2: np.ndarray, lo: np.ndarray, hi: np.ndarray, bounds) -> tuple:
+        loop, W = self.loop, self.W
+        B, n = lo.shape
+        g = Iv(np.broadcast_to(W, (B, n, n)))
+        F2 = loop.f(Jet(X, g, None, 2), bounds)  # Hessian in z of f(W z) over X
+        F1 = loop.f(Jet(X2, g, None, 1), bounds)  # f and its z-derivative at x_2 = W z_2
+        if loop.time == "discrete":
+            AdW = self.AdW
+            H = F2.h * loop.dt
+            D = g + F1.g * loop.dt - AdW
+            r2 = X2 + F1.v * loop.dt - (AdW[None] * Iv(z2)[:, None, :]).sum(-1)
+        else:
+            AW = imat(Iv(self.A), Iv(W))
+            H = F2.h
+            D = F1.g - AW
+            r2 = F1.v - (AW[None] * Iv(z2)[:, None, :]).sum(-1)
+        K = self.K
+        L = imat(K, D)
+        h = np.nextafter(np.maximum(hi - z2, z2 - lo), np.inf)
+        KH = (K[None, :, :, None, None] * H[:, None, :, :, :]).sum(-3)  # sum_k K_mk H_k
+        hh = Iv(h[:, :, None]) * Iv(h[:, None, :])
+        e2 = (Iv(KH.mag()) * hh[:, None, :, :]).sum(-1).sum(-1).hi * 0.5
+        e2 = np.nextafter(e2, np.inf)
+        return _quadratic_model(L, (K * r2[:, None, :]).sum(-1), e2, z2, lo, hi)
+
+
+def _smooth_parts(fn, size: int, smallest: int = 8) -> list:
+    """[(indices, fn(indices))] over halves of range(size) where ``fn`` raises no Kink (a second
+    derivative across a saturation): the whole first, then each half, down to ``smallest``."""
+    out, todo = [], [np.arange(size)]
+    while todo:
+        sel = todo.pop()
+        try:
+            out.append((sel, fn(sel)))
+        except Kink:
+            if sel.size > smallest:
+                todo += [sel[: sel.size // 2], sel[sel.size // 2:]]
+    return out
+
+
+def _quadratic_model(L: Iv, c0: Iv, e: np.ndarray, ref: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple:
+    """(l, P', const) with 2 z.p <= sum_i [l_i z_i^2 + 2 z_i P'_i] + const over the boxes, for
+    p = c0 + L dz + [-e, e], dz = z - ref: L = L_c + [-L_r, L_r] (L_r dz into e), and
+    2 z^T L_c dz = 2 gamma.dz + dz^T Ls dz (gamma = L_c^T ref, Ls = L_c + L_c^T), the off-diagonal
+    part of Ls by AM-GM: |Ls_ij dz_i dz_j| <= |Ls_ij| (h_j / h_i dz_i^2 + h_i / h_j dz_j^2) / 2, |dz| <= h;
+    so l_i = Ls_ii + sum_{j != i} |Ls_ij| h_j / h_i, P'_i = c0_i +- e_i + gamma_i - l_i ref_i and
+    const = sum_i l_i ref_i^2 - 2 gamma_i ref_i."""
+    n = lo.shape[-1]
+    h = np.nextafter(np.maximum(hi - ref, ref - lo), np.inf)
+    Lc = 0.5 * L.lo + 0.5 * L.hi
+    Lr = np.nextafter(np.maximum(L.hi - Lc, Lc - L.lo), np.inf)
+    e = (Iv(e) + (Iv(Lr) * h[:, None, :]).sum(-1)).hi
+    gam = (Iv(np.swapaxes(Lc, -1, -2)) * ref[:, None, :]).sum(-1)
+    Ls = Iv(Lc) + Iv(np.swapaxes(Lc, -1, -2))
+    off = Ls.mag() * (1.0 - np.eye(n))
+    hs = np.where(h > 0, h, 1.0)
+    cross = ((Iv(off) * h[:, None, :]).sum(-1) / Iv(hs)).hi
+    cross = np.where((h > 0) | (cross == 0), cross, np.inf)
+    l = (Iv(np.diagonal(Ls.hi, axis1=-2, axis2=-1)) + cross).hi
+    l = np.where(np.isfinite(l), l, 1e300)
+    Lz = Iv(l) * ref
+    const = (Lz * ref - 2.0 * gam * ref).sum(-1).hi
+    P = c0 + Iv(-e, e) + gam - Lz
+    return l, P, const
 
 
 # ---- a face's slice ---------------------------------------------------------------------------------------

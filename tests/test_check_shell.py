@@ -1,0 +1,333 @@
+"""certify.check_shell: the shell proof's and the face slices' z-partitions are stored, replayed
+`valid` by certify.check on a 3-state quadratic-V loop, and tampered or falsely proven ones are
+rejected."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import shutil
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+import systems
+from certify import check, check_shell
+from certify.api import CertifySettings, certify_loop, closed_loop
+from certify.bab import BaBSettings
+from certify.certificate import Name, proof_path
+from certify.check_arith import Iv
+from certify.decrease import Decrease
+from certify.faces import FaceProblem, FaceSettings, prove_face
+from certify.quadratic import quadratic_form
+from certify.roa import RoASettings
+from certify.shell import ShellProblem, ShellSettings, prove_shell
+from tests.test_check import edit_json, edit_proof
+from train import lqr
+from train.checkpoint import Checkpoint, load
+from train.nets import QuadraticV
+
+#: a third-order chain with a sine, its box narrow in x_2 so that {V <= rho} meets those faces
+PLANT = textwrap.dedent('''
+    import torch
+    from systems._base import ParamSpace, System, _vec
+
+
+    def dynamics(x, u, xi, ops):
+        a, b, c = x
+        (f,) = u
+        k, g = xi
+        return [b, c - 0.2 * b, f - k * c + g * ops.sin(a)]
+
+
+    def make():
+        params = ParamSpace(names=("k", "g"), units=("1/s", "1/s^3"), nominal=_vec([0.5, 0.5]),
+                            low=_vec([0.2, 0.2]), high=_vec([1.0, 1.0]), ood={"strong": _vec([0.5, 1.5])},
+                            positive=frozenset({"k"}), nonnegative=frozenset({"g"}))
+        return System(name="chain3", description="a third-order chain with a sine", state_names=("a", "b", "c"),
+                      state_units=("1", "1/s", "1/s^2"), input_names=("f",), input_units=("1",), params=params,
+                      box=(_vec([-1.0, -1.0, -0.6]), _vec([1.0, 1.0, 0.6])), u_low=_vec([-20.0]), u_high=_vec([20.0]),
+                      dt=0.01, horizon=300, dynamics=dynamics,
+                      trim=lambda xi: torch.zeros(*xi.shape[:-1], 1, dtype=xi.dtype))
+''')
+
+SETTINGS = CertifySettings(margins=None, roa=RoASettings(
+    bab=BaBSettings(time_limit=20, n_samples=256, attack_boxes=8, attack_steps=2, max_boxes=200_000),
+    core=None, n_samples=512, n_starts=6, ipopt_iter=80, face_samples=128, max_bisections=3, volume_samples=500,
+    sim_samples=16, surface_samples=256, time_budget=60, shell=ShellSettings(time_limit=20, fallback=False)))
+
+
+@pytest.fixture(scope="module")
+def plant(tmp_path_factory) -> tuple[pathlib.Path, systems.System]:
+    d = tmp_path_factory.mktemp("plant")
+    (d / "chain3.py").write_text(PLANT)
+    s = systems.get(f"{d / 'chain3.py'}:make")
+    pi, V = lqr.controller(s, s.params.nominal, design_xi=s.params.nominal)
+    ckpt = d / "chain3.pt"
+    Checkpoint(V=V, D=None, pi=pi, system=s, xi=s.params.nominal, meta={"method": "lqr", "seed": 0}).save(ckpt)
+    return ckpt, s
+
+
+@pytest.fixture(scope="module")
+def cert_file(plant, tmp_path_factory) -> pathlib.Path:
+    ckpt, _ = plant
+    torch.set_num_threads(1)
+    ck = load(ckpt)
+    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
+    cert = certify_loop(cl, settings=SETTINGS, checkpoint={"path": str(ckpt), "sha256": ck.meta["sha256"]})
+    out = tmp_path_factory.mktemp("cert") / "cert.json"
+    cert.save(out)
+    return out
+
+
+def _copy(cert_file: pathlib.Path, tmp_path: pathlib.Path) -> pathlib.Path:
+    out = tmp_path / "cert.json"
+    shutil.copy(cert_file, out)
+    shutil.copy(proof_path(cert_file), proof_path(out))
+    return out
+
+
+def _claims(path: pathlib.Path) -> dict:
+    return json.loads(path.read_text())["details"]["proof"]["claims"]
+
+
+def _slice_faces(path: pathlib.Path) -> list:
+    return [f for f in _claims(path)["faces"] if f.get("method") == check_shell.FACE_SLICE and not f.get("empty")]
+
+
+def test_proofs_are_stored_and_check_valid(cert_file):
+    """The certificate's decrease is the shell proof and two faces are proven on their slices, all
+    stored (nothing listed as not recorded); certify.check re-proves every one: valid."""
+    doc = json.loads(cert_file.read_text())
+    proof = doc["details"]["proof"]
+    assert proof["claims"]["decrease"]["method"] == check_shell.SHELL_RATIO
+    assert proof["claims"]["decrease"]["n_leaves"] > 10
+    assert len(_slice_faces(cert_file)) >= 2
+    assert not proof["not_recorded"] and "faces_unrecorded" not in proof["claims"]
+    rep = check.check(cert_file)
+    assert rep.status == "valid", rep.text()
+    text = rep.text()
+    assert "(shell proof)" in text and text.count("z-leaves of a bisection tree") >= 3
+    assert not rep.unchecked
+
+
+def _invalid(path: pathlib.Path, *words: str) -> str:
+    rep = check.check(path)
+    assert rep.status == "invalid", rep.text()
+    assert all(w in rep.failure for w in words), rep.failure
+    return rep.failure
+
+
+def _leaf_codes(arrays: dict, key: str, rule: int) -> np.ndarray:
+    return np.nonzero(arrays[f"{key}.tree"] == check.LEAF_BASE + rule)[0]
+
+
+def test_a_removed_leaf_is_rejected(cert_file, tmp_path):
+    path = _copy(cert_file, tmp_path)
+    edit_proof(path, lambda a: a.update({"decrease.tree": a["decrease.tree"][:-1]}))
+    _invalid(path, "shell proof", "not a bisection")
+
+
+def test_a_changed_rule_is_rejected(cert_file, tmp_path):
+    """A 'proven' leaf relabelled 'above' (it holds states below rho: not above the level set)."""
+    path = _copy(cert_file, tmp_path)
+
+    def relabel(a):
+        k = _leaf_codes(a, "decrease", check_shell.SHELL_RULES["proven"])[0]
+        a["decrease.tree"] = a["decrease.tree"].copy()
+        a["decrease.tree"][k] = check.LEAF_BASE + check_shell.SHELL_RULES["above"]
+
+    edit_proof(path, relabel)
+    _invalid(path, "shell proof", "not closed by its rule 'above'")
+
+
+def test_a_changed_face_rule_is_rejected(cert_file, tmp_path):
+    path = _copy(cert_file, tmp_path)
+    key = _slice_faces(cert_file)[0]["key"]
+
+    def relabel(a):
+        k = _leaf_codes(a, key, check_shell.FACE_RULES["proven"])[0]
+        a[f"{key}.tree"] = a[f"{key}.tree"].copy()
+        a[f"{key}.tree"][k] = check.LEAF_BASE + check_shell.FACE_RULES["outside"]
+
+    edit_proof(path, relabel)
+    _invalid(path, "face", "not closed by its rule 'outside'")
+
+
+def test_a_changed_W_is_rejected(cert_file, tmp_path):
+    path = _copy(cert_file, tmp_path)
+
+    def stretch(a):
+        a["decrease.W"] = a["decrease.W"] * np.array([1.02, 1.0, 1.0])
+
+    edit_proof(path, stretch)
+    _invalid(path, "shell proof", "root box")
+
+
+def test_a_moved_root_box_is_rejected(cert_file, tmp_path):
+    path = _copy(cert_file, tmp_path)
+    edit_proof(path, lambda a: a.update({"decrease.root": a["decrease.root"] + 1e-3}))
+    _invalid(path, "shell proof", "root box")
+
+
+def test_a_moved_face_frame_is_rejected(cert_file, tmp_path):
+    """The slice's x0 moved off the face."""
+    path = _copy(cert_file, tmp_path)
+    f = _slice_faces(cert_file)[0]
+    edit_proof(path, lambda a: a.update({f"{f['key']}.x0": a[f"{f['key']}.x0"] + 1e-3}))
+    _invalid(path, "face", "does not lie on the face")
+
+
+def test_rho_raised_is_rejected(cert_file, tmp_path):
+    path = _copy(cert_file, tmp_path)
+
+    def raise_rho(d):
+        d["figures"][Name.RHO]["value"] *= 1.01
+
+    edit_json(path, raise_rho)
+    _invalid(path, "roa.rho", "root box")
+
+
+def test_a_dropped_face_tree_is_rejected(cert_file, tmp_path):
+    path = _copy(cert_file, tmp_path)
+    f = _slice_faces(cert_file)[0]
+    edit_json(path, lambda d: d["details"]["proof"]["claims"].update(
+        faces=[g for g in d["details"]["proof"]["claims"]["faces"] if g["key"] != f["key"]]))
+    _invalid(path, f"face x_{f['dim']}")
+    (tmp_path / "b").mkdir()
+    path2 = _copy(cert_file, tmp_path / "b")
+    edit_proof(path2, lambda a: a.pop(f"{f['key']}.tree"))
+    _invalid(path2, "lacks its z-partition")
+
+
+def test_tree_cuts_are_validated():
+    root = np.array([[-1.0, -1.0], [1.0, 1.0]])
+    codes = np.array([0, 250, 1, 250, 250], dtype=np.uint8)  # split x_0, then the right half along x_1
+    leaves = list(check.tree_leaves(root, codes, np.array([0.25, -0.5])))
+    lo = np.concatenate([lv[0] for lv in leaves])
+    hi = np.concatenate([lv[1] for lv in leaves])
+    assert check.tiling_error(lo, hi, root[0], root[1]) is None
+    assert float(lo[1, 1]) == -1.0 and float(hi[1, 1]) == -0.5 and float(lo[0, 0]) == -1.0 and float(hi[0, 0]) == 0.25
+    for cuts in (np.array([1.5, 0.0]), np.array([0.25]), np.array([0.25, 0.0, 0.1]), np.array([np.nan, 0.0])):
+        with pytest.raises(ValueError):
+            list(check.tree_leaves(root, codes, cuts))
+
+
+def test_contraction_keeps_every_state_of_the_box():
+    """Random z in a box with W z in B all stay in the contracted box; an empty answer only where
+    none of a dense sample maps into B."""
+    gen = np.random.default_rng(0)
+    W = gen.normal(size=(3, 3))
+    blo, bhi = np.array([-1.0, -0.5, -0.2]), np.array([1.0, 0.5, 0.2])
+    c = gen.uniform(-1.5, 1.5, size=(200, 3))
+    lo, hi = c - 0.4, c + 0.4
+    clo, chi, empty = check_shell.contract(lo, hi, W, blo, bhi)
+    z = lo[:, None, :] + (hi - lo)[:, None, :] * gen.uniform(size=(200, 400, 3))
+    x = z @ W.T
+    inB = ((x >= blo) & (x <= bhi)).all(-1)
+    inside = ((z >= clo[:, None, :]) & (z <= chi[:, None, :])).all(-1)
+    assert not (inB & ~inside & ~empty[:, None]).any()
+    assert not (inB.any(-1) & empty).any()
+    assert empty.any() and (chi - clo < hi - lo - 1e-9).any()
+
+
+def test_parabola_sup_bounds_the_parabola():
+    gen = np.random.default_rng(1)
+    a = gen.normal(size=500)
+    lo = gen.normal(size=500)
+    hi = lo + gen.uniform(0, 2, size=500)
+    plo = gen.normal(size=500)
+    phi = plo + gen.uniform(0, 1, size=500)
+    ub = check_shell.parabola_sup(a, lo, hi, plo, phi)
+    t = lo[:, None] + (hi - lo)[:, None] * np.linspace(0, 1, 1001)
+    best = np.maximum(a[:, None] * t * t + 2 * t * phi[:, None], a[:, None] * t * t + 2 * t * plo[:, None]).max(-1)
+    assert np.all(ub >= best)
+    assert np.all(ub - best < 1e-3 * (1 + np.abs(best)))
+
+
+# ---- planted search bugs ------------------------------------------------------------------------------
+def _checker_loop(cert_file: pathlib.Path) -> check.Loop:
+    cert = check.load_certificate(cert_file)
+    return check.load_loop(cert, cert_file, None)
+
+
+def test_a_shell_rule_claiming_every_box_is_caught(cert_file, monkeypatch):
+    """A planted search bug: ShellProblem.bound claims every z-box (-1 everywhere). On a V whose
+    decrease fails on part of the shell the search then says verified; the checker rejects its tree."""
+    loop = _checker_loop(cert_file)
+    ck = load(json.loads(cert_file.read_text())["identity"]["checkpoint"]["path"])
+    cl0 = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
+    A = cl0.jacobian_at_zero()[0].mid.numpy()
+    gen = np.random.default_rng(0)
+    for _ in range(200):  # a diagonal P with P A + A^T P indefinite: V increases along some direction
+        P = np.diag(10.0 ** gen.uniform(-1, 1, 3))
+        if np.linalg.eigvalsh(P @ A + A.T @ P)[-1] > 1e-2:
+            break
+    V = QuadraticV(torch.tensor(P))
+    cl = closed_loop(V, ck.pi, ck.system, ck.xi)
+    prop = Decrease(cl)
+    sp = ShellProblem(prop)
+    rho, rho0 = 0.05, 0.005
+    honest = prove_shell(prop, rho, rho0, ShellSettings(max_boxes=4000, time_limit=10), problem=sp)
+    assert honest.status != "verified"
+
+    def bogus(self, Z, r0, r1, nu=()):
+        return torch.full((Z.shape[0],), -1.0, dtype=torch.float64), (Z.hi - Z.lo).clone()
+
+    monkeypatch.setattr(ShellProblem, "bound", bogus)
+    r = prove_shell(prop, rho, rho0, ShellSettings(max_boxes=4000, time_limit=10), record=True, problem=sp)
+    assert r.status == "verified" and r.z_tree is not None
+    lo, hi, codes, cuts = r.z_tree
+    arrays = {"decrease.W": r.W, "decrease.root": np.stack([lo, hi]), "decrease.tree": codes, "decrease.cuts": cuts}
+    rep = check.Report()
+    b = [np.asarray(v, dtype=np.float64).reshape(-1) for v in ck.system.box]
+    S = check.network(V, "V").S  # (the module's own matrix, as the checker reads it from a checkpoint)
+    ok = check_shell.check_shell_decrease(rep, "decrease", loop, S, arrays, {"rules": check_shell.SHELL_RULES}, rho, rho0,
+                                          0.0, b[0], b[1])
+    assert not ok and rep.status == "invalid" and "not closed by its rule 'proven'" in rep.failure
+
+
+def test_a_face_rule_claiming_every_box_is_caught(cert_file, monkeypatch):
+    """A planted bug in the face proof: flow_upper claims every box. At a level whose slice holds an
+    outflow state the search then says verified; the checker rejects the tree."""
+    loop = _checker_loop(cert_file)
+    ck = load(json.loads(cert_file.read_text())["identity"]["checkpoint"]["path"])
+    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
+    Q = quadratic_form(cl)
+    lo, hi = (v.to(torch.float64).reshape(-1) for v in ck.system.box)
+    d, b, rho = 2, float(hi[2]), 2.0
+    honest = prove_face(cl, Q, lo, hi, d, b, rho, FaceSettings(time_limit=10))
+    assert honest.status == "falsified"
+
+    def bogus(self, Z):
+        return torch.full((Z.shape[0],), -1.0, dtype=torch.float64), (Z.hi - Z.lo).clone()
+
+    monkeypatch.setattr(FaceProblem, "flow_upper", bogus)
+    r = prove_face(cl, Q, lo, hi, d, b, rho, FaceSettings(time_limit=10), record=True)
+    assert r.status == "verified" and r.z_tree is not None
+    zlo, zhi, codes, cuts = r.z_tree
+    arrays = {"f.x0": r.x0, "f.E": r.E, "f.root": np.stack([zlo, zhi]), "f.tree": codes, "f.cuts": cuts}
+    rep = check.Report()
+    S = loop.V.S
+    ok = check_shell.check_face_slice(rep, "face", loop, S, arrays, {"key": "f", "rules": check_shell.FACE_RULES}, d, b,
+                                      True, rho, lo.numpy(), hi.numpy())
+    assert not ok and "not closed by its rule 'proven'" in rep.failure
+
+
+def test_the_interval_matrix_holds_the_true_S():
+    """S = fl(0.5 P + 0.5 P^T) and the exact (P + P^T) / 2 (in rationals) lies in its interval."""
+    from fractions import Fraction
+
+    gen = np.random.default_rng(2)
+    P = gen.normal(size=(4, 4)) * 10.0 ** gen.uniform(-3, 3, size=(4, 4))
+    S = 0.5 * P + 0.5 * P.T
+    Si = check_shell.interval_matrix(S)
+    for i in range(4):
+        for j in range(4):
+            true = (Fraction(P[i, j]) + Fraction(P[j, i])) / 2
+            assert Fraction(Si.lo[i, j]) <= true <= Fraction(Si.hi[i, j])
+    G = check_shell.imat(Iv(np.eye(4)), Si)
+    assert check_shell.deviation(G - Iv(S) + Iv(np.eye(4))) < 1e-9 * (1 + np.abs(S).max())
+
