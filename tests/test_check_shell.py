@@ -4,6 +4,7 @@ rejected."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 import shutil
@@ -331,3 +332,21 @@ def test_the_interval_matrix_holds_the_true_S():
     G = check_shell.imat(Iv(np.eye(4)), Si)
     assert check_shell.deviation(G - Iv(S) + Iv(np.eye(4))) < 1e-9 * (1 + np.abs(S).max())
 
+
+
+def test_discrete_time_shell_proof_checks_valid(plant, tmp_path):
+    """The discrete-time loop (Euler step): its decrease V(x+) - V(x) < 0 with x+ in the box is the
+    shell proof, re-proven valid; 1% more rho is rejected."""
+    ckpt, _ = plant
+    ck = load(ckpt)
+    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi, time="discrete")
+    settings = dataclasses.replace(SETTINGS, roa=dataclasses.replace(SETTINGS.roa, max_bisections=2))
+    cert = certify_loop(cl, settings=settings, checkpoint={"path": str(ckpt), "sha256": ck.meta["sha256"]})
+    path = tmp_path / "discrete.json"
+    cert.save(path)
+    assert _claims(path)["decrease"]["method"] == check_shell.SHELL_RATIO
+    rep = check.check(path)
+    assert rep.status == "valid", rep.text()
+    assert "(shell proof)" in rep.text()
+    edit_json(path, lambda d: d["figures"][Name.RHO].update(value=d["figures"][Name.RHO]["value"] * 1.01))
+    _invalid(path, "shell proof", "root box")
