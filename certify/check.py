@@ -25,7 +25,10 @@ the tree's box by construction, requires that box to be the claim's, and re-boun
    ultimate level from the checker's |f(0)|; a core clipped to the box also needs its faces
    (:func:`check_core_faces`); rho0's inclusion is then checked in that ellipsoid;
 6. Proposition 2 (:func:`check_margins`): the checker's own bound of each sup over every leaf of
-   its tree is at most the figure, then the verdict and the coarse bound.
+   its tree is at most the figure, then the verdict and the coarse bound;
+7. the z-partitions (:mod:`certify.check_shell`): the shell proof of the decrease (x = W z) and the
+   faces proven on their ellipsoid slices (x = x0 + E z), their coordinates' accuracy recomputed
+   from V's matrix, each leaf contracted to the box and re-proven in z by the checker's own rules.
 It prints one line per claim and then ``valid``, or ``invalid`` with the first failing leaf and a
 state in it. It never says ``valid`` for a claim it did not re-check: the lines say which were
 checked; a figure it proves only more weakly (the ultimate levels) is named as not re-checked, and
@@ -34,7 +37,7 @@ checker has no rule for, is ``incomplete``.
 Exit status 0 valid, 1 invalid or incomplete, 2 bad input (one line on stderr).
 
 The checker's modules (this one, :mod:`certify.check_arith`, :mod:`certify.check_core`,
-:mod:`certify.float32`) import none
+:mod:`certify.check_shell`, :mod:`certify.float32`) import none
 of the search modules (roa, bab, bounds, graph, ops, intervals, jets, core, ...); importing the
 package ``certify`` still loads them (``certify/__init__.py``), but none of their code runs in a
 check (tests/test_check.py: both). It uses systems/ for the plant's dynamics (through its own

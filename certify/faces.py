@@ -31,7 +31,8 @@ bounded by the natural interval extension intersected with the mean-value form i
 boxes are bisected on the coordinate with the largest |(J E)_j| x width_j, their centres and random
 points re-evaluated in float64: a state of the face in B with V <= rho and s f_d >= 0 ends the
 search ``falsified`` (a witness, as for :class:`certify.roa.InflowOrAbove`). ``verified`` only when
-every box closed.
+every box closed. With ``record`` the partition is kept as a bisection tree of z-boxes
+(:class:`certify.shell.ZTree`), which certify.check_shell replays.
 """
 
 from __future__ import annotations

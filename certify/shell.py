@@ -39,7 +39,9 @@ when min |z|^2 > r1 (rule ``above``), max |z|^2 < r0 (``below``), its contractio
 (``outside``) or the inequality above holds (``proven``); else it is bisected along the coordinate
 with the largest slack contribution (coefficient x width), not the widest. ``verified`` only when
 every box closed; a box's centre (and random states in undecided ones) are evaluated in float64,
-and a state of the shell inside B with Vdot >= 0 ends the search ``falsified``.
+and a state of the shell inside B with Vdot >= 0 ends the search ``falsified``. With ``record`` the
+partition is kept as a bisection tree of z-boxes with the cut of each split (:class:`ZTree`), for
+the proof file (certify.proof) and the checker (certify.check_shell).
 
 The bounds of one batch of boxes come from :meth:`ShellProblem.bound` alone (one place to swap in
 another enclosure of Dr and r, e.g. linear relaxations).

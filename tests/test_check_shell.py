@@ -350,3 +350,29 @@ def test_discrete_time_shell_proof_checks_valid(plant, tmp_path):
     assert "(shell proof)" in rep.text()
     edit_json(path, lambda d: d["figures"][Name.RHO].update(value=d["figures"][Name.RHO]["value"] * 1.01))
     _invalid(path, "shell proof", "root box")
+
+
+def _sorted_boxes(lo: np.ndarray, hi: np.ndarray, rule: np.ndarray) -> np.ndarray:
+    rows = np.concatenate([lo, hi, rule[:, None].astype(np.float64)], 1)
+    return rows[np.lexsort(rows.T[::-1])]
+
+
+def test_the_stored_tree_decodes_to_the_searched_boxes(cert_file):
+    """The ZTree written by the shell and face searches, decoded by the checker (tree_leaves with the
+    cuts), gives exactly the tree boxes and rules the searches closed, and they tile the root box."""
+    ck = load(json.loads(cert_file.read_text())["identity"]["checkpoint"]["path"])
+    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
+    prop = Decrease(cl)
+    lo, hi = (v.to(torch.float64).reshape(-1) for v in ck.system.box)
+    r_shell = prove_shell(prop, 0.3, 0.02, ShellSettings(max_boxes=20000, time_limit=20, batch_size=64), record=True)
+    r_face = prove_face(cl, quadratic_form(cl), lo, hi, 2, float(hi[2]), 0.3, FaceSettings(time_limit=10, batch_size=4),
+                        record=True)
+    for r in (r_shell, r_face):
+        assert r.status == "verified" and r.z_tree is not None
+        root_lo, root_hi, codes, cuts = r.z_tree
+        leaves = list(check.tree_leaves(np.stack([root_lo, root_hi]), codes, cuts))
+        dlo, dhi, drule = (np.concatenate([lv[k] for lv in leaves]) for k in range(3))
+        assert dlo.shape[0] >= 3 and cuts.size == dlo.shape[0] - 1
+        slo, shi, srule = (t.numpy() for t in r.z_leaves)
+        assert np.array_equal(_sorted_boxes(dlo, dhi, drule), _sorted_boxes(slo, shi, srule))
+        assert check.tiling_error(dlo, dhi, root_lo, root_hi) is None
