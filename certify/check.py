@@ -466,27 +466,38 @@ def check_stored(rep: "Report", claim: str, arrays: dict, key: str, blo: np.ndar
     if root.shape != (2, blo.size) or not (np.array_equal(root[0], blo) and np.array_equal(root[1], bhi)):
         rep.fail(claim, "the tree's root is not the region's box")
         return False
+    count = replay_tree(rep, claim, root, arrays[f"{key}.tree"], judge, embed, rules, batch)
+    if count is None:
+        return False
+    rep.ok(claim, f"{count} leaves of a bisection tree of the box (tiling by construction), each closed by its rule")
+    return True
+
+
+def replay_tree(rep: "Report", claim: str, root: np.ndarray, codes: np.ndarray, judge: Callable[[Iv, np.ndarray], np.ndarray],
+                embed=None, rules: dict = RULE_TEXT, batch: int = 2048, cuts: np.ndarray | None = None,
+                name: str = "leaf") -> int | None:
+    """Every leaf of a stored bisection tree (:func:`tree_leaves`) by ``judge``; the number of
+    leaves, or None after the first failure (reported with the leaf, a state in it and its rule)."""
     count = 0
     try:
-        for lo, hi, rule in tree_leaves(root, arrays[f"{key}.tree"]):
+        for lo, hi, rule in tree_leaves(root, codes, cuts):
             for sl in _batches(lo.shape[0], batch):
                 try:
                     ok = judge(Iv(lo[sl], hi[sl]), rule[sl])
                 except ArithmeticError as err:
                     rep.fail(claim, f"leaves {count + sl.start}-{count + sl.stop - 1} cannot be bounded by the checker ({err})")
-                    return False
+                    return None
                 i = _first(~ok)
                 if i is not None:
                     k = sl.start + i
-                    rep.fail(claim, f"{_leaf_text(lo, hi, k, embed).replace(f'leaf {k}', f'leaf {count + k}', 1)} is not "
+                    rep.fail(claim, f"{_leaf_text(lo, hi, k, embed).replace(f'leaf {k}', f'{name} {count + k}', 1)} is not "
                                     f"closed by its rule {rules.get(int(rule[k]), int(rule[k]))}")
-                    return False
+                    return None
             count += lo.shape[0]
     except ValueError as err:
         rep.fail(claim, f"the stored tree is not a bisection of the box: {err}")
-        return False
-    rep.ok(claim, f"{count} leaves of a bisection tree of the box (tiling by construction), each closed by its rule")
-    return True
+        return None
+    return count
 
 
 def _leaf_text(lo: np.ndarray, hi: np.ndarray, i: int, embed=None) -> str:

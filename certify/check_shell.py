@@ -143,6 +143,13 @@ def contract(lo: np.ndarray, hi: np.ndarray, W: np.ndarray, blo: np.ndarray, bhi
     return lo, hi, empty
 
 
+def _root_error(root: np.ndarray, m: int, R: float, what: str) -> str | None:
+    """None when the root box [lo, hi] (2, m) holds [-R, R]^m."""
+    if root.shape != (2, m) or not (np.all(root[0] <= -R) and np.all(root[1] >= R)):
+        return f"the tree's root box does not hold {what} |z| <= {R:.9g} around {{V <= rho}}"
+    return None
+
+
 def _zmin_sq(lo: np.ndarray, hi: np.ndarray) -> Iv:
     """|z|^2 over each box: [min, max] (outward)."""
     near = np.where(lo > 0, lo, np.where(hi < 0, -hi, 0.0))
@@ -200,10 +207,7 @@ class ShellCheck:
 
     def root_error(self, root: np.ndarray) -> str | None:
         """None when the root box holds the ball |z|^2 <= r1 (so every state of {V <= rho} is W z, z in it)."""
-        R = float(Iv(self.r1).sqrt().hi)
-        if root.shape != (2, self.n) or not (np.all(root[0] <= -R) and np.all(root[1] >= R)):
-            return f"the tree's root box does not hold the ball |z| <= {R:.9g} around {{V <= rho}}"
-        return None
+        return _root_error(root, self.n, float(Iv(self.r1).sqrt().hi), "the ball")
 
     def judge(self, Z: Iv, rule: np.ndarray) -> np.ndarray:
         """Whether each z-box is closed by its rule (module docstring)."""
@@ -426,10 +430,8 @@ class FaceCheck:
         self.Ek, self.klo, self.khi = E[k], Bk.lo, Bk.hi
 
     def root_error(self, root: np.ndarray) -> str | None:
-        m = self.E.shape[1]
-        if root.shape != (2, m) or not (np.all(root[0] <= -self.R) and np.all(root[1] >= self.R)):
-            return f"the tree's root box does not hold the slice |z| <= {self.R:.9g}"
-        return None
+        """None when the root box holds the slice {V <= rho} (|z| <= R)."""
+        return _root_error(root, self.E.shape[1], self.R, "the slice")
 
     def judge(self, Z: Iv, rule: np.ndarray) -> np.ndarray:
         lo, hi, empty = contract(Z.lo, Z.hi, self.Ek, self.klo, self.khi)
@@ -485,7 +487,7 @@ def check_z_partition(rep, claim: str, arrays: dict, key: str, checker, rules: d
     """The stored z-partition ``key`` (``key.root``, ``key.tree``, ``key.cuts``) replayed against
     ``checker`` (:class:`ShellCheck` or :class:`FaceCheck`): its coordinates, its root, then every
     leaf by its rule, bisected where the checker's bounds need it."""
-    from certify.check import _batches, _by_parts, _first, tree_leaves  # (certify.check imports this module)
+    from certify.check import _by_parts, replay_tree  # (certify.check imports this module)
 
     if checker.why is not None:
         rep.fail(claim, checker.why)
@@ -498,38 +500,22 @@ def check_z_partition(rep, claim: str, arrays: dict, key: str, checker, rules: d
     if why is not None:
         rep.fail(claim, why)
         return False
-    text = {v: k for k, v in rules.items()}
-    count, split = 0, 0
-    try:
-        for lo, hi, rule in tree_leaves(root, arrays[f"{key}.tree"], arrays[f"{key}.cuts"]):
-            if np.any(~np.isin(rule, list(rules.values()))):
-                rep.fail(claim, f"a leaf has an unknown rule code {int(rule[~np.isin(rule, list(rules.values()))][0])}")
-                return False
-            for sl in _batches(lo.shape[0], batch):
-                X, r = Iv(lo[sl], hi[sl]), rule[sl]
-                try:
-                    ok = checker.judge(X, r)
-                    for code in np.unique(r[~ok]):
-                        sel = np.nonzero(~ok & (r == code))[0]
-                        ok[sel] = _by_parts(_family(checker.judge, rules, int(code)), X[sel], DEPTH)
-                        split += sel.size
-                except ArithmeticError as err:
-                    rep.fail(claim, f"leaves {count + sl.start}-{count + sl.stop - 1} cannot be bounded by the checker ({err})")
-                    return False
-                i = _first(~ok)
-                if i is not None:
-                    k = sl.start + i
-                    c = embed(_centre(lo[k], hi[k])[None, :])[0]
-                    box = ", ".join(f"[{a:.9g}, {b:.9g}]" for a, b in zip(lo[k], hi[k]))
-                    rep.fail(claim, f"z-leaf {count + k} {box}, state x = ({', '.join(f'{v:.9g}' for v in c)}) is not "
-                                    f"closed by its rule '{text[int(rule[k])]}'")
-                    return False
-            count += lo.shape[0]
-    except ValueError as err:
-        rep.fail(claim, f"the stored tree is not a bisection of its root box: {err}")
+    split = [0]
+
+    def judge(X: Iv, rule: np.ndarray) -> np.ndarray:
+        ok = checker.judge(X, rule)
+        for code in np.unique(rule[~ok]):
+            sel = np.nonzero(~ok & (rule == code))[0]
+            ok[sel] = _by_parts(_family(checker.judge, rules, int(code)), X[sel], DEPTH)
+            split[0] += sel.size
+        return ok
+
+    count = replay_tree(rep, claim, root, arrays[f"{key}.tree"], judge, embed, {v: f"'{k}'" for k, v in rules.items()},
+                        batch, arrays[f"{key}.cuts"], "z-leaf")
+    if count is None:
         return False
     rep.ok(claim, f"{count} z-leaves of a bisection tree of the root box (tiling by construction), each closed by its "
-                  f"rule ({split} bisected by the checker){'' if not hasattr(checker, 'delta') else f', delta {checker.delta:.3g}'}")
+                  f"rule ({split[0]} bisected by the checker), delta {checker.delta:.3g}")
     return True
 
 
