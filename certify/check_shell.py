@@ -227,9 +227,10 @@ class ShellCheck:
             ok[pr] = self.decrease_upper(lo[pr], hi[pr]) < 0
         return ok
 
-    def decrease_upper(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    def decrease_upper(self, lo: np.ndarray, hi: np.ndarray, only: int | None = None) -> np.ndarray:
         """An upper bound of Vdot + kappa V (discrete: V(x+) - (1 - kappa) V(x), +inf where x+ may
-        leave B or touch its faces) over the states of B in the shell in each z-box [lo, hi]."""
+        leave B or touch its faces) over the states of B in the shell in each z-box [lo, hi]
+        (``only``: by the model (i), (ii) or (iii) alone, 0, 1 or 2, for tests)."""
         loop, W = self.loop, self.W
         Z = Iv(lo, hi)
         X = Z.linear(W).intersect(Iv(self.blo, self.bhi))
@@ -269,6 +270,8 @@ class ShellCheck:
         models = [(np.zeros_like(lo), P, np.zeros(lo.shape[0])),
                   _quadratic_model(KJc.linear(W.T), c0, e, zc, lo, hi)]
         models += self._second_order(X, xc, lo, hi)
+        if only is not None:
+            models = models[only:only + 1]
         with np.errstate(invalid="ignore", over="ignore"):  # (the models' 'no bound' entries are inf: NaN -> inf)
             best = self._best(models, lo, hi, extra)
         best = np.where(leaves, np.inf, best)
@@ -305,7 +308,21 @@ class ShellCheck:
         first affine node clipped to its range over W Z: valid along the segments [z_2, z] in the box,
         whose states lie in W Z and, x_2 and x being in the convex X, in X); [] or a model that proves
         nothing on boxes where it does not apply (z_2 outside the box, x_2 not in X, a kink)."""
-        W, n, B = self.W, self.n, lo.shape[0]
+        n, B = self.n, lo.shape[0]
+        parts = self.taylor_parts(X, xc, lo, hi)
+        if not parts:
+            return []
+        l = np.full((B, n), 1e300)
+        Plo, Phi, const = np.full((B, n), -np.inf), np.full((B, n), np.inf), np.full(B, np.inf)
+        for k, raw in parts:
+            lm, Pm, cm = _quadratic_model(*raw, lo[k], hi[k])
+            l[k], Plo[k], Phi[k], const[k] = lm, Pm.lo, Pm.hi, cm
+        return [(l, Iv(Plo, Phi), const)]
+
+    def taylor_parts(self, X: Iv, xc: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list:
+        """[(box indices, (L, c0, e, z_2))]: p(z) in c0 + L (z - z_2) + [-e, e] on those boxes (the
+        model (iii) before :func:`_quadratic_model`; the boxes where it applies)."""
+        W = self.W
         z2 = np.linalg.solve(W, xc.T).T
         X2 = Iv(z2).linear(W)
         ok = (X2.lo >= X.lo).all(-1) & (X2.hi <= X.hi).all(-1) & (z2 >= lo).all(-1) & (z2 <= hi).all(-1)
@@ -317,14 +334,10 @@ class ShellCheck:
         parts = _smooth_parts(lambda sel: self._taylor(X[idx[sel]], X2[idx[sel]], z2[idx[sel]], lo[idx[sel]], hi[idx[sel]],
                                                         None if bounds is None else (bounds[0][sel], bounds[1][sel])),
                               idx.size)
-        l = np.full((B, n), 1e300)
-        Plo, Phi, const = np.full((B, n), -np.inf), np.full((B, n), np.inf), np.full(B, np.inf)
-        for sel, (lm, Pm, cm) in parts:
-            k = idx[sel]
-            l[k], Plo[k], Phi[k], const[k] = lm, Pm.lo, Pm.hi, cm
-        return [(l, Iv(Plo, Phi), const)]
+        return [(idx[sel], raw) for sel, raw in parts]
 
     def _taylor(self, X: Iv, X2: Iv, z2: np.ndarray, lo: np.ndarray, hi: np.ndarray, bounds) -> tuple:
+        """(L, c0, e, z_2) of the model (iii) on boxes without a kink (Kink otherwise)."""
         loop, W = self.loop, self.W
         B, n = lo.shape
         g = Iv(np.broadcast_to(W, (B, n, n)))
@@ -347,7 +360,7 @@ class ShellCheck:
         hh = Iv(h[:, :, None]) * Iv(h[:, None, :])
         e2 = (Iv(KH.mag()) * hh[:, None, :, :]).sum(-1).sum(-1).hi * 0.5
         e2 = np.nextafter(e2, np.inf)
-        return _quadratic_model(L, (K * r2[:, None, :]).sum(-1), e2, z2, lo, hi)
+        return L, (K * r2[:, None, :]).sum(-1), e2, z2
 
 
 def _smooth_parts(fn, size: int, smallest: int = 8) -> list:

@@ -376,3 +376,93 @@ def test_the_stored_tree_decodes_to_the_searched_boxes(cert_file):
         slo, shi, srule = (t.numpy() for t in r.z_leaves)
         assert np.array_equal(_sorted_boxes(dlo, dhi, drule), _sorted_boxes(slo, shi, srule))
         assert check.tiling_error(dlo, dhi, root_lo, root_hi) is None
+
+
+def _checker_loop_of(ck, time: str) -> check.Loop:
+    s = ck.system
+    loop = check.Loop(s, check.network(ck.V, "V"), check.network(ck.pi, "pi"), ck.xi.numpy(),
+                      (s.u_low.double().numpy(), s.u_high.double().numpy()))
+    loop.time, loop.dt = time, float(s.dt)
+    return loop
+
+
+@pytest.mark.parametrize("name,time", [("pvtol", "continuous"), ("car", "continuous"), ("pvtol", "discrete")])
+def test_checker_shell_bound_encloses_the_true_decrease(name, time):
+    """The checker's own bound of the decrease over random z-boxes (of 0.02 to 0.5 of sqrt(r1) per
+    side, near and across the box's faces) is at least the float64 decrease at every sampled state
+    of the box in B and in the shell; and it proves some boxes (the test is not vacuous)."""
+    ck = load(pathlib.Path(__file__).resolve().parent.parent / "docs" / "results" / "certificates" / f"{name}_lqr.pt")
+    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi, time=time)
+    prop = Decrease(cl)
+    sp = ShellProblem(prop)
+    loop = _checker_loop_of(ck, time)
+    blo, bhi = (b.double().numpy().reshape(-1) for b in ck.system.box)
+    rho, rho0 = 0.15, 0.01
+    sc = check_shell.ShellCheck(loop, loop.V.S, sp.W, rho, rho0, 0.0, blo, bhi)
+    assert sc.why is None
+    gen = np.random.default_rng(3)
+    n, R = blo.size, np.sqrt(sc.r1)
+    u = gen.normal(size=(96, n))
+    c = u / np.linalg.norm(u, axis=1, keepdims=True) * R * gen.uniform(0.3, 1.0, size=(96, 1))
+    w = R * 10.0 ** gen.uniform(-1.7, -0.3, size=(96, 1)) * gen.uniform(0.3, 1.0, size=(96, n))
+    lo, hi = c - w, c + w
+    z = lo[:, None, :] + (hi - lo)[:, None, :] * gen.uniform(size=(96, 3000, n))
+    x = torch.tensor(z.reshape(-1, n) @ sp.W.T)
+    v, g = (t.numpy().reshape(96, -1) for t in prop.evaluate(x))
+    xs = x.numpy().reshape(96, -1, n)
+    keep = ((xs >= blo) & (xs <= bhi)).all(-1) & (v >= rho0) & (v <= rho)
+    worst = np.where(keep, g, -np.inf).max(-1)
+    assert keep.any(-1).sum() > 40
+    for only in (None, 0, 1, 2):  # the best of the models, and each model alone
+        ub = sc.decrease_upper(lo, hi, only)
+        assert np.all(ub >= worst), (only, ub[ub < worst], worst[ub < worst])
+        assert np.isfinite(ub).sum() >= 10, only
+    assert (sc.decrease_upper(lo, hi) < 0).sum() >= 5
+    # the second-order model's enclosure itself: p(z) = W^T S r(W z) (discrete: W^T A_d^T S r_d) in
+    # c0 + L (z - z_2) +- e at every sampled state
+    X = Iv(lo, hi).linear(sp.W).intersect(Iv(blo, bhi))
+    xc = np.clip(0.5 * X.lo + 0.5 * X.hi, X.lo, X.hi)
+    parts = sc.taylor_parts(X, xc, lo, hi)
+    assert sum(k.size for k, _ in parts) >= 10
+    Km = 0.5 * sc.K.lo + 0.5 * sc.K.hi
+    Ad = sc.Ad if time == "discrete" else sc.A
+    with torch.no_grad():
+        f = cl.f64(x).numpy().reshape(96, -1, n)
+    r = (xs + float(ck.system.dt) * f - xs @ Ad.T) if time == "discrete" else (f - xs @ Ad.T)
+    p = r @ Km.T
+    for k, (L, c0, e, z2) in parts:
+        dz = z[k] - z2[:, None, :]
+        Lc = 0.5 * L.lo + 0.5 * L.hi
+        pred = (0.5 * c0.lo + 0.5 * c0.hi)[:, None, :] + np.einsum("bij,bsj->bsi", Lc, dz)
+        tol = (0.5 * (c0.hi - c0.lo))[:, None, :] + np.einsum("bij,bsj->bsi", 0.5 * (L.hi - L.lo), np.abs(dz)) + e[:, None, :]
+        err = np.abs(p[k] - pred) - tol - 1e-9 * (np.abs(p[k]) + np.abs(pred) + 1e-12)
+        assert np.all(np.where(keep[k][..., None], err, -1.0) <= 0)
+
+
+def test_checker_face_bound_encloses_the_true_flow():
+    """The checker's bound of s f_d over random z-boxes of a PVTOL face slice is at least the flow at
+    every sampled state of the face in B."""
+    ck = load(pathlib.Path(__file__).resolve().parent.parent / "docs" / "results" / "certificates" / "pvtol_lqr.pt")
+    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
+    loop = _checker_loop_of(ck, "continuous")
+    lo, hi = (b.double().reshape(-1) for b in ck.system.box)
+    d, b, rho = 5, float(lo[5]), 0.3
+    fp = FaceProblem(cl, quadratic_form(cl), lo, hi, d, b, rho)
+    fc = check_shell.FaceCheck(loop, loop.V.S, fp.x0, fp.E, d, b, False, rho, lo.numpy(), hi.numpy())
+    assert fc.why is None and not fc.empty
+    gen = np.random.default_rng(4)
+    m = fp.E.shape[1]
+    c = gen.uniform(-fc.R, fc.R, size=(96, m))
+    w = fc.R * 10.0 ** gen.uniform(-1.5, -0.3, size=(96, m))
+    zlo, zhi = c - w, c + w
+    ub = fc.flow_upper(zlo, zhi)
+    z = zlo[:, None, :] + (zhi - zlo)[:, None, :] * gen.uniform(size=(96, 2000, m))
+    x = torch.tensor(fp.x0 + z.reshape(-1, m) @ fp.E.T)
+    x[:, d] = b
+    with torch.no_grad():
+        flow = (-cl.f64(x)[:, d]).numpy().reshape(96, -1)
+    xs = x.numpy().reshape(96, -1, lo.numel())
+    keep = ((xs >= lo.numpy()) & (xs <= hi.numpy())).all(-1)
+    worst = np.where(keep, flow, -np.inf).max(-1)
+    assert keep.any(-1).sum() > 20
+    assert np.all(ub >= worst)
