@@ -25,7 +25,10 @@ the tree's box by construction, requires that box to be the claim's, and re-boun
    ultimate level from the checker's |f(0)|; a core clipped to the box also needs its faces
    (:func:`check_core_faces`); rho0's inclusion is then checked in that ellipsoid;
 6. Proposition 2 (:func:`check_margins`): the checker's own bound of each sup over every leaf of
-   its tree is at most the figure, then the verdict and the coarse bound.
+   its tree is at most the figure, then the verdict and the coarse bound;
+7. the z-partitions (:mod:`certify.check_shell`): the shell proof of the decrease (x = W z) and the
+   faces proven on their ellipsoid slices (x = x0 + E z), their coordinates' accuracy recomputed
+   from V's matrix, each leaf contracted to the box and re-proven in z by the checker's own rules.
 It prints one line per claim and then ``valid``, or ``invalid`` with the first failing leaf and a
 state in it. It never says ``valid`` for a claim it did not re-check: the lines say which were
 checked; a figure it proves only more weakly (the ultimate levels) is named as not re-checked, and
@@ -34,7 +37,7 @@ checker has no rule for, is ``incomplete``.
 Exit status 0 valid, 1 invalid or incomplete, 2 bad input (one line on stderr).
 
 The checker's modules (this one, :mod:`certify.check_arith`, :mod:`certify.check_core`,
-:mod:`certify.float32`) import none
+:mod:`certify.check_shell`, :mod:`certify.float32`) import none
 of the search modules (roa, bab, bounds, graph, ops, intervals, jets, core, ...); importing the
 package ``certify`` still loads them (``certify/__init__.py``), but none of their code runs in a
 check (tests/test_check.py: both). It uses systems/ for the plant's dynamics (through its own
@@ -58,6 +61,7 @@ import systems
 from adaptcert.plumbing import UsageError, add_common_arguments, make_parser, run_main, sha256
 from certify.certificate import Certificate, Name, load_certificate, proof_path
 from certify import check_core as cc
+from certify import check_shell as cs
 from certify import float32
 from certify.check_arith import Iv, Jet, Kink, mean_value
 from certify.check_reach import check_reach
@@ -393,21 +397,22 @@ def _sweep(lo, hi, blo, bhi, d) -> str | None:
 LEAF_BASE = 250
 
 
-def tree_leaves(root: np.ndarray, codes: np.ndarray):
+def tree_leaves(root: np.ndarray, codes: np.ndarray, cuts: np.ndarray | None = None):
     """The leaves of a stored bisection tree, level by level: yields (lo, hi, rule) arrays.
 
     ``root`` is [lo, hi] of the tree's box, ``codes`` one uint8 per node in breadth-first order (left
-    child first): d < LEAF_BASE splits the node's box along x_d at m = 0.5 lo_d + 0.5 hi_d into
-    [lo_d, m] and [m, hi_d] (lo_d < m < hi_d is required), LEAF_BASE + rule closes a leaf. The
-    leaves tile the root box exactly by construction (each split tiles its node), so coverage needs
-    no trust in the search; ValueError when the codes are not such a tree."""
+    child first): d < LEAF_BASE splits the node's box along x_d at m = 0.5 lo_d + 0.5 hi_d (or, with
+    ``cuts``, at the next of the stored cuts, one per split node breadth-first) into [lo_d, m] and
+    [m, hi_d] (lo_d < m < hi_d is required), LEAF_BASE + rule closes a leaf. The leaves tile the
+    root box exactly by construction (each split tiles its node), so coverage needs no trust in the
+    search; ValueError when the codes are not such a tree."""
     root = np.asarray(root, dtype=np.float64)
     codes = np.asarray(codes)
     if root.ndim != 2 or root.shape[0] != 2 or not (root[0] < root[1]).all() or codes.ndim != 1:
         raise ValueError("malformed tree (its root box or codes)")
     n = root.shape[1]
     lo, hi = root[:1].copy(), root[1:].copy()
-    pos = 0
+    pos = n_cut = 0
     while lo.shape[0]:
         k = lo.shape[0]
         if pos + k > codes.size:
@@ -423,7 +428,13 @@ def tree_leaves(root: np.ndarray, codes: np.ndarray):
             raise ValueError(f"a split along x_{int(d[d >= n][0])} of a {n}-dimensional box")
         a, b = lo[inner], hi[inner]
         rows = np.arange(d.size)
-        m = 0.5 * a[rows, d] + 0.5 * b[rows, d]
+        if cuts is None:
+            m = 0.5 * a[rows, d] + 0.5 * b[rows, d]
+        else:
+            if n_cut + d.size > cuts.size:
+                raise ValueError("the tree has more splits than stored cuts")
+            m = np.asarray(cuts[n_cut:n_cut + d.size], dtype=np.float64)
+            n_cut += d.size
         if not ((a[rows, d] < m) & (m < b[rows, d])).all():
             raise ValueError("a split at a point that is not strictly inside its box")
         left_hi, right_lo = b.copy(), a.copy()
@@ -433,6 +444,8 @@ def tree_leaves(root: np.ndarray, codes: np.ndarray):
         hi = np.stack([left_hi, b], 1).reshape(-1, n)
     if pos != codes.size:
         raise ValueError(f"{codes.size - pos} codes after the tree's last level")
+    if cuts is not None and n_cut != cuts.size:
+        raise ValueError(f"{cuts.size - n_cut} cuts more than the tree's splits")
 
 
 def check_stored(rep: "Report", claim: str, arrays: dict, key: str, blo: np.ndarray, bhi: np.ndarray,
@@ -453,27 +466,38 @@ def check_stored(rep: "Report", claim: str, arrays: dict, key: str, blo: np.ndar
     if root.shape != (2, blo.size) or not (np.array_equal(root[0], blo) and np.array_equal(root[1], bhi)):
         rep.fail(claim, "the tree's root is not the region's box")
         return False
+    count = replay_tree(rep, claim, root, arrays[f"{key}.tree"], judge, embed, rules, batch)
+    if count is None:
+        return False
+    rep.ok(claim, f"{count} leaves of a bisection tree of the box (tiling by construction), each closed by its rule")
+    return True
+
+
+def replay_tree(rep: "Report", claim: str, root: np.ndarray, codes: np.ndarray, judge: Callable[[Iv, np.ndarray], np.ndarray],
+                embed=None, rules: dict = RULE_TEXT, batch: int = 2048, cuts: np.ndarray | None = None,
+                name: str = "leaf") -> int | None:
+    """Every leaf of a stored bisection tree (:func:`tree_leaves`) by ``judge``; the number of
+    leaves, or None after the first failure (reported with the leaf, a state in it and its rule)."""
     count = 0
     try:
-        for lo, hi, rule in tree_leaves(root, arrays[f"{key}.tree"]):
+        for lo, hi, rule in tree_leaves(root, codes, cuts):
             for sl in _batches(lo.shape[0], batch):
                 try:
                     ok = judge(Iv(lo[sl], hi[sl]), rule[sl])
                 except ArithmeticError as err:
                     rep.fail(claim, f"leaves {count + sl.start}-{count + sl.stop - 1} cannot be bounded by the checker ({err})")
-                    return False
+                    return None
                 i = _first(~ok)
                 if i is not None:
                     k = sl.start + i
-                    rep.fail(claim, f"{_leaf_text(lo, hi, k, embed).replace(f'leaf {k}', f'leaf {count + k}', 1)} is not "
+                    rep.fail(claim, f"{_leaf_text(lo, hi, k, embed).replace(f'leaf {k}', f'{name} {count + k}', 1)} is not "
                                     f"closed by its rule {rules.get(int(rule[k]), int(rule[k]))}")
-                    return False
+                    return None
             count += lo.shape[0]
     except ValueError as err:
         rep.fail(claim, f"the stored tree is not a bisection of the box: {err}")
-        return False
-    rep.ok(claim, f"{count} leaves of a bisection tree of the box (tiling by construction), each closed by its rule")
-    return True
+        return None
+    return count
 
 
 def _leaf_text(lo: np.ndarray, hi: np.ndarray, i: int, embed=None) -> str:
@@ -1197,9 +1221,15 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
                 if f is None:
                     rep.unchecked.append(f"{name} (no partition stored)")
                     continue
+                if f.get("method") == cs.FACE_SLICE:  # proven on the face's ellipsoid slice (certify.check_shell)
+                    ok &= cs.check_face_slice(rep, name, loop, S, arrays, f, d, value, upper, rho, lo, hi)
+                    continue
                 judge, embed, keep = _inflow_face(loop, loop.V, d, value, upper, rho, lo, hi)
                 ok &= check_stored(rep, name, arrays, f["key"], lo[keep], hi[keep], judge, embed)
-        if "decrease" in claims:
+        if (claims.get("decrease") or {}).get("method") == cs.SHELL_RATIO:  # z-boxes (certify.check_shell)
+            ok &= cs.check_shell_decrease(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}} (shell proof)",
+                                          loop, S, arrays, claims["decrease"], rho, rho0 or 0.0, kappa, lo, hi)
+        elif "decrease" in claims:
             dlo, dhi = _decrease_domain(rep, arrays, lo, hi, S, rho)
             if dlo is not None:
                 ok &= check_stored(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}}", arrays, "decrease",
