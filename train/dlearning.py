@@ -21,7 +21,7 @@ import torch
 from torch.func import functional_call, vmap
 
 import systems
-from train import losses
+from train import fast, losses
 from train.nets import DerivativeNet, LyapunovNet, PolicyNet
 from train.settings import DLearningSettings, NetSettings
 
@@ -141,14 +141,23 @@ class Adam:
         torch._foreach_addcdiv_(self.params, self.exp_avg, denom, -step_size)
 
 
-def _adam_steps(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn: Callable[[], torch.Tensor]) -> float:
-    """``steps`` Adam steps on ``loss_fn().sum()`` (in place on ``params``); returns the last loss."""
+def _adam_steps(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn: Callable[[], torch.Tensor] | None = None,
+                step: Callable[[bool], tuple[torch.Tensor | None, list[torch.Tensor]]] | None = None) -> float:
+    """``steps`` Adam steps on ``loss_fn().sum()`` with autograd's gradients, or on the gradients
+    that ``step(want_loss)`` returns with the loss (when ``want_loss``; train/fast.py's fused
+    steps), in place on ``params``; returns the last loss."""
     tensors = list(params.values())
     opt = Adam(tensors, lr)
     value = torch.zeros(())
-    for _ in range(steps):
-        value = loss_fn().sum()
-        opt.step(list(torch.autograd.grad(value, tensors)))
+    for i in range(steps):
+        if step is None:
+            value = loss_fn().sum()
+            opt.step(list(torch.autograd.grad(value, tensors)))
+        else:
+            loss, grads = step(i == steps - 1)
+            opt.step(grads)
+            if loss is not None:
+                value = loss.sum()
     return float(value.detach())
 
 
@@ -275,7 +284,11 @@ def iteration(
         V_all = nets("V", x_V)
         return losses.loss_V(V_all[:, :M], V_all[:, M : 2 * M], V_all[:, -1], dt, s.v_loss, s.v_margin, s.v_w0, s.v_wneg, s.v_rate)
 
-    lv = adam_steps(theta["V"], s.v_lr, s.v_steps, l_V)
+    fused = s.kernels == "fused" and not reference
+    if fused:
+        lv = _adam_steps(theta["V"], s.v_lr, s.v_steps, step=fast.VStep(fam.modules["V"], theta["V"], buf["V"], x_V, M, dt, s))
+    else:
+        lv = adam_steps(theta["V"], s.v_lr, s.v_steps, l_V)
 
     with torch.no_grad():
         V_all = nets("V", x_V[:, : 2 * M])
@@ -286,7 +299,10 @@ def iteration(
         D_all = nets("D", x_D, a_D)
         return losses.loss_D(D_all[:, :-1], target, D_all[:, -1], z2, s.lam)
 
-    ld = adam_steps(theta["D"], s.d_lr, s.d_steps, l_D)
+    if fused:
+        ld = _adam_steps(theta["D"], s.d_lr, s.d_steps, step=fast.DStep(fam.modules["D"], theta["D"], buf["D"], x_D, a_D, target, z2, s.lam))
+    else:
+        ld = adam_steps(theta["D"], s.d_lr, s.d_steps, l_D)
     lap("D")
 
     x_pi = _with(sample_states(sysm, N, s.policy_samples, gen, s.policy_box_scale, s.near_fraction, s.near_scale), extra_states)
@@ -298,15 +314,14 @@ def iteration(
 
     def l_pi():
         u = nets("pi", x_pi)
-        L = losses.loss_pi(frozen("D", x_pi, u), z2_pi, s.lam_pi, s.pi_loss)
-        if s.pi_effort > 0:
-            L = L + s.pi_effort * losses.effort((u - u0) / fam.u_scale, z2_pi, s.lam_pi)
-        if s.pi_prox > 0:
-            L = L + s.pi_prox * (((u - u_before) / fam.u_scale) ** 2).sum(-1).mean(-1)
-        return L
+        return losses.policy_objective(frozen("D", x_pi, u), u, u_before, u0, z2_pi, s, fam.u_scale)
 
     pi_before = {k: v.detach().clone() for k, v in theta["pi"].items()} if s.pi_check_steps > 0 else None
-    lp = adam_steps(theta["pi"], s.pi_lr, s.pi_steps, l_pi)
+    if fused:
+        step = fast.PiStep(fam.modules["pi"], fam.modules["D"], theta["pi"], buf, theta["D"], x_pi, z2_pi, u0, u_before, fam.u_scale, s)
+        lp = _adam_steps(theta["pi"], s.pi_lr, s.pi_steps, step=step)
+    else:
+        lp = adam_steps(theta["pi"], s.pi_lr, s.pi_steps, l_pi)
     lap("pi")
     accepted = None
     if pi_before is not None:

@@ -55,3 +55,14 @@ def loss_pi(D_xpi, z2, lam_pi, form="paper"):
 def effort(w, z2, lam_pi):
     """Input-effort term per task: mean[|w_i|^2 / (|z_i|^2 + lam')], w the scaled input deviation."""
     return ((w * w).sum(-1) / (z2 + lam_pi)).mean(-1)
+
+
+def policy_objective(D_xpi, u, u_before, u0, z2, s, u_scale):
+    """What the policy step minimises, per task: ``loss_pi`` + pi_effort ``effort((u - u0)/u_scale)``
+    + pi_prox mean_i |(u_i - u_before_i)/u_scale|^2 (each extra term only when its weight is > 0)."""
+    L = loss_pi(D_xpi, z2, s.lam_pi, s.pi_loss)
+    if s.pi_effort > 0:
+        L = L + s.pi_effort * effort((u - u0) / u_scale, z2, s.lam_pi)
+    if s.pi_prox > 0:
+        L = L + s.pi_prox * (((u - u_before) / u_scale) ** 2).sum(-1).mean(-1)
+    return L

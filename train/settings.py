@@ -25,6 +25,7 @@ D_FORMS = ("generic", "affine")
 V_LOSSES = ("margin", "paper", "rate")
 PI_LOSSES = ("paper", "sharp")
 METHODS = ("reptile", "dlearning", "lqr")
+KERNELS = ("autograd", "fused")
 
 
 def _rule(default: Any, **rule) -> Any:
@@ -117,6 +118,9 @@ class DLearningSettings:
     pi_check_states: int = positive(256)
     pi_check_scale: float = fraction(0.5)
     pi_check_backtracks: int = non_negative(2)
+    #: "autograd": the networks' modules and autograd (bitwise the results recorded so far);
+    #: "fused": hand-written forward and backward passes (train/fast.py), equal up to rounding
+    kernels: str = one_of("autograd", KERNELS)
 
 
 @dataclass
