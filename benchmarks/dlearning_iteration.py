@@ -1,9 +1,14 @@
-"""One D-learning iteration (N = 1) by phase, the earlier path (vmap, torch.optim.Adam) beside
-today's (plain module copies on theta's leaves, foreach Adam), with a compute floor for each phase.
+"""One D-learning iteration (N = 1) by phase on three paths, with a compute floor for each phase:
+"reference" (vmap, torch.optim.Adam: the path before issue 14's item 5), "autograd" (module copies
+on theta's leaves, foreach Adam: bitwise the reference; ``dlearning.kernels = "autograd"``) and
+"fused" (train/fast.py's hand-written forward and backward passes, equal up to rounding;
+``dlearning.kernels = "fused"``).
 
 Sizes are the D-learning authors' public code's: 2000 states, V and D hidden 64-64, pi hidden 32,
-1000 V, 1000 D and 500 pi Adam steps (``--scale`` multiplies the step counts). The two paths run
-alternately in one process on one torch thread, ``--repeats`` times; the figures are medians.
+1000 V, 1000 D and 500 pi Adam steps (``--scale`` multiplies the step counts). The paths run
+alternately (in a rotating order) in one process on one torch thread, ``--repeats`` times; the
+figures are medians, and the load average (1 min) is printed before and after: wall times on a
+shared machine.
 The floor of a phase is the matmul FLOPs of its steps (forward and backward, counted by
 ``torch.utils.flop_counter`` on one step) over the matmul throughput measured here at the phase's
 largest matmul shape (best of 10 bursts, operands hot in cache); elementwise work (tanh, ReLU,
@@ -17,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import statistics
 import time
 
@@ -38,12 +44,16 @@ def settings_for(system: str, scale: float):
     return st
 
 
-def one(fam, theta, xi, dl, reference: bool) -> tuple[dict, dict]:
-    """Per-phase seconds of one iteration from theta, and the parameters it ends with."""
+PATHS = ("reference", "autograd", "fused")
+
+
+def one(fam, theta, xi, dl, path: str) -> tuple[dict, dict]:
+    """Per-phase seconds of one iteration from theta on ``path``, and the parameters it ends with."""
     T = stack(theta, 1)
     times: dict[str, float] = {}
+    dl = dataclasses.replace(dl, kernels="fused" if path == "fused" else "autograd")
     t0 = time.perf_counter()
-    iteration(fam, T, xi[None], fam.system.u_eq(xi)[None], dl, torch.Generator().manual_seed(0), times, reference)
+    iteration(fam, T, xi[None], fam.system.u_eq(xi)[None], dl, torch.Generator().manual_seed(0), times, path == "reference")
     times["total"] = time.perf_counter() - t0
     return times, T
 
@@ -57,7 +67,7 @@ def step_flops(fam, theta, xi, dl) -> dict[str, float]:
         counts = []
         for s in (one_step, none):
             with FlopCounterMode(display=False) as fc:
-                one(fam, theta, xi, s, False)
+                one(fam, theta, xi, s, "autograd")
             counts.append(fc.get_total_flops())
         out[phase] = float(counts[0] - counts[1])
     return out
@@ -87,36 +97,45 @@ def main() -> None:
     st = settings_for(args.system, args.scale)
     fam, state = learn.initial_state(st)
     xi, dl = fam.system.params.nominal, st.dlearning
-    runs: dict[str, list[dict]] = {"before": [], "after": []}
-    identical = True
-    one(fam, state.theta, xi, dataclasses.replace(dl, v_steps=5, d_steps=5, pi_steps=5), False)  # warm-up
+    runs: dict[str, list[dict]] = {p: [] for p in PATHS}
+    identical, fused_diff = True, 0.0
+    load_before = os.getloadavg()[0]
+    for path in PATHS:  # warm-up
+        one(fam, state.theta, xi, dataclasses.replace(dl, v_steps=5, d_steps=5, pi_steps=5), path)
     for r in range(args.repeats):
-        order = ("before", "after") if r % 2 == 0 else ("after", "before")
+        order = PATHS[r % 3 :] + PATHS[: r % 3]
         ends = {}
-        for mode in order:
-            times, ends[mode] = one(fam, state.theta, xi, dl, mode == "before")
-            runs[mode].append(times)
-        identical &= all(torch.equal(ends["before"][n][k], ends["after"][n][k]) for n in ends["after"] for k in ends["after"][n])
-    med = {mode: {ph: statistics.median(t[ph] for t in runs[mode]) for ph in (*PHASES, "total")} for mode in runs}
+        for path in order:
+            times, ends[path] = one(fam, state.theta, xi, dl, path)
+            runs[path].append(times)
+        ref, auto, fused = ends["reference"], ends["autograd"], ends["fused"]
+        identical &= all(torch.equal(ref[n][k], auto[n][k]) for n in auto for k in auto[n])
+        fused_diff = max([fused_diff] + [float(((fused[n][k] - auto[n][k]).abs().max() / auto[n][k].abs().max().clamp_min(1e-12)).detach())
+                                         for n in auto for k in auto[n]])
+    load_after = os.getloadavg()[0]
+    med = {p: {ph: statistics.median(t[ph] for t in runs[p]) for ph in (*PHASES, "total")} for p in runs}
     flops = step_flops(fam, state.theta, xi, dl)
     n_x, n_u = fam.system.n_x, fam.system.n_u
     rate = {"V": matmul_gflops(2 * dl.samples + 1, 64, 64), "D": matmul_gflops(dl.samples + 1, 64, 64),
             "pi": matmul_gflops(dl.policy_samples, 64, 64)}
     steps = {"V": dl.v_steps, "D": dl.d_steps, "pi": dl.pi_steps}
     floor = {ph: flops[ph] * steps[ph] / (rate[ph] * 1e9) for ph in steps}
+    floor["total"] = sum(floor.values())
     base = {"figure": "dlearning_iteration", "system": args.system, "n_x": n_x, "n_u": n_u, "samples": dl.samples,
-            "policy_samples": dl.policy_samples, "steps": steps, "threads": 1, "repeats": args.repeats}
+            "policy_samples": dl.policy_samples, "steps": steps, "threads": 1, "repeats": args.repeats,
+            "load_1min_before": load_before, "load_1min_after": load_after}
     for ph in (*PHASES, "total"):
-        row = {**base, "phase": ph, "before_s": med["before"][ph], "after_s": med["after"][ph],
-               "speedup": med["before"][ph] / max(med["after"][ph], 1e-12)}
+        row = {**base, "phase": ph, **{f"{p}_s": med[p][ph] for p in PATHS},
+               "speedup_fused_vs_reference": med["reference"][ph] / max(med["fused"][ph], 1e-12),
+               "speedup_fused_vs_autograd": med["autograd"][ph] / max(med["fused"][ph], 1e-12),
+               "speedup_autograd_vs_reference": med["reference"][ph] / max(med["autograd"][ph], 1e-12)}
         if ph in floor:
-            row.update(step_mflop=flops[ph] / 1e6, matmul_gflop_s=rate[ph], floor_s=floor[ph],
-                       after_over_floor=med["after"][ph] / floor[ph])
-        if ph == "total":
-            row.update(floor_s=sum(floor.values()), after_over_floor=med["after"][ph] / sum(floor.values()),
-                       before_over_floor=med["before"][ph] / sum(floor.values()))
+            row.update(floor_s=floor[ph], **{f"{p}_over_floor": med[p][ph] / floor[ph] for p in PATHS})
+        if ph in flops:
+            row.update(step_mflop=flops[ph] / 1e6, matmul_gflop_s=rate[ph])
         print(json.dumps(row), flush=True)
-    print(json.dumps({**base, "figure": "dlearning_iteration_identical", "bitwise_identical_parameters": bool(identical)}), flush=True)
+    print(json.dumps({**base, "figure": "dlearning_iteration_identical", "autograd_bitwise_equals_reference": bool(identical),
+                      "fused_max_relative_parameter_difference": fused_diff}), flush=True)
 
 
 if __name__ == "__main__":
