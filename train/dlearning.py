@@ -8,7 +8,9 @@ D-learning is the N = 1 case, which :func:`iteration` runs without vmap on modul
 do what vmap does for a task dimension of 1 (:func:`_bind`), so bitwise the same result; its Adam
 is a ``torch._foreach`` transcription of ``torch.optim.Adam``'s default step, also bitwise the same.
 ``iteration(..., reference=True)`` keeps the earlier path (vmap at every N, ``torch.optim.Adam``)
-for ``benchmarks/dlearning_iteration.py`` and the equality tests.
+for ``benchmarks/dlearning_iteration.py`` and the equality tests. ``settings.kernels = "fused"``
+replaces the autograd V, D and pi steps by train/fast.py's hand-written forward and backward
+passes (equal up to float rounding; the default "autograd" keeps results bit for bit).
 """
 
 from __future__ import annotations
@@ -248,6 +250,8 @@ def iteration(
     ``times``, if given, receives the seconds of each phase ("data", "V", "D", "pi", "safeguard").
     ``reference=True`` runs the earlier path (vmap at N = 1 too, ``torch.optim.Adam``); the
     default path gives bitwise the same parameters (tests/test_train.py checks it).
+    ``s.kernels == "fused"`` (and not ``reference``): the three Adam phases take their losses and
+    gradients from train/fast.py (tests/test_fast.py compares them with autograd's).
     ``extra_states`` (N, k, n_x), if given, is appended to both sampled batches (the evaluation's
     x_i and the improvement's states): the hook through which certified adaptation
     (train/certified.py) trains on the certifier's counterexamples. None leaves the iteration as is.
