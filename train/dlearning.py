@@ -143,24 +143,39 @@ class Adam:
         torch._foreach_addcdiv_(self.params, self.exp_avg, denom, -step_size)
 
 
-def _adam_steps(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn: Callable[[], torch.Tensor] | None = None,
-                step: Callable[[bool], tuple[torch.Tensor | None, list[torch.Tensor]]] | None = None) -> float:
-    """``steps`` Adam steps on ``loss_fn().sum()`` with autograd's gradients, or on the gradients
-    that ``step(want_loss)`` returns with the loss (when ``want_loss``; train/fast.py's fused
-    steps), in place on ``params``; returns the last loss."""
+def _adam_steps(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn: Callable[[], torch.Tensor]) -> float:
+    """``steps`` Adam steps on ``loss_fn().sum()`` (in place on ``params``); returns the last loss."""
     tensors = list(params.values())
     opt = Adam(tensors, lr)
     value = torch.zeros(())
-    for i in range(steps):
-        if step is None:
-            value = loss_fn().sum()
-            opt.step(list(torch.autograd.grad(value, tensors)))
-        else:
-            loss, grads = step(i == steps - 1)
-            opt.step(grads)
-            if loss is not None:
-                value = loss.sum()
+    for _ in range(steps):
+        value = loss_fn().sum()
+        opt.step(list(torch.autograd.grad(value, tensors)))
     return float(value.detach())
+
+
+def _adam_steps_fused(params: dict[str, torch.Tensor], lr: float, steps: int, make_step: Callable) -> float:
+    """``steps`` Adam steps with the gradients of a fused step (train/fast.py):
+    ``make_step(views)(want_loss) -> (loss or None, gradients)``. Adam runs on one flat copy of
+    ``params`` (``views`` are its pieces, elementwise the same arithmetic as on the separate
+    tensors), copied back into ``params`` at the end; returns the last loss (summed over tasks)."""
+    flat = torch.cat([p.detach().reshape(-1) for p in params.values()])
+    views, at = {}, 0
+    for name, p in params.items():
+        views[name] = flat[at : at + p.numel()].view_as(p)
+        at += p.numel()
+    step, grad = make_step(views), torch.empty_like(flat)
+    opt = Adam([flat], lr)
+    value = torch.zeros(())
+    for i in range(steps):
+        loss, grads = step(i == steps - 1)
+        opt.step([torch.cat([g.reshape(-1) for g in grads], out=grad)])
+        if loss is not None:
+            value = loss.sum()
+    with torch.no_grad():
+        for name, p in params.items():
+            p.copy_(views[name])
+    return float(value)
 
 
 def _adam_steps_reference(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn: Callable[[], torch.Tensor]) -> float:
@@ -290,7 +305,7 @@ def iteration(
 
     fused = s.kernels == "fused" and not reference
     if fused:
-        lv = _adam_steps(theta["V"], s.v_lr, s.v_steps, step=fast.VStep(fam.modules["V"], theta["V"], buf["V"], x_V, M, dt, s))
+        lv = _adam_steps_fused(theta["V"], s.v_lr, s.v_steps, lambda p: fast.VStep(fam.modules["V"], p, buf["V"], x_V, M, dt, s))
     else:
         lv = adam_steps(theta["V"], s.v_lr, s.v_steps, l_V)
 
@@ -304,7 +319,8 @@ def iteration(
         return losses.loss_D(D_all[:, :-1], target, D_all[:, -1], z2, s.lam)
 
     if fused:
-        ld = _adam_steps(theta["D"], s.d_lr, s.d_steps, step=fast.DStep(fam.modules["D"], theta["D"], buf["D"], x_D, a_D, target, z2, s.lam))
+        ld = _adam_steps_fused(theta["D"], s.d_lr, s.d_steps,
+                               lambda p: fast.DStep(fam.modules["D"], p, buf["D"], x_D, a_D, target, z2, s.lam))
     else:
         ld = adam_steps(theta["D"], s.d_lr, s.d_steps, l_D)
     lap("D")
@@ -322,8 +338,8 @@ def iteration(
 
     pi_before = {k: v.detach().clone() for k, v in theta["pi"].items()} if s.pi_check_steps > 0 else None
     if fused:
-        step = fast.PiStep(fam.modules["pi"], fam.modules["D"], theta["pi"], buf, theta["D"], x_pi, z2_pi, u0, u_before, fam.u_scale, s)
-        lp = _adam_steps(theta["pi"], s.pi_lr, s.pi_steps, step=step)
+        lp = _adam_steps_fused(theta["pi"], s.pi_lr, s.pi_steps, lambda p: fast.PiStep(
+            fam.modules["pi"], fam.modules["D"], p, buf, theta["D"], x_pi, z2_pi, u0, u_before, fam.u_scale, s))
     else:
         lp = adam_steps(theta["pi"], s.pi_lr, s.pi_steps, l_pi)
     lap("pi")
