@@ -7,11 +7,11 @@ on theta's leaves, foreach Adam: bitwise the reference; ``dlearning.kernels = "a
 Sizes are the D-learning authors' public code's: 2000 states, V and D hidden 64-64, pi hidden 32,
 1000 V, 1000 D and 500 pi Adam steps (``--scale`` multiplies the step counts). The paths run
 alternately (in a rotating order) in one process on one torch thread, ``--repeats`` times; the
-figures are medians, and the load average (1 min) is printed before and after: wall times on a
-shared machine.
+figures are medians of wall time and of the process's CPU time (less sensitive to other jobs on a
+shared machine; the load average, 1 min, is printed before and after).
 The floor of a phase is the matmul FLOPs of its steps (forward and backward, counted by
 ``torch.utils.flop_counter`` on one step) over the matmul throughput measured here at the phase's
-largest matmul shape (best of 10 bursts, operands hot in cache); elementwise work (tanh, ReLU,
+largest matmul shape (best of 10 bursts in CPU time, operands hot in cache); elementwise work (tanh, ReLU,
 the bias additions, the losses, Adam) and memory traffic are not in it, so it is a lower bound.
 
   python benchmarks/dlearning_iteration.py [--system pendulum] [--repeats 3] [--scale 1.0]
@@ -52,9 +52,9 @@ def one(fam, theta, xi, dl, path: str) -> tuple[dict, dict]:
     T = stack(theta, 1)
     times: dict[str, float] = {}
     dl = dataclasses.replace(dl, kernels="fused" if path == "fused" else "autograd")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     iteration(fam, T, xi[None], fam.system.u_eq(xi)[None], dl, torch.Generator().manual_seed(0), times, path == "reference")
-    times["total"] = time.perf_counter() - t0
+    times["total"], times["total cpu"] = time.perf_counter() - t0, time.process_time() - c0
     return times, T
 
 
@@ -74,16 +74,16 @@ def step_flops(fam, theta, xi, dl) -> dict[str, float]:
 
 
 def matmul_gflops(rows: int, k: int, n: int, repeats: int = 200) -> float:
-    """Measured forward bmm throughput (GFLOP/s) at (1, rows, k) @ (1, k, n), one thread."""
+    """Measured forward bmm throughput (GFLOP/s of CPU time) at (1, rows, k) @ (1, k, n), one thread."""
     a, b = torch.randn(1, rows, k), torch.randn(1, n, k).transpose(1, 2)
     for _ in range(20):
         torch.bmm(a, b)
     best = float("inf")
-    for _ in range(10):
-        t0 = time.perf_counter()
+    for _ in range(10):  # CPU time: the machine is shared
+        t0 = time.process_time()
         for _ in range(repeats):
             torch.bmm(a, b)
-        best = min(best, (time.perf_counter() - t0) / repeats)
+        best = min(best, (time.process_time() - t0) / repeats)
     return 2 * rows * k * n / best / 1e9
 
 
@@ -113,7 +113,7 @@ def main() -> None:
         fused_diff = max([fused_diff] + [float(((fused[n][k] - auto[n][k]).abs().max() / auto[n][k].abs().max().clamp_min(1e-12)).detach())
                                          for n in auto for k in auto[n]])
     load_after = os.getloadavg()[0]
-    med = {p: {ph: statistics.median(t[ph] for t in runs[p]) for ph in (*PHASES, "total")} for p in runs}
+    med = {p: {ph: statistics.median(t[ph] for t in runs[p]) for ph in runs[p][0]} for p in runs}
     flops = step_flops(fam, state.theta, xi, dl)
     n_x, n_u = fam.system.n_x, fam.system.n_u
     rate = {"V": matmul_gflops(2 * dl.samples + 1, 64, 64), "D": matmul_gflops(dl.samples + 1, 64, 64),
@@ -125,12 +125,18 @@ def main() -> None:
             "policy_samples": dl.policy_samples, "steps": steps, "threads": 1, "repeats": args.repeats,
             "load_1min_before": load_before, "load_1min_after": load_after}
     for ph in (*PHASES, "total"):
-        row = {**base, "phase": ph, **{f"{p}_s": med[p][ph] for p in PATHS},
-               "speedup_fused_vs_reference": med["reference"][ph] / max(med["fused"][ph], 1e-12),
-               "speedup_fused_vs_autograd": med["autograd"][ph] / max(med["fused"][ph], 1e-12),
-               "speedup_autograd_vs_reference": med["reference"][ph] / max(med["autograd"][ph], 1e-12)}
+        row = {**base, "phase": ph}
+        for clock, suffix in (("wall", ""), ("cpu", " cpu")):
+            t = {p: med[p][ph + suffix] for p in PATHS}
+            tag = "" if clock == "wall" else "cpu_"
+            row.update({f"{p}_{tag}s": t[p] for p in PATHS})
+            row.update({f"{tag}speedup_fused_vs_reference": t["reference"] / max(t["fused"], 1e-12),
+                        f"{tag}speedup_fused_vs_autograd": t["autograd"] / max(t["fused"], 1e-12),
+                        f"{tag}speedup_autograd_vs_reference": t["reference"] / max(t["autograd"], 1e-12)})
+            if ph in floor:
+                row.update({f"{p}_{tag}over_floor": t[p] / floor[ph] for p in PATHS})
         if ph in floor:
-            row.update(floor_s=floor[ph], **{f"{p}_over_floor": med[p][ph] / floor[ph] for p in PATHS})
+            row["floor_s"] = floor[ph]
         if ph in flops:
             row.update(step_mflop=flops[ph] / 1e6, matmul_gflop_s=rate[ph])
         print(json.dumps(row), flush=True)

@@ -262,7 +262,8 @@ def iteration(
     proximal term); then, if settings.pi_check_steps > 0, :func:`safeguard` keeps, halves or drops
     the policy step per task.
 
-    ``times``, if given, receives the seconds of each phase ("data", "V", "D", "pi", "safeguard").
+    ``times``, if given, receives the wall seconds of each phase ("data", "V", "D", "pi",
+    "safeguard") and the process's CPU seconds in it ("data cpu", ...).
     ``reference=True`` runs the earlier path (vmap at N = 1 too, ``torch.optim.Adam``); the
     default path gives bitwise the same parameters (tests/test_train.py checks it).
     ``s.kernels == "fused"`` (and not ``reference``): the three Adam phases take their losses and
@@ -277,13 +278,14 @@ def iteration(
     xi32 = xi.float()[:, None, :]
     nets = _Nets(fam, theta, buf, vmapped=reference)
     adam_steps = _adam_steps_reference if reference else _adam_steps
-    clock = [time.perf_counter()]
+    clock = [time.perf_counter(), time.process_time()]
 
     def lap(phase: str) -> None:
-        now = time.perf_counter()
+        now = [time.perf_counter(), time.process_time()]
         if times is not None:
-            times[phase] = times.get(phase, 0.0) + now - clock[0]
-        clock[0] = now
+            times[phase] = times.get(phase, 0.0) + now[0] - clock[0]
+            times[f"{phase} cpu"] = times.get(f"{phase} cpu", 0.0) + now[1] - clock[1]
+        clock[:] = now
 
     x = _with(sample_states(sysm, N, s.samples, gen, 1.0, s.near_fraction, s.near_scale), extra_states)
     with torch.no_grad():
