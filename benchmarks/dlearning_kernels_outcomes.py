@@ -11,7 +11,10 @@ machine: the load average is recorded). Then per path the mean and standard devi
 The two paths' runs of a seed start from the same parameters and generator state; they differ by
 float rounding, which training amplifies, so the comparison is statistical, not run by run.
 
-  python benchmarks/dlearning_kernels_outcomes.py [--seeds 0 1 2] [--iterations 4] [--out FILE]
+A rounding control (``--paths autograd_ulp``: autograd from initial parameters one ulp away)
+shows how far rounding alone moves the outcomes, for comparison with fused vs autograd.
+
+  python benchmarks/dlearning_kernels_outcomes.py [--seeds 0 1 2] [--iterations 4] [--paths ...] [--out FILE]
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import argparse
 import dataclasses
 import json
 import os
+import pathlib
 import statistics
 
 import torch
@@ -29,15 +33,22 @@ from adaptcert.plumbing import parse_assignments, write_text
 from train import learn, metrics
 from train.settings import for_system
 
-PATHS = ("autograd", "fused")
+PATHS = ("autograd", "fused", "autograd_ulp")
 LOSSES = ("loss_V", "loss_D", "loss_pi")
 
 
 def run(seed: int, path: str, iterations: int, xi: dict) -> dict:
+    """One run; path "autograd_ulp" is the rounding control: autograd from the initial
+    parameters moved by one ulp each (``torch.nextafter``), a perturbation of rounding size."""
     st = for_system("pendulum", seed=seed, iterations=iterations, xi=xi)
     st.nets = dataclasses.replace(st.nets, v_hidden=(64, 64), d_hidden=(64, 64), pi_hidden=(32,))
-    st.dlearning = dataclasses.replace(st.dlearning, samples=2000, v_steps=1000, d_steps=1000, pi_steps=500, kernels=path)
-    ckpt = learn.dlearning(st)
+    kernels = "fused" if path == "fused" else "autograd"
+    st.dlearning = dataclasses.replace(st.dlearning, samples=2000, v_steps=1000, d_steps=1000, pi_steps=500, kernels=kernels)
+    state = None
+    if path == "autograd_ulp":
+        _, state = learn.initial_state(st)
+        state.theta = {n: {k: torch.nextafter(v, torch.full_like(v, float("inf"))) for k, v in d.items()} for n, d in state.theta.items()}
+    ckpt = learn.dlearning(st, state)
     sysm = systems.get("pendulum")
     xi_t = sysm.xi(**xi)
     steps = metrics.evaluate(sysm, ckpt.pi, xi_t, sysm.initial_states).steps[0.3]
@@ -54,7 +65,7 @@ def _mean_sd(values: list[float]) -> dict:
 
 def summarise(runs: list[dict]) -> dict:
     out = {}
-    for path in PATHS:
+    for path in dict.fromkeys(r["path"] for r in runs):
         rows = [r for r in runs if r["path"] == path]
         steps = [s for r in rows for s in r["steps_to_0.3"]]
         converged = [s for s in steps if s is not None]
@@ -63,24 +74,41 @@ def summarise(runs: list[dict]) -> dict:
             "steps_to_0.3": _mean_sd(converged) if converged else None,
             "not_converged": len(steps) - len(converged),
         }
+        per_seed = {r["seed"]: _seed_mean(r) for r in rows}
+        if None not in per_seed.values():
+            out[path]["steps_to_0.3_seed_means"] = _mean_sd(list(per_seed.values()))
+            base = {r["seed"]: _seed_mean(r) for r in runs if r["path"] == "autograd"}
+            paired = [abs(v - base[k]) for k, v in per_seed.items() if base.get(k) is not None]
+            if path != "autograd" and paired:  # how far this path's seed lands from autograd's, same seed
+                out[path]["abs_steps_difference_to_autograd_same_seed"] = _mean_sd(paired)
     return out
+
+
+def _seed_mean(r: dict) -> float | None:
+    """Mean steps to 0.3 over the initial states of one run (None if one did not converge)."""
+    steps = r["steps_to_0.3"]
+    return None if None in steps else statistics.mean(steps)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
     p.add_argument("--iterations", type=int, default=4)
     p.add_argument("--xi", default="m=2,L=1,b=0.5", help="the task, as name=value pairs")
+    p.add_argument("--paths", nargs="+", choices=PATHS, default=["autograd", "fused"],
+                   help="autograd_ulp: the rounding control (autograd from parameters one ulp away)")
+    p.add_argument("--merge", nargs="*", default=[], help="earlier output files whose runs join the summary")
     p.add_argument("--out", default=None, help="write the runs and the summary to this JSON file")
     args = p.parse_args()
     torch.set_num_threads(1)
     xi = parse_assignments(args.xi)
-    runs = []
+    runs = [r for f in args.merge for r in json.loads(pathlib.Path(f).read_text())["runs"]]
     for seed in args.seeds:
-        for path in PATHS:
+        for path in args.paths:
             runs.append(run(seed, path, args.iterations, xi))
             print(json.dumps(runs[-1]), flush=True)
-    summary = {"figure": "dlearning_kernels_outcomes", "xi": xi, "iterations": args.iterations, "seeds": args.seeds,
+    summary = {"figure": "dlearning_kernels_outcomes", "xi": xi, "iterations": args.iterations,
+               "seeds": sorted({r["seed"] for r in runs}),
                "summary": summarise(runs)}
     print(json.dumps(summary), flush=True)
     if args.out:
