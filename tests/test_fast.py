@@ -167,3 +167,18 @@ def test_fused_mlp_rejects_other_layers():
     params = {f"{k}": v[None] for k, v in seq.named_parameters()}
     with pytest.raises(ValueError, match="fused kernels"):
         fast._MLP(seq, "", params, 5)
+
+
+def test_reference_flag_ignores_the_kernels_setting():
+    """``reference=True`` (the benchmark's and equality tests' earlier path) is autograd whatever
+    ``kernels`` says: bit for bit the same parameters with either setting."""
+    settings = quick(for_system("pendulum", seed=0))
+    fam, state = learn.initial_state(settings)
+    xi = fam.system.params.nominal[None]
+    ends = []
+    for kernels in ("autograd", "fused"):
+        dl = dataclasses.replace(settings.dlearning, v_steps=5, d_steps=5, pi_steps=3, kernels=kernels)
+        T = stack(state.theta, 1)
+        iteration(fam, T, xi, fam.system.u_eq(xi), dl, torch.Generator().manual_seed(2), reference=True)
+        ends.append(T)
+    assert all(torch.equal(ends[0][n][k], ends[1][n][k]) for n in ends[0] for k in ends[0][n])
