@@ -97,12 +97,13 @@ def main() -> None:
     p.add_argument("--xi", default="m=2,L=1,b=0.5", help="the task, as name=value pairs")
     p.add_argument("--paths", nargs="+", choices=PATHS, default=["autograd", "fused"],
                    help="autograd_ulp: the rounding control (autograd from parameters one ulp away)")
-    p.add_argument("--merge", nargs="*", default=[], help="earlier output files whose runs join the summary")
+    p.add_argument("--merge", nargs="*", default=[], help="earlier output files whose runs join the summary (a seed and path run now replaces theirs)")
     p.add_argument("--out", default=None, help="write the runs and the summary to this JSON file")
     args = p.parse_args()
     torch.set_num_threads(1)
     xi = parse_assignments(args.xi)
-    runs = [r for f in args.merge for r in json.loads(pathlib.Path(f).read_text())["runs"]]
+    planned = {(seed, path) for seed in args.seeds for path in args.paths}
+    runs = [r for f in args.merge for r in json.loads(pathlib.Path(f).read_text())["runs"] if (r["seed"], r["path"]) not in planned]
     for seed in args.seeds:
         for path in args.paths:
             runs.append(run(seed, path, args.iterations, xi))

@@ -60,8 +60,9 @@ def _batches(s, fam, theta, buf, xi, M: int = 48, P: int = 40):
     return x, a, x_next, zero, x_pi
 
 
+@pytest.mark.parametrize("sparse_below", [0.0, 1.0])  # dense backward; only the rows with dL/dV != 0
 @pytest.mark.parametrize("name, N, changes", CASES)
-def test_fused_V_step_equals_autograd_in_float64(name, N, changes):
+def test_fused_V_step_equals_autograd_in_float64(name, N, changes, sparse_below):
     s, fam, theta, buf, xi = _setup(name, N, changes)
     x, _, x_next, zero, _ = _batches(s, fam, theta, buf, xi)
     M, dt = x.shape[1], fam.system.dt
@@ -69,10 +70,15 @@ def test_fused_V_step_equals_autograd_in_float64(name, N, changes):
     V = _call(fam, "V", theta, buf, x_V)
     L = losses.loss_V(V[:, :M], V[:, M : 2 * M], V[:, -1], dt, s.v_loss, s.v_margin, s.v_w0, s.v_wneg, s.v_rate)
     ref = torch.autograd.grad(L.sum(), list(theta["V"].values()))
-    loss, grads = fast.VStep(fam.modules["V"], theta["V"], buf["V"], x_V, M, dt, s)(True)
+    step = fast.VStep(fam.modules["V"], theta["V"], buf["V"], x_V, M, dt, s, sparse_below)
+    loss, grads = step(True)
     torch.testing.assert_close(loss, L.detach(), rtol=RTOL64, atol=0)
     _close(grads, ref, list(theta["V"]))
     assert any(float(g.abs().max()) > 0 for g in grads)
+    if sparse_below == 1.0 and name == "pendulum" and N == 1:  # the sparse case really leaves rows out
+        V = step.values()
+        g = torch.cat(fast.grad_V(V[:, :M], V[:, M : 2 * M], V[:, -1:], dt, s), 1)
+        assert 0 < int((g != 0).sum()) < g.shape[1] - 1
 
 
 @pytest.mark.parametrize("name, N, changes", CASES)

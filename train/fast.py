@@ -11,7 +11,8 @@ Per phase, what does not change between its Adam steps is computed once: the sca
 z = x / x_scale, eps |z|^2 of V, D's inputs; in the pi phase D is frozen and x fixed, so D's
 first layer on the state, z W_z^T + b_1, is one product (affine D: all of h(z)). phi(0) and g(0)
 are the batch's last row (a zero state appended) instead of a separate pass; the loss heads'
-derivatives are written out below beside the loss they differentiate (train/losses.py).
+derivatives are written out below beside the loss they differentiate (train/losses.py); V's
+backward pass skips the rows where L_V's ReLUs give dL/dV = 0 (:class:`VStep`).
 
 The computation equals the autograd path's up to float rounding (different summation orders,
 1/(|z|^2 + lam) multiplied instead of divided); tests/test_fast.py compares losses and gradients
@@ -88,25 +89,31 @@ class _MLP:
         return h
 
     def backward(self, G: torch.Tensor, h0: torch.Tensor | None, W1: torch.Tensor | None = None,
-                 out: torch.Tensor | None = None) -> None:
+                 out: torch.Tensor | None = None, rows: torch.Tensor | None = None) -> None:
         """From G = dL/dh_L (N, R, out): the layer gradients into ``gW``/``gb`` when ``h0``, the
         forward pass's input, is given (None: a frozen network, none computed); with ``W1``
-        (columns of W_1) and ``out`` given, also dL/dh_0 = G_1 W1 into ``out``."""
+        (columns of W_1) and ``out`` given, also dL/dh_0 = G_1 W1 into ``out``. With ``rows``
+        (indices into the forward pass's rows), G and h0 hold only those rows: the others have
+        dL/dh_L = 0 and add nothing to any sum, so they are left out."""
+        hidden, dhs = self.h[:-1], self.G
+        if rows is not None:
+            hidden = [h[:, rows] for h in hidden]
+            dhs = [torch.empty_like(h) for h in hidden]
         for k in range(len(self.W) - 1, -1, -1):
             if h0 is not None:
-                h_in = self.h[k - 1] if k > 0 else h0
+                h_in = hidden[k - 1] if k > 0 else h0
                 if h_in.shape[-1] < 8:  # (h_in^T G)^T: far faster than G^T h_in for a narrow input
                     self.gW[k].copy_(torch.bmm(h_in.transpose(1, 2), G).transpose(1, 2))
                 else:
                     _mm(self.gW[k], G.transpose(1, 2), h_in)
                 torch.sum(G, dim=1, out=self.gb[k])
             if k > 0:
-                dh = self.G[k - 1]
+                dh = dhs[k - 1]
                 _mm(dh, G, self.W[k])
                 if self.tanh:
-                    _aten.tanh_backward.grad_input(dh, self.h[k - 1], grad_input=dh)
+                    _aten.tanh_backward.grad_input(dh, hidden[k - 1], grad_input=dh)
                 else:
-                    _aten.threshold_backward.grad_input(dh, self.h[k - 1], 0, grad_input=dh)
+                    _aten.threshold_backward.grad_input(dh, hidden[k - 1], 0, grad_input=dh)
                 G = dh
         if out is not None:
             _mm(out, G, W1)
@@ -160,10 +167,15 @@ class VStep:
     """L_V and dL_V/dtheta_V on x_V = [x_1..x_M, x_1'..x_M', 0] (N, 2M + 1, n_x).
 
     pd: V = |phi(z) - phi(0)|^2 + eps |z|^2, so dL/dphi(z_i) = 2 g_i (phi(z_i) - phi(0)) and
-    dL/dphi(0) = -sum_i 2 g_i (phi(z_i) - phi(0)) with g = dL/dV; plain: V = phi(z), dL/dphi = g."""
+    dL/dphi(0) = -sum_i 2 g_i (phi(z_i) - phi(0)) with g = dL/dV; plain: V = phi(z), dL/dphi = g.
+    L_V's ReLUs make g_i = 0 wherever the decrease condition holds with its margin (most states
+    once V is trained); when fewer than ``sparse_below`` of the rows (any task) have g_i != 0, the
+    backward pass runs on those rows only (and phi(0)'s): the same sums without their zero terms."""
 
-    def __init__(self, module: nn.Module, params: dict, buffers: dict, x_V: torch.Tensor, M: int, dt: float, s):
+    def __init__(self, module: nn.Module, params: dict, buffers: dict, x_V: torch.Tensor, M: int, dt: float, s,
+                 sparse_below: float = 0.5):
         self.M, self.dt, self.s, self.pd = M, dt, s, module.form == "pd"
+        self.sparse_below = sparse_below
         self.z = x_V.to(params["phi.0.weight"].dtype) * buffers["inv_scale"][:, None, :]
         self.mlp = _MLP(module.phi, "phi.", params, self.z.shape[1])
         self.ez2 = module.eps * (self.z * self.z).sum(-1)
@@ -184,12 +196,20 @@ class VStep:
         V_x, V_next, V_0 = V[:, :M], V[:, M : 2 * M], V[:, -1]
         g = torch.empty_like(V)
         g[:, :M], g[:, M : 2 * M], g[:, -1] = grad_V(V_x, V_next, V_0, self.dt, s)
+        active = (g != 0).any(0)
+        active[-1] = True  # phi(0)'s row: -sum_i of the others (pd)
+        rows = None
+        if int(active.sum()) < self.sparse_below * g.shape[1]:
+            rows = active.nonzero().squeeze(1)
+            g, d, z = g[:, rows], self.d[:, rows], self.z[:, rows]
+        else:
+            d, z = self.d, self.z
         if self.pd:
-            G = self.d.mul_(2.0 * g[..., None])
+            G = d.mul_(2.0 * g[..., None])
             G[:, -1] -= G.sum(1)
         else:
             G = g[..., None]
-        self.mlp.backward(G, self.z)
+        self.mlp.backward(G, z, rows=rows)
         if self.pd:  # phi's output bias cancels in phi(z) - phi(0): its gradient is 0, not rounding noise
             self.mlp.gb[-1].zero_()
         loss = losses.loss_V(V_x, V_next, V_0, self.dt, s.v_loss, s.v_margin, s.v_w0, s.v_wneg, s.v_rate) if want_loss else None
