@@ -109,7 +109,10 @@ class _MLP:
                 torch.sum(G, dim=1, out=self.gb[k])
             if k > 0:
                 dh = dhs[k - 1]
-                _mm(dh, G, self.W[k])
+                if G.shape[-1] == 1:  # a one-column G: G W_k is an outer product, elementwise the same
+                    torch.mul(G, self.W[k], out=dh)
+                else:
+                    _mm(dh, G, self.W[k])
                 if self.tanh:
                     _aten.tanh_backward.grad_input(dh, hidden[k - 1], grad_input=dh)
                 else:
