@@ -30,7 +30,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from train import learn
-from train.dlearning import iteration, stack
+from train.dlearning import iteration, sample_states, stack
 from train.settings import for_system
 
 PHASES = ("data", "V", "D", "pi")
@@ -56,6 +56,19 @@ def one(fam, theta, xi, dl, path: str) -> tuple[dict, dict]:
     iteration(fam, T, xi[None], fam.system.u_eq(xi)[None], dl, torch.Generator().manual_seed(0), times, path == "reference")
     times["total"], times["total cpu"] = time.perf_counter() - t0, time.process_time() - c0
     return times, T
+
+
+def network_difference(fam, xi, a: dict, b: dict, n: int = 2000) -> float:
+    """max over V, D, pi of max |net_b - net_a| / max |net_a| on n states uniform in the box
+    (D at pi_a's actions): how far two parameter sets are apart as functions. (Single weights
+    can differ more without effect, e.g. phi's output bias, which cancels in V.)"""
+    x = sample_states(fam.system, 1, n, torch.Generator().manual_seed(7))
+    buf = fam.buffers(fam.system.u_eq(xi)[None])
+    with torch.no_grad():
+        u = fam.call("pi", a["pi"], buf["pi"], x)
+        out = [(fam.call("V", t["V"], buf["V"], x), fam.call("D", t["D"], buf["D"], x, u), fam.call("pi", t["pi"], buf["pi"], x))
+               for t in (a, b)]
+    return max(float((vb - va).abs().max() / va.abs().max().clamp_min(1e-12)) for va, vb in zip(*out))
 
 
 def step_flops(fam, theta, xi, dl) -> dict[str, float]:
@@ -110,8 +123,7 @@ def main() -> None:
             runs[path].append(times)
         ref, auto, fused = ends["reference"], ends["autograd"], ends["fused"]
         identical &= all(torch.equal(ref[n][k], auto[n][k]) for n in auto for k in auto[n])
-        fused_diff = max([fused_diff] + [float(((fused[n][k] - auto[n][k]).abs().max() / auto[n][k].abs().max().clamp_min(1e-12)).detach())
-                                         for n in auto for k in auto[n]])
+        fused_diff = max(fused_diff, network_difference(fam, xi, auto, fused))
     load_after = os.getloadavg()[0]
     med = {p: {ph: statistics.median(t[ph] for t in runs[p]) for ph in runs[p][0]} for p in runs}
     flops = step_flops(fam, state.theta, xi, dl)
@@ -141,7 +153,7 @@ def main() -> None:
             row.update(step_mflop=flops[ph] / 1e6, matmul_gflop_s=rate[ph])
         print(json.dumps(row), flush=True)
     print(json.dumps({**base, "figure": "dlearning_iteration_identical", "autograd_bitwise_equals_reference": bool(identical),
-                      "fused_max_relative_parameter_difference": fused_diff}), flush=True)
+                      "fused_max_relative_network_difference": fused_diff}), flush=True)
 
 
 if __name__ == "__main__":
