@@ -124,6 +124,9 @@ def main() -> None:
         ref, auto, fused = ends["reference"], ends["autograd"], ends["fused"]
         identical &= all(torch.equal(ref[n][k], auto[n][k]) for n in auto for k in auto[n])
         fused_diff = max(fused_diff, network_difference(fam, xi, auto, fused))
+    # the rounding control: autograd from parameters one ulp away, as far from autograd as functions
+    ulp = {n: {k: torch.nextafter(v, torch.full_like(v, float("inf"))) for k, v in d.items()} for n, d in state.theta.items()}
+    ulp_diff = network_difference(fam, xi, ends["autograd"], one(fam, ulp, xi, dl, "autograd")[1])
     load_after = os.getloadavg()[0]
     med = {p: {ph: statistics.median(t[ph] for t in runs[p]) for ph in runs[p][0]} for p in runs}
     flops = step_flops(fam, state.theta, xi, dl)
@@ -153,7 +156,8 @@ def main() -> None:
             row.update(step_mflop=flops[ph] / 1e6, matmul_gflop_s=rate[ph])
         print(json.dumps(row), flush=True)
     print(json.dumps({**base, "figure": "dlearning_iteration_identical", "autograd_bitwise_equals_reference": bool(identical),
-                      "fused_max_relative_network_difference": fused_diff}), flush=True)
+                      "fused_max_relative_network_difference": fused_diff,
+                      "autograd_one_ulp_away_max_relative_network_difference": ulp_diff}), flush=True)
 
 
 if __name__ == "__main__":
