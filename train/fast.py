@@ -15,8 +15,11 @@ derivatives are written out below beside the loss they differentiate (train/loss
 backward pass skips the rows where L_V's ReLUs give dL/dV = 0 (:class:`VStep`).
 
 The computation equals the autograd path's up to float rounding (different summation orders,
-1/(|z|^2 + lam) multiplied instead of divided); tests/test_fast.py compares losses and gradients
-with autograd's in float64, and training outcomes of both paths over seeds.
+1/(|z|^2 + lam) multiplied instead of divided), except that the gradient of phi's and g's output
+bias, which cancels in phi(z) - phi(0) and g(z) - g(0), is set to its exact value 0 (autograd's is
+rounding noise, which Adam turns into steps of about lr on a weight without effect).
+tests/test_fast.py compares losses and gradients with autograd's in float64 and short float32
+iterations; benchmarks/dlearning_kernels_outcomes.py compares training outcomes over seeds.
 Shapes: a leading task dimension N on everything; N = 1 runs 2-D ``addmm``/``mm`` on the task's
 views, N > 1 ``baddbmm``/``bmm``.
 """
