@@ -8,7 +8,9 @@ D-learning is the N = 1 case, which :func:`iteration` runs without vmap on modul
 do what vmap does for a task dimension of 1 (:func:`_bind`), so bitwise the same result; its Adam
 is a ``torch._foreach`` transcription of ``torch.optim.Adam``'s default step, also bitwise the same.
 ``iteration(..., reference=True)`` keeps the earlier path (vmap at every N, ``torch.optim.Adam``)
-for ``benchmarks/dlearning_iteration.py`` and the equality tests.
+for ``benchmarks/dlearning_iteration.py`` and the equality tests. ``settings.kernels = "fused"``
+replaces the autograd V, D and pi steps by train/fast.py's hand-written forward and backward
+passes (equal up to float rounding; the default "autograd" keeps results bit for bit).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import torch
 from torch.func import functional_call, vmap
 
 import systems
-from train import losses
+from train import fast, losses
 from train.nets import DerivativeNet, LyapunovNet, PolicyNet
 from train.settings import DLearningSettings, NetSettings
 
@@ -152,6 +154,30 @@ def _adam_steps(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn:
     return float(value.detach())
 
 
+def _adam_steps_fused(params: dict[str, torch.Tensor], lr: float, steps: int, make_step: Callable) -> float:
+    """``steps`` Adam steps with the gradients of a fused step (train/fast.py):
+    ``make_step(views)(want_loss) -> (loss or None, gradients)``. Adam runs on one flat copy of
+    ``params`` (``views`` are its pieces, elementwise the same arithmetic as on the separate
+    tensors), copied back into ``params`` at the end; returns the last loss (summed over tasks)."""
+    flat = torch.cat([p.detach().reshape(-1) for p in params.values()])
+    views, at = {}, 0
+    for name, p in params.items():
+        views[name] = flat[at : at + p.numel()].view_as(p)
+        at += p.numel()
+    step, grad = make_step(views), torch.empty_like(flat)
+    opt = Adam([flat], lr)
+    value = torch.zeros(())
+    for i in range(steps):
+        loss, grads = step(i == steps - 1)
+        opt.step([torch.cat([g.reshape(-1) for g in grads], out=grad)])
+        if loss is not None:
+            value = loss.sum()
+    with torch.no_grad():
+        for name, p in params.items():
+            p.copy_(views[name])
+    return float(value)
+
+
 def _adam_steps_reference(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn: Callable[[], torch.Tensor]) -> float:
     """:func:`_adam_steps` with ``torch.optim.Adam`` and ``backward`` (the earlier path)."""
     opt = torch.optim.Adam(list(params.values()), lr=lr)
@@ -236,9 +262,12 @@ def iteration(
     proximal term); then, if settings.pi_check_steps > 0, :func:`safeguard` keeps, halves or drops
     the policy step per task.
 
-    ``times``, if given, receives the seconds of each phase ("data", "V", "D", "pi", "safeguard").
+    ``times``, if given, receives the wall seconds of each phase ("data", "V", "D", "pi",
+    "safeguard") and the process's CPU seconds in it ("data cpu", ...).
     ``reference=True`` runs the earlier path (vmap at N = 1 too, ``torch.optim.Adam``); the
     default path gives bitwise the same parameters (tests/test_train.py checks it).
+    ``s.kernels == "fused"`` (and not ``reference``): the three Adam phases take their losses and
+    gradients from train/fast.py (tests/test_fast.py compares them with autograd's).
     ``extra_states`` (N, k, n_x), if given, is appended to both sampled batches (the evaluation's
     x_i and the improvement's states): the hook through which certified adaptation
     (train/certified.py) trains on the certifier's counterexamples. None leaves the iteration as is.
@@ -249,13 +278,14 @@ def iteration(
     xi32 = xi.float()[:, None, :]
     nets = _Nets(fam, theta, buf, vmapped=reference)
     adam_steps = _adam_steps_reference if reference else _adam_steps
-    clock = [time.perf_counter()]
+    clock = [time.perf_counter(), time.process_time()]
 
     def lap(phase: str) -> None:
-        now = time.perf_counter()
+        now = [time.perf_counter(), time.process_time()]
         if times is not None:
-            times[phase] = times.get(phase, 0.0) + now - clock[0]
-        clock[0] = now
+            times[phase] = times.get(phase, 0.0) + now[0] - clock[0]
+            times[f"{phase} cpu"] = times.get(f"{phase} cpu", 0.0) + now[1] - clock[1]
+        clock[:] = now
 
     x = _with(sample_states(sysm, N, s.samples, gen, 1.0, s.near_fraction, s.near_scale), extra_states)
     with torch.no_grad():
@@ -275,7 +305,11 @@ def iteration(
         V_all = nets("V", x_V)
         return losses.loss_V(V_all[:, :M], V_all[:, M : 2 * M], V_all[:, -1], dt, s.v_loss, s.v_margin, s.v_w0, s.v_wneg, s.v_rate)
 
-    lv = adam_steps(theta["V"], s.v_lr, s.v_steps, l_V)
+    fused = s.kernels == "fused" and not reference
+    if fused:
+        lv = _adam_steps_fused(theta["V"], s.v_lr, s.v_steps, lambda p: fast.VStep(fam.modules["V"], p, buf["V"], x_V, M, dt, s))
+    else:
+        lv = adam_steps(theta["V"], s.v_lr, s.v_steps, l_V)
 
     with torch.no_grad():
         V_all = nets("V", x_V[:, : 2 * M])
@@ -286,7 +320,11 @@ def iteration(
         D_all = nets("D", x_D, a_D)
         return losses.loss_D(D_all[:, :-1], target, D_all[:, -1], z2, s.lam)
 
-    ld = adam_steps(theta["D"], s.d_lr, s.d_steps, l_D)
+    if fused:
+        ld = _adam_steps_fused(theta["D"], s.d_lr, s.d_steps,
+                               lambda p: fast.DStep(fam.modules["D"], p, buf["D"], x_D, a_D, target, z2, s.lam))
+    else:
+        ld = adam_steps(theta["D"], s.d_lr, s.d_steps, l_D)
     lap("D")
 
     x_pi = _with(sample_states(sysm, N, s.policy_samples, gen, s.policy_box_scale, s.near_fraction, s.near_scale), extra_states)
@@ -298,15 +336,14 @@ def iteration(
 
     def l_pi():
         u = nets("pi", x_pi)
-        L = losses.loss_pi(frozen("D", x_pi, u), z2_pi, s.lam_pi, s.pi_loss)
-        if s.pi_effort > 0:
-            L = L + s.pi_effort * losses.effort((u - u0) / fam.u_scale, z2_pi, s.lam_pi)
-        if s.pi_prox > 0:
-            L = L + s.pi_prox * (((u - u_before) / fam.u_scale) ** 2).sum(-1).mean(-1)
-        return L
+        return losses.policy_objective(frozen("D", x_pi, u), u, u_before, u0, z2_pi, s, fam.u_scale)
 
     pi_before = {k: v.detach().clone() for k, v in theta["pi"].items()} if s.pi_check_steps > 0 else None
-    lp = adam_steps(theta["pi"], s.pi_lr, s.pi_steps, l_pi)
+    if fused:
+        lp = _adam_steps_fused(theta["pi"], s.pi_lr, s.pi_steps, lambda p: fast.PiStep(
+            fam.modules["pi"], fam.modules["D"], p, buf, theta["D"], x_pi, z2_pi, u0, u_before, fam.u_scale, s))
+    else:
+        lp = adam_steps(theta["pi"], s.pi_lr, s.pi_steps, l_pi)
     lap("pi")
     accepted = None
     if pi_before is not None:
