@@ -69,14 +69,19 @@ def run(name: str, args) -> dict:
     rho0 = float(figs["roa.rho0"]["value"])
     upper = float(figs["roa.rho_upper"]["value"])
     sampled = figs["roa.rho_sampled"]["value"]
+    shell_cert = DOCS / f"{name}_lqr_shell.cert.json"  # its upper limit may be lower (face witnesses)
+    upper_shell = json.loads(shell_cert.read_text())["figures"]["roa.rho_upper"]["value"] if shell_cert.exists() else None
     settings = RoASettings(bab=BaBSettings(time_limit=10.0, batch_size=4096, n_samples=2048), time_budget=args.budget,
                            max_bisections=args.bisections, gap_tol=args.gap,
-                           shell=ShellSettings(time_limit=args.level_limit, max_boxes=args.max_boxes, fallback=False))
+                           shell=ShellSettings(time_limit=args.level_limit, max_boxes=args.max_boxes, fallback=False,
+                                               split=not args.no_split))
     t0 = time.perf_counter()
     rho, dec, bnd, log, wits = certified_level(prop, rho0, upper, settings)
     wall = time.perf_counter() - t0
     row = {"plant": name, "time": "continuous", "rho0": rho0, "rho": rho, "rho_upper": upper, "rho_sampled": sampled,
            "ratio_sampled": rho / sampled if sampled else None, "ratio_upper": rho / upper,
+           "rho_upper_shell_cert": upper_shell, "ratio_upper_shell_cert": rho / upper_shell if upper_shell else None,
+           "split": not args.no_split,
            "rho_committed": figs["roa.rho"]["value"], "improved": rho > rho0,
            "n_boxes": None if dec is None else dec.n_boxes, "level_seconds": None if dec is None else dec.wall_time,
            "face_boxes": None if bnd is None else bnd.n_boxes, "seconds": wall, "bisection": log,
@@ -95,6 +100,7 @@ def main() -> None:
     p.add_argument("--bisections", type=int, default=12)
     p.add_argument("--gap", type=float, default=0.02)
     p.add_argument("--audit", type=int, default=300)
+    p.add_argument("--no-split", action="store_true", help="the shell bound without the saturation split (as before)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=str(ROOT / "docs" / "results" / f"shell_levels_{datetime.date.today():%Y-%m-%d}.jsonl"))
     args = p.parse_args()

@@ -612,7 +612,7 @@ def shell_problem(prop: Decrease, settings: RoASettings) -> ShellProblem | None:
     if Q is None:
         return None
     try:
-        return ShellProblem(prop, Q)
+        return ShellProblem(prop, Q, split=settings.shell.split)
     except ValueError:  # (not positive definite, a kink at 0, an inaccurate whitening)
         return None
 

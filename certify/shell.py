@@ -61,11 +61,12 @@ from certify.decrease import Decrease
 from certify.intervals import DTYPE, Interval, up
 from certify.jets import Jet, NotSmooth
 from certify.quadratic import QuadraticForm, affine_nodes, quadratic_form
+from certify.shell_sat import saturation_split
 
 #: the name of this proof in certificates (BaBResult.method)
 METHOD = "shell-ratio"
 #: why a leaf (a z-box) was closed
-SHELL_RULES = {"above": 0, "below": 1, "proven": 2, "outside": 3}
+SHELL_RULES = {"above": 0, "below": 1, "proven": 2, "outside": 3, "saturation": 4}
 
 
 @dataclass(frozen=True)
@@ -85,6 +86,8 @@ class ShellSettings:
     attack_boxes: int = 32
     #: when undecided, let the certifier run its branch-and-bound over x-boxes after it
     fallback: bool = True
+    #: the saturation split f_cl = f_u + G (sat(v) - v) for pi = clamp(affine) (certify.shell_sat)
+    split: bool = True
 
 
 @dataclass
@@ -144,7 +147,7 @@ class ShellProblem:
     Raises ValueError when the construction does not apply (V not quadratic or not positive
     definite, a kink at 0, delta >= 1)."""
 
-    def __init__(self, prop: Decrease, Q: QuadraticForm | None = None):
+    def __init__(self, prop: Decrease, Q: QuadraticForm | None = None, split: bool = True):
         cl: ClosedLoop = prop.cl
         Q = quadratic_form(cl) if Q is None else Q
         if Q is None:
@@ -203,6 +206,9 @@ class ShellProblem:
             bf = np.vectorize(float, otypes=[np.float64])(bn)
             self.affine[name] = (_imatmul(_ipoint(Af), Wi), torch.as_tensor(Af, dtype=DTYPE), torch.as_tensor(bf, dtype=DTYPE))
         self.rate = float(-m.max())  # the slowest proven decay of the quadratic part per unit |z|^2
+        # the saturation split (certify.shell_sat): f_cl = f_u + G (sat(v) - v) for pi = clamp(affine)
+        self.split = saturation_split(cl) if split else None
+        self.split_AW = None if self.split is None else _imatmul(_ipoint(self.split.A.numpy()), Wi)
 
     # ---- geometry -----------------------------------------------------------------------------
     def radii(self, rho: float, rho0: float) -> tuple[float, float]:
@@ -250,22 +256,53 @@ class ShellProblem:
         """(sup bound of Vdot + kappa V (discrete: V(x+) - V(x) + kappa V) over the z-boxes Z
         restricted to B and the shell, or +inf where x+ may leave B; the slack score per
         coordinate (coefficient x width) for branching). The one place the enclosures are made."""
+        best, score, _ = self.bound_rules(Z, r0, r1, nu)
+        return best, score
+
+    def bound_rules(self, Z: Interval, r0: float, r1: float, nu: tuple = ShellSettings().nu) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`bound` and, per box, the rule of :data:`SHELL_RULES` whose bound is the smaller:
+        ``proven`` (f_cl itself) or ``saturation`` (the split f_cl = f_u + G (sat(v) - v) of
+        :mod:`certify.shell_sat`, valid on the shell's states |z|^2 <= r1 only). With the split,
+        boxes where no input may saturate over Z cap {|z|^2 <= r1} use it alone (f_cl = f_u there)."""
+        B = Z.shape[0]
+        plain = torch.full((B,), SHELL_RULES["proven"], dtype=torch.int8)
+        if self.split is None:
+            best, score = self._bound(Z, r0, r1, nu, self.cl, None)
+            return best, score, plain
+        X = self.x_box(Z).intersect(self.domain)
+        X = Interval(torch.minimum(X.lo, X.hi), torch.maximum(X.lo, X.hi))
+        Vr = self.split.v_range(self.split_AW, Z, r1)
+        q, d = self.split.correction(X, Vr)
+        best, score = self._bound(Z, r0, r1, nu, self.split.cl_u, q)
+        rule = torch.full((B,), SHELL_RULES["saturation"], dtype=torch.int8)
+        sat = ~((d.lo == 0) & (d.hi == 0)).all(-1)
+        if bool(sat.any()):
+            b2, s2 = self._bound(Z[sat], r0, r1, nu, self.cl, None)
+            better = b2 < best[sat]
+            idx = torch.where(sat)[0][better]
+            best[idx], score[idx] = b2[better], s2[better]
+            rule[idx] = SHELL_RULES["proven"]
+        return best, score, rule
+
+    def _bound(self, Z: Interval, r0: float, r1: float, nu: tuple, loop: ClosedLoop, q: Interval | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`bound` with the remainder r = f - A x of ``loop``'s f (f_cl, or f_u of the split)
+        and, when given, q >= K G d per box added to p (p = K r_u + K G d: r_cl = r_u + G d)."""
         B, n = Z.shape
         X = self.x_box(Z).intersect(self.domain)
         X = Interval(torch.minimum(X.lo, X.hi), torch.maximum(X.lo, X.hi))  # (empty ones were dropped)
         xc = X.mid
         zc = Z.mid
-        fj = self.cl.f(Jet.seed(X, 1))
+        fj = loop.f(Jet.seed(X, 1))
         Ai = _ipoint(self.A)
         if self.time == "discrete":
             eye = Interval.point(torch.eye(n, dtype=DTYPE))
             J = eye + self.dt * fj.grad - Ai  # D r_d = I + dt Df - A_d
             C = Interval.point(xc)
-            rc = C + self.dt * self.cl.f(C) - C.linear(self.A)
+            rc = C + self.dt * loop.f(C) - C.linear(self.A)
         else:
             J = fj.grad - Ai
             C = Interval.point(xc)
-            rc = self.cl.f(C) - C.linear(self.A)
+            rc = loop.f(C) - C.linear(self.A)
         off = Interval.point(zc).linear(self.Wt) - xc  # W z_c - x_c
         dz = Z - zc
         JW = J.matmul(self.Wt)  # (B, n, n)
@@ -275,6 +312,8 @@ class ShellProblem:
         KJW = KJ.matmul(self.Wt)
         # (i) p as one interval P per box (the first-order mean-value form)
         P1 = (self.K * rc.unsqueeze(-2)).sum(-1) + (KJW * dz.unsqueeze(-2)).sum(-1) + (KJ * off.unsqueeze(-2)).sum(-1)
+        qK = Interval.point(torch.zeros(B, n, dtype=DTYPE)) if q is None else (self.K * q.unsqueeze(-2)).sum(-1)  # K G d
+        P1 = P1 + qK
         # (ii) p = c0 + L dz + E with the fixed matrix L = K J_c W (J_c the centre of J) kept as a
         # quadratic form in z and E bounded by |K| J_r |x - x_c| (J_r the radius of J)
         Jc = J.mid
@@ -286,10 +325,10 @@ class ShellProblem:
         v = (Interval.point(Jr) * dx.unsqueeze(-2)).sum(-1).hi
         Kabs = torch.maximum(self.K.lo.abs(), self.K.hi.abs())
         e = (Interval.point(v).unsqueeze(-2) * Kabs).sum(-1).hi
-        models = self._linear_models(L, c0 + Interval(-e, e), zc, Z)
+        models = self._linear_models(L, c0 + Interval(-e, e) + qK, zc, Z)
         # (iii) the second-order model in z about z_2 = W^-1 x_c: p = K r(W z_2) + K Dr W dz + K E2,
         # E2_k = dz^T (W^T H_k W) dz / 2 with H_k enclosed over X (second-order jets seeded in z)
-        models += self._second_order(X, xc, Z)
+        models += self._second_order(X, xc, Z, loop, qK)
         err = self.Q.err
         xs = torch.maximum(X.lo.abs(), X.hi.abs())
         if self.time == "discrete":
@@ -299,7 +338,8 @@ class ShellProblem:
             extra = up(extra + err * ((xps * xps).sum(-1) + (xs * xs).sum(-1)) * (1 + 1e-12))
             leaves = ~((Xp.lo >= self.domain.lo) & (Xp.hi <= self.domain.hi)).all(-1)
         else:
-            fs = torch.maximum(fj.val.lo.abs(), fj.val.hi.abs())
+            fv = fj.val if q is None else fj.val + q  # f_cl = f_u + G d
+            fs = torch.maximum(fv.lo.abs(), fv.hi.abs())
             extra = up(2 * err * torch.sqrt((xs * xs).sum(-1)) * torch.sqrt((fs * fs).sum(-1)) * (1 + 1e-12))
             leaves = torch.zeros(B, dtype=torch.bool)
         scale = max(self.rate, float(self.m.abs().max()) * 1e-3)
@@ -379,9 +419,12 @@ class ShellProblem:
             out[name] = _clip(Interval(v.lo - slack, v.hi + slack))
         return out
 
-    def _second_order(self, X: Interval, xc: torch.Tensor, Z: Interval) -> list:
+    def _second_order(self, X: Interval, xc: torch.Tensor, Z: Interval, loop: ClosedLoop | None = None,
+                      qK: Interval | None = None) -> list:
         """:meth:`_linear_models` for the second-order model in z (bound docstring, (iii)); [] where
-        it does not apply (a kink in some box: no second derivative)."""
+        it does not apply (a kink in some box: no second derivative). ``loop`` (default the shell's
+        closed loop) supplies f; ``qK`` (per box) is added to p as in :meth:`_bound`."""
+        loop = self.cl if loop is None else loop
         B, n = Z.shape
         z2 = torch.linalg.solve(self.Wt, xc.unsqueeze(-1)).squeeze(-1)
         X2 = Interval.point(z2).linear(self.Wt)  # W z_2, enclosed
@@ -390,21 +433,22 @@ class ShellProblem:
         if not bool(inside.any()):
             return []
         if not bool(inside.all()):
-            sub = self._second_order(X[inside], xc[inside], Z[inside])
+            sub = self._second_order(X[inside], xc[inside], Z[inside], loop, None if qK is None else qK[inside])
             return [tuple(_scatter(t, inside, fill) for t, fill in zip(mod, (1e300, math.inf, math.inf))) for mod in sub]
         grad = Interval.point(self.Wt.expand(B, n, n))
         zeros = Interval.point(torch.zeros(B, n, n, n, dtype=DTYPE))
         try:
-            F2 = self.cl.f(Jet(X, grad, zeros), refine=self.refinement(Z, X))  # d/dz, d2/dz2 of f(W z) over W Z cap B
-            F1 = self.cl.f(Jet(X2, grad))  # at W z_2
+            refine = self.refinement(Z, X) if loop is self.cl else None  # (f_u has no clamp to refine)
+            F2 = loop.f(Jet(X, grad, zeros), refine=refine)  # d/dz, d2/dz2 of f(W z) over W Z cap B
+            F1 = loop.f(Jet(X2, grad))  # at W z_2
         except NotSmooth:
             # a kink (the saturation) inside some boxes: the model on the boxes where sat(pi) is smooth
-            u = self.cl.pi(X, refine=self.refinement(Z, X))
+            u = loop.pi(X, refine=refine)
             kink = ((u.lo < self.cl.u_low) & (u.hi > self.cl.u_low)) | ((u.lo < self.cl.u_high) & (u.hi > self.cl.u_high))
             smooth = ~kink.any(-1)
             if bool(smooth.all()) or not bool(smooth.any()):
                 return []
-            sub = self._second_order(X[smooth], xc[smooth], Z[smooth])
+            sub = self._second_order(X[smooth], xc[smooth], Z[smooth], loop, None if qK is None else qK[smooth])
             return [tuple(_scatter(t, smooth, fill) for t, fill in zip(mod, (1e300, math.inf, math.inf))) for mod in sub]
         AW = _ipoint(self.A).matmul(self.Wt)
         if self.time == "discrete":
@@ -417,6 +461,8 @@ class ShellProblem:
             r2 = F1.val - X2.linear(self.A)
         L = _imatmul(self.K, D)
         c0 = (self.K * r2.unsqueeze(-2)).sum(-1)
+        if qK is not None:
+            c0 = c0 + qK
         # K E2: (K E2)_m = dz^T (sum_k K_mk H_k) dz / 2, bounded by sum_ij |.|_ij h_i h_j / 2
         KH = (self.K.unsqueeze(-1).unsqueeze(-1) * H.unsqueeze(-4)).sum(-3)  # (B, n, n, n)
         KHa = torch.maximum(KH.lo.abs(), KH.hi.abs())
@@ -557,9 +603,10 @@ def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings
         lo, hi, olo, ohi = lo[live], hi[live], olo[live], ohi[live]
         if lo.shape[0] == 0:
             continue
-        ub, score = sp.bound(Interval(lo, hi), r0, r1, settings.nu)
+        ub, score, rule = sp.bound_rules(Interval(lo, hi), r0, r1, settings.nu)
         proven = ub < 0  # (a NaN never proves)
-        close(olo, ohi, proven, "proven")
+        for name in ("proven", "saturation"):
+            close(olo, ohi, proven & (rule == SHELL_RULES[name]), name)
         lo, hi, ub, score = lo[~proven], hi[~proven], ub[~proven], score[~proven]
         if lo.shape[0] == 0:
             continue

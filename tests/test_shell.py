@@ -217,3 +217,137 @@ def test_certifier_uses_the_shell_proof():
     assert rho > 0.004 and dec is not None
     assert dec.method == shell.METHOD and dec.status == "verified" and bnd.status == "verified"
     assert "shell-ratio" in _decrease_how(dec)
+
+
+# ---- the saturation split (certify.shell_sat) -------------------------------------------------
+
+def _saturated_states(sp: ShellProblem, rho: float, n: int, gen: torch.Generator) -> torch.Tensor:
+    """States of the shell {0.5 rho <= V <= rho} inside the box where some input saturates."""
+    k = sp.W.shape[0]
+    u = torch.randn(20000, k, generator=gen, dtype=DTYPE)
+    z = u / u.norm(dim=-1, keepdim=True) * math.sqrt(rho) * (0.72 + 0.28 * torch.rand(20000, 1, generator=gen, dtype=DTYPE))
+    x = z @ sp.Wt.T
+    v = x @ sp.split.A.T + sp.split.b
+    keep = ((x >= sp.domain.lo) & (x <= sp.domain.hi)).all(-1) & ((v > sp.split.hi) | (v < sp.split.lo)).any(-1)
+    return x[keep][:n]
+
+
+def _sat_loop():
+    cl = _loop("car", "continuous")
+    prop = Decrease(cl)
+    return cl, prop, ShellProblem(prop)
+
+
+def test_saturation_split_is_exact_at_saturated_states():
+    """For the car's LQR loop (the steering rate saturates inside the shell above rho = 0.22),
+    f_cl(x) - f_u(x) lies in the split's enclosure of G d at every sampled saturated state, and d is
+    not zero there (the correction is needed); a split that drops d is caught by the same check."""
+    cl, prop, sp = _sat_loop()
+    assert sp.split is not None
+    x = _saturated_states(sp, 0.5, 300, torch.Generator().manual_seed(3))
+    assert x.shape[0] >= 50
+    X = Interval.point(x)
+    V = Interval.point(x @ sp.split.A.T + sp.split.b)
+    Gd, d = sp.split.correction(X, V)
+    diff = cl.f64(x) - sp.split.cl_u.f64(x)
+    tol = 1e-12 * (1 + cl.f64(x).abs())  # (the float64 evaluations' own rounding)
+    bad = ~((Gd.lo - tol <= diff) & (diff <= Gd.hi + tol))
+    assert not bool(bad.any()), (diff[bad], Gd.lo[bad], Gd.hi[bad])
+    assert float(diff.abs().max()) > 1e-3 and bool((d.hi - d.lo > 0).any() | (d.lo != 0).any())
+    zero = Interval(torch.zeros_like(Gd.lo), torch.zeros_like(Gd.hi))
+    assert not bool(((zero.lo <= diff) & (diff <= zero.hi)).all())  # the dropped correction misses
+
+
+def _v_range_misses(sp: ShellProblem, Z: Interval, r1: float, gen: torch.Generator) -> tuple[int, int]:
+    """(boxes where a sample z of Z with |z|^2 <= r1 has v(W z) outside the split's range,
+    boxes whose range is narrower than the box's own interval range)."""
+    Vr = sp.split.v_range(sp.split_AW, Z, r1)
+    box = (sp.split_AW * Z.unsqueeze(-2)).sum(-1) + sp.split.b
+    miss = 0
+    for i in range(Z.shape[0]):
+        z = Z.lo[i] + (Z.hi[i] - Z.lo[i]) * torch.rand(4000, Z.shape[1], generator=gen, dtype=DTYPE)
+        z = z[(z * z).sum(-1) <= r1]
+        v = (z @ sp.Wt.T) @ sp.split.A.T + sp.split.b
+        miss += int(((v < Vr.lo[i]) | (v > Vr.hi[i])).any())
+    narrower = int(((Vr.hi - Vr.lo) < 0.99 * (box.hi - box.lo)).any(-1).sum())
+    return miss, narrower
+
+
+def test_v_range_on_the_ball_encloses_samples_and_a_break_is_caught(monkeypatch):
+    """v's range over Z cap {|z|^2 <= r1} (weak duality) contains v at dense samples of every box's
+    part of the ball, and is narrower than the box's range on boxes that leave the ball; the
+    duality bound with the lambda r1 term dropped is caught by the samples."""
+    import certify.shell_sat as shell_sat
+
+    _, _, sp = _sat_loop()
+    gen = torch.Generator().manual_seed(4)
+    rho = 0.3
+    n, R = sp.W.shape[0], math.sqrt(rho)
+    u = torch.randn(40, n, generator=gen, dtype=DTYPE)
+    c = u / u.norm(dim=-1, keepdim=True) * R * (0.5 + 0.5 * torch.rand(40, 1, generator=gen, dtype=DTYPE))
+    w = R * (0.3 + 1.2 * torch.rand(40, n, generator=gen, dtype=DTYPE))
+    Z = Interval(c - w / 2, c + w / 2)
+    miss, narrower = _v_range_misses(sp, Z, rho, gen)
+    assert miss == 0 and narrower >= 5
+    real = shell_sat.dual_sup
+    monkeypatch.setattr(shell_sat, "dual_sup", lambda a_lo, a_hi, Z, r1, lam: real(a_lo, a_hi, Z, 0.0, lam))
+    miss_b, _ = _v_range_misses(sp, Z, rho, gen)
+    assert miss_b > 0
+
+
+def test_split_bounds_enclose_the_true_decrease_where_inputs_saturate(monkeypatch):
+    """Boxes around saturated states of the car's shell at rho = 0.5: every box's bound (the split,
+    or the plain bound where smaller) is >= the true decrease at samples of its part of the shell,
+    the split is chosen on some saturated boxes, and the split with d dropped (G d = 0) is caught."""
+    import certify.shell_sat as shell_sat
+
+    cl, prop, sp = _sat_loop()
+    gen = torch.Generator().manual_seed(5)
+    rho, rho0 = 0.5, 0.25
+    r0, r1 = sp.radii(rho, rho0)
+    xs = _saturated_states(sp, rho, 40, gen)
+    zs = torch.linalg.solve(sp.Wt, xs.T).T
+    w = 0.02 * math.sqrt(rho)
+    Z = Interval(zs - w, zs + w)
+
+    def worst_excess():
+        ub, _, rule = sp.bound_rules(Z, r0, r1)
+        excess = []
+        for i in range(Z.shape[0]):
+            z = Z.lo[i] + (Z.hi[i] - Z.lo[i]) * torch.rand(600, Z.shape[1], generator=gen, dtype=DTYPE)
+            x = z @ sp.Wt.T
+            v = prop.V64(x)
+            keep = ((x >= sp.domain.lo) & (x <= sp.domain.hi)).all(-1) & (v >= rho0) & (v <= rho)
+            if bool(keep.any()):
+                excess.append(float(_true_decrease(prop, x[keep]).max() - ub[i]))
+        return max(excess), rule, ub
+
+    ex, rule, ub = worst_excess()
+    assert ex <= 0
+    assert bool(torch.isfinite(ub).all()) and int((rule == shell.SHELL_RULES["saturation"]).sum()) >= 1
+    real = shell_sat.SaturationSplit.correction
+
+    def dropped(self, X, V):
+        Gd, d = real(self, X, V)
+        z = torch.zeros_like
+        return Interval(z(Gd.lo), z(Gd.hi)), Interval(z(d.lo), z(d.hi))
+
+    monkeypatch.setattr(shell_sat.SaturationSplit, "correction", dropped)
+    ex_b, _, _ = worst_excess()
+    assert ex_b > 0
+
+
+def test_split_keeps_non_lyapunov_candidates_unproven():
+    """With the split active (LQR policies are clamp(affine)), a positive-feedback car loop is never
+    verified by the shell proof."""
+    s = systems.get("car")
+    xi = s.params.nominal
+    K, S = lqr.design(s, xi)
+    pi = LinearPolicy(torch.tensor(-K), s.u_eq(xi), s.u_low, s.u_high)
+    cl = _loop("car", "continuous", pi=pi)
+    prop = Decrease(cl)
+    sp = ShellProblem(prop)
+    assert sp.split is not None
+    rho = 0.5 * _level(sp)
+    r = prove_shell(prop, rho, 0.2 * rho, ShellSettings(max_boxes=4000, time_limit=20), problem=sp)
+    assert r.status != "verified"
