@@ -11,6 +11,10 @@ and the audit: ``--audit`` states drawn uniformly from the certified set S = {x 
 (:func:`certify.roa.converges`); the fraction that stays in the box and converges.
 
   python benchmarks/shell_levels.py [--plants car uav pvtol] [--budget 300] [--level-limit 120] [--audit 300]
+
+``--levels RHO ...`` proves each level on its own instead (face condition, then the shell proof over the
+whole shell {rho0 <= V <= rho}); ``--no-split`` turns off the saturation split of the shell bound
+(certify.shell_sat), for the figures before it.
 """
 
 from __future__ import annotations
@@ -32,8 +36,8 @@ from certify.bab import BaBSettings
 from certify.decrease import Decrease
 from certify.intervals import DTYPE
 from certify.quadratic import quadratic_form
-from certify.roa import RoASettings, certified_level, converges
-from certify.shell import ShellSettings
+from certify.roa import RoASettings, certified_level, converges, region_boundary
+from certify.shell import ShellProblem, ShellSettings, prove_shell
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs" / "results" / "certificates"
@@ -91,6 +95,37 @@ def run(name: str, args) -> dict:
     return row
 
 
+def levels(name: str, args) -> list[dict]:
+    """``--levels``: each level on its own (no bisection): the face condition (certify.roa.region_boundary)
+    and the shell proof of the decrease on the whole shell {rho0 <= V <= rho} (no fallback), with the
+    audit where both are verified."""
+    cl, figs = plant(name)
+    prop = Decrease(cl)
+    rho0 = float(figs["roa.rho0"]["value"])
+    sampled = figs["roa.rho_sampled"]["value"]
+    shell_cert = DOCS / f"{name}_lqr_shell.cert.json"
+    upper = json.loads(shell_cert.read_text())["figures"]["roa.rho_upper"]["value"] if shell_cert.exists() else figs["roa.rho_upper"]["value"]
+    sp = ShellProblem(prop, split=not args.no_split)
+    rows = []
+    for rho in args.levels:
+        t0 = time.perf_counter()
+        bnd = region_boundary(prop, rho, BaBSettings(time_limit=30.0, batch_size=4096, n_samples=2048), "invariant")
+        tb = time.perf_counter() - t0
+        res = prove_shell(prop, rho, rho0, ShellSettings(time_limit=args.level_limit, max_boxes=args.max_boxes, fallback=False,
+                                                         split=not args.no_split), record=True, problem=sp)
+        rules = None if res.z_leaves is None else torch.bincount(res.z_leaves[2].long(), minlength=5).tolist()
+        row = {"plant": name, "rho": rho, "rho0": rho0, "split": sp.split is not None, "faces": bnd.status,
+               "face_seconds": tb, "decrease": res.status, "undecided_fraction": res.undecided_fraction,
+               "n_boxes": res.n_boxes, "decrease_seconds": res.wall_time, "leaf_rules": rules,
+               "ratio_upper": rho / upper, "rho_upper": upper, "ratio_sampled": rho / sampled if sampled else None,
+               "load_average": os.getloadavg()[0], "date": f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M}"}
+        if args.audit > 0 and bnd.status == "verified" and res.status == "verified":
+            row.update(audit(cl, rho, args.audit))
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    return rows
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--plants", nargs="+", default=["car", "uav", "pvtol"], choices=["car", "uav", "pvtol"])
@@ -100,6 +135,7 @@ def main() -> None:
     p.add_argument("--bisections", type=int, default=12)
     p.add_argument("--gap", type=float, default=0.02)
     p.add_argument("--audit", type=int, default=300)
+    p.add_argument("--levels", type=float, nargs="+", help="prove these levels one by one instead of the bisection")
     p.add_argument("--no-split", action="store_true", help="the shell bound without the saturation split (as before)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=str(ROOT / "docs" / "results" / f"shell_levels_{datetime.date.today():%Y-%m-%d}.jsonl"))
@@ -107,6 +143,9 @@ def main() -> None:
     set_threads(args.threads)
     lines = []
     for name in args.plants:
+        if args.levels:
+            lines += [json.dumps(r) for r in levels(name, args)]
+            continue
         row = run(name, args)
         print(json.dumps({k: v for k, v in row.items() if k not in ("bisection", "witnesses")}), flush=True)
         lines.append(json.dumps(row))

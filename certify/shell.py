@@ -326,9 +326,6 @@ class ShellProblem:
         Kabs = torch.maximum(self.K.lo.abs(), self.K.hi.abs())
         e = (Interval.point(v).unsqueeze(-2) * Kabs).sum(-1).hi
         models = self._linear_models(L, c0 + Interval(-e, e) + qK, zc, Z)
-        # (iii) the second-order model in z about z_2 = W^-1 x_c: p = K r(W z_2) + K Dr W dz + K E2,
-        # E2_k = dz^T (W^T H_k W) dz / 2 with H_k enclosed over X (second-order jets seeded in z)
-        models += self._second_order(X, xc, Z, loop, qK)
         err = self.Q.err
         xs = torch.maximum(X.lo.abs(), X.hi.abs())
         if self.time == "discrete":
@@ -342,18 +339,15 @@ class ShellProblem:
             fs = torch.maximum(fv.lo.abs(), fv.hi.abs())
             extra = up(2 * err * torch.sqrt((xs * xs).sum(-1)) * torch.sqrt((fs * fs).sum(-1)) * (1 + 1e-12))
             leaves = torch.zeros(B, dtype=torch.bool)
-        scale = max(self.rate, float(self.m.abs().max()) * 1e-3)
-        best = torch.full((B,), math.inf, dtype=DTYPE)
-        for frac in nu:
-            nuv = frac * scale
-            shift = Interval.point(torch.tensor(nuv, dtype=DTYPE)) * (r0 if nuv >= 0 else r1)
-            for a, P, const in ((up(self.m + nuv).expand(B, n), P1, None), *((up(self.m + lc + nuv), Pm, cm) for lc, Pm, cm in models)):
-                phi = parabola_sup(a, Z.lo, Z.hi, P.lo, P.hi)
-                tot = Interval(phi, phi).sum(-1)
-                if const is not None:
-                    tot = tot + Interval.point(const)
-                best = torch.minimum(best, (tot - shift).hi)
-        best = up(best + extra)
+        best = self._best(Z, r0, r1, nu, [(None, P1, None), *models], extra)
+        # (iii) the second-order model in z about z_2 = W^-1 x_c: p = K r(W z_2) + K Dr W dz + K E2,
+        # E2_k = dz^T (W^T H_k W) dz / 2 with H_k enclosed over X (second-order jets seeded in z);
+        # the costly one, so only where the first-order models prove nothing
+        todo = ~(best < 0) & ~leaves
+        if bool(todo.any()):
+            sub = self._second_order(X[todo], xc[todo], Z[todo], loop, None if qK is None else qK[todo])
+            if sub:
+                best[todo] = torch.minimum(best[todo], self._best(Z[todo], r0, r1, nu, sub, extra[todo]))
         best = torch.where(leaves | torch.isnan(best), torch.full_like(best, math.inf), best)
         # slack per coordinate j (coefficient x width): with P fixed, halving Z_j cannot lower the
         # worst child's bound (one child holds the maximiser); the gain is E's and the cross terms'
@@ -365,6 +359,25 @@ class ShellProblem:
         score = h * (2 * (zabs.unsqueeze(-1) * KJrW).sum(-2) + ((Lm + Lm.transpose(-1, -2)) * h.unsqueeze(-1)).sum(-2))
         score = score + 1e-9 * score.amax(-1, keepdim=True) + 1e-300 * h
         return best, score
+
+    def _best(self, Z: Interval, r0: float, r1: float, nu: tuple, models: list, extra: torch.Tensor) -> torch.Tensor:
+        """The smallest over the models (l, P, const) (l None: the plain form, coefficients m) and
+        the multipliers nu of sum_i sup (m_i + l_i + nu) z_i^2 + 2 z_i p_i + const - nu r_nu + extra,
+        rounded up (module docstring)."""
+        B, n = Z.shape
+        scale = max(self.rate, float(self.m.abs().max()) * 1e-3)
+        best = torch.full((B,), math.inf, dtype=DTYPE)
+        for frac in nu:
+            nuv = frac * scale
+            shift = Interval.point(torch.tensor(nuv, dtype=DTYPE)) * (r0 if nuv >= 0 else r1)
+            for lc, P, const in models:
+                a = up(self.m + nuv).expand(B, n) if lc is None else up(self.m + lc + nuv)
+                phi = parabola_sup(a, Z.lo, Z.hi, P.lo, P.hi)
+                tot = Interval(phi, phi).sum(-1)
+                if const is not None:
+                    tot = tot + Interval.point(const)
+                best = torch.minimum(best, (tot - shift).hi)
+        return up(best + extra)
 
     def _linear_models(self, L: Interval, P: Interval, zc: torch.Tensor, Z: Interval) -> list:
         """The per-coordinate forms of z^T M z + 2 z . (L (z - z_c) + p), p in P, over the boxes Z.
