@@ -265,7 +265,8 @@ class ShellProblem:
         """:meth:`bound` and, per box, the rule of :data:`SHELL_RULES` whose bound is the smaller:
         ``proven`` (f_cl itself) or ``saturation`` (the split f_cl = f_u + G (sat(v) - v) of
         :mod:`certify.shell_sat`, valid on the shell's states |z|^2 <= r1 only). With the split,
-        boxes where no input may saturate over Z cap {|z|^2 <= r1} use it alone (f_cl = f_u there)."""
+        boxes where no input may saturate over Z cap {|z|^2 <= r1} (f_cl = f_u there) or that it
+        proves use it alone."""
         B = Z.shape[0]
         plain = torch.full((B,), SHELL_RULES["proven"], dtype=torch.int8)
         if self.split is None:
@@ -277,7 +278,8 @@ class ShellProblem:
         q, d = self.split.correction(X, Vr)
         best, score = self._bound(Z, r0, r1, nu, self.split.cl_u, q)
         rule = torch.full((B,), SHELL_RULES["saturation"], dtype=torch.int8)
-        sat = ~((d.lo == 0) & (d.hi == 0)).all(-1)
+        # the plain bound (f_cl itself) too where an input may saturate and the split proves nothing
+        sat = ~((d.lo == 0) & (d.hi == 0)).all(-1) & ~(best < 0)
         if bool(sat.any()):
             b2, s2 = self._bound(Z[sat], r0, r1, nu, self.cl, None)
             better = b2 < best[sat]
