@@ -208,8 +208,6 @@ class ShellProblem:
         self.rate = float(-m.max())  # the slowest proven decay of the quadratic part per unit |z|^2
         # the saturation split (certify.shell_sat): f_cl = f_u + G (sat(v) - v) for pi = clamp(affine)
         self.split = saturation_split(cl) if split else None
-        #: branch on the larger of the first-order score and the second-order error's share
-        self.branch_second_order = True
         self.split_AW = None if self.split is None else _imatmul(_ipoint(self.split.A.numpy()), Wi)
 
     # ---- geometry -----------------------------------------------------------------------------
@@ -348,13 +346,10 @@ class ShellProblem:
         # E2_k = dz^T (W^T H_k W) dz / 2 with H_k enclosed over X (second-order jets seeded in z);
         # the costly one, so only where the first-order models prove nothing
         todo = ~(best < 0) & ~leaves
-        share = torch.zeros(B, n, dtype=DTYPE)  # the second-order error's share per coordinate
         if bool(todo.any()):
-            sub, share2 = self._second_order(X[todo], xc[todo], Z[todo], loop, None if qK is None else qK[todo])
+            sub = self._second_order(X[todo], xc[todo], Z[todo], loop, None if qK is None else qK[todo])
             if sub:
                 best[todo] = torch.minimum(best[todo], self._best(Z[todo], r0, r1, nu, sub, extra[todo]))
-            if share2 is not None:
-                share[todo] = share2
         best = torch.where(leaves | torch.isnan(best), torch.full_like(best, math.inf), best)
         # slack per coordinate j (coefficient x width): with P fixed, halving Z_j cannot lower the
         # worst child's bound (one child holds the maximiser); the gain is E's and the cross terms'
@@ -364,7 +359,6 @@ class ShellProblem:
         KJrW = (Kabs @ Jr) @ self.Wt.abs()
         Lm = L.mid.abs()
         score = h * (2 * (zabs.unsqueeze(-1) * KJrW).sum(-2) + ((Lm + Lm.transpose(-1, -2)) * h.unsqueeze(-1)).sum(-2))
-        score = torch.maximum(score, share) if self.branch_second_order else score
         score = score + 1e-9 * score.amax(-1, keepdim=True) + 1e-300 * h
         return best, score
 
@@ -442,9 +436,8 @@ class ShellProblem:
 
     def _second_order(self, X: Interval, xc: torch.Tensor, Z: Interval, loop: ClosedLoop | None = None,
                       qK: Interval | None = None) -> list:
-        """(:meth:`_linear_models` for the second-order model in z (bound docstring, (iii)), each
-        coordinate's share of its error for branching); ([], None) where it does not apply (a kink in
-        some box: no second derivative). ``loop`` (default the shell's
+        """:meth:`_linear_models` for the second-order model in z (bound docstring, (iii)); [] where
+        it does not apply (a kink in some box: no second derivative). ``loop`` (default the shell's
         closed loop) supplies f; ``qK`` (per box) is added to p as in :meth:`_bound`."""
         loop = self.cl if loop is None else loop
         B, n = Z.shape
@@ -453,11 +446,10 @@ class ShellProblem:
         # W z_2 in X = (W Z) cap B and z_2 in Z: the segments from W z_2 stay in W Z cap B
         inside = ((X2.lo >= X.lo) & (X2.hi <= X.hi)).all(-1) & ((z2 >= Z.lo) & (z2 <= Z.hi)).all(-1)
         if not bool(inside.any()):
-            return [], None
+            return []
         if not bool(inside.all()):
-            sub, sh = self._second_order(X[inside], xc[inside], Z[inside], loop, None if qK is None else qK[inside])
-            return ([tuple(_scatter(t, inside, fill) for t, fill in zip(mod, (1e300, math.inf, math.inf))) for mod in sub],
-                    None if sh is None else _scatter(sh, inside, 0.0))
+            sub = self._second_order(X[inside], xc[inside], Z[inside], loop, None if qK is None else qK[inside])
+            return [tuple(_scatter(t, inside, fill) for t, fill in zip(mod, (1e300, math.inf, math.inf))) for mod in sub]
         grad = Interval.point(self.Wt.expand(B, n, n))
         zeros = Interval.point(torch.zeros(B, n, n, n, dtype=DTYPE))
         try:
@@ -470,10 +462,9 @@ class ShellProblem:
             kink = ((u.lo < self.cl.u_low) & (u.hi > self.cl.u_low)) | ((u.lo < self.cl.u_high) & (u.hi > self.cl.u_high))
             smooth = ~kink.any(-1)
             if bool(smooth.all()) or not bool(smooth.any()):
-                return [], None
-            sub, sh = self._second_order(X[smooth], xc[smooth], Z[smooth], loop, None if qK is None else qK[smooth])
-            return ([tuple(_scatter(t, smooth, fill) for t, fill in zip(mod, (1e300, math.inf, math.inf))) for mod in sub],
-                    None if sh is None else _scatter(sh, smooth, 0.0))
+                return []
+            sub = self._second_order(X[smooth], xc[smooth], Z[smooth], loop, None if qK is None else qK[smooth])
+            return [tuple(_scatter(t, smooth, fill) for t, fill in zip(mod, (1e300, math.inf, math.inf))) for mod in sub]
         AW = _ipoint(self.A).matmul(self.Wt)
         if self.time == "discrete":
             H = self.dt * F2.hess
@@ -494,12 +485,7 @@ class ShellProblem:
         hh = Interval.point(h.unsqueeze(-1)) * h.unsqueeze(-2)  # h_i h_j
         e = (0.5 * (Interval.point(KHa) * hh.unsqueeze(-3))).sum((-2, -1)).hi
         e = torch.where(inside.unsqueeze(-1), e, torch.full_like(e, math.inf))
-        # the share of coordinate j in the bound's second-order error 2 sum_m |z_m| |K E2|_m: the
-        # terms with h_j, 2 sum_m |z_m| sum_i |K H|_mij h_i h_j (what halving Z_j can remove)
-        zabs = torch.maximum(Z.lo.abs(), Z.hi.abs())
-        share = 2 * (zabs.unsqueeze(-1).unsqueeze(-1) * KHa * h.unsqueeze(-1).unsqueeze(-3)).sum((-3, -2)) * h
-        share = torch.where(inside.unsqueeze(-1), share, torch.zeros_like(share))
-        return self._linear_models(L, c0 + Interval(-e, e), z2, Z), share
+        return self._linear_models(L, c0 + Interval(-e, e), z2, Z)
 
     @staticmethod
     def _apply(Mi: Interval, Z: Interval) -> Interval:

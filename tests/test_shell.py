@@ -113,7 +113,7 @@ def test_dropping_the_remainder_is_caught(monkeypatch):
     real = shell.parabola_sup
     monkeypatch.setattr(shell, "parabola_sup", lambda a, lo, hi, p_lo, p_hi: real(a, lo, hi, 0 * p_lo, 0 * p_hi))
     monkeypatch.setattr(ShellProblem, "_linear_models", lambda self, *a: [])
-    monkeypatch.setattr(ShellProblem, "_second_order", lambda self, *a: ([], None))
+    monkeypatch.setattr(ShellProblem, "_second_order", lambda self, *a: [])
     bad, _, _ = _violations(sp, prop, rho, 0.3 * rho)
     assert bad > 0
 
