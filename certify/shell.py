@@ -41,6 +41,13 @@ with the largest slack contribution (coefficient x width), not the widest. ``ver
 every box closed; a box's centre (and random states in undecided ones) are evaluated in float64,
 and a state of the shell inside B with Vdot >= 0 ends the search ``falsified``.
 
+**The saturation split** (continuous time, pi = clamp(affine): :mod:`certify.shell_sat`). With
+f_cl = f_u + G d exactly (f_u the loop without clamps, d = sat(v) - v), p = K r_u + K G d: the models
+above are built from f_u (smooth, so the second-order model holds on every box) and K G d, enclosed per
+box from v's range over Z cap {|z|^2 <= r1}, is added to each model's interval P. Only the shell's
+states count, as everywhere here. The plain bound (f_cl itself) is also computed where an input may
+saturate and the split proves nothing; a box closed by the split has rule ``saturation``.
+
 The bounds of one batch of boxes come from :meth:`ShellProblem.bound` alone (one place to swap in
 another enclosure of Dr and r, e.g. linear relaxations).
 """
@@ -65,7 +72,7 @@ from certify.shell_sat import saturation_split
 
 #: the name of this proof in certificates (BaBResult.method)
 METHOD = "shell-ratio"
-#: why a leaf (a z-box) was closed
+#: why a leaf (a z-box) was closed; ``saturation``: proven by the saturation split's bound
 SHELL_RULES = {"above": 0, "below": 1, "proven": 2, "outside": 3, "saturation": 4}
 
 
@@ -200,15 +207,23 @@ class ShellProblem:
         self.lam = lam
         # pi's nodes that are affine in x, value A x + b (float A, b within eps relative of the
         # exact ones): clipped per box to their range over W Z (the saturation the box never reaches)
-        self.affine = {}
-        for name, (An, bn) in affine_nodes(cl.pi.gm, n).items():
-            Af = np.vectorize(float, otypes=[np.float64])(An)
-            bf = np.vectorize(float, otypes=[np.float64])(bn)
-            self.affine[name] = (_imatmul(_ipoint(Af), Wi), torch.as_tensor(Af, dtype=DTYPE), torch.as_tensor(bf, dtype=DTYPE))
+        self.affine = self._affine_nodes(cl, Wi)
         self.rate = float(-m.max())  # the slowest proven decay of the quadratic part per unit |z|^2
-        # the saturation split (certify.shell_sat): f_cl = f_u + G (sat(v) - v) for pi = clamp(affine)
+        # the saturation split (certify.shell_sat): f_cl = f_u + G (sat(v) - v) for pi = clamp(affine);
+        # f_u's pi (the affine map itself) is refined like pi's nodes
         self.split = saturation_split(cl) if split else None
         self.split_AW = None if self.split is None else _imatmul(_ipoint(self.split.A.numpy()), Wi)
+        self.affine_u = {} if self.split is None else self._affine_nodes(self.split.cl_u, Wi)
+
+    @staticmethod
+    def _affine_nodes(cl: ClosedLoop, Wi: Interval) -> dict:
+        """{node of cl's pi affine in x: ((A W) enclosed, A, b)} (floats within eps relative of the exact A, b)."""
+        out = {}
+        for name, (An, bn) in affine_nodes(cl.pi.gm, cl.n_x).items():
+            Af = np.vectorize(float, otypes=[np.float64])(An)
+            bf = np.vectorize(float, otypes=[np.float64])(bn)
+            out[name] = (_imatmul(_ipoint(Af), Wi), torch.as_tensor(Af, dtype=DTYPE), torch.as_tensor(bf, dtype=DTYPE))
+        return out
 
     # ---- geometry -----------------------------------------------------------------------------
     def radii(self, rho: float, rho0: float) -> tuple[float, float]:
@@ -422,13 +437,14 @@ class ShellProblem:
             out.append((lcoef, P + gam - Lz, const))
         return out
 
-    def refinement(self, Z: Interval, X: Interval) -> dict:
+    def refinement(self, Z: Interval, X: Interval, affine: dict | None = None) -> dict:
         """{node of pi: clip}: each affine node A x + b clipped to its range over x = W z, z in Z
         ((A W) Z + b, interval products, widened by 2^-51 (|A| |x| + |b|) for the rounding of A and
-        b). Valid for the states W Z only (so only for expansions whose segments stay in W Z)."""
+        b). Valid for the states W Z only (so only for expansions whose segments stay in W Z).
+        ``affine``: the nodes of another pi (default this loop's; the split's f_u: ``affine_u``)."""
         xs = torch.maximum(X.lo.abs(), X.hi.abs())
         out = {}
-        for name, (AW, Af, bf) in self.affine.items():
+        for name, (AW, Af, bf) in (self.affine if affine is None else affine).items():
             v = (AW * Z.unsqueeze(-2)).sum(-1) + bf
             slack = up((xs @ Af.abs().T + bf.abs()) * 2.0**-51 + 1e-300)
             out[name] = _clip(Interval(v.lo - slack, v.hi + slack))
@@ -453,7 +469,7 @@ class ShellProblem:
         grad = Interval.point(self.Wt.expand(B, n, n))
         zeros = Interval.point(torch.zeros(B, n, n, n, dtype=DTYPE))
         try:
-            refine = self.refinement(Z, X) if loop is self.cl else None  # (f_u has no clamp to refine)
+            refine = self.refinement(Z, X, None if loop is self.cl else self.affine_u)
             F2 = loop.f(Jet(X, grad, zeros), refine=refine)  # d/dz, d2/dz2 of f(W z) over W Z cap B
             F1 = loop.f(Jet(X2, grad))  # at W z_2
         except NotSmooth:

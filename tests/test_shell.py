@@ -154,21 +154,28 @@ def test_proves_a_level_of_the_pvtol(time):
     assert set(rule.tolist()) <= set(shell.SHELL_RULES.values())
 
 
-def test_positive_feedback_is_never_proven():
-    """The PVTOL with the LQR gain's sign flipped (an unstable loop): the whitening still applies,
-    and the shell proof is never verified (falsified with a float64 witness)."""
-    s = systems.get("pvtol")
+@pytest.mark.parametrize("name", ["pvtol", "car"])
+def test_positive_feedback_is_never_proven(name):
+    """The PVTOL and the car with the LQR gain's sign flipped (unstable loops): the whitening still
+    applies (for the car, with the saturation split active: pi is clamp(affine)), and the shell proof
+    is never verified (falsified with a float64 witness, or undecided)."""
+    s = systems.get(name)
     xi = s.params.nominal
     K, S = lqr.design(s, xi)
     pi = LinearPolicy(torch.tensor(-K), s.u_eq(xi), s.u_low, s.u_high)
-    cl = _loop("pvtol", "continuous", pi=pi)
+    cl = _loop(name, "continuous", pi=pi)
     prop = Decrease(cl)
     sp = ShellProblem(prop)
+    if name == "car":
+        assert sp.split is not None
     rho = 0.5 * _level(sp)
     r = prove_shell(prop, rho, 0.2 * rho, ShellSettings(max_boxes=4000, time_limit=30), problem=sp)
-    assert r.status == "falsified"
-    v, g = prop.evaluate(r.counterexample.unsqueeze(0))
-    assert float(g[0]) >= 0 and 0.2 * rho <= float(v[0]) <= rho
+    assert r.status != "verified"
+    if name == "pvtol":
+        assert r.status == "falsified"
+    if r.status == "falsified":
+        v, g = prop.evaluate(r.counterexample.unsqueeze(0))
+        assert float(g[0]) >= 0 and 0.2 * rho <= float(v[0]) <= rho
 
 
 def test_increasing_candidate_is_never_proven():
@@ -335,19 +342,3 @@ def test_split_bounds_enclose_the_true_decrease_where_inputs_saturate(monkeypatc
     monkeypatch.setattr(shell_sat.SaturationSplit, "correction", dropped)
     ex_b, _, _ = worst_excess()
     assert ex_b > 0
-
-
-def test_split_keeps_non_lyapunov_candidates_unproven():
-    """With the split active (LQR policies are clamp(affine)), a positive-feedback car loop is never
-    verified by the shell proof."""
-    s = systems.get("car")
-    xi = s.params.nominal
-    K, S = lqr.design(s, xi)
-    pi = LinearPolicy(torch.tensor(-K), s.u_eq(xi), s.u_low, s.u_high)
-    cl = _loop("car", "continuous", pi=pi)
-    prop = Decrease(cl)
-    sp = ShellProblem(prop)
-    assert sp.split is not None
-    rho = 0.5 * _level(sp)
-    r = prove_shell(prop, rho, 0.2 * rho, ShellSettings(max_boxes=4000, time_limit=20), problem=sp)
-    assert r.status != "verified"
