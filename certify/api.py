@@ -260,7 +260,8 @@ def _decrease_how(bab: BaBResult | None) -> str:
     if bab is not None and bab.method == SHELL_METHOD:
         return ("the decrease by the shell-ratio proof (certify.shell: whitened coordinates x = W z with V = z^T G z, "
                 "|G - I| <= delta; z-boxes covering the shell, each with the quadratic part of the decrease bounded "
-                "exactly per coordinate and the remainder f - A x by mean-value or second-order forms, sound float64 "
+                "exactly per coordinate and the remainder f - A x by mean-value or second-order forms (for pi = clamp(affine) "
+                "also with the saturation split f = f_u + G (sat(v) - v) of certify.shell_sat), sound float64 "
                 "bounds and zero undecided volume), the face condition by branch-and-bound")
     return "by branch-and-bound with sound float64 bounds and zero undecided volume"
 
