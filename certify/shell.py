@@ -277,28 +277,41 @@ class ShellProblem:
     def bound_rules(self, Z: Interval, r0: float, r1: float, nu: tuple = ShellSettings().nu) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """:meth:`bound` and, per box, the rule of :data:`SHELL_RULES` whose bound is the smaller:
         ``proven`` (f_cl itself) or ``saturation`` (the split f_cl = f_u + G (sat(v) - v) of
-        :mod:`certify.shell_sat`, valid on the shell's states |z|^2 <= r1 only). With the split,
-        boxes where no input may saturate over Z cap {|z|^2 <= r1} (f_cl = f_u there) or that it
-        proves use it alone."""
+        :mod:`certify.shell_sat`, valid on the shell's states |z|^2 <= r1 only), the split tried on
+        the boxes where v's range over W Z may cross a limit, the plain bound on the others and where
+        an input may saturate on the shell and the split proves nothing."""
         B = Z.shape[0]
         plain = torch.full((B,), SHELL_RULES["proven"], dtype=torch.int8)
         if self.split is None:
             best, score = self._bound(Z, r0, r1, nu, self.cl, None)
             return best, score, plain
-        X = self.x_box(Z).intersect(self.domain)
+        # the split only where v's range over W Z may cross a limit (a kink of the plain bound);
+        # elsewhere f_cl = f_u on W Z and the plain bound, its clamp refined away, is the same model
+        vbox = (self.split_AW * Z.unsqueeze(-2)).sum(-1) + self.split.b
+        kink = ((vbox.lo <= self.split.lo) | (vbox.hi >= self.split.hi)).any(-1)
+        if not bool(kink.any()):
+            best, score = self._bound(Z, r0, r1, nu, self.cl, None)
+            return best, score, plain
+        best = torch.empty(B, dtype=DTYPE)
+        score = torch.empty(B, Z.shape[1], dtype=DTYPE)
+        rule = plain.clone()
+        if bool((~kink).any()):
+            best[~kink], score[~kink] = self._bound(Z[~kink], r0, r1, nu, self.cl, None)
+        Zk = Z[kink]
+        X = self.x_box(Zk).intersect(self.domain)
         X = Interval(torch.minimum(X.lo, X.hi), torch.maximum(X.lo, X.hi))
-        Vr = self.split.v_range(self.split_AW, Z, r1)
-        q, d = self.split.correction(X, Vr)
-        best, score = self._bound(Z, r0, r1, nu, self.split.cl_u, q)
-        rule = torch.full((B,), SHELL_RULES["saturation"], dtype=torch.int8)
+        q, d = self.split.correction(X, self.split.v_range(self.split_AW, Zk, r1))
+        bk, sk = self._bound(Zk, r0, r1, nu, self.split.cl_u, q)
+        rk = torch.full((Zk.shape[0],), SHELL_RULES["saturation"], dtype=torch.int8)
         # the plain bound (f_cl itself) too where an input may saturate and the split proves nothing
-        sat = ~((d.lo == 0) & (d.hi == 0)).all(-1) & ~(best < 0)
+        sat = ~((d.lo == 0) & (d.hi == 0)).all(-1) & ~(bk < 0)
         if bool(sat.any()):
-            b2, s2 = self._bound(Z[sat], r0, r1, nu, self.cl, None)
-            better = b2 < best[sat]
+            b2, s2 = self._bound(Zk[sat], r0, r1, nu, self.cl, None)
+            better = b2 < bk[sat]
             idx = torch.where(sat)[0][better]
-            best[idx], score[idx] = b2[better], s2[better]
-            rule[idx] = SHELL_RULES["proven"]
+            bk[idx], sk[idx] = b2[better], s2[better]
+            rk[idx] = SHELL_RULES["proven"]
+        best[kink], score[kink], rule[kink] = bk, sk, rk
         return best, score, rule
 
     def _bound(self, Z: Interval, r0: float, r1: float, nu: tuple, loop: ClosedLoop, q: Interval | None) -> tuple[torch.Tensor, torch.Tensor]:
