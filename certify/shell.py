@@ -45,8 +45,10 @@ and a state of the shell inside B with Vdot >= 0 ends the search ``falsified``.
 f_cl = f_u + G d exactly (f_u the loop without clamps, d = sat(v) - v), p = K r_u + K G d: the models
 above are built from f_u (smooth, so the second-order model holds on every box) and K G d, enclosed per
 box from v's range over Z cap {|z|^2 <= r1}, is added to each model's interval P. Only the shell's
-states count, as everywhere here. The plain bound (f_cl itself) is also computed where an input may
-saturate and the split proves nothing; a box closed by the split has rule ``saturation``.
+states count, as everywhere here. The split is tried only on boxes where v's range over W Z may cross
+a limit (elsewhere f_cl = f_u on W Z and the plain bound, pi's nodes clipped to that range, is the same
+model); the plain bound (f_cl itself) is also computed where an input may saturate and the split proves
+nothing. A box closed by the split has rule ``saturation``.
 
 The bounds of one batch of boxes come from :meth:`ShellProblem.bound` alone (one place to swap in
 another enclosure of Dr and r, e.g. linear relaxations).
