@@ -60,6 +60,7 @@ def run_seed(seed: int, overrides: list[str], steps: tuple[int, ...], trace: tup
     meta = learn.meta_train(settings, on_unit=on_meta)
     meta_seconds = time.perf_counter() - t0
     guard = [{k: r[k] for k in ("pi_meta_step_kept", "guard_successes") if k in r} for r in meta.meta["history"]]
+    selection = meta.meta.get("selection")
     out = {}
     for key, xi in ood.items():
         curve = {0: figures(learn.theta_of(fam, meta)["pi"], xi)}
@@ -72,8 +73,95 @@ def run_seed(seed: int, overrides: list[str], steps: tuple[int, ...], trace: tup
         learn.adapt(meta, xi, max(steps), seed=seed, on_unit=record)
         out[key] = {"system": "car", "xi": key, "seed": seed, "overrides": overrides, "settings": to_dict(settings),
                     "meta_seconds": meta_seconds, "adapt_seconds": time.perf_counter() - t1,
-                    "reptile": {"figures": curve}, "meta_trace": meta_trace[key], "guard": guard}
+                    "reptile": {"figures": curve}, "meta_trace": meta_trace[key], "guard": guard, "selection": selection}
     return out
+
+
+def _load(path: pathlib.Path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def _rel_step(new: dict, old: dict) -> float:
+    """|theta_i - theta_{i-1}| / |theta_{i-1}| over one network's parameters (Frobenius)."""
+    num = sum(float(((new[k] - v) ** 2).sum()) for k, v in old.items())
+    den = sum(float((v**2).sum()) for v in old.values())
+    return (num / den) ** 0.5
+
+
+def from_iterates(directory: pathlib.Path, steps: tuple[int, ...], adapt_last: bool = True) -> tuple[dict, dict]:
+    """Meta-validation selection and the drift diagnosis on the iterates ``benchmarks/meta_iterates.py`` saved.
+
+    Scores every Theta_i with ``learn.Validation`` and keeps them with ``learn.select`` exactly as
+    ``learn.meta_train`` does in the run (the settings' reptile.select_* with the run's seed), then
+    adapts the selected iterate (and, with ``adapt_last``, the last: the run without selection) on
+    each OOD plant. Per iterate i it records (diagnosis only: the OOD figures never enter the
+    selection): the validation score, the meta pi's figures on the OOD plants, the relative step
+    |Theta_i - Theta_{i-1}| / |Theta_{i-1}| per network, and, on the meta-iteration's own sampled
+    tasks xi_j from the validation states, the mean tracking error of the old meta pi, of each inner
+    result pi_j on its own task, of their plain Reptile average and of the kept (guarded) pi.
+    Returns ({OOD key: selected entry}, {OOD key: last-iterate entry}).
+    """
+    run = json.loads((directory / "history.json").read_text())
+    sysm = systems.get(run["system"])
+    settings = apply_overrides(for_system(run["system"], seed=run["seed"]), run["overrides"])
+    fam = Family(sysm, settings.nets, seed=settings.seed)
+    val = learn.Validation.of(sysm, settings)
+    x0 = metrics.evaluation_states(sysm)
+    ood = sysm.params.ood
+
+    def figures(theta_pi: dict, xi: torch.Tensor) -> dict:
+        return metrics.summary(metrics.evaluate(sysm, fam.module("pi", theta_pi, sysm.u_eq(xi)), xi, x0))
+
+    def on_tasks(xis: torch.Tensor, theta_pi: dict) -> float:
+        return learn.Validation(xis=xis, x0=val.x0, horizon=val.horizon).score(fam, theta_pi)[0]
+
+    best, trace, diagnosis = None, {key: {} for key in ood}, []
+    thetas = [_load(directory / f"theta_{i}.pt") for i in range(run["done"] + 1)]
+    for i, theta in enumerate(thetas):
+        score = val.score(fam, theta["pi"])
+        best = learn.select(best, i, score, theta)
+        row = {"iterate": i, "validation_score": list(score)}
+        for key, xi in ood.items():
+            trace[key][i] = figures(theta["pi"], xi)
+            row[key] = trace[key][i]["tracking_error"] if "tracking_error" in trace[key][i] else trace[key][i]["success_rate"]
+        if i > 0:
+            prev, rec = thetas[i - 1], run["history"][i - 1]
+            row["step"] = {net: _rel_step(theta[net], prev[net]) for net in theta}
+            row.update({k: rec[k] for k in ("loss_V", "loss_D", "loss_pi", "pi_meta_step_kept") if k in rec})
+            inner = _load(directory / f"inner_{i}.pt")
+            if "xis" in inner:
+                xis, adapted = inner["xis"], inner["adapted"]["pi"]
+                average = learn.reptile_update({"pi": prev["pi"]}, {"pi": adapted}, settings.reptile)["pi"]
+                row["inner"] = {
+                    "old": on_tasks(xis, prev["pi"]),
+                    "own": sum(on_tasks(xis[j : j + 1], {k: v[j] for k, v in adapted.items()}) for j in range(len(xis))) / len(xis),
+                    "average": on_tasks(xis, average),
+                    "kept": on_tasks(xis, theta["pi"]),
+                }
+        diagnosis.append(row)
+        print(f"{directory.name}: iterate {i} scored", file=sys.stderr, flush=True)
+    selection = {"unit": best["unit"], "score": best["score"], "scores": [r["validation_score"] for r in diagnosis],
+                 "tasks": val.xis.tolist()}
+    guard = [{k: r[k] for k in ("pi_meta_step_kept", "guard_successes") if k in r} for r in run["history"]]
+    picks = {"selected": best["theta"], "last": thetas[-1]} if adapt_last else {"selected": best["theta"]}
+    out: dict[str, dict] = {name: {} for name in picks}
+    for name, theta in picks.items():
+        ckpt = learn.to_checkpoint(fam, theta, settings, "reptile", None, run["history"])
+        for key, xi in ood.items():
+            curve = {0: figures(theta["pi"], xi)}
+
+            def record(state: learn.RunState, _rec: dict, curve=curve, xi=xi) -> None:
+                if state.done in steps:
+                    curve[state.done] = figures(state.theta["pi"], xi)
+
+            t1 = time.perf_counter()
+            learn.adapt(ckpt, xi, max(steps), seed=run["seed"], on_unit=record)
+            out[name][key] = {"system": run["system"], "xi": key, "seed": run["seed"], "overrides": run["overrides"],
+                              "settings": to_dict(settings), "meta_seconds": run["elapsed"], "adapt_seconds": time.perf_counter() - t1,
+                              "reptile": {"figures": curve}, "meta_trace": trace[key], "guard": guard,
+                              "selection": selection if name == "selected" else None, "diagnosis": diagnosis}
+            print(f"{directory.name}: {name} adapted on {key}", file=sys.stderr, flush=True)
+    return out.get("selected", {}), out.get("last", {})
 
 
 def _figure(entry: dict, k: int) -> dict:
@@ -111,10 +199,42 @@ def summary(baseline: dict | None, inputs: list[tuple[str, dict]]) -> str:
                 its = sorted({int(i) for t in traces for i in t})
                 cells = [f"{i}: {_mean_sd([t.get(str(i), t.get(i))['tracking_error'] for t in traces])}" for i in its]
                 lines.append(f"  {name} meta-init after meta-iterations  " + ", ".join(cells))
+            picked = [(r["seed"], r["selection"]) for r in data[key] if r.get("selection")]
+            if picked:
+                lines.append(f"  {name} selected meta-iterate (seed: iterate, validation score): "
+                             + ", ".join(f"{sd}: {sel['unit']}, {sel['score'][0]:.3g}" for sd, sel in picked))
             kept = [g["pi_meta_step_kept"] for r in data[key] for g in r.get("guard", []) if "pi_meta_step_kept" in g]
             if kept:
                 lines.append(f"  {name} guard: pi meta-steps kept at alpha = 1 / 1/2 / 1/4 / dropped: "
                              + " / ".join(str(sum(1 for a in kept if a == v)) for v in (1.0, 0.5, 0.25, 0.0)))
+    return "\n".join(lines)
+
+
+def diagnosis(name: str, data: dict) -> str:
+    """Per meta-iterate, mean over seeds: validation score, OOD figures, relative step per net, inner-loop tracking."""
+    keys = list(data)
+    runs = [r["diagnosis"] for r in data[keys[0]] if r.get("diagnosis")]
+    if not runs:
+        return ""
+    n = min(len(r) for r in runs)
+    cols = ["val", *keys, "|dpi|", "|dV|", "|dD|", "L_pi", "old", "own", "avg", "kept"]
+    lines = [f"{name}: drift diagnosis, mean over {len(runs)} seeds (val: validation score on the training distribution; "
+             f"{', '.join(keys)}: meta pi's mean tracking error on the OOD plants; |d.|: relative meta-step; "
+             "old/own/avg/kept: mean tracking error on the iteration's own sampled tasks of the old meta pi, "
+             "of each inner-loop pi_j on its task, of the plain average, of the kept pi)",
+             "  i  " + "".join(f"{c:>9}" for c in cols)]
+
+    def mean(vals: list) -> str:
+        vals = [v for v in vals if v is not None]
+        return f"{sum(vals) / len(vals):9.3g}" if vals else f"{'-':>9}"
+
+    for i in range(n):
+        rows = [r[i] for r in runs]
+        cells = [mean([row["validation_score"][0] for row in rows])] + [mean([row.get(k) for row in rows]) for k in keys]
+        cells += [mean([row.get("step", {}).get(net) for row in rows]) for net in ("pi", "V", "D")]
+        cells += [mean([row.get("loss_pi") for row in rows])]
+        cells += [mean([row.get("inner", {}).get(k) for row in rows]) for k in ("old", "own", "average", "kept")]
+        lines.append(f"  {i:<3}" + "".join(cells))
     return "\n".join(lines)
 
 
@@ -146,12 +266,14 @@ def table2_ratios(results: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python benchmarks/reptile_attempts.py", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("mode", choices=("car", "table2", "summary"))
+    p.add_argument("mode", choices=("car", "table2", "summary", "iterates"))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--steps", type=int, nargs="+", default=[1, 2, 5, 10, 20])
     p.add_argument("--trace", type=int, nargs="*", default=[5, 10, 15], help="meta-iterations after which to evaluate the meta pi")
-    p.add_argument("--out", help="car, table2: the JSON results file")
+    p.add_argument("--out", help="car, table2, iterates: the JSON results file (iterates: the selected iterate's)")
+    p.add_argument("--dirs", nargs="+", default=[], help="iterates: folders benchmarks/meta_iterates.py wrote")
+    p.add_argument("--out-last", help="iterates: the JSON results file of the last iterate (the run without selection)")
     p.add_argument("--baseline", help="summary: a train.experiments car result file")
     p.add_argument("--inputs", nargs="+", default=[], metavar="[NAME=]FILE", help="summary: result files of car or table2")
     args = p.parse_args(argv)
@@ -168,10 +290,26 @@ def main(argv: list[str] | None = None) -> int:
         cars = [(name, data) for name, data in inputs if "table2" not in data]
         if cars:
             print(summary(baseline, cars))
+            for name, data in cars:
+                text = diagnosis(name, data)
+                if text:
+                    print(text)
         return 0
     if not args.out:
         p.error("--out is required")
     results: dict[str, list] = {}
+    if args.mode == "iterates":
+        if not args.dirs:
+            p.error("iterates needs --dirs")
+        last: dict[str, list] = {}
+        for d in args.dirs:
+            sel, end = from_iterates(pathlib.Path(d), tuple(args.steps), adapt_last=bool(args.out_last))
+            for store, part, path in ((results, sel, args.out), (last, end, args.out_last)):
+                for key, entry in part.items():
+                    store.setdefault(key, []).append(entry)
+                if path:
+                    atomic_write(path, lambda tmp, store=store: pathlib.Path(tmp).write_text(json.dumps(store, indent=1, default=str)))
+        return 0
     for seed in args.seeds:
         if args.mode == "table2":
             results.setdefault("table2", []).append(table2_seed(seed, args.overrides))

@@ -20,7 +20,7 @@ from typing import Callable
 import torch
 
 import systems
-from train import lqr
+from train import lqr, metrics
 from train.checkpoint import Checkpoint
 from train.dlearning import Family, Theta, iteration, pretrain_policy, rollout_success, sample_states, stack, unstack
 from train.settings import ReptileSettings, SettingsError, TrainSettings, to_dict
@@ -36,15 +36,19 @@ class RunState:
     generator: torch.Generator
     done: int = 0
     history: list[dict] = field(default_factory=list)
+    #: meta-validation selection (reptile.select_tasks): the kept iterate {"unit", "score", "theta"}
+    best: dict | None = None
 
     def to_payload(self) -> dict:
-        return {"theta": self.theta, "generator": self.generator.get_state(), "done": self.done, "history": self.history}
+        return {"theta": self.theta, "generator": self.generator.get_state(), "done": self.done, "history": self.history,
+                "best": self.best}
 
     @classmethod
     def from_payload(cls, data: dict) -> "RunState":
         gen = torch.Generator()
         gen.set_state(data["generator"])
-        return cls(theta=data["theta"], generator=gen, done=int(data["done"]), history=list(data["history"]))
+        return cls(theta=data["theta"], generator=gen, done=int(data["done"]), history=list(data["history"]),
+                   best=data.get("best"))
 
 
 def initial_state(settings: TrainSettings) -> tuple[Family, RunState]:
@@ -106,6 +110,65 @@ def guarded_update(fam: Family, theta: Theta, adapted: Theta, xis: torch.Tensor,
         if got >= base:
             return {**new, "pi": cand}, a, (base, got)
     return {**new, "pi": {k: v.clone() for k, v in old.items()}}, 0.0, (base, base)
+
+
+#: the validation generator's seed is the run's seed plus this (training draws from the run's seed)
+SELECT_SEED_OFFSET = 7919
+
+
+@dataclass
+class Validation:
+    """Held-out tasks of meta-validation selection (reptile.select_*): xis ~ p(Xi), states x0.
+
+    Both are drawn once from their own generator (seed + SELECT_SEED_OFFSET): xis from the training
+    distribution p(Xi) (``ParamSpace.sample``), x0 (B, n_x) float64 uniform in select_scale of the
+    state box; the plant's test configurations (``params.ood``) are never drawn on purpose.
+    """
+
+    xis: torch.Tensor
+    x0: torch.Tensor
+    horizon: int
+
+    @classmethod
+    def of(cls, system: systems.System, settings: TrainSettings) -> "Validation":
+        r = settings.reptile
+        gen = torch.Generator().manual_seed(settings.seed + SELECT_SEED_OFFSET)
+        xis = system.params.sample(r.select_tasks, gen)
+        lo, hi = system.box
+        u = torch.rand(r.select_states, system.n_x, generator=gen, dtype=torch.float64)
+        return cls(xis=xis, x0=r.select_scale * (lo + (hi - lo) * u), horizon=r.select_horizon or system.horizon)
+
+    def score(self, fam: Family, theta_pi: dict[str, torch.Tensor]) -> tuple[float, float]:
+        """(primary, secondary), compared in that order, lower is better, of the meta pi on the tasks.
+
+        The runs are ``metrics.evaluate``'s (RK4 in float64 from x0 on each task xi_j, pi trimmed
+        for xi_j), all tasks in one batch. With a plant metric m (``System.metric_fn``; the car's
+        tracking error): (mean_{j,b} m_jb, 0), infinite when a run diverges. Without: (1 - the share
+        of runs that settle, the mean settle step of those that do, infinite when none does).
+        """
+        sysm = fam.system
+        N, B = len(self.xis), len(self.x0)
+        pi = fam.module("pi", theta_pi)
+        pi.u_trim = sysm.u_eq(self.xis).float()[:, None, :]  # the buffer, per task, broadcast over the states
+
+        def pi64(x: torch.Tensor) -> torch.Tensor:
+            with torch.no_grad():
+                return pi(x.float()).double()
+
+        r = sysm.rollout(pi64, self.x0.expand(N, B, sysm.n_x), self.xis[:, None, :], horizon=self.horizon)
+        x = torch.nan_to_num(r.x, nan=float("inf")).reshape(-1, N * B, sysm.n_x)
+        if sysm.metric_fn is not None:
+            errors = sysm.metric_fn(x)
+            return (float(errors.mean()) if bool(torch.isfinite(errors).all()) else float("inf"), 0.0)
+        settled = [s for s in metrics.settle_steps(x) if s is not None]
+        return (1.0 - len(settled) / (N * B), sum(settled) / len(settled) if settled else float("inf"))
+
+
+def select(best: dict | None, unit: int, score: tuple[float, float], theta: Theta) -> dict:
+    """The kept iterate after scoring iterate ``unit``: it replaces ``best`` only when strictly lower."""
+    if best is not None and not tuple(score) < tuple(best["score"]):
+        return best
+    return {"unit": unit, "score": list(score), "theta": {n: {k: v.detach().clone() for k, v in d.items()} for n, d in theta.items()}}
 
 
 def _inner_loops(fam: Family, theta: Theta, xis: torch.Tensor, settings: TrainSettings, gen: torch.Generator) -> tuple[Theta, list]:
@@ -223,12 +286,36 @@ def family_of(ckpt: Checkpoint) -> tuple[Family, TrainSettings]:
 
 
 def meta_train(settings: TrainSettings, state: RunState | None = None, on_unit=None, progress: bool = False) -> Checkpoint:
-    """Reptile-D-learning meta-training over p(Xi) -> meta checkpoint (nominal trim)."""
+    """Reptile-D-learning meta-training over p(Xi) -> meta checkpoint (nominal trim).
+
+    With reptile.select_tasks > 0 the checkpoint holds the meta-iterate Theta_i (i = 0, the start,
+    .. meta_iterations) of lowest validation score (:class:`Validation`) instead of the last one;
+    each record carries its iterate's ``validation_score`` and the meta ``selection`` the kept unit,
+    its score and the start's.
+    """
     check_guard(settings)
     fam, fresh = initial_state(settings)
     state = state or fresh
-    run_units(state, settings.reptile.meta_iterations, lambda st: meta_step(fam, st, settings), on_unit, progress, "meta-train")
-    return to_checkpoint(fam, state.theta, settings, "reptile", None, state.history)
+    val = Validation.of(fam.system, settings) if settings.reptile.select_tasks > 0 else None
+    if val is not None and state.best is None:
+        state.best = select(None, state.done, val.score(fam, state.theta["pi"]), state.theta)
+        state.best["start_score"] = state.best["score"]
+
+    def unit(st: RunState) -> dict:
+        rec = meta_step(fam, st, settings)
+        if val is not None:
+            score = val.score(fam, st.theta["pi"])
+            rec["validation_score"] = list(score)
+            kept = select(st.best, st.done + 1, score, st.theta)
+            st.best = kept if kept is st.best else {**kept, "start_score": st.best["start_score"]}
+        return rec
+
+    run_units(state, settings.reptile.meta_iterations, unit, on_unit, progress, "meta-train")
+    if val is None:
+        return to_checkpoint(fam, state.theta, settings, "reptile", None, state.history)
+    selection = {k: state.best[k] for k in ("unit", "score", "start_score")}
+    selection["tasks"] = val.xis.tolist()
+    return to_checkpoint(fam, state.best["theta"], settings, "reptile", None, state.history, {"selection": selection})
 
 
 def dlearning(settings: TrainSettings, state: RunState | None = None, on_unit=None, progress: bool = False) -> Checkpoint:

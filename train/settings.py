@@ -139,6 +139,19 @@ class ReptileSettings:
     #: fewer rollouts succeed over all tasks than under the old phi, else alpha = 1/2, ..,
     #: 2^-pi_check_backtracks is tried, then alpha = 0 (V and D are updated either way)
     guard: bool = False
+    #: meta-validation selection (0 = off: the last meta-iterate is the meta checkpoint): after each
+    #: meta-iteration the meta pi is rolled out (RK4, select_horizon steps, 0 = the plant's horizon)
+    #: on select_tasks held-out tasks xi ~ p(Xi) (the training distribution, never the test plants)
+    #: from select_states states uniform in select_scale of the box, drawn once from a generator of
+    #: their own (seed + learn.SELECT_SEED_OFFSET, so training's random numbers are untouched); the
+    #: checkpoint keeps the iterate Theta_i, i = 0 (the regressed start) .. meta_iterations, of lowest
+    #: score (the plant's metric, e.g. the car's mean tracking error; without one, the share of runs
+    #: not settled, then the mean settle step); a later iterate replaces the kept one only when lower.
+    #: Default 8 = 2 x tasks, on for every plant (the rule in the README, fixed before any test figure).
+    select_tasks: int = non_negative(8)
+    select_states: int = positive(32)
+    select_scale: float = fraction(0.5)
+    select_horizon: int = non_negative(0)
 
 
 @dataclass
@@ -166,13 +179,14 @@ def for_system(name: str, **fields) -> TrainSettings:
 
 
 def quick(settings: TrainSettings) -> TrainSettings:
-    """The --quick preset: tiny sizes, a run finishes in well under a minute."""
+    """The --quick preset: tiny sizes, a run finishes in well under a minute (meta-validation
+    selection off: its rollouts would cost more than the three tiny meta-iterations)."""
     s = dataclasses.replace(settings)
     s.nets = dataclasses.replace(settings.nets, v_hidden=(16, 16), v_features=8, d_hidden=(16, 16), pi_hidden=(16,))
     s.dlearning = dataclasses.replace(
         settings.dlearning, samples=256, policy_samples=128, v_steps=30, d_steps=30, pi_steps=15
     )
-    s.reptile = dataclasses.replace(settings.reptile, tasks=3, inner=2, meta_iterations=3)
+    s.reptile = dataclasses.replace(settings.reptile, tasks=3, inner=2, meta_iterations=3, select_tasks=0)
     s.iterations = 3
     s.pretrain_steps = 100
     return s
