@@ -13,6 +13,11 @@ settings. ``summary`` prints the Reptile column of each result file beside a bas
 ``--set`` overrides, then ``train.experiments.table2`` with that meta checkpoint (the evaluation and
 the D-learning baseline unchanged); prints the table and Reptile / D-learning at the paper's pairs.
 
+``iterates``: the same figures from the meta-iterates ``benchmarks/meta_iterates.py`` saved: the
+meta-validation selection made after the fact (``learn.Validation``/``learn.select``, as
+``meta_train`` makes it in the run), the selected iterate (``--out``) and the last one (``--out-last``,
+the run without selection) adapted, and the drift diagnosis of every iterate (``summary`` prints it).
+
   python benchmarks/reptile_attempts.py car --seeds 0 1 2 --set reptile.guard=true --out car_guard.json
   python benchmarks/reptile_attempts.py summary --baseline today.json --inputs car_guard.json
   python benchmarks/reptile_attempts.py table2 --seeds 0 1 2 --set reptile.meta_iterations=40 --out t2.json
@@ -145,17 +150,21 @@ def from_iterates(directory: pathlib.Path, steps: tuple[int, ...], adapt_last: b
     guard = [{k: r[k] for k in ("pi_meta_step_kept", "guard_successes") if k in r} for r in run["history"]]
     picks = {"selected": best["theta"], "last": thetas[-1]} if adapt_last else {"selected": best["theta"]}
     out: dict[str, dict] = {name: {} for name in picks}
+    curves: dict[int, dict] = {}  # adapted curves by iterate: the last one is adapted once when it is selected
     for name, theta in picks.items():
+        unit = best["unit"] if name == "selected" else run["done"]
         ckpt = learn.to_checkpoint(fam, theta, settings, "reptile", None, run["history"])
         for key, xi in ood.items():
-            curve = {0: figures(theta["pi"], xi)}
-
-            def record(state: learn.RunState, _rec: dict, curve=curve, xi=xi) -> None:
-                if state.done in steps:
-                    curve[state.done] = figures(state.theta["pi"], xi)
-
             t1 = time.perf_counter()
-            learn.adapt(ckpt, xi, max(steps), seed=run["seed"], on_unit=record)
+            curve = curves.setdefault(unit, {}).get(key)
+            if curve is None:
+                curve = curves[unit][key] = {0: figures(theta["pi"], xi)}
+
+                def record(state: learn.RunState, _rec: dict, curve=curve, xi=xi) -> None:
+                    if state.done in steps:
+                        curve[state.done] = figures(state.theta["pi"], xi)
+
+                learn.adapt(ckpt, xi, max(steps), seed=run["seed"], on_unit=record)
             out[name][key] = {"system": run["system"], "xi": key, "seed": run["seed"], "overrides": run["overrides"],
                               "settings": to_dict(settings), "meta_seconds": run["elapsed"], "adapt_seconds": time.perf_counter() - t1,
                               "reptile": {"figures": curve}, "meta_trace": trace[key], "guard": guard,

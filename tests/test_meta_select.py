@@ -170,9 +170,13 @@ def test_selection_on_saved_iterates_is_the_one_meta_train_makes(tmp_path):
                  "nets.v_hidden=16,16", "nets.d_hidden=16,16", "nets.pi_hidden=16", "nets.v_features=8"]
     meta_iterates.record("pendulum", 0, overrides, tmp_path)
     history = json.loads((tmp_path / "history.json").read_text())["history"]
-    sel, last = reptile_attempts.from_iterates(tmp_path, steps=(1,), adapt_last=False)
-    assert last == {}
-    entry = sel["ood"] if "ood" in sel else next(iter(sel.values()))
+    sel, last = reptile_attempts.from_iterates(tmp_path, steps=(1,), adapt_last=True)
+    assert set(sel) == set(last) == set(systems.get("pendulum").params.ood)
+    entry = next(iter(sel.values()))
+    end = last[next(iter(sel))]
+    assert end["selection"] is None and end["meta_trace"] == entry["meta_trace"]
+    assert end["reptile"]["figures"][0] == entry["meta_trace"][3]  # the last iterate, k = 0
+    assert entry["reptile"]["figures"][0] == entry["meta_trace"][entry["selection"]["unit"]]
     scores = entry["selection"]["scores"]
     assert scores[1:] == [r["validation_score"] for r in history]
     assert entry["selection"]["unit"] == min(range(len(scores)), key=lambda i: (scores[i], i))
