@@ -93,7 +93,11 @@ def _rel_step(new: dict, old: dict) -> float:
     return (num / den) ** 0.5
 
 
-def from_iterates(directory: pathlib.Path, steps: tuple[int, ...], adapt_last: bool = True) -> tuple[dict, dict]:
+def _history(directory: pathlib.Path) -> dict:
+    return json.loads((directory / "history.json").read_text())
+
+
+def from_iterates(directory: pathlib.Path, steps: tuple[int, ...], adapt_last: bool = True, wait: float = 0.0) -> tuple[dict, dict]:
     """Meta-validation selection and the drift diagnosis on the iterates ``benchmarks/meta_iterates.py`` saved.
 
     Scores every Theta_i with ``learn.Validation`` and keeps them with ``learn.select`` exactly as
@@ -104,33 +108,36 @@ def from_iterates(directory: pathlib.Path, steps: tuple[int, ...], adapt_last: b
     |Theta_i - Theta_{i-1}| / |Theta_{i-1}| per network, and, on the meta-iteration's own sampled
     tasks xi_j from the validation states, the mean tracking error of the old meta pi, of each inner
     result pi_j on its own task, of their plain Reptile average and of the kept (guarded) pi.
+    Each iterate's row is cached as ``score_{i}.json`` beside it; with ``wait`` > 0 iterates not yet
+    written are waited for (polling every ``wait`` s) until the run's meta_iterations are done.
     Returns ({OOD key: selected entry}, {OOD key: last-iterate entry}).
     """
-    run = json.loads((directory / "history.json").read_text())
+    run = _history(directory)
     sysm = systems.get(run["system"])
     settings = apply_overrides(for_system(run["system"], seed=run["seed"]), run["overrides"])
     fam = Family(sysm, settings.nets, seed=settings.seed)
     val = learn.Validation.of(sysm, settings)
     x0 = metrics.evaluation_states(sysm)
     ood = sysm.params.ood
+    total = settings.reptile.meta_iterations if wait > 0 else run["done"]
 
     def figures(theta_pi: dict, xi: torch.Tensor) -> dict:
         return metrics.summary(metrics.evaluate(sysm, fam.module("pi", theta_pi, sysm.u_eq(xi)), xi, x0))
 
-    def on_tasks(xis: torch.Tensor, theta_pi: dict) -> float:
-        return learn.Validation(xis=xis, x0=val.x0, horizon=val.horizon).score(fam, theta_pi)[0]
+    def on_tasks(xis: torch.Tensor, theta_pi: dict, per_task: bool = False) -> float:
+        return learn.Validation(xis=xis, x0=val.x0, horizon=val.horizon).score(fam, theta_pi, per_task)[0]
 
-    best, trace, diagnosis = None, {key: {} for key in ood}, []
-    thetas = [_load(directory / f"theta_{i}.pt") for i in range(run["done"] + 1)]
-    for i, theta in enumerate(thetas):
-        score = val.score(fam, theta["pi"])
-        best = learn.select(best, i, score, theta)
-        row = {"iterate": i, "validation_score": list(score)}
+    def row_of(i: int) -> dict:
+        cache = directory / f"score_{i}.json"
+        if cache.exists():
+            return json.loads(cache.read_text())
+        theta = _load(directory / f"theta_{i}.pt")
+        row = {"iterate": i, "validation_score": list(val.score(fam, theta["pi"])), "trace": {}}
         for key, xi in ood.items():
-            trace[key][i] = figures(theta["pi"], xi)
-            row[key] = trace[key][i]["tracking_error"] if "tracking_error" in trace[key][i] else trace[key][i]["success_rate"]
+            row["trace"][key] = figures(theta["pi"], xi)
+            row[key] = row["trace"][key].get("tracking_error", row["trace"][key]["success_rate"])
         if i > 0:
-            prev, rec = thetas[i - 1], run["history"][i - 1]
+            prev, rec = _load(directory / f"theta_{i - 1}.pt"), _history(directory)["history"][i - 1]
             row["step"] = {net: _rel_step(theta[net], prev[net]) for net in theta}
             row.update({k: rec[k] for k in ("loss_V", "loss_D", "loss_pi", "pi_meta_step_kept") if k in rec})
             inner = _load(directory / f"inner_{i}.pt")
@@ -139,20 +146,32 @@ def from_iterates(directory: pathlib.Path, steps: tuple[int, ...], adapt_last: b
                 average = learn.reptile_update({"pi": prev["pi"]}, {"pi": adapted}, settings.reptile)["pi"]
                 row["inner"] = {
                     "old": on_tasks(xis, prev["pi"]),
-                    "own": sum(on_tasks(xis[j : j + 1], {k: v[j] for k, v in adapted.items()}) for j in range(len(xis))) / len(xis),
+                    "own": on_tasks(xis, adapted, per_task=True),
                     "average": on_tasks(xis, average),
                     "kept": on_tasks(xis, theta["pi"]),
                 }
-        diagnosis.append(row)
+        atomic_write(str(cache), lambda tmp: pathlib.Path(tmp).write_text(json.dumps(row, indent=1)))
         print(f"{directory.name}: iterate {i} scored", file=sys.stderr, flush=True)
+        return row
+
+    best, diagnosis = None, []
+    for i in range(total + 1):
+        while _history(directory)["done"] < i:
+            time.sleep(wait)
+        row = row_of(i)
+        best = learn.select(best, i, tuple(row["validation_score"]), {})
+        diagnosis.append(row)
+    run = _history(directory)
+    thetas = {"selected": _load(directory / f"theta_{best['unit']}.pt"), "last": _load(directory / f"theta_{total}.pt")}
+    trace = {key: {r["iterate"]: r["trace"][key] for r in diagnosis} for key in ood}
     selection = {"unit": best["unit"], "score": best["score"], "scores": [r["validation_score"] for r in diagnosis],
                  "tasks": val.xis.tolist()}
     guard = [{k: r[k] for k in ("pi_meta_step_kept", "guard_successes") if k in r} for r in run["history"]]
-    picks = {"selected": best["theta"], "last": thetas[-1]} if adapt_last else {"selected": best["theta"]}
+    picks = thetas if adapt_last else {"selected": thetas["selected"]}
     out: dict[str, dict] = {name: {} for name in picks}
     curves: dict[int, dict] = {}  # adapted curves by iterate: the last one is adapted once when it is selected
     for name, theta in picks.items():
-        unit = best["unit"] if name == "selected" else run["done"]
+        unit = best["unit"] if name == "selected" else total
         ckpt = learn.to_checkpoint(fam, theta, settings, "reptile", None, run["history"])
         for key, xi in ood.items():
             t1 = time.perf_counter()
@@ -282,6 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trace", type=int, nargs="*", default=[5, 10, 15], help="meta-iterations after which to evaluate the meta pi")
     p.add_argument("--out", help="car, table2, iterates: the JSON results file (iterates: the selected iterate's)")
     p.add_argument("--dirs", nargs="+", default=[], help="iterates: folders benchmarks/meta_iterates.py wrote")
+    p.add_argument("--wait", type=float, default=0.0, help="iterates: poll every this many s for iterates still being written")
     p.add_argument("--out-last", help="iterates: the JSON results file of the last iterate (the run without selection)")
     p.add_argument("--baseline", help="summary: a train.experiments car result file")
     p.add_argument("--inputs", nargs="+", default=[], metavar="[NAME=]FILE", help="summary: result files of car or table2")
@@ -290,8 +310,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.mode == "summary":
         inputs = []
         for item in args.inputs:
-            name, _, path = item.rpartition("=")
-            inputs.append((name or pathlib.Path(path).stem, json.loads(pathlib.Path(path).read_text())))
+            name, _, paths = item.rpartition("=")
+            merged: dict[str, list] = {}
+            for path in paths.split(","):  # one column from several files (e.g. one per seed): lists joined
+                for key, entries in json.loads(pathlib.Path(path).read_text()).items():
+                    merged.setdefault(key, []).extend(entries)
+            inputs.append((name or pathlib.Path(paths.split(",")[0]).stem, merged))
         baseline = json.loads(pathlib.Path(args.baseline).read_text()) if args.baseline else None
         tables = [(name, data["table2"]) for name, data in inputs if "table2" in data]
         for name, rows in tables:
@@ -312,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
             p.error("iterates needs --dirs")
         last: dict[str, list] = {}
         for d in args.dirs:
-            sel, end = from_iterates(pathlib.Path(d), tuple(args.steps), adapt_last=bool(args.out_last))
+            sel, end = from_iterates(pathlib.Path(d), tuple(args.steps), adapt_last=bool(args.out_last), wait=args.wait)
             for store, part, path in ((results, sel, args.out), (last, end, args.out_last)):
                 for key, entry in part.items():
                     store.setdefault(key, []).append(entry)

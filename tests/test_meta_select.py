@@ -141,9 +141,20 @@ def test_the_batched_score_is_metrics_evaluate_per_task():
         assert bool((val.x0.abs() <= 0.5 * sysm.box[1]).all())
         runs = [metrics.evaluate(sysm, fam.module("pi", theta_pi, sysm.u_eq(xi)), xi, val.x0, 40) for xi in val.xis]
         got = val.score(fam, theta_pi)
+        stacked = {k: v.unsqueeze(0).expand(3, *v.shape) for k, v in theta_pi.items()}
+        assert val.score(fam, stacked, per_task=True) == pytest.approx(got, rel=1e-6)  # the same pi on every task
         if sysm.metric_fn is not None:
             expected = sum(sum(ev.tracking_error) for ev in runs) / 15
             assert got[0] == pytest.approx(expected, rel=1e-6) and got[1] == 0.0
+            # per task: task j under its own pi_j (pi_b: the output layer times 3)
+            last = [k for k in theta_pi if k.endswith("weight")][-1]
+            pi_b = {k: v * 3.0 if k == last else v for k, v in theta_pi.items()}
+            own = [theta_pi, pi_b, theta_pi]
+            stacked = {k: torch.stack([p[k] for p in own]) for k in theta_pi}
+            each = [metrics.evaluate(sysm, fam.module("pi", p, sysm.u_eq(xi)), xi, val.x0, 40) for p, xi in zip(own, val.xis)]
+            want = sum(sum(ev.tracking_error) for ev in each) / 15
+            assert want != pytest.approx(expected, rel=1e-3)
+            assert val.score(fam, stacked, per_task=True)[0] == pytest.approx(want, rel=1e-6)
         else:
             settled = [s for ev in runs for s in ev.settle if s is not None]
             assert got[0] == pytest.approx(1 - len(settled) / 15)

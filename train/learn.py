@@ -138,18 +138,26 @@ class Validation:
         u = torch.rand(r.select_states, system.n_x, generator=gen, dtype=torch.float64)
         return cls(xis=xis, x0=r.select_scale * (lo + (hi - lo) * u), horizon=r.select_horizon or system.horizon)
 
-    def score(self, fam: Family, theta_pi: dict[str, torch.Tensor]) -> tuple[float, float]:
+    def score(self, fam: Family, theta_pi: dict[str, torch.Tensor], per_task: bool = False) -> tuple[float, float]:
         """(primary, secondary), compared in that order, lower is better, of the meta pi on the tasks.
 
         The runs are ``metrics.evaluate``'s (RK4 in float64 from x0 on each task xi_j, pi trimmed
         for xi_j), all tasks in one batch. With a plant metric m (``System.metric_fn``; the car's
         tracking error): (mean_{j,b} m_jb, 0), infinite when a run diverges. Without: (1 - the share
         of runs that settle, the mean settle step of those that do, infinite when none does).
+        ``per_task``: theta_pi is stacked over the tasks, task j run under its own pi_j.
         """
         sysm = fam.system
         N, B = len(self.xis), len(self.x0)
-        pi = fam.module("pi", theta_pi)
-        pi.u_trim = sysm.u_eq(self.xis).float()[:, None, :]  # the buffer, per task, broadcast over the states
+        u_trim = sysm.u_eq(self.xis).float()
+        if per_task:
+            buf = fam.buffers(u_trim)["pi"]
+
+            def pi(x: torch.Tensor) -> torch.Tensor:
+                return fam.call("pi", theta_pi, buf, x)
+        else:
+            pi = fam.module("pi", theta_pi)
+            pi.u_trim = u_trim[:, None, :]  # the buffer, per task, broadcast over the states
 
         def pi64(x: torch.Tensor) -> torch.Tensor:
             with torch.no_grad():
