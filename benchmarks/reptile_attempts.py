@@ -97,20 +97,20 @@ def _history(directory: pathlib.Path) -> dict:
     return json.loads((directory / "history.json").read_text())
 
 
-def from_iterates(directory: pathlib.Path, steps: tuple[int, ...], adapt_last: bool = True, wait: float = 0.0) -> tuple[dict, dict]:
+def from_iterates(directory: pathlib.Path, steps: tuple[int, ...], picks: tuple[str, ...] = ("selected", "last"),
+                  wait: float = 0.0) -> dict[str, dict]:
     """Meta-validation selection and the drift diagnosis on the iterates ``benchmarks/meta_iterates.py`` saved.
 
     Scores every Theta_i with ``learn.Validation`` and keeps them with ``learn.select`` exactly as
     ``learn.meta_train`` does in the run (the settings' reptile.select_* with the run's seed), then
-    adapts the selected iterate (and, with ``adapt_last``, the last: the run without selection) on
-    each OOD plant. Per iterate i it records (diagnosis only: the OOD figures never enter the
+    adapts the iterates in ``picks`` ("selected"; "last": the run without selection) on each OOD plant. Per iterate i it records (diagnosis only: the OOD figures never enter the
     selection): the validation score, the meta pi's figures on the OOD plants, the relative step
     |Theta_i - Theta_{i-1}| / |Theta_{i-1}| per network, and, on the meta-iteration's own sampled
     tasks xi_j from the validation states, the mean tracking error of the old meta pi, of each inner
     result pi_j on its own task, of their plain Reptile average and of the kept (guarded) pi.
     Each iterate's row is cached as ``score_{i}.json`` beside it; with ``wait`` > 0 iterates not yet
     written are waited for (polling every ``wait`` s) until the run's meta_iterations are done.
-    Returns ({OOD key: selected entry}, {OOD key: last-iterate entry}).
+    Returns {pick: {OOD key: entry}}.
     """
     run = _history(directory)
     sysm = systems.get(run["system"])
@@ -167,10 +167,10 @@ def from_iterates(directory: pathlib.Path, steps: tuple[int, ...], adapt_last: b
     selection = {"unit": best["unit"], "score": best["score"], "scores": [r["validation_score"] for r in diagnosis],
                  "tasks": val.xis.tolist()}
     guard = [{k: r[k] for k in ("pi_meta_step_kept", "guard_successes") if k in r} for r in run["history"]]
-    picks = thetas if adapt_last else {"selected": thetas["selected"]}
     out: dict[str, dict] = {name: {} for name in picks}
     curves: dict[int, dict] = {}  # adapted curves by iterate: the last one is adapted once when it is selected
-    for name, theta in picks.items():
+    for name in picks:
+        theta = thetas[name]
         unit = best["unit"] if name == "selected" else total
         ckpt = learn.to_checkpoint(fam, theta, settings, "reptile", None, run["history"])
         for key, xi in ood.items():
@@ -189,7 +189,7 @@ def from_iterates(directory: pathlib.Path, steps: tuple[int, ...], adapt_last: b
                               "reptile": {"figures": curve}, "meta_trace": trace[key], "guard": guard,
                               "selection": selection if name == "selected" else None, "diagnosis": diagnosis}
             print(f"{directory.name}: {name} adapted on {key}", file=sys.stderr, flush=True)
-    return out.get("selected", {}), out.get("last", {})
+    return out
 
 
 def _figure(entry: dict, k: int) -> dict:
@@ -334,13 +334,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.mode == "iterates":
         if not args.dirs:
             p.error("iterates needs --dirs")
-        last: dict[str, list] = {}
+        stores = {"selected": (results, args.out), "last": ({}, args.out_last)}
         for d in args.dirs:
-            sel, end = from_iterates(pathlib.Path(d), tuple(args.steps), adapt_last=bool(args.out_last), wait=args.wait)
-            for store, part, path in ((results, sel, args.out), (last, end, args.out_last)):
-                for key, entry in part.items():
-                    store.setdefault(key, []).append(entry)
+            for pick, (store, path) in stores.items():  # each file written as soon as its iterate is adapted
                 if path:
+                    for key, entry in from_iterates(pathlib.Path(d), tuple(args.steps), (pick,), args.wait)[pick].items():
+                        store.setdefault(key, []).append(entry)
                     atomic_write(path, lambda tmp, store=store: pathlib.Path(tmp).write_text(json.dumps(store, indent=1, default=str)))
         return 0
     for seed in args.seeds:

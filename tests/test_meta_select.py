@@ -181,7 +181,8 @@ def test_selection_on_saved_iterates_is_the_one_meta_train_makes(tmp_path):
                  "nets.v_hidden=16,16", "nets.d_hidden=16,16", "nets.pi_hidden=16", "nets.v_features=8"]
     meta_iterates.record("pendulum", 0, overrides, tmp_path)
     history = json.loads((tmp_path / "history.json").read_text())["history"]
-    sel, last = reptile_attempts.from_iterates(tmp_path, steps=(1,), adapt_last=True)
+    both = reptile_attempts.from_iterates(tmp_path, steps=(1,))
+    sel, last = both["selected"], both["last"]
     assert set(sel) == set(last) == set(systems.get("pendulum").params.ood)
     entry = next(iter(sel.values()))
     end = last[next(iter(sel))]
