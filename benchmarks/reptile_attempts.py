@@ -98,7 +98,7 @@ def _history(directory: pathlib.Path) -> dict:
 
 
 def from_iterates(directory: pathlib.Path, steps: tuple[int, ...], picks: tuple[str, ...] = ("selected", "last"),
-                  wait: float = 0.0) -> dict[str, dict]:
+                  wait: float = 0.0, until: float = float("inf"), inner_every: int = 1) -> dict[str, dict]:
     """Meta-validation selection and the drift diagnosis on the iterates ``benchmarks/meta_iterates.py`` saved.
 
     Scores every Theta_i with ``learn.Validation`` and keeps them with ``learn.select`` exactly as
@@ -109,7 +109,9 @@ def from_iterates(directory: pathlib.Path, steps: tuple[int, ...], picks: tuple[
     tasks xi_j from the validation states, the mean tracking error of the old meta pi, of each inner
     result pi_j on its own task, of their plain Reptile average and of the kept (guarded) pi.
     Each iterate's row is cached as ``score_{i}.json`` beside it; with ``wait`` > 0 iterates not yet
-    written are waited for (polling every ``wait`` s) until the run's meta_iterations are done.
+    written are waited for (polling every ``wait`` s) until the run's meta_iterations are done or the
+    clock passes ``until`` (epoch seconds): then the selection is among the iterates done so far and
+    says so (``truncated``). The inner-loop figures are computed on every ``inner_every``-th iterate.
     Returns {pick: {OOD key: entry}}.
     """
     run = _history(directory)
@@ -141,7 +143,7 @@ def from_iterates(directory: pathlib.Path, steps: tuple[int, ...], picks: tuple[
             row["step"] = {net: _rel_step(theta[net], prev[net]) for net in theta}
             row.update({k: rec[k] for k in ("loss_V", "loss_D", "loss_pi", "pi_meta_step_kept") if k in rec})
             inner = _load(directory / f"inner_{i}.pt")
-            if "xis" in inner:
+            if "xis" in inner and (i - 1) % inner_every == 0:
                 xis, adapted = inner["xis"], inner["adapted"]["pi"]
                 average = learn.reptile_update({"pi": prev["pi"]}, {"pi": adapted}, settings.reptile)["pi"]
                 row["inner"] = {
@@ -156,8 +158,11 @@ def from_iterates(directory: pathlib.Path, steps: tuple[int, ...], picks: tuple[
 
     best, diagnosis = None, []
     for i in range(total + 1):
-        while _history(directory)["done"] < i:
+        while _history(directory)["done"] < i and time.time() < until:
             time.sleep(wait)
+        if _history(directory)["done"] < i:
+            total = i - 1
+            break
         row = row_of(i)
         best = learn.select(best, i, tuple(row["validation_score"]), {})
         diagnosis.append(row)
@@ -165,7 +170,7 @@ def from_iterates(directory: pathlib.Path, steps: tuple[int, ...], picks: tuple[
     thetas = {"selected": _load(directory / f"theta_{best['unit']}.pt"), "last": _load(directory / f"theta_{total}.pt")}
     trace = {key: {r["iterate"]: r["trace"][key] for r in diagnosis} for key in ood}
     selection = {"unit": best["unit"], "score": best["score"], "scores": [r["validation_score"] for r in diagnosis],
-                 "tasks": val.xis.tolist()}
+                 "tasks": val.xis.tolist(), "iterates": total, "truncated": total < settings.reptile.meta_iterations}
     guard = [{k: r[k] for k in ("pi_meta_step_kept", "guard_successes") if k in r} for r in run["history"]]
     out: dict[str, dict] = {name: {} for name in picks}
     curves: dict[int, dict] = {}  # adapted curves by iterate: the last one is adapted once when it is selected
@@ -302,6 +307,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="car, table2, iterates: the JSON results file (iterates: the selected iterate's)")
     p.add_argument("--dirs", nargs="+", default=[], help="iterates: folders benchmarks/meta_iterates.py wrote")
     p.add_argument("--wait", type=float, default=0.0, help="iterates: poll every this many s for iterates still being written")
+    p.add_argument("--until", type=float, default=float("inf"), help="iterates: stop waiting at this time (epoch s)")
+    p.add_argument("--inner-every", type=int, default=1, help="iterates: the inner-loop figures on every this-many-th iterate")
     p.add_argument("--out-last", help="iterates: the JSON results file of the last iterate (the run without selection)")
     p.add_argument("--baseline", help="summary: a train.experiments car result file")
     p.add_argument("--inputs", nargs="+", default=[], metavar="[NAME=]FILE", help="summary: result files of car or table2")
@@ -338,7 +345,8 @@ def main(argv: list[str] | None = None) -> int:
         for d in args.dirs:
             for pick, (store, path) in stores.items():  # each file written as soon as its iterate is adapted
                 if path:
-                    for key, entry in from_iterates(pathlib.Path(d), tuple(args.steps), (pick,), args.wait)[pick].items():
+                    got = from_iterates(pathlib.Path(d), tuple(args.steps), (pick,), args.wait, args.until, args.inner_every)
+                    for key, entry in got[pick].items():
                         store.setdefault(key, []).append(entry)
                     atomic_write(path, lambda tmp, store=store: pathlib.Path(tmp).write_text(json.dumps(store, indent=1, default=str)))
         return 0

@@ -198,3 +198,10 @@ def test_selection_on_saved_iterates_is_the_one_meta_train_makes(tmp_path):
     assert ckpt.meta["selection"]["score"] == entry["selection"]["score"]
     assert [row["iterate"] for row in entry["diagnosis"]] == list(range(4))
     assert set(entry["diagnosis"][1]["inner"]) == {"old", "own", "average", "kept"}
+    assert entry["selection"]["truncated"] is False
+    # a run still going (2 of 3 meta-iterations done) past the wait: selected among Theta_0..Theta_2, and said so
+    run = json.loads((tmp_path / "history.json").read_text())
+    (tmp_path / "history.json").write_text(json.dumps({**run, "done": 2}))
+    part = next(iter(reptile_attempts.from_iterates(tmp_path, (1,), ("selected",), wait=0.01, until=0.0)["selected"].values()))
+    assert part["selection"]["iterates"] == 2 and part["selection"]["truncated"] is True
+    assert part["selection"]["unit"] == min(range(3), key=lambda i: (scores[i], i))
