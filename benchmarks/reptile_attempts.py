@@ -229,7 +229,7 @@ def summary(baseline: dict | None, inputs: list[tuple[str, dict]]) -> str:
         for name, data in inputs:
             traces = [r["meta_trace"] for r in data[key] if r.get("meta_trace")]
             if traces:
-                its = sorted({int(i) for t in traces for i in t})
+                its = sorted(set.intersection(*({int(i) for i in t} for t in traces)))  # those every seed reached
                 cells = [f"{i}: {_mean_sd([t.get(str(i), t.get(i))['tracking_error'] for t in traces])}" for i in its]
                 lines.append(f"  {name} meta-init after meta-iterations  " + ", ".join(cells))
             picked = [(r["seed"], r["selection"]) for r in data[key] if r.get("selection")]
