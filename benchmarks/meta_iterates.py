@@ -11,6 +11,7 @@ selection, the drift diagnosis) without re-training.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
 import sys
@@ -20,6 +21,7 @@ import torch
 
 from adaptcert.plumbing import atomic_write
 from train import learn
+from train.cli import main_guard
 from train.settings import apply_overrides, for_system
 
 
@@ -31,6 +33,9 @@ def record(system: str, seed: int, overrides: list[str], out: pathlib.Path) -> N
     """Run meta_train with the overrides, saving Theta_i after each meta-iteration i (i = 0 first)."""
     settings = apply_overrides(for_system(system, seed=seed), overrides)
     out.mkdir(parents=True, exist_ok=True)
+    # scored afterwards (reptile_attempts iterates, with the overrides' reptile.select_*): not in the run,
+    # which leaves the trajectory as it is
+    settings.reptile = dataclasses.replace(settings.reptile, select_tasks=0)
     _fam, start = learn.initial_state(settings)
     _save(start.theta, out / "theta_0.pt")
     inner: dict = {}
@@ -67,9 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--dir", required=True)
     args = p.parse_args(argv)
-    torch.set_num_threads(1)
-    record(args.system, args.seed, args.overrides, pathlib.Path(args.dir))
-    return 0
+    return main_guard(lambda: record(args.system, args.seed, args.overrides, pathlib.Path(args.dir)) or 0, 1)
 
 
 if __name__ == "__main__":

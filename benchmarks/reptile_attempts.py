@@ -36,6 +36,7 @@ import torch
 import systems
 from adaptcert.plumbing import atomic_write
 from train import experiments, learn, metrics
+from train.cli import main_guard
 from train.dlearning import Family
 from train.experiments import _mean_sd
 from train.settings import TrainSettings, apply_overrides, for_system, to_dict
@@ -313,7 +314,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--baseline", help="summary: a train.experiments car result file")
     p.add_argument("--inputs", nargs="+", default=[], metavar="[NAME=]FILE", help="summary: result files of car or table2")
     args = p.parse_args(argv)
-    torch.set_num_threads(1)
+    return main_guard(lambda: _run(p, args), 1)
+
+
+def _run(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if args.mode == "summary":
         inputs = []
         for item in args.inputs:

@@ -190,10 +190,12 @@ def test_selection_on_saved_iterates_is_the_one_meta_train_makes(tmp_path):
     assert end["reptile"]["figures"][0] == entry["meta_trace"][3]  # the last iterate, k = 0
     assert entry["reptile"]["figures"][0] == entry["meta_trace"][entry["selection"]["unit"]]
     scores = entry["selection"]["scores"]
-    assert scores[1:] == [r["validation_score"] for r in history]
+    assert "validation_score" not in history[0]  # the recorded run does not score: afterwards does
     assert entry["selection"]["unit"] == min(range(len(scores)), key=lambda i: (scores[i], i))
     settings = apply_overrides(for_system("pendulum", seed=0), overrides)
     ckpt = learn.meta_train(settings)
+    assert scores[1:] == [r["validation_score"] for r in ckpt.meta["history"]]
+    assert scores[0] == ckpt.meta["selection"]["start_score"]
     assert ckpt.meta["selection"]["unit"] == entry["selection"]["unit"]
     assert ckpt.meta["selection"]["score"] == entry["selection"]["score"]
     assert [row["iterate"] for row in entry["diagnosis"]] == list(range(4))
@@ -205,3 +207,13 @@ def test_selection_on_saved_iterates_is_the_one_meta_train_makes(tmp_path):
     part = next(iter(reptile_attempts.from_iterates(tmp_path, (1,), ("selected",), wait=0.01, until=0.0)["selected"].values()))
     assert part["selection"]["iterates"] == 2 and part["selection"]["truncated"] is True
     assert part["selection"]["unit"] == min(range(3), key=lambda i: (scores[i], i))
+
+
+def test_the_benchmark_clis_refuse_a_bad_setting_in_one_line(tmp_path, capsys):
+    from benchmarks import meta_iterates, reptile_attempts
+
+    assert meta_iterates.main(["--seed", "0", "--set", "reptile.select_tasks=-1", "--dir", str(tmp_path / "it")]) == 2
+    assert reptile_attempts.main(["car", "--seeds", "0", "--set", "reptile.nope=1", "--out", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "select_tasks" in err[0] and "nope" in err[1] and not any("Traceback" in e for e in err)
+    assert not (tmp_path / "x.json").exists()
