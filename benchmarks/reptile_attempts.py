@@ -278,7 +278,7 @@ def table2_seed(seed: int, overrides: list[str]) -> dict:
     t0 = time.perf_counter()
     meta = learn.meta_train(settings)
     out = experiments.table2(seed, meta=meta)
-    out.update(meta_seconds=time.perf_counter() - t0, overrides=overrides)
+    out.update(meta_seconds=time.perf_counter() - t0, overrides=overrides, selection=meta.meta.get("selection"))
     return out
 
 
