@@ -46,7 +46,7 @@ from certify.graph import UnsupportedOperation
 
 #: certify.run's options that set the certification (its parser defines them once)
 CERTIFY_OPTIONS = ("time", "dt", "seed", "budget", "no_margins", "margins_scale", "quick", "no_time_limits", "no_core", "bounds",
-                   "reach", "reach_boxes")
+                   "reach", "reach_boxes", "box_budget", "stage_budget", "budget_file", "device")
 CERT_DIR = "certificates"
 #: seconds one task takes at --quick on the 2-core project machine (process start, certify), for the estimate
 EXPECTED_SECONDS = {"quick": 12.0, "full": 60.0, "adapt_iteration": 2.0}
