@@ -261,6 +261,7 @@ def network(module, what: str) -> Callable[[Jet], Jet]:
             return (z if bounds is None else _clip(z, bounds)).clamp(lo, hi)
 
         lin.affine = (-K, trim, False)  # trim - K x, exact
+        lin.clamp_affine = (-K, trim, lo, hi)  # pi = clamp(A x + b, lo, hi) exactly (certify.check_sat)
         return lin
     raise UsageError(f"the checker has no rule for a {what} of type {kind}")
 

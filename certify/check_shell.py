@@ -53,11 +53,12 @@ import math
 import numpy as np
 
 from certify.check_arith import TINY, Iv, Jet, Kink
+from certify.check_sat import SatSplit
 
 #: the methods whose proofs are z-partitions (BaBResult.method of certify.shell and certify.faces)
 SHELL_RATIO, FACE_SLICE = "shell-ratio", "face-slice"
 #: the leaf rules of the shell's and of a face slice's z-partitions (certify.shell, certify.faces)
-SHELL_RULES = {"above": 0, "below": 1, "proven": 2, "outside": 3}
+SHELL_RULES = {"above": 0, "below": 1, "proven": 2, "outside": 3, "saturation": 4}
 FACE_RULES = {"above": 0, "outside": 1, "proven": 2}
 #: rounds of the contraction to B of each leaf (stops earlier when a round changes nothing)
 ROUNDS = 12
@@ -204,6 +205,9 @@ class ShellCheck:
         self.m = self.m.hi
         scale = max(-float(self.m.max()), 1e-3 * float(np.abs(self.m).max()))
         self.nu = [f * scale for f in NU]
+        #: the saturation split (rule 'saturation'), re-derived from the checkpoint's pi
+        self.split = SatSplit(loop)
+        self.split_AW = None if self.split.why is not None else imat(Iv(self.split.A), Wi)  # A_v W
 
     def root_error(self, root: np.ndarray) -> str | None:
         """None when the root box holds the ball |z|^2 <= r1 (so every state of {V <= rho} is W z, z in it)."""
@@ -225,13 +229,35 @@ class ShellCheck:
         pr &= ~ok
         if pr.any():
             ok[pr] = self.decrease_upper(lo[pr], hi[pr]) < 0
+        sat = live & (rule == SHELL_RULES["saturation"]) & ~ok
+        ok |= sat & (above | below)
+        sat &= ~ok
+        if sat.any():
+            ok[sat] = self.saturation_upper(lo[sat], hi[sat]) < 0
         return ok
 
-    def decrease_upper(self, lo: np.ndarray, hi: np.ndarray, only: int | None = None) -> np.ndarray:
+    def saturation_upper(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """The bound of :meth:`decrease_upper` by the saturation split (:mod:`certify.check_sat`): the
+        models of f_u with K G d added to p, d from v's range over the box's states with |z|^2 <= r1;
+        +inf on every box where the split does not apply (pi not clamp(affine), discrete time)."""
+        if self.split.why is not None:
+            return np.full(lo.shape[0], np.inf)
+        X = Iv(lo, hi).linear(self.W).intersect(Iv(self.blo, self.bhi))
+        X = Iv(np.minimum(X.lo, X.hi), np.maximum(X.lo, X.hi))
+        V = self.split.v_range(self.split_AW, lo, hi, self.r1)
+        Gd, _ = self.split.correction(X, V)
+        q = (self.K[None, :, :] * Gd[:, None, :]).sum(-1)  # K G d, (B, n)
+        return self.decrease_upper(lo, hi, loop=self.split.loop_u, q=q)
+
+    def decrease_upper(self, lo: np.ndarray, hi: np.ndarray, only: int | None = None, loop=None,
+                       q: Iv | None = None) -> np.ndarray:
         """An upper bound of Vdot + kappa V (discrete: V(x+) - (1 - kappa) V(x), +inf where x+ may
         leave B or touch its faces) over the states of B in the shell in each z-box [lo, hi]
-        (``only``: by the model (i), (ii) or (iii) alone, 0, 1 or 2, for tests)."""
-        loop, W = self.loop, self.W
+        (``only``: by the model (i), (ii) or (iii) alone, 0, 1 or 2, for tests). ``loop`` (default
+        the shell's) supplies f and r = f - A x; ``q`` (B, n), when given, is added to p (the
+        saturation split: p = K r_u + K G d)."""
+        loop = self.loop if loop is None else loop
+        W = self.W
         Z = Iv(lo, hi)
         X = Z.linear(W).intersect(Iv(self.blo, self.bhi))
         none = (X.lo > X.hi).any(-1)  # no state of B: nothing to prove
@@ -252,6 +278,8 @@ class ShellCheck:
         KJ = imat(K, J)
         KJW = KJ.linear(W.T)  # (K J) W
         P = (K * rc[:, None, :]).sum(-1) + (KJW * dz[:, None, :]).sum(-1) + (KJ * off[:, None, :]).sum(-1)
+        if q is not None:
+            P = P + q
         extra = np.zeros(lo.shape[0])
         leaves = np.zeros(lo.shape[0], dtype=bool)
         if loop.time == "discrete":
@@ -267,9 +295,11 @@ class ShellCheck:
         dx = np.nextafter(np.maximum(X.hi - xc, xc - X.lo), np.inf)
         e = (Iv(K.mag()) * (Iv(Jr) * dx[:, None, :]).sum(-1).hi[:, None, :]).sum(-1).hi
         c0 = (K * rc[:, None, :]).sum(-1) + (KJc * off[:, None, :]).sum(-1)
+        if q is not None:
+            c0 = c0 + q
         models = [(np.zeros_like(lo), P, np.zeros(lo.shape[0])),
                   _quadratic_model(KJc.linear(W.T), c0, e, zc, lo, hi)]
-        models += self._second_order(X, xc, lo, hi)
+        models += self._second_order(X, xc, lo, hi, loop, q)
         if only is not None:
             models = models[only:only + 1]
         with np.errstate(invalid="ignore", over="ignore"):  # (the models' 'no bound' entries are inf: NaN -> inf)
@@ -288,10 +318,10 @@ class ShellCheck:
                 best = np.minimum(best, np.where(np.isnan(tot.hi), np.inf, tot.hi))
         return best
 
-    def _bounds(self, lo: np.ndarray, hi: np.ndarray, xmag: np.ndarray):
+    def _bounds(self, lo: np.ndarray, hi: np.ndarray, xmag: np.ndarray, loop=None):
         """(L, U) per box of pi's first affine node a x + b over x = W z, z in the box ((a W) Z + b,
         interval products; widened by 2 eps |a| |x| + 4 eps |b| where a is rounded); None without one."""
-        aff = getattr(self.loop.pi, "affine", None)
+        aff = getattr((self.loop if loop is None else loop).pi, "affine", None)
         if aff is None:
             return None
         a, b, rounded = aff
@@ -302,26 +332,29 @@ class ShellCheck:
             r = r + 2 * 2.0**-52 * (xmag @ np.abs(a).T) * (1 + 1e-9)
         return np.nextafter(v.lo - r, -np.inf), np.nextafter(v.hi + r, np.inf)
 
-    def _second_order(self, X: Iv, xc: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list:
+    def _second_order(self, X: Iv, xc: np.ndarray, lo: np.ndarray, hi: np.ndarray, loop=None, q: Iv | None = None) -> list:
         """The model (iii) about z_2 = W^-1 x_c: r(W z) = r(x_2) + Dr(x_2) W dz + E2, dz = z - z_2, E2_k =
         dz^T (W^T H_k W) dz / 2 with the Hessian of f_cl over X (second-order jets seeded in z, pi's
         first affine node clipped to its range over W Z: valid along the segments [z_2, z] in the box,
         whose states lie in W Z and, x_2 and x being in the convex X, in X); [] or a model that proves
-        nothing on boxes where it does not apply (z_2 outside the box, x_2 not in X, a kink)."""
+        nothing on boxes where it does not apply (z_2 outside the box, x_2 not in X, a kink). ``loop``,
+        ``q``: as in :meth:`decrease_upper`."""
         n, B = self.n, lo.shape[0]
-        parts = self.taylor_parts(X, xc, lo, hi)
+        parts = self.taylor_parts(X, xc, lo, hi, loop)
         if not parts:
             return []
         l = np.full((B, n), 1e300)
         Plo, Phi, const = np.full((B, n), -np.inf), np.full((B, n), np.inf), np.full(B, np.inf)
-        for k, raw in parts:
-            lm, Pm, cm = _quadratic_model(*raw, lo[k], hi[k])
+        for k, (L, c0, e, z2) in parts:
+            lm, Pm, cm = _quadratic_model(L, c0 if q is None else c0 + q[k], e, z2, lo[k], hi[k])
             l[k], Plo[k], Phi[k], const[k] = lm, Pm.lo, Pm.hi, cm
         return [(l, Iv(Plo, Phi), const)]
 
-    def taylor_parts(self, X: Iv, xc: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list:
+    def taylor_parts(self, X: Iv, xc: np.ndarray, lo: np.ndarray, hi: np.ndarray, loop=None) -> list:
         """[(box indices, (L, c0, e, z_2))]: p(z) in c0 + L (z - z_2) + [-e, e] on those boxes (the
-        model (iii) before :func:`_quadratic_model`; the boxes where it applies)."""
+        model (iii) before :func:`_quadratic_model`; the boxes where it applies; ``loop``: f's loop,
+        default the shell's)."""
+        loop = self.loop if loop is None else loop
         W = self.W
         z2 = np.linalg.solve(W, xc.T).T
         X2 = Iv(z2).linear(W)
@@ -330,15 +363,15 @@ class ShellCheck:
         idx = np.nonzero(ok)[0]
         if not idx.size:
             return []
-        bounds = self._bounds(lo[idx], hi[idx], X[idx].mag())
+        bounds = self._bounds(lo[idx], hi[idx], X[idx].mag(), loop)
         parts = _smooth_parts(lambda sel: self._taylor(X[idx[sel]], X2[idx[sel]], z2[idx[sel]], lo[idx[sel]], hi[idx[sel]],
-                                                        None if bounds is None else (bounds[0][sel], bounds[1][sel])),
+                                                        None if bounds is None else (bounds[0][sel], bounds[1][sel]), loop),
                               idx.size)
         return [(idx[sel], raw) for sel, raw in parts]
 
-    def _taylor(self, X: Iv, X2: Iv, z2: np.ndarray, lo: np.ndarray, hi: np.ndarray, bounds) -> tuple:
+    def _taylor(self, X: Iv, X2: Iv, z2: np.ndarray, lo: np.ndarray, hi: np.ndarray, bounds, loop) -> tuple:
         """(L, c0, e, z_2) of the model (iii) on boxes without a kink (Kink otherwise)."""
-        loop, W = self.loop, self.W
+        W = self.W
         B, n = lo.shape
         g = Iv(np.broadcast_to(W, (B, n, n)))
         F2 = loop.f(Jet(X, g, None, 2), bounds)  # Hessian in z of f(W z) over X
@@ -485,7 +518,8 @@ class FaceCheck:
 # ---- replaying a stored z-partition ------------------------------------------------------------------------
 def _family(judge, rules: dict, rule: np.ndarray):
     """The test a part of a leaf closed by ``rule`` must pass: the leaf's own rule, or emptiness
-    (which every rule's judge accepts), or, for 'proven' leaves, any rule."""
+    (which every rule's judge accepts), or, for 'proven' leaves, any rule (a 'saturation' leaf's
+    parts close by the split, 'above', 'below' or emptiness: its own rule's judge)."""
     def fn(Y: Iv) -> np.ndarray:
         ok = judge(Y, np.full(Y.lo.shape[0], rule))
         if rule == rules["proven"] and not ok.all():
@@ -533,7 +567,9 @@ def check_z_partition(rep, claim: str, arrays: dict, key: str, checker, rules: d
 
 
 def _rules_error(stored, rules: dict) -> str | None:
-    if stored is not None and dict(stored) != rules:
+    """None when the proof's rule table agrees with the checker's on every name it has (older proofs
+    name fewer rules: the shell's before 'saturation')."""
+    if stored is not None and any(rules.get(k) != v for k, v in dict(stored).items()):
         return f"the proof's rule codes {dict(stored)} are not the checker's {rules}"
     return None
 

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 import systems
-from certify import check, check_shell
+from certify import check, check_sat, check_shell
 from certify.api import CertifySettings, certify_loop, closed_loop
 from certify.bab import BaBSettings
 from certify.certificate import Name, proof_path
@@ -466,3 +466,158 @@ def test_checker_face_bound_encloses_the_true_flow():
     worst = np.where(keep, flow, -np.inf).max(-1)
     assert keep.any(-1).sum() > 20
     assert np.all(ub >= worst)
+
+
+# ---- the saturation rule (certify.check_sat) ------------------------------------------------------------
+#: the pendulum's LQR gain with its output clamped to +-U_SAT (the plant's own bound is 50): the
+#: torque saturates inside the shell {rho / 2 <= V <= rho} at RHO_SAT (2 x the level where |v| reaches U_SAT)
+U_SAT = 6.0
+
+
+def _sat_pendulum(u_sat: float = U_SAT):
+    from train.nets import LinearPolicy
+
+    s = systems.get("pendulum")
+    xi = s.params.nominal
+    pi0, V = lqr.controller(s, xi, design_xi=xi)
+    pi = LinearPolicy(pi0.K, pi0.u_trim, torch.tensor([-u_sat]), torch.tensor([u_sat]))
+    K, S = pi0.K.double().numpy(), V.P.double().numpy()
+    rho = (2.0 * u_sat) ** 2 / float((K @ np.linalg.solve(S, K.T))[0, 0])  # |v| <= 2 u_sat on {V <= rho}
+    return s, xi, V, pi, rho
+
+
+def _sat_checker_loop(s, xi, V, pi) -> check.Loop:
+    return check.Loop(s, check.network(V, "V"), check.network(pi, "pi"), xi.numpy(),
+                      (s.u_low.double().numpy(), s.u_high.double().numpy()))
+
+
+@pytest.fixture(scope="module")
+def sat_proof():
+    """(arrays, rho, rho0, s, xi, V, pi) of a recorded shell proof of the saturating pendulum."""
+    torch.set_num_threads(1)
+    s, xi, V, pi, rho = _sat_pendulum()
+    prop = Decrease(closed_loop(V, pi, s, xi))
+    r = prove_shell(prop, rho, 0.5 * rho, ShellSettings(time_limit=20, max_boxes=20000), record=True)
+    assert r.status == "verified" and r.z_tree is not None
+    lo, hi, codes, cuts = r.z_tree
+    arrays = {"decrease.W": r.W, "decrease.root": np.stack([lo, hi]), "decrease.tree": codes, "decrease.cuts": cuts}
+    return arrays, rho, 0.5 * rho, s, xi, V, pi
+
+
+def _check_sat(sat_proof, loop: check.Loop, rules: dict | None = None, arrays: dict | None = None):
+    arr, rho, rho0, s, _, V, _ = sat_proof
+    rep = check.Report()
+    blo, bhi = (b.double().numpy().reshape(-1) for b in s.box)
+    ok = check_shell.check_shell_decrease(rep, "decrease", loop, check.network(V, "V").S, arr if arrays is None else arrays,
+                                          {"rules": dict(check_shell.SHELL_RULES) if rules is None else rules},
+                                          rho, rho0, 0.0, blo, bhi)
+    return ok, rep
+
+
+def test_a_saturating_clamp_affine_loop_checks_valid_by_the_saturation_rule(sat_proof):
+    """The shell proof of the pendulum whose LQR torque saturates closes leaves by rule 4; the
+    checker re-proves every one (its own split, from the checkpoint's pi): valid."""
+    arrays = sat_proof[0]
+    assert len(_leaf_codes(arrays, "decrease", check_shell.SHELL_RULES["saturation"])) >= 3
+    ok, rep = _check_sat(sat_proof, _sat_checker_loop(*sat_proof[3:]))
+    assert ok and rep.status == "valid", rep.text()
+
+
+def test_a_changed_policy_limit_fails_the_saturation_leaves(sat_proof):
+    """The checkpoint's pi with its limit lowered to +-0.5 (too little torque to hold the pendulum
+    up on the shell): the checker's split, re-derived from that pi, fails the rule-4 leaves."""
+    from train.nets import LinearPolicy
+
+    s, xi, V, pi = sat_proof[3:]
+    weak = LinearPolicy(pi.K, pi.u_trim, torch.tensor([-0.5]), torch.tensor([0.5]))
+    loop = _sat_checker_loop(s, xi, V, weak)
+    ok, rep = _check_sat(sat_proof, loop)
+    assert not ok and rep.status == "invalid"
+    assert "not closed by its rule 'saturation'" in rep.failure or "not closed by its rule 'proven'" in rep.failure
+    # the rule-4 leaves themselves: most fail by the tampered loop's split (on a few the torque that
+    # is left still suffices), all pass by the true one
+    arrays, rho, rho0 = sat_proof[:3]
+    blo, bhi = (b.double().numpy().reshape(-1) for b in s.box)
+    code = check_shell.SHELL_RULES["saturation"]
+    leaves = list(check.tree_leaves(arrays["decrease.root"], arrays["decrease.tree"], arrays["decrease.cuts"]))
+    dlo, dhi, drule = (np.concatenate([lv[k] for lv in leaves]) for k in range(3))
+    sel = drule == code
+    Z = Iv(dlo[sel], dhi[sel])
+    for lp, want in ((loop, False), (_sat_checker_loop(*sat_proof[3:]), True)):
+        sc = check_shell.ShellCheck(lp, lp.V.S, arrays["decrease.W"], rho, rho0, 0.0, blo, bhi)
+        got = check._by_parts(check_shell._family(sc.judge, check_shell.SHELL_RULES, code), Z, check_shell.DEPTH)
+        assert (got.all() if want else (~got).sum() >= got.size // 2), (want, got)
+
+
+def test_a_leaf_relabelled_saturation_on_a_non_clamp_policy_is_rejected(sat_proof):
+    """Rule 4 on a pi the checker cannot read as clamp(affine) (the same function, its structure
+    hidden), and in discrete time: the split does not apply, so every rule-4 leaf fails."""
+    loop = _sat_checker_loop(*sat_proof[3:])
+    lin = loop.pi
+
+    def hidden(x, bounds=None):
+        return lin(x, bounds)
+
+    hidden.affine = lin.affine
+    loop.pi = hidden
+    ok, rep = _check_sat(sat_proof, loop)
+    assert not ok and "not closed by its rule 'saturation'" in rep.failure, rep.text()
+    assert "pi = clamp(A x + b)" in check_shell.ShellCheck(loop, loop.V.S, sat_proof[0]["decrease.W"], sat_proof[1],
+                                                           sat_proof[2], 0.0, np.full(2, -9.0), np.full(2, 9.0)).split.why
+    disc = _sat_checker_loop(*sat_proof[3:])
+    disc.time, disc.dt = "discrete", 0.01
+    assert "continuous time only" in check_sat.SatSplit(disc).why
+
+
+def test_old_rule_tables_are_accepted_and_a_changed_code_is_not(sat_proof, cert_file, tmp_path):
+    """A proof written before rule 4 (its table names codes 0-3) checks valid; a table whose code
+    for a name differs from the checker's is rejected; the certificate's own table is accepted."""
+    old = {k: v for k, v in check_shell.SHELL_RULES.items() if k != "saturation"}
+    assert check_shell._rules_error(old, check_shell.SHELL_RULES) is None
+    assert check_shell._rules_error({**old, "saturation": 5}, check_shell.SHELL_RULES) is not None
+    assert check_shell._rules_error({**old, "proven": 4}, check_shell.SHELL_RULES) is not None
+    path = _copy(cert_file, tmp_path)
+    edit_json(path, lambda d: d["details"]["proof"]["claims"]["decrease"].update(rules=old))
+    rep = check.check(path)
+    assert rep.status == "valid", rep.text()
+    edit_json(path, lambda d: d["details"]["proof"]["claims"]["decrease"].update(rules={**old, "proven": 3}))
+    _invalid(path, "rule codes")
+
+
+def test_checker_saturation_bound_encloses_the_true_decrease(sat_proof, monkeypatch):
+    """Random small z-boxes around saturated states of the pendulum's shell: the checker's rule-4 bound
+    is >= the float64 decrease at every sampled state of the box in B and in the shell; it proves
+    some boxes; and with d dropped (G d = 0) it falls below the true decrease somewhere (caught)."""
+    arrays, rho, rho0, s, xi, V, pi = sat_proof
+    loop = _sat_checker_loop(s, xi, V, pi)
+    W = arrays["decrease.W"]
+    blo, bhi = (b.double().numpy().reshape(-1) for b in s.box)
+    sc = check_shell.ShellCheck(loop, loop.V.S, W, rho, rho0, 0.0, blo, bhi)
+    assert sc.why is None and sc.split.why is None
+    prop = Decrease(closed_loop(V, pi, s, xi))
+    gen = np.random.default_rng(7)
+    R = np.sqrt(sc.r1)
+    ang = gen.uniform(0, 2 * np.pi, 4000)
+    z0 = np.stack([np.cos(ang), np.sin(ang)], -1) * R * gen.uniform(0.72, 1.0, (4000, 1))
+    v0 = (z0 @ W.T) @ (-pi.K.double().numpy().T)
+    z0 = z0[np.abs(v0[:, 0]) > U_SAT][:48]
+    assert z0.shape[0] >= 20
+    w = R * 10.0 ** gen.uniform(-2.5, -1.5, size=(z0.shape[0], 1))
+    lo, hi = z0 - w, z0 + w
+    z = lo[:, None, :] + (hi - lo)[:, None, :] * gen.uniform(size=(z0.shape[0], 2000, 2))
+    x = torch.tensor(z.reshape(-1, 2) @ W.T)
+    v, g = (t.numpy().reshape(z0.shape[0], -1) for t in prop.evaluate(x))
+    keep = (v >= rho0) & (v <= rho)
+    worst = np.where(keep, g, -np.inf).max(-1)
+    assert keep.any(-1).sum() >= 15
+    ub = sc.saturation_upper(lo, hi)
+    assert np.all(ub >= worst), (ub[ub < worst], worst[ub < worst])
+    assert (ub < 0).sum() >= 5
+    real = check_sat.SatSplit.correction
+
+    def dropped(self, X, Vr):
+        Gd, d = real(self, X, Vr)
+        return Iv(np.zeros_like(Gd.lo)), Iv(np.zeros_like(d.lo))
+
+    monkeypatch.setattr(check_sat.SatSplit, "correction", dropped)
+    assert np.any(sc.saturation_upper(lo, hi) < worst)
