@@ -255,7 +255,7 @@ def _checker_loop(cert_file: pathlib.Path) -> check.Loop:
 
 
 def test_a_shell_rule_claiming_every_box_is_caught(cert_file, monkeypatch):
-    """A planted search bug: ShellProblem.bound claims every z-box (-1 everywhere). On a V whose
+    """A planted search bug: ShellProblem.bound_rules claims every z-box (-1 everywhere). On a V whose
     decrease fails on part of the shell the search then says verified; the checker rejects its tree."""
     loop = _checker_loop(cert_file)
     ck = load(json.loads(cert_file.read_text())["identity"]["checkpoint"]["path"])
@@ -275,9 +275,11 @@ def test_a_shell_rule_claiming_every_box_is_caught(cert_file, monkeypatch):
     assert honest.status != "verified"
 
     def bogus(self, Z, r0, r1, nu=()):
-        return torch.full((Z.shape[0],), -1.0, dtype=torch.float64), (Z.hi - Z.lo).clone()
+        B = Z.shape[0]
+        return (torch.full((B,), -1.0, dtype=torch.float64), (Z.hi - Z.lo).clone(),
+                torch.full((B,), check_shell.SHELL_RULES["proven"], dtype=torch.int8))
 
-    monkeypatch.setattr(ShellProblem, "bound", bogus)
+    monkeypatch.setattr(ShellProblem, "bound_rules", bogus)  # (prove_shell's one call for the bounds)
     r = prove_shell(prop, rho, rho0, ShellSettings(max_boxes=4000, time_limit=10), record=True, problem=sp)
     assert r.status == "verified" and r.z_tree is not None
     lo, hi, codes, cuts = r.z_tree
