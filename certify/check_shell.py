@@ -42,8 +42,15 @@ inside the interval matrix S of :func:`interval_matrix`):
 - 'proven', a face (sign s = +1 on the upper face): s f_d < 0 over X = (x0 + E Z) cap B, by the
   natural enclosure intersected with the mean-value form in z (J = Df_d(X)):
   s f_d(x_c) + s J (E (z - z_c) + (x0 + E z_c - x_c)).
+- 'saturation', the shell (continuous time, pi = clamp(A_v x + b_v) read from the checkpoint's
+  LinearPolicy, :mod:`certify.check_sat`): the same bound with f_cl = f_u + G d, the models built from
+  f_u (no clamp) and K G d (d = sat(v) - v from v's range over the leaf's states with |z|^2 <= r1,
+  G = df/du over X and the hull of v's and sat(v)'s ranges) added to p; the split not applying (another
+  pi, discrete time), no leaf closes by this rule. Old proof files (codes 0-3 only) are accepted: a stored
+  rule table must agree with the checker's on every name it has.
 A leaf its bounds do not close whole is bisected (:func:`certify.check._by_parts`, down to
-:data:`DEPTH` levels); its parts may close by its rule or be empty ('proven' parts: any rule).
+:data:`DEPTH` levels); its parts may close by its rule or be empty ('proven' parts: any rule;
+'saturation' parts: the split, 'above', 'below').
 """
 
 from __future__ import annotations

@@ -169,11 +169,11 @@ def test_tiling_sweep_is_exact():
 SEARCH = {"certify.roa", "certify.bab", "certify.bounds", "certify.graph", "certify.ops", "certify.intervals", "certify.jets",
           "certify.core", "certify.decrease", "certify.closedloop", "certify.lmi", "certify.quadratic", "certify.margins",
           "certify.api", "certify.backend", "certify.ipopt", "certify.instability", "certify.proof", "certify.shell",
-          "certify.faces"}
+          "certify.faces", "certify.shell_sat"}
 
 
 def test_the_checker_imports_none_of_the_search():
-    for name in ("check", "check_arith", "check_core", "check_shell", "float32"):
+    for name in ("check", "check_arith", "check_core", "check_sat", "check_shell", "float32"):
         tree = ast.parse((ROOT / "certify" / f"{name}.py").read_text())
         mods = set()
         for node in ast.walk(tree):
