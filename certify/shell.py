@@ -99,7 +99,9 @@ class ShellSettings:
     #: when undecided, let the certifier run its branch-and-bound over x-boxes after it
     fallback: bool = True
     #: the saturation split f_cl = f_u + G (sat(v) - v) for pi = clamp(affine) (certify.shell_sat)
-    split: bool = True
+    #: off by default: on a 3-state chain (tests/test_check_shell.py) it leaves the shell at 0.3 undecided
+    #: where the plain bound proves it in 143 boxes; on (shell_levels.py's default) for the car LQR at 0.25
+    split: bool = False
 
 
 @dataclass
@@ -682,7 +684,7 @@ def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings
     in B) on {x in B : rho0 <= V(x) <= rho} for a quadratic V (module docstring). ValueError
     when the whitening does not apply. ``record``: keep the partition as a :class:`ZTree`."""
     t0 = perf_counter()
-    sp = ShellProblem(prop) if problem is None else problem
+    sp = ShellProblem(prop, split=settings.split) if problem is None else problem
     gen = torch.Generator().manual_seed(settings.seed)
     n = prop.cl.n_x
     r0, r1 = sp.radii(rho, rho0)

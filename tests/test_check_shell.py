@@ -499,7 +499,7 @@ def sat_proof():
     torch.set_num_threads(1)
     s, xi, V, pi, rho = _sat_pendulum()
     prop = Decrease(closed_loop(V, pi, s, xi))
-    r = prove_shell(prop, rho, 0.5 * rho, ShellSettings(time_limit=20, max_boxes=20000), record=True)
+    r = prove_shell(prop, rho, 0.5 * rho, ShellSettings(time_limit=20, max_boxes=20000, split=True), record=True)
     assert r.status == "verified" and r.z_tree is not None
     lo, hi, codes, cuts = r.z_tree
     arrays = {"decrease.W": r.W, "decrease.root": np.stack([lo, hi]), "decrease.tree": codes, "decrease.cuts": cuts}
