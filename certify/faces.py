@@ -50,7 +50,7 @@ from certify.closedloop import ClosedLoop
 from certify.intervals import DTYPE, Interval, down, up
 from certify.jets import Jet, NotSmooth
 from certify.quadratic import QuadraticForm
-from certify.shell import ShellProblem, ZTree, _fro_up, _imatmul, _ipoint
+from certify.shell import ShellProblem, ZTree, _fro_up, _imatmul, _ipoint, bisect_open, finish
 
 #: the name of this proof in certificates (BaBResult.method)
 METHOD = "face-slice"
@@ -289,25 +289,5 @@ def prove_face(cl: ClosedLoop, Q: QuadraticForm, lo: torch.Tensor, hi: torch.Ten
         if hit is not None:
             return result("falsified", hit, Interval(torch.cat([stack_lo, olo]), torch.cat([stack_hi, ohi])))
         # split the contracted boxes (they still cover every state of the original box in B)
-        lo, hi = Z.lo, Z.hi
-        small = (hi - lo).amax(-1) < settings.min_width * fp.R
-        if bool(small.any()):
-            stuck.append(Interval(olo[small], ohi[small]))
-            lo, hi, score = lo[~small], hi[~small], score[~small]
-            tree.keep(~small)
-        j = score.argmax(-1, keepdim=True)
-        a, z = lo.gather(-1, j), hi.gather(-1, j)
-        mid = (0.5 * a + 0.5 * z).clamp(a, z)
-        ok = ((mid > a) & (mid < z)).squeeze(-1)
-        if bool((~ok).any()):
-            stuck.append(Interval(lo[~ok], hi[~ok]))
-            lo, hi, j, mid = lo[ok], hi[ok], j[ok], mid[ok]
-            tree.keep(ok)
-        stack_lo = torch.cat([stack_lo, lo, lo.scatter(-1, j, mid)])
-        stack_hi = torch.cat([stack_hi, hi.scatter(-1, j, mid), hi])
-        tree.split(j, mid)
-    parts = [Interval(stack_lo, stack_hi), *stuck]
-    und = Interval(torch.cat([p.lo for p in parts]), torch.cat([p.hi for p in parts]))
-    if und.shape[0] == 0:
-        return result("verified")
-    return result("undecided", None, und)
+        stack_lo, stack_hi = bisect_open(Z.lo, Z.hi, score, settings.min_width * fp.R, tree, stuck, stack_lo, stack_hi)
+    return finish(result, stack_lo, stack_hi, stuck)

@@ -747,22 +747,35 @@ def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings
         hit = _check(prop, torch.cat(zs) @ sp.Wt.T, rho, rho0)
         if hit is not None:
             return result("falsified", hit, Interval(torch.cat([stack_lo, lo]), torch.cat([stack_hi, hi])))
-        small = (hi - lo).amax(-1) < settings.min_width * R
-        if bool(small.any()):
-            stuck.append(Interval(lo[small], hi[small]))
-            lo, hi, score = lo[~small], hi[~small], score[~small]
-            tree.keep(~small)
-        d = score.argmax(-1, keepdim=True)
-        a, z = lo.gather(-1, d), hi.gather(-1, d)
-        mid = (0.5 * a + 0.5 * z).clamp(a, z)
-        ok = ((mid > a) & (mid < z)).squeeze(-1)
-        if bool((~ok).any()):
-            stuck.append(Interval(lo[~ok], hi[~ok]))
-            lo, hi, d, mid = lo[ok], hi[ok], d[ok], mid[ok]
-            tree.keep(ok)
-        stack_lo = torch.cat([stack_lo, lo, lo.scatter(-1, d, mid)])
-        stack_hi = torch.cat([stack_hi, hi.scatter(-1, d, mid), hi])
-        tree.split(d, mid)
+        stack_lo, stack_hi = bisect_open(lo, hi, score, settings.min_width * R, tree, stuck, stack_lo, stack_hi)
+    return finish(result, stack_lo, stack_hi, stuck)
+
+
+def bisect_open(lo: torch.Tensor, hi: torch.Tensor, score: torch.Tensor, min_width: float, tree: ZTree,
+                stuck: list, stack_lo: torch.Tensor, stack_hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """One branching step of the z-box searches (shell and face slices): boxes narrower than
+    ``min_width`` on every side, or whose midpoint along d = argmax score rounds onto an end, go to
+    ``stuck`` (undecided); the others are halved along d and both halves pushed (left first, as
+    ``tree`` records). Returns the new stack."""
+    small = (hi - lo).amax(-1) < min_width
+    if bool(small.any()):
+        stuck.append(Interval(lo[small], hi[small]))
+        lo, hi, score = lo[~small], hi[~small], score[~small]
+        tree.keep(~small)
+    d = score.argmax(-1, keepdim=True)
+    a, z = lo.gather(-1, d), hi.gather(-1, d)
+    mid = (0.5 * a + 0.5 * z).clamp(a, z)
+    ok = ((mid > a) & (mid < z)).squeeze(-1)
+    if bool((~ok).any()):
+        stuck.append(Interval(lo[~ok], hi[~ok]))
+        lo, hi, d, mid = lo[ok], hi[ok], d[ok], mid[ok]
+        tree.keep(ok)
+    tree.split(d, mid)
+    return torch.cat([stack_lo, lo, lo.scatter(-1, d, mid)]), torch.cat([stack_hi, hi.scatter(-1, d, mid), hi])
+
+
+def finish(result, stack_lo: torch.Tensor, stack_hi: torch.Tensor, stuck: list):
+    """``result("verified")`` when no box is left open, else ``result("undecided", None, boxes)``."""
     parts = [Interval(stack_lo, stack_hi), *stuck]
     und = Interval(torch.cat([p.lo for p in parts]), torch.cat([p.hi for p in parts]))
     if und.shape[0] == 0:
