@@ -82,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-core", action="store_true", help="rho0 from the LMI ellipsoid only, not the proven core")
     p.add_argument("--bounds", choices=METHODS, default=BaBSettings.method,
                    help="bounds of each box in the region-of-attraction proofs: interval, mean_value (default) or linear "
-                        "(linear relaxations; a stored proof's leaves are then not re-checked by certify.check)")
+                        "(linear relaxations; certify.check re-proves their leaves with its own rules, bisecting where needed)")
     p.add_argument("--deploy-dtype", choices=("float64", "float32"), default="float64",
                    help="the arithmetic pi runs in on the robot: float32 encloses its rounding error in every bound "
                         "(continuous time; implies --no-core); default float64 (pi in real arithmetic)")
