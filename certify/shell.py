@@ -99,9 +99,7 @@ class ShellSettings:
     #: when undecided, let the certifier run its branch-and-bound over x-boxes after it
     fallback: bool = True
     #: the saturation split f_cl = f_u + G (sat(v) - v) for pi = clamp(affine) (certify.shell_sat)
-    #: off by default: on a 3-state chain (tests/test_check_shell.py) it leaves the shell at 0.3 undecided
-    #: where the plain bound proves it in 143 boxes; on (shell_levels.py's default) for the car LQR at 0.25
-    split: bool = False
+    split: bool = True
 
 
 @dataclass
@@ -311,6 +309,7 @@ class ShellProblem:
         X = Interval(torch.minimum(X.lo, X.hi), torch.maximum(X.lo, X.hi))
         q, d = self.split.correction(X, self.split.v_range(self.split_AW, Zk, r1))
         bk, sk = self._bound(Zk, r0, r1, nu, self.split.cl_u, q)
+        sk = sk + self._correction_score(Zk, q, d)
         rk = torch.full((Zk.shape[0],), SHELL_RULES["saturation"], dtype=torch.int8)
         # the plain bound (f_cl itself) too where an input may saturate and the split proves nothing
         sat = ~((d.lo == 0) & (d.hi == 0)).all(-1) & ~(bk < 0)
@@ -322,6 +321,23 @@ class ShellProblem:
             rk[idx] = SHELL_RULES["proven"]
         best[kink], score[kink], rule[kink] = bk, sk, rk
         return best, score, rule
+
+    def _correction_score(self, Z: Interval, q: Interval, d: Interval) -> torch.Tensor:
+        """The branching score of the split's correction q = G d (B, n): its slack in the bound,
+        2 sum_i |z_i| (|K| rad q)_i, charged to the coordinates z_j in proportion to their share
+        |A W|_kj h_j of the range of each saturating input's v_k (d_k's width shrinks only with v_k's
+        range). Only the search's choice of the cut; any score is sound."""
+        zabs = torch.maximum(Z.lo.abs(), Z.hi.abs())
+        Kabs = torch.maximum(self.K.lo.abs(), self.K.hi.abs())
+        rq = 0.5 * (q.hi - q.lo)
+        slack = 2 * (zabs * (rq @ Kabs.T)).sum(-1)  # (B,)
+        h = 0.5 * (Z.hi - Z.lo)
+        AWa = torch.maximum(self.split_AW.lo.abs(), self.split_AW.hi.abs())  # (n_u, n)
+        on = (d.hi > d.lo).to(DTYPE)  # (B, n_u): the inputs that may saturate
+        share = (on.unsqueeze(-1) * AWa * h.unsqueeze(-2)).sum(-2)  # (B, n)
+        tot = share.sum(-1, keepdim=True)
+        share = torch.where(tot > 0, share / torch.where(tot > 0, tot, torch.ones_like(tot)), torch.zeros_like(share))
+        return torch.nan_to_num(slack.unsqueeze(-1) * share, nan=0.0, posinf=1e300)
 
     def _bound(self, Z: Interval, r0: float, r1: float, nu: tuple, loop: ClosedLoop, q: Interval | None) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`bound` with the remainder r = f - A x of ``loop``'s f (f_cl, or f_u of the split)

@@ -104,7 +104,7 @@ def test_proofs_are_stored_and_check_valid(cert_file):
     doc = json.loads(cert_file.read_text())
     proof = doc["details"]["proof"]
     assert proof["claims"]["decrease"]["method"] == check_shell.SHELL_RATIO
-    assert proof["claims"]["decrease"]["n_leaves"] > 10
+    assert proof["claims"]["decrease"]["n_leaves"] >= 5  # a tree, not one box (the split closes it in few)
     assert len(_slice_faces(cert_file)) >= 2
     assert not proof["not_recorded"] and "faces_unrecorded" not in proof["claims"]
     rep = check.check(cert_file)
