@@ -63,7 +63,7 @@ from certify.certificate import Certificate, Name, load_certificate, proof_path
 from certify import check_core as cc
 from certify import check_shell as cs
 from certify import float32
-from certify.check_arith import Iv, Jet, Kink, mean_value
+from certify.check_arith import Iv, Jet, Kink, centred, mean_value
 from certify.check_reach import check_reach
 
 #: leaf rule codes of the proof file (details.proof.rules gives them too)
@@ -653,28 +653,55 @@ def core_bounds(loop: Loop, ell: tuple, c: float, xmax: np.ndarray):
     return np.nextafter(b - r, -np.inf), np.nextafter(b + r, np.inf)
 
 
+def _pull_in(Y: Iv, P: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """(p, inside): each box's centre scaled onto E_c = {x^T P x <= c} and clipped to the box, and
+    whether p in E_c is proven."""
+    xc = _centre(Y)
+    w = np.einsum("bi,ij,bj->b", xc, P, xc)
+    scale = np.where(w > 0, np.sqrt(c / np.maximum(w, 1e-300)) * (1 - 1e-6), 1.0).clip(max=1.0)
+    p = np.clip(xc * scale[:, None], Y.lo, Y.hi)
+    Ip = Jet(Iv(p))
+    return p, (Ip.linear(P.T) * Ip).sum().v.hi <= c
+
+
+def _centred_f(loop: Loop, Y: Iv, p: np.ndarray, order: int, bounds) -> Jet:
+    """f_cl's jet over the boxes Y with every node narrowed by its mean-value form about p (a point
+    of each box in E_c: ``bounds`` hold on E_c only; :class:`certify.check_arith.centred`)."""
+    B = Y.shape[0]
+    with centred(Y, p, order) as xj:
+        F = loop.f(xj, bounds)
+    return Jet(F.v[:B], F.g[:B], None if F.h is None else F.h[:B], F.order)
+
+
 def _core_rates(loop: Loop, X: Iv, rule: np.ndarray, P: np.ndarray, c: float, bounds, ell) -> np.ndarray:
-    """Per box of X (none 'outside'): the checker's own gamma_b (> 0 proven; NaN or <= 0 not)."""
+    """Per box of X (none 'outside'): the checker's own gamma_b (> 0 proven; NaN or <= 0 not), the
+    better of the plain jets and the centred ones (about a point of the box proven in E_c)."""
     J = loop.f(Jet.seed(X, 1), bounds).g
+    p_all, in_all = _pull_in(X, P, c)
+    Jc = _centred_f(loop, X, p_all, 1, bounds).g.intersect(J)
+
+    def better(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # (b counts only where p is in E_c)
+        b = np.where(in_all, b, np.nan)
+        return np.where(b > a, b, np.where(np.isnan(a), b, a))
+
     if loop.time == "discrete":  # (the search's 'taylor' rule is continuous time only)
-        return np.where(rule == INTERVAL, cc.discrete_rate(J.lo, J.hi, P, loop.dt), np.nan)
-    rate = cc.interval_rate(J.lo, J.hi, P)
+        rate = better(cc.discrete_rate(J.lo, J.hi, P, loop.dt), cc.discrete_rate(Jc.lo, Jc.hi, P, loop.dt))
+        return np.where(rule == INTERVAL, rate, np.nan)
+    rate = better(cc.interval_rate(J.lo, J.hi, P), cc.interval_rate(Jc.lo, Jc.hi, P))
     todo = np.nonzero(~(rate > 0) & (rule == TAYLOR))[0]
     if todo.size:
         Y = X[todo]
-        xc = _centre(Y)
-        w = np.einsum("bi,ij,bj->b", xc, P, xc)
-        scale = np.where(w > 0, np.sqrt(c / np.maximum(w, 1e-300)) * (1 - 1e-6), 1.0).clip(max=1.0)
-        p = np.clip(xc * scale[:, None], Y.lo, Y.hi)
-        Ip = Jet(Iv(p))
-        inside = (Ip.linear(P.T) * Ip).sum().v.hi <= c  # p in E_c, proven
-        try:
-            H = loop.f(Jet.seed(Y, 2), bounds).h
-        except Kink:
-            return rate
+        p, inside = _pull_in(Y, P, c)
         Jp = loop.f(Jet.seed(Iv(p), 1), bounds).g
-        gt = cc.taylor_rate(Jp.lo, Jp.hi, H.lo, H.hi, p, Y.lo, Y.hi, P, c, ell)
-        rate[todo] = np.where(inside & (gt > 0), gt, rate[todo])
+        best = np.full(todo.size, -np.inf)
+        for cen in (False, True):
+            try:
+                H = (_centred_f(loop, Y, p, 2, bounds) if cen else loop.f(Jet.seed(Y, 2), bounds)).h
+            except Kink:
+                continue
+            gt = cc.taylor_rate(Jp.lo, Jp.hi, H.lo, H.hi, p, Y.lo, Y.hi, P, c, ell)
+            best = np.where(gt > best, gt, best)
+        rate[todo] = np.where(inside & (best > 0), best, rate[todo])
     return rate
 
 

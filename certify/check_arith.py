@@ -204,12 +204,64 @@ def _outer(a: Iv, b: Iv) -> Iv:
     return a[..., :, None] * b[..., None, :]
 
 
+#: the open :class:`centred` evaluations: [B, dx (B, m), active]
+_CENTRING: list = []
+
+
+def _batch_axis_touched(touched: bool) -> None:
+    if touched and _CENTRING:
+        _CENTRING[-1][2] = False
+
+
+def _tighten(v: Iv, g: Iv) -> Iv:
+    """Inside :class:`centred`: rows [:B] of v intersected with v[B:] + g[:B] . dx (each node's
+    mean-value form about the centre rows), rows [B:] kept; rows whose form is not finite unchanged."""
+    B, dx, active = _CENTRING[-1]
+    m = dx.shape[-1]
+    if not active or len(v.shape) < 1 or v.shape[0] != 2 * B or g.shape[:-1] != v.shape or g.shape[-1] != m:
+        return v
+    d = Iv(dx.lo.reshape((B,) + (1,) * (len(v.shape) - 1) + (m,)), dx.hi.reshape((B,) + (1,) * (len(v.shape) - 1) + (m,)))
+    with np.errstate(invalid="ignore", over="ignore"):
+        form = v[B:] + (g[:B] * d).sum(-1)
+    lo, hi = np.maximum(v.lo[:B], form.lo), np.minimum(v.hi[:B], form.hi)
+    ok = (lo <= hi) & np.isfinite(form.lo) & np.isfinite(form.hi)
+    lo, hi = np.where(ok, lo, v.lo[:B]), np.where(ok, hi, v.hi[:B])
+    return Iv(np.concatenate([lo, v.lo[B:]]), np.concatenate([hi, v.hi[B:]]))
+
+
+class centred:
+    """``with centred(X, c, order) as x: F = f(x)`` (the checker's own copy of the search's
+    ``certify.jets.centred``): x is the identity's jet over the rows [X; c] (c (B, n) points of the
+    boxes), and each jet built meanwhile has its value over X intersected with its mean-value form
+    g(c) + Dg(X) (X - c); with ``grad`` (B, n, m) and ``dz`` (B, m) x is seeded as a function of z
+    (x = W z: grad = W, dz = Z - z_c). Sound where each node is Lipschitz on the segments [c, x]; with
+    bounds valid on a convex set E only, c must lie in E. Keep rows [:B] of the results."""
+
+    def __init__(self, X: Iv, c: Iv | np.ndarray, order: int = 1, grad: Iv | None = None, dz: Iv | None = None):
+        self.X, self.c, self.order, self.grad, self.dz = X, Iv.of(c), order, grad, dz
+
+    def __enter__(self) -> "Jet":
+        both = Iv(np.concatenate([self.X.lo, self.c.lo]), np.concatenate([self.X.hi, self.c.hi]))
+        B = self.X.shape[0]
+        if self.grad is None:
+            _CENTRING.append([B, self.X - self.c, True])
+            return Jet.seed(both, self.order)
+        _CENTRING.append([B, self.dz, True])
+        g = Iv(np.concatenate([self.grad.lo, self.grad.lo]), np.concatenate([self.grad.hi, self.grad.hi]))
+        return Jet(both, g, None, self.order)
+
+    def __exit__(self, *exc) -> None:
+        _CENTRING.pop()
+
+
 class Jet:
     """Value, gradient and Hessian (order 2) with respect to n seeded inputs (module docstring)."""
 
     __array_ufunc__ = None
 
     def __init__(self, v: Iv, g: Iv | None = None, h: Iv | None = None, order: int = 0):
+        if _CENTRING and g is not None:
+            v = _tighten(v, g)
         self.v, self.g, self.h, self.order = v, g, h, order
 
     @staticmethod
@@ -225,6 +277,7 @@ class Jet:
 
     def __getitem__(self, i) -> "Jet":
         """Component i of the last value axis."""
+        _batch_axis_touched(len(self.v.shape) < 2)
         return Jet(self.v[..., i], None if self.g is None else self.g[..., i, :],
                    None if self.h is None else self.h[..., i, :, :], self.order)
 
@@ -321,6 +374,7 @@ class Jet:
 
     def linear(self, W: np.ndarray, b: np.ndarray | None = None) -> "Jet":
         """x @ W.T + b along the value axis (W a point matrix)."""
+        _batch_axis_touched(len(self.v.shape) < 2)
         g = None if self.g is None else self.g.move(-1, -2).linear(W).move(-1, -2)
         h = None
         if self.h is not None:
@@ -329,6 +383,7 @@ class Jet:
 
     def sum(self) -> "Jet":
         """Sum over the last value axis."""
+        _batch_axis_touched(len(self.v.shape) < 2)
         return Jet(self.v.sum(-1), None if self.g is None else self.g.sum(-2), None if self.h is None else self.h.sum(-3),
                    self.order)
 

@@ -59,7 +59,7 @@ import math
 
 import numpy as np
 
-from certify.check_arith import TINY, Iv, Jet, Kink
+from certify.check_arith import TINY, Iv, Jet, Kink, centred
 from certify.check_sat import SatSplit
 
 #: the methods whose proofs are z-partitions (BaBResult.method of certify.shell and certify.faces)
@@ -271,7 +271,10 @@ class ShellCheck:
         X = Iv(np.minimum(X.lo, X.hi), np.maximum(X.lo, X.hi))
         xc, zc = _centre(X.lo, X.hi), _centre(lo, hi)
         C = Iv(xc)
-        fj = loop.f(Jet.seed(X, 1))
+        with centred(X, xc, 1) as xj:  # each node narrowed by its mean-value form about x_c (in X)
+            fjc = loop.f(xj)
+        B = lo.shape[0]
+        fj = Jet(fjc.v[:B], fjc.g[:B], None, 1)
         fc = loop.f(Jet(C)).v
         if loop.time == "discrete":
             J = fj.g * loop.dt + (np.eye(self.n) - self.Ad)
@@ -381,7 +384,13 @@ class ShellCheck:
         W = self.W
         B, n = lo.shape
         g = Iv(np.broadcast_to(W, (B, n, n)))
-        F2 = loop.f(Jet(X, g, None, 2), bounds)  # Hessian in z of f(W z) over X
+        # the Hessian in z of f(W z) over X, each node narrowed by its mean-value form about x_2 = W z_2
+        # (in X, and in W Z where the bounds hold: the segments [z_2, z] stay there); bounds duplicated
+        # for the centre rows (they hold at x_2 too)
+        b2 = None if bounds is None else (np.concatenate([bounds[0], bounds[0]]), np.concatenate([bounds[1], bounds[1]]))
+        with centred(X, X2, 2, g, Iv(lo, hi) - z2) as xj:
+            F2c = loop.f(xj, b2)
+        F2 = Jet(F2c.v[:B], F2c.g[:B], F2c.h[:B], 2)
         F1 = loop.f(Jet(X2, g, None, 1), bounds)  # f and its z-derivative at x_2 = W z_2
         if loop.time == "discrete":
             AdW = self.AdW

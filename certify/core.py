@@ -45,7 +45,7 @@ from certify import progress
 from certify.certificate import Evidence
 from certify.closedloop import ClosedLoop
 from certify.intervals import DTYPE, Interval
-from certify.jets import Jet, NotSmooth
+from certify.jets import Jet, NotSmooth, centred
 from certify.lmi import LocalCertificate
 from certify.quadratic import affine_nodes, ellipsoid_range
 
@@ -72,6 +72,9 @@ class CoreSettings:
     #: where the Jacobian's interval fails a box, try its first-order model (continuous time,
     #: :func:`_gamma_continuous_taylor`) before splitting
     taylor: bool = True
+    #: narrow every node's value by its mean-value form about a point of the box in E_c
+    #: (certify.jets.centred): the range of a sum of correlated terms, not the sum of their ranges
+    centred: bool = False
 
 
 @dataclass
@@ -192,7 +195,7 @@ def _linear_map_norm(S: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
 
 
 def _gamma_continuous_taylor(cl: ClosedLoop, X: Interval, P: torch.Tensor, c: float, refine: dict | None,
-                             ell: tuple[torch.Tensor, float]) -> torch.Tensor:
+                             ell: tuple[torch.Tensor, float], centre: bool = False) -> torch.Tensor:
     """Per box B: gamma_b with lambda_max(A^T P + P A) <= -gamma_b for A = Df(x), every x in B and E_c,
     from a first-order model of the Jacobian instead of its interval.
 
@@ -205,14 +208,11 @@ def _gamma_continuous_taylor(cl: ClosedLoop, X: Interval, P: torch.Tensor, c: fl
     or f is not twice smooth on B."""
     n, B = P.shape[0], X.shape[0]
     fail = torch.full((B,), -math.inf, dtype=DTYPE)
-    xc = 0.5 * (X.lo + X.hi)
-    w = ((xc @ P) * xc).sum(-1)
-    s = torch.where(w > 0, torch.sqrt(c / w.clamp(min=1e-300)) * (1 - 1e-6), torch.ones_like(w)).clamp(max=1.0)
-    p = torch.minimum(torch.maximum(xc * s.unsqueeze(-1), X.lo), X.hi)
+    p, inside = _pull_in(X, P, c)
     Ip = Interval.point(p)
-    inside = ((Ip @ P) * Ip).sum(-1).hi <= c
     try:
-        H = cl.f(Jet.seed(X, 2), refine=refine).hess  # (B, n_out, n_j, n_k): d (Df)_{oj} / d x_k
+        # (B, n_out, n_j, n_k): d (Df)_{oj} / d x_k (with ``centre``: the centred jets about p)
+        H = (_centred_f(cl, X, p, 2, refine) if centre else cl.f(Jet.seed(X, 2), refine=refine)).hess
     except NotSmooth:
         return fail
     Jp = cl.f(Jet.seed(Ip, 1), refine=refine).grad
@@ -235,6 +235,44 @@ def _gamma_continuous_taylor(cl: ClosedLoop, X: Interval, P: torch.Tensor, c: fl
     extra = torch.minimum(s_box, s_ell) * (1 + 4 * n * EPS)
     out = _congruence_rate(T, K, Z, extra)
     return torch.where(inside & torch.isfinite(out), out, fail)
+
+
+def _centred_f(cl: ClosedLoop, X: Interval, p: torch.Tensor, order: int, refine: dict | None) -> Jet:
+    """f_cl's jet over the boxes X, every node's value narrowed by its mean-value form about the
+    point p of each box (:class:`certify.jets.centred`). With ``refine`` (valid on E_c only) p must
+    lie in E_c: the caller discards the boxes where that is not proven."""
+    with centred(X, p, order) as xj:
+        F = cl.f(xj, refine=refine)
+    B = X.shape[0]
+    return Jet(F.val[:B], F.grad[:B], None if F.hess is None else F.hess[:B])
+
+
+def _pull_in(X: Interval, P: torch.Tensor, c: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(p, inside): each box's centre scaled towards 0 onto E_c = {x^T P x <= c} and clipped to the
+    box, and whether p in E_c is proven (interval arithmetic)."""
+    xc = 0.5 * (X.lo + X.hi)
+    w = ((xc @ P) * xc).sum(-1)
+    s = torch.where(w > 0, torch.sqrt(c / w.clamp(min=1e-300)) * (1 - 1e-6), torch.ones_like(w)).clamp(max=1.0)
+    p = torch.minimum(torch.maximum(xc * s.unsqueeze(-1), X.lo), X.hi)
+    Ip = Interval.point(p)
+    return p, ((Ip @ P) * Ip).sum(-1).hi <= c
+
+
+def _jacobian(cl: ClosedLoop, X: Interval, P: torch.Tensor, c: float, refine: dict | None, centre: bool) -> Interval:
+    """Df_cl enclosed over each box's states in E_c: with ``centre``, from the centred jets about a
+    point of each box proven in E_c (the plain jets on the boxes without one), else the plain jets."""
+    A = cl.f(Jet.seed(X, 1), refine=refine).grad
+    if not centre:
+        return A
+    p, inside = _pull_in(X, P, c)
+    if bool(inside.any()):
+        idx = inside.nonzero().squeeze(-1)
+        Ac = _centred_f(cl, Interval(X.lo[idx], X.hi[idx]), p[idx], 1, refine).grad.intersect(
+            Interval(A.lo[idx], A.hi[idx]))
+        lo, hi = A.lo.clone(), A.hi.clone()
+        lo[idx], hi[idx] = Ac.lo, Ac.hi
+        A = Interval(lo, hi)
+    return A
 
 
 def _gamma_discrete(A: Interval, P: torch.Tensor, dt: float) -> torch.Tensor:
@@ -347,13 +385,13 @@ def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings 
             if not bool(meets.any()):
                 continue
             X = Interval(X.lo[meets], X.hi[meets])
-            A = cl.f(Jet.seed(X, 1), refine=refine).grad  # (B, n, n): Df enclosed over each box (at its states in E_c)
+            A = _jacobian(cl, X, Pt, c, refine, settings.centred)  # (B, n, n): Df over each box (its states in E_c)
             gb = _gamma_continuous(A, Pt) if cl.time == "continuous" else _gamma_discrete(A, Pt, cl.dt)
             ok = gb > 0  # NaN (an unbounded enclosure) is never ok
             rule = torch.full(ok.shape, CORE_RULES["interval"])
             if settings.taylor and cl.time == "continuous" and bool((~ok).any()):
                 idx = (~ok).nonzero().squeeze(-1)
-                gt = _gamma_continuous_taylor(cl, Interval(X.lo[idx], X.hi[idx]), Pt, c, refine, ell)
+                gt = _gamma_continuous_taylor(cl, Interval(X.lo[idx], X.hi[idx]), Pt, c, refine, ell, settings.centred)
                 gb = gb.clone()
                 gb[idx] = torch.where(gt > 0, gt, gb[idx])
                 rule[idx[gt > 0]] = CORE_RULES["taylor"]

@@ -65,6 +65,80 @@ def _outer(g: Interval, h: Interval) -> Interval:
     return g.unsqueeze(-1) * h.unsqueeze(-2)
 
 
+class _Centring:
+    """The state of one :func:`centred` evaluation: B boxes, dx = X - c (B, n), and whether the
+    batch axis is still axis 0 of every jet (an op that moves, merges or indexes it ends the
+    tightening for the rest of the evaluation: pairing rows is only sound along the batch axis)."""
+
+    def __init__(self, dx: Interval):
+        self.B, self.dx, self.active = dx.shape[0], dx, True
+
+
+_CENTRING: list[_Centring] = []
+
+
+def _batch_axis_touched(touched: bool = True) -> None:
+    if touched and _CENTRING:
+        _CENTRING[-1].active = False
+
+
+def _tighten(val: Interval, grad: Interval) -> Interval:
+    """Inside :func:`centred`: rows [:B] of val (node values over the boxes X) intersected with their
+    mean-value form val[B:] + grad[:B] (X - c); rows [B:] (the same node at the centres c) kept.
+    Rows whose form is not finite keep their value."""
+    ctx = _CENTRING[-1]
+    B, n = ctx.B, ctx.dx.shape[-1]
+    if (not ctx.active or val.ndim < 1 or val.shape[0] != 2 * B or grad.shape[:-1] != val.shape
+            or grad.shape[-1] != n):
+        return val
+    dx = ctx.dx.reshape(B, *([1] * (val.ndim - 1)), n)
+    form = val[B:] + (grad[:B] * dx).sum(-1)
+    lo = torch.maximum(val.lo[:B], form.lo)
+    hi = torch.minimum(val.hi[:B], form.hi)
+    ok = (lo <= hi) & torch.isfinite(form.lo) & torch.isfinite(form.hi)  # (NaN compares False)
+    lo = torch.where(ok, lo, val.lo[:B])
+    hi = torch.where(ok, hi, val.hi[:B])
+    return Interval(torch.cat([lo, val.lo[B:]]), torch.cat([hi, val.hi[B:]]))
+
+
+class centred:
+    """``with centred(X, c) as x: F = f(x)``: x is the jet of the identity over the 2B rows
+    [X; c] (c (B, n) a point of each box, order 1 or 2), and every jet built during the evaluation
+    has its value over X intersected with its mean-value form about c,
+
+        g(X) subset g(c) + Dg(X) (X - c)        (row b of [:B] against row b of [B:]),
+
+    node by node, so that sums of correlated terms (a total thrust of four rotor commands, each
+    affine in x) get the range of the sum, not the sum of the ranges, and every derivative computed
+    from those values narrows too. Sound for every node that is Lipschitz on the segments [c, x]
+    (Clarke's mean-value theorem, the jets' derivative enclosures). With a ``refine`` that is valid
+    only on a convex set E, c must lie in E too (the segments [c, x], x in X cap E, then stay in E).
+    The caller keeps rows [:B] of the results; c may be an Interval (a narrow enclosure of the point).
+    """
+
+    def __init__(self, X: Interval, c: torch.Tensor, order: int = 1, grad: Interval | None = None,
+                 dz: Interval | None = None):
+        self.X, self.order = X, order
+        self.c = c if isinstance(c, Interval) else Interval.point(c.to(DTYPE))
+        self.grad, self.dz = grad, dz
+
+    def __enter__(self) -> "Jet":
+        """The seed: the identity in x (dx = X - c), or, with ``grad`` (B, n, m) and ``dz`` (B, m), x as
+        a function of other variables z (x = W z: grad = W, dz = Z - z_c, c = the image of z_c)."""
+        both = Interval.cat([self.X, self.c], 0)
+        if self.grad is None:
+            _CENTRING.append(_Centring(self.X - self.c))
+            return Jet.seed(both, self.order)
+        _CENTRING.append(_Centring(self.dz))
+        g = Interval.cat([self.grad, self.grad], 0)
+        m = g.shape[-1]
+        hess = _zeros((*both.shape, m, m)) if self.order >= 2 else None
+        return Jet(both, g, hess)
+
+    def __exit__(self, *exc) -> None:
+        _CENTRING.pop()
+
+
 class Jet:
     """Value and first (optionally second) derivatives, as Intervals, w.r.t. n seed inputs."""
 
@@ -72,6 +146,8 @@ class Jet:
     __array_ufunc__ = None
 
     def __init__(self, val: Interval, grad: Interval, hess: Interval | None = None):
+        if _CENTRING:
+            val = _tighten(val, grad)
         self.val, self.grad, self.hess = val, grad, hess
 
     # ---- construction ----------------------------------------------------------------------------
@@ -136,6 +212,7 @@ class Jet:
         if self.val.shape == shape:
             return self
         n = self.n
+        _batch_axis_touched(len(shape) != self.ndim)
         hess = self.hess.expand(*shape, n, n) if self.hess is not None else None
         return Jet(self.val.expand(*shape), self.grad.expand(*shape, n), hess)
 
@@ -340,6 +417,7 @@ class Jet:
     # ---- linear maps and structure ---------------------------------------------------------------
     def linear(self, W: torch.Tensor, b: torch.Tensor | None = None) -> "Jet":
         """y = x W^T + b on the value; the derivatives map through W alone."""
+        _batch_axis_touched(self.ndim < 2)
         grad = self.grad.transpose(-1, -2).linear(W).transpose(-1, -2)
         hess = self.hess.movedim(-3, -1).linear(W).movedim(-1, -3) if self.hess is not None else None
         return Jet(self.val.linear(W, b), grad, hess)
@@ -363,11 +441,16 @@ class Jet:
 
     def sum(self, dim: Any = None, keepdim: bool = False) -> "Jet":
         dims = self._dims(dim)
+        _batch_axis_touched(0 in dims)
         hess = self.hess.sum(dims, keepdim) if self.hess is not None else None
         return Jet(self.val.sum(dims, keepdim), self.grad.sum(dims, keepdim), hess)
 
     def __getitem__(self, idx) -> "Jet":
         idx = idx if isinstance(idx, tuple) else (idx,)
+        if _CENTRING:  # the batch axis stays axis 0 only under a leading [:] or a trailing-only index
+            full = isinstance(idx[0], slice) and idx[0] == slice(None)
+            trailing = idx[0] is Ellipsis and len(idx) - 1 < self.ndim and all(i is not None for i in idx)
+            _batch_axis_touched(not (full or trailing))
         if any(i is Ellipsis for i in idx):
             g_idx, h_idx = idx + (slice(None),), idx + (slice(None),) * 2
         else:
@@ -377,17 +460,20 @@ class Jet:
 
     def squeeze(self, dim: int) -> "Jet":
         d = dim % self.ndim
+        _batch_axis_touched(d == 0)
         hess = self.hess.squeeze(d) if self.hess is not None else None
         return Jet(self.val.squeeze(d), self.grad.squeeze(d), hess)
 
     def unsqueeze(self, dim: int) -> "Jet":
         d = dim % (self.ndim + 1)
+        _batch_axis_touched(d == 0)
         hess = self.hess.unsqueeze(d) if self.hess is not None else None
         return Jet(self.val.unsqueeze(d), self.grad.unsqueeze(d), hess)
 
     def reshape(self, *shape) -> "Jet":
         """Any reshape of the value: the derivative dims trail, so each element keeps its own."""
         new = self.val.lo.reshape(*shape).shape
+        _batch_axis_touched(len(new) == 0 or self.ndim == 0 or new[0] != self.shape[0])
         n = self.n
         hess = self.hess.reshape(*new, n, n) if self.hess is not None else None
         return Jet(self.val.reshape(*new), self.grad.reshape(*new, n), hess)
@@ -395,6 +481,7 @@ class Jet:
     def permute(self, *dims) -> "Jet":
         dims = [d % self.ndim for d in (dims[0] if len(dims) == 1 and isinstance(dims[0], (tuple, list)) else dims)]
         k = self.ndim
+        _batch_axis_touched(dims[0] != 0)
         hess = self.hess.permute(*dims, k, k + 1) if self.hess is not None else None
         return Jet(self.val.permute(*dims), self.grad.permute(*dims, k), hess)
 
@@ -404,6 +491,7 @@ class Jet:
         gradient conv{grad y_i : y_i active} (max of Lipschitz functions), so the mean-value
         form stays sound. No second derivative where two elements may tie (NotSmooth)."""
         d = dim % self.ndim
+        _batch_axis_touched(d == 0)
         v = self.val
         cand = v.hi >= v.lo.amax(d, keepdim=True)
         hess = None
@@ -426,6 +514,7 @@ class Jet:
     def cat(parts: Sequence[Any], dim: int = -1) -> "Jet":
         parts = Jet._align(parts)
         d = dim % parts[0].ndim
+        _batch_axis_touched(d == 0)
         hess = Interval.cat([p.hess for p in parts], d) if parts[0].hess is not None else None
         return Jet(Interval.cat([p.val for p in parts], d), Interval.cat([p.grad for p in parts], d), hess)
 
@@ -435,6 +524,7 @@ class Jet:
         shape = torch.broadcast_shapes(*[p.shape for p in parts])
         parts = [p._expand(shape) for p in parts]
         d = dim % (len(shape) + 1)
+        _batch_axis_touched(d == 0)
         hess = Interval.stack([p.hess for p in parts], d) if parts[0].hess is not None else None
         return Jet(Interval.stack([p.val for p in parts], d), Interval.stack([p.grad for p in parts], d), hess)
 
