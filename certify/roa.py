@@ -643,7 +643,7 @@ def shell_problem(prop: Decrease, settings: RoASettings) -> ShellProblem | None:
     if Q is None:
         return None
     try:
-        return ShellProblem(prop, Q, split=settings.shell.split)
+        return ShellProblem(prop, Q, split=settings.shell.split, centred=settings.shell.centred)
     except ValueError:  # (not positive definite, a kink at 0, an inaccurate whitening)
         return None
 
@@ -666,13 +666,19 @@ def decrease_proof(prop: Decrease, rho: float, rho0: float, bab: BaBSettings, sh
 def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoASettings,
                     progress: Progress = _quiet,
                     on: ClosedLoop | None = None) -> tuple[float, BaBResult | None, BoundaryCheck | None, list, list]:
-    """Bisection: the largest rho in [rho0, rho_upper) found with both checks verified."""
+    """Bisection: the largest rho in [rho0, rho_upper) found with both checks verified (with the shell
+    proof and a wide bracket, climbing from rho0 first: see the comment below)."""
     t0 = perf_counter()
     lo, hi = rho0, rho_upper
     best_dec, best_bnd, log, witnesses = None, None, [], []
     shell = shell_problem(prop, settings)
     meter.deadline(t0 + settings.time_budget if settings.time_budget < meter.NO_LIMIT else None)
-    rho = rho_upper * (1.0 - 0.5 * settings.gap_tol)  # the upper limit is often nearly attained
+    # the upper limit is often nearly attained; but with the shell proof and a wide bracket, where a
+    # failed level costs the shell's whole time limit and a proven low one little, the search climbs
+    # from rho0 in steps of growth = (upper / rho0)^(1/4), the step's root taken on each failure
+    climb = shell is not None and rho_upper > 4 * rho0 > 0
+    growth = (rho_upper / rho0) ** 0.25 if climb else 1.0
+    rho = rho0 * growth if climb else rho_upper * (1.0 - 0.5 * settings.gap_tol)
     for step in range(settings.max_bisections):
         if hi - lo <= settings.gap_tol * hi:
             break
@@ -703,6 +709,7 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
             lo, best_dec, best_bnd = rho, dec, bnd
         else:
             hi = rho
+            growth = math.sqrt(growth)
             if bnd.witness is not None:
                 witnesses.append(bnd.witness)
             if dec is not None and dec.counterexample is not None:
@@ -712,6 +719,8 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
         # (with the shell proof, whose failed levels cost its time limit, a wide bracket is halved
         # geometrically: the levels it can prove may lie orders of magnitude below the upper limit)
         rho = math.sqrt(lo * hi) if shell is not None and hi > 4 * lo > 0 else 0.5 * (lo + hi)
+        if climb:
+            rho = min(rho, lo * growth)
     return lo, best_dec, best_bnd, log, witnesses
 
 

@@ -13,6 +13,7 @@ import torch
 
 import certify.shell as shell
 import systems
+from certify.bab import BaBResult
 from certify.closedloop import ClosedLoop
 from certify.decrease import Decrease
 from certify.intervals import DTYPE, Interval
@@ -224,6 +225,39 @@ def test_certifier_uses_the_shell_proof():
     assert rho > 0.004 and dec is not None
     assert dec.method == shell.METHOD and dec.status == "verified" and bnd.status == "verified"
     assert "shell-ratio" in _decrease_how(dec)
+
+
+def test_the_bisection_climbs_from_rho0_with_the_shell(monkeypatch):
+    """With the shell proof and a wide bracket the level search starts at rho0 (upper / rho0)^(1/4),
+    climbs by that factor while levels are proven, takes its root on each failure, and ends within the
+    gap of the true threshold; every level it reports proven is below the threshold (a stand-in for the
+    faces and the decrease: proven iff rho <= 0.03)."""
+    from certify import roa
+    from certify.bab import BaBSettings
+
+    cl = _loop("car", "continuous")
+    prop = Decrease(cl)
+    tried = []
+
+    def fake_boundary(prop, rho, *a, **k):
+        tried.append(rho)
+        return roa.BoundaryCheck("verified", rho)
+
+    def fake_decrease(prop, rho, rho0, *a, **k):
+        ok = rho <= 0.03
+        return BaBResult(status="verified" if ok else "undecided", counterexample=None, counterexample_g=None,
+                         n_boxes=1, undecided_fraction=0.0 if ok else 1.0, proven_fraction=1.0 if ok else 0.0,
+                         wall_time=0.0, margin=0.0, method=shell.METHOD, rho=rho, rho0=rho0)
+
+    monkeypatch.setattr(roa, "region_boundary", fake_boundary)
+    monkeypatch.setattr(roa, "decrease_proof", fake_decrease)
+    settings = roa.RoASettings(bab=BaBSettings(time_limit=1.0), max_bisections=20, gap_tol=0.02, time_budget=60.0,
+                               shell=ShellSettings())
+    rho, _, _, log, _ = roa.certified_level(prop, 0.001, 1.0, settings)
+    assert tried[0] == pytest.approx(0.001 * 1000 ** 0.25)
+    assert tried[1] == pytest.approx(0.001 * 1000 ** 0.5)  # proven: one more step of the same factor
+    assert 0.03 * (1 - 0.02) <= rho <= 0.03
+    assert all((e["decrease"] == "verified") == (e["rho"] <= 0.03) for e in log)
 
 
 # ---- the saturation split (certify.shell_sat) -------------------------------------------------
