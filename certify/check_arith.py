@@ -277,7 +277,7 @@ class Jet:
 
     def __getitem__(self, i) -> "Jet":
         """Component i of the last value axis."""
-        _batch_axis_touched(len(self.v.shape) < 2)
+        _batch_axis_touched(self.g is not None and len(self.v.shape) < 2)  # (constants carry no rows)
         return Jet(self.v[..., i], None if self.g is None else self.g[..., i, :],
                    None if self.h is None else self.h[..., i, :, :], self.order)
 
@@ -374,7 +374,7 @@ class Jet:
 
     def linear(self, W: np.ndarray, b: np.ndarray | None = None) -> "Jet":
         """x @ W.T + b along the value axis (W a point matrix)."""
-        _batch_axis_touched(len(self.v.shape) < 2)
+        _batch_axis_touched(self.g is not None and len(self.v.shape) < 2)
         g = None if self.g is None else self.g.move(-1, -2).linear(W).move(-1, -2)
         h = None
         if self.h is not None:
@@ -383,7 +383,7 @@ class Jet:
 
     def sum(self) -> "Jet":
         """Sum over the last value axis."""
-        _batch_axis_touched(len(self.v.shape) < 2)
+        _batch_axis_touched(self.g is not None and len(self.v.shape) < 2)
         return Jet(self.v.sum(-1), None if self.g is None else self.g.sum(-2), None if self.h is None else self.h.sum(-3),
                    self.order)
 

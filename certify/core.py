@@ -74,7 +74,7 @@ class CoreSettings:
     taylor: bool = True
     #: narrow every node's value by its mean-value form about a point of the box in E_c
     #: (certify.jets.centred): the range of a sum of correlated terms, not the sum of their ranges
-    centred: bool = False
+    centred: bool = True
 
 
 @dataclass

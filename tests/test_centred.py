@@ -169,3 +169,20 @@ def test_the_checkers_centred_jets_enclose_samples(name):
         lo, hi = enc.lo[:B], enc.hi[:B]
         assert _inside(lo, hi, true)
         assert bool((hi - lo <= (plain.hi - plain.lo) * (1 + 1e-9) + 1e-12).all())
+
+
+def test_the_checkers_narrowing_is_active():
+    """The checker's copy narrows too (its loop's constant xi, indexed on its only axis, must not end
+    the narrowing): the quadrotor's velocity rows of the Hessian, as in the search's test."""
+    cl, V, pi = _loop("uav")
+    s = cl.system
+    loop = check.Loop(s, check.network(V, "V"), check.network(pi, "pi"), s.params.nominal.numpy(),
+                      (s.u_low.double().numpy(), s.u_high.double().numpy()))
+    X, _ = _boxes(cl, 4, 0.05, seed=5)
+    Xi = Iv(X.lo.numpy(), X.hi.numpy())
+    with check_arith.centred(Xi, X.mid.numpy(), 2) as xj:
+        Hc = loop.f(xj).h
+    Hp = loop.f(check_arith.Jet.seed(Xi, 2)).h
+    wc = (Hc.hi[:4] - Hc.lo[:4])[:, 6:9].sum()
+    wp = (Hp.hi - Hp.lo)[:, 6:9].sum()
+    assert wc < 0.6 * wp
