@@ -100,8 +100,11 @@ class ShellSettings:
     fallback: bool = True
     #: the saturation split f_cl = f_u + G (sat(v) - v) for pi = clamp(affine) (certify.shell_sat)
     split: bool = True
-    #: the jets of f over each box centred (certify.jets.centred): every node's value narrowed by its
-    #: mean-value form about a point of the box (UAV LQR at 0.012: 0.14% undecided after 60 s, 6.1% without)
+    #: the boxes the plain first-order models leave open bounded again with f's jets centred
+    #: (certify.jets.centred: every node's value narrowed by its mean-value form about a point of the
+    #: box), and branched on the centred slack where it is < 0.8 x the plain one; kept only if that
+    #: holds on >= 25% of the first 512 such boxes (UAV LQR at 0.012: verified in 11895 boxes, 5.6%
+    #: undecided after 150 s without; car LQR: not kept, as without)
     centred: bool = True
 
 
@@ -171,6 +174,9 @@ class ShellProblem:
             raise ValueError("V is not a quadratic form")
         self.prop, self.cl, self.Q, self.time = prop, cl, Q, prop.time
         self.centred = centred
+        #: whether the centred jets narrow the plain ones enough to pay (set on the first open boxes)
+        self.centred_pays: bool | None = None if centred else False
+        self._probe = [0, 0]  # (open boxes compared, of which the centred slack is < 0.8 x the plain)
         self.kappa, self.dt = prop.kappa, prop.dt
         self.domain = Interval(prop.domain.lo.reshape(-1), prop.domain.hi.reshape(-1))
         n = cl.n_x
@@ -343,15 +349,19 @@ class ShellProblem:
         share = torch.where(tot > 0, share / torch.where(tot > 0, tot, torch.ones_like(tot)), torch.zeros_like(share))
         return torch.nan_to_num(slack.unsqueeze(-1) * share, nan=0.0, posinf=1e300)
 
-    def _bound(self, Z: Interval, r0: float, r1: float, nu: tuple, loop: ClosedLoop, q: Interval | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def _bound(self, Z: Interval, r0: float, r1: float, nu: tuple, loop: ClosedLoop, q: Interval | None,
+               centre: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`bound` with the remainder r = f - A x of ``loop``'s f (f_cl, or f_u of the split)
-        and, when given, q >= K G d per box added to p (p = K r_u + K G d: r_cl = r_u + G d)."""
+        and, when given, q >= K G d per box added to p (p = K r_u + K G d: r_cl = r_u + G d).
+        ``centre``: f's first-order jets centred (certify.jets.centred); with ``self.centred`` the
+        boxes the plain first-order models leave open are bounded again that way (twice the rows, so
+        only where needed), the second-order model then centred too."""
         B, n = Z.shape
         X = self.x_box(Z).intersect(self.domain)
         X = Interval(torch.minimum(X.lo, X.hi), torch.maximum(X.lo, X.hi))  # (empty ones were dropped)
         xc = X.mid
         zc = Z.mid
-        if self.centred:  # each node narrowed by its mean-value form about x_c (certify.jets.centred)
+        if centre:  # each node narrowed by its mean-value form about x_c (certify.jets.centred)
             with centred(X, xc, 1) as xj:
                 fjf = loop.f(xj)
             fj = Jet(fjf.val[:B], fjf.grad[:B])
@@ -408,7 +418,16 @@ class ShellProblem:
         # E2_k = dz^T (W^T H_k W) dz / 2 with H_k enclosed over X (second-order jets seeded in z);
         # the costly one, so only where the first-order models prove nothing
         todo = ~(best < 0) & ~leaves
-        if bool(todo.any()):
+        score_c = None
+        if bool(todo.any()) and self.centred and not centre:
+            bc, score_c = self._bound(Z[todo], r0, r1, nu, loop, None if q is None else q[todo], centre=True)
+            gain = bc < best[todo]  # (branch on the centred models' slack only where they bound lower)
+            todo = todo.clone()
+            todo[todo.clone()] = gain
+            score_c = score_c[gain]
+            best = best.clone()
+            best[todo] = bc[gain]
+        elif bool(todo.any()):
             sub = self._second_order(X[todo], xc[todo], Z[todo], loop, None if qK is None else qK[todo])
             if sub:
                 best[todo] = torch.minimum(best[todo], self._best(Z[todo], r0, r1, nu, sub, extra[todo]))
@@ -422,6 +441,20 @@ class ShellProblem:
         Lm = L.mid.abs()
         score = h * (2 * (zabs.unsqueeze(-1) * KJrW).sum(-2) + ((Lm + Lm.transpose(-1, -2)) * h.unsqueeze(-1)).sum(-2))
         score = score + 1e-9 * score.amax(-1, keepdim=True) + 1e-300 * h
+        if score_c is not None:
+            # the open boxes branch on the centred models' slack where centring removes much of the
+            # plain one (the plain J then misleads the cut: a quadrotor's thrust, a sum of ranges)
+            sp_ = score[todo]
+            # (UAV LQR: the centred slack is 0.56-0.65 x the plain one and picks another cut in 70% of
+            # the boxes, and following it proves 0.012; car LQR: 0.93-0.98 x, and following it costs boxes)
+            much = score_c.sum(-1) < 0.8 * sp_.sum(-1)
+            if self.centred_pays is None:  # decided once, on the first 512 open boxes (the cost: twice the rows)
+                self._probe[0] += int(much.shape[0])
+                self._probe[1] += int(much.sum())
+                if self._probe[0] >= 512:
+                    self.centred_pays = self._probe[1] >= 0.25 * self._probe[0]
+                    self.centred = self.centred_pays
+            score[todo] = torch.where(much.unsqueeze(-1), score_c, sp_)
         return best, score
 
     def _best(self, Z: Interval, r0: float, r1: float, nu: tuple, models: list, extra: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,47 @@
+"""The Monte Carlo audit of certificates: do sampled states of each certified set converge?
+
+For each certificate file (a quadratic V's certificate: the LQR checkpoints), states are drawn
+uniformly in the ellipsoid {V <= rho} of its verified rho, kept if in the box, and simulated with RK4
+on the true plant (:func:`certify.roa.converges`, as ``benchmarks/shell_levels.py --audit``). One JSON
+line per certificate: the level, the states drawn, the fraction that stays in the box and converges.
+
+  python benchmarks/audit_certs.py docs/results/certificates/car_lqr_shell.cert.json [...] [--n 300]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.shell_levels import audit  # noqa: E402
+from certify.api import closed_loop  # noqa: E402
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("certs", nargs="+", type=pathlib.Path)
+    p.add_argument("--n", type=int, default=300, help="states per certified set")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args()
+    from train.checkpoint import load  # a benchmark may read checkpoints, like the CLIs
+
+    for path in args.certs:
+        doc = json.loads(path.read_text())
+        rho = doc["figures"]["roa.rho"]
+        if rho["evidence"] != "verified":
+            print(json.dumps({"cert": str(path), "skipped": f"rho is {rho['evidence']}"}))
+            continue
+        ck = load(ROOT / doc["identity"]["checkpoint"]["path"])
+        cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
+        row = {"cert": str(path), "system": doc["identity"]["system"], "rho": rho["value"]}
+        row.update(audit(cl, float(rho["value"]), args.n, args.seed))
+        print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
