@@ -13,13 +13,11 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import sys
+
+from certify.api import closed_loop
+from shell_levels import audit  # (this folder: a script's own folder is on its path)
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from benchmarks.shell_levels import audit  # noqa: E402
-from certify.api import closed_loop  # noqa: E402
 
 
 def main() -> None:

@@ -22,18 +22,16 @@ import argparse
 import json
 import math
 import pathlib
-import sys
 
 import numpy as np
 import torch
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+import certify.core as core
+from certify.api import closed_loop
+from certify.intervals import Interval
+from certify.quadratic import quadratic_form
 
-import certify.core as core  # noqa: E402
-from certify.api import closed_loop  # noqa: E402
-from certify.intervals import Interval  # noqa: E402
-from certify.quadratic import quadratic_form  # noqa: E402
+ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
 def ascend(fn, n: int, starts: int, steps: int, seed: int) -> float:
