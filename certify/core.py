@@ -261,16 +261,16 @@ def _pull_in(X: Interval, P: torch.Tensor, c: float) -> tuple[torch.Tensor, torc
 def _jacobian(cl: ClosedLoop, X: Interval, P: torch.Tensor, c: float, refine: dict | None, centre: bool) -> Interval:
     """Df_cl enclosed over each box's states in E_c: with ``centre``, from the centred jets about a
     point of each box proven in E_c (the plain jets on the boxes without one), else the plain jets."""
-    A = cl.f(Jet.seed(X, 1), refine=refine).grad
     if not centre:
-        return A
+        return cl.f(Jet.seed(X, 1), refine=refine).grad
     p, inside = _pull_in(X, P, c)
+    if bool(inside.all()):
+        return _centred_f(cl, X, p, 1, refine).grad
+    A = cl.f(Jet.seed(X, 1), refine=refine).grad  # (the centred jets are inside these: only where p is in E_c)
     if bool(inside.any()):
-        idx = inside.nonzero().squeeze(-1)
-        Ac = _centred_f(cl, Interval(X.lo[idx], X.hi[idx]), p[idx], 1, refine).grad.intersect(
-            Interval(A.lo[idx], A.hi[idx]))
+        Ac = _centred_f(cl, X[inside], p[inside], 1, refine).grad
         lo, hi = A.lo.clone(), A.hi.clone()
-        lo[idx], hi[idx] = Ac.lo, Ac.hi
+        lo[inside], hi[inside] = Ac.lo, Ac.hi
         A = Interval(lo, hi)
     return A
 

@@ -173,10 +173,11 @@ class ShellProblem:
         if Q is None:
             raise ValueError("V is not a quadratic form")
         self.prop, self.cl, self.Q, self.time = prop, cl, Q, prop.time
+        #: the centred jets on the open boxes (ShellSettings.centred); turned off for good when the probe
+        #: (open boxes compared, of which the centred slack is < 0.8 x the plain; None once decided)
+        #: finds they do not pay
         self.centred = centred
-        #: whether the centred jets narrow the plain ones enough to pay (set on the first open boxes)
-        self.centred_pays: bool | None = None if centred else False
-        self._probe = [0, 0]  # (open boxes compared, of which the centred slack is < 0.8 x the plain)
+        self._probe: list | None = [0, 0] if centred else None
         self.kappa, self.dt = prop.kappa, prop.dt
         self.domain = Interval(prop.domain.lo.reshape(-1), prop.domain.hi.reshape(-1))
         n = cl.n_x
@@ -422,11 +423,10 @@ class ShellProblem:
         if bool(todo.any()) and self.centred and not centre:
             bc, score_c = self._bound(Z[todo], r0, r1, nu, loop, None if q is None else q[todo], centre=True)
             gain = bc < best[todo]  # (branch on the centred models' slack only where they bound lower)
-            todo = todo.clone()
-            todo[todo.clone()] = gain
+            gained = todo.nonzero().squeeze(-1)[gain]
             score_c = score_c[gain]
             best = best.clone()
-            best[todo] = bc[gain]
+            best[gained] = bc[gain]
         elif bool(todo.any()):
             sub = self._second_order(X[todo], xc[todo], Z[todo], loop, None if qK is None else qK[todo])
             if sub:
@@ -444,17 +444,17 @@ class ShellProblem:
         if score_c is not None:
             # the open boxes branch on the centred models' slack where centring removes much of the
             # plain one (the plain J then misleads the cut: a quadrotor's thrust, a sum of ranges)
-            sp_ = score[todo]
+            sp_ = score[gained]
             # (UAV LQR: the centred slack is 0.56-0.65 x the plain one and picks another cut in 70% of
             # the boxes, and following it proves 0.012; car LQR: 0.93-0.98 x, and following it costs boxes)
             much = score_c.sum(-1) < 0.8 * sp_.sum(-1)
-            if self.centred_pays is None:  # decided once, on the first 512 open boxes (the cost: twice the rows)
+            if self._probe is not None:  # decided once, on the first 512 such boxes (the cost: twice the rows)
                 self._probe[0] += int(much.shape[0])
                 self._probe[1] += int(much.sum())
                 if self._probe[0] >= 512:
-                    self.centred_pays = self._probe[1] >= 0.25 * self._probe[0]
-                    self.centred = self.centred_pays
-            score[todo] = torch.where(much.unsqueeze(-1), score_c, sp_)
+                    self.centred = self._probe[1] >= 0.25 * self._probe[0]
+                    self._probe = None
+            score[gained] = torch.where(much.unsqueeze(-1), score_c, sp_)
         return best, score
 
     def _best(self, Z: Interval, r0: float, r1: float, nu: tuple, models: list, extra: torch.Tensor) -> torch.Tensor:
