@@ -46,12 +46,12 @@ def _t(v: Any) -> torch.Tensor:
 
 def down(a: torch.Tensor) -> torch.Tensor:
     """The next float below a (encloses a correctly rounded result from below)."""
-    return torch.nextafter(a, torch.full_like(a, -_INF))
+    return torch.nextafter(a, a.new_full((), -_INF))  # (a 0-d direction, broadcast: no full-size tensor)
 
 
 def up(a: torch.Tensor) -> torch.Tensor:
     """The next float above a."""
-    return torch.nextafter(a, torch.full_like(a, _INF))
+    return torch.nextafter(a, a.new_full((), _INF))
 
 
 def _func_out(lo: torch.Tensor, hi: torch.Tensor, lo_range: float, hi_range: float):
@@ -215,8 +215,21 @@ class Interval:
         o = self._other(o)
         if o is None:
             return NotImplemented
-        p = torch.stack(torch.broadcast_tensors(*(_times(a, b) for a in (self.lo, self.hi) for b in (o.lo, o.hi))))
-        return Interval(down(p.amin(0)), up(p.amax(0)))
+        # min and max of the end-point products: two of them when a factor is a point (its lo is
+        # its hi, as Interval.point makes it), else four; min/max propagate NaN, the mark of a
+        # 0 * inf, which only the exact rule of _times resolves (0), so such operands take it
+        if o.lo is o.hi or self.lo is self.hi:
+            a, c = (self, o.lo) if o.lo is o.hi else (o, self.lo)
+            p, q = a.lo * c, a.hi * c
+            lo, hi = torch.minimum(p, q), torch.maximum(p, q)
+        else:
+            p, q, r, s = self.lo * o.lo, self.lo * o.hi, self.hi * o.lo, self.hi * o.hi
+            lo = torch.minimum(torch.minimum(p, q), torch.minimum(r, s))
+            hi = torch.maximum(torch.maximum(p, q), torch.maximum(r, s))
+        if bool(torch.isnan(lo).any()):
+            p = torch.stack(torch.broadcast_tensors(*(_times(a, b) for a in (self.lo, self.hi) for b in (o.lo, o.hi))))
+            lo, hi = p.amin(0), p.amax(0)
+        return Interval(down(lo), up(hi))
 
     __rmul__ = __mul__
 
@@ -438,6 +451,43 @@ class Interval:
         if isinstance(M, torch.Tensor):
             return self.matmul(M)
         return NotImplemented
+
+
+def einsum(eq: str, A: Any, B: Any) -> Interval:
+    """An enclosure of the bilinear contraction einsum(eq, a, b) over every a in A, b in B, in
+    midpoint-radius form (two float einsums instead of the elementwise products of every pair).
+
+    With A inside [A_c - A_r, A_c + A_r] and B inside [B_c - B_r, B_c + B_r] (A_c, B_c the float
+    midpoints, the radii rounded up): a b = A_c B_c + A_c dB + dA B_c + dA dB, so every result lies in
+    A_c B_c +- (|A_c| B_r + A_r (|B_c| + B_r)), contracted per eq. The computed centre differs from
+    the exact A_c B_c by at most gamma_k |A_c| |B_c| (k the number of terms summed per output, any
+    order), charged to the radius as |A_c| (B_r + g |B_c|); the radius, a contraction of
+    non-negative floats, is computed within a relative gamma_k as well, so it is scaled by
+    (1 + 2 g) and an absolute (k + 1) 2^-1000 covers underflow, as in :meth:`Interval.linear`.
+    The enclosure is at most 1.5 x wider than the exact interval one (Rump) and equal to it up to
+    rounding when either factor is a point. Outputs whose centre or radius is not finite are
+    [-inf, inf]."""
+    A, B = Interval.lift(A), Interval.lift(B)
+    ins, out = eq.replace(" ", "").split("->")
+    sa, sb = ins.split(",")
+    letters = {**dict(zip(sa.replace("...", ""), A.shape[A.ndim - len(sa.replace("...", "")):])),
+               **dict(zip(sb.replace("...", ""), B.shape[B.ndim - len(sb.replace("...", "")):]))}
+    k = 1
+    for ch in set(sa.replace("...", "") + sb.replace("...", "")) - set(out):
+        k *= letters[ch]
+    g = gamma(k + 2)
+    Ac, Bc = A.mid, B.mid
+    Ar = up(torch.maximum(A.hi - Ac, Ac - A.lo))
+    Br = up(torch.maximum(B.hi - Bc, Bc - B.lo))
+    Bca = Bc.abs()
+    Yc = torch.einsum(eq, Ac, Bc)
+    R = torch.einsum(eq, Ac.abs(), Br + g * Bca) + torch.einsum(eq, Ar, Bca + Br)
+    R = up(R * (1.0 + 2.0 * g) + (k + 1) * _TINY)
+    lo, hi = down(Yc - R), up(Yc + R)
+    bad = ~(torch.isfinite(Yc) & torch.isfinite(R))
+    if bool(bad.any()):
+        lo, hi = torch.where(bad, -_INF, lo), torch.where(bad, _INF, hi)
+    return Interval(lo, hi)
 
 
 def _times(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

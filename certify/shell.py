@@ -70,7 +70,7 @@ from certify.bab import LEAF_BASE, BaBResult, TreeRecord
 from certify.closedloop import ClosedLoop
 from certify import progress
 from certify.decrease import Decrease
-from certify.intervals import DTYPE, Interval, up
+from certify.intervals import DTYPE, Interval, einsum, up
 from certify.jets import Jet, NotSmooth, centred
 from certify.quadratic import QuadraticForm, affine_nodes, quadratic_form
 from certify.shell_sat import saturation_split
@@ -133,8 +133,9 @@ def _ipoint(a) -> Interval:
 
 
 def _imatmul(a: Interval, b: Interval) -> Interval:
-    """Interval matrix product a @ b over the last two dimensions (outward rounded)."""
-    return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
+    """Interval matrix product a @ b over the last two dimensions (outward rounded, in
+    midpoint-radius form: :func:`certify.intervals.einsum`)."""
+    return einsum("...ij,...jk->...ik", a, b)
 
 
 def parabola_sup(a: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, p_lo: torch.Tensor, p_hi: torch.Tensor) -> torch.Tensor:
@@ -584,7 +585,7 @@ class ShellProblem:
         if qK is not None:
             c0 = c0 + qK
         # K E2: (K E2)_m = dz^T (sum_k K_mk H_k) dz / 2, bounded by sum_ij |.|_ij h_i h_j / 2
-        KH = (self.K.unsqueeze(-1).unsqueeze(-1) * H.unsqueeze(-4)).sum(-3)  # (B, n, n, n)
+        KH = einsum("mk,bkij->bmij", self.K, H)  # (B, n, n, n)
         KHa = torch.maximum(KH.lo.abs(), KH.hi.abs())
         h = up(torch.maximum(Z.hi - z2, z2 - Z.lo))
         hh = Interval.point(h.unsqueeze(-1)) * h.unsqueeze(-2)  # h_i h_j

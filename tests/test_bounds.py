@@ -137,6 +137,80 @@ def test_square_of_same_variable_and_mixing():
     assert inside(X.leaky_relu(0.1), torch.tensor([-0.1, 0.0, 2.0], dtype=D64))
 
 
+def _four_products(A: Interval, B: Interval) -> Interval:
+    """The product rule as first written: all four end-point products, 0 * inf = 0, one ulp out."""
+    def times(a, b):
+        p = a * b
+        return torch.where(((a == 0) & torch.isinf(b)) | ((b == 0) & torch.isinf(a)), torch.zeros_like(p), p)
+    p = torch.stack(torch.broadcast_tensors(*(times(a, b) for a in (A.lo, A.hi) for b in (B.lo, B.hi))))
+    inf = torch.tensor(math.inf, dtype=D64)
+    return Interval(torch.nextafter(p.amin(0), -inf), torch.nextafter(p.amax(0), inf))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_products_equal_the_four_product_rule_bitwise(seed):
+    """The product's fast paths (a point factor: two products; no 0 * inf: no masking) give the
+    same floats as the four-product rule, on signs, zeros, infinities, points and broadcasting."""
+    g = torch.Generator().manual_seed(seed)
+    vals = torch.tensor([-math.inf, -3.0, -1e-300, 0.0, 0.0, 2.5e-7, 1.0, 7.0, math.inf], dtype=D64)
+
+    def draw(shape):
+        a = torch.where(torch.rand(shape, generator=g) < 0.3, vals[torch.randint(len(vals), shape, generator=g)],
+                        torch.randn(shape, generator=g, dtype=D64))
+        b = torch.where(torch.rand(shape, generator=g) < 0.3, vals[torch.randint(len(vals), shape, generator=g)],
+                        torch.randn(shape, generator=g, dtype=D64))
+        return Interval(torch.minimum(a, b), torch.maximum(a, b))
+
+    A, B = draw((64, 5)), draw((64, 5))
+    P, Q = Interval.point(draw((64, 5)).lo), Interval.point(torch.randn(1, 5, generator=g, dtype=D64))
+    for X, Y in ((A, B), (A, P), (P, A), (P, Interval.point(P.lo.clone())), (A, Q), (Q, B), (A[:, :1], B), (A, 2.0), (0.0, B)):
+        got = X * Y if isinstance(X, Interval) else Y * X
+        ref = _four_products(Interval.lift(X), Interval.lift(Y))
+        assert torch.equal(got.lo, ref.lo) and torch.equal(got.hi, ref.hi)
+    Z = Interval.point(torch.zeros(64, 5, dtype=D64))  # 0 times unbounded ends is exactly 0
+    U = Interval(torch.full((64, 5), -math.inf, dtype=D64), torch.full((64, 5), math.inf, dtype=D64))
+    assert bool(((Z * U).lo <= 0).all() and ((Z * U).hi >= 0).all() and torch.isfinite((Z * U).lo).all())
+
+
+@pytest.mark.parametrize("eq,sa,sb", [("ij,jk->ik", (4, 5), (5, 3)), ("...ij,...jk->...ik", (5, 5), (7, 5, 5)),
+                                       ("mk,bkij->bmij", (3, 4), (6, 4, 2, 2)), ("bij,bj->bi", (6, 3, 8), (6, 8))])
+@pytest.mark.parametrize("seed", range(3))
+def test_interval_einsum_encloses_exact_contractions(eq, sa, sb, seed):
+    """certify.intervals.einsum: the exact (rational) contraction of sampled end points and of random
+    points inside lies in the enclosure; it is at most 1.5 x as wide as the elementwise interval
+    products' sum (up to rounding), and as wide with a point factor; unbounded operands give [-inf, inf]."""
+    from certify.intervals import einsum
+
+    g = torch.Generator().manual_seed(seed)
+
+    def draw(shape, point=False):
+        c = torch.randn(shape, generator=g, dtype=D64) * 10.0 ** torch.randint(-2, 3, shape, generator=g)
+        r = 0 * c if point else torch.rand(shape, generator=g, dtype=D64) * c.abs()
+        return Interval(c - r, c + r)
+
+    for point in (False, True):
+        A, B = draw(sa, point), draw(sb)
+        Y = einsum(eq, A, B)
+        for _ in range(4):
+            a = A.lo + (A.hi - A.lo) * torch.rand(sa, generator=g, dtype=D64)
+            b = torch.where(torch.rand(sb, generator=g) < 0.5, B.lo, B.hi)
+            exact = np.einsum(eq, np.vectorize(_exact, otypes=[object])(a.numpy()), np.vectorize(_exact, otypes=[object])(b.numpy()))
+            lo, hi = np.vectorize(_exact, otypes=[object])(Y.lo.numpy()), np.vectorize(_exact, otypes=[object])(Y.hi.numpy())
+            assert bool(np.all(lo <= exact)) and bool(np.all(exact <= hi))
+        if eq == "ij,jk->ik":  # against the elementwise interval products' sum, for the width
+            E = (A.unsqueeze(-1) * B.unsqueeze(-3)).sum(-2)
+            ratio = 1.0 if point else 1.5
+            assert bool(((Y.hi - Y.lo) <= ratio * (E.hi - E.lo) * (1 + 1e-9) + 1e-12 * (E.hi.abs() + E.lo.abs()) + 1e-300).all())
+    W = Interval(torch.randn(4, 5, dtype=D64), None)
+    X = draw((5, 3))
+    Yw, Ew = einsum("ij,jk->ik", W, X), (W.unsqueeze(-1) * X.unsqueeze(-3)).sum(-2)
+    mag = W.lo.abs() @ torch.maximum(X.lo.abs(), X.hi.abs())
+    assert bool(((Yw.hi - Ew.hi).abs() <= 1e-12 * mag).all() and ((Yw.lo - Ew.lo).abs() <= 1e-12 * mag).all())
+    U = Interval(torch.full((5, 3), -math.inf, dtype=D64), torch.full((5, 3), math.inf, dtype=D64))
+    Yu = einsum("ij,jk->ik", W, U)
+    assert bool((Yu.lo == -math.inf).all() and (Yu.hi == math.inf).all())
+
+
 def _exact(x) -> Fraction:
     return Fraction(float(x))
 
