@@ -156,20 +156,24 @@ def _adam_steps(params: dict[str, torch.Tensor], lr: float, steps: int, loss_fn:
 
 def _adam_steps_fused(params: dict[str, torch.Tensor], lr: float, steps: int, make_step: Callable) -> float:
     """``steps`` Adam steps with the gradients of a fused step (train/fast.py):
-    ``make_step(views)(want_loss) -> (loss or None, gradients)``. Adam runs on one flat copy of
-    ``params`` (``views`` are its pieces, elementwise the same arithmetic as on the separate
-    tensors), copied back into ``params`` at the end; returns the last loss (summed over tasks)."""
+    ``make_step(views, grads)(want_loss) -> (loss or None, gradients)``, the step writing its
+    gradients into ``grads``. Adam (:class:`fast.FlatAdam`) runs on one flat copy of ``params``
+    (``views`` are its pieces, elementwise the same arithmetic as on the separate tensors) with one
+    flat gradient (``grads`` are its pieces), copied back into ``params`` at the end; returns the
+    last loss (summed over tasks)."""
     flat = torch.cat([p.detach().reshape(-1) for p in params.values()])
-    views, at = {}, 0
+    grad = torch.zeros_like(flat)
+    views, grads, at = {}, {}, 0
     for name, p in params.items():
         views[name] = flat[at : at + p.numel()].view_as(p)
+        grads[name] = grad[at : at + p.numel()].view_as(p)
         at += p.numel()
-    step, grad = make_step(views), torch.empty_like(flat)
-    opt = Adam([flat], lr)
+    step = make_step(views, grads)
+    opt = fast.FlatAdam(flat, lr)
     value = torch.zeros(())
     for i in range(steps):
-        loss, grads = step(i == steps - 1)
-        opt.step([torch.cat([g.reshape(-1) for g in grads], out=grad)])
+        loss, _ = step(i == steps - 1)
+        opt.step(grad)
         if loss is not None:
             value = loss.sum()
     with torch.no_grad():
@@ -307,7 +311,7 @@ def iteration(
 
     fused = s.kernels == "fused" and not reference
     if fused:
-        lv = _adam_steps_fused(theta["V"], s.v_lr, s.v_steps, lambda p: fast.VStep(fam.modules["V"], p, buf["V"], x_V, M, dt, s))
+        lv = _adam_steps_fused(theta["V"], s.v_lr, s.v_steps, lambda p, g: fast.VStep(fam.modules["V"], p, buf["V"], x_V, M, dt, s, grads=g))
     else:
         lv = adam_steps(theta["V"], s.v_lr, s.v_steps, l_V)
 
@@ -322,7 +326,7 @@ def iteration(
 
     if fused:
         ld = _adam_steps_fused(theta["D"], s.d_lr, s.d_steps,
-                               lambda p: fast.DStep(fam.modules["D"], p, buf["D"], x_D, a_D, target, z2, s.lam))
+                               lambda p, g: fast.DStep(fam.modules["D"], p, buf["D"], x_D, a_D, target, z2, s.lam, grads=g))
     else:
         ld = adam_steps(theta["D"], s.d_lr, s.d_steps, l_D)
     lap("D")
@@ -340,8 +344,8 @@ def iteration(
 
     pi_before = {k: v.detach().clone() for k, v in theta["pi"].items()} if s.pi_check_steps > 0 else None
     if fused:
-        lp = _adam_steps_fused(theta["pi"], s.pi_lr, s.pi_steps, lambda p: fast.PiStep(
-            fam.modules["pi"], fam.modules["D"], p, buf, theta["D"], x_pi, z2_pi, u0, u_before, fam.u_scale, s))
+        lp = _adam_steps_fused(theta["pi"], s.pi_lr, s.pi_steps, lambda p, g: fast.PiStep(
+            fam.modules["pi"], fam.modules["D"], p, buf, theta["D"], x_pi, z2_pi, u0, u_before, fam.u_scale, s, grads=g))
     else:
         lp = adam_steps(theta["pi"], s.pi_lr, s.pi_steps, l_pi)
     lap("pi")
