@@ -279,12 +279,12 @@ def grad_D(D_xa: torch.Tensor, target: torch.Tensor, D_0: torch.Tensor, c: torch
     return out
 
 
-def grad_pi_D(D: torch.Tensor, inv: torch.Tensor, form: str) -> torch.Tensor:
+def grad_pi_D(D: torch.Tensor, inv: torch.Tensor, form: str, out: torch.Tensor | None = None) -> torch.Tensor:
     """dL_pi/dD(x_i, pi(x_i)) of ``losses.loss_pi``, P samples, inv = 1/(|z_i|^2 + lam'):
-    paper: (inv_i + [D_i > 0]) / P;  sharp: 10 [D_i = max D]/#max + 50/P + 100 [D_i > 0]."""
-    pos = (D > 0).to(D.dtype)
+    paper: (inv_i + [D_i > 0]) / P (into ``out`` when given);  sharp: 10 [D_i = max D]/#max + 50/P + 100 [D_i > 0]."""
     if form == "paper":
-        return (inv + pos) / D.shape[-1]
+        return torch.add(inv, D > 0, out=out).div_(D.shape[-1])
+    pos = (D > 0).to(D.dtype)
     if form == "sharp":
         top = (D == D.amax(-1, keepdim=True)).to(D.dtype)
         return 10.0 * top / top.sum(-1, keepdim=True) + 50.0 / D.shape[-1] + 100.0 * pos
@@ -456,10 +456,7 @@ class PiStep:
         u = torch.clamp(r, self.u_low, self.u_high, out=self.u)
         w = torch.sub(u, self.u_center, out=self.w).mul_(self.inv_u_scale)
         D = self._D(w)
-        if s.pi_loss == "paper":  # (inv_i + [D_i > 0]) / P
-            gD = torch.add(self.inv, D > 0, out=self.gD).div_(self.P)
-        else:
-            gD = grad_pi_D(D, self.inv, s.pi_loss)
+        gD = grad_pi_D(D, self.inv, s.pi_loss, out=self.gD)
         if self.generic:
             self.Dmlp.backward(gD[..., None], False, self.W1w, self.gw)
             gw = self.gw
