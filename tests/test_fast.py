@@ -1,6 +1,6 @@
 """The fused D-learning steps (train/fast.py) against autograd: losses and gradients in float64
 on small sizes (every loss form, both V and D forms, N = 1 and N = 2), and whole iterations of
-both kernel settings in float32 (equal up to rounding)."""
+both kernel settings in float32 and in float64 (train.nets.train_dtype: equal up to rounding)."""
 
 import dataclasses
 
@@ -140,22 +140,58 @@ def _iterate(name: str, N: int, changes: dict, kernels: str, iterations: int = 2
     return T, stats, values
 
 
-@pytest.mark.parametrize("name, N, changes", [
+ITERATION_CASES = [
     ("pendulum", 1, {}),
     ("pendulum", 3, {"dlearning.pi_check_steps": 10}),
     ("car", 1, {"nets.v_form": "plain", "nets.d_form": "affine", "dlearning.v_loss": "paper"}),
-])
+]
+
+
+@pytest.mark.parametrize("name, N, changes", ITERATION_CASES[:2])
 def test_fused_iterations_equal_the_autograd_ones_up_to_rounding(name, N, changes):
     """Two float32 iterations (with extra states, and the safeguard on): the losses and the
     learned V, D and pi (on 64 states) of the two kernel settings agree to float32 rounding as it
     grows over 2 x (15 + 15 + 8) Adam steps (single parameters may differ more: Adam's step is
-    about lr sign(g) where a gradient is near 0, so rounding noise there moves a weight by ~lr)."""
+    about lr sign(g) where a gradient is near 0, so rounding noise there moves a weight by ~lr).
+    The car's case runs in float64 only (below): its float32 trajectory passes a ReLU within
+    float32 rounding of its kink, so equivalent roundings may take either side."""
     (A, sa, va), (B, sb, vb) = _iterate(name, N, changes, "autograd"), _iterate(name, N, changes, "fused")
     for x, y in zip(sa, sb):
         assert (x.loss_V, x.loss_D, x.loss_pi) == pytest.approx((y.loss_V, y.loss_D, y.loss_pi), rel=1e-4, abs=1e-6)
         assert (x.accepted is None) == (y.accepted is None) and (x.accepted is None or torch.equal(x.accepted, y.accepted))
     for net in va:
         torch.testing.assert_close(vb[net], va[net], rtol=1e-3, atol=1e-3 * float(va[net].abs().max()), msg=net)
+    assert any(not torch.equal(A[n][k], B[n][k]) for n in A for k in A[n]), "the fused path really ran"
+
+
+@pytest.fixture
+def float64_training():
+    """Networks made and trained in float64 (train.nets.train_dtype is torch's default dtype)."""
+    before = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(before)
+
+
+@pytest.mark.parametrize("name, N, changes", ITERATION_CASES)
+def test_fused_iterations_equal_the_autograd_ones_in_float64(name, N, changes, float64_training):
+    """The same two iterations in float64: the rounding differences are about 1e-16 relative (a ReLU
+    input would have to lie that close to its kink to take another branch), so the two kernel
+    settings agree to 1e-9 in the losses and in the learned V, D and pi (on 64 states), and every
+    parameter to 1e-7."""
+    (A, sa, va), (B, sb, vb) = _iterate(name, N, changes, "autograd"), _iterate(name, N, changes, "fused")
+    assert all(p.dtype == torch.float64 for T in (A, B) for n in T for p in T[n].values())
+    for x, y in zip(sa, sb):
+        assert (x.loss_V, x.loss_D, x.loss_pi) == pytest.approx((y.loss_V, y.loss_D, y.loss_pi), rel=1e-9, abs=1e-12)
+        assert (x.accepted is None) == (y.accepted is None) and (x.accepted is None or torch.equal(x.accepted, y.accepted))
+    for net in va:
+        assert va[net].dtype == torch.float64
+        torch.testing.assert_close(vb[net], va[net], rtol=1e-9, atol=1e-9 * float(va[net].abs().max()), msg=net)
+    for n in A:
+        for k in A[n]:
+            torch.testing.assert_close(B[n][k], A[n][k], rtol=1e-7, atol=1e-9, msg=f"{n}.{k}")
     assert any(not torch.equal(A[n][k], B[n][k]) for n in A for k in A[n]), "the fused path really ran"
 
 

@@ -39,6 +39,7 @@ import torch
 from train.checkpoint import Checkpoint, attach_certificate, model_sha256
 from train.dlearning import Family, Theta, iteration, stack, unstack
 from train.learn import family_of, theta_of, to_checkpoint
+from train.nets import train_dtype
 from train.settings import TrainSettings
 
 #: the candidate V's, in the order ties are broken (the first of equal volume is kept)
@@ -109,7 +110,7 @@ def extra_batch(fam: Family, states: list[list[float]], opts: CertifiedSettings,
     (std witness_spread x the box half-width), clipped to the box; shape (1, k, n_x), or None."""
     if not states:
         return None
-    lo, hi = (b.float() for b in fam.system.box)
+    lo, hi = (b.to(train_dtype()) for b in fam.system.box)
     w = torch.tensor(states, dtype=torch.float32).clamp(lo, hi)
     noise = torch.randn(len(states), opts.witness_copies - 1, fam.system.n_x, generator=gen) * opts.witness_spread * (hi - lo) / 2
     near = torch.cat([w[:, None, :], w[:, None, :] + noise], dim=1).reshape(-1, fam.system.n_x)

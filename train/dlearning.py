@@ -24,7 +24,7 @@ from torch.func import functional_call, vmap
 
 import systems
 from train import fast, losses
-from train.nets import DerivativeNet, LyapunovNet, PolicyNet
+from train.nets import DerivativeNet, LyapunovNet, PolicyNet, train_dtype
 from train.settings import DLearningSettings, NetSettings
 
 Theta = dict[str, dict[str, torch.Tensor]]
@@ -38,15 +38,15 @@ class Family:
         self.system = system
         self.settings = nets
         lo, hi = system.box
-        self.x_scale = (0.5 * (hi - lo)).float()
-        self.u_scale = (0.5 * (system.u_high - system.u_low)).float()
-        self.u_nominal = system.u_eq().float()
+        self.x_scale = (0.5 * (hi - lo)).to(train_dtype())
+        self.u_scale = (0.5 * (system.u_high - system.u_low)).to(train_dtype())
+        self.u_nominal = system.u_eq().to(train_dtype())
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             self.modules = {
                 "V": LyapunovNet(self.x_scale, nets.v_hidden, nets.v_features, nets.v_eps, nets.v_form),
                 "D": DerivativeNet(self.x_scale, self.u_nominal, self.u_scale, nets.d_hidden, nets.d_form),
-                "pi": PolicyNet(self.x_scale, self.u_nominal, system.u_low.float(), system.u_high.float(), nets.pi_hidden),
+                "pi": PolicyNet(self.x_scale, self.u_nominal, system.u_low.to(train_dtype()), system.u_high.to(train_dtype()), nets.pi_hidden),
             }
 
     # ---- parameters ---------------------------------------------------------------------------
@@ -58,7 +58,7 @@ class Family:
         """Buffers for N tasks (u_trim of shape (N, n_u)), stacked along the task dimension."""
         N = u_trim.shape[0]
         out = {k: {n: b.expand(N, *b.shape) for n, b in m.named_buffers()} for k, m in self.modules.items()}
-        out["pi"]["u_trim"] = u_trim.float()
+        out["pi"]["u_trim"] = u_trim.to(train_dtype())
         return out
 
     def call(self, net: str, params: dict, buffers: dict, *args: torch.Tensor) -> torch.Tensor:
@@ -73,7 +73,7 @@ class Family:
         m = copy.deepcopy(self.modules[net])
         m.load_state_dict({**dict(m.named_buffers()), **params}, strict=True)
         if net == "pi" and u_trim is not None:
-            m.u_trim.copy_(u_trim.float())
+            m.u_trim.copy_(u_trim.to(train_dtype()))
         return m
 
     def z2(self, x: torch.Tensor) -> torch.Tensor:
@@ -97,7 +97,7 @@ def sample_states(
 ) -> torch.Tensor:
     """States uniform in the (scaled) box, shape (N, n, n_x), float32; a fraction ``near_fraction``
     of them is drawn from the box shrunk by ``near_scale`` instead (more data near the equilibrium)."""
-    lo, hi = (b.float() * scale for b in system.box)
+    lo, hi = (b.to(train_dtype()) * scale for b in system.box)
     u = torch.rand(n_tasks, n, system.n_x, generator=gen)
     n_near = int(round(near_fraction * n))
     if n_near:
@@ -279,7 +279,7 @@ def iteration(
     sysm, dt = fam.system, fam.system.dt
     N = xi.shape[0]
     buf = fam.buffers(u_trim)
-    xi32 = xi.float()[:, None, :]
+    xi32 = xi.to(train_dtype())[:, None, :]
     nets = _Nets(fam, theta, buf, vmapped=reference)
     adam_steps = _adam_steps_reference if reference else _adam_steps
     clock = [time.perf_counter(), time.process_time()]
@@ -298,7 +298,7 @@ def iteration(
         a = sysm.saturate(a)
         x_next = sysm.step(x, a, xi32)
     zero = torch.zeros(N, 1, sysm.n_x)
-    u0 = u_trim.float()[:, None, :]
+    u0 = u_trim.to(train_dtype())[:, None, :]
     z2 = fam.z2(x)
     M = x.shape[1]
     x_V = torch.cat([x, x_next, zero], dim=1)
@@ -416,7 +416,7 @@ def pretrain_policy(fam: Family, theta: Theta, K: torch.Tensor, steps: int, gen:
     params = {k: v.detach()[None].clone().requires_grad_(True) for k, v in theta["pi"].items()}
     pi = _bind(fam, "pi", params, fam.buffers(fam.u_nominal[None])["pi"])
     x = sample_states(sysm, 1, 4096, gen)
-    target = sysm.saturate(fam.u_nominal - x @ K.float().T)
+    target = sysm.saturate(fam.u_nominal - x @ K.to(train_dtype()).T)
 
     def loss():
         return (((pi(x) - target) / fam.u_scale) ** 2).mean()

@@ -23,6 +23,7 @@ import systems
 from train import lqr, metrics
 from train.checkpoint import Checkpoint
 from train.dlearning import Family, Theta, iteration, pretrain_policy, rollout_success, sample_states, stack, unstack
+from train.nets import train_dtype
 from train.settings import ReptileSettings, SettingsError, TrainSettings, to_dict
 
 RATES = {"V": "eps_V", "D": "eps_D", "pi": "eps_pi"}
@@ -94,7 +95,7 @@ def guarded_update(fam: Family, theta: Theta, adapted: Theta, xis: torch.Tensor,
     new = reptile_update(theta, adapted, settings.reptile)
     N = len(xis)
     buf = fam.buffers(fam.system.u_eq(xis))["pi"]
-    xi32 = xis.float()[:, None, :]
+    xi32 = xis.to(train_dtype())[:, None, :]
     x0 = sample_states(fam.system, N, s.pi_check_states, gen, s.pi_check_scale)
 
     def successes(pi: dict[str, torch.Tensor]) -> int:
@@ -149,7 +150,7 @@ class Validation:
         """
         sysm = fam.system
         N, B = len(self.xis), len(self.x0)
-        u_trim = sysm.u_eq(self.xis).float()
+        u_trim = sysm.u_eq(self.xis).to(train_dtype())
         if per_task:
             buf = fam.buffers(u_trim)["pi"]
 
@@ -161,7 +162,7 @@ class Validation:
 
         def pi64(x: torch.Tensor) -> torch.Tensor:
             with torch.no_grad():
-                return pi(x.float()).double()
+                return pi(x.to(train_dtype())).double()
 
         r = sysm.rollout(pi64, self.x0.expand(N, B, sysm.n_x), self.xis[:, None, :], horizon=self.horizon)
         x = torch.nan_to_num(r.x, nan=float("inf")).reshape(-1, N * B, sysm.n_x)

@@ -20,6 +20,7 @@ from torch.func import functional_call
 
 from train import losses
 from train.dlearning import Family, Theta, sample_states
+from train.nets import train_dtype
 from train.settings import DLearningSettings
 
 
@@ -37,9 +38,9 @@ def collect(fam: Family, theta: Theta, xi: torch.Tensor, n: int, n_pi: int, nois
     sysm = fam.system
     x = sample_states(sysm, 1, n, gen)[0]
     with torch.no_grad():
-        a = _call(fam, "pi", theta["pi"], x, u_trim=sysm.u_eq(xi).float())
+        a = _call(fam, "pi", theta["pi"], x, u_trim=sysm.u_eq(xi).to(train_dtype()))
         a = sysm.saturate(a + noise * fam.u_scale * torch.randn(a.shape, generator=gen))
-        x_next = sysm.step(x, a, xi.float())
+        x_next = sysm.step(x, a, xi.to(train_dtype()))
     return TaskData(x, a, x_next, sample_states(sysm, 1, n_pi, gen)[0])
 
 
@@ -93,7 +94,7 @@ def reptile_direction(fam: Family, theta: Theta, xi: torch.Tensor, s: DLearningS
     """Theta^K - Theta for one task (first order)."""
     leaf = {net: {k: v.detach().clone().requires_grad_(True) for k, v in p.items()} for net, p in theta.items()}
     d = collect(fam, theta, xi, s.samples, s.policy_samples, s.noise, gen)
-    final = inner_loop(fam, leaf, d, s, fam.system.u_eq(xi).float(), K, alpha, create_graph=False)
+    final = inner_loop(fam, leaf, d, s, fam.system.u_eq(xi).to(train_dtype()), K, alpha, create_graph=False)
     return {net: {k: final[net][k].detach() - theta[net][k] for k in p} for net, p in theta.items()}
 
 
@@ -106,7 +107,7 @@ def maml_loss(fam: Family, theta: Theta, support: TaskData, query: TaskData, s: 
 def maml_gradient(fam: Family, theta: Theta, xi: torch.Tensor, s: DLearningSettings, K: int, alpha: float, gen: torch.Generator) -> tuple[Theta, float]:
     """d/dTheta of the query loss L_V + L_D + L_pi after K inner steps (second order)."""
     leaf = {net: {k: v.detach().clone().requires_grad_(True) for k, v in p.items()} for net, p in theta.items()}
-    u_trim = fam.system.u_eq(xi).float()
+    u_trim = fam.system.u_eq(xi).to(train_dtype())
     support = collect(fam, theta, xi, s.samples, s.policy_samples, s.noise, gen)
     query = collect(fam, theta, xi, s.samples, s.policy_samples, s.noise, gen)
     loss = maml_loss(fam, leaf, support, query, s, u_trim, K, alpha)

@@ -13,6 +13,7 @@ import torch
 
 import systems
 from systems import CONVERGENCE_RADII
+from train.nets import train_dtype
 
 SUCCESS_RADIUS = 0.3
 
@@ -78,7 +79,7 @@ def evaluate(
 
     def pi64(x: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
-            return policy(x.float()).double()
+            return policy(x.to(train_dtype())).double()
 
     r = system.rollout(pi64, x0.double(), xi, horizon=horizon)
     x = torch.nan_to_num(r.x, nan=float("inf"))

@@ -17,6 +17,12 @@ from torch import nn
 from train.settings import D_FORMS, V_FORMS
 
 
+def train_dtype() -> torch.dtype:
+    """The dtype networks are made, trained and run in: torch's default, float32 unless a caller
+    changes it (tests/test_fast.py runs whole D-learning iterations in float64)."""
+    return torch.get_default_dtype()
+
+
 def mlp(n_in: int, hidden: Sequence[int], n_out: int, activation: type[nn.Module]) -> nn.Sequential:
     """Linear -> act -> ... -> Linear."""
     layers: list[nn.Module] = []
@@ -52,7 +58,7 @@ class LyapunovNet(nn.Module):
         self.form = form
         self.eps = float(eps)
         n_x = int(x_scale.shape[-1])
-        self.register_buffer("inv_scale", 1.0 / x_scale.detach().clone().float())
+        self.register_buffer("inv_scale", 1.0 / x_scale.detach().clone().to(train_dtype()))
         self.register_buffer("zero", torch.zeros(n_x))
         self.phi = mlp(n_x, hidden, n_features if form == "pd" else 1, nn.Tanh)
 
@@ -87,9 +93,9 @@ class DerivativeNet(nn.Module):
         self.config = dict(x_scale=x_scale.detach().clone(), u_center=u_center.detach().clone(),
                            u_scale=u_scale.detach().clone(), hidden=tuple(hidden), form=form)
         self.form = form
-        self.register_buffer("inv_x_scale", 1.0 / x_scale.detach().clone().float())
-        self.register_buffer("u_center", u_center.detach().clone().float())
-        self.register_buffer("inv_u_scale", 1.0 / u_scale.detach().clone().float())
+        self.register_buffer("inv_x_scale", 1.0 / x_scale.detach().clone().to(train_dtype()))
+        self.register_buffer("u_center", u_center.detach().clone().to(train_dtype()))
+        self.register_buffer("inv_u_scale", 1.0 / u_scale.detach().clone().to(train_dtype()))
         n_x, n_u = int(x_scale.shape[-1]), int(u_scale.shape[-1])
         if form == "generic":
             self.net = mlp(n_x + n_u, hidden, 1, nn.ReLU)
@@ -123,12 +129,12 @@ class PolicyNet(nn.Module):
         self.config = dict(x_scale=x_scale.detach().clone(), u_trim=u_trim.detach().clone(), u_low=u_low.detach().clone(),
                            u_high=u_high.detach().clone(), hidden=tuple(hidden))
         n_x, n_u = int(x_scale.shape[-1]), int(u_trim.shape[-1])
-        self.register_buffer("inv_scale", 1.0 / x_scale.detach().clone().float())
+        self.register_buffer("inv_scale", 1.0 / x_scale.detach().clone().to(train_dtype()))
         self.register_buffer("zero", torch.zeros(n_x))
-        self.register_buffer("u_trim", u_trim.detach().clone().float())
-        self.register_buffer("u_scale", (0.5 * (u_high - u_low)).detach().clone().float())
-        self.register_buffer("u_low", u_low.detach().clone().float())
-        self.register_buffer("u_high", u_high.detach().clone().float())
+        self.register_buffer("u_trim", u_trim.detach().clone().to(train_dtype()))
+        self.register_buffer("u_scale", (0.5 * (u_high - u_low)).detach().clone().to(train_dtype()))
+        self.register_buffer("u_low", u_low.detach().clone().to(train_dtype()))
+        self.register_buffer("u_high", u_high.detach().clone().to(train_dtype()))
         self.g = mlp(n_x, hidden, n_u, nn.Tanh)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -142,7 +148,7 @@ class QuadraticV(nn.Module):
     def __init__(self, P: torch.Tensor):
         super().__init__()
         self.config = dict(P=P.detach().clone())
-        self.register_buffer("P", P.detach().clone().float())
+        self.register_buffer("P", P.detach().clone().to(train_dtype()))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return ((x @ self.P) * x).sum(-1)
@@ -155,10 +161,10 @@ class LinearPolicy(nn.Module):
         super().__init__()
         self.config = dict(K=K.detach().clone(), u_trim=u_trim.detach().clone(), u_low=u_low.detach().clone(),
                            u_high=u_high.detach().clone())
-        self.register_buffer("K", K.detach().clone().float())
-        self.register_buffer("u_trim", u_trim.detach().clone().float())
-        self.register_buffer("u_low", u_low.detach().clone().float())
-        self.register_buffer("u_high", u_high.detach().clone().float())
+        self.register_buffer("K", K.detach().clone().to(train_dtype()))
+        self.register_buffer("u_trim", u_trim.detach().clone().to(train_dtype()))
+        self.register_buffer("u_low", u_low.detach().clone().to(train_dtype()))
+        self.register_buffer("u_high", u_high.detach().clone().to(train_dtype()))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.clamp(self.u_trim - x @ self.K.T, self.u_low, self.u_high)
