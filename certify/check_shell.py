@@ -39,6 +39,13 @@ inside the interval matrix S of :func:`interval_matrix`):
 
   each one-dimensional sup in closed form (:func:`parabola_sup`); the box passes when the best nu
   gives < 0.
+- 'proven', the shell, with the proof's cubic curvature bound (``decrease.cubic.*``, continuous
+  time): its SOS certificate of z^T diag(m) z + c(z) <= z^T diag(d) z on |z| <= s1 is verified for
+  the checker's own m and its own Hessian H0 of f_cl at 0 (c(z) = sum_m z_m z^T (K W^T H0 W)_m z;
+  :mod:`certify.check_cubic`), with s1^2 >= r1; then one more model bounds each box: coefficients d
+  instead of m, and p3 = K r3(W z), r3 = r - H0[x, x] / 2, expanded like the second-order model
+  (its remainder from H - H0 over the box). Also for the split's f_u when pi's value at 0 is strictly
+  inside its limits (f_u = f_cl near 0).
 - 'proven', a face (sign s = +1 on the upper face): s f_d < 0 over X = (x0 + E Z) cap B, by the
   natural enclosure intersected with the mean-value form in z (J = Df_d(X)):
   s f_d(x_c) + s J (E (z - z_c) + (x0 + E z_c - x_c)).
@@ -60,6 +67,7 @@ import math
 import numpy as np
 
 from certify.check_arith import TINY, Iv, Jet, Kink, centred
+from certify.check_cubic import margin
 from certify.check_sat import SatSplit
 
 #: the methods whose proofs are z-partitions (BaBResult.method of certify.shell and certify.faces)
@@ -215,6 +223,30 @@ class ShellCheck:
         #: the saturation split (rule 'saturation'), re-derived from the checkpoint's pi
         self.split = SatSplit(loop)
         self.split_AW = None if self.split.why is not None else imat(Iv(self.split.A), Wi)  # A_v W
+        #: the cubic curvature bound (certify.check_cubic, the model (iv)): set by :meth:`use_cubic`
+        self.cubic = None
+
+    def use_cubic(self, d: np.ndarray, s1: float, G: np.ndarray, lam: np.ndarray, t: float) -> str | None:
+        """Verify the proof's cubic bound z^T diag(m) z + c(z) <= z^T diag(d) z on |z| <= s1 for this
+        loop's own m and Hessian at 0 (c(z) = sum_m z_m z^T C_m z, C = K W^T H0 W) and the ball holding
+        the shell (s1^2 >= r1); then the leaves may use the model (iv). None when it holds, else why not."""
+        if self.loop.time != "continuous":
+            return "the cubic bound holds in continuous time only"
+        n = self.n
+        try:
+            F0 = self.loop.f(Jet(Iv(np.zeros((1, n))), Iv(self.W[None]), None, 2))
+        except Kink:
+            return "f_cl has no second derivative at 0"
+        H0 = F0.h[0] if F0.h is not None else Iv(np.zeros((n, n, n)))
+        C = (self.K[:, :, None, None] * H0[None]).sum(1)  # C_m = sum_k K_mk H0_k (in z)
+        d = np.asarray(d, dtype=np.float64).reshape(-1)
+        s1 = float(s1)
+        if not (d.shape == (n,) and (Iv(s1) * Iv(s1)).lo >= self.r1):
+            return "the cubic bound's ball does not hold the shell"
+        if not margin(self.m, d, C.lo, C.hi, s1, G, lam, float(t)) > 0:
+            return "the cubic bound's SOS certificate does not verify"
+        self.cubic = (d, H0)
+        return None
 
     def root_error(self, root: np.ndarray) -> str | None:
         """None when the root box holds the ball |z|^2 <= r1 (so every state of {V <= rho} is W z, z in it)."""
@@ -355,10 +387,21 @@ class ShellCheck:
             return []
         l = np.full((B, n), 1e300)
         Plo, Phi, const = np.full((B, n), -np.inf), np.full((B, n), np.inf), np.full(B, np.inf)
-        for k, (L, c0, e, z2) in parts:
+        cubic = self.cubic is not None and (loop is None or loop is self.loop or
+                                            (loop is self.split.loop_u and bool(((self.split.b > self.split.lo) & (self.split.b < self.split.hi)).all())))
+        if cubic:
+            l4, P4lo, P4hi, c4 = l.copy(), Plo.copy(), Phi.copy(), const.copy()
+        for k, (L, c0, e, z2, iv) in parts:
             lm, Pm, cm = _quadratic_model(L, c0 if q is None else c0 + q[k], e, z2, lo[k], hi[k])
             l[k], Plo[k], Phi[k], const[k] = lm, Pm.lo, Pm.hi, cm
-        return [(l, Iv(Plo, Phi), const)]
+            if cubic:
+                L3, c3, e3 = iv
+                lm, Pm, cm = _quadratic_model(L3, c3 if q is None else c3 + q[k], e3, z2, lo[k], hi[k])
+                l4[k], P4lo[k], P4hi[k], c4[k] = (Iv(lm) + (Iv(self.cubic[0]) - Iv(self.m))).hi, Pm.lo, Pm.hi, cm
+        out = [(l, Iv(Plo, Phi), const)]
+        if cubic:
+            out.append((np.where(np.isfinite(l4), l4, 1e300), Iv(P4lo, P4hi), c4))
+        return out
 
     def taylor_parts(self, X: Iv, xc: np.ndarray, lo: np.ndarray, hi: np.ndarray, loop=None) -> list:
         """[(box indices, (L, c0, e, z_2))]: p(z) in c0 + L (z - z_2) + [-e, e] on those boxes (the
@@ -409,7 +452,16 @@ class ShellCheck:
         hh = Iv(h[:, :, None]) * Iv(h[:, None, :])
         e2 = (Iv(KH.mag()) * hh[:, None, :, :]).sum(-1).sum(-1).hi * 0.5
         e2 = np.nextafter(e2, np.inf)
-        return L, (K * r2[:, None, :]).sum(-1), e2, z2
+        iv = None
+        if self.cubic is not None and loop.time == "continuous":
+            # the model (iv): r3 = r - H0[x, x] / 2 about z_2: r3(x_2) + (D - H0 z_2) dz + dz^T (H - H0) dz / 2
+            H0 = self.cubic[1]
+            H0z2 = (H0[None] * Iv(z2)[:, None, None, :]).sum(-1)  # (B, k, i): sum_j H0_kij z2_j
+            r3 = r2 - (H0z2 * Iv(z2)[:, None, :]).sum(-1) * 0.5
+            KH3 = (K[None, :, :, None, None] * (H - H0[None])[:, None, :, :, :]).sum(-3)
+            e3 = np.nextafter((Iv(KH3.mag()) * hh[:, None, :, :]).sum(-1).sum(-1).hi * 0.5, np.inf)
+            iv = (imat(K, D - H0z2), (K * r3[:, None, :]).sum(-1), e3)
+        return L, (K * r2[:, None, :]).sum(-1), e2, z2, iv
 
 
 def _smooth_parts(fn, size: int, smallest: int = 8) -> list:
@@ -546,10 +598,12 @@ def _family(judge, rules: dict, rule: np.ndarray):
     return fn
 
 
-def check_z_partition(rep, claim: str, arrays: dict, key: str, checker, rules: dict, embed, batch: int = 1024) -> bool:
+def check_z_partition(rep, claim: str, arrays: dict, key: str, checker, rules: dict, embed, batch: int = 1024,
+                      prepare=None) -> bool:
     """The stored z-partition ``key`` (``key.root``, ``key.tree``, ``key.cuts``) replayed against
-    ``checker`` (:class:`ShellCheck` or :class:`FaceCheck`): its coordinates, its root, then every
-    leaf by its rule, bisected where the checker's bounds need it."""
+    ``checker`` (:class:`ShellCheck` or :class:`FaceCheck`): its coordinates, its root, ``prepare()``
+    (None or why the proof fails: the shell's cubic bound), then every leaf by its rule, bisected
+    where the checker's bounds need it."""
     from certify.check import _by_parts, replay_tree  # (certify.check imports this module)
 
     if checker.why is not None:
@@ -560,6 +614,8 @@ def check_z_partition(rep, claim: str, arrays: dict, key: str, checker, rules: d
         return False
     root = np.asarray(arrays[f"{key}.root"], dtype=np.float64)
     why = checker.root_error(root)
+    if why is None and prepare is not None:
+        why = prepare()
     if why is not None:
         rep.fail(claim, why)
         return False
@@ -602,7 +658,16 @@ def check_shell_decrease(rep, claim: str, loop, S: np.ndarray | None, arrays: di
         return False
     W = np.asarray(arrays["decrease.W"], dtype=np.float64)
     checker = ShellCheck(loop, S, W, rho, rho0, kappa, blo, bhi)
-    return check_z_partition(rep, claim, arrays, "decrease", checker, SHELL_RULES, lambda z: z @ W.T)
+    cub = meta.get("cubic")
+
+    def prepare() -> str | None:  # the cubic curvature bound, verified once the root holds the ball
+        if cub is None:
+            return None
+        if any(f"decrease.cubic.{k}" not in arrays for k in ("d", "G", "lam")):
+            return "the proof file lacks the cubic bound's certificate"
+        return checker.use_cubic(arrays["decrease.cubic.d"], cub["s1"], arrays["decrease.cubic.G"], arrays["decrease.cubic.lam"], cub["t"])
+
+    return check_z_partition(rep, claim, arrays, "decrease", checker, SHELL_RULES, lambda z: z @ W.T, prepare=prepare)
 
 
 def check_face_slice(rep, claim: str, loop, S: np.ndarray | None, arrays: dict, meta: dict, d: int, value: float,

@@ -76,9 +76,17 @@ def _shell_decrease(arrays: dict, r) -> dict | None:
         return None
     arrays["decrease.W"] = np.asarray(r.W, dtype=np.float64)
     n = _z_partition(arrays, "decrease", r.z_tree)
-    return {"n_leaves": n, "rho": r.rho, "rho0": r.rho0, "method": r.method, "margin": r.margin,
-            "coordinates": "x = W z (decrease.W); the tree's boxes are z-boxes, cut at decrease.cuts",
-            "rules": dict(SHELL_RULES)}
+    out = {"n_leaves": n, "rho": r.rho, "rho0": r.rho0, "method": r.method, "margin": r.margin,
+           "coordinates": "x = W z (decrease.W); the tree's boxes are z-boxes, cut at decrease.cuts",
+           "rules": dict(SHELL_RULES)}
+    cub = getattr(r, "cubic", None)
+    if cub is not None:  # the cubic curvature bound (certify.cubic, certify.check_cubic) and its SOS certificate
+        arrays["decrease.cubic.d"] = np.asarray(cub.d, dtype=np.float64)
+        arrays["decrease.cubic.G"] = np.asarray(cub.G, dtype=np.float64)
+        arrays["decrease.cubic.lam"] = np.asarray(cub.lam, dtype=np.float64)
+        out["cubic"] = {"s1": float(cub.s1), "t": float(cub.t), "proven_margin": float(cub.proven),
+                        "claim": "z^T diag(m) z + c(z) <= z^T diag(d) z on |z| <= s1 (decrease.cubic.d; SOS: .G, .lam)"}
+    return out
 
 
 def _face_slice(arrays: dict, key: str, d: int, value: float, r) -> dict | None:

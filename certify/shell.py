@@ -34,6 +34,17 @@ end points or at its vertex), rounded outward; the best of a few nu is kept. Box
 contracted to the states of B (interval constraint propagation through the rows of x = W z): a box
 whose contraction is empty holds no state of B.
 
+**The cubic curvature bound** (continuous time, :mod:`certify.cubic`; ``ShellSettings.cubic``). The
+Hessian H0 of f_cl at 0 contributes the cubic c(z) = sum_m z_m z^T C_m z (C = K W^T H0 W) to 2 z.p.
+An SOS program, verified in the checker's arithmetic (:mod:`certify.check_cubic`), proves once per
+shell z^T diag(m) z + c(z) <= z^T diag(d) z on the ball |z|^2 <= r1 (d >= m: concavity given up
+mostly in the fast coordinates), so Vdot + kappa V <= z^T diag(d) z + 2 z.K r3(W z) + e on the shell,
+r3(x) = r(x) - H0[x, x] / 2. The boxes' model (iv) expands r3 like (iii) about z_2: only the
+Hessian's change H - H0 over the box is left to the |.| h h remainder, where (iii) bounds all of
+K H. Also on the saturation split's f_u when no input is at a limit at 0 (then f_u = f_cl near 0).
+(UAV LQR, 120 s per level: undecided 2.8% -> 0.44% at 0.03, 5.2% -> 1.9% at 0.05, 10.9% -> 2.1% at
+0.069.)
+
 **The partition.** Branch-and-bound over z-boxes covering [-sqrt(r1), sqrt(r1)]^n: a box is closed
 when min |z|^2 > r1 (rule ``above``), max |z|^2 < r0 (``below``), its contraction to B is empty
 (``outside``) or the inequality above holds (``proven``); else it is bisected along the coordinate
@@ -75,6 +86,8 @@ from certify.jets import Jet, NotSmooth, centred
 from certify.quadratic import QuadraticForm, affine_nodes, quadratic_form
 from certify.shell_sat import saturation_split
 
+#: a cubic curvature bound solved for a ball of radius s1 is reused for a smaller ball of radius >= s1 / CUBIC_REUSE
+CUBIC_REUSE = 1.2
 #: the name of this proof in certificates (BaBResult.method)
 METHOD = "shell-ratio"
 #: why a leaf (a z-box) was closed; ``saturation``: proven by the saturation split's bound
@@ -106,6 +119,9 @@ class ShellSettings:
     #: holds on >= 25% of the first 512 such boxes (UAV LQR at 0.012: verified in 11895 boxes, 5.6%
     #: undecided after 150 s without; car LQR: not kept, as without)
     centred: bool = True
+    #: the cubic curvature bound (certify.cubic): the Hessian at 0's cubic bounded once for the ball
+    #: |z|^2 <= r1 by an SOS program, and the boxes' second-order model (iv) on the rest (continuous time)
+    cubic: bool = True
 
 
 @dataclass
@@ -121,6 +137,8 @@ class ShellResult(BaBResult):
     delta: float = 0.0
     r0: float = 0.0
     r1: float = 0.0
+    #: the cubic curvature bound the model (iv) used (certify.cubic.CubicBound), None if none
+    cubic: object = field(default=None, repr=False)
 
 
 def _fro_up(a: torch.Tensor) -> float:
@@ -233,6 +251,43 @@ class ShellProblem:
         self.split = saturation_split(cl) if split else None
         self.split_AW = None if self.split is None else _imatmul(_ipoint(self.split.A.numpy()), Wi)
         self.affine_u = {} if self.split is None else self._affine_nodes(self.split.cl_u, Wi)
+        # the cubic curvature bound (certify.cubic, the model (iv)): H0 = the Hessian of f_cl at 0 in z,
+        # C = K H0 its cubic in 2 z.p; None where f_cl has no second derivative at 0
+        self.H0z = self.C0 = None
+        self._cubic = self._cubic_d = None
+        self._cubics: dict = {}
+        # the split's f_u equals f_cl near 0 (so has its Hessian there) when no input is at a limit at 0
+        self.cubic_u = self.split is not None and bool(((self.split.b > self.split.lo) & (self.split.b < self.split.hi)).all())
+        if self.time == "continuous":
+            try:
+                F0 = cl.f(Jet(Interval.point(torch.zeros(1, n, dtype=DTYPE)), Interval.point(self.Wt.unsqueeze(0)),
+                              Interval.point(torch.zeros(1, n, n, n, dtype=DTYPE))))
+                self.H0z = F0.hess[0]
+                self.C0 = einsum("mk,kij->mij", self.K, self.H0z)
+            except NotSmooth:
+                pass
+
+    def use_cubic(self, r1: float | None):
+        """Make the model (iv) active for the shells with |z|^2 <= r1 (None: off): a
+        :class:`certify.cubic.CubicBound` for a ball of radius s1 >= sqrt(r1) (kept from an earlier level
+        when s1 <= CUBIC_REUSE sqrt(r1), else solved for sqrt(r1)); None when it does not apply
+        (discrete time, no Hessian at 0) or does not verify."""
+        self._cubic = self._cubic_d = None
+        if r1 is None or self.C0 is None:
+            return None
+        s1 = math.sqrt(r1) * (1 + 1e-12)
+        # a bound kept from an earlier shell holds on this ball too if its s1 is larger; reused when at
+        # most CUBIC_REUSE x larger (its d is nearly as good), else solved for this ball (UAV: 25-40 s)
+        fits = [b for b in self._cubics.values() if b is not None and s1 <= b.s1 <= CUBIC_REUSE * s1]
+        if fits:
+            self._cubic = min(fits, key=lambda b: b.s1)
+        else:
+            from certify.cubic import solve
+
+            self._cubic = self._cubics[r1] = solve(self.m.numpy(), self.C0.lo.numpy(), self.C0.hi.numpy(), s1)
+        if self._cubic is not None:
+            self._cubic_d = torch.as_tensor(self._cubic.d, dtype=DTYPE)
+        return self._cubic
 
     @staticmethod
     def _affine_nodes(cl: ClosedLoop, Wi: Interval) -> dict:
@@ -477,7 +532,7 @@ class ShellProblem:
                 best = torch.minimum(best, (tot - shift).hi)
         return up(best + extra)
 
-    def _linear_models(self, L: Interval, P: Interval, zc: torch.Tensor, Z: Interval) -> list:
+    def _linear_models(self, L: Interval, P: Interval, zc: torch.Tensor, Z: Interval, base: torch.Tensor | None = None) -> list:
         """The per-coordinate forms of z^T M z + 2 z . (L (z - z_c) + p), p in P, over the boxes Z.
 
         2 z^T L dz = 2 gamma . dz + dz^T Ls dz (gamma = L^T z_c, Ls = L + L^T, dz = z - z_c), and
@@ -504,7 +559,8 @@ class ShellProblem:
         # or by concavity (a congruence): with q_i = (-(m_i + Ls_ii))^(-1/2) where that is negative,
         # O <= diag(sigma / q_i^2) for sigma >= lambda_max(Q O Q): the cross terms are charged to
         # the coordinates in proportion to their own decay, not equally
-        conc = -(self.m + dLs)
+        m = self.m if base is None else base
+        conc = -(m + dLs)
         q = torch.where(conc > 0, conc, torch.full_like(conc, 1e-3 * float(self.m.abs().max()) + 1e-300)).rsqrt()
         Ci = Interval.point(q.unsqueeze(-1)) * Interval(Ls.lo * offd, Ls.hi * offd) * q.unsqueeze(-2)
         sig = _lambda_max_up(Ci)
@@ -512,6 +568,8 @@ class ShellProblem:
         out = []
         for cr in (cross, eig, congr):
             lcoef = up(dLs + cr)
+            if base is not None:  # the quadratic part's coefficients base instead of m: l + (base - m)
+                lcoef = up(lcoef + up(base - self.m))
             lcoef = torch.where(torch.isfinite(lcoef), lcoef, torch.full_like(lcoef, 1e300))
             Lz = Interval.point(lcoef) * zc
             const = (Lz * zc - 2.0 * gam * zc).sum(-1).hi
@@ -591,7 +649,28 @@ class ShellProblem:
         hh = Interval.point(h.unsqueeze(-1)) * h.unsqueeze(-2)  # h_i h_j
         e = (0.5 * (Interval.point(KHa) * hh.unsqueeze(-3))).sum((-2, -1)).hi
         e = torch.where(inside.unsqueeze(-1), e, torch.full_like(e, math.inf))
-        return self._linear_models(L, c0 + Interval(-e, e), z2, Z)
+        models = self._linear_models(L, c0 + Interval(-e, e), z2, Z)
+        if self._cubic is not None and (loop is self.cl or (self.cubic_u and loop is self.split.cl_u)):
+            models += self._cubic_models(H, D, r2, z2, Z, hh, qK)
+        return models
+
+    def _cubic_models(self, H: Interval, D: Interval, r2: Interval, z2: torch.Tensor, Z: Interval, hh: Interval,
+                      qK: Interval | None = None) -> list:
+        """The model (iv) (continuous time, |z| <= s1 of the active :class:`certify.cubic.CubicBound`):
+        Vdot + kappa V <= z^T diag(d) z + 2 z.K r3(W z) with r3(x) = r(x) - H0[x, x] / 2, expanded about
+        z_2 like (iii): r3 = r3(x_2) + (D - H0 z_2) dz + dz^T (H - H0) dz / 2 (H0 = the Hessian at 0 in z)."""
+        H0 = self.H0z
+        Z2 = Interval.point(z2)
+        H0z2 = einsum("kij,bj->bki", H0, Z2)  # (H0 z_2)_ki
+        r3 = r2 - 0.5 * einsum("bki,bi->bk", H0z2, Z2)
+        L3 = _imatmul(self.K, D - H0z2)
+        c3 = (self.K * r3.unsqueeze(-2)).sum(-1)
+        if qK is not None:
+            c3 = c3 + qK
+        KH3 = einsum("mk,bkij->bmij", self.K, H - H0)
+        KHa = torch.maximum(KH3.lo.abs(), KH3.hi.abs())
+        e3 = (0.5 * (Interval.point(KHa) * hh.unsqueeze(-3))).sum((-2, -1)).hi
+        return self._linear_models(L3, c3 + Interval(-e3, e3), z2, Z, base=self._cubic_d)
 
     @staticmethod
     def _apply(Mi: Interval, Z: Interval) -> Interval:
@@ -756,6 +835,7 @@ def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings
     gen = torch.Generator().manual_seed(settings.seed)
     n = prop.cl.n_x
     r0, r1 = sp.radii(rho, rho0)
+    sp.use_cubic(r1 if settings.cubic else None)
     R = math.sqrt(r1) * (1 + 1e-12)
     n_boxes = 0
     stack_lo = torch.full((1, n), -R, dtype=DTYPE)
@@ -773,7 +853,8 @@ def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings
                            undecided_fraction=und, proven_fraction=1.0 - und if status != "falsified" else 0.0,
                            wall_time=perf_counter() - t0, margin=0.0, method=METHOD, rho=rho, rho0=rho0,
                            undecided=undecided, z_leaves=tree.leaves() if tree.on else None,
-                           z_tree=tree.result() if done else None, W=sp.W, delta=sp.delta, r0=r0, r1=r1)
+                           z_tree=tree.result() if done else None, W=sp.W, delta=sp.delta, r0=r0, r1=r1,
+                           cubic=sp._cubic)
 
     while stack_lo.shape[0] > 0:
         if n_boxes >= settings.max_boxes or perf_counter() - t0 > settings.time_limit:

@@ -157,6 +157,19 @@ def test_a_changed_face_rule_is_rejected(cert_file, tmp_path):
     _invalid(path, "face", "not closed by its rule 'outside'")
 
 
+def test_a_changed_or_missing_cubic_bound_is_rejected(cert_file, tmp_path):
+    """The shell proof's cubic curvature bound (certify.cubic): stored with its SOS certificate and
+    re-verified by the checker; d lowered below m, a Gram matrix shifted, or the arrays removed: invalid."""
+    meta = _claims(cert_file)["decrease"]
+    assert "cubic" in meta and meta["cubic"]["s1"] > 0
+    for change, words in ((lambda a: a.update({"decrease.cubic.d": a["decrease.cubic.d"] - 1e3}), ("cubic bound", "does not verify")),
+                          (lambda a: a.update({"decrease.cubic.G": a["decrease.cubic.G"] + 1.0}), ("cubic bound", "does not verify")),
+                          (lambda a: a.pop("decrease.cubic.lam"), ("lacks the cubic bound",))):
+        path = _copy(cert_file, tmp_path)
+        edit_proof(path, change)
+        _invalid(path, "shell proof", *words)
+
+
 def test_a_changed_W_is_rejected(cert_file, tmp_path):
     path = _copy(cert_file, tmp_path)
 
@@ -402,6 +415,12 @@ def test_checker_shell_bound_encloses_the_true_decrease(name, time):
     rho, rho0 = 0.15, 0.01
     sc = check_shell.ShellCheck(loop, loop.V.S, sp.W, rho, rho0, 0.0, blo, bhi)
     assert sc.why is None
+    models = (None, 0, 1, 2)
+    if time == "continuous":  # the cubic curvature bound (certify.cubic) for the checker's shell: the model (iv)
+        cb = sp.use_cubic(sc.r1)
+        assert cb is not None
+        assert sc.use_cubic(cb.d, cb.s1, cb.G, cb.lam, cb.t) is None
+        models += (3,)
     gen = np.random.default_rng(3)
     n, R = blo.size, np.sqrt(sc.r1)
     u = gen.normal(size=(96, n))
@@ -415,7 +434,7 @@ def test_checker_shell_bound_encloses_the_true_decrease(name, time):
     keep = ((xs >= blo) & (xs <= bhi)).all(-1) & (v >= rho0) & (v <= rho)
     worst = np.where(keep, g, -np.inf).max(-1)
     assert keep.any(-1).sum() > 40
-    for only in (None, 0, 1, 2):  # the best of the models, and each model alone
+    for only in models:  # the best of the models, and each model alone
         ub = sc.decrease_upper(lo, hi, only)
         assert np.all(ub >= worst), (only, ub[ub < worst], worst[ub < worst])
         assert np.isfinite(ub).sum() >= 10, only
@@ -432,7 +451,14 @@ def test_checker_shell_bound_encloses_the_true_decrease(name, time):
         f = cl.f64(x).numpy().reshape(96, -1, n)
     r = (xs + float(ck.system.dt) * f - xs @ Ad.T) if time == "discrete" else (f - xs @ Ad.T)
     p = r @ Km.T
-    for k, (L, c0, e, z2) in parts:
+    if time == "continuous":  # the model (iv)'s enclosure: p3 = W^T S r3(W z), r3 = r - H0[x, x] / 2
+        H0 = 0.5 * sc.cubic[1].lo + 0.5 * sc.cubic[1].hi
+        p3 = (r - 0.5 * np.einsum("kij,bsi,bsj->bsk", H0, z, z)) @ Km.T
+        parts = parts + [(k, (L3, c3, e3, z2, None)) for k, (_, _, _, z2, (L3, c3, e3)) in parts]
+        pk = [p] * (len(parts) // 2) + [p3] * (len(parts) // 2)
+    else:
+        pk = [p] * len(parts)
+    for (k, (L, c0, e, z2, _)), p in zip(parts, pk):
         dz = z[k] - z2[:, None, :]
         Lc = 0.5 * L.lo + 0.5 * L.hi
         pred = (0.5 * c0.lo + 0.5 * c0.hi)[:, None, :] + np.einsum("bij,bsj->bsi", Lc, dz)

@@ -350,6 +350,7 @@ def test_split_bounds_enclose_the_true_decrease_where_inputs_saturate(monkeypatc
     zs = torch.linalg.solve(sp.Wt, xs.T).T
     w = 0.02 * math.sqrt(rho)
     Z = Interval(zs - w, zs + w)
+    assert sp.cubic_u and sp.use_cubic(r1) is not None  # the model (iv) on f_u too (certify.cubic)
 
     def worst_excess():
         ub, _, rule = sp.bound_rules(Z, r0, r1)
@@ -376,3 +377,48 @@ def test_split_bounds_enclose_the_true_decrease_where_inputs_saturate(monkeypatc
     monkeypatch.setattr(shell_sat.SaturationSplit, "correction", dropped)
     ex_b, _, _ = worst_excess()
     assert ex_b > 0
+
+
+def _cubic_violations(sp: ShellProblem, prop: Decrease, rho: float, rho0: float, seed: int = 0,
+                      n_boxes: int = 48, per_box: int = 300) -> tuple[int, int]:
+    """(boxes where the model (iv) alone bounds below some sample of box ∩ B ∩ shell, boxes it bounds
+    finitely), the cubic bound active for the shell's r1."""
+    gen = torch.Generator().manual_seed(seed)
+    Z = _boxes(sp, rho, n_boxes, gen)
+    r0, r1 = sp.radii(rho, rho0)
+    X = sp.x_box(Z).intersect(sp.domain)
+    X = Interval(torch.minimum(X.lo, X.hi), torch.maximum(X.lo, X.hi))
+    models = sp._second_order(X, X.mid, Z)
+    assert len(models) == 6  # (iii)'s three forms, then (iv)'s
+    ub = sp._best(Z, r0, r1, ShellSettings().nu, models[3:], torch.zeros(Z.shape[0], dtype=DTYPE))
+    bad = finite = 0
+    for i in range(Z.shape[0]):
+        z = Z.lo[i] + (Z.hi[i] - Z.lo[i]) * torch.rand(per_box, Z.shape[1], generator=gen, dtype=DTYPE)
+        x = z @ sp.Wt.T
+        v = prop.V64(x)
+        keep = ((x >= sp.domain.lo) & (x <= sp.domain.hi)).all(-1) & (v >= rho0) & (v <= rho)
+        if not bool(keep.any()) or not math.isfinite(float(ub[i])):
+            continue
+        finite += 1
+        bad += int(float(_true_decrease(prop, x[keep]).max()) > float(ub[i]))
+    return bad, finite
+
+
+@pytest.mark.parametrize("name", PLANTS[1:3])
+def test_the_cubic_model_encloses_the_true_decrease_and_a_false_curvature_is_caught(name):
+    """The model (iv) alone (z^T diag(d) z + 2 z.K r3, r3 = r - H0[x, x] / 2, with the verified cubic
+    bound of certify.cubic) is >= the true Vdot at every sample of each box's part of the shell, and
+    finite on many boxes; with the concavity claimed twice as strong (d = 2 m, no SOS behind it) some
+    box's bound falls below a sampled Vdot."""
+    cl = _loop(name, "continuous")
+    prop = Decrease(cl)
+    sp = ShellProblem(prop)
+    rho = (4 if name == "car" else 1) * _level(sp)
+    r0, r1 = sp.radii(rho, 0.3 * rho)
+    cb = sp.use_cubic(r1)
+    assert cb is not None and cb.proven > 0 and bool((torch.as_tensor(cb.d) >= sp.m).all())
+    bad, finite = _cubic_violations(sp, prop, rho, 0.3 * rho)
+    assert bad == 0 and finite >= 10
+    sp._cubic_d = 2.0 * sp.m
+    bad, _ = _cubic_violations(sp, prop, rho, 0.3 * rho)
+    assert bad > 0
