@@ -14,7 +14,8 @@ and the audit: ``--audit`` states drawn uniformly from the certified set S = {x 
 
 ``--levels RHO ...`` proves each level on its own instead (face condition, then the shell proof over the
 whole shell {rho0 <= V <= rho}); ``--no-split`` turns off the saturation split of the shell bound
-(certify.shell_sat) and ``--no-centred`` the centred jets (certify.jets.centred), for the figures before them.
+(certify.shell_sat), ``--no-centred`` the centred jets (certify.jets.centred) and ``--no-cubic`` the cubic curvature
+bound (certify.cubic), for the figures before them.
 """
 
 from __future__ import annotations
@@ -78,14 +79,14 @@ def run(name: str, args) -> dict:
     settings = RoASettings(bab=BaBSettings(time_limit=10.0, batch_size=4096, n_samples=2048), time_budget=args.budget,
                            max_bisections=args.bisections, gap_tol=args.gap,
                            shell=ShellSettings(time_limit=args.level_limit, max_boxes=args.max_boxes, fallback=False,
-                                               split=not args.no_split, centred=not args.no_centred))
+                                               split=not args.no_split, centred=not args.no_centred, cubic=not args.no_cubic))
     t0 = time.perf_counter()
     rho, dec, bnd, log, wits = certified_level(prop, rho0, upper, settings)
     wall = time.perf_counter() - t0
     row = {"plant": name, "time": "continuous", "rho0": rho0, "rho": rho, "rho_upper": upper, "rho_sampled": sampled,
            "ratio_sampled": rho / sampled if sampled else None, "ratio_upper": rho / upper,
            "rho_upper_shell_cert": upper_shell, "ratio_upper_shell_cert": rho / upper_shell if upper_shell else None,
-           "split": not args.no_split, "centred": not args.no_centred,
+           "split": not args.no_split, "centred": not args.no_centred, "cubic": not args.no_cubic,
            "rho_committed": figs["roa.rho"]["value"], "improved": rho > rho0,
            "n_boxes": None if dec is None else dec.n_boxes, "level_seconds": None if dec is None else dec.wall_time,
            "face_boxes": None if bnd is None else bnd.n_boxes, "seconds": wall, "bisection": log,
@@ -112,10 +113,15 @@ def levels(name: str, args) -> list[dict]:
         bnd = region_boundary(prop, rho, BaBSettings(time_limit=30.0, batch_size=4096, n_samples=2048), "invariant")
         tb = time.perf_counter() - t0
         res = prove_shell(prop, rho, rho0, ShellSettings(time_limit=args.level_limit, max_boxes=args.max_boxes, fallback=False,
-                                                         split=not args.no_split, centred=not args.no_centred),
+                                                         split=not args.no_split, centred=not args.no_centred,
+                                                         cubic=not args.no_cubic),
                            record=True, problem=sp)
         rules = None if res.z_leaves is None else torch.bincount(res.z_leaves[2].long(), minlength=5).tolist()
-        row = {"plant": name, "rho": rho, "rho0": rho0, "split": sp.split is not None, "centred": sp.centred, "faces": bnd.status,
+        cub = res.cubic
+        row = {"plant": name, "rho": rho, "rho0": rho0, "split": sp.split is not None, "centred": sp.centred,
+               "cubic": None if cub is None else {"s1": cub.s1, "d_over_m": (cub.d / sp.m.numpy()).round(4).tolist(),
+                                                  "proven_margin": cub.proven, "sos_seconds": cub.seconds},
+               "faces": bnd.status,
                "face_seconds": tb, "decrease": res.status, "undecided_fraction": res.undecided_fraction,
                "n_boxes": res.n_boxes, "decrease_seconds": res.wall_time, "leaf_rules": rules,
                "ratio_upper": rho / upper, "rho_upper": upper, "ratio_sampled": rho / sampled if sampled else None,
@@ -139,6 +145,7 @@ def main() -> None:
     p.add_argument("--levels", type=float, nargs="+", help="prove these levels one by one instead of the bisection")
     p.add_argument("--no-split", action="store_true", help="the shell bound without the saturation split (as before)")
     p.add_argument("--no-centred", action="store_true", help="the shell's jets without the centred values (as before)")
+    p.add_argument("--no-cubic", action="store_true", help="the shell bound without the cubic curvature bound (as before)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=str(ROOT / "docs" / "results" / f"shell_levels_{datetime.date.today():%Y-%m-%d}.jsonl"))
     args = p.parse_args()

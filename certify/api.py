@@ -292,7 +292,8 @@ def _decrease_how(bab: BaBResult | None) -> str:
         return ("the decrease by the shell-ratio proof (certify.shell: whitened coordinates x = W z with V = z^T G z, "
                 "|G - I| <= delta; z-boxes covering the shell, each with the quadratic part of the decrease bounded "
                 "exactly per coordinate and the remainder f - A x by mean-value or second-order forms (for pi = clamp(affine) "
-                "also with the saturation split f = f_u + G (sat(v) - v) of certify.shell_sat), sound float64 "
+                "also with the saturation split f = f_u + G (sat(v) - v) of certify.shell_sat; in continuous time the "
+                "cubic of the Hessian at 0 bounded once for the ball by a verified SOS certificate, certify.cubic), sound float64 "
                 "bounds and zero undecided volume), the face condition by branch-and-bound")
     return "by branch-and-bound with sound float64 bounds and zero undecided volume"
 

@@ -32,6 +32,7 @@ from certify.graph import UnsupportedOperation
 from certify.margins import MarginSettings
 from certify.reach import ReachSettings
 from certify.roa import RoASettings
+from certify.shell import ShellSettings
 
 #: stands in for "no time limit": the box and step budgets alone bound the work (deterministic)
 NO_LIMIT = progress.NO_LIMIT
@@ -53,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of every random step, >= 0 (default 0)")
     p.add_argument("--budget", type=float, help=f"seconds for the rho bisection, > 0 (default {DEFAULT_BUDGET:g}; with "
                    "--box-budget: none unless given)")
+    p.add_argument("--level-limit", type=float, metavar="SECONDS",
+                   help="seconds of the shell proof per level of the bisection, > 0 (default "
+                        f"{ShellSettings().time_limit:g}; within --budget)")
     p.add_argument("--box-budget", metavar="N",
                    help="at most N boxes bounded by all proofs together (margins, core, rho0, faces, decrease, reach), "
                         "N >= 1; the time limits are then off, so the same checkpoint and settings give the same "
@@ -100,6 +104,8 @@ def check_numbers(args: argparse.Namespace) -> None:
     check_number("--seed", args.seed, 0)
     if args.budget is not None:
         check_number("--budget", args.budget, 0, strict=True)
+    if getattr(args, "level_limit", None) is not None:
+        check_number("--level-limit", args.level_limit, 0, strict=True)
     if args.device not in DEVICES:
         raise UsageError(f"--device must be one of {', '.join(DEVICES)}; got {args.device!r}")
     check_number("--margins-scale", args.margins_scale, 0, 1, strict=True)
@@ -182,6 +188,8 @@ def settings_from_args(args: argparse.Namespace) -> CertifySettings:
             roa = dataclasses.replace(roa, core=dataclasses.replace(roa.core, time_budget=NO_LIMIT))
         if roa.shell is not None:
             roa = dataclasses.replace(roa, shell=dataclasses.replace(roa.shell, time_limit=NO_LIMIT))
+    if getattr(args, "level_limit", None) is not None and roa.shell is not None and not no_time:
+        roa = dataclasses.replace(roa, shell=dataclasses.replace(roa.shell, time_limit=args.level_limit))
     if args.no_core:
         roa = dataclasses.replace(roa, core=None)
     reach = None

@@ -830,12 +830,12 @@ def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings
     """Prove or refute Vdot + kappa V < 0 (discrete: the fused V(x+) - V(x) + kappa V < 0 with x+
     in B) on {x in B : rho0 <= V(x) <= rho} for a quadratic V (module docstring). ValueError
     when the whitening does not apply. ``record``: keep the partition as a :class:`ZTree`."""
-    t0 = perf_counter()
     sp = ShellProblem(prop, split=settings.split, centred=settings.centred) if problem is None else problem
     gen = torch.Generator().manual_seed(settings.seed)
     n = prop.cl.n_x
     r0, r1 = sp.radii(rho, rho0)
-    sp.use_cubic(r1 if settings.cubic else None)
+    sp.use_cubic(r1 if settings.cubic else None)  # (its SOS program before the clock: the limit is the boxes')
+    t0 = perf_counter()
     R = math.sqrt(r1) * (1 + 1e-12)
     n_boxes = 0
     stack_lo = torch.full((1, n), -R, dtype=DTYPE)
