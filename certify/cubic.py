@@ -44,6 +44,7 @@ def solve(m: np.ndarray, C_lo: np.ndarray, C_hi: np.ndarray, s1: float, t: float
     """The bound for the ball |z| <= s1 (module docstring), or None when the program fails or its
     solution does not verify (then with the margin t 10 and 100 times larger)."""
     import time
+    import warnings
 
     import cvxpy as cp
     import scipy.sparse as sps
@@ -77,7 +78,9 @@ def solve(m: np.ndarray, C_lo: np.ndarray, C_hi: np.ndarray, s1: float, t: float
         w = np.ones_like(m) if weights is None else np.asarray(weights, dtype=np.float64)
         prob = cp.Problem(cp.Minimize(cp.sum(cp.multiply(d - m, w))), cons)
         try:
-            prob.solve(solver=cp.CLARABEL)
+            with warnings.catch_warnings():  # ("solution may be inaccurate": the verification below decides)
+                warnings.simplefilter("ignore", UserWarning)
+                prob.solve(solver=cp.CLARABEL)
         except cp.error.SolverError:
             return None
         if prob.status not in ("optimal", "optimal_inaccurate") or d.value is None:
