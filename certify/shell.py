@@ -37,13 +37,12 @@ whose contraction is empty holds no state of B.
 **The cubic curvature bound** (continuous time, :mod:`certify.cubic`; ``ShellSettings.cubic``). The
 Hessian H0 of f_cl at 0 contributes the cubic c(z) = sum_m z_m z^T C_m z (C = K W^T H0 W) to 2 z.p.
 An SOS program, verified in the checker's arithmetic (:mod:`certify.check_cubic`), proves once per
-shell z^T diag(m) z + c(z) <= z^T diag(d) z on the ball |z|^2 <= r1 (d >= m: concavity given up
-mostly in the fast coordinates), so Vdot + kappa V <= z^T diag(d) z + 2 z.K r3(W z) + e on the shell,
-r3(x) = r(x) - H0[x, x] / 2. The boxes' model (iv) expands r3 like (iii) about z_2: only the
-Hessian's change H - H0 over the box is left to the |.| h h remainder, where (iii) bounds all of
-K H. Also on the saturation split's f_u when no input is at a limit at 0 (then f_u = f_cl near 0).
-(UAV LQR, 120 s per level: undecided 2.8% -> 0.44% at 0.03, 5.2% -> 1.9% at 0.05, 10.9% -> 2.1% at
-0.069.)
+shell z^T diag(m) z + c(z) <= z^T diag(d) z on the ball |z|^2 <= r1 (d >= m: the concavity given
+up), so Vdot + kappa V <= z^T diag(d) z + 2 z.K r3(W z) + e on the shell, r3(x) = r(x) - H0[x, x] / 2.
+The boxes' model (iv) expands r3 like (iii) about z_2: only the Hessian's change H - H0 over the box
+is left to the |.| h h remainder, where (iii) bounds all of K H. Also on the saturation split's f_u
+when no input is at a limit at 0 (then f_u = f_cl near 0). (UAV LQR at 0.03, 120 s: undecided 2.8%
+without, 0.44% with; docs/results/cubic_2026-12-15.jsonl.)
 
 **The partition.** Branch-and-bound over z-boxes covering [-sqrt(r1), sqrt(r1)]^n: a box is closed
 when min |z|^2 > r1 (rule ``above``), max |z|^2 < r0 (``below``), its contraction to B is empty
@@ -277,14 +276,17 @@ class ShellProblem:
             return None
         s1 = math.sqrt(r1) * (1 + 1e-12)
         # a bound kept from an earlier shell holds on this ball too if its s1 is larger; reused when at
-        # most CUBIC_REUSE x larger (its d is nearly as good), else solved for this ball (UAV: 25-40 s)
+        # most CUBIC_REUSE x larger (its d is nearly as good), else solved for this ball (UAV: 25-40 s);
+        # a ball whose program failed (None) is not solved again
         fits = [b for b in self._cubics.values() if b is not None and s1 <= b.s1 <= CUBIC_REUSE * s1]
         if fits:
             self._cubic = min(fits, key=lambda b: b.s1)
+        elif s1 in self._cubics:
+            self._cubic = self._cubics[s1]
         else:
             from certify.cubic import solve
 
-            self._cubic = self._cubics[r1] = solve(self.m.numpy(), self.C0.lo.numpy(), self.C0.hi.numpy(), s1)
+            self._cubic = self._cubics[s1] = solve(self.m.numpy(), self.C0.lo.numpy(), self.C0.hi.numpy(), s1)
         if self._cubic is not None:
             self._cubic_d = torch.as_tensor(self._cubic.d, dtype=DTYPE)
         return self._cubic
