@@ -245,7 +245,7 @@ class ShellCheck:
             return "the cubic bound's ball does not hold the shell"
         if not margin(self.m, d, C.lo, C.hi, s1, G, lam, float(t)) > 0:
             return "the cubic bound's SOS certificate does not verify"
-        self.cubic = (d, H0)
+        self.cubic = (d, H0, C, s1)
         return None
 
     def root_error(self, root: np.ndarray) -> str | None:
@@ -397,11 +397,22 @@ class ShellCheck:
             if cubic:
                 L3, c3, e3 = iv
                 lm, Pm, cm = _quadratic_model(L3, c3 if q is None else c3 + q[k], e3, z2, lo[k], hi[k])
-                l4[k], P4lo[k], P4hi[k], c4[k] = (Iv(lm) + (Iv(self.cubic[0]) - Iv(self.m))).hi, Pm.lo, Pm.hi, cm
+                l4[k], P4lo[k], P4hi[k], c4[k] = (Iv(lm) + self._cubic_excess(lo[k], hi[k])).hi, Pm.lo, Pm.hi, cm
         out = [(l, Iv(Plo, Phi), const)]
         if cubic:
             out.append((np.where(np.isfinite(l4), l4, 1e300), Iv(P4lo, P4hi), c4))
         return out
+
+    def _cubic_excess(self, lo: np.ndarray, hi: np.ndarray) -> Iv:
+        """Per leaf, (t / s1) (d - m): what the cubic bound adds to the quadratic part on a leaf whose
+        states in the shell have |z| <= t (c homogeneous of degree 3: c(z) <= (|z| / s1) z^T diag(d - m) z
+        for |z| <= s1, from the bound on the sphere |z| = s1); t <= sqrt(r1) <= s1."""
+        d, s1 = self.cubic[0], self.cubic[3]
+        zz = Iv(np.maximum(np.abs(lo), np.abs(hi))).sqr().sum(-1)
+        t = np.minimum(np.nextafter(np.sqrt(zz.hi), np.inf), s1)
+        r = np.nextafter(np.sqrt(self.r1), np.inf)
+        fac = Iv(np.minimum(t, r)) / Iv(s1)
+        return Iv(np.minimum(fac.hi, 1.0))[:, None] * (Iv(d) - Iv(self.m))[None, :]
 
     def taylor_parts(self, X: Iv, xc: np.ndarray, lo: np.ndarray, hi: np.ndarray, loop=None) -> list:
         """[(box indices, (L, c0, e, z_2))]: p(z) in c0 + L (z - z_2) + [-e, e] on those boxes (the
@@ -458,7 +469,7 @@ class ShellCheck:
             H0 = self.cubic[1]
             H0z2 = (H0[None] * Iv(z2)[:, None, None, :]).sum(-1)  # (B, k, i): sum_j H0_kij z2_j
             r3 = r2 - (H0z2 * Iv(z2)[:, None, :]).sum(-1) * 0.5
-            KH3 = (K[None, :, :, None, None] * (H - H0[None])[:, None, :, :, :]).sum(-3)
+            KH3 = KH - self.cubic[2][None]  # K (H - H0) enclosed by K H - C, C = K H0 (the same width)
             e3 = np.nextafter((Iv(KH3.mag()) * hh[:, None, :, :]).sum(-1).sum(-1).hi * 0.5, np.inf)
             iv = (imat(K, D - H0z2), (K * r3[:, None, :]).sum(-1), e3)
         return L, (K * r2[:, None, :]).sum(-1), e2, z2, iv

@@ -275,6 +275,7 @@ class ShellProblem:
         if r1 is None or self.C0 is None:
             return None
         s1 = math.sqrt(r1) * (1 + 1e-12)
+        self._cubic_r = s1  # the shell's radius: every state the claim needs has |z| <= s1
         # a bound kept from an earlier shell holds on this ball too if its s1 is larger; reused when at
         # most CUBIC_REUSE x larger (its d is nearly as good), else solved for this ball (UAV: 25-40 s);
         # a ball whose program failed (None) is not solved again
@@ -653,14 +654,16 @@ class ShellProblem:
         e = torch.where(inside.unsqueeze(-1), e, torch.full_like(e, math.inf))
         models = self._linear_models(L, c0 + Interval(-e, e), z2, Z)
         if self._cubic is not None and (loop is self.cl or (self.cubic_u and loop is self.split.cl_u)):
-            models += self._cubic_models(H, D, r2, z2, Z, hh, qK)
+            models += self._cubic_models(KH, D, r2, z2, Z, hh, qK)
         return models
 
-    def _cubic_models(self, H: Interval, D: Interval, r2: Interval, z2: torch.Tensor, Z: Interval, hh: Interval,
+    def _cubic_models(self, KH: Interval, D: Interval, r2: Interval, z2: torch.Tensor, Z: Interval, hh: Interval,
                       qK: Interval | None = None) -> list:
         """The model (iv) (continuous time, |z| <= s1 of the active :class:`certify.cubic.CubicBound`):
         Vdot + kappa V <= z^T diag(d) z + 2 z.K r3(W z) with r3(x) = r(x) - H0[x, x] / 2, expanded about
-        z_2 like (iii): r3 = r3(x_2) + (D - H0 z_2) dz + dz^T (H - H0) dz / 2 (H0 = the Hessian at 0 in z)."""
+        z_2 like (iii): r3 = r3(x_2) + (D - H0 z_2) dz + dz^T (H - H0) dz / 2 (H0 = the Hessian at 0 in z).
+        ``KH`` encloses sum_k K_mk H_k over the box (model (iii)'s), so K (H - H0) is enclosed by KH - C0,
+        C0 = K H0 (enclosed once): the same width as a product with H - H0, without a second broadcast."""
         H0 = self.H0z
         Z2 = Interval.point(z2)
         H0z2 = einsum("kij,bj->bki", H0, Z2)  # (H0 z_2)_ki
@@ -669,10 +672,23 @@ class ShellProblem:
         c3 = (self.K * r3.unsqueeze(-2)).sum(-1)
         if qK is not None:
             c3 = c3 + qK
-        KH3 = einsum("mk,bkij->bmij", self.K, H - H0)
+        KH3 = KH - self.C0
         KHa = torch.maximum(KH3.lo.abs(), KH3.hi.abs())
         e3 = (0.5 * (Interval.point(KHa) * hh.unsqueeze(-3))).sum((-2, -1)).hi
-        return self._linear_models(L3, c3 + Interval(-e3, e3), z2, Z, base=self._cubic_d)
+        return self._linear_models(L3, c3 + Interval(-e3, e3), z2, Z, base=self._cubic_base(Z))
+
+    def _cubic_base(self, Z: Interval) -> torch.Tensor:
+        """Per box, the quadratic coefficients of the model (iv) scaled to the box's radius: c is a
+        homogeneous cubic, so from c(w) <= w^T diag(d - m) w on |w| = s1 (the bound's ball),
+        c(z) = (|z| / s1)^3 c(s1 z / |z|) <= (|z| / s1) z^T diag(d - m) z for |z| <= s1; with
+        t_B >= |z| over the box's states in the shell (t_B <= the shell's radius <= s1):
+        base_B = m + (t_B / s1) (d - m), rounded up (d - m >= 0)."""
+        n = Z.shape[-1]
+        zz = up(torch.maximum(Z.lo * Z.lo, Z.hi * Z.hi)).sum(-1) * (1 + 4 * n * 2.0**-52)  # >= max |z|^2
+        t = torch.clamp(up(torch.sqrt(zz)) * (1 + 2.0**-50), max=self._cubic_r)
+        fac = torch.clamp(up(t / self._cubic.s1) * (1 + 2.0**-50), max=1.0)
+        dm = up(self._cubic_d - self.m)
+        return up(self.m + up(fac.unsqueeze(-1) * dm))
 
     @staticmethod
     def _apply(Mi: Interval, Z: Interval) -> Interval:

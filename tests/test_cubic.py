@@ -60,6 +60,25 @@ def test_a_solved_bound_verifies_and_holds_on_the_ball(n, seed, s1):
     assert -_sphere_max(m, Cm, cb.d, s1) >= cb.proven
 
 
+@pytest.mark.parametrize("n, seed, s1", [(3, 0, 0.3), (5, 2, 0.1)])
+def test_the_bound_scaled_to_a_smaller_radius_holds_and_is_tight_at_the_sphere(n, seed, s1):
+    """The shells' boxes use c(z) <= (|z| / s1) z^T diag(d - m) z for |z| <= s1 (c homogeneous of
+    degree 3): it holds at sampled states of the ball, and no smaller factor than |z| / s1 holds in
+    general (at the sphere's worst state the scaled bound is nearly attained)."""
+    m, Clo, Chi = _instance(n, seed)
+    cb = solve(m, Clo, Chi, s1)
+    assert cb is not None
+    Cm = 0.5 * (Clo + Chi)
+    z = _ball(n, s1, 20000, seed)
+    r = np.linalg.norm(z, axis=1)
+    c = np.einsum("bm,mij,bi,bj->b", z, Cm, z, z)
+    scaled = (r / s1) * ((cb.d - m) * z * z).sum(-1)
+    assert (c <= scaled + 1e-15).all()
+    # the factor is needed: with (|z| / s1)^2 instead, some sampled state breaks it, unless d = m already holds
+    squared = (r / s1) ** 2 * ((cb.d - m) * z * z).sum(-1)
+    assert (c > squared).any() or np.allclose(cb.d, m)
+
+
 def test_a_certificate_for_another_cubic_or_ball_is_refused():
     """The same (d, G, lambda, t) for a cubic 20 x larger, or for a 20 x larger ball, where the claim is
     false (a sampled state breaks it), does not verify; nor one with d lowered to m."""
