@@ -23,22 +23,19 @@ import datetime
 import importlib
 import json
 import pathlib
-import statistics
 import sys
 import time
 
 import torch
 
 from adaptcert.plumbing import atomic_write, set_threads, write_text
-from train import learn
-from train.certified import certified_adapt, certify_theta
+from train.certified import MODES, adaptation_curves, curves_summary
 from train.checkpoint import load
 from train import run as train_run
 
 adapt_cli = importlib.import_module("train.adapt")  # the module (train.adapt is also the function)
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-MODES = ("plain", "certified")
 
 
 def meta_checkpoint(folder: pathlib.Path, seed: int) -> pathlib.Path:
@@ -52,53 +49,6 @@ def meta_checkpoint(folder: pathlib.Path, seed: int) -> pathlib.Path:
     return path
 
 
-def figures(verdict) -> dict:
-    f = verdict.figures
-    return {"volume_fraction": verdict.volume, "empirical_fraction": f["empirical_fraction"], "rho": f["rho"],
-            "rho_evidence": f["rho_evidence"]}
-
-
-def run_seed(meta: pathlib.Path, seed: int, xi_values: dict, steps: list[int], cs, say) -> dict:
-    ckpt = load(meta)
-    xi = ckpt.system.xi(**xi_values)
-    fam, _ = learn.family_of(ckpt)
-    K = max(steps)
-    out = {"plain": {}, "certified": {}, "certified_log": []}
-    t0 = time.perf_counter()
-    out["plain"][0] = figures(certify_theta(fam, learn.theta_of(fam, ckpt), xi, cs))
-
-    def plain_unit(state, _rec):
-        if state.done in steps:
-            out["plain"][state.done] = figures(certify_theta(fam, state.theta, xi, cs))
-            say(f"seed {seed} plain step {state.done}: {out['plain'][state.done]}")
-
-    learn.adapt(ckpt, xi, K, seed, on_unit=plain_unit)
-    out["plain_seconds"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-
-    def cert_unit(k, _theta, cert, rec):
-        out["certified_log"].append({key: rec[key] for key in ("unit", "kept", "chosen", "volume_fraction", "candidates")})
-        if k in steps:
-            out["certified"][k] = figures(cert)
-            say(f"seed {seed} certified step {k}: {out['certified'][k]} ({rec['chosen']})")
-
-    certified_adapt(ckpt, xi, K, cs, seed, on_unit=cert_unit)
-    out["certified_seconds"] = time.perf_counter() - t0
-    return out
-
-
-def summary(runs: dict, steps: list[int]) -> dict:
-    """Per mode, step and figure: mean, population standard deviation, min, max over the seeds."""
-    table = {}
-    for mode in MODES:
-        for k in steps:
-            for fig in ("volume_fraction", "empirical_fraction"):
-                vals = [float(r[mode][k][fig] or 0.0) for r in runs.values()]
-                table[f"{mode}|{k}|{fig}"] = {"mean": statistics.fmean(vals), "std": statistics.pstdev(vals),
-                                              "min": min(vals), "max": max(vals), "n": len(vals)}
-    return table
-
-
 def print_table(table: dict, steps: list[int]) -> str:
     lines = [f"{'mode':<10} {'step':>4}  {'certified volume fraction':>28}  {'simulated RoA fraction':>26}"]
     for mode in MODES:
@@ -110,27 +60,11 @@ def print_table(table: dict, steps: list[int]) -> str:
 
 
 def plot(table: dict, steps: list[int], path: pathlib.Path, title: str) -> None:
-    import matplotlib
+    from reports.html import pyplot
+    from reports.paper import certified_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharex=True)
-    for ax, what, label in zip(axes, ("volume_fraction", "empirical_fraction"),
-                               ("certified volume fraction", "simulated RoA fraction")):
-        for mode, style in zip(MODES, ("o--", "s-")):
-            mean = [table[f"{mode}|{k}|{what}"]["mean"] for k in steps]
-            lo = [table[f"{mode}|{k}|{what}"]["min"] for k in steps]
-            hi = [table[f"{mode}|{k}|{what}"]["max"] for k in steps]
-            ax.plot(steps, mean, style, label=f"{mode} (mean)")
-            ax.fill_between(steps, lo, hi, alpha=0.2)
-        ax.set_xlabel("adaptation steps K'")
-        ax.set_ylabel(label)
-        ax.set_ylim(0, 1)
-        ax.grid(alpha=0.3)
-        ax.legend()
-    fig.suptitle(title + " (mean; band: min-max over seeds)")
-    fig.tight_layout()
+    plt = pyplot()
+    fig = certified_figure(table, steps, plt, title)
     atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=120))
     plt.close(fig)
 
@@ -183,8 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     runs = {}
     for seed in seeds:
         meta = meta_checkpoint(meta_dir, seed)
-        runs[seed] = run_seed(meta, seed, xi_values, steps, cs, say)
-    table = summary(runs, steps)
+        ckpt = load(meta)
+        runs[seed] = adaptation_curves(ckpt, ckpt.system.xi(**xi_values), steps, cs, seed, say)
+    table = curves_summary(list(runs.values()), steps)
     text = print_table(table, steps)
     print(text)
     load_avg = open("/proc/loadavg").read().split()[:3] if pathlib.Path("/proc/loadavg").exists() else None

@@ -4,6 +4,8 @@
                    transfer) and the OOD checkpoints that ``pendulum_roa`` certifies
   pendulum_roa     the RoA comparison: certificates of Reptile-adapted, D-learning and LQR on the OOD plant
   pendulum_growth  the certified RoA as it grows with adaptation (one seed)
+  pendulum_certified  certified adaptation (train.adapt --certify) vs plain adaptation on the OOD
+                   pendulum: certified volume fraction and simulated RoA fraction per step, per seed
   car              mean tracking error at -50% and +50% parameters vs adaptation iterations, LQR beside
   uav              success rate and settle time at 1.5x mass and inertia vs adaptation iterations
                    (1..50), and the mass-shift robustness sweep
@@ -31,14 +33,16 @@ if TYPE_CHECKING:
 SYSTEMS = ("pendulum", "car", "uav")
 #: measured seconds per unit at one torch thread on the 2-core project machine (for the ETA)
 EXPECTED = {False: {"pendulum": 950, "pendulum_roa": 150, "pendulum_growth": 650, "car": 1300, "uav": 1700, "cost": 90,
-                    "pendulum_sweep": 1300, "uav_sweep": 1000},
+                    "pendulum_sweep": 1300, "uav_sweep": 1000, "pendulum_certified": 700},
             True: {"pendulum": 30, "pendulum_roa": 10, "pendulum_growth": 15, "car": 40, "uav": 45, "cost": 30,
-                   "pendulum_sweep": 20, "uav_sweep": 30}}
+                   "pendulum_sweep": 20, "uav_sweep": 30, "pendulum_certified": 40}}
 UAV_SHIFTS = (0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0)
 UAV_SHIFT_ITERATIONS = 5
 COST_K = (1, 2, 5, 10)
 PENDULUM_ROA_ITERATIONS = 5
 GROWTH_STEPS = (0, 1, 2, 5, 10)
+#: certified adaptation (unit pendulum_certified): the reported steps (--quick: the first two)
+CERTIFIED_STEPS = (0, 1, 2, 5, 10)
 
 
 def unit_settings(unit: Unit) -> Any:
@@ -52,6 +56,9 @@ def unit_settings(unit: Unit) -> Any:
     if unit.system in SWEEPS:
         return {"sweep": dataclasses.asdict(_sweep_settings(unit)),
                 "train": to_dict(_settings(SWEEPS[unit.system], unit.seed, unit.quick))}
+    if unit.system == "pendulum_certified":
+        return {"steps": _certified_steps(unit), "meta": to_dict(_settings("pendulum", unit.seed, True)),
+                "certifier": CERTIFIED_CERTIFIER}
     if unit.system == "pendulum_growth":
         return {"steps": GROWTH_STEPS, "train": to_dict(_settings("pendulum", unit.seed, unit.quick))}
     return to_dict(_settings(unit.system, unit.seed, unit.quick))
@@ -195,15 +202,58 @@ def run_growth(unit: Unit, cache: pathlib.Path) -> dict:
     return {"rows": rows}
 
 
+#: the certifier of the certified-adaptation unit: certify.run --quick --no-margins --no-core
+#: --no-time-limits (seed 0), so its figures do not depend on the machine's speed
+CERTIFIED_CERTIFIER = {"quick": True, "no_core": True, "no_time_limits": True, "seed": 0}
+
+
+def _certified_steps(unit: Unit) -> tuple[int, ...]:
+    return CERTIFIED_STEPS[:2] if unit.quick else CERTIFIED_STEPS
+
+
+def run_certified(unit: Unit, cache: pathlib.Path) -> dict:
+    """Certified adaptation vs plain adaptation on the OOD pendulum, one seed
+    (:func:`train.certified.adaptation_curves`): the certified volume fraction and the simulated RoA
+    fraction after each reported step, from a Reptile meta-checkpoint at the --quick preset's sizes
+    (``train.run --system pendulum --method reptile --quick --seed S``: every step costs three
+    certifications, of networks this size about half a minute each on one core)."""
+    import importlib
+
+    import systems
+    from train import learn
+    from train.certified import adaptation_curves
+
+    adapt_cli = importlib.import_module("train.adapt")  # the module (train.adapt is also the function)
+    c = CERTIFIED_CERTIFIER
+    certifier = adapt_cli.certifier(adapt_cli.certify_settings(c["seed"], quick=c["quick"], no_core=c["no_core"],
+                                                               no_time_limits=c["no_time_limits"]))
+    xi = systems.get("pendulum").params.ood["ood"]
+    t0 = time.perf_counter()
+    meta = learn.meta_train(_settings("pendulum", unit.seed, True))
+    meta_seconds = time.perf_counter() - t0
+    path = cache / f"{unit.name}_meta.pt"
+    meta.save(path)
+    from train.checkpoint import load
+
+    curves = adaptation_curves(load(path), xi, list(_certified_steps(unit)), certifier, unit.seed)
+    return {"curves": curves, "steps": list(_certified_steps(unit)), "meta_seconds": meta_seconds,
+            "xi": dict(zip(systems.get("pendulum").params.names, xi.tolist())), "meta_checkpoint": path.name,
+            "certifier": "certify.run --quick --no-margins --no-core --no-time-limits --seed 0"}
+
+
 #: the sweep units and the plant each sweeps
 SWEEPS = {"pendulum_sweep": "pendulum", "uav_sweep": "uav"}
+#: training overrides of the sweep units (as train.experiments sweep-* --set takes them)
+SWEEP_OVERRIDES = ("dlearning.kernels=fused",)
 
 
 def _sweep_settings(unit: Unit):
     from train.difficulty import SweepSettings
 
-    # --quick: k = 0, 1, 2 only (the evaluations, not the learning, dominate a quick sweep)
-    return SweepSettings(system=SWEEPS[unit.system], quick=unit.quick, **({"steps": (0, 1, 2)} if unit.quick else {}))
+    # --quick: k = 0, 1, 2 only (the evaluations, not the learning, dominate a quick sweep); the fused
+    # kernels (train/fast.py, equal to autograd's up to rounding) as in docs/results/difficulty's protocol runs
+    return SweepSettings(system=SWEEPS[unit.system], quick=unit.quick, overrides=SWEEP_OVERRIDES,
+                         **({"steps": (0, 1, 2)} if unit.quick else {}))
 
 
 def run_sweep(unit: Unit, cache: pathlib.Path) -> dict:
@@ -227,7 +277,8 @@ def run_cost(unit: Unit, cache: pathlib.Path) -> dict:
 
 
 RUNNERS = {"pendulum": run_pendulum, "pendulum_roa": run_pendulum_roa, "pendulum_growth": run_growth, "car": run_adaptation,
-           "uav": run_adaptation, "cost": run_cost, "pendulum_sweep": run_sweep, "uav_sweep": run_sweep}
+           "uav": run_adaptation, "cost": run_cost, "pendulum_sweep": run_sweep, "uav_sweep": run_sweep,
+           "pendulum_certified": run_certified}
 #: units that read another unit's outputs, computed after it
 NEEDS = {"pendulum_roa": "pendulum"}
 

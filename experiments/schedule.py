@@ -80,12 +80,13 @@ def unit_key(unit: Unit) -> str:
 
 def plan(system: str, seeds: list[int], quick: bool) -> list[Unit]:
     """The units of one run: ``system`` (or "all", with the cost table) for each seed, the pendulum's
-    RoA units after it and its RoA-growth unit (first seed), and the difficulty sweeps (pendulum, UAV) per seed."""
+    RoA units after it, its RoA-growth unit (first seed) and certified-adaptation units, and the difficulty sweeps (pendulum, UAV) per seed."""
     systems_ = SYSTEMS if system == "all" else (system,)
     units = [Unit(s, seed, quick) for s in systems_ for seed in seeds]
     units += [Unit("pendulum_roa", seed, quick) for seed in seeds if "pendulum" in systems_]
     if "pendulum" in systems_:
         units.append(Unit("pendulum_growth", seeds[0], quick))
+        units += [Unit("pendulum_certified", seed, quick) for seed in seeds]
     units += [Unit(f"{s}_sweep", seed, quick) for s in ("pendulum", "uav") if s in systems_ for seed in seeds]
     if system == "all":
         units.append(Unit("cost", None, quick))

@@ -7,7 +7,9 @@ parameters vs adaptation iterations) and the UAV (success rate and settle time a
 inertia vs adaptation iterations, and the mass-shift sweep), the difficulty sweeps of the pendulum and
 the UAV (every method at k = 0..10 against the torque limit, the OOD mass, the mass/inertia factor
 and the box of initial states, with the default level by a rule computed from LQR alone:
-``train.difficulty``), plus the Reptile vs MAML cost table.
+``train.difficulty``), certified adaptation against plain adaptation on the OOD pendulum (certified
+volume fraction and simulated RoA fraction per step: ``train.certified.adaptation_curves``), plus the
+Reptile vs MAML cost table.
 The ablation figure (D-learning vs Reptile across the three systems) is drawn from the same data.
 This module only renders; ``experiments.schedule`` computes and caches the units.
 
@@ -299,6 +301,65 @@ def section_growth(entry: dict, cache: pathlib.Path, plt) -> str:
     return "\n".join(out)
 
 
+def certified_figure(table: dict, steps: list[int], plt, title: str | None = None):
+    """Certified volume fraction and simulated RoA fraction against adaptation steps, plain vs
+    ``--certify`` (a :func:`train.certified.curves_summary` table): mean, band min-max over seeds."""
+    from train.certified import MODES
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharex=True)
+    for ax, what, label in zip(axes, ("volume_fraction", "empirical_fraction"),
+                               ("certified volume fraction", "simulated RoA fraction")):
+        for mode, style in zip(MODES, ("o--", "s-")):
+            cells = [table[f"{mode}|{k}|{what}"] for k in steps]
+            ax.plot(steps, [c["mean"] for c in cells], style, label=f"{mode} (mean)")
+            ax.fill_between(steps, [c["min"] for c in cells], [c["max"] for c in cells], alpha=0.2)
+        ax.set_xlabel("adaptation steps K'")
+        ax.set_ylabel(label)
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    if title:
+        fig.suptitle(title + " (mean; band: min-max over seeds)")
+    fig.tight_layout()
+    return fig
+
+
+def section_certified(entries: list[dict], plt) -> str:
+    """Certified adaptation (units pendulum_certified): the figure over steps and the table."""
+    from reports.html import esc, figure_png, table
+    from train.certified import MODES, curves_summary
+
+    res = [e["result"] for e in entries]
+    steps = res[0]["steps"]
+    summ = curves_summary([r["curves"] for r in res], steps)
+    xi = ", ".join(f"{k} = {v:g}" for k, v in res[0]["xi"].items())
+
+    def cell(mode: str, k: int, fig: str) -> str:
+        c = summ[f"{mode}|{k}|{fig}"]
+        return f"{c['mean']:.3f} ± {c['std']:.3f} [{c['min']:.3f}, {c['max']:.3f}]"
+
+    rows = [[esc(mode), esc(k), cell(mode, k, "volume_fraction"), cell(mode, k, "empirical_fraction")]
+            for mode in MODES for k in steps]
+    logs = [rec for r in res for rec in r["curves"]["certified_log"] if rec["unit"] > 0]
+    kept = sum(1 for rec in logs if rec["kept"])
+    chosen: dict[str, int] = {}
+    for rec in logs:
+        chosen[rec["chosen"]] = chosen.get(rec["chosen"], 0) + 1
+    seeds = ", ".join(str(e["unit"]["seed"]) for e in entries)
+    return ("<h2>Certified adaptation: the certified region along adaptation (not in the paper)</h2>"
+            f"<p>OOD pendulum ({esc(xi)}), seeds {esc(seeds)}; a Reptile meta-checkpoint at the --quick preset's sizes per "
+            f"seed; certifier <code>{esc(res[0]['certifier'])}</code>. <b>plain</b>: <code>train.adapt</code>, the closed loop "
+            "(V, π) certified after each step; <b>certified</b>: <code>train.adapt --certify</code>, which keeps a step only "
+            "if the best of its candidate V's (the previous, the adapted and the refitted one) certifies no smaller a volume "
+            f"fraction. Of its {len(logs)} steps {kept} were kept; chosen: "
+            f"{esc(', '.join(f'{k} {v}' for k, v in sorted(chosen.items())))}.</p>"
+            + figure_png(certified_figure(summ, steps, plt), "Certified volume fraction (Monte Carlo volume of the verified "
+                         "set {V ≤ ρ}) and simulated RoA fraction (RK4 runs of the true plant) after K' steps; mean over "
+                         "seeds, band min–max.", "certified-adaptation")
+            + table(["mode", "K'", "certified volume fraction: mean ± sd [min, max]", "simulated RoA fraction"], rows,
+                    [False, True, False, False]))
+
+
 def section_ablation(by_system: dict[str, list[dict]], plt) -> str:
     from reports.html import figure_png
 
@@ -371,6 +432,8 @@ def render(entries: dict[str, dict], args_line: str, wall: float, out: pathlib.P
         body.append(section_pendulum(by_system["pendulum"], by_system.get("pendulum_roa", []), plt, out / "cache"))
     if by_system.get("pendulum_growth"):
         body.append(section_growth(by_system["pendulum_growth"][0], out / "cache", plt))
+    if by_system.get("pendulum_certified"):
+        body.append(section_certified(by_system["pendulum_certified"], plt))
     for s in ("car", "uav"):
         if by_system.get(s):
             body.append(section_adaptation(s, by_system[s], plt))

@@ -13,12 +13,13 @@ from experiments import paper, schedule
 from reports import paper as report
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-UNITS = ("pendulum", "pendulum_roa", "pendulum_growth", "car", "uav", "cost", "pendulum_sweep", "uav_sweep")
+UNITS = ("pendulum", "pendulum_roa", "pendulum_growth", "pendulum_certified", "car", "uav", "cost", "pendulum_sweep", "uav_sweep")
 
 
 def test_the_units_are_experiments_not_reports():
     assert set(paper.RUNNERS) == set(UNITS) == set(paper.EXPECTED[True]) == set(paper.EXPECTED[False])
-    for name in ("run_pendulum", "run_pendulum_roa", "run_adaptation", "run_growth", "run_cost", "run_sweep", "uav_shift", "_certify"):
+    for name in ("run_pendulum", "run_pendulum_roa", "run_adaptation", "run_growth", "run_cost", "run_sweep", "run_certified", "uav_shift",
+                 "_certify"):
         assert callable(getattr(paper, name)) and not hasattr(report, name), name
     tree = ast.parse((ROOT / "reports" / "paper.py").read_text())
     defined = {n.name for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
@@ -43,7 +44,8 @@ def test_cache_keys_of_the_committed_run_are_unchanged():
 
 def test_plan_of_a_quick_pendulum_run():
     units = schedule.plan("pendulum", [0], True)
-    assert [u.name for u in units] == ["pendulum_s0", "pendulum_roa_s0", "pendulum_growth_s0", "pendulum_sweep_s0"]
+    assert [u.name for u in units] == ["pendulum_s0", "pendulum_roa_s0", "pendulum_growth_s0", "pendulum_certified_s0",
+                                     "pendulum_sweep_s0"]
     assert [u.name for u in schedule.plan("uav", [0, 1], True)] == ["uav_s0", "uav_s1", "uav_sweep_s0", "uav_sweep_s1"]
     assert schedule.plan("all", [0, 1], False)[-1] == schedule.Unit("cost", None, False)
 

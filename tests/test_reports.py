@@ -181,14 +181,19 @@ def paper_quick(tmp_path_factory):
 
 def test_paper_quick_report_and_rerun_is_cached(paper_quick):
     d, first = paper_quick
-    assert "4 to compute" in first.stderr  # with the difficulty sweep (pendulum_sweep_s0)
+    assert "5 to compute" in first.stderr  # with the difficulty sweep and certified adaptation
     page = parse(d / "report.html")
     assert page.external == [] and {"pendulum-ood", "level-overlay", "ablation", "roa-growth", "sweep-pendulum-torque",
-                                     "sweep-pendulum-mass"} <= set(page.figures)
+                                     "sweep-pendulum-mass", "certified-adaptation"} <= set(page.figures)
     text = (d / "report.html").read_text()
     assert "115" in text and "58" in text  # the paper's Table II beside ours
+    # the certified-adaptation unit: --certify never lets the certified volume fraction decrease
+    res = json.loads((d / "cache" / "pendulum_certified_s0.json").read_text())["result"]
+    vols = [res["curves"]["certified"][str(k)]["volume_fraction"] for k in res["steps"]]
+    assert res["steps"] == [0, 1] and vols == sorted(vols)
+    assert res["curves"]["certified"]["0"] == res["curves"]["plain"]["0"]  # the same start, certified alike
     again = _cli("reports.paper", "--system", "pendulum", "--quick", "--out", str(d))
-    assert again.returncode == 0 and "4 cached, 0 to compute" in again.stderr
+    assert again.returncode == 0 and "5 cached, 0 to compute" in again.stderr
 
 
 # ----------------------------------------------------------------------------- real browser

@@ -193,3 +193,69 @@ def certified_adapt(
         "model_sha256": model_sha256(out), "method": "adapted", "seed": seed, "source_sha256": ckpt.meta.get("sha256")}}
     attach_certificate(out, document, cert.proof)
     return out
+
+
+#: the two runs of :func:`adaptation_curves`
+MODES = ("plain", "certified")
+#: the figures each curve reports per step
+CURVE_FIGURES = ("volume_fraction", "empirical_fraction")
+
+
+def _curve_point(v: Verdict) -> dict:
+    return {"volume_fraction": v.volume, "empirical_fraction": v.figures.get("empirical_fraction"),
+            "rho": v.figures.get("rho"), "rho_evidence": v.figures.get("rho_evidence")}
+
+
+def adaptation_curves(ckpt: Checkpoint, xi: torch.Tensor, steps: list[int], certifier: Certifier, seed: int = 0,
+                      progress: Callable[[str], None] | None = None) -> dict:
+    """The certified volume fraction vol_k and the simulated RoA fraction after k in ``steps``
+    adaptation iterations from ``ckpt`` on task xi, in two runs with the same seed:
+
+    - plain:     :func:`train.learn.adapt` (K' = max(steps) D-learning iterations), the closed loop
+                 (V_k, pi_k) certified after each reported k;
+    - certified: :func:`certified_adapt`, whose kept certificate is reported (vol_k never decreases).
+
+    Returns {"plain": {k: point}, "certified": {k: point}, "certified_log": [...], "<mode>_seconds"},
+    a point {"volume_fraction", "empirical_fraction", "rho", "rho_evidence"}."""
+    from train.learn import adapt
+
+    say = progress or (lambda _m: None)
+    fam, _ = family_of(ckpt)
+    K = max(steps)
+    out: dict[str, Any] = {"plain": {}, "certified": {}, "certified_log": []}
+    t0 = time.perf_counter()
+    out["plain"][0] = _curve_point(certify_theta(fam, theta_of(fam, ckpt), xi, certifier))
+
+    def plain_unit(state, _rec) -> None:
+        if state.done in steps:
+            out["plain"][state.done] = _curve_point(certify_theta(fam, state.theta, xi, certifier))
+            say(f"seed {seed} plain step {state.done}: {out['plain'][state.done]}")
+
+    adapt(ckpt, xi, K, seed, on_unit=plain_unit)
+    out["plain_seconds"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+
+    def cert_unit(k: int, _theta, cert: Verdict, rec: dict) -> None:
+        out["certified_log"].append({key: rec[key] for key in ("unit", "kept", "chosen", "volume_fraction", "candidates")})
+        if k in steps:
+            out["certified"][k] = _curve_point(cert)
+            say(f"seed {seed} certified step {k}: {out['certified'][k]} ({rec['chosen']})")
+
+    certified_adapt(ckpt, xi, K, certifier, seed, on_unit=cert_unit)
+    out["certified_seconds"] = time.perf_counter() - t0
+    return out
+
+
+def curves_summary(runs: list[dict], steps: list[int]) -> dict:
+    """Per mode, k and figure of :func:`adaptation_curves` runs (one per seed; a step's key may be
+    an int or its string, as after JSON): {"mode|k|figure": {mean, std (population), min, max, n}}."""
+    import statistics
+
+    table = {}
+    for mode in MODES:
+        for k in steps:
+            for fig in CURVE_FIGURES:
+                vals = [float((r[mode].get(k) or r[mode][str(k)])[fig] or 0.0) for r in runs]
+                table[f"{mode}|{k}|{fig}"] = {"mean": statistics.fmean(vals), "std": statistics.pstdev(vals),
+                                              "min": min(vals), "max": max(vals), "n": len(vals)}
+    return table
