@@ -154,6 +154,35 @@ class Iv:
         return Iv(np.clip(self.lo, a, b), np.clip(self.hi, a, b))
 
 
+def dot(X: Iv, A: Iv) -> Iv:
+    """sum_k X[..., k] A[m, k] for an interval matrix A (m, k): shape (..., m), in midpoint-radius form.
+
+    For a in [a_m +- a_r] and x in [x_m +- x_r]: |a x - a_m x_m| <= |a_m| x_r + a_r (|x_m| + x_r); the
+    float product c = x_m a_m^T is within gamma |x_m| |a_m|^T of the exact one, and the radius sums
+    (nonnegative terms) are charged a relative (1 + 2 gamma), gamma of n + 2 terms with u doubled as in
+    :meth:`Iv.linear`; 2^-1000 per term covers underflow. One (..., k) x (k, m) product per bound instead
+    of an (..., m, k) broadcast."""
+    with np.errstate(invalid="ignore", over="ignore"):  # (non-finite lines are replaced below)
+        return _dot(X, A)
+
+
+def _dot(X: Iv, A: Iv) -> Iv:
+    n = A.shape[-1]
+    g = gamma(n + 2)
+    xm = 0.5 * X.lo + 0.5 * X.hi
+    xr = _up(np.maximum(X.hi - xm, xm - X.lo))
+    am = 0.5 * A.lo + 0.5 * A.hi
+    ar = _up(np.maximum(A.hi - am, am - A.lo))
+    aa, xa = np.abs(am), np.abs(xm)
+    c = xm @ am.T
+    err = xa @ aa.T
+    rad0 = xr @ aa.T + _up(xa + xr) @ ar.T
+    rad = _up(rad0 * (1 + 2 * g) + err * (g * (1 + 2 * g)) + (2 * n + 1) * TINY)
+    lo, hi = _dn(c - rad), _up(c + rad)
+    ok = np.isfinite(lo) & np.isfinite(hi)  # an infinite or NaN bound anywhere: the whole line
+    return Iv(np.where(ok, lo, -np.inf), np.where(ok, hi, np.inf))
+
+
 def _func(lo: np.ndarray, hi: np.ndarray, rlo: float, rhi: float) -> Iv:
     lo = lo - np.abs(lo) * FUNC_REL - TINY
     hi = hi + np.abs(hi) * FUNC_REL + TINY

@@ -66,7 +66,7 @@ import math
 
 import numpy as np
 
-from certify.check_arith import TINY, Iv, Jet, Kink, centred
+from certify.check_arith import TINY, Iv, Jet, Kink, centred, dot
 from certify.check_cubic import margin
 from certify.check_sat import SatSplit
 
@@ -459,7 +459,7 @@ class ShellCheck:
         K = self.K
         L = imat(K, D)
         h = np.nextafter(np.maximum(hi - z2, z2 - lo), np.inf)
-        KH = (K[None, :, :, None, None] * H[:, None, :, :, :]).sum(-3)  # sum_k K_mk H_k
+        KH = dot(H.move(1, -1), K).move(-1, 1)  # sum_k K_mk H_k (midpoint-radius: no (B, n, n, n, n) broadcast)
         hh = Iv(h[:, :, None]) * Iv(h[:, None, :])
         e2 = (Iv(KH.mag()) * hh[:, None, :, :]).sum(-1).sum(-1).hi * 0.5
         e2 = np.nextafter(e2, np.inf)

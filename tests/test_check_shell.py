@@ -649,3 +649,36 @@ def test_checker_saturation_bound_encloses_the_true_decrease(sat_proof, monkeypa
 
     monkeypatch.setattr(check_sat.SatSplit, "correction", dropped)
     assert np.any(sc.saturation_upper(lo, hi) < worst)
+
+
+def test_the_checkers_interval_dot_encloses_exact_products():
+    """certify.check_arith.dot (the checker's K H products): every exact sum_k x_k a_mk (Fractions) of
+    sampled x in X, a in A lies in it, at ordinary, tiny (subnormal partial products) and huge
+    magnitudes; for a nearly point A (as K is) it is as tight as the elementwise broadcast it replaced;
+    an infinite bound gives the whole line, never a NaN."""
+    from fractions import Fraction
+
+    from certify.check_arith import Iv, dot
+
+    rng = np.random.default_rng(0)
+    for scale, arel in ((1.0, 1e-3), (1e-300, 1e-3), (1e150, 1e-3), (1.0, 1e-15)):
+        Xm = rng.normal(size=(12, 9)) * scale
+        Xr = np.abs(rng.normal(size=(12, 9))) * scale * 1e-2
+        Am = rng.normal(size=(5, 9))
+        Ar = np.abs(Am) * arel
+        X, A = Iv(Xm - Xr, Xm + Xr), Iv(Am - Ar, Am + Ar)
+        R = dot(X, A)
+        assert R.lo.shape == (12, 5) and np.isfinite(R.lo).all() and np.isfinite(R.hi).all()
+        for _ in range(6):
+            x = X.lo + (X.hi - X.lo) * rng.uniform(size=X.lo.shape)
+            a = A.lo + (A.hi - A.lo) * rng.uniform(size=A.lo.shape)
+            for b in range(12):
+                for m in range(5):
+                    exact = sum(Fraction(float(x[b, k])) * Fraction(float(a[m, k])) for k in range(9))
+                    assert Fraction(float(R.lo[b, m])) <= exact <= Fraction(float(R.hi[b, m]))
+        if arel < 1e-12:
+            old = (X[:, None, :] * A[None]).sum(-1)
+            assert (R.hi - R.lo <= (old.hi - old.lo) * (1 + 1e-6) + 1e-300).all()
+    Xm[0, 3] = np.inf
+    R = dot(Iv(Xm - Xr, Xm + Xr), Iv(Am - Ar, Am + Ar))
+    assert (R.lo[0] == -np.inf).all() and (R.hi[0] == np.inf).all() and not np.isnan(R.lo).any()
