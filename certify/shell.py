@@ -254,6 +254,7 @@ class ShellProblem:
         # C = K H0 its cubic in 2 z.p; None where f_cl has no second derivative at 0
         self.H0z = self.C0 = None
         self._cubic = self._cubic_d = None
+        self._cubic_r = 0.0  # the active shell's radius (use_cubic)
         self._cubics: dict = {}
         # the split's f_u equals f_cl near 0 (so has its Hessian there) when no input is at a limit at 0
         self.cubic_u = self.split is not None and bool(((self.split.b > self.split.lo) & (self.split.b < self.split.hi)).all())

@@ -222,23 +222,23 @@ def run_certified(unit: Unit, cache: pathlib.Path) -> dict:
     import systems
     from train import learn
     from train.certified import adaptation_curves
+    from train.checkpoint import load
 
     adapt_cli = importlib.import_module("train.adapt")  # the module (train.adapt is also the function)
     c = CERTIFIED_CERTIFIER
     certifier = adapt_cli.certifier(adapt_cli.certify_settings(c["seed"], quick=c["quick"], no_core=c["no_core"],
                                                                no_time_limits=c["no_time_limits"]))
-    xi = systems.get("pendulum").params.ood["ood"]
+    params = systems.get("pendulum").params
+    xi = params.ood["ood"]
+    steps = list(_certified_steps(unit))
     t0 = time.perf_counter()
     meta = learn.meta_train(_settings("pendulum", unit.seed, True))
     meta_seconds = time.perf_counter() - t0
     path = cache / f"{unit.name}_meta.pt"
-    meta.save(path)
-    from train.checkpoint import load
-
-    curves = adaptation_curves(load(path), xi, list(_certified_steps(unit)), certifier, unit.seed)
-    return {"curves": curves, "steps": list(_certified_steps(unit)), "meta_seconds": meta_seconds,
-            "xi": dict(zip(systems.get("pendulum").params.names, xi.tolist())), "meta_checkpoint": path.name,
-            "certifier": "certify.run --quick --no-margins --no-core --no-time-limits --seed 0"}
+    meta.save(path)  # certified from the saved file, as train.adapt would load it
+    curves = adaptation_curves(load(path), xi, steps, certifier, unit.seed)
+    return {"curves": curves, "steps": steps, "meta_seconds": meta_seconds, "xi": dict(zip(params.names, xi.tolist())),
+            "meta_checkpoint": path.name, "certifier": "certify.run --quick --no-margins --no-core --no-time-limits --seed 0"}
 
 
 #: the sweep units and the plant each sweeps
