@@ -13,7 +13,7 @@ and the audit: ``--audit`` states drawn uniformly from the certified set S = {x 
   python benchmarks/shell_levels.py [--plants car uav pvtol] [--budget 300] [--level-limit 120] [--audit 300]
 
 ``--levels RHO ...`` proves each level on its own instead (face condition, then the shell proof over the
-whole shell {rho0 <= V <= rho}); ``--no-split`` turns off the saturation split of the shell bound
+whole shell {rho0 <= V <= rho}, as a stack of shells of ratio <= ``--stack``; inf: one shell); ``--no-split`` turns off the saturation split of the shell bound
 (certify.shell_sat), ``--no-centred`` the centred jets (certify.jets.centred) and ``--no-cubic`` the cubic curvature
 bound (certify.cubic), for the figures before them.
 """
@@ -38,7 +38,7 @@ from certify.decrease import Decrease
 from certify.intervals import DTYPE
 from certify.quadratic import quadratic_form
 from certify.roa import RoASettings, certified_level, converges, region_boundary
-from certify.shell import ShellProblem, ShellSettings, prove_shell
+from certify.shell import ShellProblem, ShellSettings, prove_stacked
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs" / "results" / "certificates"
@@ -79,7 +79,8 @@ def run(name: str, args) -> dict:
     settings = RoASettings(bab=BaBSettings(time_limit=10.0, batch_size=4096, n_samples=2048), time_budget=args.budget,
                            max_bisections=args.bisections, gap_tol=args.gap,
                            shell=ShellSettings(time_limit=args.level_limit, max_boxes=args.max_boxes, fallback=False,
-                                               split=not args.no_split, centred=not args.no_centred, cubic=not args.no_cubic))
+                                               split=not args.no_split, centred=not args.no_centred, cubic=not args.no_cubic,
+                                               stack=args.stack))
     t0 = time.perf_counter()
     rho, dec, bnd, log, wits = certified_level(prop, rho0, upper, settings)
     wall = time.perf_counter() - t0
@@ -112,10 +113,10 @@ def levels(name: str, args) -> list[dict]:
         t0 = time.perf_counter()
         bnd = region_boundary(prop, rho, BaBSettings(time_limit=30.0, batch_size=4096, n_samples=2048), "invariant")
         tb = time.perf_counter() - t0
-        res = prove_shell(prop, rho, rho0, ShellSettings(time_limit=args.level_limit, max_boxes=args.max_boxes, fallback=False,
-                                                         split=not args.no_split, centred=not args.no_centred,
-                                                         cubic=not args.no_cubic),
-                           record=True, problem=sp)
+        res = prove_stacked(prop, rho, rho0, ShellSettings(time_limit=args.level_limit, max_boxes=args.max_boxes, fallback=False,
+                                                           split=not args.no_split, centred=not args.no_centred,
+                                                           cubic=not args.no_cubic, stack=args.stack),
+                            record=True, problem=sp)
         rules = None if res.z_leaves is None else torch.bincount(res.z_leaves[2].long(), minlength=5).tolist()
         cub = res.cubic
         row = {"plant": name, "rho": rho, "rho0": rho0, "split": sp.split is not None, "centred": sp.centred,
@@ -123,7 +124,10 @@ def levels(name: str, args) -> list[dict]:
                                                   "proven_margin": cub.proven, "sos_seconds": cub.seconds},
                "faces": bnd.status,
                "face_seconds": tb, "decrease": res.status, "undecided_fraction": res.undecided_fraction,
-               "n_boxes": res.n_boxes, "decrease_seconds": res.wall_time, "leaf_rules": rules,
+               "n_boxes": res.n_boxes, "decrease_seconds": res.wall_time, "leaf_rules": rules, "stack": args.stack,
+               "shells": [{"rho0": q.rho0, "rho": q.rho, "n_boxes": q.n_boxes, "seconds": q.wall_time} for q in res.parts]
+               + [{"rho0": res.own_rho0 if res.own_rho0 is not None else res.rho0, "rho": res.rho, "status": res.status,
+                   "n_boxes": res.n_boxes - sum(q.n_boxes for q in res.parts)}],  # (no lower level given: all boxes here)
                "ratio_upper": rho / upper, "rho_upper": upper, "ratio_sampled": rho / sampled if sampled else None,
                "load_average": os.getloadavg()[0], "date": f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M}"}
         if args.audit > 0 and bnd.status == "verified" and res.status == "verified":
@@ -146,6 +150,8 @@ def main() -> None:
     p.add_argument("--no-split", action="store_true", help="the shell bound without the saturation split (as before)")
     p.add_argument("--no-centred", action="store_true", help="the shell's jets without the centred values (as before)")
     p.add_argument("--no-cubic", action="store_true", help="the shell bound without the cubic curvature bound (as before)")
+    p.add_argument("--stack", type=float, default=ShellSettings().stack,
+                   help="the largest ratio of one shell of the stack (certify.shell.prove_stacked; inf: one shell, as before)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=str(ROOT / "docs" / "results" / f"shell_levels_{datetime.date.today():%Y-%m-%d}.jsonl"))
     args = p.parse_args()

@@ -48,13 +48,19 @@ inside the interval matrix S of :func:`interval_matrix`):
   inside its limits (f_u = f_cl near 0).
 - 'proven', a face (sign s = +1 on the upper face): s f_d < 0 over X = (x0 + E Z) cap B, by the
   natural enclosure intersected with the mean-value form in z (J = Df_d(X)):
-  s f_d(x_c) + s J (E (z - z_c) + (x0 + E z_c - x_c)).
+  s f_d(x_c) + s J (E (z - z_c) + (x0 + E z_c - x_c)), and with the centred form in z about
+  c = x0 + E z_c: s f_d(c) + s D_z f_d(X') (z - z_c), the jets seeded in z over X' = hull(X, c), each node
+  narrowed by its mean-value form about c (the segments [c, x], x in X, lie in X' and in x0 + E Z).
 - 'saturation', the shell (continuous time, pi = clamp(A_v x + b_v) read from the checkpoint's
   LinearPolicy, :mod:`certify.check_sat`): the same bound with f_cl = f_u + G d, the models built from
   f_u (no clamp) and K G d (d = sat(v) - v from v's range over the leaf's states with |z|^2 <= r1,
   G = df/du over X and the hull of v's and sat(v)'s ranges) added to p; the split not applying (another
   pi, discrete time), no leaf closes by this rule. Old proof files (codes 0-3 only) are accepted: a stored
   rule table must agree with the checker's on every name it has.
+- A stack of shells (certify.shell.prove_stacked: ``parts``, each under its own key ``decrease.partK``,
+  innermost first, and the outermost under ``decrease`` with its own inner level ``shell_rho0``): each
+  shell [a, b] is checked as above from its own W and partition, and the levels must chain (a_1 <= rho0,
+  each a <= the previous b, the last b >= rho), so their union holds {rho0 <= V <= rho}.
 A leaf its bounds do not close whole is bisected (:func:`certify.check._by_parts`, down to
 :data:`DEPTH` levels); its parts may close by its rule or be empty ('proven' parts: any rule;
 'saturation' parts: the split, 'above', 'below').
@@ -590,7 +596,16 @@ class FaceCheck:
         JE = J.linear(self.E.T)  # J E
         off = Iv(zc).linear(self.E, self.x0) - xc
         mv = (Fc + (JE * (Z - zc)).sum(-1) + (J * off).sum(-1)).hi
-        ub = np.minimum(F.hi, mv)
+        # the centred form in z about c = x0 + E z_c over X' = hull(X, c) (the segments [c, x] lie in X'
+        # and in x0 + E Z): s f_d(c) + s D_z f_d (Z - z_c), each node narrowed about c
+        B = lo.shape[0]
+        C = Iv(zc).linear(self.E, self.x0)
+        Xh = Iv(np.minimum(X.lo, C.lo), np.maximum(X.hi, C.hi))
+        with centred(Xh, C, 1, Iv(np.broadcast_to(self.E, (B, *self.E.shape))), Z - zc) as xj:
+            fz = self.loop.f(xj)
+        JEc = fz.g[:B][:, self.d, :] * self.sign
+        mz = (fz.v[B:][:, self.d] * self.sign + (JEc * (Z - zc)).sum(-1)).hi
+        ub = np.minimum(np.minimum(F.hi, mv), np.minimum(mz, (fz.v[:B][:, self.d] * self.sign).hi))
         return np.where(none, -np.inf, np.where(np.isnan(ub), np.inf, ub))
 
 
@@ -659,26 +674,52 @@ def _rules_error(stored, rules: dict) -> str | None:
 
 def check_shell_decrease(rep, claim: str, loop, S: np.ndarray | None, arrays: dict, meta: dict, rho: float, rho0: float,
                          kappa: float, blo: np.ndarray, bhi: np.ndarray) -> bool:
-    """The decrease on {x in B : rho0 <= V <= rho} from the shell proof's z-partition (module docstring)."""
+    """The decrease on {x in B : rho0 <= V <= rho} from the shell proof's z-partition (module docstring);
+    for a stack of shells (``meta["parts"]``, innermost first, then the outermost ``decrease`` with its
+    own inner level ``shell_rho0``), each shell [a, b] from its own partition and the levels chained:
+    a_1 <= rho0, a_(k+1) <= b_k, b_last >= rho, so their union holds {rho0 <= V <= rho}."""
+    parts = meta.get("parts")
+    if not parts:
+        return _check_shell(rep, claim, loop, S, arrays, meta, "decrease", rho, rho0, kappa, blo, bhi)
+    shells = [(p.get("key"), p, float(p["rho0"]), float(p["rho"])) for p in parts]
+    shells.append(("decrease", meta, float(meta.get("shell_rho0", math.nan)), float(meta["rho"])))
+    reach = rho0
+    for key, _, a, b in shells:
+        if not (a <= reach and b > a) or not isinstance(key, str) or not key.startswith("decrease"):
+            rep.fail(claim, f"the stack of shells does not chain from rho0 = {rho0:.6g}: a shell [{a:.6g}, {b:.6g}] after {reach:.6g}")
+            return False
+        reach = b
+    if reach < rho:
+        rep.fail(claim, f"the stack of shells ends at {reach:.6g} < rho = {rho:.6g}")
+        return False
+    ok = True
+    for key, m, a, b in shells:
+        ok &= _check_shell(rep, f"{claim}, shell [{a:.6g}, {b:.6g}]", loop, S, arrays, m, key, b, a, kappa, blo, bhi)
+    return ok
+
+
+def _check_shell(rep, claim: str, loop, S: np.ndarray | None, arrays: dict, meta: dict, key: str, rho: float, rho0: float,
+                 kappa: float, blo: np.ndarray, bhi: np.ndarray) -> bool:
+    """One shell {rho0 <= V <= rho} from the z-partition stored under ``key``."""
     if S is None:
         rep.fail(claim, "a shell proof needs a quadratic V (the checker knows QuadraticV's matrix)")
         return False
     why = _rules_error(meta.get("rules"), SHELL_RULES)
-    if why is not None or "decrease.W" not in arrays:
+    if why is not None or f"{key}.W" not in arrays:
         rep.fail(claim, why or "the proof file lacks the shell's W")
         return False
-    W = np.asarray(arrays["decrease.W"], dtype=np.float64)
+    W = np.asarray(arrays[f"{key}.W"], dtype=np.float64)
     checker = ShellCheck(loop, S, W, rho, rho0, kappa, blo, bhi)
     cub = meta.get("cubic")
 
     def prepare() -> str | None:  # the cubic curvature bound, verified once the root holds the ball
         if cub is None:
             return None
-        if any(f"decrease.cubic.{k}" not in arrays for k in ("d", "G", "lam")):
+        if any(f"{key}.cubic.{k}" not in arrays for k in ("d", "G", "lam")):
             return "the proof file lacks the cubic bound's certificate"
-        return checker.use_cubic(arrays["decrease.cubic.d"], cub["s1"], arrays["decrease.cubic.G"], arrays["decrease.cubic.lam"], cub["t"])
+        return checker.use_cubic(arrays[f"{key}.cubic.d"], cub["s1"], arrays[f"{key}.cubic.G"], arrays[f"{key}.cubic.lam"], cub["t"])
 
-    return check_z_partition(rep, claim, arrays, "decrease", checker, SHELL_RULES, lambda z: z @ W.T, prepare=prepare)
+    return check_z_partition(rep, claim, arrays, key, checker, SHELL_RULES, lambda z: z @ W.T, prepare=prepare)
 
 
 def check_face_slice(rep, claim: str, loop, S: np.ndarray | None, arrays: dict, meta: dict, d: int, value: float,

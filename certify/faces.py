@@ -23,11 +23,16 @@ holds no state of the slice when that exceeds rho (rule ``above``). The root box
 forces |z| <= R); no real R: the slice is empty. A box whose contraction to B is empty (interval
 propagation through the rows of x - x0 = E z, as :meth:`certify.shell.ShellProblem.contract`)
 holds no state of the face (``outside``). Else X = (x0 + E Z) cap B (x_d = b exactly) and s f_d is
-bounded by the natural interval extension intersected with the mean-value form in z,
+bounded by the natural interval extension intersected with the mean-value form in z about
+c = x0 + E z_c, with f's first-order jets seeded in z and centred (certify.jets.centred: every node's
+value narrowed by its own mean-value form about c, so the correlated rotor commands of a quadrotor's
+torque get the range of their sum),
 
-    s f_d(x) in s f_d(x_c) + s J (E (z - z_c) + (x0 + E z_c - x_c)),   J >= Df_d(X) (first-order jets),
+    s f_d(x) in s f_d(c) + s D_z f_d(X') (z - z_c),   X' = hull(X, c),
 
-(x, x_c in the convex X: the segment stays in X); sup < 0 closes the box (``proven``). Undecided
+(the segments [c, x], x in X, lie in the box X' and in x0 + E Z, both convex: there the forms
+hold); sup < 0 closes the box (``proven``). (UAV LQR at 0.069, face x_9 = 2, boxes of half-width
+0.3 R around states of the slice: 6% closed without the centring, all with it.) Undecided
 boxes are bisected on the coordinate with the largest |(J E)_j| x width_j, their centres and random
 points re-evaluated in float64: a state of the face in B with V <= rho and s f_d >= 0 ends the
 search ``falsified`` (a witness, as for :class:`certify.roa.InflowOrAbove`). ``verified`` only when
@@ -48,7 +53,7 @@ from certify import progress
 from certify.bab import BaBResult
 from certify.closedloop import ClosedLoop
 from certify.intervals import DTYPE, Interval, down, up
-from certify.jets import Jet, NotSmooth
+from certify.jets import NotSmooth, centred
 from certify.quadratic import QuadraticForm
 from certify.shell import ShellProblem, ZTree, _fro_up, _imatmul, _ipoint, bisect_open, finish
 
@@ -198,12 +203,21 @@ class FaceProblem:
         return F.hi, score
 
     def _mean_value(self, X: Interval, Z: Interval) -> tuple[torch.Tensor, torch.Tensor]:
-        xc, zc = X.mid, Z.mid
-        J = self.cl.f(Jet.seed(X, 1)).grad[..., self.d, :] * self.sign  # (B, n)
-        Fc = self.cl.f(Interval.point(xc))[..., self.d] * self.sign
-        JE = J.matmul(self.Et)  # (B, n-1)
-        off = Interval.point(zc).linear(self.Et, self.x0t) - xc  # x0 + E z_c - x_c
-        ub = (Fc + (JE * (Z - zc)).sum(-1) + (J * off).sum(-1)).hi
+        """(the upper bound, the split score) of the mean-value form in z with f's jets centred
+        (module docstring): seeded in z about c = x0 + E z_c over X' = hull(X, c), every node narrowed
+        by its own mean-value form about c (certify.jets.centred: a sum of rotor commands gets the range
+        of the sum), so s f_d <= s f_d(c) + s D_z f_d (Z - z_c)."""
+        B = Z.shape[0]
+        zc = Z.mid
+        C = Interval.point(zc).linear(self.Et, self.x0t)  # c = x0 + E z_c, enclosed
+        # the segments [c, x], x in X: in the box X' and in x0 + E Z (both convex), where the forms hold
+        Xh = Interval.hull(X, C)
+        grad = Interval.point(self.Et.expand(B, *self.Et.shape))
+        with centred(Xh, C, 1, grad, Z - zc) as xj:
+            fj = self.cl.f(xj)
+        JE = fj.grad[:B][..., self.d, :] * self.sign  # d/dz of s f_d (B, n-1)
+        Fc = fj.val[B:][..., self.d] * self.sign
+        ub = torch.minimum((Fc + (JE * (Z - zc)).sum(-1)).hi, (fj.val[:B][..., self.d] * self.sign).hi)
         score = torch.maximum(JE.lo.abs(), JE.hi.abs()) * (Z.hi - Z.lo)
         return ub, score + 1e-9 * score.amax(-1, keepdim=True) + 1e-300 * (Z.hi - Z.lo)
 

@@ -8,7 +8,8 @@ checker rebuilds the leaves, which tile the root by construction. Stored so: the
 faces of a core clipped to the box (at V's level rho_f), and each of Proposition 2's verified sups
 (leaf rules :data:`certify.margins.SUP_RULES`, with the quadrature nodes and weights of fbar). The
 shell proof of the decrease (certify.shell) and the faces proven on their ellipsoid slices
-(certify.faces) are z-partitions: their coordinates (``decrease.W``; ``faceK.x0``, ``faceK.E``),
+(certify.faces) are z-partitions: their coordinates (``decrease.W``, a stack's inner shells under
+``decrease.partK``; ``faceK.x0``, ``faceK.E``),
 and a bisection tree of z-boxes whose splits also store their cut (``key.cuts``,
 :class:`certify.shell.ZTree`), with the rules of :data:`certify.shell.SHELL_RULES` and
 :data:`certify.faces.FACE_RULES` (certify.check_shell replays them). The
@@ -71,21 +72,35 @@ def _z_partition(arrays: dict, key: str, z_tree: tuple) -> int:
 
 def _shell_decrease(arrays: dict, r) -> dict | None:
     """The shell proof of the decrease (certify.shell, method shell-ratio): its coordinates x = W z
-    (``decrease.W``) and its z-partition; None when it recorded none."""
+    (``decrease.W``) and its z-partition; a stack's inner shells (certify.shell.prove_stacked) under
+    ``decrease.partK`` in the same form, listed innermost first in ``parts`` (each with its own rho0 and
+    rho: their union with the outermost shell is the claim); None when it recorded none."""
     if getattr(r, "z_tree", None) is None or r.status != "verified":
         return None
-    arrays["decrease.W"] = np.asarray(r.W, dtype=np.float64)
-    n = _z_partition(arrays, "decrease", r.z_tree)
-    out = {"n_leaves": n, "rho": r.rho, "rho0": r.rho0, "method": r.method, "margin": r.margin,
-           "coordinates": "x = W z (decrease.W); the tree's boxes are z-boxes, cut at decrease.cuts",
+    inner = list(getattr(r, "parts", []) or [])
+    if any(getattr(p, "z_tree", None) is None or p.status != "verified" for p in inner):
+        return None
+    out = _shell_part(arrays, "decrease", r)
+    if inner:
+        out["parts"] = [_shell_part(arrays, f"decrease.part{k}", p) for k, p in enumerate(inner)]
+        out["shell_rho0"] = r.own_rho0 if r.own_rho0 is not None else r.rho0  # the outermost shell's own inner level
+    return out
+
+
+def _shell_part(arrays: dict, key: str, r) -> dict:
+    """One shell of the decrease proof under ``key`` (``key.W``, its z-partition, ``key.cubic.*``)."""
+    arrays[f"{key}.W"] = np.asarray(r.W, dtype=np.float64)
+    n = _z_partition(arrays, key, r.z_tree)
+    out = {"key": key, "n_leaves": n, "rho": r.rho, "rho0": r.rho0, "method": r.method, "margin": r.margin,
+           "coordinates": f"x = W z ({key}.W); the tree's boxes are z-boxes, cut at {key}.cuts",
            "rules": dict(SHELL_RULES)}
     cub = getattr(r, "cubic", None)
     if cub is not None:  # the cubic curvature bound (certify.cubic, certify.check_cubic) and its SOS certificate
-        arrays["decrease.cubic.d"] = np.asarray(cub.d, dtype=np.float64)
-        arrays["decrease.cubic.G"] = np.asarray(cub.G, dtype=np.float64)
-        arrays["decrease.cubic.lam"] = np.asarray(cub.lam, dtype=np.float64)
+        arrays[f"{key}.cubic.d"] = np.asarray(cub.d, dtype=np.float64)
+        arrays[f"{key}.cubic.G"] = np.asarray(cub.G, dtype=np.float64)
+        arrays[f"{key}.cubic.lam"] = np.asarray(cub.lam, dtype=np.float64)
         out["cubic"] = {"s1": float(cub.s1), "t": float(cub.t), "proven_margin": float(cub.proven),
-                        "claim": "z^T diag(m) z + c(z) <= z^T diag(d) z on |z| <= s1 (decrease.cubic.d; SOS: .G, .lam)"}
+                        "claim": f"z^T diag(m) z + c(z) <= z^T diag(d) z on |z| <= s1 ({key}.cubic.d; SOS: .G, .lam)"}
     return out
 
 

@@ -58,7 +58,7 @@ from certify.core import CoreSettings, core_certificate
 from certify.instability import InstabilityProof, prove_unstable
 from certify.lmi import LMISettings, LocalCertificate, local_certificate
 from certify.faces import FaceSettings, prove_face
-from certify.shell import ShellProblem, ShellSettings, prove_shell
+from certify.shell import METHOD as SHELL_METHOD, ShellProblem, ShellResult, ShellSettings, prove_stacked
 from certify.quadratic import (QuadraticForm, proven_positive_definite, quadratic_above_on_hyperplane,  # noqa: F401
                                quadratic_form, quadratic_inner_level, quadratic_matrix, quadratic_region_box)
 
@@ -292,6 +292,8 @@ def bab_summary(r: BaBResult | None) -> dict | None:
         "wall_time": r.wall_time, "margin": r.margin, "method": r.method, "rho": r.rho, "rho0": r.rho0,
         "counterexample": None if r.counterexample is None else r.counterexample.tolist(),
         "counterexample_g": r.counterexample_g,
+        **({"shells": [[p.rho0, p.rho, p.n_boxes] for p in r.parts] + [[r.own_rho0, r.rho, None]]}
+           if getattr(r, "parts", None) else {}),  # a stack of shells (certify.shell.prove_stacked): [rho_a, rho_b, boxes]
     }
 
 
@@ -650,12 +652,14 @@ def shell_problem(prop: Decrease, settings: RoASettings) -> ShellProblem | None:
 
 def decrease_proof(prop: Decrease, rho: float, rho0: float, bab: BaBSettings, shell: ShellProblem | None = None,
                    shell_settings: ShellSettings | None = None, record: bool = False,
-                   on: ClosedLoop | None = None) -> BaBResult:
-    """V decreasing on {rho0 <= V <= rho}: the shell proof first when ``shell`` is given (its result,
-    method ``shell-ratio``, unless undecided and ``shell_settings.fallback``), then branch-and-bound
-    over x-boxes."""
+                   on: ClosedLoop | None = None, below: BaBResult | None = None) -> BaBResult:
+    """V decreasing on {rho0 <= V <= rho}: the shell proof first when ``shell`` is given (a stack of
+    shells, certify.shell.prove_stacked, its inner part ``below`` when that is a verified shell proof of
+    a lower level: its result, method ``shell-ratio``, unless undecided and ``shell_settings.fallback``),
+    then branch-and-bound over x-boxes."""
     if shell is not None and shell_settings is not None:
-        r = prove_shell(prop, rho, rho0, shell_settings, record, shell)
+        r = prove_stacked(prop, rho, rho0, shell_settings, record, shell,
+                          below if isinstance(below, ShellResult) and below.method == SHELL_METHOD else None)
         if r.status != "undecided" or not shell_settings.fallback:
             return r
     p = _restricted(prop, rho)
@@ -696,7 +700,8 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
             shell_bs = replace(settings.shell, time_limit=max(1.0, min(settings.shell.time_limit, settings.time_budget - (perf_counter() - t0))),
                                seed=settings.shell.seed + step) if shell is not None else None
             with meter.stage("decrease"):
-                dec = decrease_proof(prop, rho, rho0, bs, shell, shell_bs, record, on)
+                # (the shell proof keeps the proven lower level's shells and proves only the rest)
+                dec = decrease_proof(prop, rho, rho0, bs, shell, shell_bs, record, on, below=best_dec)
         else:
             dec = None
         ok = bnd.status == "verified" and dec is not None and dec.status == "verified"

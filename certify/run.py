@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 import time as _time
 
@@ -57,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--level-limit", type=float, metavar="SECONDS",
                    help="seconds of the shell proof per level of the bisection, > 0 (default "
                         f"{ShellSettings().time_limit:g}; within --budget)")
+    p.add_argument("--shell-stack", type=float, metavar="RATIO",
+                   help="the shell proof's decrease as a stack of thin shells, each rho_b / rho_a <= RATIO, > 1 "
+                        f"(default {ShellSettings().stack:.4g}; inf: one shell from rho0 to rho)")
     p.add_argument("--box-budget", metavar="N",
                    help="at most N boxes bounded by all proofs together (margins, core, rho0, faces, decrease, reach), "
                         "N >= 1; the time limits are then off, so the same checkpoint and settings give the same "
@@ -106,6 +110,8 @@ def check_numbers(args: argparse.Namespace) -> None:
         check_number("--budget", args.budget, 0, strict=True)
     if getattr(args, "level_limit", None) is not None:
         check_number("--level-limit", args.level_limit, 0, strict=True)
+    if getattr(args, "shell_stack", None) is not None and args.shell_stack != math.inf:  # (inf: one shell)
+        check_number("--shell-stack", args.shell_stack, 1, strict=True)
     if args.device not in DEVICES:
         raise UsageError(f"--device must be one of {', '.join(DEVICES)}; got {args.device!r}")
     check_number("--margins-scale", args.margins_scale, 0, 1, strict=True)
@@ -190,6 +196,8 @@ def settings_from_args(args: argparse.Namespace) -> CertifySettings:
             roa = dataclasses.replace(roa, shell=dataclasses.replace(roa.shell, time_limit=NO_LIMIT))
     if getattr(args, "level_limit", None) is not None and roa.shell is not None and not no_time:
         roa = dataclasses.replace(roa, shell=dataclasses.replace(roa.shell, time_limit=args.level_limit))
+    if getattr(args, "shell_stack", None) is not None and roa.shell is not None:
+        roa = dataclasses.replace(roa, shell=dataclasses.replace(roa.shell, stack=args.shell_stack))
     if args.no_core:
         roa = dataclasses.replace(roa, core=None)
     reach = None

@@ -62,6 +62,14 @@ a limit (elsewhere f_cl = f_u on W Z and the plain bound, pi's nodes clipped to 
 model); the plain bound (f_cl itself) is also computed where an input may saturate and the split proves
 nothing. A box closed by the split has rule ``saturation``.
 
+**The stack** (:func:`prove_stacked`, ``ShellSettings.stack``). {rho0 <= V <= rho} is the union of
+the shells [rho_k, rho_(k+1)] of geometric levels rho0 = rho_0 < ... < rho_K = rho with ratios <=
+``stack``, each proven with its own partition; a level search (certify.roa) keeps a proven lower level's
+stack and proves only the shells above it. Thin shells cost far less than the thick one: a box must
+bound the decrease at every radius it spans, and the multiplier nu >= 0 (|z|^2 >= r0) gains little
+where r0 << r1 (UAV LQR on [0.00867, 0.069]: 271639 boxes as one shell, 21594 as six shells of ratio
+sqrt 2).
+
 The bounds of one batch of boxes come from :meth:`ShellProblem.bound` alone (one place to swap in
 another enclosure of Dr and r, e.g. linear relaxations).
 """
@@ -69,7 +77,7 @@ another enclosure of Dr and r, e.g. linear relaxations).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from time import perf_counter
 
 import numpy as np
@@ -85,8 +93,6 @@ from certify.jets import Jet, NotSmooth, centred
 from certify.quadratic import QuadraticForm, affine_nodes, quadratic_form
 from certify.shell_sat import saturation_split
 
-#: a cubic curvature bound solved for a ball of radius s1 is reused for a smaller ball of radius >= s1 / CUBIC_REUSE
-CUBIC_REUSE = 1.2
 #: the name of this proof in certificates (BaBResult.method)
 METHOD = "shell-ratio"
 #: why a leaf (a z-box) was closed; ``saturation``: proven by the saturation split's bound
@@ -121,6 +127,11 @@ class ShellSettings:
     #: the cubic curvature bound (certify.cubic): the Hessian at 0's cubic bounded once for the ball
     #: |z|^2 <= r1 by an SOS program, and the boxes' second-order model (iv) on the rest (continuous time)
     cubic: bool = True
+    #: the largest ratio rho_b / rho_a of one shell of a stack (:func:`prove_stacked`): the decrease on
+    #: {rho0 <= V <= rho} proven on geometric shells [rho_a, rho_b], from the inside out; inf: one shell
+    #: (UAV LQR on [0.00867, 0.069]: 271639 boxes as one shell; 21546 as six shells of ratio sqrt 2, 23284
+    #: as twelve of ratio 1.19)
+    stack: float = 2.0 ** 0.5
 
 
 @dataclass
@@ -138,6 +149,12 @@ class ShellResult(BaBResult):
     r1: float = 0.0
     #: the cubic curvature bound the model (iv) used (certify.cubic.CubicBound), None if none
     cubic: object = field(default=None, repr=False)
+    #: a stack's inner shells (:func:`prove_stacked`), innermost first, each verified with its own
+    #: partition; this result is the outermost shell, and rho0 the innermost shell's
+    parts: list = field(default_factory=list, repr=False)
+    #: the inner level of this result's own partition when it is a stack's outermost shell (rho0 being
+    #: the innermost part's); None: rho0
+    own_rho0: float | None = None
 
 
 def _fro_up(a: torch.Tensor) -> float:
@@ -269,18 +286,18 @@ class ShellProblem:
 
     def use_cubic(self, r1: float | None):
         """Make the model (iv) active for the shells with |z|^2 <= r1 (None: off): a
-        :class:`certify.cubic.CubicBound` for a ball of radius s1 >= sqrt(r1) (kept from an earlier level
-        when s1 <= CUBIC_REUSE sqrt(r1), else solved for sqrt(r1)); None when it does not apply
-        (discrete time, no Hessian at 0) or does not verify."""
+        :class:`certify.cubic.CubicBound` for a ball of radius s1 >= sqrt(r1) (the smallest kept from
+        an earlier shell, else solved for sqrt(r1)); None when it does not apply (discrete time, no
+        Hessian at 0) or does not verify. A larger ball's bound is as tight here: its program is linear
+        in s1 (d - m scales with s1, c being homogeneous), and each box scales d - m by t_B / s1
+        (:meth:`_cubic_base`), so solving the outermost shell of a stack first serves them all."""
         self._cubic = self._cubic_d = None
         if r1 is None or self.C0 is None:
             return None
         s1 = math.sqrt(r1) * (1 + 1e-12)
         self._cubic_r = s1  # the shell's radius: every state the claim needs has |z| <= s1
-        # a bound kept from an earlier shell holds on this ball too if its s1 is larger; reused when at
-        # most CUBIC_REUSE x larger (its d is nearly as good), else solved for this ball (UAV: 25-40 s);
         # a ball whose program failed (None) is not solved again
-        fits = [b for b in self._cubics.values() if b is not None and s1 <= b.s1 <= CUBIC_REUSE * s1]
+        fits = [b for b in self._cubics.values() if b is not None and s1 <= b.s1]
         if fits:
             self._cubic = min(fits, key=lambda b: b.s1)
         elif s1 in self._cubics:
@@ -917,6 +934,51 @@ def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings
             return result("falsified", hit, Interval(torch.cat([stack_lo, lo]), torch.cat([stack_hi, hi])))
         stack_lo, stack_hi = bisect_open(lo, hi, score, settings.min_width * R, tree, stuck, stack_lo, stack_hi)
     return finish(result, stack_lo, stack_hi, stuck)
+
+
+def stack_levels(rho0: float, rho: float, ratio: float) -> list[float]:
+    """[rho0, ..., rho]: the fewest geometric levels whose consecutive ratios are <= ``ratio``
+    (just [rho0, rho] for ratio inf, or rho0 <= 0)."""
+    if not (rho0 > 0 and math.isfinite(ratio) and ratio > 1 and rho > ratio * rho0):
+        return [rho0, rho]
+    k = math.ceil(math.log(rho / rho0) / math.log(ratio) - 1e-9)
+    q = (rho / rho0) ** (1.0 / k)
+    return [rho0] + [rho0 * q ** i for i in range(1, k)] + [rho]
+
+
+def prove_stacked(prop: Decrease, rho: float, rho0: float, settings: ShellSettings = ShellSettings(),
+                  record: bool = False, problem: ShellProblem | None = None,
+                  below: ShellResult | None = None) -> ShellResult:
+    """The decrease on {rho0 <= V <= rho} as a stack of shells [rho_a, rho_b] (:func:`stack_levels`,
+    ratios <= ``settings.stack``), each proven by :func:`prove_shell`, from the inside out: their
+    union is the whole shell. A thick shell costs far more than its thin parts: a box must then bound
+    the decrease at every radius it spans, and the S-procedure's multiplier (|z|^2 >= r0) gains little
+    where r0 is small. ``below``: a verified result for {rho0 <= V <= rho_b} (rho_b < rho, e.g. a
+    lower level of certify.roa's search), kept as the stack's inner part, so only [rho_b, rho] is
+    proven. The time and box limits of ``settings`` hold for the whole call. Returns the outermost
+    shell's result with ``parts`` the inner ones (rho0 the innermost's), or the first shell that is not
+    verified (its own status; the inner parts proven so far in ``parts``)."""
+    sp = ShellProblem(prop, split=settings.split, centred=settings.centred) if problem is None else problem
+    parts: list = []
+    if below is not None and below.status == "verified" and below.rho0 <= rho0 * (1 + 1e-12) and below.rho < rho:
+        own = below.rho0 if below.own_rho0 is None else below.own_rho0
+        parts = [*below.parts, replace(below, parts=[], rho0=own, own_rho0=None)]
+        rho0 = below.rho
+    levels = stack_levels(rho0, rho, settings.stack)
+    if settings.cubic:  # the outermost ball's bound first: it serves every inner shell as tightly (use_cubic)
+        sp.use_cubic(sp.radii(rho, levels[-2])[1])
+    t0, boxes = perf_counter(), 0
+    for k, (a, b) in enumerate(zip(levels[:-1], levels[1:])):
+        left = replace(settings, time_limit=max(0.0, settings.time_limit - (perf_counter() - t0)),
+                       max_boxes=max(0, settings.max_boxes - boxes), seed=settings.seed + k)
+        r = prove_shell(prop, b, a, left, record, sp)
+        boxes += r.n_boxes
+        if r.status != "verified" or k == len(levels) - 2:
+            whole = r.status == "verified" and parts
+            return replace(r, parts=parts, rho0=parts[0].rho0 if whole else r.rho0, own_rho0=r.rho0 if whole else None,
+                           n_boxes=boxes, wall_time=perf_counter() - t0)
+        parts.append(r)
+    raise AssertionError("unreachable: the loop returns at its last shell")
 
 
 def bisect_open(lo: torch.Tensor, hi: torch.Tensor, score: torch.Tensor, min_width: float, tree: ZTree,

@@ -136,9 +136,11 @@ def test_a_changed_rule_is_rejected(cert_file, tmp_path):
     path = _copy(cert_file, tmp_path)
 
     def relabel(a):
-        k = _leaf_codes(a, "decrease", check_shell.SHELL_RULES["proven"])[0]
-        a["decrease.tree"] = a["decrease.tree"].copy()
-        a["decrease.tree"][k] = check.LEAF_BASE + check_shell.SHELL_RULES["above"]
+        keys = ["decrease"] + [p["key"] for p in _claims(cert_file)["decrease"].get("parts", [])]
+        key = next(k for k in keys if _leaf_codes(a, k, check_shell.SHELL_RULES["proven"]).size)
+        k = _leaf_codes(a, key, check_shell.SHELL_RULES["proven"])[0]
+        a[f"{key}.tree"] = a[f"{key}.tree"].copy()
+        a[f"{key}.tree"][k] = check.LEAF_BASE + check_shell.SHELL_RULES["above"]
 
     edit_proof(path, relabel)
     _invalid(path, "shell proof", "not closed by its rule 'above'")
@@ -214,6 +216,36 @@ def test_a_dropped_face_tree_is_rejected(cert_file, tmp_path):
     path2 = _copy(cert_file, tmp_path / "b")
     edit_proof(path2, lambda a: a.pop(f"{f['key']}.tree"))
     _invalid(path2, "lacks its z-partition")
+
+
+def test_a_stack_of_shells_is_checked_shell_by_shell_and_must_chain(cert_file, tmp_path):
+    """The fixture's decrease is a stack (certify.shell.prove_stacked, ShellSettings.stack): its inner
+    shells stored as decrease.partK, each checked on its own [a, b]; a gap between two shells (a part's
+    rho0 raised above the previous rho), a part dropped from the list, or the first shell starting above
+    rho0: invalid, as is a part's W changed."""
+    meta = _claims(cert_file)["decrease"]
+    parts = meta["parts"]
+    assert len(parts) >= 1 and parts[0]["rho0"] <= meta["rho0"] * (1 + 1e-12)
+    chain = [(p["rho0"], p["rho"]) for p in parts] + [(meta["shell_rho0"], meta["rho"])]
+    assert all(b >= a2 for (_, b), (a2, _) in zip(chain[:-1], chain[1:])) and all(b > a for a, b in chain)
+    text = check.check(cert_file).text()
+    assert text.count(", shell [") == len(chain)
+    cases = []
+    if len(parts) >= 2:
+        cases.append(lambda d: d["details"]["proof"]["claims"]["decrease"]["parts"][1].update(
+            rho0=d["details"]["proof"]["claims"]["decrease"]["parts"][0]["rho"] * 1.01))
+    cases.append(lambda d: d["details"]["proof"]["claims"]["decrease"].update(parts=parts[1:]))
+    cases.append(lambda d: d["details"]["proof"]["claims"]["decrease"].update(shell_rho0=chain[-2][1] * 1.01))
+    cases.append(lambda d: d["details"]["proof"]["claims"]["decrease"]["parts"][0].update(rho0=d["figures"][Name.RHO0]["value"] * 1.01))
+    for i, change in enumerate(cases):
+        (tmp_path / str(i)).mkdir()
+        path = _copy(cert_file, tmp_path / str(i))
+        edit_json(path, change)
+        _invalid(path, "shell proof", "does not chain")
+    path = _copy(cert_file, tmp_path)
+    key = parts[0]["key"]
+    edit_proof(path, lambda a: a.update({f"{key}.W": a[f"{key}.W"] * np.array([1.02, 1.0, 1.0])}))
+    _invalid(path, "shell [", "root box")
 
 
 def test_tree_cuts_are_validated():
@@ -364,7 +396,8 @@ def test_discrete_time_shell_proof_checks_valid(plant, tmp_path):
     assert rep.status == "valid", rep.text()
     assert "(shell proof)" in rep.text()
     edit_json(path, lambda d: d["figures"][Name.RHO].update(value=d["figures"][Name.RHO]["value"] * 1.01))
-    _invalid(path, "shell proof", "root box")
+    why = _invalid(path, "shell proof")
+    assert "root box" in why or "the stack of shells ends at" in why  # (one shell, or a stack's outermost)
 
 
 def _sorted_boxes(lo: np.ndarray, hi: np.ndarray, rule: np.ndarray) -> np.ndarray:
@@ -380,8 +413,10 @@ def test_the_stored_tree_decodes_to_the_searched_boxes(cert_file):
     prop = Decrease(cl)
     lo, hi = (v.to(torch.float64).reshape(-1) for v in ck.system.box)
     r_shell = prove_shell(prop, 0.3, 0.02, ShellSettings(max_boxes=20000, time_limit=20, batch_size=64), record=True)
-    r_face = prove_face(cl, quadratic_form(cl), lo, hi, 2, float(hi[2]), 0.3, FaceSettings(time_limit=10, batch_size=4),
-                        record=True)
+    # (the centred face bound closes this face in one box at lower levels: the first level whose proof splits)
+    faces = (prove_face(cl, quadratic_form(cl), lo, hi, 2, float(hi[2]), rho, FaceSettings(time_limit=10, batch_size=4),
+                        record=True) for rho in (0.3, 0.6, 0.9, 0.95))
+    r_face = next(r for r in faces if r.status == "verified" and r.z_tree is not None and r.z_tree[3].size >= 2)
     for r in (r_shell, r_face):
         assert r.status == "verified" and r.z_tree is not None
         root_lo, root_hi, codes, cuts = r.z_tree

@@ -16,6 +16,7 @@ from certify.bab import BaBSettings
 from certify.closedloop import ClosedLoop
 from certify.faces import FaceProblem, FaceSettings, prove_face
 from certify.intervals import DTYPE, Interval
+from certify.jets import Jet
 from certify.shell import ShellProblem
 from certify.quadratic import quadratic_above_on_hyperplane, quadratic_form
 from certify.roa import faces_hold
@@ -100,24 +101,31 @@ def test_box_bounds_enclose_sampled_flow_and_V(name):
 
 def test_dropping_the_remainder_is_caught(monkeypatch):
     """The comparison above is sharp enough to see a mean-value form without its J E (z - z_c),
-    the plain interval extension left out (f taken constant on each box)."""
+    the plain interval extension left out (f taken constant on each box), for the plain form about the
+    x-box's centre and for the centred form about c = x0 + E z_c."""
     cl = _loop("pvtol")
 
     def wrong(self, X, Z):
         xc = X.mid
-        J = self.cl.f(faces.Jet.seed(X, 1)).grad[..., self.d, :] * self.sign
+        J = self.cl.f(Jet.seed(X, 1)).grad[..., self.d, :] * self.sign
         Fc = self.cl.f(Interval.point(xc))[..., self.d] * self.sign
         JE = J.matmul(self.Et)
         return Fc.hi, torch.maximum(JE.lo.abs(), JE.hi.abs()) * (Z.hi - Z.lo)
+
+    def wrong_centred(self, X, Z):
+        C = Interval.point(Z.mid).linear(self.Et, self.x0t)
+        Fc = self.cl.f(C)[..., self.d] * self.sign
+        return Fc.hi, (Z.hi - Z.lo).clone()
 
     def no_interval(self, Z):
         X = self.x_box(Z)
         return self._mean_value(X, Z)
 
-    monkeypatch.setattr(FaceProblem, "_mean_value", wrong)
     monkeypatch.setattr(FaceProblem, "flow_upper", no_interval)
-    worst_f, _, _ = _gaps(cl, _reach_level(cl, 3.0))
-    assert worst_f > 0.0
+    for form in (wrong, wrong_centred):
+        monkeypatch.setattr(FaceProblem, "_mean_value", form)
+        worst_f, _, _ = _gaps(cl, _reach_level(cl, 3.0))
+        assert worst_f > 0.0
 
 
 def test_outflow_inside_the_ellipsoid_is_never_proven():

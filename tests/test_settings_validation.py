@@ -124,6 +124,8 @@ def test_integer_valued_floats_are_accepted_as_integers():
     (["--seed", "-1"], "--seed must be >= 0; got -1"),
     (["--margins-scale", "1.5"], "--margins-scale must be in (0, 1]; got 1.5"),
     (["--dt", "0"], "--dt must be > 0"),
+    (["--shell-stack", "1"], "--shell-stack must be > 1; got 1.0"),
+    (["--shell-stack", "nan"], "--shell-stack must be finite; got nan"),
     (["--threads", "0"], "thread count must be a positive integer"),
 ])
 def test_certify_numeric_options(tmp_path, capsys, argv, message):

@@ -6,6 +6,7 @@ never proven, and the certifier's hook uses it and says so."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ from certify.bab import BaBResult
 from certify.closedloop import ClosedLoop
 from certify.decrease import Decrease
 from certify.intervals import DTYPE, Interval
-from certify.shell import ShellProblem, ShellSettings, parabola_sup, prove_shell
+from certify.shell import ShellProblem, ShellSettings, parabola_sup, prove_shell, prove_stacked, stack_levels
 from train import lqr
 from train.nets import LinearPolicy, QuadraticV
 
@@ -153,6 +154,45 @@ def test_proves_a_level_of_the_pvtol(time):
     vol = float(((hi - lo) / (2 * R)).prod(-1).sum())
     assert abs(vol - 1.0) < 1e-9
     assert set(rule.tolist()) <= set(shell.SHELL_RULES.values())
+
+
+def test_stack_levels_are_geometric_and_as_few_as_the_ratio_allows():
+    for rho0, rho, q in ((0.01, 0.069, 2 ** 0.5), (0.01, 0.0141, 2 ** 0.5), (0.5, 3.0, 1.3), (0.01, 0.02, 2.0)):
+        lv = stack_levels(rho0, rho, q)
+        assert lv[0] == rho0 and lv[-1] == rho and all(b > a for a, b in zip(lv[:-1], lv[1:]))
+        ratios = [b / a for a, b in zip(lv[:-1], lv[1:])]
+        assert max(ratios) <= q * (1 + 1e-9)
+        assert len(lv) - 1 == max(1, math.ceil(math.log(rho / rho0) / math.log(q) - 1e-9))
+    assert stack_levels(0.01, 0.5, math.inf) == [0.01, 0.5] and stack_levels(0.0, 0.5, 2.0) == [0.0, 0.5]
+
+
+def test_a_stack_of_shells_proves_the_whole_shell_and_reuses_a_lower_level():
+    """The PVTOL's shell [0.1 rho, rho] as a stack of ratio <= 1.5: each shell verified with its own
+    partition, chained from rho0 to rho; the stack with ``below`` = the proof of a lower level keeps
+    that proof's shells as its inner part and proves only the rest (fewer boxes than from rho0); a
+    positive-feedback loop's stack is never verified and reports the shell that failed."""
+    cl = _loop("pvtol", "continuous")
+    prop = Decrease(cl)
+    sp = ShellProblem(prop)
+    rho = 0.5 * _level(sp)
+    st = ShellSettings(max_boxes=40000, time_limit=60, stack=1.5)
+    r = prove_stacked(prop, rho, 0.1 * rho, st, record=True, problem=sp)
+    assert r.status == "verified" and r.rho == rho and r.rho0 == 0.1 * rho
+    chain = [(p.rho0, p.rho) for p in r.parts] + [(r.own_rho0, r.rho)]
+    assert len(chain) == len(stack_levels(0.1 * rho, rho, 1.5)) - 1 >= 5
+    assert chain[0][0] == 0.1 * rho and all(b == a2 for (_, b), (a2, _) in zip(chain[:-1], chain[1:]))
+    assert all(p.status == "verified" and p.z_tree is not None and not p.parts for p in r.parts) and r.z_tree is not None
+    assert r.n_boxes == sum(p.n_boxes for p in r.parts) + prove_shell(prop, rho, r.own_rho0, st, problem=sp).n_boxes
+    low = prove_stacked(prop, 0.4 * rho, 0.1 * rho, st, record=True, problem=sp)
+    up = prove_stacked(prop, rho, 0.1 * rho, st, record=True, problem=sp, below=low)
+    assert up.status == "verified" and up.rho0 == 0.1 * rho and up.parts[:len(low.parts)] == low.parts
+    assert up.parts[len(low.parts)].rho == 0.4 * rho and up.parts[len(low.parts)].rho0 == low.own_rho0
+    assert up.n_boxes < r.n_boxes
+    s = systems.get("pvtol")
+    K, _ = lqr.design(s, s.params.nominal)
+    bad = _loop("pvtol", "continuous", pi=LinearPolicy(torch.tensor(-K), s.u_eq(s.params.nominal), s.u_low, s.u_high))
+    rb = prove_stacked(Decrease(bad), rho, 0.1 * rho, replace(st, max_boxes=4000, time_limit=30))
+    assert rb.status != "verified" and rb.rho0 >= 0.1 * rho and rb.own_rho0 is None
 
 
 @pytest.mark.parametrize("name", ["pvtol", "car"])
