@@ -80,7 +80,7 @@ def run(name: str, args) -> dict:
                            max_bisections=args.bisections, gap_tol=args.gap,
                            shell=ShellSettings(time_limit=args.level_limit, max_boxes=args.max_boxes, fallback=False,
                                                split=not args.no_split, centred=not args.no_centred, cubic=not args.no_cubic,
-                                               stack=args.stack))
+                                               stack=args.stack, centred_probe=args.centred_probe))
     t0 = time.perf_counter()
     rho, dec, bnd, log, wits = certified_level(prop, rho0, upper, settings)
     wall = time.perf_counter() - t0
@@ -107,7 +107,7 @@ def levels(name: str, args) -> list[dict]:
     sampled = figs["roa.rho_sampled"]["value"]
     shell_cert = DOCS / f"{name}_lqr_shell.cert.json"
     upper = json.loads(shell_cert.read_text())["figures"]["roa.rho_upper"]["value"] if shell_cert.exists() else figs["roa.rho_upper"]["value"]
-    sp = ShellProblem(prop, split=not args.no_split, centred=not args.no_centred)
+    sp = ShellProblem(prop, split=not args.no_split, centred=not args.no_centred, probe=args.centred_probe)
     rows = []
     for rho in args.levels:
         t0 = time.perf_counter()
@@ -115,7 +115,7 @@ def levels(name: str, args) -> list[dict]:
         tb = time.perf_counter() - t0
         res = prove_stacked(prop, rho, rho0, ShellSettings(time_limit=args.level_limit, max_boxes=args.max_boxes, fallback=False,
                                                            split=not args.no_split, centred=not args.no_centred,
-                                                           cubic=not args.no_cubic, stack=args.stack),
+                                                           cubic=not args.no_cubic, stack=args.stack, centred_probe=args.centred_probe),
                             record=True, problem=sp)
         rules = None if res.z_leaves is None else torch.bincount(res.z_leaves[2].long(), minlength=5).tolist()
         cub = res.cubic
@@ -152,6 +152,7 @@ def main() -> None:
     p.add_argument("--no-cubic", action="store_true", help="the shell bound without the cubic curvature bound (as before)")
     p.add_argument("--stack", type=float, default=ShellSettings().stack,
                    help="the largest ratio of one shell of the stack (certify.shell.prove_stacked; inf: one shell, as before)")
+    p.add_argument("--centred-probe", action="store_true", help="decide the centred jets once by a probe of the first open boxes (as before)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=str(ROOT / "docs" / "results" / f"shell_levels_{datetime.date.today():%Y-%m-%d}.jsonl"))
     args = p.parse_args()

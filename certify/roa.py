@@ -645,7 +645,7 @@ def shell_problem(prop: Decrease, settings: RoASettings) -> ShellProblem | None:
     if Q is None:
         return None
     try:
-        return ShellProblem(prop, Q, split=settings.shell.split, centred=settings.shell.centred)
+        return ShellProblem(prop, Q, split=settings.shell.split, centred=settings.shell.centred, probe=settings.shell.centred_probe)
     except ValueError:  # (not positive definite, a kink at 0, an inaccurate whitening)
         return None
 
@@ -676,6 +676,13 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
     lo, hi = rho0, rho_upper
     best_dec, best_bnd, log, witnesses = None, None, [], []
     shell = shell_problem(prop, settings)
+    if shell is not None and settings.shell.cubic and shell.C0 is not None and rho_upper > rho0:
+        # the cubic bound once, for the upper limit's ball: as tight on every lower level's shells
+        # (certify.shell.ShellProblem.use_cubic), where each level solving its own costs 25-40 s (UAV)
+        with meter.stage("decrease"):
+            cub = shell.use_cubic(shell.radii(rho_upper, rho0)[1])
+        progress(f"  the shell's cubic curvature bound for V <= {rho_upper:.6g}: "
+                 + ("none (the SOS program did not verify)" if cub is None else f"verified ({cub.seconds:.1f} s)"))
     meter.deadline(t0 + settings.time_budget if settings.time_budget < meter.NO_LIMIT else None)
     # the upper limit is often nearly attained; but with the shell proof and a wide bracket, where a
     # failed level costs the shell's whole time limit and a proven low one little, the search climbs

@@ -124,6 +124,10 @@ class ShellSettings:
     #: holds on >= 25% of the first 512 such boxes (UAV LQR at 0.012: verified in 11895 boxes, 5.6%
     #: undecided after 150 s without; car LQR: not kept, as without)
     centred: bool = True
+    #: decide ``centred`` once by that probe (else centred on every open box): off by default, as the probe
+    #: turned it off for the UAV LQR's shells next to the core, [0.0108, 0.0148] and [0.0148, 0.0204]:
+    #: 15791 + 71743 boxes so, 1231 + 3271 with the centred bounds kept
+    centred_probe: bool = False
     #: the cubic curvature bound (certify.cubic): the Hessian at 0's cubic bounded once for the ball
     #: |z|^2 <= r1 by an SOS program, and the boxes' second-order model (iv) on the rest (continuous time)
     cubic: bool = True
@@ -202,7 +206,8 @@ class ShellProblem:
     Raises ValueError when the construction does not apply (V not quadratic or not positive
     definite, a kink at 0, delta >= 1)."""
 
-    def __init__(self, prop: Decrease, Q: QuadraticForm | None = None, split: bool = True, centred: bool = True):
+    def __init__(self, prop: Decrease, Q: QuadraticForm | None = None, split: bool = True, centred: bool = True,
+                 probe: bool = False):
         cl: ClosedLoop = prop.cl
         Q = quadratic_form(cl) if Q is None else Q
         if Q is None:
@@ -212,7 +217,7 @@ class ShellProblem:
         #: (open boxes compared, of which the centred slack is < 0.8 x the plain; None once decided)
         #: finds they do not pay
         self.centred = centred
-        self._probe: list | None = [0, 0] if centred else None
+        self._probe: list | None = [0, 0] if centred and probe else None
         self.kappa, self.dt = prop.kappa, prop.dt
         self.domain = Interval(prop.domain.lo.reshape(-1), prop.domain.hi.reshape(-1))
         n = cl.n_x
@@ -589,11 +594,12 @@ class ShellProblem:
         out = []
         for cr in (cross, eig, congr):
             lcoef = up(dLs + cr)
-            if base is not None:  # the quadratic part's coefficients base instead of m: l + (base - m)
-                lcoef = up(lcoef + up(base - self.m))
             lcoef = torch.where(torch.isfinite(lcoef), lcoef, torch.full_like(lcoef, 1e300))
+            # l_i dz_i^2 = l_i z_i^2 - 2 z_i l_i z_c,i + l_i z_c,i^2: only l is expanded about z_c
             Lz = Interval.point(lcoef) * zc
             const = (Lz * zc - 2.0 * gam * zc).sum(-1).hi
+            if base is not None:  # the quadratic part base_i z_i^2 (in z itself, not in dz): l + (base - m)
+                lcoef = up(lcoef + up(base - self.m))
             out.append((lcoef, P + gam - Lz, const))
         return out
 
@@ -866,7 +872,7 @@ def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings
     """Prove or refute Vdot + kappa V < 0 (discrete: the fused V(x+) - V(x) + kappa V < 0 with x+
     in B) on {x in B : rho0 <= V(x) <= rho} for a quadratic V (module docstring). ValueError
     when the whitening does not apply. ``record``: keep the partition as a :class:`ZTree`."""
-    sp = ShellProblem(prop, split=settings.split, centred=settings.centred) if problem is None else problem
+    sp = ShellProblem(prop, split=settings.split, centred=settings.centred, probe=settings.centred_probe) if problem is None else problem
     gen = torch.Generator().manual_seed(settings.seed)
     n = prop.cl.n_x
     r0, r1 = sp.radii(rho, rho0)
@@ -958,7 +964,7 @@ def prove_stacked(prop: Decrease, rho: float, rho0: float, settings: ShellSettin
     proven. The time and box limits of ``settings`` hold for the whole call. Returns the outermost
     shell's result with ``parts`` the inner ones (rho0 the innermost's), or the first shell that is not
     verified (its own status; the inner parts proven so far in ``parts``)."""
-    sp = ShellProblem(prop, split=settings.split, centred=settings.centred) if problem is None else problem
+    sp = ShellProblem(prop, split=settings.split, centred=settings.centred, probe=settings.centred_probe) if problem is None else problem
     parts: list = []
     if below is not None and below.status == "verified" and below.rho0 <= rho0 * (1 + 1e-12) and below.rho < rho:
         own = below.rho0 if below.own_rho0 is None else below.own_rho0

@@ -188,6 +188,8 @@ def test_a_stack_of_shells_proves_the_whole_shell_and_reuses_a_lower_level():
     assert up.status == "verified" and up.rho0 == 0.1 * rho and up.parts[:len(low.parts)] == low.parts
     assert up.parts[len(low.parts)].rho == 0.4 * rho and up.parts[len(low.parts)].rho0 == low.own_rho0
     assert up.n_boxes < r.n_boxes
+    # one SOS solve served every shell: the outermost ball's bound first, reused for the smaller balls
+    assert len([b for b in sp._cubics.values() if b is not None]) == 1 and up.cubic is r.cubic is low.cubic
     s = systems.get("pvtol")
     K, _ = lqr.design(s, s.params.nominal)
     bad = _loop("pvtol", "continuous", pi=LinearPolicy(torch.tensor(-K), s.u_eq(s.params.nominal), s.u_low, s.u_high))
@@ -462,3 +464,43 @@ def test_the_cubic_model_encloses_the_true_decrease_and_a_false_curvature_is_cau
     sp._cubic_d = 2.0 * sp.m
     bad, _ = _cubic_violations(sp, prop, rho, 0.3 * rho)
     assert bad > 0
+
+
+def test_the_per_coordinate_forms_with_a_base_bound_their_expression():
+    """ShellProblem._linear_models with ``base`` (the model (iv): z^T diag(base) z + 2 z.(L dz + p),
+    dz = z - z_c): for each returned form (l, P', const), sum_i (m_i + l_i) z_i^2 + 2 z_i p'_i + const is
+    >= that expression at sampled z of each box and p of P (p' = p + gamma - l z_c, the same p); the
+    quadratic part expanded about the centre instead, base_i (z_i - z_c,i)^2 (a bug this test caught in
+    the model (iv): the cubic bound holds for z^T diag(base) z only), falls below it."""
+    cl = _loop("pvtol", "continuous")
+    sp = ShellProblem(Decrease(cl))
+    gen = torch.Generator().manual_seed(3)
+    n, B = sp.W.shape[0], 64
+    m = sp.m
+    zc = torch.randn(B, n, generator=gen, dtype=DTYPE)
+    h = 0.05 + 0.3 * torch.rand(B, n, generator=gen, dtype=DTYPE)
+    Z = Interval(zc - h, zc + h)
+    Lm = 0.3 * torch.randn(B, n, n, generator=gen, dtype=DTYPE)
+    L = Interval(Lm - 1e-3, Lm + 1e-3)
+    pc = torch.randn(B, n, generator=gen, dtype=DTYPE)
+    P = Interval(pc - 0.1, pc + 0.1)
+    base = m + 0.5 * m.abs() * torch.rand(n, generator=gen, dtype=DTYPE)  # base >= m
+    forms = sp._linear_models(L, P, zc, Z, base=base)
+    t = torch.rand(B, 500, n, generator=gen, dtype=DTYPE)
+    z = Z.lo.unsqueeze(1) + (Z.hi - Z.lo).unsqueeze(1) * t
+    Lr = L.lo.unsqueeze(1) + (L.hi - L.lo).unsqueeze(1) * torch.rand(B, 500, n, n, generator=gen, dtype=DTYPE)
+    s = torch.rand(B, 500, n, generator=gen, dtype=DTYPE)
+    p = P.lo.unsqueeze(1) + (P.hi - P.lo).unsqueeze(1) * s
+    dz = z - zc.unsqueeze(1)
+    lhs = (base * z * z).sum(-1) + 2 * (z * (torch.einsum("bsij,bsj->bsi", Lr, dz) + p)).sum(-1)
+
+    def rhs(l, Pp, const):
+        pp = Pp.lo.unsqueeze(1) + (Pp.hi - Pp.lo).unsqueeze(1) * s  # the same p, shifted
+        return ((m + l).unsqueeze(1) * z * z + 2 * z * pp).sum(-1) + const.unsqueeze(-1)
+
+    for l, Pp, const in forms:
+        assert float((lhs - rhs(l, Pp, const)).max()) <= 1e-9 * float(lhs.abs().max())
+    l, Pp, const = forms[0]
+    ex = base - m
+    wrong = (l, Pp - (ex * zc), const + (ex * zc * zc).sum(-1))  # base (z - z_c)^2: the excess about the centre
+    assert float((lhs - rhs(*wrong)).max()) > 0
