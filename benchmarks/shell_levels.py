@@ -126,7 +126,7 @@ def levels(name: str, args) -> list[dict]:
                "face_seconds": tb, "decrease": res.status, "undecided_fraction": res.undecided_fraction,
                "n_boxes": res.n_boxes, "decrease_seconds": res.wall_time, "leaf_rules": rules, "stack": args.stack,
                "shells": [{"rho0": q.rho0, "rho": q.rho, "n_boxes": q.n_boxes, "seconds": q.wall_time} for q in res.parts]
-               + [{"rho0": res.own_rho0 if res.own_rho0 is not None else res.rho0, "rho": res.rho, "status": res.status,
+               + [{"rho0": res.shell_rho0, "rho": res.rho, "status": res.status,
                    "n_boxes": res.n_boxes - sum(q.n_boxes for q in res.parts)}],  # (no lower level given: all boxes here)
                "ratio_upper": rho / upper, "rho_upper": upper, "ratio_sampled": rho / sampled if sampled else None,
                "load_average": os.getloadavg()[0], "date": f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M}"}

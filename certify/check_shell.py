@@ -47,10 +47,9 @@ inside the interval matrix S of :func:`interval_matrix`):
   (its remainder from H - H0 over the box). Also for the split's f_u when pi's value at 0 is strictly
   inside its limits (f_u = f_cl near 0).
 - 'proven', a face (sign s = +1 on the upper face): s f_d < 0 over X = (x0 + E Z) cap B, by the
-  natural enclosure intersected with the mean-value form in z (J = Df_d(X)):
-  s f_d(x_c) + s J (E (z - z_c) + (x0 + E z_c - x_c)), and with the centred form in z about
-  c = x0 + E z_c: s f_d(c) + s D_z f_d(X') (z - z_c), the jets seeded in z over X' = hull(X, c), each node
-  narrowed by its mean-value form about c (the segments [c, x], x in X, lie in X' and in x0 + E Z).
+  natural enclosure intersected with the centred mean-value form in z about c = x0 + E z_c:
+  s f_d(c) + s D_z f_d(X') (z - z_c), the jets seeded in z over X' = hull(X, c), each node narrowed by its
+  mean-value form about c (the segments [c, x], x in X, lie in X' and in x0 + E Z).
 - 'saturation', the shell (continuous time, pi = clamp(A_v x + b_v) read from the checkpoint's
   LinearPolicy, :mod:`certify.check_sat`): the same bound with f_cl = f_u + G d, the models built from
   f_u (no clamp) and K G d (d = sat(v) - v from v's range over the leaf's states with |z|^2 <= r1,
@@ -588,14 +587,8 @@ class FaceCheck:
         xlo, xhi = np.minimum(X.lo, X.hi), np.maximum(X.lo, X.hi)
         xlo[:, self.d] = xhi[:, self.d] = self.b
         X = Iv(xlo, xhi)
-        xc, zc = _centre(xlo, xhi), _centre(lo, hi)
-        fj = self.loop.f(Jet.seed(X, 1))
-        F = fj.v[:, self.d] * self.sign
-        J = fj.g[:, self.d, :] * self.sign
-        Fc = self.loop.f(Jet(Iv(xc))).v[:, self.d] * self.sign
-        JE = J.linear(self.E.T)  # J E
-        off = Iv(zc).linear(self.E, self.x0) - xc
-        mv = (Fc + (JE * (Z - zc)).sum(-1) + (J * off).sum(-1)).hi
+        zc = _centre(lo, hi)
+        F = self.loop.f(Jet(X)).v[:, self.d] * self.sign  # the natural enclosure over X
         # the centred form in z about c = x0 + E z_c over X' = hull(X, c) (the segments [c, x] lie in X'
         # and in x0 + E Z): s f_d(c) + s D_z f_d (Z - z_c), each node narrowed about c
         B = lo.shape[0]
@@ -605,7 +598,7 @@ class FaceCheck:
             fz = self.loop.f(xj)
         JEc = fz.g[:B][:, self.d, :] * self.sign
         mz = (fz.v[B:][:, self.d] * self.sign + (JEc * (Z - zc)).sum(-1)).hi
-        ub = np.minimum(np.minimum(F.hi, mv), np.minimum(mz, (fz.v[:B][:, self.d] * self.sign).hi))
+        ub = np.minimum(F.hi, np.minimum(mz, (fz.v[:B][:, self.d] * self.sign).hi))
         return np.where(none, -np.inf, np.where(np.isnan(ub), np.inf, ub))
 
 

@@ -83,7 +83,7 @@ def _shell_decrease(arrays: dict, r) -> dict | None:
     out = _shell_part(arrays, "decrease", r)
     if inner:
         out["parts"] = [_shell_part(arrays, f"decrease.part{k}", p) for k, p in enumerate(inner)]
-        out["shell_rho0"] = r.own_rho0 if r.own_rho0 is not None else r.rho0  # the outermost shell's own inner level
+        out["shell_rho0"] = r.shell_rho0  # the outermost shell's own inner level
     return out
 
 

@@ -292,7 +292,7 @@ def bab_summary(r: BaBResult | None) -> dict | None:
         "wall_time": r.wall_time, "margin": r.margin, "method": r.method, "rho": r.rho, "rho0": r.rho0,
         "counterexample": None if r.counterexample is None else r.counterexample.tolist(),
         "counterexample_g": r.counterexample_g,
-        **({"shells": [[p.rho0, p.rho, p.n_boxes] for p in r.parts] + [[r.own_rho0, r.rho, None]]}
+        **({"shells": [[p.rho0, p.rho, p.n_boxes] for p in r.parts] + [[r.shell_rho0, r.rho, None]]}
            if getattr(r, "parts", None) else {}),  # a stack of shells (certify.shell.prove_stacked): [rho_a, rho_b, boxes]
     }
 

@@ -65,9 +65,9 @@ nothing. A box closed by the split has rule ``saturation``.
 **The stack** (:func:`prove_stacked`, ``ShellSettings.stack``). {rho0 <= V <= rho} is the union of
 the shells [rho_k, rho_(k+1)] of geometric levels rho0 = rho_0 < ... < rho_K = rho with ratios <=
 ``stack``, each proven with its own partition; a level search (certify.roa) keeps a proven lower level's
-stack and proves only the shells above it. Thin shells cost far less than the thick one: a box must
+stack and proves only the shells above it. Thin shells cost less than the thick one: a box must
 bound the decrease at every radius it spans, and the multiplier nu >= 0 (|z|^2 >= r0) gains little
-where r0 << r1 (UAV LQR on [0.00867, 0.069]: 271639 boxes as one shell, 21594 as six shells of ratio
+where r0 << r1 (UAV LQR on [0.00867, 0.069]: 11087 boxes as one shell, 7066 as six shells of ratio
 sqrt 2).
 
 The bounds of one batch of boxes come from :meth:`ShellProblem.bound` alone (one place to swap in
@@ -126,15 +126,14 @@ class ShellSettings:
     centred: bool = True
     #: decide ``centred`` once by that probe (else centred on every open box): off by default, as the probe
     #: turned it off for the UAV LQR's shells next to the core, [0.0108, 0.0148] and [0.0148, 0.0204]:
-    #: 15791 + 71743 boxes so, 1231 + 3271 with the centred bounds kept
+    #: 15791 + 71743 boxes so, 1231 + 3271 with the centred bounds kept (before the model (iv) fix)
     centred_probe: bool = False
     #: the cubic curvature bound (certify.cubic): the Hessian at 0's cubic bounded once for the ball
     #: |z|^2 <= r1 by an SOS program, and the boxes' second-order model (iv) on the rest (continuous time)
     cubic: bool = True
     #: the largest ratio rho_b / rho_a of one shell of a stack (:func:`prove_stacked`): the decrease on
     #: {rho0 <= V <= rho} proven on geometric shells [rho_a, rho_b], from the inside out; inf: one shell
-    #: (UAV LQR on [0.00867, 0.069]: 271639 boxes as one shell; 21546 as six shells of ratio sqrt 2, 23284
-    #: as twelve of ratio 1.19)
+    #: (UAV LQR on [0.00867, 0.069]: 11087 boxes as one shell, 7066 as six shells of ratio sqrt 2)
     stack: float = 2.0 ** 0.5
 
 
@@ -159,6 +158,11 @@ class ShellResult(BaBResult):
     #: the inner level of this result's own partition when it is a stack's outermost shell (rho0 being
     #: the innermost part's); None: rho0
     own_rho0: float | None = None
+
+    @property
+    def shell_rho0(self) -> float:
+        """The inner level of this result's own partition (``own_rho0``, else rho0)."""
+        return self.rho0 if self.own_rho0 is None else self.own_rho0
 
 
 def _fro_up(a: torch.Tensor) -> float:
@@ -957,8 +961,8 @@ def prove_stacked(prop: Decrease, rho: float, rho0: float, settings: ShellSettin
                   below: ShellResult | None = None) -> ShellResult:
     """The decrease on {rho0 <= V <= rho} as a stack of shells [rho_a, rho_b] (:func:`stack_levels`,
     ratios <= ``settings.stack``), each proven by :func:`prove_shell`, from the inside out: their
-    union is the whole shell. A thick shell costs far more than its thin parts: a box must then bound
-    the decrease at every radius it spans, and the S-procedure's multiplier (|z|^2 >= r0) gains little
+    union is the whole shell. A thick shell costs more than its thin parts: a box must then bound the
+    decrease at every radius it spans, and the S-procedure's multiplier (|z|^2 >= r0) gains little
     where r0 is small. ``below``: a verified result for {rho0 <= V <= rho_b} (rho_b < rho, e.g. a
     lower level of certify.roa's search), kept as the stack's inner part, so only [rho_b, rho] is
     proven. The time and box limits of ``settings`` hold for the whole call. Returns the outermost
@@ -967,8 +971,7 @@ def prove_stacked(prop: Decrease, rho: float, rho0: float, settings: ShellSettin
     sp = ShellProblem(prop, split=settings.split, centred=settings.centred, probe=settings.centred_probe) if problem is None else problem
     parts: list = []
     if below is not None and below.status == "verified" and below.rho0 <= rho0 * (1 + 1e-12) and below.rho < rho:
-        own = below.rho0 if below.own_rho0 is None else below.own_rho0
-        parts = [*below.parts, replace(below, parts=[], rho0=own, own_rho0=None)]
+        parts = [*below.parts, replace(below, parts=[], rho0=below.shell_rho0, own_rho0=None)]
         rho0 = below.rho
     levels = stack_levels(rho0, rho, settings.stack)
     if settings.cubic:  # the outermost ball's bound first: it serves every inner shell as tightly (use_cubic)
@@ -979,12 +982,12 @@ def prove_stacked(prop: Decrease, rho: float, rho0: float, settings: ShellSettin
                        max_boxes=max(0, settings.max_boxes - boxes), seed=settings.seed + k)
         r = prove_shell(prop, b, a, left, record, sp)
         boxes += r.n_boxes
-        if r.status != "verified" or k == len(levels) - 2:
-            whole = r.status == "verified" and parts
-            return replace(r, parts=parts, rho0=parts[0].rho0 if whole else r.rho0, own_rho0=r.rho0 if whole else None,
-                           n_boxes=boxes, wall_time=perf_counter() - t0)
+        if r.status != "verified":
+            return replace(r, parts=parts, n_boxes=boxes, wall_time=perf_counter() - t0)
         parts.append(r)
-    raise AssertionError("unreachable: the loop returns at its last shell")
+    outer = parts.pop()
+    return replace(outer, parts=parts, rho0=parts[0].rho0 if parts else outer.rho0, own_rho0=outer.rho0 if parts else None,
+                   n_boxes=boxes, wall_time=perf_counter() - t0)
 
 
 def bisect_open(lo: torch.Tensor, hi: torch.Tensor, score: torch.Tensor, min_width: float, tree: ZTree,
