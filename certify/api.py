@@ -129,19 +129,23 @@ def certify(
 
 def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySettings = CertifySettings(),
                  checkpoint: dict | None = None, progress: Callable[[str], None] | None = None,
-                 bar: bool = False) -> Certificate:
+                 bar: bool = False, margins_loop: ClosedLoop | None = None, lyapunov: dict | None = None) -> Certificate:
     """The certificate of a :class:`ClosedLoop` (see :func:`certify`): margins, then the region of
     attraction, then the typed figures; every box the proofs bound is counted against
-    ``settings.budget`` and the count goes into ``identity.budget``."""
+    ``settings.budget`` and the count goes into ``identity.budget``. ``margins_loop``: the loop whose
+    V goes with D in Proposition 2 when ``cl``'s V is not the learned one (certify.lyapunov, whose
+    record ``lyapunov`` goes into identity.lyapunov)."""
     meter = Meter(settings.budget, bar=bar)
     with metered(meter):
-        cert = _certify_loop(cl, D, settings, checkpoint, progress)
+        cert = _certify_loop(cl, D, settings, checkpoint, progress, margins_loop or cl)
+    if lyapunov is not None:
+        cert.identity["lyapunov"] = lyapunov
     cert.identity["budget"] = meter.record(time_limited(settings))
     return cert
 
 
 def _certify_loop(cl: ClosedLoop, D: nn.Module | None, settings: CertifySettings, checkpoint: dict | None,
-                  progress: Callable[[str], None] | None) -> Certificate:
+                  progress: Callable[[str], None] | None, margins_loop: ClosedLoop) -> Certificate:
     t0 = perf_counter()
     say = progress or (lambda _m: None)
     sysm, xi_t, lo, hi, dt, time = cl.system, cl.xi, cl.box.lo, cl.box.hi, cl.dt, cl.time
@@ -150,7 +154,7 @@ def _certify_loop(cl: ClosedLoop, D: nn.Module | None, settings: CertifySettings
     if settings.margins is not None:
         say("margins: Proposition 2 (sampling and bound propagation)")
         with stage("margins"):
-            margins = proposition2(cl, D, settings.margins)
+            margins = proposition2(margins_loop, D, settings.margins)
     say("roa: region of attraction")
     roa = region_of_attraction(cl, settings.roa, say)
     reach = None

@@ -65,6 +65,7 @@ from certify import check_shell as cs
 from certify import float32
 from certify.check_arith import Iv, Jet, Kink, centred, mean_value
 from certify.check_reach import check_reach
+from certify.lyapunov import V_of_record
 
 #: leaf rule codes of the proof file (details.proof.rules gives them too)
 ABOVE, BELOW, PROVEN, LINEAR = 0, 1, 2, 3
@@ -1152,7 +1153,13 @@ def load_loop(cert: Certificate, cert_path: pathlib.Path, ckpt: str | None) -> L
     if sysm.name != ident.get("system"):
         raise UsageError(f"the checkpoint is for {sysm.name}, the certificate for {ident.get('system')}")
     xi = np.array([float(ident["xi"][k]) for k in sysm.params.names])
-    loop = Loop(sysm, network(ck.V, "V"), network(ck.pi, "pi"), xi, ident["u_bounds"])
+    V = ck.V
+    if ident.get("lyapunov") is not None:  # V = x^T P x from pi's linearisation (certify.lyapunov), P as stored
+        try:
+            V = V_of_record(ident["lyapunov"], sysm.n_x)
+        except ValueError as e:
+            raise UsageError(f"the certificate's V: {e}") from None
+    loop = Loop(sysm, network(V, "V"), network(ck.pi, "pi"), xi, ident["u_bounds"])
     loop.pi_module = ck.pi  # for the float32 error bound, which reads its layers
     return loop
 

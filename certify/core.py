@@ -61,6 +61,10 @@ class CoreSettings:
     max_boxes: int = 8192
     batch_size: int = 1024
     max_halvings: int = 8
+    #: where one box proves no level within ``max_halvings``, this many halvings below them with one
+    #: box per level, the result kept when splitting proves none of the higher levels either (a
+    #: 12-state loop whose splitting runs out of time: the Reptile-adapted UAV)
+    deep_halvings: int = 16
     refine_steps: int = 5
     #: the ellipsoid's bounding box may use at most this fraction of the distance to the box faces
     box_fraction: float = 0.999
@@ -488,11 +492,12 @@ def core_certificate(cl: ClosedLoop, P: np.ndarray, c_start: float, settings: Co
             return CoreCheck(False, r.gamma, r.n_boxes, "the flow was not proven to enter the box on its faces")
         return r
 
-    def search(c: float, cap: int, good: tuple | None, bad: float | None) -> tuple:
-        """Halve from c until proven (without a good level yet), double until a level fails, then
-        bisect on log c: (good (c, check) or None, the lowest failed level or None, last check)."""
+    def search(c: float, cap: int, good: tuple | None, bad: float | None, halvings: int = settings.max_halvings) -> tuple:
+        """Halve from c until proven (without a good level yet, at most ``halvings`` times), double
+        until a level fails, then bisect on log c: (good (c, check) or None, the lowest failed level
+        or None, last check)."""
         last = None
-        for _ in range(settings.max_halvings if good is None else 0):
+        for _ in range(halvings if good is None else 0):
             last = check(c, cap)
             if last.proven:
                 good = (c, last)
@@ -520,7 +525,10 @@ def core_certificate(cl: ClosedLoop, P: np.ndarray, c_start: float, settings: Co
     # one box first (cheap: a failed level costs one batch), then splitting above the level found
     good, bad, last = search(min(c_start, c_top), 1, None, None)
     if good is None:
+        # one box each below the levels tried (cheap), kept for when splitting proves none of them
+        deep, _, _ = search(min(c_start, c_top) * 0.5 ** settings.max_halvings, 1, None, None, settings.deep_halvings)
         good, bad, last = search(min(c_start, c_top), settings.max_boxes, None, None)
+        good = deep if good is None else good
     elif bad is not None and perf_counter() < deadline:
         good, bad, _ = search(good[0], settings.max_boxes, good, min(4.0 * good[0], c_hi))
     if good is None:

@@ -868,6 +868,19 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
             rescued = core_certificate(cl, local.P, math.inf, settings.core, local.eigenvalues)
         res.core = rescued
         progress(f"roa: core in the LMI's P: {rescued.status.value}" + (f", c = {rescued.c:.4g}" if rescued.status == "verified" else ""))
+    Q = quadratic_form(cl)
+    if local.status != "verified" and (rescued is None or rescued.status != "verified") and Q is not None \
+            and settings.core is not None and "not stable" not in local.reason:
+        # a quadratic V: the core in V's own S (its ellipsoids are V's sublevel sets)
+        progress("roa: trying the proven core in V's own S")
+        faces = own_faces(cl, Q, dom, settings.bab) if time == "continuous" else None
+        with meter.stage("core"):
+            own_core = core_certificate(cl, Q.S, math.inf, settings.core, local.eigenvalues, faces=faces)
+        if own_core.clipped and own_core.proof is not None:
+            own_core.proof["faces"] = getattr(faces, "proofs", {}).get(own_core.c)
+        progress(f"roa: core in V's own S: {own_core.status.value}" + (f", c = {own_core.c:.4g}" if own_core.status == "verified" else ""))
+        if rescued is None or own_core.status == "verified":
+            rescued = res.core = own_core
     if local.status != "verified" and (rescued is None or rescued.status != "verified"):
         res.reason = f"no local certificate: {local.reason}"
         if "not stable" in local.reason:  # prove it: an equilibrium next to 0 that is unstable
@@ -892,7 +905,6 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
     rho0, inner, wits = inner_level(cl, local, dom, settings, gen, on)
     if rescued is not None and inner is not None:
         inner.method = CORE
-    Q = quadratic_form(cl)
     if Q is not None:
         # a quadratic V's own sublevel sets are ellipsoids: the same LMI argument with P = S
         # proves {x^T S x <= c_S} invariant and attractive directly; keep whichever level is larger

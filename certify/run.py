@@ -30,6 +30,7 @@ from certify import progress
 from certify.bounds import METHODS
 from certify.device import DEVICES, resolve_device
 from certify.graph import UnsupportedOperation
+from certify.lyapunov import NotHurwitz, linearised_V
 from certify.margins import MarginSettings
 from certify.reach import ReachSettings
 from certify.roa import RoASettings
@@ -87,6 +88,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fast", dest="quick", action="store_true", help=argparse.SUPPRESS)  # deprecated alias of --quick
     p.add_argument("--no-time-limits", action="store_true",
                    help="bound the work by box and step counts only, so the result does not depend on machine speed")
+    p.add_argument("--lyapunov", choices=("checkpoint", "linearised"), default="checkpoint",
+                   help="the Lyapunov candidate of the region-of-attraction proofs: the checkpoint's V (default), or "
+                        "linearised: V = x^T P x with P pi's linearised cost-to-go (A^T P + P A = -(Q + K^T R K), "
+                        "certify.lyapunov), for a learned V the 7-12-state proofs cannot use; P is stored in the "
+                        "certificate, Proposition 2 keeps the checkpoint's V and D")
     p.add_argument("--no-core", action="store_true", help="rho0 from the LMI ellipsoid only, not the proven core")
     p.add_argument("--bounds", choices=METHODS, default=BaBSettings.method,
                    help="bounds of each box in the region-of-attraction proofs: interval, mean_value (default) or linear "
@@ -272,9 +278,19 @@ def _run(args: argparse.Namespace) -> int:
              "seed": ckpt.meta.get("seed"), "code_version": ckpt.meta.get("code_version"),
              "xi": None if ckpt.xi is None else ckpt.xi.tolist()}
     cl = closed_loop(ckpt.V, ckpt.pi, sysm, xi, time=args.time, dt=args.dt)
+    learned, lyapunov = cl, None
+    if args.lyapunov == "linearised":
+        try:
+            V, lyapunov = linearised_V(cl)
+        except NotHurwitz as e:
+            raise UsageError(f"--lyapunov linearised: {e}; certify with the checkpoint's V instead (its "
+                             "certificate proves the instability where it can)") from None
+        cl = closed_loop(V, ckpt.pi, sysm, xi, time=args.time, dt=args.dt)
+        say(f"V = x^T P x from pi's linearisation (eigenvalues of P in [{lyapunov['eig_P'][0]:.3g}, {lyapunov['eig_P'][1]:.3g}])")
     if args.deploy_dtype == "float32":
         settings = deployed(settings, cl, ckpt.pi)
-    cert = certify_loop(cl, D=ckpt.D, settings=settings, checkpoint=ident, progress=say, bar=not args.no_progress)
+    cert = certify_loop(cl, D=ckpt.D, settings=settings, checkpoint=ident, progress=say, bar=not args.no_progress,
+                        margins_loop=learned, lyapunov=lyapunov)
     cert.save(out)
     rho, vol = cert.figure(Name.RHO), cert.figure(Name.VOLUME)
     print(f"wrote {out}: rho = {rho.value} ({rho.evidence}), certified volume fraction {vol.value:.4g} "

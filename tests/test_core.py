@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import systems
+from certify.certificate import Evidence
 from certify.closedloop import ClosedLoop
 from certify.core import CoreSettings, _gamma_continuous, _gamma_discrete, core_certificate
 from certify.intervals import Interval
@@ -96,6 +97,41 @@ def test_an_unstable_loop_gets_no_core(loop):
     cl = ClosedLoop(s, V, bad, xi)
     core = core_certificate(cl, V.P.detach().numpy(), 1e-3, SETTINGS)
     assert core.status == "undecided" and core.c == 0.0
+
+
+def test_one_box_levels_below_the_halvings_are_kept_when_splitting_proves_none(loop):
+    """max_boxes = 1 (no splitting) and one halving: only the deep one-box search finds a level, and
+    it is a level the default search proves too (so below the largest)."""
+    s, xi, pi, V = loop
+    cl = ClosedLoop(s, V, pi, xi)
+    P = V.P.detach().double().numpy()
+    shallow = CoreSettings(max_halvings=1, max_boxes=1, deep_halvings=0, refine_steps=2)
+    assert core_certificate(cl, P, math.inf, shallow).status == "undecided"
+    deep = core_certificate(cl, P, math.inf, CoreSettings(max_halvings=1, max_boxes=1, refine_steps=2))
+    full = core_certificate(cl, P, math.inf, SETTINGS)
+    assert deep.status == "verified" and full.status == "verified" and 0 < deep.c <= full.c
+
+
+def test_without_an_lmi_ellipsoid_the_core_is_tried_in_a_quadratic_Vs_own_matrix(loop, monkeypatch):
+    """The LMI finds no ellipsoid and its P gives no core (an offset loop, e.g. the Reptile-adapted UAV
+    with V from certify.lyapunov): the core in V's own S gives rho0."""
+    from certify import roa
+    from certify.lmi import LocalCertificate
+    from tests.test_roa import SMALL
+
+    real = roa.local_certificate
+
+    def no_lmi(cl, settings, P_x=None):
+        if P_x is not None:
+            return real(cl, settings, P_x=P_x)
+        return LocalCertificate(Evidence.UNDECIDED, "planted: no ellipsoid", cl.time, P=-np.eye(cl.n_x))
+
+    monkeypatch.setattr(roa, "local_certificate", no_lmi)
+    s, xi, pi, V = loop
+    r = roa.region_of_attraction(ClosedLoop(s, V, pi, xi), SMALL)
+    assert r.core is not None and r.core.status == "verified"
+    assert np.allclose(r.core.P, V.P.detach().double().numpy(), rtol=1e-12, atol=0)
+    assert r.status == "verified" and r.rho0 > 0 and r.rho >= r.rho0
 
 
 def test_the_pipeline_uses_the_core_when_it_beats_the_lmi(loop):
