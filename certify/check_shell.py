@@ -365,15 +365,25 @@ class ShellCheck:
                 best = np.minimum(best, np.where(np.isnan(tot.hi), np.inf, tot.hi))
         return best
 
-    def _bounds(self, lo: np.ndarray, hi: np.ndarray, xmag: np.ndarray, loop=None):
+    def _bounds(self, lo: np.ndarray, hi: np.ndarray, xmag: np.ndarray, loop=None, z2: np.ndarray | None = None):
         """(L, U) per box of pi's first affine node a x + b over x = W z, z in the box ((a W) Z + b,
-        interval products; widened by 2 eps |a| |x| + 4 eps |b| where a is rounded); None without one."""
+        interval products; widened by 2 eps |a| |x| + 4 eps |b| where a is rounded); None without one.
+        ``z2`` (B, n): the range over the box's states in the ball |z|^2 <= r1 (b -+ |(a W)_row|_2
+        sqrt(r1) intersected in) joined with the value at z_2: valid on the segments [z_2, z] to them
+        (the node is linear in z)."""
         aff = getattr((self.loop if loop is None else loop).pi, "affine", None)
         if aff is None:
             return None
         a, b, rounded = aff
         aW = imat(Iv(a), Iv(self.W))
         v = (aW[None, :, :] * Iv(lo, hi)[:, None, :]).sum(-1) + b
+        if z2 is not None:
+            norm = (aW.mag() ** 2).sum(-1) * (1 + 4 * self.n * 2.0**-52)  # >= |(a W)_row|_2^2
+            rad = (Iv(np.nextafter(norm, np.inf)).sqrt() * Iv(self.r1).sqrt()).hi
+            ball = Iv(b) + Iv(-rad, rad)
+            vb = Iv(np.maximum(v.lo, ball.lo[None]), np.minimum(v.hi, ball.hi[None]))
+            vc = (aW[None, :, :] * Iv(z2)[:, None, :]).sum(-1) + b
+            v = Iv(np.minimum(vb.lo, vc.lo), np.maximum(vb.hi, vc.hi))
         r = np.abs(b) * 4 * 2.0**-52 + TINY
         if rounded:
             r = r + 2 * 2.0**-52 * (xmag @ np.abs(a).T) * (1 + 1e-9)
@@ -382,8 +392,9 @@ class ShellCheck:
     def _second_order(self, X: Iv, xc: np.ndarray, lo: np.ndarray, hi: np.ndarray, loop=None, q: Iv | None = None) -> list:
         """The model (iii) about z_2 = W^-1 x_c: r(W z) = r(x_2) + Dr(x_2) W dz + E2, dz = z - z_2, E2_k =
         dz^T (W^T H_k W) dz / 2 with the Hessian of f_cl over X (second-order jets seeded in z, pi's
-        first affine node clipped to its range over W Z: valid along the segments [z_2, z] in the box,
-        whose states lie in W Z and, x_2 and x being in the convex X, in X); [] or a model that proves
+        first affine node clipped to its range on the segments [z_2, z] to the box's states in the
+        ball |z|^2 <= r1 (:meth:`_bounds`), whose states lie in W Z and, x_2 and x being in the
+        convex X, in X); [] or a model that proves
         nothing on boxes where it does not apply (z_2 outside the box, x_2 not in X, a kink). ``loop``,
         ``q``: as in :meth:`decrease_upper`."""
         n, B = self.n, lo.shape[0]
@@ -432,7 +443,8 @@ class ShellCheck:
         idx = np.nonzero(ok)[0]
         if not idx.size:
             return []
-        bounds = self._bounds(lo[idx], hi[idx], X[idx].mag(), loop)
+        # pi's node on the segments [z_2, z] to the shell's states (|z|^2 <= r1) of the box
+        bounds = self._bounds(lo[idx], hi[idx], X[idx].mag(), loop, z2[idx])
         parts = _smooth_parts(lambda sel: self._taylor(X[idx[sel]], X2[idx[sel]], z2[idx[sel]], lo[idx[sel]], hi[idx[sel]],
                                                         None if bounds is None else (bounds[0][sel], bounds[1][sel]), loop),
                               idx.size)

@@ -514,7 +514,7 @@ class ShellProblem:
             best = best.clone()
             best[gained] = bc[gain]
         elif bool(todo.any()):
-            sub = self._second_order(X[todo], xc[todo], Z[todo], loop, None if qK is None else qK[todo])
+            sub = self._second_order(X[todo], xc[todo], Z[todo], loop, None if qK is None else qK[todo], r1)
             if sub:
                 best[todo] = torch.minimum(best[todo], self._best(Z[todo], r0, r1, nu, sub, extra[todo]))
         best = torch.where(leaves | torch.isnan(best), torch.full_like(best, math.inf), best)
@@ -607,24 +607,41 @@ class ShellProblem:
             out.append((lcoef, P + gam - Lz, const))
         return out
 
-    def refinement(self, Z: Interval, X: Interval, affine: dict | None = None) -> dict:
+    def refinement(self, Z: Interval, X: Interval, affine: dict | None = None, ball: float | None = None,
+                   centre: torch.Tensor | None = None) -> dict:
         """{node of pi: clip}: each affine node A x + b clipped to its range over x = W z, z in Z
         ((A W) Z + b, interval products, widened by 2^-51 (|A| |x| + |b|) for the rounding of A and
         b). Valid for the states W Z only (so only for expansions whose segments stay in W Z).
-        ``affine``: the nodes of another pi (default this loop's; the split's f_u: ``affine_u``)."""
+        ``affine``: the nodes of another pi (default this loop's; the split's f_u: ``affine_u``).
+        ``ball``, ``centre`` (B, n): each row's range over Z cap {|z| <= ball} (intersected with
+        b -+ |(A W)_row| ball) joined with its value at the centre z_2 in Z: valid on the segments
+        [z_2, z] from the centre to the states of Z in the ball, a node's value there lying between
+        its values at the two ends (A W z + b is linear in z)."""
         xs = torch.maximum(X.lo.abs(), X.hi.abs())
         out = {}
         for name, (AW, Af, bf) in (self.affine if affine is None else affine).items():
             v = (AW * Z.unsqueeze(-2)).sum(-1) + bf
+            if ball is not None:
+                AWa = torch.maximum(AW.lo.abs(), AW.hi.abs())
+                n = AWa.shape[-1]
+                norm = up(torch.sqrt(up((AWa * AWa).sum(-1) * (1 + 4 * n * 2.0**-52))))  # >= |(A W)_row|_2
+                rad = up(norm * ball * (1 + 2.0**-50))
+                vb = v.intersect(Interval(-up(rad - bf), up(bf + rad)))
+                vc = (AW * Interval.point(centre).unsqueeze(-2)).sum(-1) + bf
+                v = Interval(torch.minimum(vb.lo, vc.lo), torch.maximum(vb.hi, vc.hi))
             slack = up((xs @ Af.abs().T + bf.abs()) * 2.0**-51 + 1e-300)
             out[name] = _clip(Interval(v.lo - slack, v.hi + slack))
         return out
 
     def _second_order(self, X: Interval, xc: torch.Tensor, Z: Interval, loop: ClosedLoop | None = None,
-                      qK: Interval | None = None) -> list:
+                      qK: Interval | None = None, r1: float | None = None) -> list:
         """:meth:`_linear_models` for the second-order model in z (bound docstring, (iii)); [] where
         it does not apply (a kink in some box: no second derivative). ``loop`` (default the shell's
-        closed loop) supplies f; ``qK`` (per box) is added to p as in :meth:`_bound`."""
+        closed loop) supplies f; ``qK`` (per box) is added to p as in :meth:`_bound`. ``r1``: the
+        shell's |z|^2 <= r1: pi's affine nodes are clipped to their range on the segments [z_2, z]
+        from z_2 to the shell's states in Z (:meth:`refinement`'s ball) (a tanh pi's curvature over the ball, not over
+        the cube around it: the Reptile-adapted UAV's shell [0.0013, 0.0015] in 3427 boxes, 7867
+        without)."""
         loop = self.cl if loop is None else loop
         B, n = Z.shape
         z2 = torch.linalg.solve(self.Wt, xc.unsqueeze(-1)).squeeze(-1)
@@ -634,17 +651,19 @@ class ShellProblem:
         if not bool(inside.any()):
             return []
         if not bool(inside.all()):
-            sub = self._second_order(X[inside], xc[inside], Z[inside], loop, None if qK is None else qK[inside])
+            sub = self._second_order(X[inside], xc[inside], Z[inside], loop, None if qK is None else qK[inside], r1)
             return [tuple(_scatter(t, inside, fill) for t, fill in zip(mod, (1e300, math.inf, math.inf))) for mod in sub]
         grad = Interval.point(self.Wt.expand(B, n, n))
         zeros = Interval.point(torch.zeros(B, n, n, n, dtype=DTYPE))
-        refine = self.refinement(Z, X, None if loop is self.cl else self.affine_u)
+        ball = None if r1 is None else float(up(torch.sqrt(torch.tensor(r1, dtype=DTYPE))))
+        affine = None if loop is self.cl else self.affine_u
+        refine = self.refinement(Z, X, affine, ball, z2)
         try:
             if self.centred:
                 # every node narrowed by its mean-value form about W z_2 (certify.jets.centred); the
                 # refinement (each box's ranges, which hold W z_2 too) duplicated for the centre rows
                 ZZ, XX = Interval.cat([Z, Z], 0), Interval.cat([X, X], 0)
-                refine2 = self.refinement(ZZ, XX, None if loop is self.cl else self.affine_u)
+                refine2 = self.refinement(ZZ, XX, affine, ball, torch.cat([z2, z2]))
                 with centred(X, X2, 2, grad, Z - Interval.point(z2)) as xj:
                     F2f = loop.f(xj, refine=refine2)
                 F2 = Jet(F2f.val[:B], F2f.grad[:B], F2f.hess[:B])
@@ -658,7 +677,7 @@ class ShellProblem:
             smooth = ~kink.any(-1)
             if bool(smooth.all()) or not bool(smooth.any()):
                 return []
-            sub = self._second_order(X[smooth], xc[smooth], Z[smooth], loop, None if qK is None else qK[smooth])
+            sub = self._second_order(X[smooth], xc[smooth], Z[smooth], loop, None if qK is None else qK[smooth], r1)
             return [tuple(_scatter(t, smooth, fill) for t, fill in zip(mod, (1e300, math.inf, math.inf))) for mod in sub]
         AW = _ipoint(self.A).matmul(self.Wt)
         if self.time == "discrete":

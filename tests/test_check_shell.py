@@ -717,3 +717,56 @@ def test_the_checkers_interval_dot_encloses_exact_products():
     Xm[0, 3] = np.inf
     R = dot(Iv(Xm - Xr, Xm + Xr), Iv(Am - Ar, Am + Ar))
     assert (R.lo[0] == -np.inf).all() and (R.hi[0] == np.inf).all() and not np.isnan(R.lo).any()
+
+
+def _reptile_uav():
+    """(the search's loop, the checker's loop, the shell problem) of the committed Reptile-adapted UAV
+    (a 32-unit tanh pi) with V from pi's linearisation (certify.lyapunov)."""
+    from certify.lyapunov import linearised_V
+
+    ck = load(pathlib.Path(__file__).resolve().parent.parent / "docs" / "results" / "certificates" / "uav_reptile.pt")
+    V, _ = linearised_V(closed_loop(ck.V, ck.pi, ck.system, ck.xi))
+    ck = dataclasses.replace(ck, V=V)
+    cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
+    return ck, cl, _checker_loop_of(ck, "continuous"), ShellProblem(Decrease(cl))
+
+
+def test_checker_bound_with_a_tanh_network_pi_encloses_the_true_decrease_and_its_node_ranges_hold():
+    """With a network pi the checker's decrease bound is >= the sampled decrease on random boxes across
+    the shell's outer sphere and proves some; its pi node ranges (over the box's states in the ball,
+    joined with the value at z_2) hold on sampled segments [z_2, z]; without the value at z_2 they do
+    not (so the join is what makes them sound)."""
+    ck, cl, loop, sp = _reptile_uav()
+    blo, bhi = (b.double().numpy().reshape(-1) for b in ck.system.box)
+    rho, rho0 = 0.0015, 0.0012
+    sc = check_shell.ShellCheck(loop, loop.V.S, sp.W, rho, rho0, 0.0, blo, bhi)
+    assert sc.why is None
+    gen = np.random.default_rng(7)
+    n, R = blo.size, np.sqrt(sc.r1)
+    u = gen.normal(size=(32, n))
+    c = u / np.linalg.norm(u, axis=1, keepdims=True) * R * gen.uniform(0.9, 1.1, size=(32, 1))
+    w = R * 10.0 ** gen.uniform(-1.3, -0.5, size=(32, 1)) * gen.uniform(0.3, 1.0, size=(32, n))
+    lo, hi = c - w, c + w
+    z = lo[:, None, :] + (hi - lo)[:, None, :] * gen.uniform(size=(32, 1500, n))
+    x = torch.tensor(z.reshape(-1, n) @ sp.W.T)
+    prop = Decrease(cl)
+    v, g = (t.numpy().reshape(32, -1) for t in prop.evaluate(x))
+    keep = (v >= rho0) & (v <= rho)
+    worst = np.where(keep, g, -np.inf).max(-1)
+    ub = sc.decrease_upper(lo, hi)
+    assert keep.any(-1).sum() >= 20 and np.all(ub >= worst) and (ub < 0).sum() >= 3
+    # the node ranges on the segments [z_2, z], z in the box and the ball
+    z2 = lo + (hi - lo) * gen.uniform(size=lo.shape)
+    a, b, _ = loop.pi.affine
+
+    def misses(L: np.ndarray, U: np.ndarray) -> int:
+        t = gen.uniform(size=(32, 1500, 1))
+        inball = (z * z).sum(-1, keepdims=True) <= sc.r1
+        xi = (z2[:, None, :] + t * (z - z2[:, None, :])) @ sp.W.T
+        val = xi @ a.T + b
+        out = ((val < L[:, None, :]) | (val > U[:, None, :])) & inball
+        return int(out.any(-1).sum())
+
+    xmag = np.abs(Iv(lo, hi).linear(sp.W).mag())
+    assert misses(*sc._bounds(lo, hi, xmag, None, z2)) == 0
+    assert misses(*sc._bounds(lo, hi, xmag, None, np.zeros_like(z2))) > 0

@@ -504,3 +504,69 @@ def test_the_per_coordinate_forms_with_a_base_bound_their_expression():
     ex = base - m
     wrong = (l, Pp - (ex * zc), const + (ex * zc * zc).sum(-1))  # base (z - z_c)^2: the excess about the centre
     assert float((lhs - rhs(*wrong)).max()) > 0
+
+
+def _reptile_uav() -> tuple[ClosedLoop, Decrease, ShellProblem]:
+    """The committed Reptile-adapted UAV's closed loop (a 32-unit tanh pi) with V from pi's
+    linearisation (certify.lyapunov)."""
+    import pathlib
+
+    from certify.lyapunov import linearised_V
+    from train.checkpoint import load
+
+    ck = load(pathlib.Path(__file__).resolve().parent.parent / "docs" / "results" / "certificates" / "uav_reptile.pt")
+    cl0 = ClosedLoop(ck.system, ck.V, ck.pi, ck.xi)
+    V, _ = linearised_V(cl0)
+    cl = ClosedLoop(ck.system, V, ck.pi, ck.xi)
+    prop = Decrease(cl)
+    return cl, prop, ShellProblem(prop)
+
+
+def test_box_bounds_with_a_tanh_network_pi_enclose_the_true_decrease():
+    """The bounds of the previous test for a network pi (its affine nodes clipped to their range on the
+    segments from z_2 into the ball, certify.shell.ShellProblem.refinement), at a level the search
+    proves: no sample above its box's bound, and some boxes proven."""
+    _, prop, sp = _reptile_uav()
+    rho = 0.0015
+    sp.use_cubic(sp.radii(rho, 0.8 * rho)[1])
+    bad, finite, proven = _violations(sp, prop, rho, 0.8 * rho, n_boxes=32, per_box=300)
+    assert bad == 0 and finite >= 10 and proven >= 1
+
+
+def _segment_misses(sp: ShellProblem, Z: Interval, z2: torch.Tensor, r1: float, gen: torch.Generator) -> int:
+    """Samples xi = z_2 + t (z - z_2), z in Z with |z|^2 <= r1, whose affine node values fall outside
+    the refinement's ranges."""
+    X = sp.x_box(Z)
+    ref = sp.refinement(Z, X, None, math.sqrt(r1) * (1 + 1e-15), z2)
+    miss = 0
+    for name, (_, Af, bf) in sp.affine.items():
+        full = torch.full((Z.shape[0], Af.shape[0]), math.inf, dtype=DTYPE)
+        rng = ref[name](Interval(-full, full))  # the per-box ranges themselves
+        for i in range(Z.shape[0]):
+            z = Z.lo[i] + (Z.hi[i] - Z.lo[i]) * torch.rand(2000, Z.shape[1], generator=gen, dtype=DTYPE)
+            z = z[(z * z).sum(-1) <= r1]
+            t = torch.rand(z.shape[0], 1, generator=gen, dtype=DTYPE)
+            xi = z2[i] + t * (z - z2[i])
+            v = (xi @ sp.Wt.T) @ Af.T + bf
+            miss += int(((v < rng.lo[i]) | (v > rng.hi[i])).any(-1).sum())
+    return miss
+
+
+def test_the_refinement_holds_on_the_segments_into_the_ball_and_a_break_is_caught(monkeypatch):
+    """pi's affine nodes clipped to hull(range over Z cap ball, value at z_2) hold at every sampled
+    point of the segments [z_2, z] (z_2 in Z, z in Z cap {|z|^2 <= r1}), for boxes across the sphere;
+    with the value at z_2 left out (the ball's range alone) some segment point outside the ball is missed."""
+    _, _, sp = _reptile_uav()
+    gen = torch.Generator().manual_seed(5)
+    r1 = 0.0015
+    n, R = sp.W.shape[0], math.sqrt(r1)
+    u = torch.randn(24, n, generator=gen, dtype=DTYPE)
+    c = u / u.norm(dim=-1, keepdim=True) * R * 1.1  # centres just outside the sphere
+    w = R * (0.4 + 0.8 * torch.rand(24, n, generator=gen, dtype=DTYPE))
+    Z = Interval(c - w / 2, c + w / 2)
+    z2 = Z.lo + (Z.hi - Z.lo) * torch.rand(24, n, generator=gen, dtype=DTYPE)
+    assert _segment_misses(sp, Z, z2, r1, gen) == 0
+    real = ShellProblem.refinement
+    monkeypatch.setattr(ShellProblem, "refinement", lambda self, Z, X, affine=None, ball=None, centre=None:
+                        real(self, Z, X, affine, ball, None if centre is None else torch.zeros_like(centre)))
+    assert _segment_misses(sp, Z, z2, r1, gen) > 0
