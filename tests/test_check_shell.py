@@ -436,6 +436,22 @@ def _checker_loop_of(ck, time: str) -> check.Loop:
     return loop
 
 
+def _sampled_boxes(gen, sp: ShellProblem, prop: Decrease, r1: float, count: int, per_box: int, radius: tuple,
+                   log_width: tuple) -> tuple:
+    """z-boxes centred at radius (a fraction in ``radius``) x sqrt(r1) in random directions, of half-widths
+    10^U(log_width) x sqrt(r1) x U(0.3, 1) per side; (lo, hi, z samples, x samples, V, decrease) with
+    the samples' values shaped (count, per_box)."""
+    n, R = sp.W.shape[0], np.sqrt(r1)
+    u = gen.normal(size=(count, n))
+    c = u / np.linalg.norm(u, axis=1, keepdims=True) * R * gen.uniform(*radius, size=(count, 1))
+    w = R * 10.0 ** gen.uniform(*log_width, size=(count, 1)) * gen.uniform(0.3, 1.0, size=(count, n))
+    lo, hi = c - w, c + w
+    z = lo[:, None, :] + (hi - lo)[:, None, :] * gen.uniform(size=(count, per_box, n))
+    x = torch.tensor(z.reshape(-1, n) @ sp.W.T)
+    v, g = (t.numpy().reshape(count, -1) for t in prop.evaluate(x))
+    return lo, hi, z, x, v, g
+
+
 @pytest.mark.parametrize("name,time", [("pvtol", "continuous"), ("car", "continuous"), ("pvtol", "discrete")])
 def test_checker_shell_bound_encloses_the_true_decrease(name, time):
     """The checker's own bound of the decrease over random z-boxes (of 0.02 to 0.5 of sqrt(r1) per
@@ -457,14 +473,8 @@ def test_checker_shell_bound_encloses_the_true_decrease(name, time):
         assert sc.use_cubic(cb.d, cb.s1, cb.G, cb.lam, cb.t) is None
         models += (3,)
     gen = np.random.default_rng(3)
-    n, R = blo.size, np.sqrt(sc.r1)
-    u = gen.normal(size=(96, n))
-    c = u / np.linalg.norm(u, axis=1, keepdims=True) * R * gen.uniform(0.3, 1.0, size=(96, 1))
-    w = R * 10.0 ** gen.uniform(-1.7, -0.3, size=(96, 1)) * gen.uniform(0.3, 1.0, size=(96, n))
-    lo, hi = c - w, c + w
-    z = lo[:, None, :] + (hi - lo)[:, None, :] * gen.uniform(size=(96, 3000, n))
-    x = torch.tensor(z.reshape(-1, n) @ sp.W.T)
-    v, g = (t.numpy().reshape(96, -1) for t in prop.evaluate(x))
+    n = blo.size
+    lo, hi, z, x, v, g = _sampled_boxes(gen, sp, prop, sc.r1, 96, 3000, (0.3, 1.0), (-1.7, -0.3))
     xs = x.numpy().reshape(96, -1, n)
     keep = ((xs >= blo) & (xs <= bhi)).all(-1) & (v >= rho0) & (v <= rho)
     worst = np.where(keep, g, -np.inf).max(-1)
@@ -742,15 +752,7 @@ def test_checker_bound_with_a_tanh_network_pi_encloses_the_true_decrease_and_its
     sc = check_shell.ShellCheck(loop, loop.V.S, sp.W, rho, rho0, 0.0, blo, bhi)
     assert sc.why is None
     gen = np.random.default_rng(7)
-    n, R = blo.size, np.sqrt(sc.r1)
-    u = gen.normal(size=(32, n))
-    c = u / np.linalg.norm(u, axis=1, keepdims=True) * R * gen.uniform(0.9, 1.1, size=(32, 1))
-    w = R * 10.0 ** gen.uniform(-1.3, -0.5, size=(32, 1)) * gen.uniform(0.3, 1.0, size=(32, n))
-    lo, hi = c - w, c + w
-    z = lo[:, None, :] + (hi - lo)[:, None, :] * gen.uniform(size=(32, 1500, n))
-    x = torch.tensor(z.reshape(-1, n) @ sp.W.T)
-    prop = Decrease(cl)
-    v, g = (t.numpy().reshape(32, -1) for t in prop.evaluate(x))
+    lo, hi, z, x, v, g = _sampled_boxes(gen, sp, Decrease(cl), sc.r1, 32, 1500, (0.9, 1.1), (-1.3, -0.5))
     keep = (v >= rho0) & (v <= rho)
     worst = np.where(keep, g, -np.inf).max(-1)
     ub = sc.decrease_upper(lo, hi)
