@@ -58,7 +58,7 @@ from certify.core import CoreSettings, core_certificate
 from certify.instability import InstabilityProof, prove_unstable
 from certify.lmi import LMISettings, LocalCertificate, local_certificate
 from certify.faces import FaceSettings, prove_face
-from certify.shell import METHOD as SHELL_METHOD, ShellProblem, ShellResult, ShellSettings, prove_stacked
+from certify.shell import METHOD as SHELL_METHOD, ShellProblem, ShellResult, ShellSettings, prove_stacked, verified_prefix
 from certify.quadratic import (QuadraticForm, proven_positive_definite, quadratic_above_on_hyperplane,  # noqa: F401
                                quadratic_form, quadratic_inner_level, quadratic_matrix, quadratic_region_box)
 
@@ -657,14 +657,20 @@ def decrease_proof(prop: Decrease, rho: float, rho0: float, bab: BaBSettings, sh
     shells, certify.shell.prove_stacked, its inner part ``below`` when that is a verified shell proof of
     a lower level: its result, method ``shell-ratio``, unless undecided and ``shell_settings.fallback``),
     then branch-and-bound over x-boxes."""
+    r = None
     if shell is not None and shell_settings is not None:
         r = prove_stacked(prop, rho, rho0, shell_settings, record, shell,
                           below if isinstance(below, ShellResult) and below.method == SHELL_METHOD else None)
         if r.status != "undecided" or not shell_settings.fallback:
             return r
     p = _restricted(prop, rho)
-    return search(lambda loop, dom: p if loop is p.cl else Decrease(loop, p.kappa, dom, p.u_error), p.cl, p.domain,
-                  rho, rho0, bab, record, on)[1]
+    fb = search(lambda loop, dom: p if loop is p.cl else Decrease(loop, p.kappa, dom, p.u_error), p.cl, p.domain,
+                rho, rho0, bab, record, on)[1]
+    if r is not None and fb.status == "undecided":
+        # both undecided: the shell's result, whose verified inner shells a level search may keep
+        # (certify.shell.verified_prefix), with both searches' time and boxes
+        return replace(r, n_boxes=r.n_boxes + fb.n_boxes, wall_time=r.wall_time + fb.wall_time)
+    return fb
 
 
 def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoASettings,
@@ -721,6 +727,18 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
             lo, best_dec, best_bnd = rho, dec, bnd
         else:
             hi = rho
+            pre = verified_prefix(dec) if isinstance(dec, ShellResult) and bnd.status == "verified" else None
+            if pre is not None and pre.rho > lo * (1 + 1e-12):
+                # the stack's shells verified below the one that stopped it: their outer level is
+                # certified once its boundary condition holds (what the failed level's time bought)
+                with meter.stage("faces"):
+                    bnd_k = region_boundary(prop, pre.rho, bs, settings.region, record, on)
+                log.append({"rho": pre.rho, "boundary": bnd_k.status, "decrease": "verified (the shells proven below "
+                            f"{rho:.6g})", "n_boxes": bnd_k.n_boxes, "wall_time": bnd_k.wall_time})
+                progress(f"  rho = {pre.rho:.6g}: boundary {bnd_k.status}, decrease verified by the shells proven "
+                         f"below {rho:.6g}")
+                if bnd_k.status == "verified":
+                    lo, best_dec, best_bnd = pre.rho, pre, bnd_k
             growth = math.sqrt(growth)
             if bnd.witness is not None:
                 witnesses.append(bnd.witness)

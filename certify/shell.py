@@ -1004,9 +1004,24 @@ def prove_stacked(prop: Decrease, rho: float, rho0: float, settings: ShellSettin
         if r.status != "verified":
             return replace(r, parts=parts, n_boxes=boxes, wall_time=perf_counter() - t0)
         parts.append(r)
+    return _as_stack(parts, boxes, perf_counter() - t0)
+
+
+def _as_stack(parts: list, n_boxes: int, wall_time: float) -> ShellResult:
+    """The verified shells ``parts`` (inside out, chained) as one result: the outermost with the inner
+    ones in ``parts`` and rho0 the innermost's."""
+    parts = list(parts)
     outer = parts.pop()
     return replace(outer, parts=parts, rho0=parts[0].rho0 if parts else outer.rho0, own_rho0=outer.rho0 if parts else None,
-                   n_boxes=boxes, wall_time=perf_counter() - t0)
+                   n_boxes=n_boxes, wall_time=wall_time)
+
+
+def verified_prefix(r: ShellResult) -> ShellResult | None:
+    """Of a stack that stopped at a shell it did not verify (:func:`prove_stacked`), the shells it did
+    verify below it, as a verified result for {rho0 <= V <= their outer level}; None without one."""
+    if r.status == "verified" or not r.parts:
+        return None
+    return _as_stack(r.parts, r.n_boxes, r.wall_time)
 
 
 def bisect_open(lo: torch.Tensor, hi: torch.Tensor, score: torch.Tensor, min_width: float, tree: ZTree,

@@ -302,6 +302,35 @@ def test_the_bisection_climbs_from_rho0_with_the_shell(monkeypatch):
     assert all((e["decrease"] == "verified") == (e["rho"] <= 0.03) for e in log)
 
 
+def test_a_failed_levels_verified_inner_shells_are_certified(monkeypatch):
+    """A level whose stack stops at a shell it cannot prove (a stand-in: every shell reaching above
+    0.6 L is undecided) still certifies the outer level of the shells it verified below it, once that
+    level's boundary holds: the search ends above that prefix, with a chained stack from rho0."""
+    from certify import roa
+    from certify.bab import BaBSettings
+
+    cl = _loop("pvtol", "continuous")
+    prop = Decrease(cl)
+    top = _level(ShellProblem(prop))
+    real = shell.prove_shell
+
+    def capped(prop, rho, rho0, settings=ShellSettings(), record=False, problem=None):
+        r = real(prop, rho, rho0, settings, record, problem)
+        return r if rho <= 0.6 * top else replace(r, status="undecided")
+
+    monkeypatch.setattr(shell, "prove_shell", capped)
+    settings = roa.RoASettings(bab=BaBSettings(time_limit=20.0, batch_size=4096, n_samples=512), max_bisections=6,
+                               gap_tol=0.02, time_budget=600.0, shell=ShellSettings(fallback=False, stack=1.3))
+    rho0 = 0.02 * top
+    assert shell.verified_prefix(capped(prop, top, rho0)) is None  # (a single shell: nothing below it)
+    rho, dec, bnd, log, _ = roa.certified_level(prop, rho0, top, settings)
+    kept = [e for e in log if str(e["decrease"]).startswith("verified (the shells")]
+    assert kept and rho >= kept[0]["rho"] > rho0 and rho <= 0.6 * top
+    assert dec.status == "verified" and bnd.status == "verified" and dec.rho == rho
+    levels = [q.rho0 for q in dec.parts] + [dec.shell_rho0]
+    assert levels[0] == rho0 and all(q.rho == b for q, b in zip(dec.parts, levels[1:]))
+
+
 # ---- the saturation split (certify.shell_sat) -------------------------------------------------
 
 def _saturated_states(sp: ShellProblem, rho: float, n: int, gen: torch.Generator) -> torch.Tensor:
