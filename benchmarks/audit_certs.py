@@ -1,6 +1,7 @@
 """The Monte Carlo audit of certificates: do sampled states of each certified set converge?
 
-For each certificate file (a quadratic V's certificate: the LQR checkpoints), states are drawn
+For each certificate file (a quadratic V's certificate: the LQR checkpoints, or V from pi's
+linearisation, identity.lyapunov, of ``certify.run --lyapunov linearised``), states are drawn
 uniformly in the ellipsoid {V <= rho} of its verified rho, kept if in the box, and simulated with RK4
 on the true plant (:func:`certify.roa.converges`, as ``benchmarks/shell_levels.py --audit``). One JSON
 line per certificate: the level, the states drawn, the fraction that stays in the box and converges.
@@ -15,6 +16,7 @@ import json
 import pathlib
 
 from certify.api import closed_loop
+from certify.lyapunov import V_of_record
 from shell_levels import audit  # (this folder: a script's own folder is on its path)
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -35,7 +37,9 @@ def main() -> None:
             print(json.dumps({"cert": str(path), "skipped": f"rho is {rho['evidence']}"}))
             continue
         ck = load(ROOT / doc["identity"]["checkpoint"]["path"])
-        cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
+        lyap = doc["identity"].get("lyapunov")  # V from pi's linearisation (certify.run --lyapunov linearised)
+        V = ck.V if lyap is None else V_of_record(lyap, ck.system.n_x)
+        cl = closed_loop(V, ck.pi, ck.system, ck.xi)
         row = {"cert": str(path), "system": doc["identity"]["system"], "rho": rho["value"]}
         row.update(audit(cl, float(rho["value"]), args.n, args.seed))
         print(json.dumps(row), flush=True)

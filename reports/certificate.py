@@ -24,6 +24,7 @@ import torch
 from adaptcert.plumbing import UsageError, add_common_arguments, check_output, make_parser
 from certify.certificate import KIND, Certificate, Evidence, Figure, Name, load_certificate
 from certify.closedloop import ClosedLoop
+from certify.lyapunov import V_of_record
 from certify.roa import converges
 from reports.html import esc, evidence, figure_png, num, page, pyplot, run_cli, table, write
 
@@ -128,6 +129,10 @@ def identity_block(cert: Certificate) -> str:
             ["schema", esc(f"{KIND} v{cert.schema_version}")]]
     if isinstance(ident.get("arithmetic"), dict):
         rows.insert(5, ["arithmetic covered", esc(ident["arithmetic"].get("text", ""))])
+    lyap = ident.get("lyapunov")
+    rows.insert(6, ["Lyapunov candidate V", esc("the checkpoint's V" if not isinstance(lyap, dict) else
+                                                f"x^T P x from pi's linearisation ({lyap.get('equation', '')}; "
+                                                f"P in identity.lyapunov.P; Proposition 2 uses the checkpoint's V and D)")])
     proof = cert.details.get("proof")
     if isinstance(proof, dict) and proof.get("file"):
         rows.append(["stored proof", esc(f"{proof['file']} (sha256 {proof.get('sha256')}); replay it with "
@@ -360,7 +365,12 @@ def model_from_checkpoint(cert: Certificate, path: str | None, base: str | pathl
         return None, f"The file at the recorded checkpoint path {path} has changed since certification; pictures left out."
     xi = ident.get("xi")
     xi_t = torch.tensor([float(xi[n]) for n in ckpt.system.params.names], dtype=torch.float64) if isinstance(xi, dict) else ckpt.xi
-    return ClosedLoop(ckpt.system, ckpt.V, ckpt.pi, xi_t, ident.get("time", "continuous"), ident.get("dt"),
+    lyap = ident.get("lyapunov")  # V from pi's linearisation (certify.run --lyapunov linearised), P as stored
+    try:
+        V = ckpt.V if lyap is None else V_of_record(lyap, ckpt.system.n_x)
+    except ValueError as e:
+        raise UsageError(f"the certificate's V: {e}") from None
+    return ClosedLoop(ckpt.system, V, ckpt.pi, xi_t, ident.get("time", "continuous"), ident.get("dt"),
                       _box(ident.get("box")), _box(ident.get("u_bounds"))), None
 
 

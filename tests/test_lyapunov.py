@@ -116,3 +116,16 @@ def test_linearised_on_an_unstable_loop_is_a_usage_error(tmp_path, capsys):
                      "--quiet", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "not stable" in err and "Traceback" not in err and not out.exists()
+
+
+def test_the_report_names_the_certified_V_and_draws_it(cert_file, tmp_path):
+    """The standalone report (python -m reports.certificate) rebuilds the loop with the stored P, and
+    its identity table says which V was certified."""
+    from reports import certificate as report
+
+    out = tmp_path / "report.html"
+    assert report.main([str(cert_file), "--ckpt", str(CKPT), "--out", str(out)]) == 0
+    html = out.read_text()
+    assert "Lyapunov candidate V" in html
+    assert any(f"x^T P x from pi{q}s linearisation" in html for q in ("'", "&#x27;", "&#39;"))
+
