@@ -354,6 +354,14 @@ def _split_dim(cl: ClosedLoop, X: Interval, P: torch.Tensor, refine: dict | None
 CORE_RULES = {"outside": 0, "interval": 1, "taylor": 2}
 
 
+def root_half_widths(P: np.ndarray, c: float) -> np.ndarray:
+    """Half-widths of the box the core's partition starts from: E_c's bounding box sqrt(c (P^-1)_dd),
+    widened 1e-4 relative, so that x^T P x - c > 0 on its faces holds by a margin the checker can
+    prove (its positive-definiteness test allows 1e-9 |P| of eigenvalue error: with 1e-6 the margin
+    fell below that for the Reptile-adapted UAV's P, condition number 1600, along a flat direction)."""
+    return np.sqrt(c * np.diag(np.linalg.inv(P))) * (1 + 1e-4)
+
+
 def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings = CoreSettings(),
                 deadline: float = math.inf, clip: bool = False, record: list | None = None) -> CoreCheck:
     """Branch-and-bound of the matrix condition over boxes covering E_c = {x^T P x <= c} (module
@@ -363,7 +371,7 @@ def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings 
     closed boxes (rules :data:`CORE_RULES`; rate: gamma_b, 0 for an outside box); a proven level's
     CoreCheck also holds them concatenated (``record``)."""
     Pt = torch.as_tensor(P, dtype=DTYPE)
-    half = torch.as_tensor(np.sqrt(c * np.diag(np.linalg.inv(P))) * (1 + 1e-6), dtype=DTYPE)
+    half = torch.as_tensor(root_half_widths(P, c), dtype=DTYPE)
     refine = ellipsoid_refinement(cl, P, c) if settings.refine else None
     ell = ellipsoid_factor(P) if settings.taylor else None
     lo0, hi0 = -half.unsqueeze(0), half.unsqueeze(0)

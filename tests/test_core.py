@@ -13,7 +13,7 @@ import torch
 import systems
 from certify.certificate import Evidence
 from certify.closedloop import ClosedLoop
-from certify.core import CoreSettings, _gamma_continuous, _gamma_discrete, core_certificate
+from certify.core import CoreSettings, _exact_symmetric, _gamma_continuous, _gamma_discrete, core_certificate
 from certify.intervals import Interval
 from certify.jets import Jet
 from certify.lmi import local_certificate
@@ -132,6 +132,24 @@ def test_without_an_lmi_ellipsoid_the_core_is_tried_in_a_quadratic_Vs_own_matrix
     assert r.core is not None and r.core.status == "verified"
     assert np.allclose(r.core.P, V.P.detach().double().numpy(), rtol=1e-12, atol=0)
     assert r.status == "verified" and r.rho0 > 0 and r.rho >= r.rho0
+
+
+def test_the_root_box_holds_E_c_by_a_margin_the_checker_proves():
+    """For the Reptile-adapted UAV's P (V from pi's linearisation; condition number ~1600) the core's
+    root box faces lie outside E_c by a margin certify.check's test proves on every face (at 1e-6 it
+    failed along x_9)."""
+    import pathlib
+
+    from certify.check import above_on_hyperplane
+    from certify.core import root_half_widths
+    from certify.lyapunov import linearised_P
+    from train.checkpoint import load
+
+    ck = load(pathlib.Path(__file__).resolve().parent.parent / "docs" / "results" / "certificates" / "uav_reptile.pt")
+    P = _exact_symmetric(linearised_P(ClosedLoop(ck.system, ck.V, ck.pi, ck.xi)))
+    for c in (1e-4, 0.0012243177604903495, 0.02):
+        half = root_half_widths(P, c)
+        assert all(above_on_hyperplane(P, d, float(s * half[d]), c) > 0 for d in range(12) for s in (-1.0, 1.0))
 
 
 def test_the_pipeline_uses_the_core_when_it_beats_the_lmi(loop):
