@@ -15,8 +15,10 @@ import argparse
 import json
 import pathlib
 
+import torch
+
 from certify.api import closed_loop
-from certify.lyapunov import V_of_record
+from certify.lyapunov import P_of_record
 from shell_levels import audit  # (this folder: a script's own folder is on its path)
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -29,6 +31,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
     from train.checkpoint import load  # a benchmark may read checkpoints, like the CLIs
+    from train.nets import QuadraticV
 
     for path in args.certs:
         doc = json.loads(path.read_text())
@@ -38,7 +41,7 @@ def main() -> None:
             continue
         ck = load(ROOT / doc["identity"]["checkpoint"]["path"])
         lyap = doc["identity"].get("lyapunov")  # V from pi's linearisation (certify.run --lyapunov linearised)
-        V = ck.V if lyap is None else V_of_record(lyap, ck.system.n_x)
+        V = ck.V if lyap is None else QuadraticV(torch.as_tensor(P_of_record(lyap, ck.system.n_x), dtype=torch.float64))
         cl = closed_loop(V, ck.pi, ck.system, ck.xi)
         row = {"cert": str(path), "system": doc["identity"]["system"], "rho": rho["value"]}
         row.update(audit(cl, float(rho["value"]), args.n, args.seed))

@@ -65,7 +65,7 @@ from certify import check_shell as cs
 from certify import float32
 from certify.check_arith import Iv, Jet, Kink, centred, mean_value
 from certify.check_reach import check_reach
-from certify.lyapunov import V_of_record
+from certify.lyapunov import P_of_record
 
 #: leaf rule codes of the proof file (details.proof.rules gives them too)
 ABOVE, BELOW, PROVEN, LINEAR = 0, 1, 2, 3
@@ -1156,7 +1156,11 @@ def load_loop(cert: Certificate, cert_path: pathlib.Path, ckpt: str | None) -> L
     V = ck.V
     if ident.get("lyapunov") is not None:  # V = x^T P x from pi's linearisation (certify.lyapunov), P as stored
         try:
-            V = V_of_record(ident["lyapunov"], sysm.n_x)
+            import torch  # (as the checkpoint's loader; the checker's arithmetic is numpy)
+
+            from train.nets import QuadraticV
+
+            V = QuadraticV(torch.as_tensor(P_of_record(ident["lyapunov"], sysm.n_x), dtype=torch.float64))
         except ValueError as e:
             raise UsageError(f"the certificate's V: {e}") from None
     loop = Loop(sysm, network(V, "V"), network(ck.pi, "pi"), xi, ident["u_bounds"])

@@ -355,11 +355,24 @@ CORE_RULES = {"outside": 0, "interval": 1, "taylor": 2}
 
 
 def root_half_widths(P: np.ndarray, c: float) -> np.ndarray:
-    """Half-widths of the box the core's partition starts from: E_c's bounding box sqrt(c (P^-1)_dd),
-    widened 1e-4 relative, so that x^T P x - c > 0 on its faces holds by a margin the checker can
-    prove (its positive-definiteness test allows 1e-9 |P| of eigenvalue error: with 1e-6 the margin
-    fell below that for the Reptile-adapted UAV's P, condition number 1600, along a flat direction)."""
-    return np.sqrt(c * np.diag(np.linalg.inv(P))) * (1 + 1e-4)
+    """Half-widths of the box the core's partition starts from: E_c's bounding box sqrt(c (P^-1)_dd)
+    widened 1e-6 relative, and further (x 10 at a time) along each coordinate where x^T P x - c > 0 on
+    its faces does not hold by 4e-9 |P|_F (4 x the eigenvalue error certify.check allows when it
+    proves it: with 1e-6 alone the margin fell below that for the Reptile-adapted UAV's P, condition
+    number 1600, along a flat direction, and the checker rejected the core)."""
+    half = np.sqrt(c * np.diag(np.linalg.inv(P)))
+    out = half * (1 + 1e-6)
+    need = 4e-9 * float(np.linalg.norm(P))
+    for d in range(half.size):
+        widen = 1e-6
+        while widen < 1e-2:
+            M = P.copy()
+            M[d, d] -= c / (half[d] * (1 + widen)) ** 2
+            if float(np.linalg.eigvalsh(0.5 * (M + M.T))[0]) > need:
+                break
+            widen *= 10
+        out[d] = half[d] * (1 + widen)
+    return out
 
 
 def prove_level(cl: ClosedLoop, P: np.ndarray, c: float, settings: CoreSettings = CoreSettings(),

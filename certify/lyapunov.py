@@ -8,11 +8,13 @@ a quadratic V; a checkpoint's learned V is a network. For such a checkpoint ``ce
                       discrete:    A_d^T P A_d - P = -dt (Q + K^T R K),   A_d = I + dt A,
 
 A = df_cl/dx (x = 0, pi's Jacobian included), K = -dpi/dx (x = 0), (Q, R) the plant's LQR weights
-(:func:`train.lqr.weights`, Bryson's rule on the box and the input range). P is the cost-to-go of
+(the caller's: ``certify.run`` passes :func:`train.lqr.weights`, Bryson's rule on the box and the
+input range). P is the cost-to-go of
 pi's linearisation for the LQR's cost, so for the LQR controller of the same weights it is the
 Riccati solution S, the LQR's own V. Any positive definite P is a sound candidate: what the proofs
 show holds for the V they were given, and the certificate stores P (identity.lyapunov) so that
-certify.check rebuilds the same V.
+certify.check rebuilds the same V (the commands make V = train.nets.QuadraticV(P): this module, library
+code, imports no train module).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 import scipy.linalg
 import torch
 
-if TYPE_CHECKING:  # (no import of the bound machinery: certify.check rebuilds V with V_of_record alone)
+if TYPE_CHECKING:  # (no import of the bound machinery: certify.check reads P with P_of_record alone)
     from certify.closedloop import ClosedLoop
 
 DTYPE = torch.float64
@@ -39,15 +41,12 @@ class NotHurwitz(ValueError):
     """pi's linearisation is not stable: no quadratic V of this kind exists."""
 
 
-def linearised_P(cl: ClosedLoop) -> np.ndarray:
-    """P of the module docstring for ``cl`` (float64, symmetric, positive definite); NotHurwitz when
-    the linearisation A (continuous) or A_d (discrete) is not stable."""
-    from train.lqr import weights  # the LQR baseline's weights (train precedes certify)
-
+def linearised_P(cl: ClosedLoop, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """P of the module docstring for ``cl`` and the weights (Q, R) (float64, symmetric, positive
+    definite); NotHurwitz when the linearisation A (continuous) or A_d (discrete) is not stable."""
     x0 = torch.zeros(cl.n_x, dtype=DTYPE)
     A = torch.func.jacrev(lambda x: cl.f64(x[None])[0])(x0).detach().numpy()
     K = -torch.func.jacrev(lambda x: cl.u64(x[None])[0])(x0).detach().numpy()
-    Q, R = weights(cl.system)
     C = Q + K.T @ R @ K
     if cl.time == "continuous":
         worst = float(np.linalg.eigvals(A).real.max())
@@ -66,22 +65,16 @@ def linearised_P(cl: ClosedLoop) -> np.ndarray:
     return P
 
 
-def linearised_V(cl: ClosedLoop) -> tuple[torch.nn.Module, dict]:
-    """(V = x^T P x as the QuadraticV a checkpoint would hold, its record for identity.lyapunov);
-    the record's P is the module's own matrix (its dtype's values, exact in JSON)."""
-    from train.nets import QuadraticV
-
-    V = QuadraticV(torch.as_tensor(linearised_P(cl), dtype=DTYPE))
-    P = V.P.to(DTYPE)
-    return V, {"source": SOURCE, "equation": EQUATIONS[cl.time], "P": P.tolist(),
-               "eig_P": [float(v) for v in np.linalg.eigvalsh(P.numpy())[[0, -1]]]}
+def record_of(P: np.ndarray, time: str) -> dict:
+    """identity.lyapunov for the matrix P that V holds (its values exact in JSON)."""
+    P = np.asarray(P, dtype=np.float64)
+    return {"source": SOURCE, "equation": EQUATIONS[time], "P": P.tolist(),
+            "eig_P": [float(v) for v in np.linalg.eigvalsh(P)[[0, -1]]]}
 
 
-def V_of_record(record: dict, n_x: int) -> torch.nn.Module:
-    """The QuadraticV of an identity.lyapunov record; ValueError when it is not one (wrong source or
-    shape, a non-finite or non-symmetric P)."""
-    from train.nets import QuadraticV
-
+def P_of_record(record: dict, n_x: int) -> np.ndarray:
+    """The matrix P of an identity.lyapunov record (V = x^T P x, a QuadraticV of it); ValueError when it
+    is not one (wrong source or shape, a non-finite or non-symmetric P)."""
     if not isinstance(record, dict) or record.get("source") != SOURCE:
         raise ValueError(f"identity.lyapunov must be a {SOURCE!r} record")
     try:
@@ -90,4 +83,4 @@ def V_of_record(record: dict, n_x: int) -> torch.nn.Module:
         raise ValueError(f"identity.lyapunov.P is not a matrix: {e}") from None
     if P.shape != (n_x, n_x) or not np.all(np.isfinite(P)) or not np.array_equal(P, P.T):
         raise ValueError(f"identity.lyapunov.P must be a finite symmetric {n_x} x {n_x} matrix")
-    return QuadraticV(torch.as_tensor(P, dtype=DTYPE))
+    return P

@@ -30,7 +30,7 @@ from certify import progress
 from certify.bounds import METHODS
 from certify.device import DEVICES, resolve_device
 from certify.graph import UnsupportedOperation
-from certify.lyapunov import NotHurwitz, linearised_V
+from certify.lyapunov import NotHurwitz, linearised_P, record_of
 from certify.margins import MarginSettings
 from certify.reach import ReachSettings
 from certify.roa import RoASettings
@@ -280,8 +280,12 @@ def _run(args: argparse.Namespace) -> int:
     cl = closed_loop(ckpt.V, ckpt.pi, sysm, xi, time=args.time, dt=args.dt)
     learned, lyapunov = cl, None
     if args.lyapunov == "linearised":
+        from train.lqr import weights  # the LQR's cost (a CLI may use train)
+        from train.nets import QuadraticV
+
         try:
-            V, lyapunov = linearised_V(cl)
+            V = QuadraticV(torch.as_tensor(linearised_P(cl, *weights(sysm)), dtype=torch.float64))
+            lyapunov = record_of(V.P.to(torch.float64).numpy(), cl.time)
         except NotHurwitz as e:
             raise UsageError(f"--lyapunov linearised: {e}; certify with the checkpoint's V instead (its "
                              "certificate proves the instability where it can)") from None

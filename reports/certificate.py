@@ -24,7 +24,7 @@ import torch
 from adaptcert.plumbing import UsageError, add_common_arguments, check_output, make_parser
 from certify.certificate import KIND, Certificate, Evidence, Figure, Name, load_certificate
 from certify.closedloop import ClosedLoop
-from certify.lyapunov import V_of_record
+from certify.lyapunov import P_of_record
 from certify.roa import converges
 from reports.html import esc, evidence, figure_png, num, page, pyplot, run_cli, table, write
 
@@ -346,6 +346,7 @@ def model_from_checkpoint(cert: Certificate, path: str | None, base: str | pathl
     recorded path (as given, or relative to ``base``, the certificate's folder) when it still exists
     with the same hash; else (None, why)."""
     from train.checkpoint import load  # this module's CLI reads checkpoints; its rendering never does
+    from train.nets import QuadraticV
 
     ident = cert.identity
     ck = ident.get("checkpoint") or {}
@@ -367,7 +368,7 @@ def model_from_checkpoint(cert: Certificate, path: str | None, base: str | pathl
     xi_t = torch.tensor([float(xi[n]) for n in ckpt.system.params.names], dtype=torch.float64) if isinstance(xi, dict) else ckpt.xi
     lyap = ident.get("lyapunov")  # V from pi's linearisation (certify.run --lyapunov linearised), P as stored
     try:
-        V = ckpt.V if lyap is None else V_of_record(lyap, ckpt.system.n_x)
+        V = ckpt.V if lyap is None else QuadraticV(torch.as_tensor(P_of_record(lyap, ckpt.system.n_x), dtype=torch.float64))
     except ValueError as e:
         raise UsageError(f"the certificate's V: {e}") from None
     return ClosedLoop(ckpt.system, V, ckpt.pi, xi_t, ident.get("time", "continuous"), ident.get("dt"),

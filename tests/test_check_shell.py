@@ -732,10 +732,10 @@ def test_the_checkers_interval_dot_encloses_exact_products():
 def _reptile_uav():
     """(the search's loop, the checker's loop, the shell problem) of the committed Reptile-adapted UAV
     (a 32-unit tanh pi) with V from pi's linearisation (certify.lyapunov)."""
-    from certify.lyapunov import linearised_V
+    from certify.lyapunov import linearised_P
 
     ck = load(pathlib.Path(__file__).resolve().parent.parent / "docs" / "results" / "certificates" / "uav_reptile.pt")
-    V, _ = linearised_V(closed_loop(ck.V, ck.pi, ck.system, ck.xi))
+    V = QuadraticV(torch.as_tensor(linearised_P(closed_loop(ck.V, ck.pi, ck.system, ck.xi), *lqr.weights(ck.system))))
     ck = dataclasses.replace(ck, V=V)
     cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
     return ck, cl, _checker_loop_of(ck, "continuous"), ShellProblem(Decrease(cl))

@@ -137,7 +137,7 @@ def test_without_an_lmi_ellipsoid_the_core_is_tried_in_a_quadratic_Vs_own_matrix
 def test_the_root_box_holds_E_c_by_a_margin_the_checker_proves():
     """For the Reptile-adapted UAV's P (V from pi's linearisation; condition number ~1600) the core's
     root box faces lie outside E_c by a margin certify.check's test proves on every face (at 1e-6 it
-    failed along x_9)."""
+    failed along x_9), widened only along the coordinates that need it."""
     import pathlib
 
     from certify.check import above_on_hyperplane
@@ -146,10 +146,15 @@ def test_the_root_box_holds_E_c_by_a_margin_the_checker_proves():
     from train.checkpoint import load
 
     ck = load(pathlib.Path(__file__).resolve().parent.parent / "docs" / "results" / "certificates" / "uav_reptile.pt")
-    P = _exact_symmetric(linearised_P(ClosedLoop(ck.system, ck.V, ck.pi, ck.xi)))
+    P = _exact_symmetric(linearised_P(ClosedLoop(ck.system, ck.V, ck.pi, ck.xi), *lqr.weights(ck.system)))
     for c in (1e-4, 0.0012243177604903495, 0.02):
         half = root_half_widths(P, c)
         assert all(above_on_hyperplane(P, d, float(s * half[d]), c) > 0 for d in range(12) for s in (-1.0, 1.0))
+    # (and a well-conditioned P keeps the 1e-6 of before, so earlier partitions are unchanged)
+    s = systems.get("pendulum")
+    _, V = lqr.controller(s)
+    S = _exact_symmetric(V.P.double().numpy())
+    assert np.array_equal(root_half_widths(S, 0.01), np.sqrt(0.01 * np.diag(np.linalg.inv(S))) * (1 + 1e-6))
 
 
 def test_the_pipeline_uses_the_core_when_it_beats_the_lmi(loop):

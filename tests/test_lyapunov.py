@@ -15,7 +15,7 @@ import systems
 from certify import check, run
 from certify.api import closed_loop
 from certify.certificate import proof_path
-from certify.lyapunov import NotHurwitz, V_of_record, linearised_P, linearised_V
+from certify.lyapunov import NotHurwitz, P_of_record, linearised_P, record_of
 from train import lqr
 from train.nets import LinearPolicy, QuadraticV
 
@@ -34,14 +34,14 @@ def test_for_the_lqr_controller_P_is_its_riccati_solution(name):
     """The LQR's gain K = R^-1 B^T S makes S solve A_cl^T S + S A_cl = -(Q + K^T R K): P = S (up to
     the float32 gain)."""
     cl, V = lqr_loop(name)
-    P, S = linearised_P(cl), V.P.double().numpy()
+    P, S = linearised_P(cl, *lqr.weights(cl.system)), V.P.double().numpy()
     assert np.abs(P - S).max() <= 1e-6 * np.abs(S).max()
 
 
 @pytest.mark.parametrize("time", ["continuous", "discrete"])
 def test_P_solves_its_equation_and_is_positive_definite(time):
     cl, _ = lqr_loop("pvtol", time)
-    P = linearised_P(cl)
+    P = linearised_P(cl, *lqr.weights(cl.system))
     x0 = torch.zeros(cl.n_x, dtype=torch.float64)
     A = torch.func.jacrev(lambda x: cl.f64(x[None])[0])(x0).numpy()
     K = -torch.func.jacrev(lambda x: cl.u64(x[None])[0])(x0).numpy()
@@ -61,18 +61,18 @@ def test_an_unstable_linearisation_has_no_P():
     pi = LinearPolicy(torch.zeros(s.n_u, s.n_x), s.u_eq(), s.u_low, s.u_high)
     cl = closed_loop(QuadraticV(torch.eye(s.n_x)), pi, s, s.params.nominal)
     with pytest.raises(NotHurwitz, match="not stable"):
-        linearised_P(cl)
+        linearised_P(cl, *lqr.weights(s))
 
 
-def test_the_record_rebuilds_the_same_V_and_rejects_a_bad_P():
+def test_the_record_gives_back_the_same_P_and_rejects_a_bad_one():
     cl, _ = lqr_loop("uav")
-    V, rec = linearised_V(cl)
-    rec = json.loads(json.dumps(rec))  # through JSON, as in the certificate
-    assert torch.equal(V_of_record(rec, 12).P, V.P)
+    P = QuadraticV(torch.as_tensor(linearised_P(cl, *lqr.weights(cl.system)))).P.double().numpy()
+    rec = json.loads(json.dumps(record_of(P, "continuous")))  # through JSON, as in the certificate
+    assert np.array_equal(P_of_record(rec, 12), P)
     for bad in ({**rec, "source": "checkpoint"}, {**rec, "P": rec["P"][:11]}, {**rec, "P": "none"},
                 {**rec, "P": (np.array(rec["P"]) + np.triu(np.ones((12, 12)), 1) * 1e-3).tolist()}):
         with pytest.raises(ValueError):
-            V_of_record(bad, 12)
+            P_of_record(bad, 12)
 
 
 @pytest.fixture(scope="module")

@@ -540,12 +540,12 @@ def _reptile_uav() -> tuple[ClosedLoop, Decrease, ShellProblem]:
     linearisation (certify.lyapunov)."""
     import pathlib
 
-    from certify.lyapunov import linearised_V
+    from certify.lyapunov import linearised_P
     from train.checkpoint import load
 
     ck = load(pathlib.Path(__file__).resolve().parent.parent / "docs" / "results" / "certificates" / "uav_reptile.pt")
     cl0 = ClosedLoop(ck.system, ck.V, ck.pi, ck.xi)
-    V, _ = linearised_V(cl0)
+    V = QuadraticV(torch.as_tensor(linearised_P(cl0, *lqr.weights(ck.system))))
     cl = ClosedLoop(ck.system, V, ck.pi, ck.xi)
     prop = Decrease(cl)
     return cl, prop, ShellProblem(prop)
