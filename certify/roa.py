@@ -830,6 +830,20 @@ def own_faces(cl: ClosedLoop, Q: QuadraticForm, dom: Interval, bab: BaBSettings)
     return faces
 
 
+def _core_in(cl: ClosedLoop, P: np.ndarray, c0: float, what: str, Q: QuadraticForm | None, dom: Interval,
+             settings: RoASettings, eigenvalues: list, progress: Progress) -> LocalCertificate:
+    """certify.core's certificate in P from c0, with V's own face condition (levels past the box,
+    continuous time) when P is a quadratic V's own S; its progress line names P as ``what``."""
+    own = Q is not None and P is Q.S and cl.time == "continuous"
+    faces = own_faces(cl, Q, dom, settings.bab) if own else None
+    with meter.stage("core"):
+        core = core_certificate(cl, P, c0, settings.core, eigenvalues, faces=faces)
+    if core.clipped and core.proof is not None:
+        core.proof["faces"] = getattr(faces, "proofs", {}).get(core.c)
+    progress(f"roa: core in {what}: {core.status.value}" + (f", c = {core.c:.4g}" if core.status == "verified" else ""))
+    return core
+
+
 def _core_level(cl: ClosedLoop, local: LocalCertificate, Q: QuadraticForm | None, rho0: float | None, dom: Interval,
                 settings: RoASettings, gen: torch.Generator, progress: Progress, lmi_P: bool = True):
     """The proven core (certify.core) in the LMI's P (unless ``lmi_P`` is False: already tried),
@@ -840,13 +854,7 @@ def _core_level(cl: ClosedLoop, local: LocalCertificate, Q: QuadraticForm | None
         candidates.append(("V's own S", Q.S, rho0 or local.c))
     best: tuple = (None, None, None, [])
     for what, P, c0 in candidates:
-        own = Q is not None and P is Q.S and cl.time == "continuous"
-        faces = own_faces(cl, Q, dom, settings.bab) if own else None
-        with meter.stage("core"):
-            core = core_certificate(cl, P, c0, settings.core, local.eigenvalues, faces=faces)
-        if core.clipped and core.proof is not None:
-            core.proof["faces"] = getattr(faces, "proofs", {}).get(core.c)
-        progress(f"roa: core in {what}: {core.status.value}" + (f", c = {core.c:.4g}" if core.status == "verified" else ""))
+        core = _core_in(cl, P, c0, what, Q, dom, settings, local.eigenvalues, progress)
         if core.status != "verified":
             best = best if best[0] is not None else (core, None, None, [])
             continue
@@ -891,12 +899,7 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
             and settings.core is not None and "not stable" not in local.reason:
         # a quadratic V: the core in V's own S (its ellipsoids are V's sublevel sets)
         progress("roa: trying the proven core in V's own S")
-        faces = own_faces(cl, Q, dom, settings.bab) if time == "continuous" else None
-        with meter.stage("core"):
-            own_core = core_certificate(cl, Q.S, math.inf, settings.core, local.eigenvalues, faces=faces)
-        if own_core.clipped and own_core.proof is not None:
-            own_core.proof["faces"] = getattr(faces, "proofs", {}).get(own_core.c)
-        progress(f"roa: core in V's own S: {own_core.status.value}" + (f", c = {own_core.c:.4g}" if own_core.status == "verified" else ""))
+        own_core = _core_in(cl, Q.S, math.inf, "V's own S", Q, dom, settings, local.eigenvalues, progress)
         if rescued is None or own_core.status == "verified":
             rescued = res.core = own_core
     if local.status != "verified" and (rescued is None or rescued.status != "verified"):

@@ -639,9 +639,9 @@ class ShellProblem:
         it does not apply (a kink in some box: no second derivative). ``loop`` (default the shell's
         closed loop) supplies f; ``qK`` (per box) is added to p as in :meth:`_bound`. ``r1``: the
         shell's |z|^2 <= r1: pi's affine nodes are clipped to their range on the segments [z_2, z]
-        from z_2 to the shell's states in Z (:meth:`refinement`'s ball) (a tanh pi's curvature over the ball, not over
-        the cube around it: the Reptile-adapted UAV's shell [0.0013, 0.0015] in 3427 boxes, 7867
-        without)."""
+        from z_2 to the shell's states in Z (:meth:`refinement`'s ball): a tanh pi's curvature over the
+        ball, not over the cube around it (the Reptile-adapted UAV's shell [0.0013, 0.0015] in 3431 boxes,
+        7867 without)."""
         loop = self.cl if loop is None else loop
         B, n = Z.shape
         z2 = torch.linalg.solve(self.Wt, xc.unsqueeze(-1)).squeeze(-1)
