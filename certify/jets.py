@@ -2,7 +2,9 @@
 
 A Jet holds enclosures, over a box X of the n seed inputs, of a value F(X) (``val``, shape S),
 its derivatives dF/dx (``grad``, shape S + (n,)) and optionally its second derivatives
-d2F/dx2 (``hess``, shape S + (n, n)). Each part is an :class:`~certify.intervals.Interval`, so
+d2F/dx2 (``hess``, shape S + (n, n)) and third derivatives d3F/dx3 (``third``, shape S + (n, n, n),
+only with ``hess``; for the mean-value form of the Hessian, H(X) subset H(c) + T(X) (X - c), whose
+interval T keeps the cancellations between the terms of a sum that the plain Hessian's width loses). Each part is an :class:`~certify.intervals.Interval`, so
 the value part is exactly the natural interval extension, and the derivative parts give the
 mean-value (centred) form
 
@@ -63,6 +65,18 @@ def outer_self(g: Interval) -> Interval:
 
 def _outer(g: Interval, h: Interval) -> Interval:
     return g.unsqueeze(-1) * h.unsqueeze(-2)
+
+
+def _sym3(M: Interval, g: Interval) -> Interval:
+    """T_ijk = M_ij g_k + M_ik g_j + M_jk g_i for M (..., n, n) symmetric and g (..., n): the terms of a
+    third derivative in which a second derivative meets a first (product and chain rules)."""
+    a = M.unsqueeze(-1) * g.unsqueeze(-2).unsqueeze(-2)  # M_ij g_k
+    return a + a.transpose(-1, -2) + a.permute(*range(a.ndim - 3), -1, -2, -3)  # + M_ik g_j + M_kj g_i
+
+
+def _cube(g: Interval) -> Interval:
+    """g_i g_j g_k over the last dim."""
+    return (g.unsqueeze(-1) * g.unsqueeze(-2)).unsqueeze(-1) * g.unsqueeze(-2).unsqueeze(-2)
 
 
 class _Centring:
@@ -133,22 +147,24 @@ class centred:
         g = Interval.cat([self.grad, self.grad], 0)
         m = g.shape[-1]
         hess = _zeros((*both.shape, m, m)) if self.order >= 2 else None
-        return Jet(both, g, hess)
+        third = _zeros((*both.shape, m, m, m)) if self.order >= 3 else None
+        return Jet(both, g, hess, third)
 
     def __exit__(self, *exc) -> None:
         _CENTRING.pop()
 
 
 class Jet:
-    """Value and first (optionally second) derivatives, as Intervals, w.r.t. n seed inputs."""
+    """Value and first (optionally second and third) derivatives, as Intervals, w.r.t. n seed inputs."""
 
-    __slots__ = ("val", "grad", "hess")
+    __slots__ = ("val", "grad", "hess", "third")
     __array_ufunc__ = None
 
-    def __init__(self, val: Interval, grad: Interval, hess: Interval | None = None):
+    def __init__(self, val: Interval, grad: Interval, hess: Interval | None = None, third: Interval | None = None):
         if _CENTRING:
             val = _tighten(val, grad)
         self.val, self.grad, self.hess = val, grad, hess
+        self.third = third if hess is not None else None
 
     # ---- construction ----------------------------------------------------------------------------
     @staticmethod
@@ -169,7 +185,8 @@ class Jet:
             offset += k
             grad = Interval.point(eye.expand(*b.shape[:-1], k, n))
             hess = _zeros((*b.shape, n, n)) if order >= 2 else None
-            jets.append(Jet(b, grad, hess))
+            third = _zeros((*b.shape, n, n, n)) if order >= 3 else None
+            jets.append(Jet(b, grad, hess, third))
         return jets[0] if single else jets
 
     @property
@@ -178,7 +195,7 @@ class Jet:
 
     @property
     def order(self) -> int:
-        return 1 if self.hess is None else 2
+        return 1 if self.hess is None else 2 if self.third is None else 3
 
     @property
     def shape(self) -> torch.Size:
@@ -202,8 +219,10 @@ class Jet:
     def const_like(self, c: Any) -> "Jet":
         """A constant (zero derivatives) of this Jet's n and order."""
         c = Interval.lift(c)
-        hess = _zeros((*c.shape, self.n, self.n)) if self.hess is not None else None
-        return Jet(c, _zeros((*c.shape, self.n)), hess)
+        n = self.n
+        hess = _zeros((*c.shape, n, n)) if self.hess is not None else None
+        third = _zeros((*c.shape, n, n, n)) if self.third is not None else None
+        return Jet(c, _zeros((*c.shape, n)), hess, third)
 
     def first_order(self) -> "Jet":
         return Jet(self.val, self.grad)
@@ -214,23 +233,25 @@ class Jet:
         n = self.n
         _batch_axis_touched(len(shape) != self.ndim)
         hess = self.hess.expand(*shape, n, n) if self.hess is not None else None
-        return Jet(self.val.expand(*shape), self.grad.expand(*shape, n), hess)
+        third = self.third.expand(*shape, n, n, n) if self.third is not None else None
+        return Jet(self.val.expand(*shape), self.grad.expand(*shape, n), hess, third)
 
     # ---- arithmetic --------------------------------------------------------------------------------
     def __neg__(self) -> "Jet":
-        return Jet(-self.val, -self.grad, -self.hess if self.hess is not None else None)
+        return Jet(-self.val, -self.grad, _neg(self.hess), _neg(self.third))
 
     def __add__(self, o: Any) -> "Jet":
         if isinstance(o, Jet):
             val = self.val + o.val
             a, b = self._expand(val.shape), o._expand(val.shape)
             hess = a.hess + b.hess if a.hess is not None and b.hess is not None else None
-            return Jet(val, a.grad + b.grad, hess)
+            third = a.third + b.third if a.third is not None and b.third is not None else None
+            return Jet(val, a.grad + b.grad, hess, third)
         if not _is_const(o):
             return NotImplemented
         val = self.val + o
         a = self._expand(val.shape)
-        return Jet(val, a.grad, a.hess)
+        return Jet(val, a.grad, a.hess, a.third)
 
     __radd__ = __add__
 
@@ -259,12 +280,18 @@ class Jet:
                     + _outer(a.grad, b.grad)
                     + _outer(b.grad, a.grad)
                 )
-            return Jet(val, grad, hess)
+            third = None
+            if a.third is not None and b.third is not None:
+                # (ab)_ijk = a_ijk b + a b_ijk + sym(a_ij b_k) + sym(a_i b_jk), each sym over 3 index pairs
+                third = (a.third * _expand_to(b.val, 3) + _expand_to(a.val, 3) * b.third
+                         + _sym3(a.hess, b.grad) + _sym3(b.hess, a.grad))
+            return Jet(val, grad, hess, third)
         if not _is_const(o):
             return NotImplemented
         c = Interval.lift(o)
-        hess = self.hess * c.unsqueeze(-1).unsqueeze(-1) if self.hess is not None else None
-        return Jet(self.val * c, self.grad * c.unsqueeze(-1), hess)
+        hess = self.hess * _expand_to(c, 2) if self.hess is not None else None
+        third = self.third * _expand_to(c, 3) if self.third is not None else None
+        return Jet(self.val * c, self.grad * c.unsqueeze(-1), hess, third)
 
     __rmul__ = __mul__
 
@@ -293,66 +320,78 @@ class Jet:
         if k == 2:
             return self.square()
         v = self.val
-        return self._chain(v**k, lambda: k * v ** (k - 1), lambda: (k * (k - 1)) * v ** (k - 2))
+        return self._chain(v**k, lambda: k * v ** (k - 1), lambda: (k * (k - 1)) * v ** (k - 2),
+                           lambda: (k * (k - 1) * (k - 2)) * v ** (k - 3))
 
     # ---- chain rule --------------------------------------------------------------------------------
-    def _chain(self, val: Interval, d1, d2) -> "Jet":
-        """phi(x): grad = phi'(x) grad x, hess = phi'(x) hess x + phi''(x) grad x grad x^T.
+    def _chain(self, val: Interval, d1, d2, d3=None) -> "Jet":
+        """phi(x): grad = phi'(x) grad x, hess = phi'(x) hess x + phi''(x) grad x grad x^T, and
+        third_ijk = phi'(x) x_ijk + phi''(x) (x_ij x_k + x_ik x_j + x_jk x_i) + phi^(3)(x) x_i x_j x_k.
 
-        d1, d2 are callables returning enclosures of phi', phi'' over the value interval (d2 is
-        only evaluated for second-order Jets, and may raise NotSmooth).
+        d1, d2, d3 are callables returning enclosures of phi', phi'', phi^(3) over the value interval
+        (d2 is only evaluated for second-order Jets, d3 for third-order ones; both may raise NotSmooth).
         """
         g1 = d1()
         grad = g1.unsqueeze(-1) * self.grad
-        hess = None
+        hess = third = None
         if self.hess is not None:
             g2 = d2()
-            hess = g1.unsqueeze(-1).unsqueeze(-1) * self.hess + g2.unsqueeze(-1).unsqueeze(-1) * outer_self(self.grad)
-        return Jet(val, grad, hess)
+            hess = _expand_to(g1, 2) * self.hess + _expand_to(g2, 2) * outer_self(self.grad)
+            if self.third is not None:
+                if d3 is None:
+                    raise NotSmooth("no third-derivative rule for this function")
+                third = (_expand_to(g1, 3) * self.third + _expand_to(g2, 3) * _sym3(self.hess, self.grad)
+                         + _expand_to(d3(), 3) * _cube(self.grad))
+        return Jet(val, grad, hess, third)
 
     def square(self) -> "Jet":
         v = self.val
-        return self._chain(v.square(), lambda: 2.0 * v, lambda: Interval.point(torch.full(v.shape, 2.0, dtype=DTYPE)))
+        return self._chain(v.square(), lambda: 2.0 * v, lambda: Interval.point(torch.full(v.shape, 2.0, dtype=DTYPE)),
+                           lambda: _zeros(v.shape))
 
     def reciprocal(self) -> "Jet":
         r = self.val.reciprocal()
-        return self._chain(r, lambda: -r.square(), lambda: 2.0 * r**3)
+        return self._chain(r, lambda: -r.square(), lambda: 2.0 * r**3, lambda: -6.0 * r**4)
 
     def tanh(self) -> "Jet":
         t = self.val.tanh()
         d1 = 1.0 - t.square()
-        return self._chain(t, lambda: d1, lambda: -2.0 * t * d1)
+        # tanh^(3) = d/dx (-2 t + 2 t^3) = (6 t^2 - 2) (1 - t^2)
+        return self._chain(t, lambda: d1, lambda: -2.0 * t * d1, lambda: (6.0 * t.square() - 2.0) * d1)
 
     def sigmoid(self) -> "Jet":
         s = self.val.sigmoid()
         d1 = s * (1.0 - s)
-        return self._chain(s, lambda: d1, lambda: d1 * (1.0 - 2.0 * s))
+        # s^(3) = d/dx [s' (1 - 2 s)] = s' (1 - 2 s)^2 - 2 s'^2
+        return self._chain(s, lambda: d1, lambda: d1 * (1.0 - 2.0 * s), lambda: d1 * (1.0 - 2.0 * s).square() - 2.0 * d1.square())
 
     def exp(self) -> "Jet":
         e = self.val.exp()
-        return self._chain(e, lambda: e, lambda: e)
+        return self._chain(e, lambda: e, lambda: e, lambda: e)
 
     def sin(self) -> "Jet":
         v = self.val
         s = v.sin()
-        return self._chain(s, lambda: v.cos(), lambda: -s)
+        return self._chain(s, lambda: v.cos(), lambda: -s, lambda: -v.cos())
 
     def cos(self) -> "Jet":
         v = self.val
         c = v.cos()
-        return self._chain(c, lambda: -v.sin(), lambda: -c)
+        return self._chain(c, lambda: -v.sin(), lambda: -c, lambda: v.sin())
 
     def tan(self) -> "Jet":
         t = self.val.tan()
         d1 = 1.0 + t.square()
-        return self._chain(t, lambda: d1, lambda: 2.0 * t * d1)
+        # tan^(3) = d/dx (2 t + 2 t^3) = (2 + 6 t^2) (1 + t^2)
+        return self._chain(t, lambda: d1, lambda: 2.0 * t * d1, lambda: (2.0 + 6.0 * t.square()) * d1)
 
     def sqrt(self) -> "Jet":
         v = self.val
         if not bool((v.lo > 0).all()):
             raise NotSmooth("sqrt is not differentiable at 0 (the box reaches 0)")
         s = v.sqrt()
-        return self._chain(s, lambda: 0.5 * s.reciprocal(), lambda: -0.25 * (s * v).reciprocal())
+        return self._chain(s, lambda: 0.5 * s.reciprocal(), lambda: -0.25 * (s * v).reciprocal(),
+                           lambda: 0.375 * (s * v.square()).reciprocal())
 
     def softplus(self, beta: float = 1.0, threshold: float = 20.0) -> "Jet":
         """softplus' = sigmoid(beta x), softplus'' = beta s (1 - s).
@@ -365,7 +404,8 @@ class Jet:
         if bool((up(v.hi * beta) > threshold).any()):
             raise NotSmooth(f"softplus reaches its threshold branch (beta x > {threshold}), where torch jumps")
         s = (v * beta).sigmoid()
-        return self._chain(v.softplus(beta, threshold), lambda: s, lambda: beta * s * (1.0 - s))
+        return self._chain(v.softplus(beta, threshold), lambda: s, lambda: beta * s * (1.0 - s),
+                           lambda: (beta * beta) * s * (1.0 - s) * (1.0 - 2.0 * s))
 
     # kinks: first derivative is the hull of the one-sided slopes; no second derivative across one
     def _kinked(self, val: Interval, slope: Interval, straddle: torch.Tensor, what: str) -> "Jet":
@@ -374,7 +414,7 @@ class Jet:
                 raise NotSmooth(f"second derivative of {what} across its kink")
             return Interval.point(torch.zeros(val.shape, dtype=DTYPE))
 
-        return self._chain(val, lambda: slope, d2)
+        return self._chain(val, lambda: slope, d2, d2)
 
     def relu(self) -> "Jet":
         v = self.val
@@ -420,7 +460,8 @@ class Jet:
         _batch_axis_touched(self.ndim < 2)
         grad = self.grad.transpose(-1, -2).linear(W).transpose(-1, -2)
         hess = self.hess.movedim(-3, -1).linear(W).movedim(-1, -3) if self.hess is not None else None
-        return Jet(self.val.linear(W, b), grad, hess)
+        third = self.third.movedim(-4, -1).linear(W).movedim(-1, -4) if self.third is not None else None
+        return Jet(self.val.linear(W, b), grad, hess, third)
 
     def matmul(self, M: torch.Tensor) -> "Jet":
         M = torch.as_tensor(M, dtype=DTYPE)
@@ -443,7 +484,8 @@ class Jet:
         dims = self._dims(dim)
         _batch_axis_touched(0 in dims)
         hess = self.hess.sum(dims, keepdim) if self.hess is not None else None
-        return Jet(self.val.sum(dims, keepdim), self.grad.sum(dims, keepdim), hess)
+        third = self.third.sum(dims, keepdim) if self.third is not None else None
+        return Jet(self.val.sum(dims, keepdim), self.grad.sum(dims, keepdim), hess, third)
 
     def __getitem__(self, idx) -> "Jet":
         idx = idx if isinstance(idx, tuple) else (idx,)
@@ -452,23 +494,26 @@ class Jet:
             trailing = idx[0] is Ellipsis and len(idx) - 1 < self.ndim and all(i is not None for i in idx)
             _batch_axis_touched(not (full or trailing))
         if any(i is Ellipsis for i in idx):
-            g_idx, h_idx = idx + (slice(None),), idx + (slice(None),) * 2
+            g_idx, h_idx, t_idx = idx + (slice(None),), idx + (slice(None),) * 2, idx + (slice(None),) * 3
         else:
-            g_idx = h_idx = idx
+            g_idx = h_idx = t_idx = idx
         hess = self.hess[h_idx] if self.hess is not None else None
-        return Jet(self.val[idx], self.grad[g_idx], hess)
+        third = self.third[t_idx] if self.third is not None else None
+        return Jet(self.val[idx], self.grad[g_idx], hess, third)
 
     def squeeze(self, dim: int) -> "Jet":
         d = dim % self.ndim
         _batch_axis_touched(d == 0)
         hess = self.hess.squeeze(d) if self.hess is not None else None
-        return Jet(self.val.squeeze(d), self.grad.squeeze(d), hess)
+        third = self.third.squeeze(d) if self.third is not None else None
+        return Jet(self.val.squeeze(d), self.grad.squeeze(d), hess, third)
 
     def unsqueeze(self, dim: int) -> "Jet":
         d = dim % (self.ndim + 1)
         _batch_axis_touched(d == 0)
         hess = self.hess.unsqueeze(d) if self.hess is not None else None
-        return Jet(self.val.unsqueeze(d), self.grad.unsqueeze(d), hess)
+        third = self.third.unsqueeze(d) if self.third is not None else None
+        return Jet(self.val.unsqueeze(d), self.grad.unsqueeze(d), hess, third)
 
     def reshape(self, *shape) -> "Jet":
         """Any reshape of the value: the derivative dims trail, so each element keeps its own."""
@@ -476,14 +521,16 @@ class Jet:
         _batch_axis_touched(len(new) == 0 or self.ndim == 0 or new[0] != self.shape[0])
         n = self.n
         hess = self.hess.reshape(*new, n, n) if self.hess is not None else None
-        return Jet(self.val.reshape(*new), self.grad.reshape(*new, n), hess)
+        third = self.third.reshape(*new, n, n, n) if self.third is not None else None
+        return Jet(self.val.reshape(*new), self.grad.reshape(*new, n), hess, third)
 
     def permute(self, *dims) -> "Jet":
         dims = [d % self.ndim for d in (dims[0] if len(dims) == 1 and isinstance(dims[0], (tuple, list)) else dims)]
         k = self.ndim
         _batch_axis_touched(dims[0] != 0)
         hess = self.hess.permute(*dims, k, k + 1) if self.hess is not None else None
-        return Jet(self.val.permute(*dims), self.grad.permute(*dims, k), hess)
+        third = self.third.permute(*dims, k, k + 1, k + 2) if self.third is not None else None
+        return Jet(self.val.permute(*dims), self.grad.permute(*dims, k), hess, third)
 
     def amax(self, dim: int = -1, keepdim: bool = False) -> "Jet":
         """max over dim. Where one element is the max on the whole box it is that element; else the
@@ -494,12 +541,14 @@ class Jet:
         _batch_axis_touched(d == 0)
         v = self.val
         cand = v.hi >= v.lo.amax(d, keepdim=True)
-        hess = None
+        hess = third = None
         if self.hess is not None:
             if bool((cand.sum(d) > 1).any()):
                 raise NotSmooth("second derivative of a max where two elements may tie")
             hess = _masked_hull(self.hess, cand.unsqueeze(-1).unsqueeze(-1), d, keepdim)
-        return Jet(v.amax(d, keepdim), _masked_hull(self.grad, cand.unsqueeze(-1), d, keepdim), hess)
+            if self.third is not None:
+                third = _masked_hull(self.third, cand.unsqueeze(-1).unsqueeze(-1).unsqueeze(-1), d, keepdim)
+        return Jet(v.amax(d, keepdim), _masked_hull(self.grad, cand.unsqueeze(-1), d, keepdim), hess, third)
 
     def unbind(self, dim: int = -1) -> list["Jet"]:
         d = dim % self.ndim
@@ -516,7 +565,8 @@ class Jet:
         d = dim % parts[0].ndim
         _batch_axis_touched(d == 0)
         hess = Interval.cat([p.hess for p in parts], d) if parts[0].hess is not None else None
-        return Jet(Interval.cat([p.val for p in parts], d), Interval.cat([p.grad for p in parts], d), hess)
+        third = Interval.cat([p.third for p in parts], d) if parts[0].third is not None else None
+        return Jet(Interval.cat([p.val for p in parts], d), Interval.cat([p.grad for p in parts], d), hess, third)
 
     @staticmethod
     def stack(parts: Sequence[Any], dim: int = -1) -> "Jet":
@@ -526,7 +576,8 @@ class Jet:
         d = dim % (len(shape) + 1)
         _batch_axis_touched(d == 0)
         hess = Interval.stack([p.hess for p in parts], d) if parts[0].hess is not None else None
-        return Jet(Interval.stack([p.val for p in parts], d), Interval.stack([p.grad for p in parts], d), hess)
+        third = Interval.stack([p.third for p in parts], d) if parts[0].third is not None else None
+        return Jet(Interval.stack([p.val for p in parts], d), Interval.stack([p.grad for p in parts], d), hess, third)
 
     def __repr__(self) -> str:
         return f"Jet(shape={tuple(self.shape)}, n={self.n}, order={self.order})"
@@ -538,6 +589,17 @@ def _masked_hull(iv: Interval, mask: torch.Tensor, dim: int, keepdim: bool) -> I
     lo = torch.where(mask, iv.lo, inf).amin(dim, keepdim)
     hi = torch.where(mask, iv.hi, -inf).amax(dim, keepdim)
     return Interval(lo, hi)
+
+
+def _neg(iv: Interval | None) -> Interval | None:
+    return None if iv is None else -iv
+
+
+def _expand_to(c: Interval, k: int) -> Interval:
+    """c with k trailing unit dims (a per-element factor of a k-th derivative)."""
+    for _ in range(k):
+        c = c.unsqueeze(-1)
+    return c
 
 
 def _is_const(o: Any) -> bool:

@@ -775,7 +775,7 @@ def _clip(rng: Interval):
 
     def fn(v):
         if isinstance(v, Jet):
-            return Jet(clip(v.val), v.grad, v.hess)
+            return Jet(clip(v.val), v.grad, v.hess, v.third)
         return clip(v) if isinstance(v, Interval) else v
 
     return fn

@@ -1,0 +1,191 @@
+"""Soundness of the third-order jets (certify.jets: ``Jet.third``, the mean-value form of the Hessian).
+
+Every rule that builds a third derivative (sums, products, the chain rule of each smooth function,
+linear maps, indexing and reshaping) is checked against torch's own third derivatives at sampled
+points of random boxes: for each function alone on a nonlinear inner map, for random tanh and
+sigmoid networks, and for every plant's closed loop (LQR and the Reptile-adapted UAV's tanh network),
+plain and centred; a planted error in one rule is caught by the same sampling.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+import pytest
+import torch
+
+import systems
+from certify.api import closed_loop
+from certify.closedloop import ClosedLoop
+from certify.graph import BoundGraph
+from certify.intervals import Interval
+from certify.jets import Jet, NotSmooth, centred
+from certify.ops import REGISTRY
+from train import lqr
+
+D64 = torch.float64
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def _inside(iv: Interval, v: torch.Tensor, rel: float = 1e-9) -> bool:
+    """v in iv (broadcast over the leading sample axis), up to autograd's own float64 rounding."""
+    lo, hi = iv.lo.numpy(), iv.hi.numpy()
+    tol = rel * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
+    v = v.detach().numpy()
+    return bool(((lo - tol <= v) & (v <= hi + tol)).all())
+
+
+def _derivs(f, x: torch.Tensor):
+    """f and its first three derivatives at the points x (m, n) (f: (n,) -> (k,)), by forward-mode
+    autograd (nested reverse mode through a 12-state plant is ~1000x slower and holds GBs)."""
+    d1 = torch.func.jacfwd(f)
+    d2 = torch.func.jacfwd(d1)
+    d3 = torch.func.jacfwd(d2)
+    return [torch.func.vmap(g)(x) for g in (f, d1, d2, d3)]
+
+
+def _samples(X: Interval, k: int, seed: int) -> torch.Tensor:
+    """(k, B, n): uniform points and corners of each box."""
+    g = torch.Generator().manual_seed(seed)
+    r = torch.rand(k, *X.shape, generator=g, dtype=D64)
+    corners = torch.where(torch.rand(k, *X.shape, generator=g) < 0.5, X.lo, X.hi)
+    return torch.cat([X.lo + (X.hi - X.lo) * r, corners])
+
+
+def _encloses(F: Jet, f, X: Interval, seed: int = 0, k: int = 16) -> bool:
+    """Every sampled value and derivative of f (per point: (n,) -> (m,)) inside F's parts over X (B, n)."""
+    xs = _samples(X, k, seed)
+    B, n = X.shape
+    parts = _derivs(f, xs.reshape(-1, n))
+    ok = True
+    for enc, true in zip((F.val, F.grad, F.hess, F.third), parts):
+        true = true.reshape(xs.shape[0], B, *true.shape[1:])
+        ok &= _inside(enc, true)
+    return ok
+
+
+def _random_boxes(n: int, B: int, seed: int, scale: float = 1.0, width: float = 0.3) -> Interval:
+    g = torch.Generator().manual_seed(seed)
+    c = scale * (2 * torch.rand(B, n, generator=g, dtype=D64) - 1)
+    h = width * torch.rand(B, n, generator=g, dtype=D64)
+    return Interval(c - h, c + h)
+
+
+UNARY = {
+    "tanh": (torch.tanh, lambda j: j.tanh(), 1.0),
+    "sigmoid": (torch.sigmoid, lambda j: j.sigmoid(), 1.0),
+    "exp": (torch.exp, lambda j: j.exp(), 1.0),
+    "sin": (torch.sin, lambda j: j.sin(), 2.0),
+    "cos": (torch.cos, lambda j: j.cos(), 2.0),
+    "tan": (torch.tan, lambda j: j.tan(), 0.4),
+    "square": (torch.square, lambda j: j.square(), 1.0),
+    "cube": (lambda t: t**3, lambda j: j**3, 1.0),
+    "pow4": (lambda t: t**4, lambda j: j**4, 1.0),
+    "softplus": (torch.nn.functional.softplus, lambda j: j.softplus(), 2.0),
+}
+
+
+@pytest.mark.parametrize("name", sorted(UNARY))
+def test_each_function_third_derivative_encloses_autograd(name):
+    """phi(u(x)) with u(x) = a.x + x_0 x_1 / 2 (a nonzero gradient and Hessian, so every term of the
+    chain rule is exercised) on random boxes in 3-D."""
+    f_t, f_j, scale = UNARY[name]
+    a = torch.tensor([0.7, -0.4, 0.9], dtype=D64)
+
+    def inner(x):
+        return (x * a).sum(-1) + 0.5 * x[..., 0] * x[..., 1]
+
+    X = _random_boxes(3, 24, seed=1, scale=0.5 * scale, width=0.2 * scale)
+    F = f_j(_inner_jet(Jet.seed(X, 3), a))
+    assert F.third is not None and F.third.shape == (24, 3, 3, 3)
+    assert _encloses(F.unsqueeze(-1), lambda x: f_t(inner(x)).reshape(1), X)
+
+
+def _inner_jet(x: Jet, a: torch.Tensor) -> Jet:
+    return x.linear(a.unsqueeze(0)).squeeze(-1) + 0.5 * (x[..., 0] * x[..., 1])
+
+
+def test_reciprocal_and_sqrt_away_from_zero():
+    a = torch.tensor([0.3, 0.2, -0.1], dtype=D64)
+    X = _random_boxes(3, 24, seed=2, scale=0.5, width=0.1)
+
+    def u(x):
+        return 2.0 + (x * a).sum(-1) + 0.5 * x[..., 0] * x[..., 1]
+
+    uj = _inner_jet(Jet.seed(X, 3), a) + 2.0
+    for Fj, ft in ((uj.reciprocal(), lambda x: 1.0 / u(x)), (uj.sqrt(), lambda x: torch.sqrt(u(x))),
+                   (Jet.seed(X, 3)[..., 0] / uj, lambda x: x[..., 0] / u(x))):
+        assert _encloses(Fj.unsqueeze(-1), lambda x, ft=ft: ft(x).reshape(1), X)
+
+
+@pytest.mark.parametrize("act", [torch.nn.Tanh, torch.nn.Sigmoid, torch.nn.Softplus])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_random_networks(act, seed):
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(4, 16), act(), torch.nn.Linear(16, 8), act(), torch.nn.Linear(8, 3)).to(D64)
+    net.requires_grad_(False)
+    g = BoundGraph(net)
+    X = _random_boxes(4, 16, seed=seed, scale=1.0, width=0.15)
+    F = g(Jet.seed(X, 3))
+    assert _encloses(F, lambda x: net(x.unsqueeze(0)).squeeze(0), X)
+
+
+def _lqr_loop(name: str) -> ClosedLoop:
+    s = systems.get(name)
+    pi, V = lqr.controller(s, s.params.nominal, design_xi=s.params.nominal)
+    return closed_loop(V, pi, s, s.params.nominal)
+
+
+def _reptile_uav() -> ClosedLoop:
+    from train.checkpoint import load
+
+    ck = load(ROOT / "docs" / "results" / "certificates" / "uav_reptile.pt")
+    return ClosedLoop(ck.system, ck.V, ck.pi, ck.xi)
+
+
+def _near_zero_boxes(cl: ClosedLoop, B: int, rel: float, seed: int) -> Interval:
+    """Boxes near the equilibrium (inputs unsaturated), rel x the state box in size."""
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = (b.reshape(-1).to(D64) for b in (cl.box.lo, cl.box.hi))
+    c = 0.05 * (lo + (hi - lo) * torch.rand(B, lo.numel(), generator=g, dtype=D64))
+    half = 0.5 * rel * (hi - lo) * torch.rand(B, lo.numel(), generator=g, dtype=D64)
+    return Interval(c - half, c + half)
+
+
+@pytest.mark.parametrize("name", ["pendulum", "car", "uav", "pvtol", "uav-reptile"])
+def test_closed_loop_third_derivatives_plain_and_centred(name):
+    cl = _reptile_uav() if name == "uav-reptile" else _lqr_loop(name)
+    X = _near_zero_boxes(cl, 8, 0.03, seed=3)
+    f = lambda x: cl.f64(x.unsqueeze(0)).squeeze(0)  # noqa: E731
+    try:
+        F = cl.f(Jet.seed(X, 3))
+    except NotSmooth:
+        pytest.fail("the boxes near 0 should not reach a saturation")
+    assert _encloses(F, f, X, k=8)
+    p = X.mid
+    with centred(X, p, 3) as xj:
+        Fc = cl.f(xj)
+    B = X.shape[0]
+    Fc = Jet(Fc.val[:B], Fc.grad[:B], Fc.hess[:B], Fc.third[:B])
+    assert _encloses(Fc, f, X, k=8)
+
+
+def test_a_wrong_tanh_rule_is_caught(monkeypatch):
+    """The tanh rule with the 6 t^2 term dropped (phi^(3) = -2 (1 - t^2)) misses sampled third
+    derivatives of a tanh network: the sampling above would catch such a slip."""
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh(), torch.nn.Linear(16, 3)).to(D64)
+    net.requires_grad_(False)
+    g = BoundGraph(net)
+    X = _random_boxes(4, 16, seed=0, scale=1.5, width=0.05)
+
+    def bad_tanh(self):
+        t = self.val.tanh()
+        d1 = 1.0 - t.square()
+        return self._chain(t, lambda: d1, lambda: -2.0 * t * d1, lambda: -2.0 * d1)
+
+    assert _encloses(g(Jet.seed(X, 3)), lambda x: net(x.unsqueeze(0)).squeeze(0), X)
+    # the graph takes its rules from the registry (bound when certify.ops was imported)
+    monkeypatch.setitem(REGISTRY["tanh"].rules, "jet", bad_tanh)
+    assert not _encloses(g(Jet.seed(X, 3)), lambda x: net(x.unsqueeze(0)).squeeze(0), X)
