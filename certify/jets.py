@@ -63,6 +63,16 @@ def outer_self(g: Interval) -> Interval:
     return Interval(lo, hi)
 
 
+def _is_zero(iv: Interval | None) -> bool:
+    """iv is the point 0 everywhere (a seed's Hessian or third derivative, kept so by linear maps):
+    the chain rule's and linear maps' products with it are skipped (the third-order tensors are large)."""
+    return iv is not None and not bool(iv.lo.any()) and not bool(iv.hi.any())
+
+
+def _zeros_as(iv: Interval, shape) -> Interval:
+    return Interval.point(torch.zeros(shape, dtype=iv.lo.dtype))
+
+
 def _outer(g: Interval, h: Interval) -> Interval:
     return g.unsqueeze(-1) * h.unsqueeze(-2)
 
@@ -336,12 +346,18 @@ class Jet:
         hess = third = None
         if self.hess is not None:
             g2 = d2()
-            hess = _expand_to(g1, 2) * self.hess + _expand_to(g2, 2) * outer_self(self.grad)
+            flat = _is_zero(self.hess)  # (an affine input: no terms with its second derivative)
+            hess = _expand_to(g2, 2) * outer_self(self.grad)
+            if not flat:
+                hess = _expand_to(g1, 2) * self.hess + hess
             if self.third is not None:
                 if d3 is None:
                     raise NotSmooth("no third-derivative rule for this function")
-                third = (_expand_to(g1, 3) * self.third + _expand_to(g2, 3) * _sym3(self.hess, self.grad)
-                         + _expand_to(d3(), 3) * _cube(self.grad))
+                third = _expand_to(d3(), 3) * _cube(self.grad)
+                if not flat:
+                    third = _expand_to(g2, 3) * _sym3(self.hess, self.grad) + third
+                if not _is_zero(self.third):
+                    third = _expand_to(g1, 3) * self.third + third
         return Jet(val, grad, hess, third)
 
     def square(self) -> "Jet":
@@ -459,9 +475,18 @@ class Jet:
         """y = x W^T + b on the value; the derivatives map through W alone."""
         _batch_axis_touched(self.ndim < 2)
         grad = self.grad.transpose(-1, -2).linear(W).transpose(-1, -2)
-        hess = self.hess.movedim(-3, -1).linear(W).movedim(-1, -3) if self.hess is not None else None
-        third = self.third.movedim(-4, -1).linear(W).movedim(-1, -4) if self.third is not None else None
-        return Jet(self.val.linear(W, b), grad, hess, third)
+        k = torch.as_tensor(W).shape[0]
+
+        def lin(d: Interval | None, axis: int) -> Interval | None:  # (a zero derivative stays zero)
+            if d is None:
+                return None
+            if _is_zero(d):
+                shape = list(d.shape)
+                shape[axis] = k
+                return _zeros_as(d, shape)
+            return d.movedim(axis, -1).linear(W).movedim(-1, axis)
+
+        return Jet(self.val.linear(W, b), grad, lin(self.hess, -3), lin(self.third, -4))
 
     def matmul(self, M: torch.Tensor) -> "Jet":
         M = torch.as_tensor(M, dtype=DTYPE)

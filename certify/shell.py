@@ -44,6 +44,21 @@ is left to the |.| h h remainder, where (iii) bounds all of K H. Also on the sat
 when no input is at a limit at 0 (then f_u = f_cl near 0). (UAV LQR at 0.03, 120 s: undecided 2.8%
 without, 0.44% with; docs/results/cubic_2026-12-15.jsonl.)
 
+**The third-order model (v)** (``ShellSettings.third``, off by default: certify.check does not replay it
+yet). Model (iii) bounds f's Hessian H over the whole box and charges |K H| h h / 2 to the remainder;
+for a tanh pi that enclosure is ~15 x the sampled range (the dependency across the units). Model (v)
+takes the Hessian H2 at the point z_2 instead, exactly (point jets), and bounds only the third-order
+Lagrange remainder: p = K r(x_2) + K D dz + K H2[dz, dz] / 2 + K R3 with
+|(K R3)_m| <= sum_ijl |(K T)_mijl| h_i h_j h_l / 6, T enclosing f's third derivatives in z over the box
+(third-order jets, :mod:`certify.jets`, seeded with W; full tensors: one interval direction W dz loses
+100-350 x on the Reptile UAV, the tensor 2-4.5 x). In 2 z.p the quadratic term is
+dz^T (sum_m z_2,m G_m) dz (kept in the per-coordinate forms) + sum_m dz_m dz^T G_m dz (bounded by
+sum_m h_m sum_ij |G_mij| h_i h_j), G = K H2; with the cubic bound also for r3 (G = K (H2 - H0)). Only on
+boxes the other models leave open. Reptile-adapted UAV: the shell [0.0015, 0.0017] in 1 box (whole
+ball's Taylor model; 5885 boxes without; [0.0013, 0.0015] also 1 box, 3431 without), [0.00166, 0.00226] in
+7301 boxes / 152-168 s against 24813 / 110-135 s (2 cores; benchmarks/third_order.py,
+docs/results/third_order_2026-12-24.jsonl): 3.4 x fewer boxes, each ~5 x dearer (n^3 per node and box).
+
 **The partition.** Branch-and-bound over z-boxes covering [-sqrt(r1), sqrt(r1)]^n: a box is closed
 when min |z|^2 > r1 (rule ``above``), max |z|^2 < r0 (``below``), its contraction to B is empty
 (``outside``) or the inequality above holds (``proven``); else it is bisected along the coordinate
@@ -135,6 +150,12 @@ class ShellSettings:
     #: {rho0 <= V <= rho} proven on geometric shells [rho_a, rho_b], from the inside out; inf: one shell
     #: (UAV LQR on [0.00867, 0.069]: 11087 boxes as one shell, 7066 as six shells of ratio sqrt 2)
     stack: float = 2.0 ** 0.5
+    #: the second-order model (v) (:meth:`ShellProblem._third_models`): the Hessian at each box's
+    #: centre, kept as a quadratic form, and a third-order remainder over the box. Off by default:
+    #: certify.check does not replay it yet (a certificate it closes would not check), and it costs
+    #: ~5 x a box (Reptile UAV's shell [0.00166, 0.00226]: 7301 boxes in 152-168 s with it, 24813 in
+    #: 110-135 s without; [0.0015, 0.0017]: 1 box with it, 5885 without)
+    third: bool = False
 
 
 @dataclass
@@ -211,7 +232,7 @@ class ShellProblem:
     definite, a kink at 0, delta >= 1)."""
 
     def __init__(self, prop: Decrease, Q: QuadraticForm | None = None, split: bool = True, centred: bool = True,
-                 probe: bool = False):
+                 probe: bool = False, third: bool = False):
         cl: ClosedLoop = prop.cl
         Q = quadratic_form(cl) if Q is None else Q
         if Q is None:
@@ -221,6 +242,8 @@ class ShellProblem:
         #: (open boxes compared, of which the centred slack is < 0.8 x the plain; None once decided)
         #: finds they do not pay
         self.centred = centred
+        #: the second-order model (v): the Hessian at a point of each box and a third-order remainder
+        self.third = third
         self._probe: list | None = [0, 0] if centred and probe else None
         self.kappa, self.dt = prop.kappa, prop.dt
         self.domain = Interval(prop.domain.lo.reshape(-1), prop.domain.hi.reshape(-1))
@@ -514,7 +537,8 @@ class ShellProblem:
             best = best.clone()
             best[gained] = bc[gain]
         elif bool(todo.any()):
-            sub = self._second_order(X[todo], xc[todo], Z[todo], loop, None if qK is None else qK[todo], r1)
+            sub = self._second_order(X[todo], xc[todo], Z[todo], loop, None if qK is None else qK[todo], r1,
+                                     (r0, r1, nu, extra[todo]))
             if sub:
                 best[todo] = torch.minimum(best[todo], self._best(Z[todo], r0, r1, nu, sub, extra[todo]))
         best = torch.where(leaves | torch.isnan(best), torch.full_like(best, math.inf), best)
@@ -562,7 +586,8 @@ class ShellProblem:
                 best = torch.minimum(best, (tot - shift).hi)
         return up(best + extra)
 
-    def _linear_models(self, L: Interval, P: Interval, zc: torch.Tensor, Z: Interval, base: torch.Tensor | None = None) -> list:
+    def _linear_models(self, L: Interval, P: Interval, zc: torch.Tensor, Z: Interval, base: torch.Tensor | None = None,
+                       quad: Interval | None = None, const3: torch.Tensor | None = None) -> list:
         """The per-coordinate forms of z^T M z + 2 z . (L (z - z_c) + p), p in P, over the boxes Z.
 
         2 z^T L dz = 2 gamma . dz + dz^T Ls dz (gamma = L^T z_c, Ls = L + L^T, dz = z - z_c), and
@@ -571,12 +596,17 @@ class ShellProblem:
         s_i = lambda_max(H O H) / h_i^2 (H = diag(h): the box's shape); s_i = lambda_max(Q O Q) / q_i^2
         with q_i = (-(m_i + Ls_ii))^(-1/2) (each coordinate's own decay); every lambda_max bounded
         by Weyl with the interval's radius and a backward-error margin for eigvalsh. Then coordinate i contributes (m_i + l_i) z_i^2 + 2 z_i (p_i + gamma_i - l_i z_c,i)
-        plus the constant l_i z_c,i^2 - 2 gamma_i z_c,i. Returns [(l, P', sum of the constants)]."""
+        plus the constant l_i z_c,i^2 - 2 gamma_i z_c,i. Returns [(l, P', sum of the constants)].
+
+        ``quad`` (B, n, n), symmetric: a further dz^T quad dz in the form (added to Ls); ``const3`` (B,):
+        an upper bound added to each model's constant (the model (v)'s cubic remainder)."""
         n = Z.shape[-1]
         offd = 1 - torch.eye(n, dtype=DTYPE)
         h = up(torch.maximum(Z.hi - zc, zc - Z.lo))  # |z_i - z_c,i| <= h_i
         gam = (L.transpose(-1, -2) * zc.unsqueeze(-2)).sum(-1)
         Ls = L + L.transpose(-1, -2)
+        if quad is not None:
+            Ls = Ls + quad
         Ofd = torch.maximum(Ls.lo.abs(), Ls.hi.abs()) * offd
         hs = torch.where(h > 0, h, torch.ones_like(h))
         cross = ((Interval.point(Ofd) * h.unsqueeze(-2)).sum(-1) / Interval.point(hs)).hi
@@ -602,6 +632,8 @@ class ShellProblem:
             # l_i dz_i^2 = l_i z_i^2 - 2 z_i l_i z_c,i + l_i z_c,i^2: only l is expanded about z_c
             Lz = Interval.point(lcoef) * zc
             const = (Lz * zc - 2.0 * gam * zc).sum(-1).hi
+            if const3 is not None:
+                const = up(const + const3)
             if base is not None:  # the quadratic part base_i z_i^2 (in z itself, not in dz): l + (base - m)
                 lcoef = up(lcoef + up(base - self.m))
             out.append((lcoef, P + gam - Lz, const))
@@ -634,14 +666,15 @@ class ShellProblem:
         return out
 
     def _second_order(self, X: Interval, xc: torch.Tensor, Z: Interval, loop: ClosedLoop | None = None,
-                      qK: Interval | None = None, r1: float | None = None) -> list:
+                      qK: Interval | None = None, r1: float | None = None, judge: tuple | None = None) -> list:
         """:meth:`_linear_models` for the second-order model in z (bound docstring, (iii)); [] where
         it does not apply (a kink in some box: no second derivative). ``loop`` (default the shell's
         closed loop) supplies f; ``qK`` (per box) is added to p as in :meth:`_bound`. ``r1``: the
         shell's |z|^2 <= r1: pi's affine nodes are clipped to their range on the segments [z_2, z]
         from z_2 to the shell's states in Z (:meth:`refinement`'s ball): a tanh pi's curvature over the
         ball, not over the cube around it (the Reptile-adapted UAV's shell [0.0013, 0.0015] in 3431 boxes,
-        7867 without)."""
+        7867 without). With ``self.third`` also the model (v) (:meth:`_third_models`), only on the boxes
+        the others leave open when ``judge`` = (r0, r1, nu, extra) says how :meth:`_bound` scores them."""
         loop = self.cl if loop is None else loop
         B, n = Z.shape
         z2 = torch.linalg.solve(self.Wt, xc.unsqueeze(-1)).squeeze(-1)
@@ -651,7 +684,8 @@ class ShellProblem:
         if not bool(inside.any()):
             return []
         if not bool(inside.all()):
-            sub = self._second_order(X[inside], xc[inside], Z[inside], loop, None if qK is None else qK[inside], r1)
+            sub = self._second_order(X[inside], xc[inside], Z[inside], loop, None if qK is None else qK[inside], r1,
+                                     _judge_rows(judge, inside))
             return [tuple(_scatter(t, inside, fill) for t, fill in zip(mod, (1e300, math.inf, math.inf))) for mod in sub]
         grad = Interval.point(self.Wt.expand(B, n, n))
         zeros = Interval.point(torch.zeros(B, n, n, n, dtype=DTYPE))
@@ -677,7 +711,8 @@ class ShellProblem:
             smooth = ~kink.any(-1)
             if bool(smooth.all()) or not bool(smooth.any()):
                 return []
-            sub = self._second_order(X[smooth], xc[smooth], Z[smooth], loop, None if qK is None else qK[smooth], r1)
+            sub = self._second_order(X[smooth], xc[smooth], Z[smooth], loop, None if qK is None else qK[smooth], r1,
+                                     _judge_rows(judge, smooth))
             return [tuple(_scatter(t, smooth, fill) for t, fill in zip(mod, (1e300, math.inf, math.inf))) for mod in sub]
         AW = _ipoint(self.A).matmul(self.Wt)
         if self.time == "discrete":
@@ -700,9 +735,72 @@ class ShellProblem:
         e = (0.5 * (Interval.point(KHa) * hh.unsqueeze(-3))).sum((-2, -1)).hi
         e = torch.where(inside.unsqueeze(-1), e, torch.full_like(e, math.inf))
         models = self._linear_models(L, c0 + Interval(-e, e), z2, Z)
-        if self._cubic is not None and (loop is self.cl or (self.cubic_u and loop is self.split.cl_u)):
+        cubic = self._cubic is not None and (loop is self.cl or (self.cubic_u and loop is self.split.cl_u))
+        if cubic:
             models += self._cubic_models(KH, D, r2, z2, Z, hh, qK)
+        if self.third:
+            todo = torch.ones(B, dtype=torch.bool)
+            if judge is not None:  # (the costly model: only where the others prove nothing)
+                todo = ~(self._best(Z, judge[0], judge[1], judge[2], models, judge[3]) < 0)
+            if bool(todo.any()):
+                Zt, z2t = Z[todo], z2[todo]
+                try:
+                    # f's Hessian at W z_2 (a point) and the third-order remainder over the box
+                    Ft = loop.f(Jet(X2[todo], grad[todo], zeros[todo]))
+                    T = self._third_radius(loop, X[todo], Zt, z2t, affine, ball)
+                except NotSmooth:  # (the plain jets may cross a kink the centred ones did not)
+                    return models
+                H2, T = (self.dt * Ft.hess, up(self.dt * T)) if self.time == "discrete" else (Ft.hess, T)
+                G = einsum("mk,bkij->bmij", self.K, H2)  # K H2 at z_2
+                KR3 = Interval(-T, T)  # K R3, R3 = r's third-order remainder
+                ht = h[todo]
+                sub = self._third_models(G, L[todo], c0[todo] + KR3, z2t, Zt, ht)
+                if cubic:  # and the model (v) of r3 = r - H0[x, x] / 2: Hessian H2 - H0 at z_2, r's third
+                    L3, c3 = self._cubic_linear(D[todo], r2[todo], z2t, None if qK is None else qK[todo])
+                    sub += self._third_models(G - self.C0, L3, c3 + KR3, z2t, Zt, ht, self._cubic_base(Zt))
+                models += [tuple(_scatter(t, todo, fill) for t, fill in zip(mod, (1e300, math.inf, math.inf))) for mod in sub]
         return models
+
+    def _third_radius(self, loop: ClosedLoop, X: Interval, Z: Interval, z2: torch.Tensor, affine: dict | None,
+                      ball: float | None) -> torch.Tensor:
+        """Per box (B, n), an upper bound on |K R3|: R3 = f^(3)(W xi)[dz, dz, dz] / 6 (the Lagrange
+        remainder of f(W z) to second order about z_2, xi on the segment [z_2, z]), so
+        |(K R3)_m| <= sum_ijl |(K T)_mijl| h_i h_j h_l / 6 with T >= f's third derivatives in z over
+        X (third-order jets seeded with W; pi's affine nodes clipped as for the Hessian). The full
+        tensor, not one direction dz: an interval direction W dz forgets how its components move
+        together (the Reptile UAV's pi: 100-350 x the sampled third derivatives that way, 2-4.5 x
+        with the tensor). In chunks of boxes (the tensor is n^3 per node and box)."""
+        B, n = Z.shape
+        h = up(torch.maximum(Z.hi - z2, z2 - Z.lo))
+        out = []
+        chunk = max(16, 2**18 // n**3)
+        for s in range(0, B, chunk):
+            sl = slice(s, min(B, s + chunk))
+            b = sl.stop - sl.start
+            refine = self.refinement(Z[sl], X[sl], affine, ball, z2[sl])
+            zero = torch.zeros(b, n, n, n, dtype=DTYPE)
+            jet = Jet(X[sl], Interval.point(self.Wt.expand(b, n, n)), Interval.point(zero), Interval.point(zero.unsqueeze(-1).expand(b, n, n, n, n)))
+            KT = einsum("mk,bkijl->bmijl", self.K, loop.f(jet, refine=refine).third)
+            KTa = torch.maximum(KT.lo.abs(), KT.hi.abs())
+            hs = h[sl]
+            e = torch.einsum("bmijl,bi,bj,bl->bm", KTa, hs, hs, hs)  # (nonnegative terms: relative error <= gamma(n^3 + 3))
+            out.append(up(e * ((1.0 + (n**3 + 3) * 2.0**-52) / 6.0) * (1 + 2.0**-50)))
+        return torch.cat(out)
+
+    def _third_models(self, G: Interval, L: Interval, c: Interval, z2: torch.Tensor, Z: Interval, h: torch.Tensor,
+                      base: torch.Tensor | None = None) -> list:
+        """The model (v): p = c + L dz + K H2[dz, dz] / 2 (+ R3's K R3, in c), with H2 the Hessian at
+        the point z_2 (so none of the box's width in it) and the third-order remainder
+        R3 = r^(3)(W (z_2 + t dz))[dz, dz, dz] / 6 (t in [0, 1], enclosed by one-direction jets along
+        the segments). With G = K H2 (B, n, n, n), 2 z . K H2[dz, dz] / 2 = sum_m z_m dz^T G_m dz
+        = dz^T (sum_m z_2,m G_m) dz + sum_m dz_m dz^T G_m dz: the first a quadratic form in dz (kept
+        in :meth:`_linear_models`' Ls), the second bounded by sum_m h_m sum_ij |G_mij| h_i h_j."""
+        Q = einsum("bm,bmij->bij", Interval.point(z2), G)
+        Q = 0.5 * (Q + Q.transpose(-1, -2))  # (the true one is symmetric, and in Q and Q^T)
+        Ga = torch.maximum(G.lo.abs(), G.hi.abs())
+        hI = Interval.point(h)
+        c3 = (hI * (Interval.point(Ga) * (hI.unsqueeze(-1) * h.unsqueeze(-2)).unsqueeze(-3)).sum((-2, -1))).sum(-1).hi
+        return self._linear_models(L, c, z2, Z, base=base, quad=Q, const3=c3)
 
     def _cubic_models(self, KH: Interval, D: Interval, r2: Interval, z2: torch.Tensor, Z: Interval, hh: Interval,
                       qK: Interval | None = None) -> list:
@@ -711,18 +809,19 @@ class ShellProblem:
         z_2 like (iii): r3 = r3(x_2) + (D - H0 z_2) dz + dz^T (H - H0) dz / 2 (H0 = the Hessian at 0 in z).
         ``KH`` encloses sum_k K_mk H_k over the box (model (iii)'s), so K (H - H0) is enclosed by KH - C0,
         C0 = K H0 (enclosed once): the same width as a product with H - H0, without a second broadcast."""
-        H0 = self.H0z
-        Z2 = Interval.point(z2)
-        H0z2 = einsum("kij,bj->bki", H0, Z2)  # (H0 z_2)_ki
-        r3 = r2 - 0.5 * einsum("bki,bi->bk", H0z2, Z2)
-        L3 = _imatmul(self.K, D - H0z2)
-        c3 = (self.K * r3.unsqueeze(-2)).sum(-1)
-        if qK is not None:
-            c3 = c3 + qK
+        L3, c3 = self._cubic_linear(D, r2, z2, qK)
         KH3 = KH - self.C0
         KHa = torch.maximum(KH3.lo.abs(), KH3.hi.abs())
         e3 = (0.5 * (Interval.point(KHa) * hh.unsqueeze(-3))).sum((-2, -1)).hi
         return self._linear_models(L3, c3 + Interval(-e3, e3), z2, Z, base=self._cubic_base(Z))
+
+    def _cubic_linear(self, D: Interval, r2: Interval, z2: torch.Tensor, qK: Interval | None) -> tuple[Interval, Interval]:
+        """(L3, c3) of r3 = r - H0[x, x] / 2 about z_2: L3 = K (D - H0 z_2), c3 = K r3(W z_2) (+ qK)."""
+        Z2 = Interval.point(z2)
+        H0z2 = einsum("kij,bj->bki", self.H0z, Z2)  # (H0 z_2)_ki
+        r3 = r2 - 0.5 * einsum("bki,bi->bk", H0z2, Z2)
+        c3 = (self.K * r3.unsqueeze(-2)).sum(-1)
+        return _imatmul(self.K, D - H0z2), c3 if qK is None else c3 + qK
 
     def _cubic_base(self, Z: Interval) -> torch.Tensor:
         """Per box, the quadratic coefficients of the model (iv) scaled to the box's radius: c is a
@@ -779,6 +878,11 @@ def _clip(rng: Interval):
         return clip(v) if isinstance(v, Interval) else v
 
     return fn
+
+
+def _judge_rows(judge: tuple | None, rows: torch.Tensor) -> tuple | None:
+    """ShellProblem._second_order's ``judge`` for a subset of its boxes."""
+    return None if judge is None else (*judge[:3], judge[3][rows])
 
 
 def _scatter(t, mask: torch.Tensor, fill: float):
@@ -895,7 +999,8 @@ def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings
     """Prove or refute Vdot + kappa V < 0 (discrete: the fused V(x+) - V(x) + kappa V < 0 with x+
     in B) on {x in B : rho0 <= V(x) <= rho} for a quadratic V (module docstring). ValueError
     when the whitening does not apply. ``record``: keep the partition as a :class:`ZTree`."""
-    sp = ShellProblem(prop, split=settings.split, centred=settings.centred, probe=settings.centred_probe) if problem is None else problem
+    sp = (ShellProblem(prop, split=settings.split, centred=settings.centred, probe=settings.centred_probe, third=settings.third)
+          if problem is None else problem)
     gen = torch.Generator().manual_seed(settings.seed)
     n = prop.cl.n_x
     r0, r1 = sp.radii(rho, rho0)

@@ -451,17 +451,21 @@ def test_split_bounds_enclose_the_true_decrease_where_inputs_saturate(monkeypatc
 
 
 def _cubic_violations(sp: ShellProblem, prop: Decrease, rho: float, rho0: float, seed: int = 0,
-                      n_boxes: int = 48, per_box: int = 300) -> tuple[int, int]:
+                      n_boxes: int = 48, per_box: int = 300, pick: slice = slice(3, None), count: int = 6,
+                      bounds: list | None = None) -> tuple[int, int]:
     """(boxes where the model (iv) alone bounds below some sample of box ∩ B ∩ shell, boxes it bounds
-    finitely), the cubic bound active for the shell's r1."""
+    finitely), the cubic bound active for the shell's r1. ``pick``, ``count``: other models of
+    :meth:`ShellProblem._second_order`'s ``count`` (the model (v)'s: the last six with the cubic bound)."""
     gen = torch.Generator().manual_seed(seed)
     Z = _boxes(sp, rho, n_boxes, gen)
     r0, r1 = sp.radii(rho, rho0)
     X = sp.x_box(Z).intersect(sp.domain)
     X = Interval(torch.minimum(X.lo, X.hi), torch.maximum(X.lo, X.hi))
-    models = sp._second_order(X, X.mid, Z)
-    assert len(models) == 6  # (iii)'s three forms, then (iv)'s
-    ub = sp._best(Z, r0, r1, ShellSettings().nu, models[3:], torch.zeros(Z.shape[0], dtype=DTYPE))
+    models = sp._second_order(X, X.mid, Z, r1=r1)
+    assert len(models) == count  # (iii)'s three forms, then (iv)'s (then (v)'s and (v) of r3's)
+    ub = sp._best(Z, r0, r1, ShellSettings().nu, models[pick], torch.zeros(Z.shape[0], dtype=DTYPE))
+    if bounds is not None:
+        bounds.append(ub)
     bad = finite = 0
     for i in range(Z.shape[0]):
         z = Z.lo[i] + (Z.hi[i] - Z.lo[i]) * torch.rand(per_box, Z.shape[1], generator=gen, dtype=DTYPE)
@@ -493,6 +497,54 @@ def test_the_cubic_model_encloses_the_true_decrease_and_a_false_curvature_is_cau
     sp._cubic_d = 2.0 * sp.m
     bad, _ = _cubic_violations(sp, prop, rho, 0.3 * rho)
     assert bad > 0
+
+
+def _reptile_uav_loop() -> ClosedLoop:
+    """The Reptile-adapted UAV (a tanh pi) with V from its certificate's P (the linearised Lyapunov equation's)."""
+    import json
+    import pathlib
+
+    from certify.lyapunov import P_of_record
+    from train.checkpoint import load
+
+    d = pathlib.Path(__file__).resolve().parent.parent / "docs" / "results" / "certificates"
+    ck = load(d / "uav_reptile.pt")
+    P = P_of_record(json.loads((d / "uav_reptile_lin.cert.json").read_text())["identity"]["lyapunov"], 12)
+    return ClosedLoop(ck.system, QuadraticV(torch.as_tensor(P, dtype=DTYPE)), ck.pi, ck.xi)
+
+
+@pytest.mark.parametrize("name", ["pvtol", "car", "uav-reptile"])
+def test_the_third_order_model_encloses_the_true_decrease_and_a_lost_remainder_is_caught(name):
+    """The model (v) alone (f's Hessian at each box's z_2 as a quadratic form in dz, its cubic part and
+    the third-order remainder bounded over the box; with the cubic bound also for r3) is >= the true
+    Vdot at every sample of each box's part of the shell and finite on many boxes; and its terms
+    count: with the Hessian's quadratic form and the remainders dropped the bound is lower on most boxes
+    (tests/test_third_order.py catches a remainder a tenth too small by sampling)."""
+    cl = _reptile_uav_loop() if name == "uav-reptile" else _loop(name, "continuous")
+    prop = Decrease(cl)
+    sp = ShellProblem(prop, third=True)
+    rho = 0.004 if name == "uav-reptile" else (4 if name == "car" else 1) * _level(sp)
+    r0, r1 = sp.radii(rho, 0.3 * rho)
+    assert sp.use_cubic(r1) is not None
+    ub: list = []
+    bad, finite = _cubic_violations(sp, prop, rho, 0.3 * rho, pick=slice(6, None), count=12, bounds=ub)
+    assert bad == 0 and finite >= 10
+    sp._third_radius = lambda loop, X, Z, z2, affine, ball: torch.zeros(Z.shape, dtype=DTYPE)
+    real = sp._linear_models
+    sp._linear_models = lambda L, P, zc, Z, base=None, quad=None, const3=None: real(L, P, zc, Z, base)
+    _cubic_violations(sp, prop, rho, 0.3 * rho, pick=slice(6, None), count=12, bounds=ub)
+    lower = ub[1] < ub[0]
+    assert int(lower.sum()) > 0.5 * lower.numel()
+
+
+def test_the_third_order_model_proves_a_thin_shell_of_the_reptile_uav_in_a_few_boxes():
+    """The Reptile-adapted UAV's shell [0.0015, 0.0017]: the model (v) with the cubic bound proves it in
+    a few boxes (the whole ball's Taylor model), where without it 300 boxes do not suffice."""
+    prop = Decrease(_reptile_uav_loop())
+    r = prove_shell(prop, 0.0017, 0.0015, ShellSettings(third=True, time_limit=60, fallback=False))
+    assert r.status == "verified" and r.n_boxes <= 8
+    r = prove_shell(prop, 0.0017, 0.0015, ShellSettings(third=False, max_boxes=300, time_limit=60, fallback=False))
+    assert r.status != "verified"
 
 
 def test_the_per_coordinate_forms_with_a_base_bound_their_expression():

@@ -9,6 +9,8 @@ plain and centred; a planted error in one rule is caught by the same sampling.
 
 from __future__ import annotations
 
+import json
+import math
 import pathlib
 
 import numpy as np
@@ -18,11 +20,15 @@ import torch
 import systems
 from certify.api import closed_loop
 from certify.closedloop import ClosedLoop
+from certify.decrease import Decrease
 from certify.graph import BoundGraph
 from certify.intervals import Interval
 from certify.jets import Jet, NotSmooth, centred
+from certify.lyapunov import P_of_record
 from certify.ops import REGISTRY
+from certify.shell import ShellProblem
 from train import lqr
+from train.nets import QuadraticV
 
 D64 = torch.float64
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -131,17 +137,17 @@ def test_random_networks(act, seed):
     assert _encloses(F, lambda x: net(x.unsqueeze(0)).squeeze(0), X)
 
 
-def _lqr_loop(name: str) -> ClosedLoop:
+def _lqr_loop(name: str, time: str = "continuous") -> ClosedLoop:
     s = systems.get(name)
     pi, V = lqr.controller(s, s.params.nominal, design_xi=s.params.nominal)
-    return closed_loop(V, pi, s, s.params.nominal)
+    return closed_loop(V, pi, s, s.params.nominal, time=time)
 
 
-def _reptile_uav() -> ClosedLoop:
+def _reptile_uav(V: torch.nn.Module | None = None) -> ClosedLoop:
     from train.checkpoint import load
 
     ck = load(ROOT / "docs" / "results" / "certificates" / "uav_reptile.pt")
-    return ClosedLoop(ck.system, ck.V, ck.pi, ck.xi)
+    return ClosedLoop(ck.system, ck.V if V is None else V, ck.pi, ck.xi)
 
 
 def _near_zero_boxes(cl: ClosedLoop, B: int, rel: float, seed: int) -> Interval:
@@ -189,3 +195,88 @@ def test_a_wrong_tanh_rule_is_caught(monkeypatch):
     # the graph takes its rules from the registry (bound when certify.ops was imported)
     monkeypatch.setitem(REGISTRY["tanh"].rules, "jet", bad_tanh)
     assert not _encloses(g(Jet.seed(X, 3)), lambda x: net(x.unsqueeze(0)).squeeze(0), X)
+
+
+REMAINDER_CASES = [f"{n}-{t}" for n in ("pendulum", "pvtol", "car", "uav") for t in ("continuous", "discrete")] + ["uav-reptile-continuous"]
+
+
+def _remainder_loop(case: str) -> ClosedLoop:
+    """The case's closed loop: an LQR loop in either time, or the Reptile-adapted UAV's with V from its
+    certificate's P (the linearised Lyapunov equation's)."""
+    name, time = case.rsplit("-", 1)
+    if name == "uav-reptile":
+        cert = json.loads((ROOT / "docs" / "results" / "certificates" / "uav_reptile_lin.cert.json").read_text())
+        return _reptile_uav(QuadraticV(torch.as_tensor(P_of_record(cert["identity"]["lyapunov"], 12), dtype=D64)))
+    return _lqr_loop(name, time)
+
+
+def _remainder_violations(sp, rho: float, seed: int, per_box: int = 24, scale: float = 1.0) -> tuple[int, int]:
+    """(sampled states whose |K R3| exceeds the bound of ShellProblem._third_radius, states sampled):
+    R3 the remainder of r(W z) (r = f_cl - A x, discrete r_d = x + dt f - A_d x) to second order about
+    each box's z_2, computed by forward-mode autograd, at states of the box in the shell's ball and B."""
+    n = sp.W.shape[0]
+    r0, r1 = sp.radii(rho, 0.5 * rho)
+    R = math.sqrt(r1)
+    g = torch.Generator().manual_seed(seed)
+    u = torch.randn(12, n, generator=g, dtype=D64)
+    c = u / u.norm(dim=-1, keepdim=True) * R * (0.3 + 0.6 * torch.rand(12, 1, generator=g, dtype=D64))
+    w = R * (0.05 + 0.6 * torch.rand(12, n, generator=g, dtype=D64))
+    Z, empty = sp.contract(Interval(c - w / 2, c + w / 2), 2)
+    Z = Z[~empty]
+    X = sp.x_box(Z).intersect(sp.domain)
+    X = Interval(torch.minimum(X.lo, X.hi), torch.maximum(X.lo, X.hi))
+    z2 = torch.linalg.solve(sp.Wt, X.mid.unsqueeze(-1)).squeeze(-1)
+    ball = float(np.sqrt(r1)) * (1 + 1e-12)
+    smooth = []
+    for b in range(Z.shape[0]):  # (boxes where pi may saturate have no third derivative: skipped)
+        try:
+            smooth.append(sp._third_radius(sp.cl, X[b:b + 1], Z[b:b + 1], z2[b:b + 1], None, ball))
+        except NotSmooth:
+            smooth.append(None)
+    K = sp.K.mid
+    cl = sp.cl
+    step = sp.dt if sp.time == "discrete" else 1.0
+
+    def gz(z):
+        # K r(W z) less its linear part (r = f - A x, r_d = x + dt f - A_d x): the same remainder
+        return K @ (step * cl.f64((sp.Wt @ z).unsqueeze(0)).squeeze(0))
+
+    bad = total = 0
+    lo, hi = sp.domain.lo, sp.domain.hi
+    for b in range(Z.shape[0]):
+        if smooth[b] is None:
+            continue
+        bound = smooth[b][0] * (scale * step)  # (_third_radius bounds f's; r_d's is dt times it)
+        zs = Z.lo[b] + (Z.hi[b] - Z.lo[b]) * torch.rand(per_box, n, generator=g, dtype=D64)
+        xs = zs @ sp.Wt.T
+        keep = ((xs >= lo) & (xs <= hi)).all(-1) & ((zs * zs).sum(-1) <= r1)
+        if not bool(keep.any()):
+            continue
+        g2 = gz(z2[b])
+        D1 = torch.func.jacfwd(gz)(z2[b])
+        D2 = torch.func.jacfwd(torch.func.jacfwd(gz))(z2[b])
+        for z in zs[keep]:
+            dz = z - z2[b]
+            rem = gz(z) - g2 - D1 @ dz - 0.5 * torch.einsum("mij,i,j->m", D2, dz, dz)
+            tol = 1e-13 * (g2.abs() + (D1 @ dz).abs() + gz(z).abs() + 1e-300)
+            total += 1
+            bad += int((rem.abs() > bound + tol).any())
+    return bad, total
+
+
+@pytest.mark.parametrize("case", REMAINDER_CASES)
+def test_third_order_remainder_bound_of_the_shell_model(case):
+    """The model (v)'s remainder bound (certify.shell: |K R3| <= sum |K T| h^3 / 6) holds at sampled
+    states of random boxes of each plant's shell, both times, and of the Reptile-adapted UAV's; and
+    it is not vacuous: a tenth of it is exceeded somewhere (so sampling would catch a factor lost)."""
+    sp = ShellProblem(Decrease(_remainder_loop(case)))
+    Sinv = np.linalg.inv(sp.S)
+    half = sp.domain.hi.numpy()
+    rho = float(min(half[i] ** 2 / Sinv[i, i] for i in range(len(half)))) * 0.6
+    if case.startswith("uav-reptile"):
+        rho = 0.01  # the tanh pi's curvature matters here; its certified level is 0.0023
+    bad, total = _remainder_violations(sp, rho, seed=1)
+    assert total > 50 and bad == 0, (bad, total)
+    if not case.startswith("pendulum"):  # (the pendulum's remainder is tiny at every size sampled)
+        bad10, _ = _remainder_violations(sp, rho, seed=1, scale=0.1)
+        assert bad10 > 0
