@@ -211,7 +211,7 @@ def _clip(z: Jet, bounds: tuple[np.ndarray, np.ndarray]) -> Jet:
     the states where the node's value is known to lie in [L, U] (the core's ellipsoid)."""
     L, U = bounds
     v = Iv(np.minimum(np.maximum(z.v.lo, L), U), np.maximum(np.minimum(z.v.hi, U), L))
-    return Jet(v, z.g, z.h, z.order)
+    return Jet(v, z.g, z.h, z.order, z.t)
 
 
 def _const(v: np.ndarray) -> Jet:
@@ -671,7 +671,7 @@ def _centred_f(loop: Loop, Y: Iv, p: np.ndarray, order: int, bounds) -> Jet:
     B = Y.shape[0]
     with centred(Y, p, order) as xj:
         F = loop.f(xj, bounds)
-    return Jet(F.v[:B], F.g[:B], None if F.h is None else F.h[:B], F.order)
+    return Jet(F.v[:B], F.g[:B], None if F.h is None else F.h[:B], F.order, None if F.t is None else F.t[:B])
 
 
 def _core_rates(loop: Loop, X: Iv, rule: np.ndarray, P: np.ndarray, c: float, bounds, ell) -> np.ndarray:

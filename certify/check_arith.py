@@ -17,8 +17,11 @@ Soundness, operation by operation (``Iv(lo, hi)`` encloses a real number per ele
   [0, 1] across one (the mean-value rule holds for Lipschitz functions with the derivative taken
   almost everywhere along the segment); a second derivative across a kink raises :class:`Kink`.
 
-A :class:`Jet` carries the value, the gradient and (order 2) the Hessian with respect to the n
-seeded inputs, each an ``Iv``; ``None`` stands for an exactly zero derivative (a constant).
+A :class:`Jet` carries the value, the gradient, (order 2) the Hessian and (order 3) the third
+derivatives with respect to the n seeded inputs, each an ``Iv``; ``None`` stands for an exactly zero
+derivative (a constant, or a seed's higher derivatives). Third-order rules: the product
+(ab)_ijk = a_ijk b + a b_ijk + sym(a_ij b_k) + sym(a_k b_ij), and the chain rule
+phi(u)_ijk = phi' u_ijk + phi'' sym(u_ij u_k) + phi^(3) u_i u_j u_k, sym(M_ij g_k) = M_ij g_k + M_ik g_j + M_jk g_i.
 """
 
 from __future__ import annotations
@@ -233,6 +236,16 @@ def _outer(a: Iv, b: Iv) -> Iv:
     return a[..., :, None] * b[..., None, :]
 
 
+def _sym3(M: Iv, g: Iv) -> Iv:
+    """M_ij g_k + M_ik g_j + M_jk g_i for M (..., n, n) symmetric, g (..., n)."""
+    a = M[..., :, :, None] * g[..., None, None, :]
+    return a + a.move(-1, -2) + a.move(-1, -3)  # (+ M_ik g_j + M_jk g_i)
+
+
+def _cube(g: Iv) -> Iv:
+    return _outer(g, g)[..., :, :, None] * g[..., None, None, :]
+
+
 #: the open :class:`centred` evaluations: [B, dx (B, m), active]
 _CENTRING: list = []
 
@@ -288,10 +301,10 @@ class Jet:
 
     __array_ufunc__ = None
 
-    def __init__(self, v: Iv, g: Iv | None = None, h: Iv | None = None, order: int = 0):
+    def __init__(self, v: Iv, g: Iv | None = None, h: Iv | None = None, order: int = 0, t: Iv | None = None):
         if _CENTRING and g is not None:
             v = _tighten(v, g)
-        self.v, self.g, self.h, self.order = v, g, h, order
+        self.v, self.g, self.h, self.order, self.t = v, g, h, order, t
 
     @staticmethod
     def of(x: Any) -> "Jet":
@@ -308,27 +321,38 @@ class Jet:
         """Component i of the last value axis."""
         _batch_axis_touched(self.g is not None and len(self.v.shape) < 2)  # (constants carry no rows)
         return Jet(self.v[..., i], None if self.g is None else self.g[..., i, :],
-                   None if self.h is None else self.h[..., i, :, :], self.order)
+                   None if self.h is None else self.h[..., i, :, :], self.order,
+                   None if self.t is None else self.t[..., i, :, :, :])
 
-    def _unary(self, f: Iv, d1: Iv, d2: Iv | None) -> "Jet":
+    def _unary(self, f: Iv, d1: Iv, d2: Iv | None, d3=None) -> "Jet":
+        """phi(self) with phi', phi'' (None: a kink) and a callable giving phi^(3) (order 3 only)."""
         if self.order == 0 or self.g is None:
             return Jet(f, order=self.order)
         g = d1[..., None] * self.g
-        h = None
+        h = t = None
         if self.order >= 2:
             if d2 is None:
                 raise Kink("no second derivative across a kink")
             h = _add(d2[..., None, None] * _outer(self.g, self.g), None if self.h is None else d1[..., None, None] * self.h)
-        return Jet(f, g, h, self.order)
+        if self.order >= 3:
+            if d3 is None:
+                raise Kink("no third derivative rule here")
+            t = d3()[..., None, None, None] * _cube(self.g)
+            if self.h is not None:
+                t = t + d2[..., None, None, None] * _sym3(self.h, self.g)
+            if self.t is not None:
+                t = t + d1[..., None, None, None] * self.t
+        return Jet(f, g, h, self.order, t)
 
     def __add__(self, o: Any) -> "Jet":
         o = Jet.of(o)
-        return Jet(self.v + o.v, _add(self.g, o.g), _add(self.h, o.h), max(self.order, o.order))
+        return Jet(self.v + o.v, _add(self.g, o.g), _add(self.h, o.h), max(self.order, o.order), _add(self.t, o.t))
 
     __radd__ = __add__
 
     def __neg__(self) -> "Jet":
-        return Jet(-self.v, None if self.g is None else -self.g, None if self.h is None else -self.h, self.order)
+        return Jet(-self.v, None if self.g is None else -self.g, None if self.h is None else -self.h, self.order,
+                   None if self.t is None else -self.t)
 
     def __sub__(self, o: Any) -> "Jet":
         return self + (-Jet.of(o))
@@ -347,14 +371,22 @@ class Jet:
                      None if o.h is None else self.v[..., None, None] * o.h)
             if self.g is not None and o.g is not None:
                 h = _add(h, _outer(self.g, o.g) + _outer(o.g, self.g))
-        return Jet(self.v.sqr() if o is self else self.v * o.v, g, h, order)  # x * x: a square, never < 0
+        t = None
+        if order >= 3:
+            t = _add(None if self.t is None else self.t * o.v[..., None, None, None],
+                     None if o.t is None else self.v[..., None, None, None] * o.t)
+            if self.h is not None and o.g is not None:
+                t = _add(t, _sym3(self.h, o.g))
+            if o.h is not None and self.g is not None:
+                t = _add(t, _sym3(o.h, self.g))
+        return Jet(self.v.sqr() if o is self else self.v * o.v, g, h, order, t)  # x * x: a square, never < 0
 
     __rmul__ = __mul__
 
     def reciprocal(self) -> "Jet":
         v = self.v
         r = 1.0 / v
-        return self._unary(r, -(r.sqr()), 2.0 * r * r.sqr())
+        return self._unary(r, -(r.sqr()), 2.0 * r * r.sqr(), lambda: -6.0 * r.sqr().sqr())
 
     def __truediv__(self, o: Any) -> "Jet":
         return self * Jet.of(o).reciprocal()
@@ -373,20 +405,20 @@ class Jet:
     def tanh(self) -> "Jet":
         t = tanh(self.v)
         d1 = (1.0 - t.sqr()).intersect(Iv(0.0, 1.0))
-        return self._unary(t, d1, -2.0 * t * d1)
+        return self._unary(t, d1, -2.0 * t * d1, lambda: (6.0 * t.sqr() - 2.0) * d1)
 
     def sin(self) -> "Jet":
         s, c = sin(self.v), cos(self.v)
-        return self._unary(s, c, -s)
+        return self._unary(s, c, -s, lambda: -c)
 
     def cos(self) -> "Jet":
         s, c = sin(self.v), cos(self.v)
-        return self._unary(c, -s, -c)
+        return self._unary(c, -s, -c, lambda: s)
 
     def tan(self) -> "Jet":
         t = tan(self.v)
         d1 = 1.0 + t.sqr()
-        return self._unary(t, d1, 2.0 * t * d1)
+        return self._unary(t, d1, 2.0 * t * d1, lambda: (2.0 + 6.0 * t.sqr()) * d1)
 
     def clamp(self, a: np.ndarray, b: np.ndarray) -> "Jet":
         v = self.v
@@ -398,23 +430,26 @@ class Jet:
         if self.order >= 2 and not kink:  # identity or constant: the Hessian is h or 0
             g = self.g * d1[..., None]
             h = None if self.h is None else self.h * d1[..., None, None]
-            return Jet(v.clamp(a, b), g, h, self.order)
+            t = None if self.t is None else self.t * d1[..., None, None, None]
+            return Jet(v.clamp(a, b), g, h, self.order, t)
         return self._unary(v.clamp(a, b), d1, d2)
 
     def linear(self, W: np.ndarray, b: np.ndarray | None = None) -> "Jet":
         """x @ W.T + b along the value axis (W a point matrix)."""
         _batch_axis_touched(self.g is not None and len(self.v.shape) < 2)
         g = None if self.g is None else self.g.move(-1, -2).linear(W).move(-1, -2)
-        h = None
+        h = t = None
         if self.h is not None:
             h = self.h.move(-3, -1).linear(W).move(-1, -3)
-        return Jet(self.v.linear(W, b), g, h, self.order)
+        if self.t is not None:
+            t = self.t.move(-4, -1).linear(W).move(-1, -4)
+        return Jet(self.v.linear(W, b), g, h, self.order, t)
 
     def sum(self) -> "Jet":
         """Sum over the last value axis."""
         _batch_axis_touched(self.g is not None and len(self.v.shape) < 2)
         return Jet(self.v.sum(-1), None if self.g is None else self.g.sum(-2), None if self.h is None else self.h.sum(-3),
-                   self.order)
+                   self.order, None if self.t is None else self.t.sum(-4))
 
 
 def stack(parts: Sequence[Jet], n: int) -> Jet:
@@ -432,7 +467,8 @@ def stack(parts: Sequence[Jet], n: int) -> Jet:
     v = stk([p.v for p in parts], ())
     g = stk([p.g for p in parts], (n,)) if order >= 1 else None
     h = stk([p.h for p in parts], (n, n)) if order >= 2 else None
-    return Jet(v, g, h, order)
+    t = stk([p.t for p in parts], (n, n, n)) if order >= 3 else None
+    return Jet(v, g, h, order, t)
 
 
 class JetOps:

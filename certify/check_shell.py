@@ -46,6 +46,13 @@ inside the interval matrix S of :func:`interval_matrix`):
   instead of m, and p3 = K r3(W z), r3 = r - H0[x, x] / 2, expanded like the second-order model
   (its remainder from H - H0 over the box). Also for the split's f_u when pi's value at 0 is strictly
   inside its limits (f_u = f_cl near 0).
+- 'proven', the shell, the third-order model (v) (certify.shell's ``third``), tried on the boxes the models
+  above leave open: p = K r(x_2) + K D dz + K H2[dz, dz] / 2 + K R3 with H2 the Hessian at the point
+  x_2 = W z_2 (order-2 jets there) and |(K R3)_m| <= sum_ijl |(K T)_mijl| h_i h_j h_l / 6, T enclosing
+  f's third derivatives in z over X (the checker's order-3 jets, seeded with W; pi's first affine node
+  clipped as in (iii)); in 2 z.p, dz^T (sum_m z_2,m G_m) dz (G = K H2) joins the quadratic form and
+  |sum_m dz_m dz^T G_m dz| <= sum_m h_m sum_ij |G_mij| h_i h_j goes to the constant. With the cubic bound
+  also for r3 (G = K (H2 - H0), coefficients d).
 - 'proven', a face (sign s = +1 on the upper face): s f_d < 0 over X = (x0 + E Z) cap B, by the
   natural enclosure intersected with the centred mean-value form in z about c = x0 + E z_c:
   s f_d(c) + s D_z f_d(X') (z - z_c), the jets seeded in z over X' = hull(X, c), each node narrowed by its
@@ -351,6 +358,12 @@ class ShellCheck:
             models = models[only:only + 1]
         with np.errstate(invalid="ignore", over="ignore"):  # (the models' 'no bound' entries are inf: NaN -> inf)
             best = self._best(models, lo, hi, extra)
+            # the model (v) on the boxes the others leave open (the costly one)
+            todo = np.nonzero(~(best < 0) & ~leaves & ~none)[0]
+            if only is None and todo.size:
+                sub = self._third_order(X[todo], xc[todo], lo[todo], hi[todo], loop, None if q is None else q[todo])
+                if sub:
+                    best[todo] = np.minimum(best[todo], self._best(sub, lo[todo], hi[todo], extra[todo]))
         best = np.where(leaves, np.inf, best)
         return np.where(none, -np.inf, best)
 
@@ -430,11 +443,13 @@ class ShellCheck:
         fac = Iv(np.minimum(t, r)) / Iv(s1)
         return Iv(np.minimum(fac.hi, 1.0))[:, None] * (Iv(d) - Iv(self.m))[None, :]
 
-    def taylor_parts(self, X: Iv, xc: np.ndarray, lo: np.ndarray, hi: np.ndarray, loop=None) -> list:
+    def taylor_parts(self, X: Iv, xc: np.ndarray, lo: np.ndarray, hi: np.ndarray, loop=None, build=None) -> list:
         """[(box indices, (L, c0, e, z_2))]: p(z) in c0 + L (z - z_2) + [-e, e] on those boxes (the
         model (iii) before :func:`_quadratic_model`; the boxes where it applies; ``loop``: f's loop,
-        default the shell's)."""
+        default the shell's; ``build``: the model's parts, default :meth:`_taylor`'s, as
+        :meth:`_third_parts` for the model (v))."""
         loop = self.loop if loop is None else loop
+        build = self._taylor if build is None else build
         W = self.W
         z2 = np.linalg.solve(W, xc.T).T
         X2 = Iv(z2).linear(W)
@@ -445,8 +460,8 @@ class ShellCheck:
             return []
         # pi's node on the segments [z_2, z] to the shell's states (|z|^2 <= r1) of the box
         bounds = self._bounds(lo[idx], hi[idx], X[idx].mag(), loop, z2[idx])
-        parts = _smooth_parts(lambda sel: self._taylor(X[idx[sel]], X2[idx[sel]], z2[idx[sel]], lo[idx[sel]], hi[idx[sel]],
-                                                        None if bounds is None else (bounds[0][sel], bounds[1][sel]), loop),
+        parts = _smooth_parts(lambda sel: build(X[idx[sel]], X2[idx[sel]], z2[idx[sel]], lo[idx[sel]], hi[idx[sel]],
+                                                None if bounds is None else (bounds[0][sel], bounds[1][sel]), loop),
                               idx.size)
         return [(idx[sel], raw) for sel, raw in parts]
 
@@ -492,6 +507,86 @@ class ShellCheck:
         return L, (K * r2[:, None, :]).sum(-1), e2, z2, iv
 
 
+    def _third_order(self, X: Iv, xc: np.ndarray, lo: np.ndarray, hi: np.ndarray, loop=None, q: Iv | None = None) -> list:
+        """The model (v) (certify.shell's ``third``) about z_2 = W^-1 x_c: r(W z) = r(x_2) + D dz
+        + H2[dz, dz] / 2 + R3 with H2 the Hessian at the point x_2 (order-2 jets there) and the Lagrange
+        remainder |(K R3)_m| <= sum_ijl |(K T)_mijl| h_i h_j h_l / 6, T enclosing f's third derivatives
+        in z over X (order-3 jets seeded with W, pi's first affine node clipped as in :meth:`taylor_parts`);
+        in 2 z.p, dz^T (sum_m z_2,m G_m) dz (G = K H2) joins the quadratic form and sum_m dz_m dz^T G_m dz
+        is bounded by sum_m h_m sum_ij |G_mij| h_i h_j. With the cubic bound also for r3 = r - H0[x, x] / 2
+        (G = K (H2 - H0), coefficients d). [] where it does not apply."""
+        loop = self.loop if loop is None else loop
+        n, B = self.n, lo.shape[0]
+        parts = self.taylor_parts(X, xc, lo, hi, loop, self._third_parts)
+        if not parts:
+            return []
+        cubic = self.cubic is not None and loop.time == "continuous" and (
+            loop is self.loop or (loop is self.split.loop_u and bool(((self.split.b > self.split.lo) & (self.split.b < self.split.hi)).all())))
+        out = []
+        for which in ((0, 1) if cubic else (0,)):
+            l = np.full((B, n), 1e300)
+            Plo, Phi, const = np.full((B, n), -np.inf), np.full((B, n), np.inf), np.full(B, np.inf)
+            for k, (L, c0, e3, Q, c3, z2k, iv) in parts:
+                if which == 1:
+                    L, c0, Q, c3 = iv
+                qk = None if q is None else q[k]
+                lm, Pm, cm = _quadratic_model(L, c0 if qk is None else c0 + qk, e3, z2k, lo[k], hi[k], Q, c3)
+                if which == 1:
+                    lm = (Iv(lm) + self._cubic_excess(lo[k], hi[k])).hi
+                l[k], Plo[k], Phi[k], const[k] = lm, Pm.lo, Pm.hi, cm
+            out.append((np.where(np.isfinite(l), l, 1e300), Iv(Plo, Phi), const))
+        return out
+
+    def _third_parts(self, X: Iv, X2: Iv, z2: np.ndarray, lo: np.ndarray, hi: np.ndarray, bounds, loop) -> tuple:
+        """(L, c0, e3, Q, c3, z_2, cubic part) of the model (v) on boxes without a kink (Kink otherwise)."""
+        W, K = self.W, self.K
+        B, n = lo.shape
+        g = Iv(np.broadcast_to(W, (B, n, n)))
+        F1 = loop.f(Jet(X2, g, None, 2), bounds)  # f, its z-gradient and z-Hessian at x_2 = W z_2
+        h = np.nextafter(np.maximum(hi - z2, z2 - lo), np.inf)
+        e3 = np.zeros((B, n))
+        step = max(1, 2**17 // n**3)  # (the third-order tensors are n^3 per node and box)
+        for a in range(0, B, step):
+            sl = slice(a, min(B, a + step))
+            bk = None if bounds is None else (bounds[0][sl], bounds[1][sl])
+            T = loop.f(Jet(X[sl], g[sl], None, 3), bk).t  # (b, n, n, n, n): f's third derivatives in z over X
+            if T is None:
+                continue
+            KT = dot(T.move(1, -1), K).move(-1, 1)  # (b, m, i, j, l)
+            hs = Iv(h[sl])
+            hhh = (hs[:, :, None, None] * hs[:, None, :, None]) * hs[:, None, None, :]
+            e3[sl] = ((Iv(KT.mag()) * hhh[:, None]).sum(-1).sum(-1).sum(-1) / Iv(6.0)).hi
+        if loop.time == "discrete":
+            H2 = F1.h * loop.dt
+            D = g + F1.g * loop.dt - self.AdW
+            r2 = X2 + F1.v * loop.dt - (self.AdW[None] * Iv(z2)[:, None, :]).sum(-1)
+            e3 = (Iv(e3) * Iv(loop.dt)).hi
+        else:
+            AW = imat(Iv(self.A), Iv(W))
+            H2 = F1.h
+            D = F1.g - AW
+            r2 = F1.v - (AW[None] * Iv(z2)[:, None, :]).sum(-1)
+        hh = Iv(h[:, :, None]) * Iv(h[:, None, :])
+
+        def quad(G: Iv) -> tuple[Iv, np.ndarray]:
+            Q = (G * Iv(z2)[:, :, None, None]).sum(1)  # sum_m z_2,m G_m
+            Q = (Q + Q.move(-1, -2)) * 0.5
+            c3 = ((Iv(G.mag()) * hh[:, None]).sum(-1).sum(-1) * Iv(h)).sum(-1).hi
+            return Q, c3
+
+        G = dot(H2.move(1, -1), K).move(-1, 1)  # K H2, (B, m, i, j)
+        Q, c3 = quad(G)
+        L, c0 = imat(K, D), (K * r2[:, None, :]).sum(-1)
+        iv = None
+        if self.cubic is not None and loop.time == "continuous":
+            H0 = self.cubic[1]
+            H0z2 = (H0[None] * Iv(z2)[:, None, None, :]).sum(-1)
+            r3 = r2 - (H0z2 * Iv(z2)[:, None, :]).sum(-1) * 0.5
+            Q3, c33 = quad(G - self.cubic[2][None])
+            iv = (imat(K, D - H0z2), (K * r3[:, None, :]).sum(-1), Q3, c33)
+        return L, c0, e3, Q, c3, z2, iv
+
+
 def _smooth_parts(fn, size: int, smallest: int = 8) -> list:
     """[(indices, fn(indices))] over halves of range(size) where ``fn`` raises no Kink (a second
     derivative across a saturation): the whole first, then each half, down to ``smallest``."""
@@ -506,13 +601,15 @@ def _smooth_parts(fn, size: int, smallest: int = 8) -> list:
     return out
 
 
-def _quadratic_model(L: Iv, c0: Iv, e: np.ndarray, ref: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple:
+def _quadratic_model(L: Iv, c0: Iv, e: np.ndarray, ref: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                     quad: Iv | None = None, const3: np.ndarray | None = None) -> tuple:
     """(l, P', const) with 2 z.p <= sum_i [l_i z_i^2 + 2 z_i P'_i] + const over the boxes, for
     p = c0 + L dz + [-e, e], dz = z - ref: L = L_c + [-L_r, L_r] (L_r dz into e), and
     2 z^T L_c dz = 2 gamma.dz + dz^T Ls dz (gamma = L_c^T ref, Ls = L_c + L_c^T), the off-diagonal
     part of Ls by AM-GM: |Ls_ij dz_i dz_j| <= |Ls_ij| (h_j / h_i dz_i^2 + h_i / h_j dz_j^2) / 2, |dz| <= h;
     so l_i = Ls_ii + sum_{j != i} |Ls_ij| h_j / h_i, P'_i = c0_i +- e_i + gamma_i - l_i ref_i and
-    const = sum_i l_i ref_i^2 - 2 gamma_i ref_i."""
+    const = sum_i l_i ref_i^2 - 2 gamma_i ref_i. ``quad``: a further dz^T quad dz (added to Ls);
+    ``const3``: an upper bound added to const (the model (v)'s)."""
     n = lo.shape[-1]
     h = np.nextafter(np.maximum(hi - ref, ref - lo), np.inf)
     Lc = 0.5 * L.lo + 0.5 * L.hi
@@ -520,6 +617,8 @@ def _quadratic_model(L: Iv, c0: Iv, e: np.ndarray, ref: np.ndarray, lo: np.ndarr
     e = (Iv(e) + (Iv(Lr) * h[:, None, :]).sum(-1)).hi
     gam = (Iv(np.swapaxes(Lc, -1, -2)) * ref[:, None, :]).sum(-1)
     Ls = Iv(Lc) + Iv(np.swapaxes(Lc, -1, -2))
+    if quad is not None:
+        Ls = Ls + quad
     off = Ls.mag() * (1.0 - np.eye(n))
     hs = np.where(h > 0, h, 1.0)
     cross = ((Iv(off) * h[:, None, :]).sum(-1) / Iv(hs)).hi
@@ -528,6 +627,8 @@ def _quadratic_model(L: Iv, c0: Iv, e: np.ndarray, ref: np.ndarray, lo: np.ndarr
     l = np.where(np.isfinite(l), l, 1e300)
     Lz = Iv(l) * ref
     const = (Lz * ref - 2.0 * gam * ref).sum(-1).hi
+    if const3 is not None:
+        const = (Iv(const) + Iv(const3)).hi
     P = c0 + Iv(-e, e) + gam - Lz
     return l, P, const
 

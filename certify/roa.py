@@ -645,7 +645,8 @@ def shell_problem(prop: Decrease, settings: RoASettings) -> ShellProblem | None:
     if Q is None:
         return None
     try:
-        return ShellProblem(prop, Q, split=settings.shell.split, centred=settings.shell.centred, probe=settings.shell.centred_probe)
+        return ShellProblem(prop, Q, split=settings.shell.split, centred=settings.shell.centred, probe=settings.shell.centred_probe,
+                            third=settings.shell.third)
     except ValueError:  # (not positive definite, a kink at 0, an inaccurate whitening)
         return None
 

@@ -44,8 +44,8 @@ is left to the |.| h h remainder, where (iii) bounds all of K H. Also on the sat
 when no input is at a limit at 0 (then f_u = f_cl near 0). (UAV LQR at 0.03, 120 s: undecided 2.8%
 without, 0.44% with; docs/results/cubic_2026-12-15.jsonl.)
 
-**The third-order model (v)** (``ShellSettings.third``, off by default: certify.check does not replay it
-yet). Model (iii) bounds f's Hessian H over the whole box and charges |K H| h h / 2 to the remainder;
+**The third-order model (v)** (``ShellSettings.third``, ``certify.run --shell-third``; off by default, as
+it costs more time than it saves on the shells measured; certify.check_shell replays it). Model (iii) bounds f's Hessian H over the whole box and charges |K H| h h / 2 to the remainder;
 for a tanh pi that enclosure is ~15 x the sampled range (the dependency across the units). Model (v)
 takes the Hessian H2 at the point z_2 instead, exactly (point jets), and bounds only the third-order
 Lagrange remainder: p = K r(x_2) + K D dz + K H2[dz, dz] / 2 + K R3 with
@@ -151,9 +151,8 @@ class ShellSettings:
     #: (UAV LQR on [0.00867, 0.069]: 11087 boxes as one shell, 7066 as six shells of ratio sqrt 2)
     stack: float = 2.0 ** 0.5
     #: the second-order model (v) (:meth:`ShellProblem._third_models`): the Hessian at each box's
-    #: centre, kept as a quadratic form, and a third-order remainder over the box. Off by default:
-    #: certify.check does not replay it yet (a certificate it closes would not check), and it costs
-    #: ~5 x a box (Reptile UAV's shell [0.00166, 0.00226]: 7301 boxes in 152-168 s with it, 24813 in
+    #: centre, kept as a quadratic form, and a third-order remainder over the box (certify.check_shell
+    #: replays it). Off by default: it costs ~5 x a box (Reptile UAV's shell [0.00166, 0.00226]: 7301 boxes in 152-168 s with it, 24813 in
     #: 110-135 s without; [0.0015, 0.0017]: 1 box with it, 5885 without)
     third: bool = False
 
@@ -1092,7 +1091,8 @@ def prove_stacked(prop: Decrease, rho: float, rho0: float, settings: ShellSettin
     proven. The time and box limits of ``settings`` hold for the whole call. Returns the outermost
     shell's result with ``parts`` the inner ones (rho0 the innermost's), or the first shell that is not
     verified (its own status; the inner parts proven so far in ``parts``)."""
-    sp = ShellProblem(prop, split=settings.split, centred=settings.centred, probe=settings.centred_probe) if problem is None else problem
+    sp = (ShellProblem(prop, split=settings.split, centred=settings.centred, probe=settings.centred_probe, third=settings.third)
+          if problem is None else problem)
     parts: list = []
     if below is not None and below.status == "verified" and below.rho0 <= rho0 * (1 + 1e-12) and below.rho < rho:
         parts = [*below.parts, replace(below, parts=[], rho0=below.shell_rho0, own_rho0=None)]

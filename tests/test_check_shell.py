@@ -772,3 +772,32 @@ def test_checker_bound_with_a_tanh_network_pi_encloses_the_true_decrease_and_its
     xmag = np.abs(Iv(lo, hi).linear(sp.W).mag())
     assert misses(*sc._bounds(lo, hi, xmag, None, z2)) == 0
     assert misses(*sc._bounds(lo, hi, xmag, None, np.zeros_like(z2))) > 0
+
+
+def test_the_checker_replays_the_third_order_model_on_a_thin_shell_of_the_reptile_uav(monkeypatch):
+    """The search's model (v) (certify.shell ``third``) proves the Reptile UAV's shell [0.0015, 0.0017] in a
+    few boxes; the checker's own model (v) (certify.check_shell._third_order, its numpy order-3 jets)
+    closes every leaf of that partition; without it the checker closes none of the large ones; the same
+    leaves claimed for a shell reaching 0.004 (the search leaves [0.002, 0.0022] open) are not closed."""
+    ck, cl, loop, sp = _reptile_uav()
+    blo, bhi = (b.double().numpy().reshape(-1) for b in ck.system.box)
+    rho0, rho = 0.0015, 0.0017
+    prop = Decrease(cl)
+    sp3 = ShellProblem(prop, third=True)
+    r = prove_shell(prop, rho, rho0, ShellSettings(third=True, time_limit=60, fallback=False), record=True, problem=sp3)
+    assert r.status == "verified" and r.n_boxes <= 8
+    lo, hi, rule = (t.numpy() for t in r.z_leaves)
+
+    def closed(rho_claim: float) -> np.ndarray:
+        sc = check_shell.ShellCheck(loop, loop.V.S, sp3.W, rho_claim, rho0, 0.0, blo, bhi)
+        cb = r.cubic
+        assert sc.why is None
+        if rho_claim == rho:  # (the cubic bound's ball holds only the claimed shell)
+            assert sc.use_cubic(cb.d, cb.s1, cb.G, cb.lam, cb.t) is None
+        return sc.judge(Iv(lo, hi), rule)
+
+    assert closed(rho).all()
+    assert not closed(0.004).any()
+    monkeypatch.setattr(check_shell.ShellCheck, "_third_order", lambda self, *a: [])
+    big = (hi - lo).max(-1) > 0.5 * (r.r1 ** 0.5)
+    assert big.any() and not closed(rho)[big].any()

@@ -651,3 +651,16 @@ def test_the_refinement_holds_on_the_segments_into_the_ball_and_a_break_is_caugh
     monkeypatch.setattr(ShellProblem, "refinement", lambda self, Z, X, affine=None, ball=None, centre=None:
                         real(self, Z, X, affine, ball, None if centre is None else torch.zeros_like(centre)))
     assert _segment_misses(sp, Z, z2, r1, gen) > 0
+
+
+def test_the_shell_third_option_reaches_the_shell_problem():
+    """certify.run --shell-third sets RoASettings.shell.third, and certify.roa's shell problem (and a
+    stack's) is built with the model (v) on; without the option it is off."""
+    from certify import roa
+    from certify.run import build_parser, settings_from_args
+
+    prop = Decrease(_loop("pvtol", "continuous"))
+    for argv, want in (([], False), (["--shell-third"], True)):
+        st = settings_from_args(build_parser().parse_args(["--ckpt", "x.pt", "--out", "c.json", "--quick", *argv]))
+        assert st.roa.shell.third is want
+        assert roa.shell_problem(prop, st.roa).third is want

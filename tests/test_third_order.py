@@ -280,3 +280,65 @@ def test_third_order_remainder_bound_of_the_shell_model(case):
     if not case.startswith("pendulum"):  # (the pendulum's remainder is tiny at every size sampled)
         bad10, _ = _remainder_violations(sp, rho, seed=1, scale=0.1)
         assert bad10 > 0
+
+
+# ---- the checker's own third-order jets (certify.check_arith) ------------------------------------------------
+
+
+def _checker_loop(name: str):
+    """The checker's closed loop (certify.check.Loop, numpy jets) of an LQR loop or the Reptile UAV, with
+    the float64 torch function of the same loop for autograd."""
+    from certify import check
+
+    if name == "uav-reptile":
+        from train.checkpoint import load
+
+        ck = load(ROOT / "docs" / "results" / "certificates" / "uav_reptile.pt")
+        s, V, pi, xi = ck.system, ck.V, ck.pi, ck.xi
+    else:
+        s = systems.get(name)
+        xi = s.params.nominal
+        pi, V = lqr.controller(s, xi, design_xi=xi)
+    loop = check.Loop(s, check.network(V, "V"), check.network(pi, "pi"), np.asarray(xi, dtype=np.float64),
+                      (s.u_low.double().numpy(), s.u_high.double().numpy()))
+    return loop, closed_loop(V, pi, s, xi)
+
+
+@pytest.mark.parametrize("name", ["pendulum", "pvtol", "car", "uav", "uav-reptile"])
+def test_checker_third_derivatives_enclose_autograd(name):
+    """certify.check_arith's order-3 jets (its own product and chain rules) of each closed loop contain
+    forward-mode autograd's third derivatives at sampled points of boxes near 0; a planted wrong tanh
+    rule in the checker is caught on the Reptile UAV's tanh pi."""
+    from certify import check_arith as ca
+
+    loop, cl = _checker_loop(name)
+    X = _near_zero_boxes(cl, 6, 0.03, seed=4)
+    f = lambda x: cl.f64(x.unsqueeze(0)).squeeze(0)  # noqa: E731
+
+    def encloses(F) -> bool:
+        xs = _samples(X, 8, 0)
+        B, n = X.shape
+        parts = _derivs(f, xs.reshape(-1, n))
+        ok = True
+        for enc, true in zip((F.v, F.g, F.h, F.t), parts):
+            true = true.reshape(xs.shape[0], B, *true.shape[1:]).detach().numpy()
+            tol = 1e-9 * (1.0 + np.maximum(np.abs(enc.lo), np.abs(enc.hi)))
+            ok &= bool(((enc.lo - tol <= true) & (true <= enc.hi + tol)).all())
+        return ok
+
+    F = loop.f(ca.Jet.seed(ca.Iv(X.lo.numpy(), X.hi.numpy()), 3))
+    assert F.t is not None and F.t.shape == (6, cl.n_x, cl.n_x, cl.n_x, cl.n_x)
+    assert encloses(F)
+    if name == "uav-reptile":
+        real = ca.Jet.tanh
+
+        def bad(self):
+            t = ca.tanh(self.v)
+            d1 = (1.0 - t.sqr()).intersect(ca.Iv(0.0, 1.0))
+            return self._unary(t, d1, -2.0 * t * d1, lambda: -2.0 * d1)
+
+        try:
+            ca.Jet.tanh = bad
+            assert not encloses(loop.f(ca.Jet.seed(ca.Iv(X.lo.numpy(), X.hi.numpy()), 3)))
+        finally:
+            ca.Jet.tanh = real
