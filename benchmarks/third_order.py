@@ -6,8 +6,8 @@ line each.
 
 The model (v) keeps f's Hessian at each box's centre as a quadratic form in dz and bounds only the
 third-order remainder over the box (full third-derivative tensors; certify.jets third-order jets), where
-the models (iii)/(iv) bound the Hessian over the whole box. certify.check does not replay it yet, so it
-is off by default; this script measures what it would buy.
+the models (iii)/(iv) bound the Hessian over the whole box. Off by default (``certify.run --shell-third``
+turns it on; certify.check replays it); this script measures what it buys.
 """
 
 from __future__ import annotations
