@@ -3,8 +3,8 @@
 A Jet holds enclosures, over a box X of the n seed inputs, of a value F(X) (``val``, shape S),
 its derivatives dF/dx (``grad``, shape S + (n,)) and optionally its second derivatives
 d2F/dx2 (``hess``, shape S + (n, n)) and third derivatives d3F/dx3 (``third``, shape S + (n, n, n),
-only with ``hess``; for the mean-value form of the Hessian, H(X) subset H(c) + T(X) (X - c), whose
-interval T keeps the cancellations between the terms of a sum that the plain Hessian's width loses). Each part is an :class:`~certify.intervals.Interval`, so
+only with ``hess``; for third-order Taylor remainders, as in certify.shell's model (v)). Each part is an
+:class:`~certify.intervals.Interval`, so
 the value part is exactly the natural interval extension, and the derivative parts give the
 mean-value (centred) form
 

@@ -645,8 +645,7 @@ def shell_problem(prop: Decrease, settings: RoASettings) -> ShellProblem | None:
     if Q is None:
         return None
     try:
-        return ShellProblem(prop, Q, split=settings.shell.split, centred=settings.shell.centred, probe=settings.shell.centred_probe,
-                            third=settings.shell.third)
+        return ShellProblem.of(prop, settings.shell, Q)
     except ValueError:  # (not positive definite, a kink at 0, an inaccurate whitening)
         return None
 

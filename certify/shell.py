@@ -45,7 +45,8 @@ when no input is at a limit at 0 (then f_u = f_cl near 0). (UAV LQR at 0.03, 120
 without, 0.44% with; docs/results/cubic_2026-12-15.jsonl.)
 
 **The third-order model (v)** (``ShellSettings.third``, ``certify.run --shell-third``; off by default, as
-it costs more time than it saves on the shells measured; certify.check_shell replays it). Model (iii) bounds f's Hessian H over the whole box and charges |K H| h h / 2 to the remainder;
+it costs more time than it saves on the shells measured; certify.check_shell replays it). Model (iii)
+bounds f's Hessian H over the whole box and charges |K H| h h / 2 to the remainder;
 for a tanh pi that enclosure is ~15 x the sampled range (the dependency across the units). Model (v)
 takes the Hessian H2 at the point z_2 instead, exactly (point jets), and bounds only the third-order
 Lagrange remainder: p = K r(x_2) + K D dz + K H2[dz, dz] / 2 + K R3 with
@@ -150,10 +151,10 @@ class ShellSettings:
     #: {rho0 <= V <= rho} proven on geometric shells [rho_a, rho_b], from the inside out; inf: one shell
     #: (UAV LQR on [0.00867, 0.069]: 11087 boxes as one shell, 7066 as six shells of ratio sqrt 2)
     stack: float = 2.0 ** 0.5
-    #: the second-order model (v) (:meth:`ShellProblem._third_models`): the Hessian at each box's
+    #: the third-order model (v) (:meth:`ShellProblem._third_models`): the Hessian at each box's
     #: centre, kept as a quadratic form, and a third-order remainder over the box (certify.check_shell
-    #: replays it). Off by default: it costs ~5 x a box (Reptile UAV's shell [0.00166, 0.00226]: 7301 boxes in 152-168 s with it, 24813 in
-    #: 110-135 s without; [0.0015, 0.0017]: 1 box with it, 5885 without)
+    #: replays it). Off by default: it costs ~5 x a box (Reptile UAV's shell [0.00166, 0.00226]: 7301
+    #: boxes in 152-168 s with it, 24813 in 110-135 s without; [0.0015, 0.0017]: 1 box with it, 5885 without)
     third: bool = False
 
 
@@ -241,7 +242,7 @@ class ShellProblem:
         #: (open boxes compared, of which the centred slack is < 0.8 x the plain; None once decided)
         #: finds they do not pay
         self.centred = centred
-        #: the second-order model (v): the Hessian at a point of each box and a third-order remainder
+        #: the third-order model (v): the Hessian at a point of each box and a third-order remainder
         self.third = third
         self._probe: list | None = [0, 0] if centred and probe else None
         self.kappa, self.dt = prop.kappa, prop.dt
@@ -340,6 +341,11 @@ class ShellProblem:
         if self._cubic is not None:
             self._cubic_d = torch.as_tensor(self._cubic.d, dtype=DTYPE)
         return self._cubic
+
+    @classmethod
+    def of(cls, prop: Decrease, settings: "ShellSettings", Q: QuadraticForm | None = None) -> "ShellProblem":
+        """The problem with the switches of ``settings`` (split, centred and its probe, third)."""
+        return cls(prop, Q, split=settings.split, centred=settings.centred, probe=settings.centred_probe, third=settings.third)
 
     @staticmethod
     def _affine_nodes(cl: ClosedLoop, Wi: Interval) -> dict:
@@ -790,8 +796,7 @@ class ShellProblem:
                       base: torch.Tensor | None = None) -> list:
         """The model (v): p = c + L dz + K H2[dz, dz] / 2 (+ R3's K R3, in c), with H2 the Hessian at
         the point z_2 (so none of the box's width in it) and the third-order remainder
-        R3 = r^(3)(W (z_2 + t dz))[dz, dz, dz] / 6 (t in [0, 1], enclosed by one-direction jets along
-        the segments). With G = K H2 (B, n, n, n), 2 z . K H2[dz, dz] / 2 = sum_m z_m dz^T G_m dz
+        R3 = r^(3)(W (z_2 + t dz))[dz, dz, dz] / 6 (t in [0, 1]; its bound :meth:`_third_radius`). With G = K H2 (B, n, n, n), 2 z . K H2[dz, dz] / 2 = sum_m z_m dz^T G_m dz
         = dz^T (sum_m z_2,m G_m) dz + sum_m dz_m dz^T G_m dz: the first a quadratic form in dz (kept
         in :meth:`_linear_models`' Ls), the second bounded by sum_m h_m sum_ij |G_mij| h_i h_j."""
         Q = einsum("bm,bmij->bij", Interval.point(z2), G)
@@ -998,8 +1003,7 @@ def prove_shell(prop: Decrease, rho: float, rho0: float, settings: ShellSettings
     """Prove or refute Vdot + kappa V < 0 (discrete: the fused V(x+) - V(x) + kappa V < 0 with x+
     in B) on {x in B : rho0 <= V(x) <= rho} for a quadratic V (module docstring). ValueError
     when the whitening does not apply. ``record``: keep the partition as a :class:`ZTree`."""
-    sp = (ShellProblem(prop, split=settings.split, centred=settings.centred, probe=settings.centred_probe, third=settings.third)
-          if problem is None else problem)
+    sp = ShellProblem.of(prop, settings) if problem is None else problem
     gen = torch.Generator().manual_seed(settings.seed)
     n = prop.cl.n_x
     r0, r1 = sp.radii(rho, rho0)
@@ -1091,8 +1095,7 @@ def prove_stacked(prop: Decrease, rho: float, rho0: float, settings: ShellSettin
     proven. The time and box limits of ``settings`` hold for the whole call. Returns the outermost
     shell's result with ``parts`` the inner ones (rho0 the innermost's), or the first shell that is not
     verified (its own status; the inner parts proven so far in ``parts``)."""
-    sp = (ShellProblem(prop, split=settings.split, centred=settings.centred, probe=settings.centred_probe, third=settings.third)
-          if problem is None else problem)
+    sp = ShellProblem.of(prop, settings) if problem is None else problem
     parts: list = []
     if below is not None and below.status == "verified" and below.rho0 <= rho0 * (1 + 1e-12) and below.rho < rho:
         parts = [*below.parts, replace(below, parts=[], rho0=below.shell_rho0, own_rho0=None)]
