@@ -19,7 +19,7 @@ import pathlib
 
 import torch
 
-from adaptcert.plumbing import set_threads
+from adaptcert.plumbing import code_version, set_threads
 from certify.api import closed_loop
 from certify.decrease import Decrease
 from certify.lyapunov import P_of_record
@@ -62,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
             r = prove_shell(prop, rho, rho0, st)
             line = {"date": datetime.date.today().isoformat(), "plant": "uav-reptile", "rho0": rho0, "rho": rho,
                     "third": third, "status": r.status, "n_boxes": r.n_boxes, "seconds": round(r.wall_time, 1),
-                    "undecided": round(r.undecided_fraction, 4), "threads": args.threads}
+                    "undecided": round(r.undecided_fraction, 4), "threads": args.threads,
+                    "code": code_version()}
             print(json.dumps(line), flush=True)
             if args.out:
                 with args.out.open("a") as fh:

@@ -317,7 +317,7 @@ def _refiner(lo: np.ndarray, hi: np.ndarray):
 
     def fn(v: Any) -> Any:
         if isinstance(v, Jet):
-            return Jet(clip(v.val), v.grad, v.hess, v.third)
+            return v.with_val(clip(v.val))
         return clip(v) if isinstance(v, Interval) else v
 
     return fn

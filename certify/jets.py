@@ -25,7 +25,7 @@ from typing import Any, Sequence
 
 import torch
 
-from certify.intervals import DTYPE, Interval, up
+from certify.intervals import DTYPE, Interval, einsum, up
 
 
 class NotSmooth(ArithmeticError):
@@ -63,10 +63,10 @@ def outer_self(g: Interval) -> Interval:
     return Interval(lo, hi)
 
 
-def _is_zero(iv: Interval | None) -> bool:
+def _is_zero(iv: "Interval | _ScaledCube | None") -> bool:
     """iv is the point 0 everywhere (a seed's Hessian or third derivative, kept so by linear maps):
     the chain rule's and linear maps' products with it are skipped (the third-order tensors are large)."""
-    return iv is not None and not bool(iv.lo.any()) and not bool(iv.hi.any())
+    return isinstance(iv, Interval) and not bool(iv.lo.any()) and not bool(iv.hi.any())
 
 
 def _zeros_as(iv: Interval, shape) -> Interval:
@@ -87,6 +87,45 @@ def _sym3(M: Interval, g: Interval) -> Interval:
 def _cube(g: Interval) -> Interval:
     """g_i g_j g_k over the last dim."""
     return (g.unsqueeze(-1) * g.unsqueeze(-2)).unsqueeze(-1) * g.unsqueeze(-2).unsqueeze(-2)
+
+
+class _ScaledCube:
+    """A third derivative T_...hijk = s_...h g_...hi g_...hj g_...hk kept unexpanded: the chain rule's
+    phi^(3)(a) a_i a_j a_k for an elementwise phi of an affine a (zero Hessian and third derivative), as
+    in a tanh layer of pi. A following linear map y = W x contracts over h before the n^3 tensor is
+    formed (:meth:`linear_map`): sum_h (W_oh s_h) (g_hi g_hj g_hk), one interval einsum (midpoint-radius,
+    certify.intervals.einsum) instead of the elementwise products of an (..., H, n, n, n) tensor and
+    its linear map (the Reptile UAV's 32 x 1728 per box). Any other use builds the full tensor
+    (:meth:`full`, the same products as without this form)."""
+
+    __slots__ = ("s", "g")
+
+    def __init__(self, s: Interval, g: Interval):
+        self.s, self.g = s, g  # (..., H) and (..., H, n)
+
+    @property
+    def shape(self) -> torch.Size:
+        n = self.g.shape[-1]
+        return torch.Size((*self.s.shape, n, n, n))
+
+    def full(self) -> Interval:
+        return _expand_to(self.s, 3) * _cube(self.g)
+
+    def linear_map(self, W: torch.Tensor) -> Interval:
+        """Encloses sum_h W_oh T_...hijk (..., k, n, n, n) for a constant W (k, H)."""
+        g = self.g
+        H, n = g.shape[-2], g.shape[-1]
+        lead = g.shape[:-2]
+        flat = Interval(g.lo.reshape(-1, H, n), g.hi.reshape(-1, H, n))
+        first = flat[:1]
+        if all(torch.equal(a, b.expand_as(a)) for a, b in ((flat.lo, first.lo), (flat.hi, first.hi))):
+            # every row's g is the same (an affine a of the seed: pi's first layer): one cube, broadcast
+            g = Interval(first.lo.reshape(*(1,) * len(lead), H, n), first.hi.reshape(*(1,) * len(lead), H, n))
+        C = _cube(g)
+        C = Interval(C.lo.reshape(*C.shape[:-3], n**3), C.hi.reshape(*C.shape[:-3], n**3))
+        Ws = Interval.point(torch.as_tensor(W, dtype=DTYPE)) * self.s.unsqueeze(-2)  # (..., k, H)
+        T = einsum("...oh,...hq->...oq", Ws, C)
+        return T.reshape(*T.shape[:-1], n, n, n)
 
 
 class _Centring:
@@ -167,14 +206,27 @@ class centred:
 class Jet:
     """Value and first (optionally second and third) derivatives, as Intervals, w.r.t. n seed inputs."""
 
-    __slots__ = ("val", "grad", "hess", "third")
+    __slots__ = ("val", "grad", "hess", "_third")
     __array_ufunc__ = None
 
-    def __init__(self, val: Interval, grad: Interval, hess: Interval | None = None, third: Interval | None = None):
+    def __init__(self, val: Interval, grad: Interval, hess: Interval | None = None,
+                 third: "Interval | _ScaledCube | None" = None):
         if _CENTRING:
             val = _tighten(val, grad)
         self.val, self.grad, self.hess = val, grad, hess
-        self.third = third if hess is not None else None
+        self._third = third if hess is not None else None
+
+    @property
+    def third(self) -> Interval | None:
+        """The third derivatives (S + (n, n, n)); a tanh layer's are kept factored until a linear map
+        or another use (:class:`_ScaledCube`)."""
+        if isinstance(self._third, _ScaledCube):
+            self._third = self._third.full()
+        return self._third
+
+    def with_val(self, val: Interval) -> "Jet":
+        """The same derivatives with the value val (a range clip of a node)."""
+        return Jet(val, self.grad, self.hess, self._third)
 
     # ---- construction ----------------------------------------------------------------------------
     @staticmethod
@@ -205,7 +257,7 @@ class Jet:
 
     @property
     def order(self) -> int:
-        return 1 if self.hess is None else 2 if self.third is None else 3
+        return 1 if self.hess is None else 2 if self._third is None else 3
 
     @property
     def shape(self) -> torch.Size:
@@ -254,8 +306,8 @@ class Jet:
         if isinstance(o, Jet):
             val = self.val + o.val
             a, b = self._expand(val.shape), o._expand(val.shape)
-            hess = a.hess + b.hess if a.hess is not None and b.hess is not None else None
-            third = a.third + b.third if a.third is not None and b.third is not None else None
+            hess = _plus(a.hess, b.hess) if a.hess is not None and b.hess is not None else None
+            third = _plus(a.third, b.third) if a.third is not None and b.third is not None else None
             return Jet(val, a.grad + b.grad, hess, third)
         if not _is_const(o):
             return NotImplemented
@@ -299,9 +351,16 @@ class Jet:
         if not _is_const(o):
             return NotImplemented
         c = Interval.lift(o)
-        hess = self.hess * _expand_to(c, 2) if self.hess is not None else None
-        third = self.third * _expand_to(c, 3) if self.third is not None else None
-        return Jet(self.val * c, self.grad * c.unsqueeze(-1), hess, third)
+        val = self.val * c
+
+        def scaled(d: Interval | None, k: int) -> Interval | None:  # (a zero derivative stays exactly zero)
+            if d is None:
+                return None
+            if _is_zero(d):
+                return _zeros_as(d, (*val.shape, *d.shape[d.ndim - k:]))
+            return d * _expand_to(c, k)
+
+        return Jet(val, self.grad * c.unsqueeze(-1), scaled(self.hess, 2), scaled(self.third, 3))
 
     __rmul__ = __mul__
 
@@ -350,14 +409,17 @@ class Jet:
             hess = _expand_to(g2, 2) * outer_self(self.grad)
             if not flat:
                 hess = _expand_to(g1, 2) * self.hess + hess
-            if self.third is not None:
+            if self._third is not None:
                 if d3 is None:
                     raise NotSmooth("no third-derivative rule for this function")
-                third = _expand_to(d3(), 3) * _cube(self.grad)
-                if not flat:
-                    third = _expand_to(g2, 3) * _sym3(self.hess, self.grad) + third
-                if not _is_zero(self.third):
-                    third = _expand_to(g1, 3) * self.third + third
+                if flat and _is_zero(self._third):  # phi^(3)(a) a_i a_j a_k alone: kept factored
+                    third = _ScaledCube(d3(), self.grad)
+                else:
+                    third = _expand_to(d3(), 3) * _cube(self.grad)
+                    if not flat:
+                        third = _expand_to(g2, 3) * _sym3(self.hess, self.grad) + third
+                    if not _is_zero(self.third):
+                        third = _expand_to(g1, 3) * self.third + third
         return Jet(val, grad, hess, third)
 
     def square(self) -> "Jet":
@@ -477,16 +539,18 @@ class Jet:
         grad = self.grad.transpose(-1, -2).linear(W).transpose(-1, -2)
         k = torch.as_tensor(W).shape[0]
 
-        def lin(d: Interval | None, axis: int) -> Interval | None:  # (a zero derivative stays zero)
+        def lin(d: "Interval | _ScaledCube | None", axis: int) -> Interval | None:  # (a zero one stays zero)
             if d is None:
                 return None
+            if isinstance(d, _ScaledCube):
+                return d.linear_map(W)
             if _is_zero(d):
                 shape = list(d.shape)
                 shape[axis] = k
                 return _zeros_as(d, shape)
             return d.movedim(axis, -1).linear(W).movedim(-1, axis)
 
-        return Jet(self.val.linear(W, b), grad, lin(self.hess, -3), lin(self.third, -4))
+        return Jet(self.val.linear(W, b), grad, lin(self.hess, -3), lin(self._third, -4))
 
     def matmul(self, M: torch.Tensor) -> "Jet":
         M = torch.as_tensor(M, dtype=DTYPE)
@@ -508,9 +572,14 @@ class Jet:
     def sum(self, dim: Any = None, keepdim: bool = False) -> "Jet":
         dims = self._dims(dim)
         _batch_axis_touched(0 in dims)
-        hess = self.hess.sum(dims, keepdim) if self.hess is not None else None
-        third = self.third.sum(dims, keepdim) if self.third is not None else None
-        return Jet(self.val.sum(dims, keepdim), self.grad.sum(dims, keepdim), hess, third)
+        val = self.val.sum(dims, keepdim)
+
+        def total(d: Interval | None, k: int) -> Interval | None:  # (a zero derivative stays exactly zero)
+            if d is None:
+                return None
+            return _zeros_as(d, (*val.shape, *d.shape[d.ndim - k:])) if _is_zero(d) else d.sum(dims, keepdim)
+
+        return Jet(val, self.grad.sum(dims, keepdim), total(self.hess, 2), total(self.third, 3))
 
     def __getitem__(self, idx) -> "Jet":
         idx = idx if isinstance(idx, tuple) else (idx,)
@@ -614,6 +683,14 @@ def _masked_hull(iv: Interval, mask: torch.Tensor, dim: int, keepdim: bool) -> I
     lo = torch.where(mask, iv.lo, inf).amin(dim, keepdim)
     hi = torch.where(mask, iv.hi, -inf).amax(dim, keepdim)
     return Interval(lo, hi)
+
+
+def _plus(a: Interval, b: Interval) -> Interval:
+    """a + b for derivative parts of one shape; a point 0 adds exactly (no outward rounding), so a zero
+    Hessian of a sum of affine terms stays zero."""
+    if _is_zero(a):
+        return b
+    return a if _is_zero(b) else a + b
 
 
 def _neg(iv: Interval | None) -> Interval | None:

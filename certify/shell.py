@@ -878,7 +878,7 @@ def _clip(rng: Interval):
 
     def fn(v):
         if isinstance(v, Jet):
-            return Jet(clip(v.val), v.grad, v.hess, v.third)
+            return v.with_val(clip(v.val))
         return clip(v) if isinstance(v, Interval) else v
 
     return fn

@@ -342,3 +342,70 @@ def test_checker_third_derivatives_enclose_autograd(name):
             assert not encloses(loop.f(ca.Jet.seed(ca.Iv(X.lo.numpy(), X.hi.numpy()), 3)))
         finally:
             ca.Jet.tanh = real
+
+
+def _layer(seed: int, n: int = 4, H: int = 16, k: int = 3):
+    torch.manual_seed(seed)
+    return torch.randn(H, n, dtype=D64) * 0.8, torch.randn(H, dtype=D64) * 0.3, torch.randn(k, H, dtype=D64)
+
+
+def test_a_constant_factor_keeps_a_zero_hessian_exactly_zero():
+    """x * c (pi's input scaling) on a seed: its Hessian and third derivative stay the point 0, so the
+    tanh layer after it takes the flat chain rule and the factored third derivative."""
+    from certify.jets import _is_zero, _ScaledCube
+
+    X = _random_boxes(4, 8, seed=5)
+    x = Jet.seed(X, 3) * torch.tensor([2.0, -0.5, 3.0, 1e-3], dtype=D64)
+    assert _is_zero(x.hess) and _is_zero(x.third)
+    W1, b1, _ = _layer(0)
+    t = x.linear(W1, b1).tanh()
+    assert isinstance(t._third, _ScaledCube)  # (kept factored until it is used)
+    assert t.third.shape == (8, 16, 4, 4, 4) and not isinstance(t._third, _ScaledCube)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_factored_tanh_layer_third_derivative_encloses_autograd(shared):
+    """W2 tanh(W1 x + b1) with x = A_b z per box (shared: one A for all boxes, pi's first layer; else a
+    different A per box, which the one-cube shortcut must not take): the factored third derivative's
+    linear map contains autograd's at sampled z, and is as tight as the full tensor's."""
+    n, B = 4, 12
+    W1, b1, W2 = _layer(1)
+    g = torch.Generator().manual_seed(2)
+    A = torch.randn(1 if shared else B, n, n, generator=g, dtype=D64).expand(B, n, n)
+    Z = _random_boxes(n, B, seed=3, scale=0.8, width=0.1)
+
+    def net_jet(zj: Jet) -> Jet:
+        x = (zj.unsqueeze(-2) * A).sum(-1)  # x_b = A_b z (per-box constant factors)
+        return x.linear(W1, b1).tanh().linear(W2)
+
+    from certify.jets import _ScaledCube
+
+    F = net_jet(Jet.seed(Z, 3))
+    t = (Jet.seed(Z, 3).unsqueeze(-2) * A).sum(-1).linear(W1, b1).tanh()
+    assert isinstance(t._third, _ScaledCube)  # (the factored form is what is tested)
+    xs = _samples(Z, 16, 4)  # (k, B, n)
+    for b in range(B):
+        f = lambda z, b=b: torch.tanh(A[b] @ z @ W1.T + b1) @ W2.T  # noqa: E731
+        one = Jet(F.val[b:b + 1], F.grad[b:b + 1], F.hess[b:b + 1], F.third[b:b + 1])
+        assert _encloses(one, f, Z[b:b + 1], seed=b, k=8)
+        assert _inside(one.third, _derivs(f, xs[:, b])[3].unsqueeze(1))
+    full = Jet(t.val, t.grad, t.hess, t.third).linear(W2).third  # (the tensor built, then mapped)
+    w_lazy, w_full = (F.third.hi - F.third.lo).sum(), (full.hi - full.lo).sum()
+    assert float(w_lazy) <= float(w_full) * (1 + 1e-9)
+
+
+def test_a_wrong_factored_linear_map_is_caught(monkeypatch):
+    """The factored map with |W| for W (a sign slip in the contraction) misses sampled third
+    derivatives of a tanh network."""
+    from certify.jets import _ScaledCube
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh(), torch.nn.Linear(16, 3)).to(D64)
+    net.requires_grad_(False)
+    g = BoundGraph(net)
+    X = _random_boxes(4, 16, seed=0, scale=1.5, width=0.05)
+    f = lambda x: net(x.unsqueeze(0)).squeeze(0)  # noqa: E731
+    assert _encloses(g(Jet.seed(X, 3)), f, X)
+    right = _ScaledCube.linear_map
+    monkeypatch.setattr(_ScaledCube, "linear_map", lambda self, W: right(self, torch.as_tensor(W).abs()))
+    assert not _encloses(g(Jet.seed(X, 3)), f, X)
