@@ -1,8 +1,10 @@
 """The shell proof with and without the third-order model (v) (certify.shell, ShellSettings.third) on the
-Reptile-adapted UAV (tanh pi, V from its certificate's P): boxes, seconds and status per shell, one JSON
-line each.
+Reptile-adapted UAV (tanh pi, V from its certificate's P) or an LQR checkpoint (``--plant uav``, ``car``,
+``pvtol``: docs/results/certificates/{plant}_lqr.pt with its own V): boxes, seconds and status per shell,
+one JSON line each.
 
-  python benchmarks/third_order.py [--shells 0.0013,0.0015 0.0016644,0.0022627] [--time-limit 200] [--out F.jsonl]
+  python benchmarks/third_order.py [--plant uav-reptile] [--shells 0.0013,0.0015 0.0016644,0.0022627] [--time-limit 200] [--out F.jsonl]
+  python benchmarks/third_order.py --plant uav --shells 0.0729127,0.0876647 0.0876647,0.1054013
 
 The model (v) keeps f's Hessian at each box's centre as a quadratic form in dz and bounds only the
 third-order remainder over the box (full third-derivative tensors; certify.jets third-order jets), where
@@ -40,8 +42,18 @@ def reptile_uav():
     return closed_loop(QuadraticV(torch.as_tensor(P, dtype=torch.float64)), ck.pi, ck.system, ck.xi)
 
 
+def lqr(name: str):
+    """The plant's committed LQR checkpoint's closed loop, with its own V."""
+    from train.checkpoint import load
+
+    ck = load(DOCS / f"{name}_lqr.pt")
+    return closed_loop(ck.V, ck.pi, ck.system, ck.xi)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--plant", default="uav-reptile", choices=["uav-reptile", "uav", "car", "pvtol"],
+                    help="the Reptile-adapted UAV (default) or a plant's LQR checkpoint")
     ap.add_argument("--shells", nargs="+", default=["0.0013,0.0015", "0.0015,0.0017", "0.0016644,0.0022627"],
                     help="shells RHO0,RHO (default: %(default)s)")
     ap.add_argument("--time-limit", type=float, default=200.0, help="seconds per shell proof (default 200)")
@@ -55,12 +67,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:
         ap.error("--shells takes RHO0,RHO pairs with 0 < RHO0 < RHO")
     set_threads(args.threads)
-    prop = Decrease(reptile_uav())
+    prop = Decrease(reptile_uav() if args.plant == "uav-reptile" else lqr(args.plant))
     for rho0, rho in shells:
         for third in (False, True):
             st = ShellSettings(time_limit=args.time_limit, third=third, fallback=False)
             r = prove_shell(prop, rho, rho0, st)
-            line = {"date": datetime.date.today().isoformat(), "plant": "uav-reptile", "rho0": rho0, "rho": rho,
+            line = {"date": datetime.date.today().isoformat(), "plant": args.plant, "rho0": rho0, "rho": rho,
                     "third": third, "status": r.status, "n_boxes": r.n_boxes, "seconds": round(r.wall_time, 1),
                     "undecided": round(r.undecided_fraction, 4), "threads": args.threads,
                     "code": code_version()}

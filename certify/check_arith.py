@@ -246,6 +246,34 @@ def _cube(g: Iv) -> Iv:
     return _outer(g, g)[..., :, :, None] * g[..., None, None, :]
 
 
+class _Cube:
+    """t_...hijk = s_...h g_...hi g_...hj g_...hk unexpanded (phi^(3)(u) u_i u_j u_k of an elementwise phi
+    of an affine u: a tanh layer), until a point linear map contracts it over h (:meth:`linear`) or
+    another rule asks for the full tensor (:meth:`full`, the products of :meth:`Jet._unary`)."""
+
+    def __init__(self, s: Iv, g: Iv):
+        self.s, self.g = s, g  # (..., H), (..., H, n)
+
+    def full(self) -> Iv:
+        return self.s[..., None, None, None] * _cube(self.g)
+
+    def linear(self, W: np.ndarray) -> Iv:
+        """sum_h W_oh t_...hijk (..., out, n, n, n): where every row of g is the same (pi's first
+        layer on a seed shared by the boxes), (W_oh s_h) times the one cube, contracted by :func:`dot`
+        (midpoint-radius, its rounding charged); else the full tensor's linear map."""
+        g = self.g
+        H, n = g.shape[-2:]
+        lo, hi = np.broadcast_arrays(g.lo, g.hi)
+        lo, hi = lo.reshape(-1, H, n), hi.reshape(-1, H, n)
+        if not (np.array_equal(lo, np.broadcast_to(lo[:1], lo.shape)) and np.array_equal(hi, np.broadcast_to(hi[:1], hi.shape))):
+            return self.full().move(-4, -1).linear(W).move(-1, -4)
+        C = _cube(Iv(lo[0], hi[0]))  # (H, n, n, n)
+        C = Iv(C.lo.reshape(H, n**3).T, C.hi.reshape(H, n**3).T)  # (n^3, H)
+        Ws = Iv(W) * self.s[..., None, :]  # (..., out, H)
+        T = dot(Ws, C)  # (..., out, n^3)
+        return Iv(T.lo.reshape(*T.lo.shape[:-1], n, n, n), T.hi.reshape(*T.hi.shape[:-1], n, n, n))
+
+
 #: the open :class:`centred` evaluations: [B, dx (B, m), active]
 _CENTRING: list = []
 
@@ -301,10 +329,17 @@ class Jet:
 
     __array_ufunc__ = None
 
-    def __init__(self, v: Iv, g: Iv | None = None, h: Iv | None = None, order: int = 0, t: Iv | None = None):
+    def __init__(self, v: Iv, g: Iv | None = None, h: Iv | None = None, order: int = 0, t: "Iv | _Cube | None" = None):
         if _CENTRING and g is not None:
             v = _tighten(v, g)
-        self.v, self.g, self.h, self.order, self.t = v, g, h, order, t
+        self.v, self.g, self.h, self.order, self._t = v, g, h, order, t
+
+    @property
+    def t(self) -> Iv | None:
+        """The third derivatives (a tanh layer's kept factored until they are used: :class:`_Cube`)."""
+        if isinstance(self._t, _Cube):
+            self._t = self._t.full()
+        return self._t
 
     @staticmethod
     def of(x: Any) -> "Jet":
@@ -337,6 +372,8 @@ class Jet:
         if self.order >= 3:
             if d3 is None:
                 raise Kink("no third derivative rule here")
+            if self.h is None and self._t is None:  # an affine argument: phi^(3) u_i u_j u_k alone, factored
+                return Jet(f, g, h, self.order, _Cube(d3(), self.g))
             t = d3()[..., None, None, None] * _cube(self.g)
             if self.h is not None:
                 t = t + d2[..., None, None, None] * _sym3(self.h, self.g)
@@ -441,8 +478,10 @@ class Jet:
         h = t = None
         if self.h is not None:
             h = self.h.move(-3, -1).linear(W).move(-1, -3)
-        if self.t is not None:
-            t = self.t.move(-4, -1).linear(W).move(-1, -4)
+        if isinstance(self._t, _Cube):
+            t = self._t.linear(W)
+        elif self._t is not None:
+            t = self._t.move(-4, -1).linear(W).move(-1, -4)
         return Jet(self.v.linear(W, b), g, h, self.order, t)
 
     def sum(self) -> "Jet":

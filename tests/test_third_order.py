@@ -409,3 +409,43 @@ def test_a_wrong_factored_linear_map_is_caught(monkeypatch):
     right = _ScaledCube.linear_map
     monkeypatch.setattr(_ScaledCube, "linear_map", lambda self, W: right(self, torch.as_tensor(W).abs()))
     assert not _encloses(g(Jet.seed(X, 3)), f, X)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_checker_factored_tanh_layer_encloses_autograd(shared, monkeypatch):
+    """The checker's own factored tanh layer (certify.check_arith._Cube): W2 tanh(W1 A_b z + b1) with one A
+    for all boxes (the contraction by dot) or one per box (the full tensor) contains autograd's third
+    derivatives at sampled z; the contraction with |W| for W (a sign slip) is caught."""
+    from certify import check_arith as ca
+
+    n, B = 4, 12
+    W1, b1, W2 = (t.numpy() for t in _layer(1))
+    g = torch.Generator().manual_seed(2)
+    A = torch.randn(1 if shared else B, n, n, generator=g, dtype=D64).expand(B, n, n)
+    Z = _random_boxes(n, B, seed=3, scale=0.8, width=0.1)
+    Zi = ca.Iv(Z.lo.numpy(), Z.hi.numpy())
+    Ai = ca.Iv(np.ascontiguousarray(A.numpy()))
+
+    def third() -> ca.Iv:
+        x = ca.Jet((Ai * Zi[:, None, :]).sum(-1), Ai, None, 3)  # x_b = A_b z, derivative A_b in z
+        h = x.linear(W1, b1).tanh()
+        assert isinstance(h._t, ca._Cube)
+        return h.linear(W2).t
+
+    xs = _samples(Z, 16, 4)
+
+    def encloses(T: ca.Iv) -> bool:
+        ok = True
+        for b in range(B):
+            f = lambda z, b=b: torch.tanh(A[b] @ z @ torch.as_tensor(W1).T + torch.as_tensor(b1)) @ torch.as_tensor(W2).T  # noqa: E731
+            true = _derivs(f, xs[:, b])[3].detach().numpy()
+            lo, hi = T.lo[b], T.hi[b]
+            tol = 1e-9 * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
+            ok &= bool(((lo - tol <= true) & (true <= hi + tol)).all())
+        return ok
+
+    assert encloses(third())
+    if shared:
+        right = ca._Cube.linear
+        monkeypatch.setattr(ca._Cube, "linear", lambda self, W: right(self, np.abs(W)))
+        assert not encloses(third())
