@@ -62,9 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shell-stack", type=float, metavar="RATIO",
                    help="the shell proof's decrease as a stack of thin shells, each rho_b / rho_a <= RATIO, > 1 "
                         f"(default {ShellSettings().stack:.4g}; inf: one shell from rho0 to rho)")
-    p.add_argument("--shell-third", action="store_true",
+    p.add_argument("--shell-third", action=argparse.BooleanOptionalAction, default=None,
                    help="the shell proof's third-order model (v) on the boxes the others leave open: the Hessian at "
-                        "each box's centre and a third-order remainder (fewer boxes, each ~5x dearer; off by default)")
+                        "each box's centre and a third-order remainder (default: on when pi is curved, as a tanh "
+                        "network is; off for an affine pi such as an LQR gain, where it only costs time)")
     p.add_argument("--box-budget", metavar="N",
                    help="at most N boxes bounded by all proofs together (margins, core, rho0, faces, decrease, reach), "
                         "N >= 1; the time limits are then off, so the same checkpoint and settings give the same "
@@ -207,8 +208,8 @@ def settings_from_args(args: argparse.Namespace) -> CertifySettings:
         roa = dataclasses.replace(roa, shell=dataclasses.replace(roa.shell, time_limit=args.level_limit))
     if getattr(args, "shell_stack", None) is not None and roa.shell is not None:
         roa = dataclasses.replace(roa, shell=dataclasses.replace(roa.shell, stack=args.shell_stack))
-    if getattr(args, "shell_third", False) and roa.shell is not None:
-        roa = dataclasses.replace(roa, shell=dataclasses.replace(roa.shell, third=True))
+    if getattr(args, "shell_third", None) is not None and roa.shell is not None:
+        roa = dataclasses.replace(roa, shell=dataclasses.replace(roa.shell, third=args.shell_third))
     if args.no_core:
         roa = dataclasses.replace(roa, core=None)
     reach = None

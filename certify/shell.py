@@ -44,8 +44,8 @@ is left to the |.| h h remainder, where (iii) bounds all of K H. Also on the sat
 when no input is at a limit at 0 (then f_u = f_cl near 0). (UAV LQR at 0.03, 120 s: undecided 2.8%
 without, 0.44% with; docs/results/cubic_2026-12-15.jsonl.)
 
-**The third-order model (v)** (``ShellSettings.third``, ``certify.run --shell-third``; off by default, as
-it costs more time than it saves on the shells measured; certify.check_shell replays it). Model (iii)
+**The third-order model (v)** (``ShellSettings.third``, ``certify.run --shell-third`` / ``--no-shell-third``;
+by default on when pi is curved, :func:`pi_is_curved`; certify.check_shell replays it). Model (iii)
 bounds f's Hessian H over the whole box and charges |K H| h h / 2 to the remainder;
 for a tanh pi that enclosure is ~15 x the sampled range (the dependency across the units). Model (v)
 takes the Hessian H2 at the point z_2 instead, exactly (point jets), and bounds only the third-order
@@ -57,8 +57,9 @@ dz^T (sum_m z_2,m G_m) dz (kept in the per-coordinate forms) + sum_m dz_m dz^T G
 sum_m h_m sum_ij |G_mij| h_i h_j), G = K H2; with the cubic bound also for r3 (G = K (H2 - H0)). Only on
 boxes the other models leave open. Reptile-adapted UAV: the shell [0.0015, 0.0017] in 1 box (whole
 ball's Taylor model; 5885 boxes without; [0.0013, 0.0015] also 1 box, 3431 without), [0.00166, 0.00226] in
-7301 boxes / 152-168 s against 24813 / 110-135 s (2 cores; benchmarks/third_order.py,
-docs/results/third_order_2026-12-24.jsonl): 3.4 x fewer boxes, each ~5 x dearer (n^3 per node and box).
+7301 boxes / 32 s against 24813 / 52 s (2 cores; benchmarks/third_order.py,
+docs/results/third_order_2026-12-24.jsonl; a tanh layer's third derivatives kept factored, certify.jets).
+For an affine pi (UAV LQR) it closes no more boxes and costs 2.4 x the time, so it is off there.
 
 **The partition.** Branch-and-bound over z-boxes covering [-sqrt(r1), sqrt(r1)]^n: a box is closed
 when min |z|^2 > r1 (rule ``above``), max |z|^2 < r0 (``below``), its contraction to B is empty
@@ -153,9 +154,11 @@ class ShellSettings:
     stack: float = 2.0 ** 0.5
     #: the third-order model (v) (:meth:`ShellProblem._third_models`): the Hessian at each box's
     #: centre, kept as a quadratic form, and a third-order remainder over the box (certify.check_shell
-    #: replays it). Off by default: it costs ~5 x a box (Reptile UAV's shell [0.00166, 0.00226]: 7301
-    #: boxes in 152-168 s with it, 24813 in 110-135 s without; [0.0015, 0.0017]: 1 box with it, 5885 without)
-    third: bool = False
+    #: replays it). None (auto): on when pi is curved below its saturation (:func:`pi_is_curved`), where
+    #: it pays (Reptile UAV's tanh pi, shell [0.00166, 0.00226]: 7301 boxes in 32 s with it, 24813 in 52 s
+    #: without; [0.0015, 0.0017]: 1 box, 5885 without), off for an affine pi (UAV LQR, [0.0729, 0.0877]:
+    #: the same 9239 boxes, 34 s with it against 14 s)
+    third: bool | None = None
 
 
 @dataclass
@@ -184,6 +187,19 @@ class ShellResult(BaBResult):
     def shell_rho0(self) -> float:
         """The inner level of this result's own partition (``own_rho0``, else rho0)."""
         return self.rho0 if self.own_rho0 is None else self.own_rho0
+
+
+def pi_is_curved(cl: ClosedLoop, n: int = 8, seed: int = 0) -> bool:
+    """Whether pi has a nonzero Hessian at some of n states near 0 (uniform in 0.05 x the box, in float64
+    by autograd): a tanh network, not an affine pi (an LQR gain, with or without its clamp). Decides
+    ShellSettings.third's default: only pi's curvature makes the model (v) pay (the dynamics' own
+    Hessian is enclosed tightly enough by the models (iii) and (iv))."""
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = (b.reshape(-1).to(DTYPE) for b in (cl.box.lo, cl.box.hi))
+    x = 0.05 * (lo + (hi - lo) * torch.rand(n, lo.numel(), generator=g, dtype=DTYPE))
+    total = lambda v: cl.pi64(v.unsqueeze(0)).sum()  # noqa: E731
+    H = torch.stack([torch.autograd.functional.hessian(total, v) for v in x])
+    return bool(torch.isfinite(H).all() and H.abs().amax() > 1e-12)
 
 
 def _fro_up(a: torch.Tensor) -> float:
@@ -345,7 +361,8 @@ class ShellProblem:
     @classmethod
     def of(cls, prop: Decrease, settings: "ShellSettings", Q: QuadraticForm | None = None) -> "ShellProblem":
         """The problem with the switches of ``settings`` (split, centred and its probe, third)."""
-        return cls(prop, Q, split=settings.split, centred=settings.centred, probe=settings.centred_probe, third=settings.third)
+        third = pi_is_curved(prop.cl) if settings.third is None else settings.third
+        return cls(prop, Q, split=settings.split, centred=settings.centred, probe=settings.centred_probe, third=third)
 
     @staticmethod
     def _affine_nodes(cl: ClosedLoop, Wi: Interval) -> dict:

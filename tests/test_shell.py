@@ -654,13 +654,19 @@ def test_the_refinement_holds_on_the_segments_into_the_ball_and_a_break_is_caugh
 
 
 def test_the_shell_third_option_reaches_the_shell_problem():
-    """certify.run --shell-third sets RoASettings.shell.third, and certify.roa's shell problem (and a
-    stack's) is built with the model (v) on; without the option it is off."""
+    """certify.run --shell-third / --no-shell-third set RoASettings.shell.third, and certify.roa's shell
+    problem (and a stack's) is built with the model (v) on or off; without either it is decided by pi's
+    curvature: off for the PVTOL's LQR gain (affine), on for the Reptile UAV's tanh network."""
     from certify import roa
     from certify.run import build_parser, settings_from_args
+    from certify.shell import pi_is_curved
 
-    prop = Decrease(_loop("pvtol", "continuous"))
-    for argv, want in (([], False), (["--shell-third"], True)):
+    lqr_prop = Decrease(_loop("pvtol", "continuous"))
+    tanh_prop = Decrease(_reptile_uav_loop())
+    assert not pi_is_curved(lqr_prop.cl) and pi_is_curved(tanh_prop.cl)
+    for argv, setting, lqr_on, tanh_on in (([], None, False, True), (["--shell-third"], True, True, True),
+                                           (["--no-shell-third"], False, False, False)):
         st = settings_from_args(build_parser().parse_args(["--ckpt", "x.pt", "--out", "c.json", "--quick", *argv]))
-        assert st.roa.shell.third is want
-        assert roa.shell_problem(prop, st.roa).third is want
+        assert st.roa.shell.third is setting
+        assert roa.shell_problem(lqr_prop, st.roa).third is lqr_on
+        assert roa.shell_problem(tanh_prop, st.roa).third is tanh_on
