@@ -8,8 +8,9 @@ one JSON line each.
 
 The model (v) keeps f's Hessian at each box's centre as a quadratic form in dz and bounds only the
 third-order remainder over the box (full third-derivative tensors; certify.jets third-order jets), where
-the models (iii)/(iv) bound the Hessian over the whole box. Off by default (``certify.run --shell-third``
-turns it on; certify.check replays it); this script measures what it buys.
+the models (iii)/(iv) bound the Hessian over the whole box. By default on only for a curved pi
+(certify.shell.pi_is_curved; ``certify.run --shell-third`` / ``--no-shell-third`` force it; certify.check
+replays it); this script measures what it buys, and what it costs for an affine pi.
 """
 
 from __future__ import annotations

@@ -73,6 +73,15 @@ def _zeros_as(iv: Interval, shape) -> Interval:
     return Interval.point(torch.zeros(shape, dtype=iv.lo.dtype))
 
 
+def _derived(d: Interval | None, val_shape, k: int, fn) -> Interval | None:
+    """fn(d) for a derivative part d (k trailing derivative dims) of a node whose new value has shape
+    val_shape; a point-zero d gives the point zero of the new shape exactly (fn's outward rounding would
+    make it a +-5e-324 interval, and every later chain rule would then take its full product path)."""
+    if d is None:
+        return None
+    return _zeros_as(d, (*val_shape, *d.shape[d.ndim - k:])) if _is_zero(d) else fn(d)
+
+
 def _outer(g: Interval, h: Interval) -> Interval:
     return g.unsqueeze(-1) * h.unsqueeze(-2)
 
@@ -352,15 +361,8 @@ class Jet:
             return NotImplemented
         c = Interval.lift(o)
         val = self.val * c
-
-        def scaled(d: Interval | None, k: int) -> Interval | None:  # (a zero derivative stays exactly zero)
-            if d is None:
-                return None
-            if _is_zero(d):
-                return _zeros_as(d, (*val.shape, *d.shape[d.ndim - k:]))
-            return d * _expand_to(c, k)
-
-        return Jet(val, self.grad * c.unsqueeze(-1), scaled(self.hess, 2), scaled(self.third, 3))
+        return Jet(val, self.grad * c.unsqueeze(-1), _derived(self.hess, val.shape, 2, lambda d: d * _expand_to(c, 2)),
+                   _derived(self.third, val.shape, 3, lambda d: d * _expand_to(c, 3)))
 
     __rmul__ = __mul__
 
@@ -537,20 +539,13 @@ class Jet:
         """y = x W^T + b on the value; the derivatives map through W alone."""
         _batch_axis_touched(self.ndim < 2)
         grad = self.grad.transpose(-1, -2).linear(W).transpose(-1, -2)
-        k = torch.as_tensor(W).shape[0]
-
-        def lin(d: "Interval | _ScaledCube | None", axis: int) -> Interval | None:  # (a zero one stays zero)
-            if d is None:
-                return None
-            if isinstance(d, _ScaledCube):
-                return d.linear_map(W)
-            if _is_zero(d):
-                shape = list(d.shape)
-                shape[axis] = k
-                return _zeros_as(d, shape)
-            return d.movedim(axis, -1).linear(W).movedim(-1, axis)
-
-        return Jet(self.val.linear(W, b), grad, lin(self.hess, -3), lin(self._third, -4))
+        val = self.val.linear(W, b)
+        hess = _derived(self.hess, val.shape, 2, lambda d: d.movedim(-3, -1).linear(W).movedim(-1, -3))
+        if isinstance(self._third, _ScaledCube):
+            third = self._third.linear_map(W)
+        else:
+            third = _derived(self._third, val.shape, 3, lambda d: d.movedim(-4, -1).linear(W).movedim(-1, -4))
+        return Jet(val, grad, hess, third)
 
     def matmul(self, M: torch.Tensor) -> "Jet":
         M = torch.as_tensor(M, dtype=DTYPE)
@@ -573,13 +568,8 @@ class Jet:
         dims = self._dims(dim)
         _batch_axis_touched(0 in dims)
         val = self.val.sum(dims, keepdim)
-
-        def total(d: Interval | None, k: int) -> Interval | None:  # (a zero derivative stays exactly zero)
-            if d is None:
-                return None
-            return _zeros_as(d, (*val.shape, *d.shape[d.ndim - k:])) if _is_zero(d) else d.sum(dims, keepdim)
-
-        return Jet(val, self.grad.sum(dims, keepdim), total(self.hess, 2), total(self.third, 3))
+        return Jet(val, self.grad.sum(dims, keepdim), _derived(self.hess, val.shape, 2, lambda d: d.sum(dims, keepdim)),
+                   _derived(self.third, val.shape, 3, lambda d: d.sum(dims, keepdim)))
 
     def __getitem__(self, idx) -> "Jet":
         idx = idx if isinstance(idx, tuple) else (idx,)

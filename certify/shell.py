@@ -190,16 +190,16 @@ class ShellResult(BaBResult):
 
 
 def pi_is_curved(cl: ClosedLoop, n: int = 8, seed: int = 0) -> bool:
-    """Whether pi has a nonzero Hessian at some of n states near 0 (uniform in 0.05 x the box, in float64
-    by autograd): a tanh network, not an affine pi (an LQR gain, with or without its clamp). Decides
-    ShellSettings.third's default: only pi's curvature makes the model (v) pay (the dynamics' own
-    Hessian is enclosed tightly enough by the models (iii) and (iv))."""
+    """Whether some input of pi has a nonzero Hessian at some of n states near 0 (uniform in 0.05 x the
+    box, float64 autograd, which gives an affine map's exactly): a tanh network, not an affine pi (an LQR
+    gain, with or without its clamp). Decides ShellSettings.third's default: only pi's curvature makes
+    the model (v) pay (the dynamics' own Hessian is enclosed tightly enough by the models (iii) and (iv))."""
     g = torch.Generator().manual_seed(seed)
     lo, hi = (b.reshape(-1).to(DTYPE) for b in (cl.box.lo, cl.box.hi))
     x = 0.05 * (lo + (hi - lo) * torch.rand(n, lo.numel(), generator=g, dtype=DTYPE))
-    total = lambda v: cl.pi64(v.unsqueeze(0)).sum()  # noqa: E731
-    H = torch.stack([torch.autograd.functional.hessian(total, v) for v in x])
-    return bool(torch.isfinite(H).all() and H.abs().amax() > 1e-12)
+    u = lambda v: cl.pi64(v.unsqueeze(0)).squeeze(0)  # noqa: E731
+    H = torch.stack([torch.func.hessian(u)(v) for v in x])  # (n, n_u, n_x, n_x)
+    return bool(torch.isfinite(H).all() and (H != 0).any())
 
 
 def _fro_up(a: torch.Tensor) -> float:
