@@ -325,7 +325,7 @@ def roa_figures(r: RoAResult) -> dict[str, Figure]:
             state=r.witnesses[0].x if r.witnesses else None, extra={"rate": u.rate})
     if ok:
         figs[Name.LMI_ULTIMATE] = Figure(
-            lmi.ultimate_c, Evidence.VERIFIED,
+            stated_ultimate(lmi.ultimate_c, lmi.c), Evidence.VERIFIED,
             "trajectories in E end in {x^T P x <= ultimate_c}: the sound bound delta on |f_cl(0)| (rounding, a float "
             "trim) enters Wdot as an offset (details.lmi.offset); 0 means convergence to x = 0 itself")
     if r.core is not None:
@@ -391,9 +391,21 @@ def _core_figures(core) -> dict[str, Figure]:
                                 "points into the box wherever x^T P x <= c (branch-and-bound of the faces); K invariant "
                                 "and attractive")
     return {Name.CORE_C: Figure(core.c, Evidence.VERIFIED, method, extra={"boxes": core.reason, "clipped": core.clipped}),
-            Name.CORE_ULTIMATE: Figure(core.ultimate_c, Evidence.VERIFIED,
+            Name.CORE_ULTIMATE: Figure(stated_ultimate(core.ultimate_c, core.c), Evidence.VERIFIED,
                                        "trajectories in the core end in {x^T P x <= core.ultimate_c}: the sound bound on "
                                        "|f_cl(0)| enters as an offset; 0 means convergence to x = 0 itself")}
+
+
+#: an ultimate level is stated this much (relative) above the search's bound, and at least ULTIMATE_FLOOR x
+#: the ellipsoid's level: still proven (a larger set), and within reach of an independent re-derivation
+#: whose enclosure of f_cl(0) is wider (certify.check widens libm's functions by 2^-40, the search by 2^-44)
+ULTIMATE_SLACK, ULTIMATE_FLOOR = 1e-3, 1e-6
+
+
+def stated_ultimate(u: float, c: float) -> float:
+    """The ultimate level a certificate states for the search's bound u in an ellipsoid of level c:
+    max(u (1 + ULTIMATE_SLACK), ULTIMATE_FLOOR c), a weaker claim than u; 0 (f_cl(0) = 0 exactly) kept."""
+    return max(float(u) * (1.0 + ULTIMATE_SLACK), ULTIMATE_FLOOR * float(c)) if u else float(u)
 
 
 def margin_figures(m: Margins) -> dict[str, Figure]:

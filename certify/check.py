@@ -29,11 +29,19 @@ the tree's box by construction, requires that box to be the claim's, and re-boun
 7. the z-partitions (:mod:`certify.check_shell`): the shell proof of the decrease (x = W z) and the
    faces proven on their ellipsoid slices (x = x0 + E z), their coordinates' accuracy recomputed
    from V's matrix, each leaf contracted to the box and re-proven in z by the checker's own rules.
+Before the claims: the parameters they rest on are range-checked (:func:`claim_parameters`: time,
+dt > 0, kappa >= 0 and in discrete time < 1, the region definition; the box holds 0, the input
+bounds are the plant's, xi names exactly its parameters), and the checker's reading of V and pi is
+compared with the checkpoint's modules at sample states (:func:`agree`; every parameter and buffer
+accounted for, :func:`_accounted`). In discrete time it also proves E inside S
+(:func:`ellipsoid_in_level`: a step from {V <= rho0} lands in the invariant E); a verified rho at or
+above the certificate's own falsified upper level, or a stored counterexample inside the ring, is
+invalid; a reach target must be a set proven in the same run.
 It prints one line per claim and then ``valid``, or ``invalid`` with the first failing leaf and a
-state in it. It never says ``valid`` for a claim it did not re-check: the lines say which were
-checked; a figure it proves only more weakly (the ultimate levels) is named as not re-checked, and
-a certificate whose rho needs an unchecked claim, or that holds a claim or a verified figure the
-checker has no rule for, is ``incomplete``.
+state in it. ``valid`` means that every figure the certificate marks verified was re-derived in this
+run (:attr:`Report.rederived`); otherwise ``incomplete``, naming each figure it did not re-derive (a
+figure it proves only more weakly, a claim without a stored proof, a claim or figure it has no rule
+for). ``--accept-incomplete`` makes ``incomplete`` exit 0.
 Exit status 0 valid, 1 invalid or incomplete, 2 bad input (one line on stderr).
 
 The checker's modules (this one, :mod:`certify.check_arith`, :mod:`certify.check_core`,
@@ -152,6 +160,8 @@ class Report:
     failure: str | None = None
     unchecked: list[str] = field(default_factory=list)
     wall_time: float = 0.0
+    #: every verified figure the checker re-derived in this run, with the value it holds it to
+    rederived: dict = field(default_factory=dict)
 
     def fail(self, claim: str, why: str) -> None:
         if self.failure is None:
@@ -164,15 +174,13 @@ class Report:
     def text(self) -> str:
         out = list(self.lines)
         out += [f"not re-checked: {u}" for u in self.unchecked]
-        if self.status == "valid" and self.unchecked:
-            out.append("valid (the claims marked 'checked'; those listed as not re-checked rest on the search's word)")
-        elif self.status == "valid":
+        if self.status == "valid":
             out.append("valid")
         elif self.status == "invalid":
             out.append(f"invalid: {self.failure}")
         else:
-            out.append("incomplete: the certified level rests on claims the checker did not re-check, or the certificate "
-                       "holds claims it has no rule for (listed above)")
+            out.append("incomplete: the certificate holds verified figures this check did not re-derive, or claims it has "
+                       "no rule for (listed above as not re-checked); every claim marked 'checked' holds")
         return "\n".join(out)
 
 
@@ -218,33 +226,91 @@ def _const(v: np.ndarray) -> Jet:
     return Jet(Iv(v[None, :]))
 
 
+def _minus_at_zero(y: Jet, y0: Jet, x: Jet, zero: np.ndarray) -> Jet:
+    """y - y0 for y = g(x inv), y0 = g(zero): exactly 0 in value on the rows where x is the point 0
+    and zero = 0 (then x inv = zero: the same real number twice, where interval subtraction would
+    leave its width), y's derivatives kept."""
+    d = y - y0
+    if np.any(zero != 0):
+        return d
+    at = ((x.v.lo == 0) & (x.v.hi == 0)).all(-1)
+    if not np.any(at):
+        return d
+    at = np.broadcast_to(np.asarray(at)[..., None], d.v.lo.shape)
+    return Jet(Iv(np.where(at, 0.0, d.v.lo), np.where(at, 0.0, d.v.hi)), d.g, d.h, d.order, d._t)
+
+
+#: the parameters and buffers each network type of train.nets has, besides its nn.Sequential's
+#: (``phi`` / ``g``): the checker reads every one of them, and refuses a module with any other
+_BUFFERS = {"LyapunovNet": ("inv_scale", "zero"), "PolicyNet": ("inv_scale", "zero", "u_trim", "u_scale", "u_low", "u_high"),
+            "QuadraticV": ("P",), "LinearPolicy": ("K", "u_trim", "u_low", "u_high")}
+_SEQUENTIAL = {"LyapunovNet": "phi", "PolicyNet": "g"}
+
+
+def _accounted(module, kind: str, what: str) -> None:
+    """UsageError unless ``module`` is exactly train.nets' ``kind`` (not a subclass: its forward is the
+    one this module writes again) and its parameters and buffers are exactly those the reading uses."""
+    from train import nets  # the network types whose functions the checker writes again (no search code)
+
+    if type(module) is not nets.REGISTRY.get(kind):
+        raise UsageError(f"the checker has no rule for a {what} of type {type(module).__module__}.{kind}")
+    seq = _SEQUENTIAL.get(kind)
+    expected = set(_BUFFERS[kind])
+    if seq is not None:
+        expected |= {f"{seq}.{k}" for k in getattr(module, seq).state_dict()}
+        extra_modules = {name for name, _ in module.named_children()} - {seq}
+    else:
+        extra_modules = {name for name, _ in module.named_children()}
+    have = set(module.state_dict())
+    if have != expected or extra_modules:
+        odd = sorted((have ^ expected) | extra_modules)
+        raise UsageError(f"the checker cannot account for the {what}'s parameters or buffers {', '.join(odd)}; refused")
+    if module._forward_hooks or module._forward_pre_hooks or any(m._forward_hooks or m._forward_pre_hooks
+                                                                    for m in module.modules()):
+        raise UsageError(f"the {what} has forward hooks the checker does not read; refused")
+
+
 def network(module, what: str) -> Callable[[Jet], Jet]:
-    """The function of a checkpoint's V or pi on the checker's jets (the network types of train.nets:
-    LyapunovNet, PolicyNet, QuadraticV, LinearPolicy); UsageError for another type."""
+    """The function of a checkpoint's V or pi on the checker's jets, written again from the module's
+    own equations (the network types of train.nets: LyapunovNet, PolicyNet, QuadraticV,
+    LinearPolicy), every parameter and buffer read (:func:`_accounted`); UsageError for another
+    type. :func:`agree` then compares it with the module at sample states."""
     kind = type(module).__name__
+    if kind not in _BUFFERS:
+        raise UsageError(f"the checker has no rule for a {what} of type {kind}")
+    _accounted(module, kind, what)
     if kind == "LyapunovNet":
+        # V(x) = |phi(x inv) - phi(zero)|^2 + eps |x inv|^2 ("pd"), or phi(x inv) ("plain"): zero as the module reads it
         phi, inv, zero, eps = _layers(module.phi), _np(module.inv_scale), _np(module.zero), float(module.eps)
-        phi0 = None if module.form == "plain" else _run(phi, _const(zero * inv))
+        if module.form not in ("plain", "pd"):
+            raise UsageError(f"the checker has no rule for a LyapunovNet of form {module.form!r}")
+        phi0 = None if module.form == "plain" else _run(phi, _const(zero))
 
         def V(x: Jet) -> Jet:
             z = x * inv
             if phi0 is None:
                 return _run(phi, z)[0]
-            d = _run(phi, z) - phi0
+            d = _minus_at_zero(_run(phi, z), phi0, x, zero)
             return (d * d).sum() + eps * (z * z).sum()
 
         return V
     if kind == "PolicyNet":
+        # pi(x) = clamp(u_trim + u_scale (g(x inv) - g(zero)), u_low, u_high)
         g, inv, zero = _layers(module.g), _np(module.inv_scale), _np(module.zero)
         trim, scale, lo, hi = (_np(getattr(module, k)) for k in ("u_trim", "u_scale", "u_low", "u_high"))
-        g0 = _run(g, _const(zero * inv))
+        g0 = _run(g, _const(zero))
         if not g or g[0][0] != "linear":
-            return lambda x, bounds=None: (trim + scale * (_run(g, x * inv) - g0)).clamp(lo, hi)
+            def pi_plain(x: Jet, bounds=None) -> Jet:
+                xs = x * inv
+                return (trim + scale * _minus_at_zero(_run(g, xs), g0, x, zero)).clamp(lo, hi)
+
+            return pi_plain
         W, b = g[0][1], g[0][2]
 
         def pi(x: Jet, bounds=None) -> Jet:
-            z = (x * inv).linear(W, b)
-            return (trim + scale * (_run(g[1:], z if bounds is None else _clip(z, bounds)) - g0)).clamp(lo, hi)
+            xs = x * inv
+            z = xs.linear(W, b)
+            return (trim + scale * _minus_at_zero(_run(g[1:], z if bounds is None else _clip(z, bounds)), g0, x, zero)).clamp(lo, hi)
 
         # its first affine node W (x inv) + b as A x + b (A rounded: the range adds 2 eps |A| |x|)
         pi.affine = (W * inv[None, :], np.zeros(W.shape[0]) if b is None else b, True)
@@ -254,17 +320,44 @@ def network(module, what: str) -> Callable[[Jet], Jet]:
         V = lambda x: (x.linear(P.T) * x).sum()  # noqa: E731 (x^T P x on jets)
         V.S = 0.5 * P + 0.5 * P.T  # its symmetric matrix (within 2**-53 |S| entrywise), for the closed forms
         return V
-    if kind == "LinearPolicy":
-        K, trim, lo, hi = (_np(getattr(module, k)) for k in ("K", "u_trim", "u_low", "u_high"))
+    K, trim, lo, hi = (_np(getattr(module, k)) for k in ("K", "u_trim", "u_low", "u_high"))
 
-        def lin(x: Jet, bounds=None) -> Jet:
-            z = trim - x.linear(K)
-            return (z if bounds is None else _clip(z, bounds)).clamp(lo, hi)
+    def lin(x: Jet, bounds=None) -> Jet:  # pi(x) = clamp(u_trim - K x, u_low, u_high)
+        z = trim - x.linear(K)
+        return (z if bounds is None else _clip(z, bounds)).clamp(lo, hi)
 
-        lin.affine = (-K, trim, False)  # trim - K x, exact
-        lin.clamp_affine = (-K, trim, lo, hi)  # pi = clamp(A x + b, lo, hi) exactly (certify.check_sat)
-        return lin
-    raise UsageError(f"the checker has no rule for a {what} of type {kind}")
+    lin.affine = (-K, trim, False)  # trim - K x, exact
+    lin.clamp_affine = (-K, trim, lo, hi)  # pi = clamp(A x + b, lo, hi) exactly (certify.check_sat)
+    return lin
+
+
+#: states at which the checker's reading of each network is compared with the module itself
+AGREE_SAMPLES = 256
+
+
+def agree(module, fn: Callable[[Jet], Jet], lo: np.ndarray, hi: np.ndarray, what: str) -> None:
+    """UsageError unless the checker's reading ``fn`` of ``module`` contains the module's own float64
+    value (to 1e-9 relative) at x = 0, the box's corners' midpoints and AGREE_SAMPLES seeded states
+    of the box [lo, hi]: the checker evaluates exactly the checkpoint's function, or refuses."""
+    import copy
+
+    import torch  # (as the checkpoint's loader; the checker's arithmetic is numpy)
+
+    rng = np.random.default_rng(20261225)
+    xs = np.concatenate([np.zeros((1, lo.size)), 0.5 * lo[None, :], 0.5 * hi[None, :],
+                         lo + (hi - lo) * rng.random((AGREE_SAMPLES, lo.size))])
+    m64 = copy.deepcopy(module).double().eval()
+    with torch.no_grad():
+        ref = m64(torch.as_tensor(xs, dtype=torch.float64)).numpy().reshape(xs.shape[0], -1)
+    got = fn(Jet(Iv(xs))).v
+    glo, ghi = got.lo.reshape(xs.shape[0], -1), got.hi.reshape(xs.shape[0], -1)
+    tol = 1e-9 * (1.0 + np.abs(ref))
+    bad = ~((glo - tol <= ref) & (ref <= ghi + tol))
+    if bad.any() or glo.shape != ref.shape:
+        i = int(np.nonzero(bad.any(-1))[0][0]) if bad.any() else 0
+        raise UsageError(f"the checker's reading of the {what} differs from the checkpoint's module at x = "
+                         f"({', '.join(f'{v:.6g}' for v in xs[i])}): {ref[i].tolist()} against [{glo[i].tolist()}, "
+                         f"{ghi[i].tolist()}]; refused")
 
 
 class Loop:
@@ -632,6 +725,7 @@ def check_lmi(loop: Loop, P: np.ndarray, c: float, stored: dict, claimed_ultimat
     if claimed_ultimate is not None:
         if ultimate <= claimed_ultimate * (1 + 1e-6):
             rep.ok(f"{Name.LMI_ULTIMATE} = {claimed_ultimate:.6g}", f"recomputed {ultimate:.6g}")
+            rep.rederived[Name.LMI_ULTIMATE] = claimed_ultimate
         else:  # the checker's own enclosure of f_cl(0) is wider than the search's: a weaker bound only
             rep.unchecked.append(f"{Name.LMI_ULTIMATE} = {claimed_ultimate:.6g} (the checker's own, wider bounds prove "
                                  f"{ultimate:.6g}: trajectories in E end in that set; E's invariance does not depend on it)")
@@ -808,6 +902,7 @@ def check_core(loop: Loop, arrays: dict, meta: dict, c: float, details_P, claime
     if claimed_ultimate is not None:
         if ultimate <= claimed_ultimate * (1 + 1e-6):
             rep.ok(f"{Name.CORE_ULTIMATE} = {claimed_ultimate:.6g}", f"recomputed {ultimate:.6g}")
+            rep.rederived[Name.CORE_ULTIMATE] = claimed_ultimate
         else:
             rep.unchecked.append(f"{Name.CORE_ULTIMATE} = {claimed_ultimate:.6g} (the checker's own, wider bounds prove "
                                  f"{ultimate:.6g}: trajectories in E_c end in that set; E_c's invariance does not depend on it)")
@@ -978,6 +1073,7 @@ def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: 
         if check_stored(sub, f"{name} = {value:.9g}", arrays, s["key"], dlo, dhi, judge, rules={BOUNDED: f"'bounded': its bound <= {claimed:.9g}",
                                                                            BALL: "'ball': inside |x| < r"}):
             proven[q] = claimed
+            rep.rederived[name] = value
             rep.lines += sub.lines
             continue
         # a leaf above the figure: by how much (the checker's own bounds are a little wider than the search's)
@@ -993,6 +1089,7 @@ def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: 
     if verdict is not None and verdict.evidence.value == "verified":
         if eta is not None and cd is not None and cd < -eta:
             rep.ok(f"{Name.VERDICT}", f"c_delta <= {cd:.6g} < eta0 >= {-eta:.6g}")
+            rep.rederived[Name.VERDICT] = verdict.value
         elif "minus_eta0" in proven and "c_delta" in proven:
             rep.fail(Name.VERDICT, f"c_delta <= {cd:.6g} is not below eta0 >= {-eta:.6g}")
         else:
@@ -1003,6 +1100,7 @@ def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: 
             bound = (Iv(lv) * Iv(ed) / Iv(r).sqr()).hi
             if bound <= coarse:
                 rep.ok(Name.C_DELTA_COARSE, f"L_V eps_delta / r^2 <= {bound:.6g}")
+                rep.rederived[Name.C_DELTA_COARSE] = coarse
             else:
                 rep.unchecked.append(f"{Name.C_DELTA_COARSE} = {coarse:.9g} (from the re-checked bounds: {bound:.9g})")
         else:
@@ -1056,7 +1154,9 @@ def deployed_error(loop: Loop, X: Iv) -> np.ndarray:
     return float32.deployed_error(loop.system, loop.xi_value, loop.u_lo, loop.u_hi, loop.u_err, X.lo, X.hi)
 
 
-def _inflow_face(loop: Loop, V, d: int, value: float, upper: bool, rho: float, lo: np.ndarray, hi: np.ndarray):
+def _inflow_face(loop: Loop, V, d: int, value: float, upper: bool, rho: float, lo: np.ndarray, hi: np.ndarray,
+                 inflow: bool = True):
+    """(judge, embed, keep) of the face x_d = value: on each leaf V > rho or (``inflow``) the flow strictly into the box."""
     keep = [i for i in range(lo.size) if i != d]
 
     def embed(y: np.ndarray) -> np.ndarray:
@@ -1072,7 +1172,7 @@ def _inflow_face(loop: Loop, V, d: int, value: float, upper: bool, rho: float, l
         F = mean_value(loop.f(Jet.seed(X, 1))[d], loop.f(Jet(Iv(c))).v[..., d], X, c) * sgn
         if loop.u_err is not None:
             F = F + deployed_error(loop, X)[:, d]
-        return (rule == PROVEN) & ((v.lo > rho) | (F.hi < 0))
+        return (rule == PROVEN) & ((v.lo > rho) | ((F.hi < 0) & inflow))
 
     return judge, embed, keep
 
@@ -1152,7 +1252,16 @@ def load_loop(cert: Certificate, cert_path: pathlib.Path, ckpt: str | None) -> L
     sysm = ck.system
     if sysm.name != ident.get("system"):
         raise UsageError(f"the checkpoint is for {sysm.name}, the certificate for {ident.get('system')}")
-    xi = np.array([float(ident["xi"][k]) for k in sysm.params.names])
+    names = list(sysm.params.names)
+    xi_rec = ident.get("xi")
+    if not isinstance(xi_rec, dict) or sorted(xi_rec) != sorted(names):
+        raise UsageError(f"the certificate's identity.xi must name exactly the plant's parameters {names}")
+    try:
+        xi = np.array([float(xi_rec[k]) for k in names])
+    except (TypeError, ValueError):
+        raise UsageError("the certificate's identity.xi holds a value that is not a number") from None
+    if not np.isfinite(xi).all():
+        raise UsageError("the certificate's identity.xi holds a value that is not finite")
     V = ck.V
     if ident.get("lyapunov") is not None:  # V = x^T P x from pi's linearisation (certify.lyapunov), P as stored
         try:
@@ -1163,13 +1272,91 @@ def load_loop(cert: Certificate, cert_path: pathlib.Path, ckpt: str | None) -> L
             V = QuadraticV(torch.as_tensor(P_of_record(ident["lyapunov"], sysm.n_x), dtype=torch.float64))
         except ValueError as e:
             raise UsageError(f"the certificate's V: {e}") from None
-    loop = Loop(sysm, network(V, "V"), network(ck.pi, "pi"), xi, ident["u_bounds"])
+    lo, hi = _box_of(ident, sysm.n_x)
+    Vf, pif = network(V, "V"), network(ck.pi, "pi")
+    agree(V, Vf, lo, hi, "V")
+    agree(ck.pi, pif, lo, hi, "pi")
+    loop = Loop(sysm, Vf, pif, xi, _u_bounds_of(ident, sysm))
     loop.pi_module = ck.pi  # for the float32 error bound, which reads its layers
     return loop
 
 
+def _box_of(ident: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """identity.box as (lo, hi): finite, n components each, lo < 0 < hi; UsageError otherwise."""
+    try:
+        lo, hi = (np.asarray(b, dtype=np.float64) for b in ident["box"])
+    except (KeyError, TypeError, ValueError):
+        raise UsageError("the certificate's identity.box is not a box (lo, hi)") from None
+    if lo.shape != (n,) or hi.shape != (n,) or not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        raise UsageError(f"the certificate's identity.box must be two finite vectors of {n} components")
+    if not (np.all(lo < 0) and np.all(hi > 0)):
+        raise UsageError("the certificate's identity.box does not hold the equilibrium x = 0 in its interior")
+    return lo, hi
+
+
+def _u_bounds_of(ident: dict, sysm: systems.System) -> tuple[np.ndarray, np.ndarray]:
+    """identity.u_bounds, which must be the plant's own input bounds (the saturation of the real
+    loop); UsageError otherwise."""
+    try:
+        ulo, uhi = (np.asarray(b, dtype=np.float64).reshape(-1) for b in ident["u_bounds"])
+    except (KeyError, TypeError, ValueError):
+        raise UsageError("the certificate's identity.u_bounds is not (lo, hi)") from None
+    plo, phi = (np.asarray(b.detach().double().numpy()).reshape(-1) for b in (sysm.u_low, sysm.u_high))
+    if ulo.shape != plo.shape or uhi.shape != phi.shape or not (np.array_equal(ulo, plo) and np.array_equal(uhi, phi)):
+        raise UsageError(f"the certificate's input bounds {ulo.tolist()} .. {uhi.tolist()} are not the plant's "
+                         f"{plo.tolist()} .. {phi.tolist()}: this checker replays loops saturated at the plant's bounds; refused")
+    return ulo, uhi
+
+
+@dataclass(frozen=True)
+class Parameters:
+    """The parameters the claims rest on, read from the certificate and checked for range and meaning."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    time: str
+    dt: float
+    kappa: float
+    region: str
+
+
+#: RoASettings.region: the face condition the level was certified with (certify.roa)
+REGIONS = ("invariant", "inside")
+
+
+def claim_parameters(cert: Certificate, n: int) -> tuple[Parameters | None, str | None]:
+    """(the checked parameters, None), or (None, why they cannot hold a claim): time continuous or
+    discrete; dt finite and positive (discrete: the Euler step x+ = x + dt f); the decay rate kappa
+    finite, kappa >= 0 (continuous: Vdot + kappa V < 0 is a decrease only then) and kappa < 1
+    (discrete: V(x+) < (1 - kappa) V(x)); the region definition one of REGIONS."""
+    ident = cert.identity
+    lo, hi = _box_of(ident, n)
+    time = ident.get("time")
+    if time not in ("continuous", "discrete"):
+        return None, f"identity.time = {time!r} is neither 'continuous' nor 'discrete'"
+    try:
+        dt = float(ident.get("dt") or 0.0)
+    except (TypeError, ValueError):
+        return None, f"identity.dt = {ident.get('dt')!r} is not a number"
+    if time == "discrete" and not (math.isfinite(dt) and dt > 0):
+        return None, f"identity.dt = {dt!r}: a discrete-time claim needs a finite step dt > 0"
+    roa = (ident.get("settings") or {}).get("roa") or {}
+    try:
+        kappa = float(roa.get("kappa") or 0.0)
+    except (TypeError, ValueError):
+        return None, f"identity.settings.roa.kappa = {roa.get('kappa')!r} is not a number"
+    if not (math.isfinite(kappa) and kappa >= 0 and (time == "continuous" or kappa < 1)):
+        return None, (f"identity.settings.roa.kappa = {kappa!r} is outside [0, {'inf' if time == 'continuous' else '1'}): "
+                      "the condition it states would not be a decrease of V")
+    region = roa.get("region", "invariant")
+    if region not in REGIONS:
+        return None, f"identity.settings.roa.region = {region!r} is not one of {REGIONS}"
+    return Parameters(lo, hi, time, dt, kappa, region), None
+
+
 def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
-    """Re-check a certificate's stored proof (module docstring); a :class:`Report`."""
+    """Re-check a certificate's stored proof (module docstring); a :class:`Report`. ``valid`` only when
+    every figure the certificate marks verified was re-derived in this run (``Report.rederived``)."""
     t0 = perf_counter()
     cert_path = pathlib.Path(cert_path)
     cert = load_certificate(cert_path)
@@ -1177,114 +1364,263 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
     loop = load_loop(cert, cert_path, ckpt)
     rep = Report()
     ident = cert.identity
-    lo, hi = (np.asarray(b, dtype=np.float64) for b in ident["box"])
+    par, why = claim_parameters(cert, loop.system.n_x)
+    if par is None:
+        rep.fail("identity", why)
+        return _done(rep, t0)
+    lo, hi = par.lo, par.hi
+    loop.time, loop.dt = par.time, par.dt
     claims = meta.get("claims") or {}
-    rep.unchecked += list(meta.get("not_recorded") or [])
-    if "margins" in claims:
-        check_margins(loop, cert, claims["margins"], arrays, rep)
-    else:
-        rep.unchecked += [f"{k} (Proposition 2's bound: no tree stored)" for k, f in cert.figures.items()
-                          if k.startswith("margins.") and f.evidence.value == "verified"]
+    if not isinstance(claims, dict):
+        rep.fail("details.proof.claims", "not a mapping of claims")
+        return _done(rep, t0)
+    rep.unchecked += [str(u) for u in (meta.get("not_recorded") or [])]
     arith = ident.get("arithmetic") or meta.get("arithmetic") or {}
+    if arith.get("pi") not in (None, "real", "float32"):
+        rep.fail("identity.arithmetic", f"pi in {arith.get('pi')!r} arithmetic: this checker knows 'real' and 'float32'")
+        return _done(rep, t0)
     if arith.get("pi") == "float32":
         loop.u_err = float32.pi_error(loop.pi_module, lo, hi)
         rep.ok("pi in float32 as deployed", f"a-priori error bound |u_32 - u| <= {', '.join(f'{e:.3g}' for e in loop.u_err)} "
                                             "recomputed; every bound below includes it")
+    if "margins" in claims:
+        check_margins(loop, cert, claims["margins"], arrays, rep)
     rho, rho0, c = _figure(cert, Name.RHO), _figure(cert, Name.RHO0), _figure(cert, Name.LMI_C)
-    if rho is None:
-        rep.status = "incomplete"
-        rep.unchecked.append(f"{Name.RHO}: not verified in the certificate; nothing to check")
-        return _done(rep, t0)
-    if ident.get("time") not in ("continuous", "discrete") or (cert.figure(Name.RHO).get("region") is None):
-        rep.status = "incomplete"
-        rep.unchecked.append("this checker replays certificates of the region S only")
-        return _done(rep, t0)
-    loop.time, loop.dt = ident["time"], float(ident.get("dt") or 0.0)
-    kappa = float(((ident.get("settings") or {}).get("roa") or {}).get("kappa") or 0.0)
+    # ---- the invariant ellipsoids: the LMI's E and the proven core's E_c, each proven here or not at all
+    proven: dict[str, tuple[np.ndarray, float]] = {}  # "lmi" / "core": (P, c) proven in this run
     P = arrays.get("lmi.P")
-    ok = P is not None and c is not None and "lmi" in claims
-    if ok:
-        ok = check_lmi(loop, P, c, claims["lmi"], _figure(cert, Name.LMI_ULTIMATE), lo, hi, rep)
-    elif c is not None:
-        rep.unchecked.append(f"{Name.LMI_C}: no LMI record")
+    if c is not None and P is not None and "lmi" in claims:
+        P = np.asarray(P, dtype=np.float64)
+        if P.shape != (lo.size, lo.size) or not np.isfinite(P).all():
+            rep.fail(Name.LMI_C, "the proof's lmi.P is not a finite n x n matrix")
+        elif check_lmi(loop, P, c, claims["lmi"], _figure(cert, Name.LMI_ULTIMATE), lo, hi, rep):
+            proven["lmi"] = (P, c)
+            rep.rederived[Name.LMI_C] = c
     core_c = _figure(cert, Name.CORE_C)
-    core_ok = False
     clipped = bool((cert.details.get("core") or {}).get("clipped"))
     if core_c is not None and clipped and not (claims.get("core") or {}).get("clipped"):
         rep.fail(Name.CORE_C, "the certificate's core is clipped to the box, its proof is not")
-        ok = False
     elif core_c is not None and "core" in claims and "core.P" in arrays:
-        core_ok = check_core(loop, arrays, claims["core"], core_c, (cert.details.get("core") or {}).get("P"),
-                             _figure(cert, Name.CORE_ULTIMATE), lo, hi, rep)
-        ok &= core_ok
-    elif core_c is not None:
-        rep.unchecked.append(f"{Name.CORE_C} (the proven core's box proof is not recorded)")
+        if check_core(loop, arrays, claims["core"], core_c, (cert.details.get("core") or {}).get("P"),
+                      _figure(cert, Name.CORE_ULTIMATE), lo, hi, rep):
+            proven["core"] = (np.asarray(arrays["core.P"], dtype=np.float64), core_c)
+            rep.rederived[Name.CORE_C] = core_c
+    # ---- the region S = {x in box : V(x) <= rho}
     S = getattr(loop.V, "S", None)  # a quadratic V's matrix: closed forms
+    region_ok = rho is not None
+    if rho is not None and cert.figure(Name.RHO).get("region") is None:
+        rep.unchecked.append(f"{Name.RHO}: not a certificate of the region S (this checker replays those only)")
+        region_ok = False
+    if rho is not None and rho0 is None:
+        rep.unchecked.append(f"{Name.RHO}: {Name.RHO0} is not verified, and rho's argument starts from it")
+        region_ok = False
+    if region_ok:
+        rho_upper = cert.figure(Name.RHO_UPPER)
+        if not (math.isfinite(rho) and math.isfinite(rho0) and 0 <= rho0 <= rho):
+            rep.fail(Name.RHO, f"rho0 = {rho0!r} and rho = {rho!r} are not levels 0 <= rho0 <= rho")
+            region_ok = False
+        elif rho_upper is not None and rho_upper.evidence.value == "falsified" and isinstance(rho_upper.value, (int, float)) \
+                and rho >= float(rho_upper.value):
+            rep.fail(Name.RHO, f"the certificate contradicts itself: verified rho = {rho!r} is not below its own falsified "
+                               f"upper level {Name.RHO_UPPER} = {rho_upper.value!r} (a counterexample inside S)")
+            region_ok = False
+        elif not _counterexamples_outside(loop, cert, rho, rho0, lo, hi, rep):
+            region_ok = False
     inner = claims.get("inner") or {}
-    if inner.get("ellipsoid") == "core":  # rho0 inside the proven core's ellipsoid
-        P, c = (arrays["core.P"], core_c) if core_ok else (None, None)
-        if not core_ok:
-            rep.unchecked.append(f"{Name.RHO0}: its ellipsoid, the proven core, is not proven")
-    if inner.get("closed_form") and S is not None and rho0 is not None and c is not None and P is not None:
-        m = pd_margin(c * S - rho0 * P, 4 * 2.0**-53 * (c * np.linalg.norm(S) + rho0 * np.linalg.norm(P)))
-        name = f"{Name.RHO0} = {rho0:.6g} ({{V <= rho0}} inside E, closed form)"
-        if m > 0:
-            rep.ok(name, f"c S - rho0 P positive definite (lambda_min >= {m:.3g})")
+    E = None  # the proven ellipsoid that holds {V <= rho0} (P, c)
+    if region_ok:
+        which = "core" if inner.get("ellipsoid") == "core" else "lmi"
+        E = proven.get(which)
+        if E is None:
+            rep.unchecked.append(f"{Name.RHO0}: its ellipsoid, {'the proven core' if which == 'core' else 'the LMI ellipsoid'}"
+                                 ", is not proven in this run")
+            region_ok = False
+    if region_ok:
+        P, c = E
+        if inner.get("closed_form") and S is not None:
+            m = pd_margin(c * S - rho0 * P, 4 * 2.0**-53 * (c * np.linalg.norm(S) + rho0 * np.linalg.norm(P)))
+            name = f"{Name.RHO0} = {rho0:.6g} ({{V <= rho0}} inside E, closed form)"
+            if m > 0:
+                rep.ok(name, f"c S - rho0 P positive definite (lambda_min >= {m:.3g})")
+                rep.rederived[Name.RHO0] = rho0
+            else:
+                region_ok = False
+                rep.fail(name, f"c S - rho0 P is not proven positive definite (margin {m:.3g})")
+        elif "inner" in claims and ("inner.lo" in arrays or "inner.tree" in arrays):
+            if check_stored(rep, f"{Name.RHO0} = {rho0:.6g} ({{V <= rho0}} inside E)", arrays, "inner", lo, hi,
+                            _inner_judge(loop, P, c, rho0)):
+                rep.rederived[Name.RHO0] = rho0
+            else:
+                region_ok = False
         else:
-            ok = False
-            rep.fail(name, f"c S - rho0 P is not proven positive definite (margin {m:.3g})")
-    elif "inner" in claims and rho0 is not None and c is not None and P is not None and (
-            "inner.lo" in arrays or "inner.tree" in arrays):
-        ok &= check_stored(rep, f"{Name.RHO0} = {rho0:.6g} ({{V <= rho0}} inside E)", arrays, "inner", lo, hi,
-                           _inner_judge(loop, P, c, rho0))
-    else:
-        rep.unchecked.append(f"{Name.RHO0}: no partition stored")
-    if rho > (rho0 or 0.0):
-        faces = {(f["dim"], f["value"]): f for f in claims.get("faces", [])}
-        unrecorded = {(f["dim"], f["value"]): f for f in claims.get("faces_unrecorded", [])}
-        for d in range(lo.size if loop.time == "continuous" else 0):  # (discrete: x+ in the box, in the decrease)
-            for value, upper in ((float(lo[d]), False), (float(hi[d]), True)):
-                f = faces.get((d, value))
-                name = f"{Name.RHO} = {rho:.6g}: face x_{d} = {value:.6g}"
-                if f is None and (d, value) in unrecorded:  # proven by a search whose partition is not stored
-                    rep.unchecked.append(f"{name} (proven by {unrecorded[(d, value)].get('method')}, not recorded)")
-                    continue
-                if f is None and S is not None:  # proven in closed form: V > rho on the whole hyperplane
-                    m = above_on_hyperplane(S, d, value, rho)
-                    if m > 0:
-                        rep.ok(name, f"closed form: V > rho on the hyperplane (lambda_min >= {m:.3g})")
-                    else:
-                        ok = False
-                        rep.fail(name, f"no partition stored and V > rho on the face is not proven in closed form ({m:.3g})")
-                    continue
-                if f is None:
-                    rep.unchecked.append(f"{name} (no partition stored)")
-                    continue
-                if f.get("method") == cs.FACE_SLICE:  # proven on the face's ellipsoid slice (certify.check_shell)
-                    ok &= cs.check_face_slice(rep, name, loop, S, arrays, f, d, value, upper, rho, lo, hi)
-                    continue
-                judge, embed, keep = _inflow_face(loop, loop.V, d, value, upper, rho, lo, hi)
-                ok &= check_stored(rep, name, arrays, f["key"], lo[keep], hi[keep], judge, embed)
-        if (claims.get("decrease") or {}).get("method") == cs.SHELL_RATIO:  # z-boxes (certify.check_shell)
-            ok &= cs.check_shell_decrease(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}} (shell proof)",
-                                          loop, S, arrays, claims["decrease"], rho, rho0 or 0.0, kappa, lo, hi)
-        elif "decrease" in claims:
-            dlo, dhi = _decrease_domain(rep, arrays, lo, hi, S, rho)
-            if dlo is not None:
-                ok &= check_stored(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}}", arrays, "decrease",
-                                   dlo, dhi, _decrease_judge(loop, rho, rho0, kappa, lo, hi))
-        else:
-            rep.unchecked.append(f"{Name.RHO}: the decrease partition is not stored")
+            rep.unchecked.append(f"{Name.RHO0}: no partition stored")
+            region_ok = False
+    if region_ok and rho > rho0:
+        region_ok &= _check_faces(loop, claims, arrays, S, rho, par, rep)
+        region_ok &= _check_decrease(loop, claims, arrays, S, rho, rho0, par, rep)
+        if par.time == "discrete":  # a step from {V <= rho0} stays in E; E itself must lie in S
+            region_ok &= ellipsoid_in_level(loop, E[0], E[1], rho, lo, hi, rep)
+    if region_ok and rep.failure is None:
+        rep.rederived[Name.RHO] = rho
+    # ---- reach: boxes entering a set proven in this run
     reach, rb = cert.details.get("reach"), cert.figure(Name.REACH_BOXES)
-    if reach and rb is not None and rb.evidence.value == "verified":
-        passed, text, _ = check_reach(loop, reach, cert.figures, cert.details, lo, hi, loop.time, loop.dt,
-                                      lambda H: level_bounds(loop.V, H))
-        (rep.ok if passed else rep.fail)(f"{Name.REACH_BOXES} = {rb.value}", text)
-    needs = (Name.RHO, "roa.rho", Name.CORE_C if inner.get("ellipsoid") == "core" else Name.LMI_C)  # what rho stands on
-    unknown = _unknown(cert, claims, rep)
-    if rep.status == "valid" and (unknown or any(u.startswith(needs) for u in rep.unchecked)):
+    if rb is not None and rb.evidence.value == "verified":
+        if not isinstance(reach, dict):
+            rep.unchecked.append(f"{Name.REACH_BOXES}: verified, but the certificate holds no details.reach to replay")
+        else:
+            targets = {"V": rho if Name.RHO in rep.rederived and rho > rho0 else None,
+                       "ellipsoids": [proven[k] for k in ("core", "lmi") if k in proven]}
+            passed, text, _ = check_reach(loop, reach, targets, cert.figures, lo, hi, loop.time, loop.dt,
+                                          lambda H: level_bounds(loop.V, H))
+            (rep.ok if passed else rep.fail)(f"{Name.REACH_BOXES} = {rb.value}", text)
+            if passed:
+                rep.rederived[Name.REACH_BOXES] = rb.value
+    _unknown(cert, claims, rep)
+    missing = [k for k, f in cert.figures.items() if f.evidence.value == "verified" and k not in rep.rederived]
+    rep.unchecked += [f"{k}: verified in the certificate, not re-derived by this check" for k in missing]
+    if rep.status == "valid" and (missing or rep.unchecked):
         rep.status = "incomplete"
     return _done(rep, t0)
+
+
+def _counterexamples_outside(loop: Loop, cert: Certificate, rho: float, rho0: float, lo: np.ndarray, hi: np.ndarray,
+                             rep: Report) -> bool:
+    """Every counterexample the certificate stores for the region's claims lies outside the ring
+    {x in box : rho0 <= V(x) <= rho} that verified rho says they hold on (else it contradicts itself)."""
+    for k, w in enumerate(cert.counterexamples or []):
+        if not isinstance(w, dict) or "Proposition 2" in str(w.get("claim", "")) or w.get("x") is None:
+            continue
+        try:
+            x = np.asarray(w["x"], dtype=np.float64).reshape(1, lo.size)
+        except (TypeError, ValueError):
+            continue
+        if not (np.isfinite(x).all() and ((x >= lo) & (x <= hi)).all()):
+            continue
+        v = loop.V(Jet(Iv(x))).v
+        if v.lo[0] >= rho0 and v.hi[0] <= rho:
+            rep.fail(Name.RHO, f"the certificate contradicts itself: its counterexample {k} ({w.get('claim')}) at x = "
+                               f"{x[0].tolist()} has V in [{v.lo[0]:.9g}, {v.hi[0]:.9g}], inside the ring rho0 <= V <= rho")
+            return False
+    return True
+
+
+def _check_faces(loop: Loop, claims: dict, arrays: dict, S, rho: float, par: Parameters, rep: Report) -> bool:
+    """The faces at rho (continuous time; discrete time: x+ in the box, in the decrease): on each face
+    of the box, V > rho or (region "invariant") the flow strictly into the box."""
+    if par.time != "continuous":
+        return True
+    lo, hi, all_ok = par.lo, par.hi, True
+    faces = {(f["dim"], f["value"]): f for f in claims.get("faces", [])}
+    unrecorded = {(f["dim"], f["value"]): f for f in claims.get("faces_unrecorded", [])}
+    for d in range(lo.size):
+        for value, upper in ((float(lo[d]), False), (float(hi[d]), True)):
+            f = faces.get((d, value))
+            name = f"{Name.RHO} = {rho:.6g}: face x_{d} = {value:.6g}"
+            if f is None and S is not None:  # proven in closed form: V > rho on the whole hyperplane
+                m = above_on_hyperplane(S, d, value, rho)
+                if m > 0:
+                    rep.ok(name, f"closed form: V > rho on the hyperplane (lambda_min >= {m:.3g})")
+                    continue
+                if (d, value) not in unrecorded:
+                    rep.fail(name, f"no partition stored and V > rho on the face is not proven in closed form ({m:.3g})")
+                    return False
+            if f is None and (d, value) in unrecorded:  # proven by a search whose partition is not stored
+                rep.unchecked.append(f"{name} (proven by {unrecorded[(d, value)].get('method')}, not recorded)")
+                all_ok = False
+                continue
+            if f is None:
+                rep.unchecked.append(f"{name} (no partition stored)")
+                all_ok = False
+                continue
+            if f.get("method") == cs.FACE_SLICE:  # proven on the face's ellipsoid slice (certify.check_shell)
+                if par.region == "inside":
+                    rep.unchecked.append(f"{name} (region 'inside' needs V > rho on the face; a slice proof proves the inflow)")
+                    all_ok = False
+                    continue
+                if not cs.check_face_slice(rep, name, loop, S, arrays, f, d, value, upper, rho, lo, hi):
+                    return False
+                continue
+            judge, embed, keep = _inflow_face(loop, loop.V, d, value, upper, rho, lo, hi, inflow=par.region == "invariant")
+            if not check_stored(rep, name, arrays, f["key"], lo[keep], hi[keep], judge, embed):
+                return False
+    return all_ok
+
+
+def _check_decrease(loop: Loop, claims: dict, arrays: dict, S, rho: float, rho0: float, par: Parameters,
+                    rep: Report) -> bool:
+    """The decrease on {rho0 <= V <= rho}: Vdot + kappa V < 0 (discrete: V(x+) < (1 - kappa) V(x), x+ in the box)."""
+    lo, hi, kappa = par.lo, par.hi, par.kappa
+    dec = claims.get("decrease")
+    if isinstance(dec, dict) and dec.get("method") == cs.SHELL_RATIO:  # z-boxes (certify.check_shell)
+        return cs.check_shell_decrease(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}} (shell proof)",
+                                       loop, S, arrays, dec, rho, rho0, kappa, lo, hi)
+    if dec is None:
+        rep.unchecked.append(f"{Name.RHO}: the decrease partition is not stored")
+        return False
+    dlo, dhi = _decrease_domain(rep, arrays, lo, hi, S, rho)
+    if dlo is None:
+        return False
+    return check_stored(rep, f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}}", arrays, "decrease",
+                        dlo, dhi, _decrease_judge(loop, rho, rho0, kappa, lo, hi))
+
+
+#: boxes the checker may bisect to prove E inside {V <= rho} for a V that is not quadratic (discrete time)
+CONTAIN_BOXES = 100_000
+
+
+def ellipsoid_in_level(loop: Loop, P: np.ndarray, c: float, rho: float, lo: np.ndarray, hi: np.ndarray, rep: Report) -> bool:
+    """Discrete time: a step from a state of {V <= rho0} lands in the invariant ellipsoid E = {x^T P x <= c}
+    (within the box), which must then lie in S: proven that V <= rho on E cap box. Closed form for a
+    quadratic V (rho P - c S positive definite), else E's bounding box (proven in closed form) cut
+    into boxes each outside E (x^T P x > c) or with V <= rho, by the checker's own bounds."""
+    name = f"{Name.RHO} = {rho:.6g}: E = {{x^T P x <= {c:.6g}}} inside S (a step from {{V <= rho0}} stays in S)"
+    S = getattr(loop.V, "S", None)
+    if S is not None:
+        m = pd_margin(rho * P - c * S, 4 * 2.0**-53 * (rho * np.linalg.norm(P) + c * np.linalg.norm(S)))
+        if m > 0:
+            rep.ok(name, f"closed form: rho P - c S positive definite (lambda_min >= {m:.3g})")
+            return True
+    n = lo.size
+    try:
+        diag = np.diag(np.linalg.inv(P))
+    except np.linalg.LinAlgError:
+        rep.fail(name, "P is singular")
+        return False
+    xb = None
+    for widen in (1e-6, 1e-5, 1e-4, 1e-3):
+        t = np.sqrt(c * np.abs(diag)) * (1 + widen)
+        if all(above_on_hyperplane(P, i, s * float(t[i]), c) > 0 for i in range(n) for s in (-1.0, 1.0)):
+            xb = t
+            break
+    if xb is None:
+        rep.fail(name, "E's bounding box is not proven (P too ill-conditioned)")
+        return False
+    queue = [Iv(np.maximum(-xb, lo)[None, :], np.minimum(xb, hi)[None, :])]
+    W = lambda x: (x.linear(P.T) * x).sum()  # noqa: E731 (x^T P x on jets)
+    done = 0
+    while queue:
+        X = queue.pop()
+        cx = _centre(X)
+        outside = mean_value(W(Jet.seed(X, 1)), W(Jet(Iv(cx))).v, X, cx).lo > c
+        below = level_bounds(loop.V, X).hi <= rho
+        open_ = np.nonzero(~(outside | below))[0]
+        done += X.lo.shape[0]
+        if open_.size == 0:
+            continue
+        if done + 2 * open_.size > CONTAIN_BOXES:
+            Y = X[open_[:1]]
+            rep.fail(name, f"not proven within {CONTAIN_BOXES} boxes ({_leaf_text(Y.lo, Y.hi, 0)} open)")
+            return False
+        Y = X[open_]
+        d = np.argmax(Y.hi - Y.lo, axis=-1)
+        rows = np.arange(open_.size)
+        m = 0.5 * Y.lo[rows, d] + 0.5 * Y.hi[rows, d]
+        left_hi, right_lo = Y.hi.copy(), Y.lo.copy()
+        left_hi[rows, d] = m
+        right_lo[rows, d] = m
+        queue.append(Iv(np.concatenate([Y.lo, right_lo]), np.concatenate([left_hi, Y.hi])))
+    rep.ok(name, f"{done} boxes of E's bounding box, each outside E or with V <= rho")
+    return True
 
 
 #: the proof file's claims and the verified figures this checker has rules for; any other makes it
@@ -1336,6 +1672,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = make_parser("python -m certify.check", __doc__)
     p.add_argument("certificate", help="the certificate (JSON) whose stored proof to replay")
     p.add_argument("--ckpt", help="the checkpoint it certifies (default: the recorded path); its sha256 must match")
+    p.add_argument("--accept-incomplete", action="store_true",
+                   help="exit 0 also when the answer is 'incomplete' (every claim it checked holds, but some verified "
+                        "figures were not re-derived: they are listed); 'invalid' always exits 1")
     add_common_arguments(p, progress=False)
     return p
 
@@ -1344,7 +1683,9 @@ def _main(args: argparse.Namespace) -> int:
     rep = check(args.certificate, args.ckpt)
     print(rep.text())
     print(f"({rep.wall_time:.2f} s)")
-    return 0 if rep.status == "valid" else 1
+    if rep.status == "valid":
+        return 0
+    return 0 if rep.status == "incomplete" and args.accept_incomplete else 1
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,6 +13,8 @@ loop's Euler step x + dt f(x). A box passes when the hull, kept inside the state
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from certify.check_arith import Iv, Jet, _dn, _up
@@ -111,34 +113,47 @@ def replay(loop, lo: np.ndarray, hi: np.ndarray, box_lo: np.ndarray, box_hi: np.
     return passed
 
 
-def check_reach(loop, doc_reach: dict, figures: dict, details: dict, box_lo: np.ndarray, box_hi: np.ndarray, time: str,
+def check_reach(loop, doc_reach: dict, targets: dict, figures: dict, box_lo: np.ndarray, box_hi: np.ndarray, time: str,
                 dt: float, level_upper) -> tuple[bool, str, int | None]:
     """Re-check ``details.reach``: (passed, text, index of the first failing box or None).
 
-    The target must be one the certificate proves invariant: kind "V" at level roa.rho (with
-    rho > rho0), or kind "ellipsoid" with the P and c of details.core or details.lmi. ``level_upper``
-    bounds V over boxes (the checker's level bound)."""
-    kind, level = doc_reach.get("kind"), float(doc_reach.get("level") or 0.0)
-    rho = (figures.get("roa.rho") or {}).get("value")
-    rho0 = (figures.get("roa.rho0") or {}).get("value")
+    The target must be a set the checker itself proved invariant in the same run (``targets``:
+    ``"V"`` the re-derived level rho when rho > rho0, else None; ``"ellipsoids"`` the (P, c) of the
+    core's and the LMI's ellipsoids it proved): kind "V" at that level, or kind "ellipsoid" equal
+    to one of them. ``level_upper`` bounds V over boxes (the
+    checker's level bound). The stored P and c are compared with the proven ones, never trusted."""
+    if not isinstance(doc_reach, dict):
+        return False, "details.reach is not a record", None
+    kind = doc_reach.get("kind")
+    try:
+        level = float(doc_reach.get("level"))
+    except (TypeError, ValueError):
+        return False, f"reach target level {doc_reach.get('level')!r} is not a number", None
+    if not math.isfinite(level) or level <= 0:
+        return False, f"reach target level {level!r} is not a positive level", None
     if kind == "V":
-        if rho is None or rho0 is None or not (level == rho and rho > rho0):
-            return False, f"reach target V <= {level} is not the certified level set (rho = {rho}, rho0 = {rho0})", None
+        rho = targets.get("V")
+        if rho is None or level != rho:
+            return False, f"reach target V <= {level} is not a level set this check proved invariant (rho {rho})", None
 
         def upper(H: Iv) -> np.ndarray:
             return level_upper(H).hi
     elif kind == "ellipsoid":
-        P = np.asarray(doc_reach.get("P"), dtype=np.float64)
-        ok = any(d is not None and d.get("P") is not None and np.array_equal(np.asarray(d["P"]), P) and float(d.get("c", -1)) == level
-                 and d.get("status") == "verified" for d in (details.get("core"), details.get("lmi")))
+        try:
+            P = np.asarray(doc_reach.get("P"), dtype=np.float64)
+        except (TypeError, ValueError):
+            return False, "reach target P is not a matrix", None
+        ok = any(P.shape == Pp.shape and np.array_equal(P, Pp) and level == cp for Pp, cp in targets.get("ellipsoids", ()))
         if not ok:
-            return False, "reach target ellipsoid is not the certificate's core or LMI ellipsoid", None
+            return False, "reach target ellipsoid is not the core's or the LMI's ellipsoid as this check proved them", None
 
         def upper(H: Iv) -> np.ndarray:
             Px = H.linear(P)
             return (Px * H).sum(-1).hi
     else:
         return False, f"unknown reach target kind {kind!r}", None
+    if doc_reach.get("stay_in_box", True) is not True:
+        return False, "reach boxes replayed without staying in the box: this checker proves reach within the box only", None
     lo = np.asarray(doc_reach.get("lo") or [], dtype=np.float64).reshape(-1, box_lo.size)
     hi = np.asarray(doc_reach.get("hi") or [], dtype=np.float64).reshape(-1, box_lo.size)
     if len(lo) != int((figures.get("reach.boxes") or {}).get("value") or 0):

@@ -238,11 +238,14 @@ class InflowOrAbove(AboveOnFace):
         return torch.zeros_like(v), torch.minimum(self.rho - v, self.sign * self.cl.f64(x)[..., self.dim])
 
 
-class AboveOutside:
-    """V(x) > rho0 wherever W(x) = x^T P x >= c in the box (level W, g = rho0 - V)."""
+class EllipsoidLevel:
+    """The level W(x) = x^T P x with g = sign (V(x) - level): sign -1, V > level wherever W >= c
+    (:class:`AboveOutside`); sign +1, V < level wherever W <= c (:class:`BelowInside`)."""
 
-    def __init__(self, V: nn.Module | TracedV | ClosedLoop, P: Any, rho0: float, domain: Interval):
-        self.domain, self.rho0 = domain, float(rho0)
+    sign = 1.0
+
+    def __init__(self, V: nn.Module | TracedV | ClosedLoop, P: Any, level: float, domain: Interval):
+        self.domain, self.level = domain, float(level)
         t = traced(V)
         self.V, self.V64 = t.V, t.V64
         self.Wm = Quadratic(P)
@@ -253,11 +256,35 @@ class AboveOutside:
         return self.domain.shape[-1]
 
     def bounds(self, box: Interval, method: str = "mean_value") -> tuple[Interval, Interval]:
-        return net_bounds(self.W, box, method=method), self.rho0 - net_bounds(self.V, box, method=method)
+        return net_bounds(self.W, box, method=method), (net_bounds(self.V, box, method=method) - self.level) * self.sign
 
     def evaluate(self, x: torch.Tensor, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         x = x.to(DTYPE)
-        return self.Wm(x), self.rho0 - self.V64(x)
+        return self.Wm(x), (self.V64(x) - self.level) * self.sign
+
+
+class AboveOutside(EllipsoidLevel):
+    """V(x) > rho0 wherever W(x) = x^T P x >= c in the box (level W, g = rho0 - V)."""
+
+    sign = -1.0
+
+
+class BelowInside(EllipsoidLevel):
+    """V(x) < rho wherever W(x) = x^T P x <= c (level W, g = V - rho): the ellipsoid inside {V < rho}."""
+
+
+def ellipsoid_in_level(cl: ClosedLoop, P: Any, c: float, rho: float, domain: Interval, settings: BaBSettings,
+                       on: ClosedLoop | None = None) -> BaBResult:
+    """Discrete time: E = {x^T P x <= c} (within the box) inside {V < rho}, by branch-and-bound over
+    E's bounding box (x_i^2 <= c (P^-1)_ii, widened) cut to the box: a step from {V <= rho0}, which
+    lies in the invariant E, then lands in S = {x in box : V <= rho} (certify.check re-proves it)."""
+    P = np.asarray(P, dtype=np.float64)
+    r = np.sqrt(c * np.abs(np.diag(np.linalg.inv(P)))) * (1 + 1e-3)
+    lo = torch.maximum(domain.lo, torch.as_tensor(-r, dtype=domain.lo.dtype))
+    hi = torch.minimum(domain.hi, torch.as_tensor(r, dtype=domain.hi.dtype))
+    _, res = search(lambda loop, dom: BelowInside(loop, P, rho, dom), cl, Interval(lo, hi), c, -math.inf, settings,
+                    False, on)
+    return res
 
 
 def search(make: Callable[[Any, Interval], Any], loop: Any, domain: Interval, rho: float, rho0: float,
@@ -969,6 +996,17 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
                 res.rho_upper, res.upper_witness = w.V, w
         res.rho, res.status = rho, "verified"
         res.reason = "ok" if dec is not None else "certified at rho0 only (no larger level was proven)"
+        if cl.time == "discrete" and rho > rho0:
+            # a step from {V <= rho0} stays in the invariant ellipsoid E; S holds it only if E lies in S
+            E = res.core if inner is not None and inner.method == CORE and res.core is not None else local
+            with meter.stage("rho0"):
+                held = ellipsoid_in_level(cl, E.P, E.c, rho, dom, settings.bab, on)
+            if held.status != "verified":
+                progress(f"roa: E = {{x^T P x <= {E.c:.4g}}} is not proven inside {{V <= {rho:.6g}}} "
+                         f"({held.status}): certified at rho0 only")
+                res.rho, res.decrease, res.boundary = rho0, None, None
+                res.reason = ("certified at rho0 only (discrete time: the invariant ellipsoid E that holds {V <= rho0} "
+                              "is not proven inside {V <= rho}, so a step from it may leave S)")
     res.rho_sampled, res.sampled_n = sampled_level(prop, rho0, res.rho_upper, settings.volume_samples, gen)
     progress(f"roa: certified rho = {res.rho:.6g} (sampled level {res.rho_sampled:.6g}); volumes (Monte Carlo, RK4 simulation)")
     res.volume = volume_fraction(cl, res.rho, dom, settings.volume_samples, settings.beta, gen)
