@@ -1028,8 +1028,21 @@ def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: 
     'ball' leaves lie in the open ball |x| < r, and the checker's own upper bound over every
     'bounded' leaf is at most the figure's bound (its max is what the checker proves); then the
     verdict c_delta < eta0 and the coarse bound L_V eps_delta / r^2 from the checked values."""
-    dlo, dhi = (np.asarray(b, dtype=np.float64) for b in meta["domain"])
-    r = float(meta["radius"])
+    try:
+        dlo, dhi = (np.asarray(b, dtype=np.float64) for b in meta["domain"])
+        r = float(meta["radius"])
+    except (KeyError, TypeError, ValueError):
+        rep.fail("margins", "the proof's margin domain or ball radius is malformed")
+        return
+    blo, bhi = _box_of(cert.identity, loop.system.n_x)
+    if dlo.shape != blo.shape or dhi.shape != bhi.shape or not (np.all(blo <= dlo) & np.all(dlo < 0) & np.all(0 < dhi)
+                                                                  & np.all(dhi <= bhi)):
+        rep.fail("margins", "the margin domain is not a box around x = 0 inside the certificate's box")
+        return
+    if not (math.isfinite(r) and 0 < r <= 0.5 * float(np.min(0.5 * (dhi - dlo)))):
+        rep.fail("margins", f"the excluded ball's radius {r!r} is not a small ball inside the domain (0 < r <= half "
+                            "of the domain's smallest half-width): the margins would hold on little or nothing")
+        return
     xis, w = np.asarray(arrays.get("margins.xis")), np.asarray(arrays.get("margins.w"))
     r2 = Iv(r).sqr().lo
     stated = cert.details.get("margins") or {}
@@ -1391,8 +1404,11 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
     P = arrays.get("lmi.P")
     if c is not None and P is not None and "lmi" in claims:
         P = np.asarray(P, dtype=np.float64)
+        stated_P = (cert.details.get("lmi") or {}).get("P")
         if P.shape != (lo.size, lo.size) or not np.isfinite(P).all():
             rep.fail(Name.LMI_C, "the proof's lmi.P is not a finite n x n matrix")
+        elif stated_P is not None and not np.array_equal(np.asarray(stated_P, dtype=np.float64), P):
+            rep.fail(Name.LMI_C, "the proof's P is not the certificate's (details.lmi.P)")
         elif check_lmi(loop, P, c, claims["lmi"], _figure(cert, Name.LMI_ULTIMATE), lo, hi, rep):
             proven["lmi"] = (P, c)
             rep.rederived[Name.LMI_C] = c
@@ -1405,6 +1421,10 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
                       _figure(cert, Name.CORE_ULTIMATE), lo, hi, rep):
             proven["core"] = (np.asarray(arrays["core.P"], dtype=np.float64), core_c)
             rep.rederived[Name.CORE_C] = core_c
+    for key, fig in (("lmi", Name.LMI_C), ("core", Name.CORE_C)):  # what the report and reach read of E
+        rec, value = cert.details.get(key) or {}, _figure(cert, fig)
+        if value is not None and isinstance(rec, dict) and rec.get("c") is not None and rec.get("c") != value:
+            rep.fail(fig, f"details.{key}.c = {rec.get('c')!r} is not the verified figure {value!r}")
     # ---- the region S = {x in box : V(x) <= rho}
     S = getattr(loop.V, "S", None)  # a quadratic V's matrix: closed forms
     region_ok = rho is not None
