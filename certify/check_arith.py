@@ -192,8 +192,23 @@ def _func(lo: np.ndarray, hi: np.ndarray, rlo: float, rhi: float) -> Iv:
     return Iv(np.clip(lo, rlo, rhi), np.clip(hi, rlo, rhi))
 
 
+def _odd_taylor(x: Iv, out: Iv, k: float) -> Iv:
+    """``out`` intersected with [lo - |lo|^3 / k, hi + |hi|^3 / k] where |x| <= 1: the enclosure of an
+    odd function phi increasing there with |phi(t) - t| <= |t|^3 / k (sin: k = 6; tanh: k = 3), from
+    the Taylor bound alone (rounded outward, no trust in libm), so a point near 0 keeps its accuracy."""
+    small = np.maximum(np.abs(x.lo), np.abs(x.hi)) <= 1.0
+    if not np.any(small):
+        return out
+    a, b = np.abs(x.lo), np.abs(x.hi)
+    ea = _up(_up(_up(a * a) * a) / k)
+    eb = _up(_up(_up(b * b) * b) / k)
+    lo = np.where(small, np.maximum(out.lo, _dn(x.lo - ea)), out.lo)
+    hi = np.where(small, np.minimum(out.hi, _up(x.hi + eb)), out.hi)
+    return Iv(lo, hi)
+
+
 def tanh(x: Iv) -> Iv:
-    return _func(np.tanh(x.lo), np.tanh(x.hi), -1.0, 1.0)
+    return _odd_taylor(x, _func(np.tanh(x.lo), np.tanh(x.hi), -1.0, 1.0), 3.0)
 
 
 def _hits(lo: np.ndarray, hi: np.ndarray, offset: float) -> np.ndarray:
@@ -218,11 +233,14 @@ def tan(x: Iv) -> Iv:
 
 
 def sin(x: Iv) -> Iv:
-    return _periodic(np.sin, x, 0.5 * math.pi, -0.5 * math.pi)
+    return _odd_taylor(x, _periodic(np.sin, x, 0.5 * math.pi, -0.5 * math.pi), 6.0)
 
 
 def cos(x: Iv) -> Iv:
-    return _periodic(np.cos, x, 0.0, math.pi)
+    """cos, its lower bound also max(that, 1 - m^2 / 2) with m = max |x| (cos t >= 1 - t^2 / 2 for every t)."""
+    out = _periodic(np.cos, x, 0.0, math.pi)
+    m = np.maximum(np.abs(x.lo), np.abs(x.hi))
+    return Iv(np.maximum(out.lo, _dn(1.0 - _up(0.5 * _up(m * m)))), out.hi)
 
 
 # ---- jets ------------------------------------------------------------------------------------------
