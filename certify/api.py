@@ -21,14 +21,14 @@ import systems
 from adaptcert.plumbing import code_version
 from certify.bab import BaBResult
 from certify.certificate import Certificate, Evidence, Figure, Name
-from certify.closedloop import TIMES, ClosedLoop
+from certify.closedloop import TIMES, ClosedLoop, model_error
 from certify.intervals import DTYPE
 from certify.margins import MarginSettings, Margins, proposition2
 from certify.progress import NO_LIMIT, BoxBudget, Meter, metered, stage
 from certify.proof import proof_of
 from certify.reach import ReachResult, ReachSettings, reach_boxes, target_of
-from certify.roa import (CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult, RoASettings, bab_summary, clopper_pearson,
-                         region_of_attraction)
+from certify.roa import (CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult, RoASettings, bab_summary, check_consistent,
+                         clopper_pearson, region_of_attraction)
 from certify.shell import METHOD as SHELL_METHOD
 
 
@@ -136,8 +136,14 @@ def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySe
     V goes with D in Proposition 2 when ``cl``'s V is not the learned one (certify.lyapunov, whose
     record ``lyapunov`` goes into identity.lyapunov)."""
     meter = Meter(settings.budget, bar=bar)
-    with metered(meter):
-        cert = _certify_loop(cl, D, settings, checkpoint, progress, margins_loop or cl)
+    try:
+        with metered(meter):
+            cert = _certify_loop(cl, D, settings, checkpoint, progress, margins_loop or cl)
+    except ArithmeticError as e:  # an operation of the model undefined or unbounded on part of the box
+        err = model_error(e)
+        if err is None:
+            raise
+        raise err from e
     if lyapunov is not None:
         cert.identity["lyapunov"] = lyapunov
     cert.identity["budget"] = meter.record(time_limited(settings))
@@ -175,6 +181,10 @@ def _certify_loop(cl: ClosedLoop, D: nn.Module | None, settings: CertifySettings
         "u_bounds": [sysm.u_low.tolist(), sysm.u_high.tolist()],
         "checkpoint": checkpoint,
         "settings": dataclasses.asdict(settings),
+        # the mode V and pi were traced and evaluated in (certify.closedloop), and which of them compute
+        # another function in training mode
+        "module_mode": getattr(cl, "module_mode", None),
+        "mode_dependent": list(getattr(cl, "mode_dependent", ())),
         "code_version": code_version(),
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "wall_time": None,
@@ -303,7 +313,9 @@ def _decrease_how(bab: BaBResult | None) -> str:
 
 
 def roa_figures(r: RoAResult) -> dict[str, Figure]:
-    """The region-of-attraction figures of a certificate, each with its evidence and method."""
+    """The region-of-attraction figures of a certificate, each with its evidence and method
+    (CertificationContradiction, never figures, when a verified rho is at or above its falsified upper limit)."""
+    check_consistent(r)
     beta = RoASettings.beta if r.volume is None else r.volume.beta
     figs: dict[str, Figure] = {}
     lmi = r.local

@@ -829,6 +829,9 @@ def check_core(loop: Loop, arrays: dict, meta: dict, c: float, details_P, claime
     if blo.ndim != 2 or blo.shape[1] != n or rule.shape != (blo.shape[0],) or not np.isin(rule, list(CORE_RULE_TEXT)).all():
         rep.fail(claim, "malformed boxes or rules")
         return False
+    if blo.shape[0] == 0 or bhi.shape != blo.shape:
+        rep.fail(claim, "the proof stores no boxes for the core")
+        return False
     Blo, Bhi = blo.min(0), bhi.max(0)
     if not (np.all(Blo < 0) and np.all(Bhi > 0) and np.all(Blo >= lo) and np.all(Bhi <= hi)):
         rep.fail(claim, "the boxes' box is not inside the region's box around x = 0")
@@ -1369,13 +1372,25 @@ def claim_parameters(cert: Certificate, n: int) -> tuple[Parameters | None, str 
 
 def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
     """Re-check a certificate's stored proof (module docstring); a :class:`Report`. ``valid`` only when
-    every figure the certificate marks verified was re-derived in this run (``Report.rederived``)."""
+    every figure the certificate marks verified was re-derived in this run (``Report.rederived``). A
+    proof or record malformed in a way no rule foresaw (a missing array, an empty one, a wrong type) is
+    ``invalid``, never a traceback; a file that is not the certified one is a UsageError."""
     t0 = perf_counter()
     cert_path = pathlib.Path(cert_path)
     cert = load_certificate(cert_path)
     meta, arrays = load_proof(cert_path, cert)
     loop = load_loop(cert, cert_path, ckpt)
     rep = Report()
+    try:
+        return _check(cert, meta, arrays, loop, rep, t0)
+    except UsageError:
+        raise
+    except (KeyError, IndexError, ValueError, TypeError, AttributeError, np.linalg.LinAlgError) as err:
+        rep.fail("proof", f"malformed certificate or proof file ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})")
+        return _done(rep, t0)
+
+
+def _check(cert: Certificate, meta: dict, arrays: dict, loop: Loop, rep: Report, t0: float) -> Report:
     ident = cert.identity
     par, why = claim_parameters(cert, loop.system.n_x)
     if par is None:
@@ -1389,11 +1404,22 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
         return _done(rep, t0)
     rep.unchecked += [str(u) for u in (meta.get("not_recorded") or [])]
     arith = ident.get("arithmetic") or meta.get("arithmetic") or {}
-    if arith.get("pi") not in (None, "real", "float32"):
-        rep.fail("identity.arithmetic", f"pi in {arith.get('pi')!r} arithmetic: this checker knows 'real' and 'float32'")
+    if arith.get("pi") not in (None, "real", "float32") or arith.get("V") not in (None, "real"):
+        rep.fail("identity.arithmetic", f"pi in {arith.get('pi')!r}, V in {arith.get('V')!r} arithmetic: this checker knows "
+                                        "pi in 'real' or 'float32' and V in 'real'")
         return _done(rep, t0)
     if arith.get("pi") == "float32":
         loop.u_err = float32.pi_error(loop.pi_module, lo, hi)
+        stated = arith.get("u_error")
+        if stated is not None:
+            try:
+                stated = np.asarray(stated, dtype=np.float64).reshape(-1)
+            except (TypeError, ValueError):
+                stated = None
+            if stated is None or stated.shape != loop.u_err.shape or not np.all(stated >= loop.u_err):
+                rep.fail("identity.arithmetic.u_error", f"the stated bound {arith.get('u_error')!r} on |u_32 - u| is below "
+                                                        f"the one recomputed, {loop.u_err.tolist()}")
+                return _done(rep, t0)
         rep.ok("pi in float32 as deployed", f"a-priori error bound |u_32 - u| <= {', '.join(f'{e:.3g}' for e in loop.u_err)} "
                                             "recomputed; every bound below includes it")
     if "margins" in claims:
@@ -1409,6 +1435,8 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
             rep.fail(Name.LMI_C, "the proof's lmi.P is not a finite n x n matrix")
         elif stated_P is not None and not np.array_equal(np.asarray(stated_P, dtype=np.float64), P):
             rep.fail(Name.LMI_C, "the proof's P is not the certificate's (details.lmi.P)")
+        elif claims["lmi"].get("c", c) != c:
+            rep.fail(Name.LMI_C, f"the proof is of the level {claims['lmi'].get('c')!r}, not {c!r}")
         elif check_lmi(loop, P, c, claims["lmi"], _figure(cert, Name.LMI_ULTIMATE), lo, hi, rep):
             proven["lmi"] = (P, c)
             rep.rederived[Name.LMI_C] = c
@@ -1439,12 +1467,13 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
         if not (math.isfinite(rho) and math.isfinite(rho0) and 0 <= rho0 <= rho):
             rep.fail(Name.RHO, f"rho0 = {rho0!r} and rho = {rho!r} are not levels 0 <= rho0 <= rho")
             region_ok = False
-        elif rho_upper is not None and rho_upper.evidence.value == "falsified" and isinstance(rho_upper.value, (int, float)) \
-                and rho >= float(rho_upper.value):
+        elif rho > rho0 and rho_upper is not None and rho_upper.evidence.value == "falsified" \
+                and isinstance(rho_upper.value, (int, float)) and rho >= float(rho_upper.value):
+            # (at rho = rho0 the claim is E's invariance alone: a failure of the ring's claims at V = rho0 is none of it)
             rep.fail(Name.RHO, f"the certificate contradicts itself: verified rho = {rho!r} is not below its own falsified "
                                f"upper level {Name.RHO_UPPER} = {rho_upper.value!r} (a counterexample inside S)")
             region_ok = False
-        elif not _counterexamples_outside(loop, cert, rho, rho0, lo, hi, rep):
+        elif rho > rho0 and not _counterexamples_outside(loop, cert, rho, rho0, lo, hi, rep):
             region_ok = False
     inner = claims.get("inner") or {}
     E = None  # the proven ellipsoid that holds {V <= rho0} (P, c)
@@ -1666,6 +1695,9 @@ def _decrease_domain(rep: Report, arrays: dict, lo: np.ndarray, hi: np.ndarray, 
     form not to meet {V <= rho}; (None, None) after a failure."""
     if "decrease.root" in arrays:
         dlo, dhi = (np.asarray(b, dtype=np.float64) for b in arrays["decrease.root"])
+    elif "decrease.lo" not in arrays or arrays["decrease.lo"].size == 0:
+        rep.fail(f"{Name.RHO} = {rho:.6g}: V decreases on {{rho0 <= V <= rho}}", "the proof file lacks its partition")
+        return None, None
     else:
         dlo, dhi = arrays["decrease.lo"].min(0), arrays["decrease.hi"].max(0)
     if np.array_equal(dlo, lo) and np.array_equal(dhi, hi):

@@ -16,15 +16,19 @@ Rounding (why results are sound although torch rounds to nearest):
 - underflow (subnormal results) is covered by the one-ulp moves and an absolute ``2**-1000``
   in reductions. torch's default (no flush-to-zero) is assumed.
 
-Division by an interval containing 0 raises :class:`IntervalError` (no unbounded results exist
-in this module, so no ``inf - inf`` can ever appear). Square roots of intervals reaching below 0
-return the image of the non-negative part (the only part where the network is defined).
+Division by an interval containing 0 raises :class:`DomainError` (an :class:`IntervalError`; no
+unbounded results exist in this module, so no ``inf - inf`` can ever appear), as does tan across a
+pole. Square roots of intervals reaching below 0 return the image of the non-negative part (the
+only part where a network's norm is defined: its argument is >= 0, the enclosure's lower end only
+rounded below); inside :func:`strict_domain` (a plant's dynamics, whose argument may truly reach
+below 0 on part of the box) they raise :class:`DomainError` instead.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import torch
 
@@ -38,6 +42,36 @@ _TINY = 2.0**-1000
 
 class IntervalError(ArithmeticError):
     """An operation whose result is not a bounded interval (division by 0, tan across a pole)."""
+
+
+class DomainError(IntervalError):
+    """An operation applied where it is not defined or not bounded on part of its operand's enclosure:
+    ``op`` names it ("division", "tan", "sqrt"), ``reach`` is how far the operand reaches (the lowest
+    argument of a sqrt; None where there is no such number)."""
+
+    def __init__(self, message: str, op: str = "", reach: float | None = None):
+        super().__init__(message)
+        self.op, self.reach = op, reach
+
+
+#: depth of :func:`strict_domain` blocks (the bound evaluation of a plant's dynamics)
+_STRICT: list[int] = [0]
+#: how far below 0 the enclosure of an argument that is exactly 0 may reach by the outward rounding
+#: of its terms (2**-1000 absolute per operation, a few ulps): a strict sqrt accepts it as 0's
+_ROUNDED_ZERO = 2.0**-990
+
+
+@contextlib.contextmanager
+def strict_domain() -> Iterator[None]:
+    """Within the block, ``sqrt`` of an interval reaching below 0 (further than the rounding of an
+    exact 0, ``_ROUNDED_ZERO``) raises :class:`DomainError` instead of bounding the non-negative part:
+    a plant's dynamics may truly be undefined there, and a bound of the defined part alone would be
+    silently about another function."""
+    _STRICT[0] += 1
+    try:
+        yield
+    finally:
+        _STRICT[0] -= 1
 
 
 def _t(v: Any) -> torch.Tensor:
@@ -236,7 +270,7 @@ class Interval:
     def reciprocal(self) -> "Interval":
         """1 / X for X excluding 0; IntervalError otherwise."""
         if not bool(((self.lo > 0) | (self.hi < 0)).all()):
-            raise IntervalError("division by an interval that contains 0")
+            raise DomainError("division by an interval that contains 0", "division")
         return Interval(down(1.0 / self.hi), up(1.0 / self.lo))
 
     def __truediv__(self, o: Any) -> "Interval":
@@ -338,9 +372,11 @@ class Interval:
         return Interval(*_func_out(torch.exp(self.lo), torch.exp(self.hi), 0.0, _INF))
 
     def sqrt(self) -> "Interval":
-        """sqrt on the part of X in [0, inf) (IntervalError if X lies below 0)."""
-        if bool((self.hi < 0).any()):
-            raise IntervalError("sqrt of an interval below 0")
+        """sqrt on the part of X in [0, inf) (DomainError if X lies below 0, or reaches below 0
+        inside :func:`strict_domain`)."""
+        if bool((self.hi < 0).any()) or (_STRICT[0] and bool((self.lo < -_ROUNDED_ZERO).any())):
+            reach = float(self.lo.min())
+            raise DomainError(f"sqrt of an interval that reaches below 0 (to {reach:.3g})", "sqrt", reach)
         lo = down(torch.sqrt(self.lo.clamp(min=0.0))).clamp(min=0.0)
         return Interval(lo, up(torch.sqrt(self.hi)))
 
@@ -393,7 +429,7 @@ class Interval:
         slack = 1e-9 * (1.0 + self.lo.abs().maximum(self.hi.abs()))
         inside = (self.lo - k * math.pi > -0.5 * math.pi + slack) & (self.hi - k * math.pi < 0.5 * math.pi - slack)
         if not bool(inside.all()):
-            raise IntervalError("tan of an interval that reaches a pole pi/2 + k pi")
+            raise DomainError("tan of an interval that reaches a pole pi/2 + k pi", "tan")
         return Interval(*_func_out(torch.tan(self.lo), torch.tan(self.hi), -_INF, _INF))
 
     # ---- reductions and linear maps ------------------------------------------------------------

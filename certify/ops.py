@@ -17,6 +17,11 @@ A :class:`BoundOp` is the single place that knows an elementary operation:
   neg, abs, relu, clamp...), run on constant operands as is; other operations on constants alone
   run on point intervals, so their rounding is enclosed.
 
+Every bound kind also takes the torch functions of the registry directly (``torch.sin(X)``,
+``torch.clamp(X, a, b)``, ``F.relu(X)``: :func:`_torch_function`, installed as the kinds'
+``__torch_function__``), so a plant's dynamics may spell an elementary function either way; and a
+bound value has no truth value (``if x > 0`` on a state value raises instead of branching on one).
+
 Adding an operation is one :func:`register_op` call. Adding a kind of bound (e.g. a linear
 relaxation) is one more key in :data:`KINDS` and one more rule per entry; the test
 ``tests/test_ops_registry.py`` fails for any entry that lacks a rule of some kind.
@@ -521,3 +526,25 @@ for _name in ("exp", "sin", "cos", "tan", "sqrt", "square"):
     _elementwise(_name)
 _elementwise("abs", functions=(operator.abs,), exact=torch.abs)
 del _name
+
+
+# ---- torch's functions on bound values --------------------------------------------------------------
+def _torch_function(cls, func, types, args=(), kwargs=None):
+    """``torch.sin(X)`` for a bound X: the registry's rule of ``func`` (the same rule as ``X.sin()``);
+    NotImplemented for any other function (torch then raises TypeError naming it, and a tensor's
+    operator such as ``t * X`` falls back to X's reflected one)."""
+    op = REGISTRY.for_function(func)
+    if op is None:
+        return NotImplemented
+    return op.apply(*args, **(kwargs or {}))
+
+
+def _no_truth_value(self) -> bool:
+    raise TypeError(f"a bound value ({type(self).__name__}) has no truth value: Python control flow (if, while, and, "
+                    "or, comparisons) on a value computed from the state is not supported")
+
+
+for _cls in BOUND_TYPES:
+    _cls.__torch_function__ = classmethod(_torch_function)
+    _cls.__bool__ = _no_truth_value
+del _cls

@@ -387,6 +387,28 @@ class RoAResult:
         return self.rho / self.rho_upper
 
 
+class CertificationContradiction(RuntimeError):
+    """The pipeline's own results contradict each other (a verified level at or above a falsified upper
+    limit): a bug or a broken assumption somewhere, never a certificate."""
+
+
+def check_consistent(r: RoAResult) -> None:
+    """CertificationContradiction when ``r`` states a verified rho at or above its falsified upper limit:
+    the upper witness is a state of the box with V(witness) = rho_upper <= rho where a claim of the
+    certified level fails (the decrease, or the boundary condition). The one exception is the
+    degenerate rho = rho_upper = rho0 (S = {V <= rho0} is certified by the ellipsoid alone, and no proof
+    covers the level set {V = rho0} itself)."""
+    w = r.upper_witness
+    if r.status != "verified" or r.rho is None or r.rho_upper is None or w is None:
+        return
+    rho, upper = float(r.rho), float(r.rho_upper)
+    degenerate = r.rho0 is not None and rho == upper == float(r.rho0)
+    if not degenerate and (rho >= upper or w.V <= rho):
+        raise CertificationContradiction(
+            f"internal contradiction: verified rho = {rho:.17g} is at or above the falsified upper limit rho_upper = "
+            f"{upper:.17g} (witness x = {w.x}, V(x) = {w.V:.17g}, claim: {w.claim}); no certificate is produced")
+
+
 # ---- step 2: rho0 ---------------------------------------------------------------------------------
 def _surface_points(P: np.ndarray, c: float, n: int, gen: torch.Generator) -> torch.Tensor:
     """n points with x^T P x = c (directions uniform on the sphere, mapped by L^-T)."""
@@ -435,7 +457,7 @@ def inner_level(cl: ClosedLoop, local: LocalCertificate, domain: Interval, setti
             return rho0, last, witnesses
         if last.counterexample is not None:
             x = last.counterexample
-            witnesses.append(Witness("V(x) > rho0 outside the LMI ellipsoid", x.tolist(), float(V64(x)), None))
+            witnesses.append(Witness("V(x) > rho0 outside the LMI ellipsoid", x.tolist(), float(V64(x.unsqueeze(0))[0]), None))
         rho0 *= 0.5
     return None, last, witnesses
 
@@ -577,7 +599,7 @@ def boundary_inside(V: nn.Module | TracedV | ClosedLoop, domain: Interval, rho: 
         n_boxes += r.n_boxes
         if r.status == "falsified":
             x = prop.embed(r.counterexample.unsqueeze(0))[0]
-            w = Witness(INSIDE_CLAIM, x.tolist(), float(V64(x)), None)
+            w = Witness(INSIDE_CLAIM, x.tolist(), float(V64(x.unsqueeze(0))[0]), None)
             return BoundaryCheck("falsified", rho, n_boxes, perf_counter() - t0, w)
         undecided = undecided or r.status != "verified"
     return BoundaryCheck("undecided" if undecided else "verified", rho, n_boxes, perf_counter() - t0)
@@ -1009,6 +1031,7 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
                               "is not proven inside {V <= rho}, so a step from it may leave S)")
     res.rho_sampled, res.sampled_n = sampled_level(prop, rho0, res.rho_upper, settings.volume_samples, gen)
     progress(f"roa: certified rho = {res.rho:.6g} (sampled level {res.rho_sampled:.6g}); volumes (Monte Carlo, RK4 simulation)")
+    check_consistent(res)
     res.volume = volume_fraction(cl, res.rho, dom, settings.volume_samples, settings.beta, gen)
     res.empirical = empirical_roa(cl, dom, settings, gen)
     return finish()

@@ -181,3 +181,82 @@ def test_output_folder_without_write_permission(files, tmp_path, capsys, monkeyp
             "reports.certificate": [str(files / "good.pt")]}[cli]
     code, err = _call(cli, [*lead, "--out", str(tmp_path / "x")], capsys)
     _assert_refused(code, err, "not writable", tmp_path)
+
+
+#: a user's plant whose dynamics the certifier cannot bound as written (numpy on a state; a sqrt whose
+#: argument reaches below 0 in the box), next to the same plant written with ops.sin for the controller
+USER_PLANT = '''
+import numpy as np
+import torch
+from systems._base import ParamSpace, System, _vec
+
+
+def _make(dynamics):
+    params = ParamSpace(names=("m", "c"), units=("kg", "N s/m"), nominal=_vec([1.0, 0.5]), low=_vec([0.5, 0.2]),
+                        high=_vec([2.0, 1.0]), positive=frozenset({"m"}), nonnegative=frozenset({"c"}))
+    return System(name="user_plant", description="a user's plant", state_names=("p", "v"), state_units=("m", "m/s"),
+                  input_names=("force",), input_units=("N",), params=params, box=(_vec([-2.0, -2.0]), _vec([2.0, 2.0])),
+                  u_low=_vec([-10.0]), u_high=_vec([10.0]), dt=0.01, horizon=300, dynamics=dynamics,
+                  trim=lambda xi: torch.zeros(*xi.shape[:-1], 1, dtype=xi.dtype))
+
+
+def smooth(x, u, xi, ops):
+    p, v = x
+    (force,) = u
+    m, c = xi
+    return [v, (force - c * v - 0.5 * ops.sin(p)) / m]
+
+
+def numpy_sin(x, u, xi, ops):
+    p, v = x
+    (force,) = u
+    m, c = xi
+    return [v, (force - c * v - 0.5 * np.sin(p)) / m]
+
+
+def sqrt_below(x, u, xi, ops):
+    p, v = x
+    (force,) = u
+    m, c = xi
+    return [v, (force - c * v - 0.1 * torch.sqrt(p + 1.7)) / m]
+
+
+def make():
+    return _make(smooth)
+
+
+def make_numpy():
+    return _make(numpy_sin)
+
+
+def make_sqrt():
+    return _make(sqrt_below)
+'''
+
+
+def _plant_line(code: str) -> int:
+    return next(i for i, line in enumerate(USER_PLANT.splitlines(), 1) if code in line)
+
+
+@pytest.mark.parametrize("maker, code, message", [
+    ("make_numpy", "return [v, (force - c * v - 0.5 * np.sin(p)) / m]", "cannot be evaluated on bounds: a numpy function"),
+    ("make_sqrt", "return [v, (force - c * v - 0.1 * torch.sqrt(p + 1.7)) / m]",
+     "is not defined on part of the box (its argument reaches -0.3"),
+])
+def test_certify_refuses_dynamics_it_cannot_bound(tmp_path, capsys, maker, code, message):
+    """A user's plant whose dynamics cannot be bounded as written: one line naming the line, exit 2, no file."""
+    from train import lqr
+    from train.checkpoint import Checkpoint
+
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "plant.py").write_text(USER_PLANT)
+    s = systems.get(f"{src / 'plant.py'}:{maker}")
+    good = systems.get(f"{src / 'plant.py'}:make")
+    pi, V = lqr.controller(good, good.params.nominal, design_xi=good.params.nominal)
+    Checkpoint(V=V, D=None, pi=pi, system=s, xi=s.params.nominal, meta={"method": "lqr", "seed": 0}).save(src / "task.pt")
+    out = tmp_path / "out"
+    out.mkdir()
+    status, err = _call("certify.run", ["--ckpt", str(src / "task.pt"), "--system", f"{src / 'plant.py'}:{maker}", "--quick",
+                                      "--no-margins", "--no-progress", "--out", str(out / "c.json")], capsys)
+    _assert_refused(status, err, f"plant.py:{_plant_line(code)} (`{code}`) {message}", out)
