@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from time import perf_counter
 from typing import Any, Callable, Mapping, Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -23,7 +24,7 @@ from certify.bab import BaBResult
 from certify.certificate import Certificate, Evidence, Figure, Name
 from certify.closedloop import TIMES, ClosedLoop, model_error
 from certify.intervals import DTYPE
-from certify.margins import MarginSettings, Margins, proposition2
+from certify.margins import CertifiedSet, MarginSettings, Margins, proposition2
 from certify.progress import NO_LIMIT, BoxBudget, Meter, metered, stage
 from certify.proof import proof_of
 from certify.reach import ReachResult, ReachSettings, reach_boxes, target_of
@@ -156,13 +157,13 @@ def _certify_loop(cl: ClosedLoop, D: nn.Module | None, settings: CertifySettings
     say = progress or (lambda _m: None)
     sysm, xi_t, lo, hi, dt, time = cl.system, cl.xi, cl.box.lo, cl.box.hi, cl.dt, cl.time
 
+    say("roa: region of attraction")
+    roa = region_of_attraction(cl, settings.roa, say)
     margins = None
     if settings.margins is not None:
         say("margins: Proposition 2 (sampling and bound propagation)")
         with stage("margins"):
-            margins = proposition2(margins_loop, D, settings.margins)
-    say("roa: region of attraction")
-    roa = region_of_attraction(cl, settings.roa, say)
+            margins = proposition2(margins_loop, D, settings.margins, certified_set(cl, roa))
     reach = None
     if settings.reach is not None:
         target = target_of(roa)
@@ -198,6 +199,7 @@ def _certify_loop(cl: ClosedLoop, D: nn.Module | None, settings: CertifySettings
                  "instability": None if roa.instability is None else roa.instability.to_dict(), "roa": _roa_details(roa),
                  "margins": None if margins is None else {
                      "mean_dynamics": margins.mean_dynamics, "ball_radius": margins.radius, "domain": margins.domain,
+                     "region": margins.region,
                      "time": "continuous (Proposition 2 is stated for Vdot)", "wall_time": margins.wall_time}},
     )
     if reach is not None:
@@ -408,32 +410,43 @@ def _core_figures(core) -> dict[str, Figure]:
                                        "|f_cl(0)| enters as an offset; 0 means convergence to x = 0 itself")}
 
 
-#: an ultimate level is stated this much (relative) above the search's bound, and at least ULTIMATE_FLOOR x
-#: the ellipsoid's level: still proven (a larger set), and within reach of an independent re-derivation
-#: whose enclosure of f_cl(0) is wider (certify.check widens libm's functions by 2^-40, the search by 2^-44)
-ULTIMATE_SLACK, ULTIMATE_FLOOR = 1e-3, 1e-6
+#: an ultimate level is stated this much (relative) above the search's bound: still proven (a larger set),
+#: and within reach of an independent re-derivation whose bounds are a little wider (certify.check)
+ULTIMATE_SLACK = 1e-3
 
 
 def stated_ultimate(u: float, c: float) -> float:
     """The ultimate level a certificate states for the search's bound u in an ellipsoid of level c:
-    max(u (1 + ULTIMATE_SLACK), ULTIMATE_FLOOR c), a weaker claim than u; 0 (f_cl(0) = 0 exactly) kept."""
-    return max(float(u) * (1.0 + ULTIMATE_SLACK), ULTIMATE_FLOOR * float(c)) if u else float(u)
+    u (1 + ULTIMATE_SLACK), a weaker claim than u; 0 (f_cl(0) = 0 exactly) kept. (c: for the record.)"""
+    return float(u) * (1.0 + ULTIMATE_SLACK) if u else float(u)
+
+
+def certified_set(cl: ClosedLoop, roa: RoAResult) -> CertifiedSet | None:
+    """Proposition 2's default margin domain: the certified S minus the proven ellipsoid E that holds
+    {V <= rho0} (the core's or the LMI's), when a level rho > rho0 was certified; else None."""
+    if roa.status != "verified" or roa.rho is None or roa.rho0 is None or not roa.rho > roa.rho0:
+        return None
+    E = roa.core if roa.inner is not None and roa.inner.method == CORE and roa.core is not None else roa.local
+    if E is None or E.P is None:
+        return None
+    return CertifiedSet(cl, float(roa.rho), np.asarray(E.P, dtype=np.float64), float(E.c))
 
 
 def margin_figures(m: Margins) -> dict[str, Figure]:
     """Proposition 2's figures: each quantity sampled and verified, the verdict, the coarse bound, D's fit."""
     figs: dict[str, Figure] = {}
+    where = f" (the margin domain: {(m.region or {}).get('text', 'the box minus a ball')})"
     for q, key, sign in (("eta0", "minus_eta0", -1.0), ("c_delta", "c_delta", 1.0), ("L_V", "L_V", 1.0),
                          ("eps_delta", "eps_delta", 1.0)):
         s = m.sups[key]
         figs[Name.margin(q, "sampled")] = Figure.sampled(
             sign * s.sampled, f"{'max' if sign > 0 else 'min'} over n seeded uniform states in the region and the "
             "centres of the boxes the bound's branch-and-bound split (the stored state attains it; n and the scenario "
-            "bound count the uniform states)", m.n, m.beta, state=s.witness)
+            "bound count the uniform states)" + where, m.n, m.beta, state=s.witness)
         finite = math.isfinite(s.verified)
         figs[Name.margin(q, "verified")] = Figure(
             sign * s.verified if finite else None, Evidence.VERIFIED if finite else Evidence.UNDECIDED,
-            f"branch-and-bound over boxes covering the region, {m.method} enclosures, float64",
+            f"branch-and-bound over boxes covering the region, {m.method} enclosures, float64" + where,
             extra={"n_boxes": s.n_boxes, "kind": "upper bound of the sup" if sign > 0 else "lower bound of the inf"})
     figs[Name.VERDICT] = _verdict(m)
     figs[Name.C_DELTA_COARSE] = Figure(m.coarse, Evidence.VERIFIED if m.coarse is not None else Evidence.UNDECIDED,

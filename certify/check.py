@@ -950,7 +950,7 @@ def check_core_faces(loop: Loop, P: np.ndarray, c: float, faces: dict | None, ar
 
 # ---- Proposition 2 ------------------------------------------------------------------------------------
 #: the leaf rules of a sup's tree (details.proof.claims.margins.rules)
-BOUNDED, BALL = 0, 1
+BOUNDED, BALL, OUTSIDE_S, INSIDE_E = 0, 1, 2, 3
 #: each sup of Proposition 2: its figure, and the sign that turns the sup into the figure
 SUP_FIGURES = {"minus_eta0": ("eta0", -1.0), "c_delta": ("c_delta", 1.0), "L_V": ("L_V", 1.0), "eps_delta": ("eps_delta", 1.0)}
 
@@ -1026,11 +1026,42 @@ def _quadrature_error(loop: Loop, settings: dict, xis: np.ndarray, w: np.ndarray
     return f"unknown quadrature {settings.get('quadrature')!r}"
 
 
-def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: Report) -> None:
+def _margin_region(cert: Certificate, meta: dict, r: float, rederived: dict, ellipsoids: dict, rep: Report):
+    """The margin domain's exclusions: None for the box domain; (rho, P, c) for the certified set
+    minus the proven ellipsoid, which must be the level set and an ellipsoid this run proved (and
+    the excluded ball inside that ellipsoid); False after a failure or when they are not proven."""
+    region = meta.get("region") or {"kind": "box"}
+    if region != ((cert.details.get("margins") or {}).get("region") or {"kind": "box"}):
+        rep.fail("margins", "the proof's margin domain is not the certificate's (details.margins.region)")
+        return False
+    if region.get("kind") == "box":
+        return None
+    if region.get("kind") != "certified":
+        rep.fail("margins", f"unknown margin domain {region.get('kind')!r}")
+        return False
+    rho, c = float(region.get("rho")), float(region.get("c"))
+    P = np.asarray(region.get("P"), dtype=np.float64)
+    if rederived.get(Name.RHO) != rho or not any(Pp.shape == P.shape and np.array_equal(np.asarray(Pp, dtype=np.float64), P)
+                                                 and cp == c for Pp, cp in ellipsoids.values()):
+        rep.unchecked.append("margins: their domain, the certified set minus the proven ellipsoid, is not the level set and "
+                             "an ellipsoid proven in this run")
+        return False
+    Ps = 0.5 * (P + P.T)
+    lam = float(np.linalg.eigvalsh(Ps)[-1] + SLACK * np.linalg.norm(Ps)) * (1 + SLACK)
+    if not (math.isfinite(r) and r > 0 and lam * r * r * (1 + SLACK) < c):
+        rep.fail("margins", f"the excluded ball |x| < {r!r} is not inside the proven ellipsoid")
+        return False
+    return rho, P, c
+
+
+def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: Report, rederived: dict | None = None,
+                  ellipsoids: dict | None = None) -> None:
     """Proposition 2's verified figures re-proven: each sup's tree has the domain as its root, its
-    'ball' leaves lie in the open ball |x| < r, and the checker's own upper bound over every
-    'bounded' leaf is at most the figure's bound (its max is what the checker proves); then the
-    verdict c_delta < eta0 and the coarse bound L_V eps_delta / r^2 from the checked values."""
+    'ball' leaves lie in the open ball |x| < r (the certified domain: 'outside_S' leaves have V > rho,
+    'inside_E' leaves x^T P x < c, with rho and (P, c) proven in this run, :func:`_margin_region`),
+    and the checker's own upper bound over every 'bounded' leaf is at most the figure's bound (its
+    max is what the checker proves); then the verdict c_delta < eta0 and the coarse bound
+    L_V eps_delta / r^2 from the checked values."""
     try:
         dlo, dhi = (np.asarray(b, dtype=np.float64) for b in meta["domain"])
         r = float(meta["radius"])
@@ -1042,9 +1073,15 @@ def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: 
                                                                   & np.all(dhi <= bhi)):
         rep.fail("margins", "the margin domain is not a box around x = 0 inside the certificate's box")
         return
-    if not (math.isfinite(r) and 0 < r <= 0.5 * float(np.min(0.5 * (dhi - dlo)))):
+    excl = _margin_region(cert, meta, r, rederived or {}, ellipsoids or {}, rep)
+    if excl is False:
+        return
+    if excl is None and not (math.isfinite(r) and 0 < r <= 0.5 * float(np.min(0.5 * (dhi - dlo)))):
         rep.fail("margins", f"the excluded ball's radius {r!r} is not a small ball inside the domain (0 < r <= half "
                             "of the domain's smallest half-width): the margins would hold on little or nothing")
+        return
+    if excl is not None and not (np.array_equal(dlo, blo) and np.array_equal(dhi, bhi)):
+        rep.fail("margins", "the certified margin domain's tree is not over the certificate's box")
         return
     xis, w = np.asarray(arrays.get("margins.xis")), np.asarray(arrays.get("margins.w"))
     r2 = Iv(r).sqr().lo
@@ -1074,6 +1111,16 @@ def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: 
             ball = rule == BALL
             if ball.any():
                 ok[ball] = Iv(X[ball].mag()).sqr().sum(-1).hi < r2
+            if excl is not None:
+                rho_m, P_m, c_m = excl
+                out, ins = rule == OUTSIDE_S, rule == INSIDE_E
+                if out.any():
+                    ok[out] = level_bounds(loop.V, X[out]).lo > rho_m
+                if ins.any():
+                    Y = X[ins]
+                    cy = _centre(Y)
+                    W = lambda x: (x.linear(P_m.T) * x).sum()  # noqa: E731 (x^T P x on jets)
+                    ok[ins] = mean_value(W(Jet.seed(Y, 1)), W(Jet(Iv(cy))).v, Y, cy).hi < c_m
             b = rule == BOUNDED
             if b.any():
                 ub = margin_uppers(loop, xis, w, X[b], q)
@@ -1086,8 +1133,9 @@ def check_margins(loop: Loop, cert: Certificate, meta: dict, arrays: dict, rep: 
             return ok
 
         sub = Report()
-        if check_stored(sub, f"{name} = {value:.9g}", arrays, s["key"], dlo, dhi, judge, rules={BOUNDED: f"'bounded': its bound <= {claimed:.9g}",
-                                                                           BALL: "'ball': inside |x| < r"}):
+        if check_stored(sub, f"{name} = {value:.9g}", arrays, s["key"], dlo, dhi, judge, rules={
+                BOUNDED: f"'bounded': its bound <= {claimed:.9g}", BALL: "'ball': inside |x| < r",
+                OUTSIDE_S: "'outside_S': V > rho on it", INSIDE_E: "'inside_E': x^T P x < c on it"}):
             proven[q] = claimed
             rep.rederived[name] = value
             rep.lines += sub.lines
@@ -1422,8 +1470,6 @@ def _check(cert: Certificate, meta: dict, arrays: dict, loop: Loop, rep: Report,
                 return _done(rep, t0)
         rep.ok("pi in float32 as deployed", f"a-priori error bound |u_32 - u| <= {', '.join(f'{e:.3g}' for e in loop.u_err)} "
                                             "recomputed; every bound below includes it")
-    if "margins" in claims:
-        check_margins(loop, cert, claims["margins"], arrays, rep)
     rho, rho0, c = _figure(cert, Name.RHO), _figure(cert, Name.RHO0), _figure(cert, Name.LMI_C)
     # ---- the invariant ellipsoids: the LMI's E and the proven core's E_c, each proven here or not at all
     proven: dict[str, tuple[np.ndarray, float]] = {}  # "lmi" / "core": (P, c) proven in this run
@@ -1511,6 +1557,9 @@ def _check(cert: Certificate, meta: dict, arrays: dict, loop: Loop, rep: Report,
             region_ok &= ellipsoid_in_level(loop, E[0], E[1], rho, lo, hi, rep)
     if region_ok and rep.failure is None:
         rep.rederived[Name.RHO] = rho
+    # ---- Proposition 2 (its default domain is the certified set minus the proven ellipsoid: after the region)
+    if "margins" in claims:
+        check_margins(loop, cert, claims["margins"], arrays, rep, rep.rederived, proven)
     # ---- reach: boxes entering a set proven in this run
     reach, rb = cert.details.get("reach"), cert.figure(Name.REACH_BOXES)
     if rb is not None and rb.evidence.value == "verified":

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # CI gate: re-certify the committed quick-trained pendulum checkpoint and compare it with the
-# committed baseline certificate; fails (exit 1) when the certified volume fraction or rho shrank
-# by more than 2% or an evidence level dropped. Deterministic: fixed seeds and box/step budgets
+# committed baseline certificate; fails (exit 1) when rho shrank by more than 2%, the certified volume
+# fraction dropped beyond its sampling noise, an evidence level dropped, or the conditions differ
+# (configs/ci/README.md). Deterministic: fixed seeds and box/step budgets
 # only (--no-time-limits), so the result does not depend on the machine's speed. The candidate's
 # stored proof is replayed by certify.check (independent of the search code) before the comparison.
 # Usage: certify/ci_gate.sh            (PYTHON=.venv/bin/python certify/ci_gate.sh in CI)

@@ -4,7 +4,16 @@ Mean dynamics: fbar(x, u) = sum_k w_k f(x, u; xi_k), a fixed quadrature of f ove
 on the training box): tensor-product Gauss-Legendre with ``nodes`` points per parameter (default),
 or the plain average over ``samples`` seeded uniform draws. This finite average *is* what "mean
 dynamics" means in a certificate (it is exact for f polynomial in xi of degree < 2 nodes).
-delta_new(x) = f(x, u; xi_new) - fbar(x, u). On the region Omega = domain minus the ball |x| < r:
+delta_new(x) = f(x, u; xi_new) - fbar(x, u). On the region Omega (the margin domain):
+
+- ``region="certified"`` (default, when the region of attraction proved a level rho > rho0): the
+  certified set minus the proven ellipsoid, Omega = {x in box : V(x) <= rho} minus {x^T P x < c}
+  (E holds {V <= rho0}; Omega lies in the ring {rho0 <= V <= rho} where the decrease is proven, and
+  outside the ball |x| < r = sqrt(c / lambda_max(P)) inscribed in E);
+- ``region="box"`` (and the fallback when no such level is proven): the domain box (the state box
+  scaled by ``domain_scale``) minus the ball |x| < r, r = ``ball_fraction`` x its smallest half-width.
+
+On Omega:
 
     eta0      = inf  -grad V(x) . fbar(x, u) / |x|^2       (nominal decrease rate)
     c_delta   = sup  |grad V(x) . delta_new(x)| / |x|^2
@@ -32,6 +41,7 @@ from torch import nn
 
 from certify import progress
 from certify.bab import TreeRecord
+from certify.bounds import bounds as net_bounds
 from certify.certificate import Evidence
 from certify.closedloop import ClosedLoop, float64_copy
 from certify.intervals import DTYPE, Interval, IntervalError, as_box
@@ -39,11 +49,17 @@ from certify.jets import Jet, NotSmooth, mean_value
 from systems import System
 
 
+#: the margin domains of MarginSettings.region
+REGIONS = ("certified", "box")
+
+
 @dataclass(frozen=True)
 class MarginSettings:
     """Quadrature of fbar, the excluded ball, sampling and bounding effort."""
 
     quadrature: str = "gauss"  # "gauss" | "samples"
+    #: the margin domain (module docstring): "certified" (S minus the proven ellipsoid) or "box"
+    region: str = "certified"
     nodes: int = 3
     samples: int = 64
     #: radius of the excluded ball, as a fraction of the smallest half-width of the domain
@@ -60,6 +76,10 @@ class MarginSettings:
     abs_tol: float = 1e-9
     beta: float = 1e-3
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.region not in REGIONS:
+            raise ValueError(f"margins region must be one of {REGIONS}, got {self.region!r}")
 
 
 def mean_nodes(system: System, settings: MarginSettings = MarginSettings()) -> tuple[torch.Tensor, torch.Tensor, str]:
@@ -220,8 +240,44 @@ def _region_samples(domain: Interval, r: float, n: int, gen: torch.Generator) ->
 #: checker's own bounds came out up to 1.4e-9 relative above the search's on the pendulum (its libm
 #: widening, 2^-40 against 2^-44, carried through V's second-order jets and the division by |x|^2)
 PAD = 1e-7
-#: why a box of a sup's tree was closed: kept with its upper bound, or wholly inside the open ball |x| < r
-SUP_RULES = {"bounded": 0, "ball": 1}
+#: why a box of a sup's tree was closed: kept with its upper bound, wholly inside the open ball |x| < r,
+#: wholly outside S (V > rho), or wholly inside the open ellipsoid {x^T P x < c} (region "certified")
+SUP_RULES = {"bounded": 0, "ball": 1, "outside_S": 2, "inside_E": 3}
+
+
+@dataclass(frozen=True)
+class CertifiedSet:
+    """The margin domain S minus E: S = {x in box : V(x) <= rho} of the loop ``cl`` (its V), E =
+    {x^T P x < c} the proven ellipsoid that holds {V <= rho0}."""
+
+    cl: ClosedLoop
+    rho: float
+    P: np.ndarray
+    c: float
+
+    def radius(self) -> float:
+        """r with the ball |x| < r inside E: sqrt(c / lambda_max(P)), lambda_max bounded above."""
+        P = 0.5 * (self.P + self.P.T)
+        lam = float(np.linalg.eigvalsh(P)[-1]) + 1e-9 * float(np.linalg.norm(P)) + 1e-300
+        return math.sqrt(self.c / lam) * (1 - 1e-6)
+
+    def excluded(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(outside S, inside E) per box: V > rho on the whole box, x^T P x < c on the whole box."""
+        X = Interval(lo, hi)
+        try:
+            out = net_bounds(self.cl.V, X, method="mean_value").lo > self.rho
+        except (NotSmooth, IntervalError):
+            out = torch.zeros(lo.shape[0], dtype=torch.bool)
+        P = torch.as_tensor(self.P, dtype=DTYPE)
+        W = ((X @ P) * X).sum(-1)
+        return out, W.hi < self.c
+
+    def contains(self, x: torch.Tensor) -> torch.Tensor:
+        """Which states lie in Omega (plain float64: for the samples)."""
+        with torch.no_grad():
+            v = self.cl.V64(x)
+            w = ((x @ torch.as_tensor(self.P, dtype=DTYPE)) * x).sum(-1)
+        return (v <= self.rho) & (w >= self.c)
 
 #: each sup of Proposition 2: (the point quantity, the box enclosure, and how h is read from them)
 SUPS = {
@@ -279,11 +335,19 @@ class _Tree:
         self.record.close(self.ids, torch.full(self.ids.shape, SUP_RULES["bounded"]))
         return domain.lo.reshape(-1).clone(), domain.hi.reshape(-1).clone(), self.record.breadth_first()
 
-    def prune(self, r: float) -> None:
-        """Drop the boxes wholly inside the open ball (outside Omega); the bound is the max over the rest."""
+    def prune(self, r: float, region: "CertifiedSet | None" = None) -> None:
+        """Drop the boxes wholly outside Omega (inside the open ball; with ``region``, outside S or
+        inside E); the bound is the max over the rest."""
         far = torch.maximum(self.lo.abs(), self.hi.abs()).norm(dim=-1)
-        keep = ~(far < r)
-        self.record.close(self.ids[~keep], torch.full((int((~keep).sum()),), SUP_RULES["ball"]))
+        rule = torch.full(far.shape, -1, dtype=torch.int64)
+        rule[far < r] = SUP_RULES["ball"]
+        if region is not None and bool((rule < 0).any()):
+            todo = torch.where(rule < 0)[0]
+            out, inside = region.excluded(self.lo[todo], self.hi[todo])
+            rule[todo[inside]] = SUP_RULES["inside_E"]
+            rule[todo[out & ~inside]] = SUP_RULES["outside_S"]
+        keep = rule < 0
+        self.record.close(self.ids[~keep], rule[~keep])
         self.ids = self.ids[keep]
         self.lo, self.hi, self.ub, self.fresh = self.lo[keep], self.hi[keep], self.ub[keep], self.fresh[keep]
         self.bound = float(self.ub.max()) if self.ub.numel() else -math.inf
@@ -355,12 +419,15 @@ def _bound_fresh(trees: dict[str, _Tree], box_fn: Callable, chunk: int) -> None:
         t.n_boxes += idx[q].numel()
 
 
-def _see_centres(trees: dict[str, _Tree], centres: dict[str, torch.Tensor], point_fn: Callable, r: float) -> None:
+def _see_centres(trees: dict[str, _Tree], centres: dict[str, torch.Tensor], point_fn: Callable, r: float,
+                 region: "CertifiedSet | None" = None) -> None:
     """Evaluate each tree's new centres in Omega, once per distinct set of centres."""
     done: list[tuple[torch.Tensor, dict]] = []
     for q, cen in centres.items():
         t0 = perf_counter()
         cen = cen[cen.norm(dim=-1) >= r]
+        if region is not None and cen.shape[0]:
+            cen = cen[region.contains(cen)]
         if not cen.shape[0]:
             continue
         hit = next((h for c, h in done if c.shape == cen.shape and torch.equal(c, cen)), None)
@@ -380,8 +447,10 @@ def sup_over_region(
     r: float,
     x_samples: torch.Tensor,
     settings: MarginSettings,
+    region: CertifiedSet | None = None,
 ) -> dict[str, Sup]:
-    """Sampled max and a verified upper bound of each h_q over {x in domain : |x| >= r}.
+    """Sampled max and a verified upper bound of each h_q over {x in domain : |x| >= r} (with
+    ``region``, also V <= rho and x^T P x >= c: boxes wholly outside S or inside E are dropped).
 
     ``point_fn(x)`` gives every h_q at states, ``box_fn(X, names)`` upper bounds of the named h_q
     over boxes. One branch-and-bound per q: boxes entirely inside the ball are dropped; every
@@ -411,7 +480,7 @@ def sup_over_region(
         _bound_fresh(active, box_fn, settings.batch_size * len(active))
         centres, planned = {}, 0
         for q, t in list(active.items()):
-            t.prune(r)
+            t.prune(r, region)
             new = 2 * min(settings.batch_size // 2 or 1, t.ub.numel())
             if t.finished(settings) or not progress.room(planned + new):
                 del active[q]
@@ -419,7 +488,7 @@ def sup_over_region(
                 centres[q] = t.split(scale, settings)
                 planned += new
         progress.take(planned)
-        _see_centres(active, centres, point_fn, r)
+        _see_centres(active, centres, point_fn, r, region)
     # the bound is stated a relative PAD above the max of the boxes' bounds (still an upper bound of
     # the sup), so that an independent checker, whose own rounding is a little wider (certify.check),
     # can confirm it
@@ -461,6 +530,8 @@ class Margins:
     #: the quadrature of fbar: nodes xi_k (K, p) and weights w_k (the proof file)
     xis: Any = None
     weights: Any = None
+    #: the margin domain: {"kind": "certified", "rho", "P", "c", "text"} or {"kind": "box", "text"}
+    region: dict | None = None
 
     @property
     def eta0(self) -> tuple[float, float]:
@@ -474,24 +545,57 @@ class Margins:
         return {Evidence.VERIFIED: True, Evidence.SAMPLED: True, Evidence.FALSIFIED: False}.get(self.verdict)
 
 
-def proposition2(cl: ClosedLoop, D: nn.Module | None = None, settings: MarginSettings = MarginSettings()) -> Margins:
+#: fewer states of the certified set minus E than this among at most MAX_REGION_DRAWS uniform draws of
+#: the box (in chunks of REGION_CHUNK): the box domain instead
+MIN_REGION_SAMPLES, MAX_REGION_DRAWS, REGION_CHUNK = 64, 4_194_304, 65_536
+
+
+def proposition2(cl: ClosedLoop, D: nn.Module | None = None, settings: MarginSettings = MarginSettings(),
+                 certified: CertifiedSet | None = None) -> Margins:
     """eta0, c_delta, L_V, eps_delta and the verdict c_delta < eta0 for the task of ``cl`` about
-    its box (module docstring); D's fit error in the loop's time setting when D is given."""
+    its box (module docstring); D's fit error in the loop's time setting when D is given.
+    ``certified``: the certified set minus its proven ellipsoid, the domain when ``settings.region``
+    is "certified" (without it, or when its draws hold too few states, the box domain, said so in
+    ``Margins.region``)."""
     t0 = perf_counter()
     system = cl.system
     lo, hi = cl.box.lo, cl.box.hi
-    dom = as_box(settings.domain_scale * lo.to(DTYPE), settings.domain_scale * hi.to(DTYPE))
-    half = 0.5 * (dom.hi - dom.lo)
-    r = settings.ball_fraction * float(half.min())
+    gen = torch.Generator().manual_seed(settings.seed)
+    region, xs, why = None, None, ""
+    if settings.region == "certified" and certified is not None:
+        dom = as_box(lo.to(DTYPE), hi.to(DTYPE))
+        r = certified.radius()
+        keep, drawn = [], 0
+        while drawn < MAX_REGION_DRAWS and sum(k.shape[0] for k in keep) < settings.n_samples:
+            draws = lo + (hi - lo) * torch.rand(REGION_CHUNK, lo.numel(), generator=gen, dtype=DTYPE)
+            keep.append(draws[certified.contains(draws)])
+            drawn += REGION_CHUNK
+        kept = torch.cat(keep)[: settings.n_samples]
+        if kept.shape[0] >= MIN_REGION_SAMPLES:
+            region, xs = certified, kept
+        else:
+            why = (f" (the certified set minus E held {kept.shape[0]} of {drawn} uniform draws, fewer than "
+                   f"{MIN_REGION_SAMPLES}: too thin to sample)")
+    elif settings.region == "certified":
+        why = " (no level rho > rho0 was certified)"
+    if region is None:
+        dom = as_box(settings.domain_scale * lo.to(DTYPE), settings.domain_scale * hi.to(DTYPE))
+        half = 0.5 * (dom.hi - dom.lo)
+        r = settings.ball_fraction * float(half.min())
+        xs = _region_samples(dom, r, settings.n_samples, gen)
+        record = {"kind": "box", "text": f"the box {'' if settings.domain_scale == 1 else f'scaled by {settings.domain_scale:g} '}"
+                  f"minus the ball |x| < {r:.4g}{why}"}
+    else:
+        record = {"kind": "certified", "rho": float(certified.rho), "P": np.asarray(certified.P, dtype=np.float64).tolist(),
+                  "c": float(certified.c), "text": f"the certified set S = {{x in box : V(x) <= {certified.rho:.6g}}} minus the "
+                  f"proven ellipsoid {{x^T P x < {certified.c:.6g}}} (where the decrease is proven; |x| >= {r:.4g} there)"}
     xis, w, desc = mean_nodes(system, settings)
     terms = Terms(cl, xis, w)
-    gen = torch.Generator().manual_seed(settings.seed)
-    xs = _region_samples(dom, r, settings.n_samples, gen)
     N = int(xs.shape[0])
     m = settings.method
 
     sups = sup_over_region(lambda x: _point_values(terms, x), lambda X, q: _box_uppers(terms, X, m, q),
-                           SUPS, dom, r, xs, settings)
+                           SUPS, dom, r, xs, settings, region)
 
     eta0_s, c_s = -sups["minus_eta0"].sampled, sups["c_delta"].sampled
     eta0_v, c_v = -sups["minus_eta0"].verified, sups["c_delta"].verified
@@ -506,7 +610,7 @@ def proposition2(cl: ClosedLoop, D: nn.Module | None = None, settings: MarginSet
     coarse = sups["L_V"].verified * sups["eps_delta"].verified / r**2 * (1 + 1e-12)  # (its three roundings, upward)
     fit = d_fit(cl, D, xs) if D is not None else None
     return Margins(sups, N, settings.beta, m, verdict, margin, coarse if math.isfinite(coarse) else None, fit, desc, r,
-                   [dom.lo.tolist(), dom.hi.tolist()], perf_counter() - t0, xis.numpy(), w.numpy())
+                   [dom.lo.tolist(), dom.hi.tolist()], perf_counter() - t0, xis.numpy(), w.numpy(), record)
 
 
 def d_fit(cl: ClosedLoop, D: nn.Module, xs: torch.Tensor) -> DFit:

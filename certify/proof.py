@@ -139,7 +139,7 @@ def _margins(arrays: dict, claims: dict, margins) -> None:
     arrays["margins.xis"] = np.asarray(margins.xis, dtype=np.float64)
     arrays["margins.w"] = np.asarray(margins.weights, dtype=np.float64)
     claims["margins"] = {"sups": sups, "rules": dict(SUP_RULES), "domain": margins.domain, "radius": margins.radius,
-                         "method": margins.method, "mean_dynamics": margins.mean_dynamics}
+                         "method": margins.method, "mean_dynamics": margins.mean_dynamics, "region": margins.region}
 
 
 def proof_of(roa: RoAResult, arithmetic: dict | None = None, margins=None) -> tuple[dict, dict[str, np.ndarray]] | None:

@@ -86,8 +86,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", dest="no_progress", action="store_true", help="no progress bar or progress lines "
                    "(as --no-progress; the bar is also off when stderr is not a terminal)")
     p.add_argument("--no-margins", action="store_true", help="skip Proposition 2")
+    p.add_argument("--margins-domain", choices=("certified", "box"), default="certified",
+                   help="Proposition 2's domain: 'certified' (default) the certified set S minus the proven ellipsoid "
+                        "E, where the decrease is proven (the box domain when no level rho > rho0 is certified); 'box' "
+                        "the box (scaled by --margins-scale) minus a small ball around 0")
     p.add_argument("--margins-scale", type=float, default=1.0, metavar="S",
-                   help="Proposition 2 on the box scaled by S about 0 (default 1: the whole box)")
+                   help="with --margins-domain box: Proposition 2 on the box scaled by S about 0 (default 1: the whole box)")
     p.add_argument("--quick", action="store_true", help="smaller samples and budgets (CI)")
     p.add_argument("--fast", dest="quick", action="store_true", help=argparse.SUPPRESS)  # deprecated alias of --quick
     p.add_argument("--no-time-limits", action="store_true",
@@ -188,7 +192,7 @@ def settings_from_args(args: argparse.Namespace) -> CertifySettings:
     """The certification settings of the command line (--quick: the smaller CI sizes)."""
     bab = BaBSettings(method=args.bounds, time_limit=10.0, batch_size=4096, n_samples=2048, seed=args.seed)
     roa = RoASettings(bab=bab, time_budget=DEFAULT_BUDGET if args.budget is None else args.budget, seed=args.seed)
-    margins = MarginSettings(seed=args.seed, domain_scale=args.margins_scale)
+    margins = MarginSettings(seed=args.seed, domain_scale=args.margins_scale, region=args.margins_domain)
     if args.quick:
         bab = dataclasses.replace(bab, max_boxes=200_000, n_samples=1024)
         roa = dataclasses.replace(roa, bab=bab, n_samples=2048, n_starts=6, face_samples=128, max_bisections=6,

@@ -249,10 +249,11 @@ def test_a_fresh_certificate_is_schema_2_with_typed_figures(case):
 
 
 def _schema1(tmp_path):
-    """The committed CI baseline is a schema-1 file; make it one with a failed LMI too."""
+    """A schema-1 file (the CI baseline as it was committed until 2026-12-25, kept in tests/data); make it
+    one with a failed LMI too."""
     import pathlib
 
-    base = pathlib.Path(__file__).resolve().parent.parent / "configs" / "ci" / "baseline.json"
+    base = pathlib.Path(__file__).resolve().parent / "data" / "schema1_certificate.json"
     doc = json.loads(base.read_text())
     assert doc["schema_version"] == 1
     failed = json.loads(json.dumps(doc))

@@ -120,12 +120,12 @@ def test_gate_passes_on_equal_and_fails_on_shrunk(produced, tmp_path, capsys):
     assert code == 0 and "gate: pass" in out and "roa.volume_fraction" in out
     doc = json.loads(produced.read_text())
     shrunk = json.loads(json.dumps(doc))
-    shrunk["figures"]["roa.volume_fraction"]["value"] *= 0.95
+    shrunk["figures"]["roa.volume_fraction"]["value"] *= 0.7  # (a drop well beyond the sampling noise)
     p = tmp_path / "shrunk.json"
     p.write_text(json.dumps(shrunk))
     code, out = _gate(produced, p, capsys)
     assert code == 1 and "shrank beyond tolerance" in out and "FAIL" in out
-    code, _ = _gate(produced, p, capsys, "--tolerance", "0.1")  # within a 10% tolerance
+    code, _ = _gate(produced, p, capsys, "--tolerance", "0.4")  # within a 40% tolerance
     assert code == 0
     rho_shrunk = json.loads(json.dumps(doc))
     rho_shrunk["figures"]["roa.rho"]["value"] *= 0.5
