@@ -185,6 +185,9 @@ def _certify_loop(cl: ClosedLoop, D: nn.Module | None, settings: CertifySettings
         # the mode V and pi were traced and evaluated in (certify.closedloop), and which of them compute
         # another function in training mode
         "module_mode": getattr(cl, "module_mode", None),
+        # a plant of the user's own: its spec and the sha256 of its source (certify.check runs that code
+        # only when its user names it, and only while the file is unchanged)
+        **({"system_source": {"spec": sysm.source, "sha256": systems.source_sha256(sysm.source)}} if sysm.source else {}),
         "mode_dependent": list(getattr(cl, "mode_dependent", ())),
         "code_version": code_version(),
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

@@ -837,6 +837,9 @@ def check_core(loop: Loop, arrays: dict, meta: dict, c: float, details_P, claime
         rep.fail(claim, "the boxes' box is not inside the region's box around x = 0")
         return False
     clipped = bool(meta.get("clipped"))
+    if clipped and loop.time != "continuous":  # (its faces are an inflow condition of the flow, not of a step)
+        rep.fail(claim, "a core clipped to the box is proven in continuous time only (a step may jump its faces)")
+        return False
     for d in range(n):
         for v, edge in ((float(Blo[d]), float(lo[d])), (float(Bhi[d]), float(hi[d]))):
             if clipped and v == edge:  # K = E_c in the box is clipped by the region's face here (faces below)
@@ -1270,7 +1273,7 @@ def _inner_judge(loop: Loop, P: np.ndarray, c: float, rho0: float):
 
 def _figure(cert: Certificate, name: str) -> float | None:
     f = cert.figure(name)
-    if f is None or f.evidence.value != "verified" or not isinstance(f.value, (int, float)):
+    if f is None or f.evidence.value != "verified" or isinstance(f.value, bool) or not isinstance(f.value, (int, float)):
         return None
     return float(f.value)
 
@@ -1293,9 +1296,40 @@ def load_proof(cert_path: pathlib.Path, cert: Certificate) -> tuple[dict, dict]:
     return meta, arrays
 
 
-def load_loop(cert: Certificate, cert_path: pathlib.Path, ckpt: str | None) -> Loop:
+def _plant(cert: Certificate, p: pathlib.Path, plant: str | None) -> systems.System | None:
+    """The plant to check with, without running code the checkpoint points at: None for a built-in
+    plant (the checkpoint names it); for a plant of the user's own, the one ``plant`` (the user's own
+    spec, ``--system``) builds, whose source must be the file the certificate recorded (sha256).
+    UsageError otherwise."""
+    import torch  # (as the checkpoint's loader: weights only, no code)
+
+    try:
+        raw = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception:  # (the loader below says why in one line)
+        return None
+    name, source = (raw.get("system"), raw.get("system_source")) if isinstance(raw, dict) else (None, None)
+    if not isinstance(source, str) or name in systems.builtin_names():
+        if plant is not None and systems.get(plant).name != name:
+            raise UsageError(f"--system {plant} is not the checkpoint's plant {name!r}")
+        return None if plant is None else systems.get(plant)
+    if plant is None:
+        raise UsageError(f"the checkpoint's plant {name!r} is code of its own ({source}); certify.check runs plant code only "
+                         f"when you name it: give --system {source}")
+    sysm = systems.get(plant)
+    rec = cert.identity.get("system_source") or {}
+    if sysm.name != name:
+        raise UsageError(f"--system {plant} builds the plant {sysm.name!r}, not the checkpoint's {name!r}")
+    if not isinstance(rec, dict) or rec.get("sha256") is None:
+        raise UsageError("the certificate records no sha256 of its plant's source (identity.system_source); refused")
+    if systems.source_sha256(plant) != rec.get("sha256"):
+        raise UsageError(f"the plant source of --system {plant} is not the one certified (sha256 differs); refused")
+    return sysm
+
+
+def load_loop(cert: Certificate, cert_path: pathlib.Path, ckpt: str | None, plant: str | None = None) -> Loop:
     """The closed loop of the certificate from its checkpoint; UsageError when the checkpoint's sha256
-    is not the certificate's."""
+    is not the certificate's, or when its plant is code of the user's own that ``plant`` does not
+    name (:func:`_plant`)."""
     from train.checkpoint import load  # a command may read checkpoints (safely: weights only)
 
     ident = cert.identity
@@ -1312,7 +1346,7 @@ def load_loop(cert: Certificate, cert_path: pathlib.Path, ckpt: str | None) -> L
     if digest != rec.get("sha256"):
         raise UsageError(f"checkpoint {p} is not the certified one (sha256 {digest[:12]}... differs from the "
                          f"certificate's {str(rec.get('sha256'))[:12]}...); refused")
-    ck = load(p)
+    ck = load(p, plant=_plant(cert, p, plant))
     sysm = ck.system
     if sysm.name != ident.get("system"):
         raise UsageError(f"the checkpoint is for {sysm.name}, the certificate for {ident.get('system')}")
@@ -1418,7 +1452,7 @@ def claim_parameters(cert: Certificate, n: int) -> tuple[Parameters | None, str 
     return Parameters(lo, hi, time, dt, kappa, region), None
 
 
-def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
+def check(cert_path: str | pathlib.Path, ckpt: str | None = None, plant: str | None = None) -> Report:
     """Re-check a certificate's stored proof (module docstring); a :class:`Report`. ``valid`` only when
     every figure the certificate marks verified was re-derived in this run (``Report.rederived``). A
     proof or record malformed in a way no rule foresaw (a missing array, an empty one, a wrong type) is
@@ -1427,7 +1461,7 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None) -> Report:
     cert_path = pathlib.Path(cert_path)
     cert = load_certificate(cert_path)
     meta, arrays = load_proof(cert_path, cert)
-    loop = load_loop(cert, cert_path, ckpt)
+    loop = load_loop(cert, cert_path, ckpt, plant)
     rep = Report()
     try:
         return _check(cert, meta, arrays, loop, rep, t0)
@@ -1455,6 +1489,11 @@ def _check(cert: Certificate, meta: dict, arrays: dict, loop: Loop, rep: Report,
     if arith.get("pi") not in (None, "real", "float32") or arith.get("V") not in (None, "real"):
         rep.fail("identity.arithmetic", f"pi in {arith.get('pi')!r}, V in {arith.get('V')!r} arithmetic: this checker knows "
                                         "pi in 'real' or 'float32' and V in 'real'")
+        return _done(rep, t0)
+    if arith.get("pi") == "float32" and (par.time != "continuous" or cert.details.get("reach")
+                                         or (cert.figure(Name.REACH_BOXES) or {}).get("evidence") == "verified"):
+        rep.fail("identity.arithmetic", "pi in float32 as deployed is checked in continuous time without reach only (the "
+                                        "discrete step and the reach replay do not carry its error bound)")
         return _done(rep, t0)
     if arith.get("pi") == "float32":
         loop.u_err = float32.pi_error(loop.pi_module, lo, hi)
@@ -1773,6 +1812,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = make_parser("python -m certify.check", __doc__)
     p.add_argument("certificate", help="the certificate (JSON) whose stored proof to replay")
     p.add_argument("--ckpt", help="the checkpoint it certifies (default: the recorded path); its sha256 must match")
+    p.add_argument("--system", metavar="FILE.py:FUNCTION|MODULE:FUNCTION",
+                   help="the plant file of a plant of your own (the checker never runs plant code a checkpoint points "
+                        "at; the file's sha256 must be the certificate's identity.system_source)")
     p.add_argument("--accept-incomplete", action="store_true",
                    help="exit 0 also when the answer is 'incomplete' (every claim it checked holds, but some verified "
                         "figures were not re-derived: they are listed); 'invalid' always exits 1")
@@ -1781,7 +1823,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _main(args: argparse.Namespace) -> int:
-    rep = check(args.certificate, args.ckpt)
+    rep = check(args.certificate, args.ckpt, args.system)
     print(rep.text())
     print(f"({rep.wall_time:.2f} s)")
     if rep.status == "valid":

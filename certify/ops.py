@@ -236,6 +236,14 @@ def _sub(a, b, alpha=None):
     return a - b
 
 
+def _div(a, b, rounding_mode=None):
+    """a / b; a rounded quotient (rounding_mode 'floor' or 'trunc': a step function) has no bound rule."""
+    if rounding_mode is not None:
+        raise UnsupportedOperation(f"div with rounding_mode={rounding_mode!r} (a step function, discontinuous: no sound "
+                                   "rule here; write the quantisation outside the certified model or bound it as a disturbance)")
+    return a / b
+
+
 def _pow(a, k):
     if is_bound(k):
         raise UnsupportedOperation("pow with a bounded exponent")
@@ -256,11 +264,20 @@ def _linear(x, weight, bias=None):
     return x.linear(weight.to(DTYPE), None if bias is None else bias.to(DTYPE))
 
 
+def _float_dtype(dtype: Any, op: str) -> None:
+    """An accumulation dtype other than a float one would round the result (an integer sum):
+    refused, never ignored."""
+    if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise UnsupportedOperation(f"{op} with dtype={dtype} (it would round the result; only floating dtypes)")
+
+
 def _sum(x, dim=None, keepdim=False, dtype=None):
+    _float_dtype(dtype, "sum")
     return x.sum(dim, keepdim)
 
 
 def _mean(x, dim=None, keepdim=False, dtype=None):
+    _float_dtype(dtype, "mean")
     dims = tuple(range(x.ndim)) if dim is None else (dim if isinstance(dim, (tuple, list)) else (dim,))
     n = 1
     for d in dims:
@@ -270,6 +287,7 @@ def _mean(x, dim=None, keepdim=False, dtype=None):
 
 def _norm(x, p="fro", dim=None, keepdim=False, dtype=None, ord=None):
     """The vector p-norm over dim (torch.norm's and vector_norm's meaning for a numeric p)."""
+    _float_dtype(dtype, "norm")
     p = ord if ord is not None else p
     if p in ("fro", 2, 2.0, None):
         return (x * x).sum(dim, keepdim).sqrt()
@@ -285,6 +303,7 @@ def _norm(x, p="fro", dim=None, keepdim=False, dtype=None, ord=None):
 def _linalg_norm(x, ord=None, dim=None, keepdim=False, dtype=None):
     """torch.linalg.norm: a vector norm, unless it is a matrix norm (two dims, or a 2-D input and
     no dim, with a numeric ord: spectral, max column sum...), which is refused."""
+    _float_dtype(dtype, "norm")
     matrix = isinstance(dim, (tuple, list)) and len(dim) == 2 or (dim is None and x.ndim >= 2)
     if matrix and ord not in (None, "fro"):
         raise UnsupportedOperation(f"linalg.norm as a matrix norm (ord={ord!r} over two dims): give dim=-1")
@@ -462,9 +481,9 @@ def _linear_args(m: nn.Module) -> tuple:
 # ---- the built-in operations --------------------------------------------------------------------
 _bound_op("add", _add, functions=(operator.add, torch.add), methods=("add",))
 _bound_op("sub", _sub, functions=(operator.sub, torch.sub, torch.subtract), methods=("sub",))
-_bound_op("rsub", lambda a, b, alpha=None: b - a, functions=(torch.rsub,))
+_bound_op("rsub", lambda a, b, alpha=None: b - (a if alpha in (None, 1) else a * alpha), functions=(torch.rsub,))
 _bound_op("mul", lambda a, b: a * b, functions=(operator.mul, torch.mul, torch.multiply), methods=("mul",))
-_bound_op("div", lambda a, b, rounding_mode=None: a / b,
+_bound_op("div", _div,
           functions=(operator.truediv, torch.div, torch.divide, torch.true_divide), methods=("div",))
 _bound_op("neg", lambda a: -a, functions=(operator.neg, torch.neg), methods=("neg",), exact=torch.neg)
 _bound_op("pow", _pow, functions=(operator.pow, torch.pow), methods=("pow",))

@@ -90,6 +90,26 @@ def canonical_spec(spec: str) -> str:
     return f"{target}:{func}"
 
 
+def source_sha256(spec: str) -> str:
+    """sha256 of the source file a plant spec ``FILE.py:FUNCTION`` / ``MODULE:FUNCTION`` names,
+    found without executing it (a certificate records it; certify.check compares it); PlantError
+    when there is no such file."""
+    target = canonical_spec(spec).rpartition(":")[0]
+    if _is_file_target(target):
+        file = pathlib.Path(target)
+    else:
+        try:
+            found = importlib.util.find_spec(target)
+        except (ImportError, ValueError) as err:
+            raise PlantError(f"plant module {target} cannot be found: {err}") from None
+        if found is None or not found.origin or not pathlib.Path(found.origin).is_file():
+            raise PlantError(f"plant module {target} has no source file")
+        file = pathlib.Path(found.origin)
+    if not file.is_file():
+        raise PlantError(f"plant file not found: {file}")
+    return hashlib.sha256(file.read_bytes()).hexdigest()
+
+
 def _is_file_target(target: str) -> bool:
     return target.endswith(".py") or "/" in target or "\\" in target
 

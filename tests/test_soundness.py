@@ -292,3 +292,54 @@ def test_proof_claims_are_edited_consistently(cont_file, tmp_path):
     path = copy_cert(cont_file, tmp_path)
     edit_proof(path, lambda a: None)
     assert check.check(path).status == "valid"
+
+
+# ---- found by a red-team pass after the fixes above ------------------------------------------------
+def test_a_quantised_controller_is_refused_not_bounded_as_unquantised():
+    """torch.div(..., rounding_mode='floor') is a step function: the rule once dropped the rounding and
+    certified a bang-bang loop as the linear one."""
+    from certify.api import closed_loop
+    from certify.ops import UnsupportedOperation
+
+    ck = load(CKPT)
+
+    class Quantised(torch.nn.Module):
+        def forward(self, x):
+            u = -(x @ torch.tensor([[15.0], [4.0]], dtype=x.dtype))
+            return torch.div(u, 2.0, rounding_mode="floor") * 2.0
+
+    with pytest.raises((UnsupportedOperation, UsageError), match="rounding_mode"):
+        closed_loop(ck.V, Quantised(), ck.system, ck.xi)
+
+
+def test_an_integer_accumulation_dtype_is_refused():
+    from certify.ops import UnsupportedOperation, _float_dtype
+
+    with pytest.raises(UnsupportedOperation, match="dtype"):
+        _float_dtype(torch.int64, "sum")
+    _float_dtype(torch.float64, "sum")  # (a float accumulation is the same sum)
+
+
+def test_a_clipped_core_relabelled_discrete_is_invalid(tmp_path):
+    """The clipped core's faces are an inflow condition of the flow: nothing about where an Euler step lands."""
+    from tests import tamper_helpers as th
+
+    path = th.clipped_certificate(tmp_path)
+    assert check.check(path).status == "valid"
+    edit_json(path, lambda d: d["identity"].update(time="discrete", dt=0.04))
+    rep = check.check(path)
+    assert rep.status == "invalid", rep.text()
+
+
+def test_float32_label_on_a_discrete_certificate_is_invalid(disc_file, tmp_path):
+    """The discrete step and x+ in the box do not carry the float32 error bound: refused, not 'included'."""
+    path = copy_cert(disc_file, tmp_path)
+    edit_json(path, lambda d: d["identity"].update(arithmetic={"pi": "float32", "V": "real"}))
+    rep = check.check(path)
+    assert rep.status == "invalid" and "float32" in rep.failure
+
+
+def test_a_boolean_figure_is_not_a_level(cont_file, tmp_path):
+    path = copy_cert(cont_file, tmp_path)
+    edit_json(path, lambda d: d["figures"][Name.RHO].update(value=True))
+    assert check.check(path).status != "valid"

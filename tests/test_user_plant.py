@@ -118,6 +118,14 @@ def test_train_adapt_certify_a_plant_from_a_file(plant_file, tmp_path, capsys):
                              "--no-progress", "--out", str(cert)])
     assert code == 0, capsys.readouterr().err
     assert cert.is_file()
+    # the checker runs plant code only when its user names the file, and only while it is the certified one
+    from certify import check
+
+    capsys.readouterr()
+    assert check.main([str(cert)]) == 2 and "give --system" in capsys.readouterr().err
+    assert check.main([str(cert), "--system", spec, "--accept-incomplete"]) == 0, capsys.readouterr().out
+    plant_file.write_text(plant_file.read_text() + "\n# edited after certification\n")
+    assert check.main([str(cert), "--system", spec]) == 2 and "not the one certified" in capsys.readouterr().err
 
 
 def test_a_checkpoint_whose_plant_file_is_gone_is_refused_in_one_line(plant_file, tmp_path):

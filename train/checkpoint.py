@@ -122,10 +122,12 @@ def plant_of(path: pathlib.Path, name: Any, source: Any) -> systems.System:
     return sysm
 
 
-def load(path: str | os.PathLike, system: str | None = None) -> Checkpoint:
+def load(path: str | os.PathLike, system: str | None = None, plant: systems.System | None = None) -> Checkpoint:
     """Read a checkpoint safely; CheckpointError with a one-line reason if it cannot be used.
 
-    ``system``: if given, the checkpoint must belong to that plant family.
+    ``system``: if given, the checkpoint must belong to that plant family. ``plant``: the plant to
+    use instead of the one the checkpoint names (its name must be the checkpoint's): no plant code the
+    checkpoint points at is run (certify.check, which runs only the plant code its user names).
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -147,7 +149,12 @@ def load(path: str | os.PathLike, system: str | None = None) -> Checkpoint:
     if not isinstance(schema, int) or schema > SCHEMA_VERSION:
         raise CheckpointError(f"{path} has checkpoint schema {schema!r}; this adaptcert reads up to {SCHEMA_VERSION} (upgrade adaptcert)")
     name = data.get("system")
-    sysm = plant_of(path, name, data.get("system_source"))
+    if plant is not None:
+        if plant.name != name:
+            raise CheckpointError(f"{path} is a checkpoint for system {name!r}, not {plant.name!r}")
+        sysm = plant
+    else:
+        sysm = plant_of(path, name, data.get("system_source"))
     if system is not None and system != name:
         raise CheckpointError(f"{path} is a checkpoint for system {name!r}, not {system!r}")
     xi = data.get("xi")
