@@ -3,14 +3,20 @@ no network access; readable on a laptop screen and printable.
 
 Every number a page shows goes through :func:`num` so that tests can read it back (the
 ``data-key`` attribute names the figure it came from).
+
+Pages rendered from templates (``reports/templates``, :func:`render_template`) use Jinja2 with
+autoescape on: every value a template prints is escaped unless it is markup made here (the
+``num``, ``evidence`` filters, :data:`CSS`), so a certificate string cannot inject HTML.
 """
 
 from __future__ import annotations
 
 import base64
+import functools
 import html
 import io
 import math
+import pathlib
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -34,6 +40,10 @@ figure{margin:.6em 0 1.2em 0;page-break-inside:avoid}figure img{max-width:100%;h
 figcaption{font-size:.88em;color:#444;max-width:900px}
 .small{font-size:.85em;color:#555}code{font-size:.9em;background:#f4f4f6;padding:0 .2em}
 .grid{display:flex;flex-wrap:wrap;gap:1em}.grid>figure{flex:1 1 460px}
+.claim{font-size:1.08em;margin:0 0 .5em 0}.claim b{font-weight:700}
+.sets{font-size:.88em;margin:.3em 0 .6em 0;background:#fff}.sets td{vertical-align:top}
+ul.notes{margin:.2em 0 0 0;padding-left:1.2em;font-size:.92em}ul.notes li{margin:.1em 0}
+details.how summary{cursor:pointer;color:#555;font-size:.9em}details.how div{font-size:.85em;color:#444}
 @media print{body{max-width:none;padding:0}h2{page-break-after:avoid}}
 """
 
@@ -84,14 +94,45 @@ def table(header: Sequence[str], rows: Iterable[Sequence[Any]], numeric: Sequenc
 
 def figure_png(fig, caption: str, name: str) -> str:
     """A matplotlib figure as an inline PNG (closed afterwards)."""
+    data = png_base64(fig)
+    return (f'<figure data-figure="{esc(name)}"><img alt="{esc(caption)}" src="data:image/png;base64,{data}">'
+            f"<figcaption>{caption}</figcaption></figure>")
+
+
+def png_base64(fig, dpi: int = 110) -> str:
+    """A matplotlib figure as base64 PNG data (closed afterwards), for ``data:image/png;base64,`` sources."""
     import matplotlib.pyplot as plt
 
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
     plt.close(fig)
-    data = base64.b64encode(buf.getvalue()).decode("ascii")
-    return (f'<figure data-figure="{esc(name)}"><img alt="{esc(caption)}" src="data:image/png;base64,{data}">'
-            f"<figcaption>{caption}</figcaption></figure>")
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+TEMPLATES = pathlib.Path(__file__).resolve().parent / "templates"
+
+
+@functools.lru_cache(maxsize=1)
+def environment():
+    """The Jinja2 environment of ``reports/templates``: autoescape on for every template, undefined
+    names an error, and the filters ``num`` / ``evidence`` / ``fmt`` (markup built here, with the
+    values escaped inside)."""
+    import jinja2
+    from markupsafe import Markup
+
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(TEMPLATES)), autoescape=True,
+                             undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True,
+                             keep_trailing_newline=True)
+    env.filters["num"] = lambda value, key=None, digits=4: Markup(num(value, key, digits))
+    env.filters["evidence"] = lambda level: Markup(evidence(level))
+    env.filters["fmt"] = lambda value, digits=4: Markup(fmt(value, digits))
+    env.globals["CSS"] = Markup(CSS)
+    return env
+
+
+def render_template(name: str, **context: Any) -> str:
+    """A page from ``reports/templates/<name>`` (autoescaped)."""
+    return environment().get_template(name).render(**context)
 
 
 def page(title: str, body: str) -> str:
