@@ -371,28 +371,9 @@ def _quadratic_key(P: Any) -> str:
 
 def v_sha256(module) -> str:
     """sha256 of a V network's type, config and parameters (names, dtypes, shapes, bytes; sorted)."""
-    import torch
+    from train.checkpoint import net_sha256
 
-    from train.checkpoint import net_record
-
-    h = hashlib.sha256()
-
-    def feed(tag: str, value: Any) -> None:
-        if isinstance(value, torch.Tensor):
-            t = value.detach().cpu().contiguous()
-            h.update(f"{tag}:{t.dtype}:{tuple(t.shape)}:".encode())
-            h.update(t.numpy().tobytes())
-        elif isinstance(value, dict):
-            for k in sorted(value):
-                feed(f"{tag}.{k}", value[k])
-        elif isinstance(value, (list, tuple)):
-            for i, v in enumerate(value):
-                feed(f"{tag}[{i}]", v)
-        else:
-            h.update(f"{tag}={value!r};".encode())
-
-    feed("V", net_record(module))
-    return h.hexdigest()
+    return net_sha256(module, "V")
 
 
 def v_key(cert: Certificate, cert_path: str | pathlib.Path, ckpt: str | None = None, loaded=None) -> tuple[str | None, str]:

@@ -171,30 +171,38 @@ def load(path: str | os.PathLike, system: str | None = None, plant: systems.Syst
     return Checkpoint(V=V, D=D, pi=pi, system=sysm, xi=xi, meta=meta)
 
 
+def _feed(h: "hashlib._Hash", tag: str, value: Any) -> None:
+    """Feed a record (tensors as dtype, shape and bytes; dicts in sorted key order) into the hash h."""
+    if isinstance(value, torch.Tensor):
+        t = value.detach().cpu().contiguous()
+        h.update(f"{tag}:{t.dtype}:{tuple(t.shape)}:".encode())
+        h.update(t.numpy().tobytes())
+    elif isinstance(value, dict):
+        for k in sorted(value):
+            _feed(h, f"{tag}.{k}", value[k])
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            _feed(h, f"{tag}[{i}]", v)
+    else:
+        h.update(f"{tag}={value!r};".encode())
+
+
 def model_sha256(ckpt: Checkpoint) -> str:
     """sha256 of what a certificate is about: the system's name, xi, and V's and pi's type, config
     and parameters (names, dtypes, shapes and bytes, in sorted order); D, the history and the
     settings do not enter (a certificate never relies on them)."""
     h = hashlib.sha256()
-
-    def feed(tag: str, value: Any) -> None:
-        if isinstance(value, torch.Tensor):
-            t = value.detach().cpu().contiguous()
-            h.update(f"{tag}:{t.dtype}:{tuple(t.shape)}:".encode())
-            h.update(t.numpy().tobytes())
-        elif isinstance(value, dict):
-            for k in sorted(value):
-                feed(f"{tag}.{k}", value[k])
-        elif isinstance(value, (list, tuple)):
-            for i, v in enumerate(value):
-                feed(f"{tag}[{i}]", v)
-        else:
-            h.update(f"{tag}={value!r};".encode())
-
-    feed("system", ckpt.system.name)
-    feed("xi", None if ckpt.xi is None else [float(v) for v in ckpt.xi])
+    _feed(h, "system", ckpt.system.name)
+    _feed(h, "xi", None if ckpt.xi is None else [float(v) for v in ckpt.xi])
     for name, module in (("V", ckpt.V), ("pi", ckpt.pi)):
-        feed(name, net_record(module))
+        _feed(h, name, net_record(module))
+    return h.hexdigest()
+
+
+def net_sha256(module: torch.nn.Module, tag: str = "V") -> str:
+    """sha256 of one network's type, config and parameters (as :func:`model_sha256` feeds them)."""
+    h = hashlib.sha256()
+    _feed(h, tag, net_record(module))
     return h.hexdigest()
 
 
