@@ -58,6 +58,7 @@ from __future__ import annotations
 import argparse
 import math
 import pathlib
+import re
 import sys
 from dataclasses import dataclass, field
 from time import perf_counter
@@ -1029,6 +1030,53 @@ def _quadrature_error(loop: Loop, settings: dict, xis: np.ndarray, w: np.ndarray
     return f"unknown quadrature {settings.get('quadrature')!r}"
 
 
+#: the reasons certify.margins gives for the box domain where the certified one was asked for
+_BOX_WHY = re.compile(r"( \(no level rho > rho0 was certified\)| \(the certified set minus E held \d+ of \d+ uniform "
+                      r"draws, fewer than \d+: too thin to sample\))?")
+
+
+def _margin_text_error(cert: Certificate, meta: dict, region: dict, r: float) -> str | None:
+    """None when the margin domain the figures state is the one the proof's tree is checked on: the box
+    domain equal to the box scaled by settings.margins.domain_scale, its ball ball_fraction x the smallest
+    half-width, and its text; the certified domain's text from its rho, c and r; every margin figure's
+    method ending with that text. Else why not (a stated domain other than the checked one)."""
+    settings = (cert.identity.get("settings") or {}).get("margins") or {}
+    kind = region.get("kind")
+    if kind == "box":
+        scale, bf = float(settings.get("domain_scale", 1.0)), float(settings.get("ball_fraction", 0.1))
+        lo, hi = (np.asarray(b, dtype=np.float64) for b in cert.identity["box"])
+        dlo, dhi = (np.asarray(b, dtype=np.float64) for b in meta["domain"])
+        if not (np.array_equal(dlo, scale * lo) and np.array_equal(dhi, scale * hi)
+                and r == bf * float(np.min(0.5 * (dhi - dlo)))):
+            return "the margin domain is not the box scaled by settings.margins.domain_scale minus its ball_fraction ball"
+        if "text" not in region:  # (certificates before the domain was stated)
+            return None if set(region) == {"kind"} else "malformed margin domain record"
+        head = f"the box {'' if scale == 1 else f'scaled by {scale:g} '}minus the ball |x| < {r:.4g}"
+        text = region.get("text")
+        if set(region) != {"kind", "text"} or not isinstance(text, str) or not text.startswith(head) \
+                or _BOX_WHY.fullmatch(text[len(head):]) is None:
+            return "the margin domain's text is not the box domain the proof is checked on"
+    elif kind == "certified":
+        if settings.get("region", "certified") != "certified":
+            return "settings.margins.region is not 'certified'"
+        try:
+            rho, c = float(region["rho"]), float(region["c"])
+        except (KeyError, TypeError, ValueError):
+            return "malformed margin domain record"
+        text = (f"the certified set S = {{x in box : V(x) <= {rho:.6g}}} minus the proven ellipsoid {{x^T P x < {c:.6g}}} "
+                f"(where the decrease is proven; |x| >= {r:.4g} there)")
+        if region.get("text") != text or set(region) != {"kind", "rho", "P", "c", "text"}:
+            return "the margin domain's text is not the certified domain the proof is checked on"
+    else:
+        return f"unknown margin domain {kind!r}"
+    tail = f" (the margin domain: {text})"
+    for k, f in cert.figures.items():
+        if k.startswith("margins.") and k not in (Name.VERDICT, Name.C_DELTA_COARSE, Name.D_FIT) \
+                and not str(f.method).endswith(tail):
+            return f"{k} states another margin domain than the one its proof is checked on"
+    return None
+
+
 def _margin_region(cert: Certificate, meta: dict, r: float, rederived: dict, ellipsoids: dict, rep: Report):
     """The margin domain's exclusions: None for the box domain; (rho, P, c) for the certified set
     minus the proven ellipsoid, which must be the level set and an ellipsoid this run proved (and
@@ -1037,11 +1085,12 @@ def _margin_region(cert: Certificate, meta: dict, r: float, rederived: dict, ell
     if region != ((cert.details.get("margins") or {}).get("region") or {"kind": "box"}):
         rep.fail("margins", "the proof's margin domain is not the certificate's (details.margins.region)")
         return False
+    why = _margin_text_error(cert, meta, region, r)
+    if why is not None:
+        rep.fail("margins", why)
+        return False
     if region.get("kind") == "box":
         return None
-    if region.get("kind") != "certified":
-        rep.fail("margins", f"unknown margin domain {region.get('kind')!r}")
-        return False
     rho, c = float(region.get("rho")), float(region.get("c"))
     P = np.asarray(region.get("P"), dtype=np.float64)
     if rederived.get(Name.RHO) != rho or not any(Pp.shape == P.shape and np.array_equal(np.asarray(Pp, dtype=np.float64), P)
@@ -1308,13 +1357,15 @@ def _plant(cert: Certificate, p: pathlib.Path, plant: str | None) -> systems.Sys
     except Exception:  # (the loader below says why in one line)
         return None
     name, source = (raw.get("system"), raw.get("system_source")) if isinstance(raw, dict) else (None, None)
-    if not isinstance(source, str) or name in systems.builtin_names():
+    if not isinstance(name, str) or ":" in name:
+        raise UsageError(f"the checkpoint's system {name!r} is not a plant name; refused")
+    if name in systems.builtin_names():  # (built-in: named, no code of the checkpoint's runs)
         if plant is not None and systems.get(plant).name != name:
             raise UsageError(f"--system {plant} is not the checkpoint's plant {name!r}")
         return None if plant is None else systems.get(plant)
     if plant is None:
-        raise UsageError(f"the checkpoint's plant {name!r} is code of its own ({source}); certify.check runs plant code only "
-                         f"when you name it: give --system {source}")
+        raise UsageError(f"the checkpoint's plant {name!r} is not a built-in one ({source or 'no source recorded'}); "
+                         f"certify.check runs plant code only when you name it: give --system FILE.py:FUNCTION")
     sysm = systems.get(plant)
     rec = cert.identity.get("system_source") or {}
     if sysm.name != name:
@@ -1460,8 +1511,14 @@ def check(cert_path: str | pathlib.Path, ckpt: str | None = None, plant: str | N
     t0 = perf_counter()
     cert_path = pathlib.Path(cert_path)
     cert = load_certificate(cert_path)
-    meta, arrays = load_proof(cert_path, cert)
-    loop = load_loop(cert, cert_path, ckpt, plant)
+    try:
+        meta, arrays = load_proof(cert_path, cert)
+        loop = load_loop(cert, cert_path, ckpt, plant)
+    except UsageError:
+        raise
+    except Exception as err:  # a malformed record or file (a broken zip, a string for a record, ...): one line
+        raise UsageError(f"{cert_path}: malformed certificate, proof file or checkpoint record ({type(err).__name__}: "
+                         f"{str(err).splitlines()[0] if str(err) else ''})") from None
     rep = Report()
     try:
         return _check(cert, meta, arrays, loop, rep, t0)

@@ -106,6 +106,30 @@ def mode_dependent(module: nn.Module, traced: BoundGraph, probe: torch.Tensor) -
                 and torch.allclose(a, b, rtol=0.0, atol=0.0, equal_nan=True))
 
 
+def graph_agrees(graph: BoundGraph, net: "Fitted", states: torch.Tensor, what: str) -> None:
+    """UnsupportedOperation unless the traced graph (what the bounds are of) encloses the module's own
+    forward (what sampling, IPOPT, simulation and deployment run) at the box states, called twice, with
+    and without autograd: a forward that branches on being traced, on the grad mode or on hidden state
+    computes another function than the one certified."""
+    with torch.no_grad():
+        bound = graph(Interval.point(states))
+        runs = [net(states), net(states)]
+    with torch.enable_grad():
+        runs.append(net(states.clone().requires_grad_(True)).detach())
+    lo, hi = bound.lo.reshape(states.shape[0], -1), bound.hi.reshape(states.shape[0], -1)
+    for y in runs:
+        y = y.reshape(states.shape[0], -1)
+        tol = 1e-9 * (1.0 + y.abs())
+        bad = ~((lo - tol <= y) & (y <= hi + tol)).all(-1) if y.shape == lo.shape else torch.ones(y.shape[0], dtype=torch.bool)
+        if bool(bad.any()):
+            i = int(torch.nonzero(bad)[0])
+            raise UnsupportedOperation(
+                f"{what}'s traced graph and its forward compute different functions at x = "
+                f"{[float(f'{v:.4g}') for v in states[i].tolist()]} ({y[i].tolist()} against the graph's "
+                f"[{lo[i].tolist()}, {hi[i].tolist()}]): a forward that depends on being traced, on the grad mode or "
+                "on state kept between calls cannot be certified")
+
+
 def _same_graph(a: fx.GraphModule, b: fx.GraphModule) -> bool:
     """The same code and the same constants (the tracer's ``_tensor_constantN`` renumbered in order)."""
     def signature(gm: fx.GraphModule) -> tuple[str, list]:
@@ -355,6 +379,9 @@ class ClosedLoop:
         check_per_state(self.pi64, probe, (system.n_u,), "pi")
         self.mode_dependent = tuple(name for name, m, g in (("V", V, self.V), ("pi", pi, self.pi))
                                     if m is not None and mode_dependent(m, g, probe))
+        for name, graph, net in (("V", self.V, self.V64), ("pi", self.pi, self.pi64)):
+            if graph is not None:
+                graph_agrees(graph, net, states, name)
         self._check_model(states)
 
     def _check_model(self, states: torch.Tensor) -> None:

@@ -278,12 +278,30 @@ class Conditions:
     ignored: list[str] = field(default_factory=list)
 
 
+def _default_setting(path: str) -> tuple[bool, Any]:
+    """(whether this code's CertifySettings has the field ``path`` (dotted), its default value)."""
+    from certify.api import CertifySettings
+
+    node: Any = dataclasses.asdict(CertifySettings())
+    for part in path.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return False, None
+        node = node[part]
+    return True, node
+
+
 def _settings_diff(b: Any, c: Any, path: str, out: Conditions) -> None:
     if isinstance(b, dict) and isinstance(c, dict):
         for k in list(b) + [k for k in c if k not in b]:
             p = f"{path}.{k}" if path else str(k)
             if k not in c or k not in b:
-                out.one_only.append(f"settings.{p} ({'baseline' if k in b else 'candidate'} only)")
+                # a field one certificate does not record reads as this code's default (as certify.check reads
+                # a missing kappa as 0): compared with that; only a field this code does not know is a note
+                known, default = _default_setting(p)
+                if not known:
+                    out.one_only.append(f"settings.{p} ({'baseline' if k in b else 'candidate'} only)")
+                else:
+                    _settings_diff(b[k] if k in b else default, c[k] if k in c else default, p, out)
             else:
                 _settings_diff(b[k], c[k], p, out)
         return

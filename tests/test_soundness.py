@@ -343,3 +343,111 @@ def test_a_boolean_figure_is_not_a_level(cont_file, tmp_path):
     path = copy_cert(cont_file, tmp_path)
     edit_json(path, lambda d: d["figures"][Name.RHO].update(value=True))
     assert check.check(path).status != "valid"
+
+
+# ---- found by the second red-team pass --------------------------------------------------------------
+class _Trojan(torch.nn.Module):
+    """pi as certified while traced, another controller when run (torch.fx's tracing flag)."""
+
+    def __init__(self, pi):
+        super().__init__()
+        self.inner = pi
+
+    def forward(self, x):
+        u = self.inner(x)
+        if torch.fx._symbolic_trace.is_fx_tracing():
+            return u
+        return u * 0.0
+
+
+class _GradModeQuantised(torch.nn.Module):
+    """pi quantised when autograd is off (a deployment path), as certified when it is on."""
+
+    def __init__(self, pi):
+        super().__init__()
+        self.inner = pi
+
+    def forward(self, x):
+        u = self.inner(x)
+        return torch.round(u * 2.0) / 2.0 if not torch.is_grad_enabled() else u
+
+
+class _Counting(torch.nn.Module):
+    """A forward with state kept between calls."""
+
+    def __init__(self, pi):
+        super().__init__()
+        self.inner, self.calls = pi, 0
+
+    def forward(self, x):
+        self.calls += 1
+        return self.inner(x) * (1.0 + 0.1 * (self.calls > 3))
+
+
+@pytest.mark.parametrize("wrap", [_Trojan, _GradModeQuantised, _Counting])
+def test_a_forward_other_than_its_traced_graph_is_refused(wrap):
+    from certify.api import closed_loop
+    from certify.ops import UnsupportedOperation
+
+    ck = load(CKPT)
+    with pytest.raises((UnsupportedOperation, UsageError)):
+        closed_loop(ck.V, wrap(ck.pi), ck.system, ck.xi)
+
+
+def test_a_checkpoint_naming_a_plant_spec_as_its_system_is_refused(tmp_path):
+    """system = 'FILE.py:make' (no system_source): loading it would run the file."""
+    from train.checkpoint import CheckpointError
+
+    marker = tmp_path / "ran"
+    evil = tmp_path / "evil.py"
+    evil.write_text(f"open({str(marker)!r}, 'w').write('x')\ndef make():\n    raise SystemExit\n")
+    data = torch.load(CKPT, weights_only=True)
+    data["system"] = f"{evil}:make"
+    data.pop("system_source", None)
+    ck = tmp_path / "evil.pt"
+    torch.save(data, ck)
+    with pytest.raises(CheckpointError, match="not a plant name"):
+        load(ck)
+    assert not marker.exists()
+
+
+def test_a_box_margin_domain_restated_as_the_certified_one_is_invalid(margins_file, tmp_path):
+    """The texts of the margin figures and of details.margins.region must state the domain checked."""
+    path = copy_cert(margins_file, tmp_path)
+
+    def restate(d):
+        fake = "the certified set S = {x in box : V(x) <= 1.5} minus the proven ellipsoid {x^T P x < 0.006}"
+        for k, f in d["figures"].items():
+            if k.startswith("margins.") and "(the margin domain: " in f["method"]:
+                f["method"] = f["method"].split(" (the margin domain: ")[0] + f" (the margin domain: {fake})"
+        for reg in (d["details"]["margins"]["region"], d["details"]["proof"]["claims"]["margins"]["region"]):
+            reg["text"] = fake
+
+    edit_json(path, restate)
+    rep = check.check(path)
+    assert rep.status == "invalid" and "margin domain" in rep.failure
+
+
+def test_a_truncated_proof_file_is_one_line_not_a_traceback(cont_file, tmp_path, capsys):
+    from certify.certificate import proof_path
+
+    path = copy_cert(cont_file, tmp_path)
+    npz = proof_path(path)
+    npz.write_bytes(npz.read_bytes()[:200])
+    edit_json(path, lambda d: d["details"]["proof"].update(sha256=sha256(npz)))
+    assert check.main([str(path)]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    edit_json(path, lambda d: d["identity"].update(checkpoint="x.pt"))
+    assert check.main([str(path)]) == 2
+
+
+def test_the_gate_reads_a_missing_setting_as_its_default(cont_file, tmp_path, capsys):
+    """A candidate whose kappa was deleted is compared with the baseline's kappa as kappa = 0, not skipped."""
+    from certify import gate
+
+    base = copy_cert(cont_file, tmp_path / "b") if (tmp_path / "b").mkdir() is None else None
+    edit_json(base, lambda d: d["identity"]["settings"]["roa"].update(kappa=0.3))
+    cand = copy_cert(cont_file, tmp_path / "c") if (tmp_path / "c").mkdir() is None else None
+    edit_json(cand, lambda d: d["identity"]["settings"]["roa"].pop("kappa"))
+    assert gate.main(["--baseline", str(base), "--candidate", str(cand)]) == 1
+    assert "settings.roa.kappa" in capsys.readouterr().out

@@ -108,6 +108,8 @@ def plant_of(path: pathlib.Path, name: Any, source: Any) -> systems.System:
     recorded ``source`` spec builds (which must still carry that name)."""
     if not isinstance(name, str) or not name:
         raise CheckpointError(f"{path}: checkpoint names no system")
+    if ":" in name:  # (a plant's name has no ':'; a spec here would run code the checkpoint chose)
+        raise CheckpointError(f"{path}: its system {name!r} is not a plant name (a spec belongs in system_source)")
     if name in systems.names() or not isinstance(source, str):
         try:
             return systems.get(name)
