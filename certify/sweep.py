@@ -45,7 +45,7 @@ from certify.certificate import Name
 from certify.graph import UnsupportedOperation
 
 #: certify.run's options that set the certification (its parser defines them once)
-CERTIFY_OPTIONS = ("time", "dt", "seed", "budget", "no_margins", "margins_scale", "quick", "no_time_limits", "no_core", "bounds",
+CERTIFY_OPTIONS = ("time", "dt", "seed", "budget", "no_margins", "margins_domain", "margins_scale", "quick", "no_time_limits", "no_core", "bounds",
                    "reach", "reach_boxes", "box_budget", "stage_budget", "budget_file", "device")
 CERT_DIR = "certificates"
 #: seconds one task takes at --quick on the 2-core project machine (process start, certify), for the estimate

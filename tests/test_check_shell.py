@@ -60,11 +60,20 @@ SETTINGS = CertifySettings(margins=None, roa=RoASettings(
     sim_samples=16, surface_samples=256, time_budget=60, shell=ShellSettings(time_limit=20, fallback=False)))
 
 
+#: the plant's spec (set by the fixture): certify.check builds a plant of the user's own only from the spec it is given
+PLANT_SPEC: list = []
+
+
+def _check(path: pathlib.Path):
+    return check.check(path, plant=PLANT_SPEC[0])
+
+
 @pytest.fixture(scope="module")
 def plant(tmp_path_factory) -> tuple[pathlib.Path, systems.System]:
     d = tmp_path_factory.mktemp("plant")
     (d / "chain3.py").write_text(PLANT)
     s = systems.get(f"{d / 'chain3.py'}:make")
+    PLANT_SPEC[:] = [s.source]
     pi, V = lqr.controller(s, s.params.nominal, design_xi=s.params.nominal)
     ckpt = d / "chain3.pt"
     Checkpoint(V=V, D=None, pi=pi, system=s, xi=s.params.nominal, meta={"method": "lqr", "seed": 0}).save(ckpt)
@@ -107,7 +116,7 @@ def test_proofs_are_stored_and_check_valid(cert_file):
     assert proof["claims"]["decrease"]["n_leaves"] >= 5  # a tree, not one box (the split closes it in few)
     assert len(_slice_faces(cert_file)) >= 2
     assert not proof["not_recorded"] and "faces_unrecorded" not in proof["claims"]
-    rep = check.check(cert_file)
+    rep = _check(cert_file)
     assert rep.status == "valid", rep.text()
     text = rep.text()
     assert "(shell proof)" in text and text.count("z-leaves of a bisection tree") >= 3
@@ -115,7 +124,7 @@ def test_proofs_are_stored_and_check_valid(cert_file):
 
 
 def _invalid(path: pathlib.Path, *words: str) -> str:
-    rep = check.check(path)
+    rep = _check(path)
     assert rep.status == "invalid", rep.text()
     assert all(w in rep.failure for w in words), rep.failure
     return rep.failure
@@ -228,7 +237,7 @@ def test_a_stack_of_shells_is_checked_shell_by_shell_and_must_chain(cert_file, t
     assert len(parts) >= 1 and parts[0]["rho0"] <= meta["rho0"] * (1 + 1e-12)
     chain = [(p["rho0"], p["rho"]) for p in parts] + [(meta["shell_rho0"], meta["rho"])]
     assert all(b >= a2 for (_, b), (a2, _) in zip(chain[:-1], chain[1:])) and all(b > a for a, b in chain)
-    text = check.check(cert_file).text()
+    text = _check(cert_file).text()
     assert text.count(", shell [") == len(chain)
     cases = []
     if len(parts) >= 2:
@@ -296,7 +305,7 @@ def test_parabola_sup_bounds_the_parabola():
 # ---- planted search bugs ------------------------------------------------------------------------------
 def _checker_loop(cert_file: pathlib.Path) -> check.Loop:
     cert = check.load_certificate(cert_file)
-    return check.load_loop(cert, cert_file, None)
+    return check.load_loop(cert, cert_file, None, PLANT_SPEC[0])
 
 
 def test_a_shell_rule_claiming_every_box_is_caught(cert_file, monkeypatch):
@@ -392,7 +401,7 @@ def test_discrete_time_shell_proof_checks_valid(plant, tmp_path):
     path = tmp_path / "discrete.json"
     cert.save(path)
     assert _claims(path)["decrease"]["method"] == check_shell.SHELL_RATIO
-    rep = check.check(path)
+    rep = _check(path)
     assert rep.status == "valid", rep.text()
     assert "(shell proof)" in rep.text()
     edit_json(path, lambda d: d["figures"][Name.RHO].update(value=d["figures"][Name.RHO]["value"] * 1.01))
@@ -651,7 +660,7 @@ def test_old_rule_tables_are_accepted_and_a_changed_code_is_not(sat_proof, cert_
     assert check_shell._rules_error({**old, "proven": 4}, check_shell.SHELL_RULES) is not None
     path = _copy(cert_file, tmp_path)
     edit_json(path, lambda d: d["details"]["proof"]["claims"]["decrease"].update(rules=old))
-    rep = check.check(path)
+    rep = _check(path)
     assert rep.status == "valid", rep.text()
     edit_json(path, lambda d: d["details"]["proof"]["claims"]["decrease"].update(rules={**old, "proven": 3}))
     _invalid(path, "rule codes")
