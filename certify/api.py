@@ -342,7 +342,7 @@ def roa_figures(r: RoAResult) -> dict[str, Figure]:
             state=r.witnesses[0].x if r.witnesses else None, extra={"rate": u.rate})
     if ok:
         figs[Name.LMI_ULTIMATE] = Figure(
-            stated_ultimate(lmi.ultimate_c, lmi.c), Evidence.VERIFIED,
+            stated_ultimate(lmi.ultimate_c), Evidence.VERIFIED,
             "trajectories in E end in {x^T P x <= ultimate_c}: the sound bound delta on |f_cl(0)| (rounding, a float "
             "trim) enters Wdot as an offset (details.lmi.offset); 0 means convergence to x = 0 itself")
     if r.core is not None:
@@ -408,7 +408,7 @@ def _core_figures(core) -> dict[str, Figure]:
                                 "points into the box wherever x^T P x <= c (branch-and-bound of the faces); K invariant "
                                 "and attractive")
     return {Name.CORE_C: Figure(core.c, Evidence.VERIFIED, method, extra={"boxes": core.reason, "clipped": core.clipped}),
-            Name.CORE_ULTIMATE: Figure(stated_ultimate(core.ultimate_c, core.c), Evidence.VERIFIED,
+            Name.CORE_ULTIMATE: Figure(stated_ultimate(core.ultimate_c), Evidence.VERIFIED,
                                        "trajectories in the core end in {x^T P x <= core.ultimate_c}: the sound bound on "
                                        "|f_cl(0)| enters as an offset; 0 means convergence to x = 0 itself")}
 
@@ -418,9 +418,9 @@ def _core_figures(core) -> dict[str, Figure]:
 ULTIMATE_SLACK = 1e-3
 
 
-def stated_ultimate(u: float, c: float) -> float:
-    """The ultimate level a certificate states for the search's bound u in an ellipsoid of level c:
-    u (1 + ULTIMATE_SLACK), a weaker claim than u; 0 (f_cl(0) = 0 exactly) kept. (c: for the record.)"""
+def stated_ultimate(u: float) -> float:
+    """The ultimate level a certificate states for the search's bound u: u (1 + ULTIMATE_SLACK), a
+    weaker claim than u; 0 (f_cl(0) = 0 exactly) kept."""
     return float(u) * (1.0 + ULTIMATE_SLACK) if u else float(u)
 
 
@@ -429,7 +429,7 @@ def certified_set(cl: ClosedLoop, roa: RoAResult) -> CertifiedSet | None:
     {V <= rho0} (the core's or the LMI's), when a level rho > rho0 was certified; else None."""
     if roa.status != "verified" or roa.rho is None or roa.rho0 is None or not roa.rho > roa.rho0:
         return None
-    E = roa.core if roa.inner is not None and roa.inner.method == CORE and roa.core is not None else roa.local
+    E = roa.inner_ellipsoid
     if E is None or E.P is None:
         return None
     return CertifiedSet(cl, float(roa.rho), np.asarray(E.P, dtype=np.float64), float(E.c))

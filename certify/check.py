@@ -1345,31 +1345,22 @@ def load_proof(cert_path: pathlib.Path, cert: Certificate) -> tuple[dict, dict]:
     return meta, arrays
 
 
-def _plant(cert: Certificate, p: pathlib.Path, plant: str | None) -> systems.System | None:
-    """The plant to check with, without running code the checkpoint points at: None for a built-in
-    plant (the checkpoint names it); for a plant of the user's own, the one ``plant`` (the user's own
-    spec, ``--system``) builds, whose source must be the file the certificate recorded (sha256).
-    UsageError otherwise."""
-    import torch  # (as the checkpoint's loader: weights only, no code)
-
-    try:
-        raw = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception:  # (the loader below says why in one line)
-        return None
-    name, source = (raw.get("system"), raw.get("system_source")) if isinstance(raw, dict) else (None, None)
+def _plant(cert: Certificate, plant: str | None, name, source) -> systems.System | None:
+    """The plant to check with, from the checkpoint's recorded system ``name`` and ``source`` and
+    without running code the checkpoint points at: None for a built-in plant (the checkpoint names
+    it); for a plant of the user's own, the one ``plant`` (the user's own spec, ``--system``) builds,
+    whose source must be the file the certificate recorded (sha256). UsageError otherwise."""
     if not isinstance(name, str) or ":" in name:
         raise UsageError(f"the checkpoint's system {name!r} is not a plant name; refused")
+    sysm = None if plant is None else systems.get(plant)
+    if sysm is not None and sysm.name != name:
+        raise UsageError(f"--system {plant} builds the plant {sysm.name!r}, not the checkpoint's {name!r}")
     if name in systems.builtin_names():  # (built-in: named, no code of the checkpoint's runs)
-        if plant is not None and systems.get(plant).name != name:
-            raise UsageError(f"--system {plant} is not the checkpoint's plant {name!r}")
-        return None if plant is None else systems.get(plant)
-    if plant is None:
+        return sysm
+    if sysm is None:
         raise UsageError(f"the checkpoint's plant {name!r} is not a built-in one ({source or 'no source recorded'}); "
                          f"certify.check runs plant code only when you name it: give --system FILE.py:FUNCTION")
-    sysm = systems.get(plant)
     rec = cert.identity.get("system_source") or {}
-    if sysm.name != name:
-        raise UsageError(f"--system {plant} builds the plant {sysm.name!r}, not the checkpoint's {name!r}")
     if not isinstance(rec, dict) or rec.get("sha256") is None:
         raise UsageError("the certificate records no sha256 of its plant's source (identity.system_source); refused")
     if systems.source_sha256(plant) != rec.get("sha256"):
@@ -1397,7 +1388,7 @@ def load_loop(cert: Certificate, cert_path: pathlib.Path, ckpt: str | None, plan
     if digest != rec.get("sha256"):
         raise UsageError(f"checkpoint {p} is not the certified one (sha256 {digest[:12]}... differs from the "
                          f"certificate's {str(rec.get('sha256'))[:12]}...); refused")
-    ck = load(p, plant=_plant(cert, p, plant))
+    ck = load(p, plant=lambda name, source: _plant(cert, plant, name, source))
     sysm = ck.system
     if sysm.name != ident.get("system"):
         raise UsageError(f"the checkpoint is for {sysm.name}, the certificate for {ident.get('system')}")

@@ -286,7 +286,7 @@ def target_of(res: Any) -> Target | None:
         return None
     if res.rho0 is not None and res.rho > res.rho0:
         return Target("V", float(res.rho), description=f"S = {{x in box : V(x) <= {res.rho:.6g}}}")
-    loc = res.core if (res.inner is not None and res.inner.method == "core_ellipsoid" and res.core is not None) else res.local
+    loc = res.inner_ellipsoid
     if loc is None or loc.P is None or loc.status.value != "verified":
         return None
     return Target("ellipsoid", float(loc.c), np.asarray(loc.P, dtype=np.float64),

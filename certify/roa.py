@@ -380,6 +380,11 @@ class RoAResult:
     instability: InstabilityProof | None = None
 
     @property
+    def inner_ellipsoid(self) -> Any:
+        """The proven ellipsoid that holds {V <= rho0}: the core's when rho0 was proven in it, else the LMI's."""
+        return self.core if self.inner is not None and self.inner.method == CORE and self.core is not None else self.local
+
+    @property
     def ratio(self) -> float | None:
         """rho / rho_upper (None without an upper limit that a witness attains)."""
         if self.rho is None or not self.rho_upper or self.upper_witness is None:
@@ -1020,7 +1025,7 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
         res.reason = "ok" if dec is not None else "certified at rho0 only (no larger level was proven)"
         if cl.time == "discrete" and rho > rho0:
             # a step from {V <= rho0} stays in the invariant ellipsoid E; S holds it only if E lies in S
-            E = res.core if inner is not None and inner.method == CORE and res.core is not None else local
+            E = res.inner_ellipsoid
             with meter.stage("rho0"):
                 held = ellipsoid_in_level(cl, E.P, E.c, rho, dom, settings.bab, on)
             if held.status != "verified":

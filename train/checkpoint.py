@@ -24,7 +24,7 @@ import math
 import os
 import pathlib
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import torch
 
@@ -124,12 +124,14 @@ def plant_of(path: pathlib.Path, name: Any, source: Any) -> systems.System:
     return sysm
 
 
-def load(path: str | os.PathLike, system: str | None = None, plant: systems.System | None = None) -> Checkpoint:
+def load(path: str | os.PathLike, system: str | None = None,
+         plant: Callable[[Any, Any], systems.System | None] | None = None) -> Checkpoint:
     """Read a checkpoint safely; CheckpointError with a one-line reason if it cannot be used.
 
-    ``system``: if given, the checkpoint must belong to that plant family. ``plant``: the plant to
-    use instead of the one the checkpoint names (its name must be the checkpoint's): no plant code the
-    checkpoint points at is run (certify.check, which runs only the plant code its user names).
+    ``system``: if given, the checkpoint must belong to that plant family. ``plant``: called with the
+    recorded (system, system_source) before any plant is built, it returns the plant to use instead
+    (its name must be the checkpoint's) or None for the usual one: certify.check runs no plant code the
+    checkpoint points at, only the plant code its user names.
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -151,10 +153,11 @@ def load(path: str | os.PathLike, system: str | None = None, plant: systems.Syst
     if not isinstance(schema, int) or schema > SCHEMA_VERSION:
         raise CheckpointError(f"{path} has checkpoint schema {schema!r}; this adaptcert reads up to {SCHEMA_VERSION} (upgrade adaptcert)")
     name = data.get("system")
-    if plant is not None:
-        if plant.name != name:
-            raise CheckpointError(f"{path} is a checkpoint for system {name!r}, not {plant.name!r}")
-        sysm = plant
+    chosen = None if plant is None else plant(name, data.get("system_source"))
+    if chosen is not None:
+        if chosen.name != name:
+            raise CheckpointError(f"{path} is a checkpoint for system {name!r}, not {chosen.name!r}")
+        sysm = chosen
     else:
         sysm = plant_of(path, name, data.get("system_source"))
     if system is not None and system != name:
