@@ -20,7 +20,7 @@ COMMANDS = {
     "gate": ("certify.gate", "fail when a candidate certificate is weaker than the baseline"),
     "check": ("certify.check", "replay a certificate's stored proof without the search code"),
     "report": ("reports.certificate", "one self-contained HTML report of a certificate"),
-    "paper": ("reports.paper", "rerun the paper's experiments and write one HTML report, ours beside the paper's"),
+    "paper": ("experiments.run", "rerun the paper's experiments and write one HTML report, ours beside the paper's"),
     "compare": ("reports.compare", "several certificates side by side in one HTML page"),
 }
 

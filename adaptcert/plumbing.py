@@ -12,15 +12,18 @@ complete new one, never a half-written one.
 from __future__ import annotations
 
 import argparse
+import ast
 import contextlib
+import difflib
 import hashlib
 import math
 import os
 import pathlib
+import re
 import subprocess
 import sys
 import tempfile
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Mapping, NoReturn, Sequence
 
 from adaptcert import __version__
 
@@ -143,6 +146,39 @@ def parse_assignments(text: str) -> dict[str, float]:
     return out
 
 
+def parse_xi(text: str | None, option: str = "--xi") -> dict[str, float]:
+    """An ``--xi NAME=VALUE,...`` option as {name: value}: {} when it was not given (``None``);
+    UsageError naming the option when it holds no pair ('', spaces, commas only) or a malformed one.
+    The names and values are checked against the plant by its ``ParamSpace``, not here."""
+    if text is None:
+        return {}
+    try:
+        values = parse_assignments(text)
+    except UsageError as err:
+        raise UsageError(f"{option}: {err}") from None
+    if not values:
+        raise UsageError(f"{option} is empty; give NAME=VALUE pairs, e.g. {option} m=3,L=1,b=1")
+    return values
+
+
+def warn_out_of_distribution(params: Any, values: Mapping[str, float], family: str, option: str = "--xi") -> str | None:
+    """One warning line on stderr when a value of ``values`` ({name: value}, as :func:`parse_xi`
+    gives) lies outside its parameter's training box ``[params.low, params.high]`` (a
+    ``systems.ParamSpace``): the plant is out of distribution; the command goes on. Returns the
+    line, or None when every value is inside."""
+    outside = []
+    for i, name in enumerate(params.names):
+        if name in values:
+            value, low, high = float(values[name]), float(params.low[i]), float(params.high[i])
+            if not low <= value <= high:
+                outside.append(f"{name} = {value:g} outside the training box [{low:g}, {high:g}]")
+    if not outside:
+        return None
+    line = f"warning: {option}: the plant is out of distribution for {family} ({'; '.join(outside)}); continuing"
+    print(line, file=sys.stderr, flush=True)
+    return line
+
+
 # ---- numbers ---------------------------------------------------------------------------------
 def check_number(name: str, value: float, low: float | None = None, high: float | None = None, *, strict: bool = False,
                  error: type[UsageError] = UsageError) -> float:
@@ -188,13 +224,97 @@ def invoked_as(prog: str) -> Iterator[None]:
         _invoked_as = before
 
 
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose mistakes are one line on stderr (``error: ...``) and exit code 2, not
+    the usage: a mistyped option names the closest one ("unrecognized option --sytem (did you mean
+    --system?)"), an unknown choice the closest choice."""
+
+    def parse_known_args(self, args: Sequence[str] | None = None, namespace: argparse.Namespace | None = None):
+        self._argv = list(sys.argv[1:] if args is None else args)  # for error(): the options it did not know
+        return super().parse_known_args(args, namespace)
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"error: {self.explain(message)}\n")
+
+    def explain(self, message: str) -> str:
+        """The one line that :meth:`error` prints for argparse's ``message``."""
+        message = " ".join(message.split())
+        m = re.fullmatch(r"unrecognized arguments: (.*)", message)
+        if m:
+            extras = m.group(1).split()
+            unknown = [a for a in extras if self._looks_like_option(a)]
+            if unknown:
+                return self._unknown_options(unknown)
+            return f"unexpected argument(s): {' '.join(extras)} (see --help)"
+        if message.startswith("the following arguments are required"):
+            unknown = [a for a in self._tokens() if self._looks_like_option(a) and not self._knows(a)]
+            if unknown:  # the mistyped option is why the right one is missing
+                return self._unknown_options(unknown)
+            return message
+        m = re.fullmatch(r"argument (?P<arg>.+?): invalid choice: (?P<value>.*?) \(choose from (?P<choices>.*)\)", message)
+        if m:
+            action = next((a for a in self._actions if "/".join(a.option_strings) == m["arg"]
+                           or (not a.option_strings and m["arg"] in (a.metavar, a.dest))), None)
+            choices = [str(c) for c in getattr(action, "choices", None) or ()]
+            try:
+                value = str(ast.literal_eval(m["value"]))
+            except (ValueError, SyntaxError):
+                value = m["value"]
+            close = difflib.get_close_matches(value, choices, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            listed = ", ".join(choices) if choices else m["choices"]
+            return f"argument {m['arg']}: invalid choice {value!r}{hint}; choose from {listed}"
+        return message
+
+    def _tokens(self) -> list[str]:
+        argv = getattr(self, "_argv", [])
+        return argv[:argv.index("--")] if "--" in argv else argv
+
+    def _looks_like_option(self, token: str) -> bool:
+        if not token.startswith(tuple(self.prefix_chars)) or len(token) < 2:
+            return False
+        try:  # a negative number is a value
+            float(token)
+            return False
+        except ValueError:
+            return True
+
+    def _options(self) -> set[str]:
+        """The option strings of this parser and of its subcommands' (whose options its command line holds too)."""
+        out = set(self._option_string_actions)
+        for action in self._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for sub in action.choices.values():
+                    out |= Parser._options(sub)
+        return out
+
+    def _knows(self, token: str) -> bool:
+        name, options = token.split("=", 1)[0], self._options()
+        if name in options:
+            return True
+        if name[1] not in self.prefix_chars:  # -xVALUE: a short option with its value
+            return name[:2] in options
+        return self.allow_abbrev and any(o.startswith(name) for o in options)
+
+    def _suggestable(self) -> list[str]:
+        return [o for o, a in self._option_string_actions.items() if a.help is not argparse.SUPPRESS]
+
+    def _unknown_options(self, tokens: list[str]) -> str:
+        parts = []
+        known = {o.lstrip(self.prefix_chars): o for o in self._suggestable()}  # the dashes are alike in all
+        for token in dict.fromkeys(t.split("=", 1)[0] for t in tokens):
+            close = [known[c] for c in difflib.get_close_matches(token.lstrip(self.prefix_chars), known, n=1)]
+            parts.append(f"unrecognized option {token} " + (f"(did you mean {close[0]}?)" if close else "(see --help)"))
+        return "; ".join(parts)
+
+
 def make_parser(prog: str, doc: str) -> argparse.ArgumentParser:
-    """A parser whose description is the docstring's first line (after 'prog: '), whose epilog is
-    the rest of the docstring (examples), with ``--version``."""
+    """A :class:`Parser` whose description is the docstring's first line (after 'prog: '), whose
+    epilog is the rest of the docstring (examples), with ``--version``."""
     head = doc.split("\n")[0]
-    p = argparse.ArgumentParser(prog=_invoked_as or prog, description=head.split(": ", 1)[-1],
-                                epilog=doc.split("\n", 2)[2] if doc.count("\n") >= 2 else None,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(prog=_invoked_as or prog, description=head.split(": ", 1)[-1],
+               epilog=doc.split("\n", 2)[2] if doc.count("\n") >= 2 else None,
+               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=version_text(), help="print the version and exit")
     return p
 

@@ -3,10 +3,10 @@
 For each certificate file (a quadratic V's certificate: the LQR checkpoints, or V from pi's
 linearisation, identity.lyapunov, of ``certify.run --lyapunov linearised``), states are drawn
 uniformly in the ellipsoid {V <= rho} of its verified rho, kept if in the box, and simulated with RK4
-on the true plant (:func:`certify.roa.converges`, as ``benchmarks/shell_levels.py --audit``). One JSON
+on the true plant (:func:`certify.search.roa.converges`, as ``benchmarks/shell_levels.py --audit``). One JSON
 line per certificate: the level, the states drawn, the fraction that stays in the box and converges.
 
-  python benchmarks/audit_certs.py docs/results/certificates/car_lqr_shell.cert.json [...] [--n 300]
+  python benchmarks/audit_certs.py results/certificates/car_lqr_shell.cert.json [...] [--n 300]
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import pathlib
 import torch
 
 from certify.api import closed_loop
-from certify.lyapunov import P_of_record
+from certify.kernels.quadform import P_of_record
 from shell_levels import audit  # (this folder: a script's own folder is on its path)
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent

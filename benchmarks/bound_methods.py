@@ -2,7 +2,7 @@
 
 For each plant (pendulum, PVTOL, car, UAV; LQR checkpoints: the pendulum's is made with
 ``python -m train.run --system pendulum --method lqr`` into --ckpt-dir when missing, the others are
-docs/results/certificates/*_lqr.pt) and each method (interval, mean_value, linear) it measures, on
+results/certificates/*_lqr.pt) and each method (interval, mean_value, linear) it measures, on
 the decrease condition g = Vdot + kappa V (``--times discrete``: V(x+) - (1 - kappa) V(x), with the
 excursion of x+) of the quadratic V:
 
@@ -12,12 +12,12 @@ excursion of x+) of the quadratic V:
    of the shell, and its ratio to the sampled range of g on the box (>= the overestimation);
 3. ``bab``: branch-and-bound on one fixed claim, the decrease on the shell
    {shell_lo L <= V <= shell_hi L} with L the system's level (``--level``; by default the
-   certified level of docs/results/certificates/<system>_lqr.cert.json, 0.02 for the pendulum),
+   certified level of results/certificates/<system>_lqr.cert.json, 0.02 for the pendulum),
    over the level set's bounding box: status, boxes needed, seconds, boxes per second; and
    ``bab_patch``: the same shell within a box around the fixed state of 2. (``--patch`` times the
    level set's box; a claim small enough for every method to prove, so boxes needed compare).
 
-One JSON line per figure on stdout and in docs/results/bound_methods_<date>.jsonl (``--out``), and
+One JSON line per figure on stdout and in results/bound_methods_<date>.jsonl (``--out``), and
 a table at the end. Single-threaded; wall times depend on the machine's load (reported per row).
 """
 
@@ -39,13 +39,13 @@ import torch
 
 import certify  # noqa: F401  (registers the dynamics backend)
 from certify.api import closed_loop
-from certify.bab import BaBSettings, branch_and_bound
-from certify.decrease import Decrease
-from certify.intervals import DTYPE, Interval
-from certify.quadratic import quadratic_form, quadratic_region_box
+from certify.search.bab import BaBSettings, branch_and_bound
+from certify.search.decrease import Decrease
+from certify.bounds.intervals import DTYPE, Interval
+from certify.bounds.quadratic import quadratic_form, quadratic_region_box
 
 ROOT = Path(__file__).resolve().parents[1]
-CERTS = ROOT / "docs" / "results" / "certificates"
+CERTS = ROOT / "results" / "certificates"
 SYSTEMS = ("pendulum", "pvtol", "car", "uav")
 METHODS = ("interval", "mean_value", "linear")
 
@@ -241,7 +241,7 @@ def parse(argv: list[str] | None) -> Settings:
 def main(argv: list[str] | None = None) -> int:
     st = parse(argv)
     torch.set_num_threads(1)
-    out = Path(st.out) if st.out else ROOT / "docs" / "results" / f"bound_methods_{datetime.date.today():%Y-%m-%d}.jsonl"
+    out = Path(st.out) if st.out else ROOT / "results" / f"bound_methods_{datetime.date.today():%Y-%m-%d}.jsonl"
     sink: list[str] = []
     for time_ in st.times:
         for name in st.systems:

@@ -11,13 +11,12 @@ bounds may only tighten). Each stage line has wall-clock and process CPU seconds
 
 from __future__ import annotations
 
-import argparse
 import json
 import pathlib
 import statistics
 import time
 
-from adaptcert.plumbing import set_threads
+from adaptcert.plumbing import Parser, set_threads
 from certify.api import CertifySettings, certify_loop, closed_loop
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -65,7 +64,7 @@ def one_run(ckpt_path: pathlib.Path) -> tuple[dict[str, float], dict]:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = Parser(description=__doc__.split("\n")[0])
     p.add_argument("--ckpt", type=pathlib.Path, default=ROOT / "configs/ci/pendulum_adapted.pt")
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--threads", type=int, default=1)

@@ -13,7 +13,7 @@ figures: ``roa.volume_fraction`` (the Monte Carlo volume of the verified set S =
 
   nice -n 10 python benchmarks/certified_adaptation.py [--seeds 0,1,2] [--steps 0,1,2,5,10]
 
-Prints the table, writes docs/results/certified_adaptation_<date>.json and .png (atomic writes).
+Prints the table, writes results/certified_adaptation_<date>.json and .png (atomic writes).
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", default="0,1,2,5,10")
     p.add_argument("--xi", default="m=3,L=1,b=1")
     p.add_argument("--meta-dir", default="/tmp/certified_adaptation_meta", help="where the meta-checkpoints are kept")
-    p.add_argument("--out-dir", default=str(ROOT / "docs" / "results"))
+    p.add_argument("--out-dir", default=str(ROOT / "results"))
     p.add_argument("--date", default=datetime.date.today().isoformat())
     p.add_argument("--core", action="store_true", help="let the certifier use the proven core (slower)")
     p.add_argument("--time-limits", action="store_true", help="the certifier's time limits (results depend on machine speed)")

@@ -1,7 +1,7 @@
 """The checker on the shell proof's saturation leaves: a fixed-level shell proof of the car LQR loop
-(docs/results/certificates/car_lqr.pt, continuous time, the saturation split on), recorded as its
-z-partition, then re-proven by :func:`certify.check_shell.check_shell_decrease` (the checker's own
-split, :mod:`certify.check_sat`) for the decrease Vdot + kappa V < 0, kappa = 0, on
+(results/certificates/car_lqr.pt, continuous time, the saturation split on), recorded as its
+z-partition, then re-proven by :func:`certify.check.claims.shell.check_shell_decrease` (the checker's own
+split, :mod:`certify.check.claims.sat`) for the decrease Vdot + kappa V < 0, kappa = 0, on
 {x in box : rho0 <= V <= rho}. One JSON line: the search's status, boxes, seconds and leaves per rule,
 the checker's verdict and seconds, and the load average.
 
@@ -36,13 +36,14 @@ class CheckSatSettings:
 
 
 def run(st: CheckSatSettings) -> dict:
-    from certify import check, check_shell
+    from certify import check
+    from certify.check.claims import shell as check_shell
     from certify.api import closed_loop
-    from certify.decrease import Decrease
-    from certify.shell import SHELL_RULES, ShellSettings, prove_shell
+    from certify.search.decrease import Decrease
+    from certify.search.shell import SHELL_RULES, ShellSettings, prove_shell
     from train.checkpoint import load
 
-    ck = load(ROOT / "docs" / "results" / "certificates" / "car_lqr.pt")
+    ck = load(ROOT / "results" / "certificates" / "car_lqr.pt")
     s = ck.system
     prop = Decrease(closed_loop(ck.V, ck.pi, s, ck.xi))
     t0 = time.perf_counter()

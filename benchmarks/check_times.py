@@ -6,7 +6,7 @@ re-proves), ``--no-core`` (pi in real arithmetic) and ``--deploy-dtype float32``
 and in discrete time (the Euler step: the discrete core and the decrease with x+ in the box), all
 without Proposition 2, and once with it (``--margins-scale 0.5``, its four verified sups re-proven
 by the checker); then replays each with ``certify.check``; ``--larger`` also re-certifies the car,
-UAV and PVTOL LQR checkpoints of docs/results/certificates (default settings, minutes each);
+UAV and PVTOL LQR checkpoints of results/certificates (default settings, minutes each);
 ``--recorded`` only re-checks their stored certificates (prove time: the certificate's recorded
 wall time, measured when it was made) and measures the checker's cost per leaf in their 6, 7 and 12
 dimensions (its decrease rule on 4096 random boxes, and a tree's bytes per leaf). One JSON line per certificate: prove and check wall
@@ -30,14 +30,14 @@ import time
 
 from adaptcert.plumbing import set_threads
 from certify import check, run
-from certify.certificate import Name, load_certificate
+from certify.certificate.document import Name, load_certificate
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 CKPT = ROOT / "configs" / "ci" / "pendulum_adapted.pt"
 VARIANTS = {"float64, core": ["--no-margins"], "float64, no core": ["--no-margins", "--no-core"],
             "float32 as deployed": ["--no-margins", "--deploy-dtype", "float32"],
             "discrete, core": ["--no-margins", "--time", "discrete"], "float64, core, Proposition 2": ["--margins-scale", "0.5"]}
-CERTS = ROOT / "docs" / "results" / "certificates"
+CERTS = ROOT / "results" / "certificates"
 LARGER = {"car LQR": ["--ckpt", str(CERTS / "car_lqr.pt"), "--system", "car", "--no-margins"],
           "UAV LQR": ["--ckpt", str(CERTS / "uav_lqr.pt"), "--system", "uav", "--no-margins"],
           "PVTOL LQR": ["--ckpt", str(CERTS / "pvtol_lqr.pt"), "--system", "pvtol", "--no-margins"]}

@@ -1,6 +1,6 @@
 """How far the proven core's bound is from the truth it bounds (issue 13: what limits the UAV).
 
-The core (certify.core) proves lambda_max(T^T (P Df(x) + Df(x)^T P) T) < 0 for every x of the
+The core (certify.search.core) proves lambda_max(T^T (P Df(x) + Df(x)^T P) T) < 0 for every x of the
 ellipsoid E_c = {x^T P x <= c}, in the congruence T = (-N_0)^(-1/2), N_0 = P Df(0) + Df(0)^T P, so
 that the condition reads -1 + (deviation of Df(x) from Df(0)) < 0. This script measures, for a
 plant's LQR checkpoint (float64, autograd; none of it is a proof):
@@ -11,7 +11,7 @@ plant's LQR checkpoint (float64, autograd; none of it is a proof):
   (ascent again) against the bound the core uses (min of the Frobenius and Cauchy-Schwarz norms);
 - its second-order part Df(x) - Df(0) - sum_k x_k H_k(0): its largest norm found (ascent), against
   the bound of the core's Taylor rule on the one box around E_c (|Z + Z^T| in
-  certify.core._congruence_rate), with plain and with centred jets (certify.jets.centred).
+  certify.search.core._congruence_rate), with plain and with centred jets (certify.bounds.jets.centred).
 
   python benchmarks/core_gap.py [--plant uav] [--levels 0.0087 0.02 0.069] [--starts 256]
 """
@@ -26,10 +26,10 @@ import pathlib
 import numpy as np
 import torch
 
-import certify.core as core
+import certify.search.core as core
 from certify.api import closed_loop
-from certify.intervals import Interval
-from certify.quadratic import quadratic_form
+from certify.bounds.intervals import Interval
+from certify.bounds.quadratic import quadratic_form
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -59,7 +59,7 @@ def main() -> None:
     torch.set_num_threads(1)
     from train.checkpoint import load  # a benchmark may read checkpoints, like the CLIs
 
-    ck = load(ROOT / "docs" / "results" / "certificates" / f"{args.plant}_lqr.pt")
+    ck = load(ROOT / "results" / "certificates" / f"{args.plant}_lqr.pt")
     cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
     Q = quadratic_form(cl)
     P = 0.5 * (Q.S + Q.S.T)

@@ -2,8 +2,8 @@
 Monte Carlo audit of each proven set; one JSON line per (plant, variant).
 
 For the nominal LQR loops of the pendulum and the PVTOL (``train.lqr``) and the committed car and
-UAV LQR checkpoints (docs/results/certificates), in continuous time: the core
-(:func:`certify.core.core_certificate`, default CoreSettings unless changed below) in V's own
+UAV LQR checkpoints (results/certificates), in continuous time: the core
+(:func:`certify.search.core.core_certificate`, default CoreSettings unless changed below) in V's own
 quadratic form S, from the interval Jacobian alone (``taylor = False``: congruence-weighted
 interval enclosures), with the first-order model (``taylor = True``, the default), and with the
 face condition that lets E_c reach past the box (``faces``: the proven set is then the box's part
@@ -31,13 +31,13 @@ import torch
 import systems
 from adaptcert.plumbing import set_threads
 from certify.api import closed_loop
-from certify.core import CoreSettings, core_certificate
-from certify.quadratic import quadratic_form
-from certify.roa import RoASettings, own_faces
+from certify.search.core import CoreSettings, core_certificate
+from certify.bounds.quadratic import quadratic_form
+from certify.search.roa import RoASettings, own_faces
 from train import lqr
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-DOCS = ROOT / "docs" / "results" / "certificates"
+DOCS = ROOT / "results" / "certificates"
 
 
 def plant_loop(name: str):

@@ -12,7 +12,6 @@ fraction, and the wall time.
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 
@@ -23,6 +22,7 @@ from torch import nn
 
 import systems
 from certify import BaBSettings, CertifySettings, RoASettings, certify
+from adaptcert.plumbing import Parser
 
 XI = {"m": 0.15, "L": 0.5, "b": 0.1}
 DT, U_MAX, X_MAX = 0.05, 6.0, 12.0
@@ -72,7 +72,7 @@ def settings(region: str, quick: bool) -> CertifySettings:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = Parser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="smaller budgets")
     args = p.parse_args(argv)
     torch.set_num_threads(1)

@@ -19,7 +19,6 @@ the bias additions, the losses, Adam) and memory traffic are not in it, so it is
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -32,6 +31,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from train import learn
 from train.dlearning import iteration, sample_states, stack
 from train.settings import for_system
+from adaptcert.plumbing import Parser
 
 PHASES = ("data", "V", "D", "pi")
 
@@ -101,7 +101,7 @@ def matmul_gflops(rows: int, k: int, n: int, repeats: int = 200) -> float:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = Parser(description=__doc__.split("\n")[0])
     p.add_argument("--system", default="pendulum")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--scale", type=float, default=1.0, help="multiplies the 1000 / 1000 / 500 Adam steps")

@@ -19,7 +19,6 @@ shows how far rounding alone moves the outcomes, for comparison with fused vs au
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -29,7 +28,7 @@ import statistics
 import torch
 
 import systems
-from adaptcert.plumbing import parse_assignments, write_text
+from adaptcert.plumbing import Parser, parse_assignments, write_text
 from train import learn, metrics
 from train.settings import for_system
 
@@ -91,7 +90,7 @@ def _seed_mean(r: dict) -> float | None:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = Parser(description=__doc__.split("\n")[0])
     p.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
     p.add_argument("--iterations", type=int, default=4)
     p.add_argument("--xi", default="m=2,L=1,b=0.5", help="the task, as name=value pairs")

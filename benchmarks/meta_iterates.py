@@ -19,7 +19,7 @@ import time
 
 import torch
 
-from adaptcert.plumbing import atomic_write
+from adaptcert.plumbing import Parser, atomic_write
 from train import learn
 from train.cli import main_guard
 from train.settings import apply_overrides, for_system
@@ -65,8 +65,8 @@ def record(system: str, seed: int, overrides: list[str], out: pathlib.Path) -> N
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python benchmarks/meta_iterates.py", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(prog="python benchmarks/meta_iterates.py", description=__doc__,
+               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--system", default="car")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")

@@ -25,12 +25,12 @@ import torch
 import systems
 from adaptcert.plumbing import set_threads
 from certify.api import certify_loop, closed_loop
-from certify.certificate import Name
+from certify.certificate.document import Name
 from certify.run import build_parser, settings_from_args
 from train.learn import lqr_checkpoint
 from train.settings import for_system
 
-#: progress-line prefixes that name where rho0 came from (certify/roa.py), latest wins
+#: progress-line prefixes that name where rho0 came from (certify/search/roa.py), latest wins
 RHO0_SOURCES = (("roa: ellipsoid c = ", "lmi"), ("roa: V's own ellipsoid", "own_ellipsoid"),
                 ("roa: the proven core", "core"))
 

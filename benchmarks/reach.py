@@ -2,8 +2,8 @@
 the simulated region, with a Monte Carlo audit of the reach boxes; one JSON line per checkpoint.
 
 For each checkpoint: ``certify.run``'s default settings with ``--no-margins --no-time-limits --reach H``
-(``certify.reach``), then 20000 uniform states of the box: the fraction in the certified set S, the
-fraction in S or a reach box, the simulated fraction (``certify.roa.converges``: RK4 on the true
+(``certify.search.reach``), then 20000 uniform states of the box: the fraction in the certified set S, the
+fraction in S or a reach box, the simulated fraction (``certify.search.roa.converges``: RK4 on the true
 plant, stays in the box and ends within 0.3 of 0), and the audit: every sampled state of a reach box
 simulated; the count that does not converge must be 0.
 
@@ -21,13 +21,13 @@ import torch
 
 from adaptcert.plumbing import set_threads
 from certify.api import closed_loop, certify_loop
-from certify.certificate import Name
-from certify.roa import converges
+from certify.certificate.document import Name
+from certify.search.roa import converges
 from certify.run import build_parser, settings_from_args
 from train.checkpoint import load
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-DEFAULT = ["configs/ci/pendulum_adapted.pt", "docs/results/sweep_pendulum/certificates/m3_L1_b1.pt", "lqr:pendulum:m=3,L=1,b=1"]
+DEFAULT = ["configs/ci/pendulum_adapted.pt", "results/sweep_pendulum/certificates/m3_L1_b1.pt", "lqr:pendulum:m=3,L=1,b=1"]
 
 
 def _checkpoint(spec: str):

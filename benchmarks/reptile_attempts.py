@@ -34,7 +34,7 @@ import time
 import torch
 
 import systems
-from adaptcert.plumbing import atomic_write
+from adaptcert.plumbing import Parser, atomic_write
 from train import experiments, learn, metrics
 from train.cli import main_guard
 from train.dlearning import Family
@@ -298,8 +298,8 @@ def table2_ratios(results: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python benchmarks/reptile_attempts.py", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(prog="python benchmarks/reptile_attempts.py", description=__doc__,
+               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("mode", choices=("car", "table2", "summary", "iterates"))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")

@@ -7,7 +7,6 @@ best speedup batching could give here (the fixed per-task cost, measured at a ti
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import time
@@ -16,10 +15,11 @@ import torch
 
 from train import learn
 from train.settings import for_system
+from adaptcert.plumbing import Parser
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = Parser(description=__doc__.split("\n")[0])
     p.add_argument("--system", default="pendulum")
     p.add_argument("--tasks", type=int, default=8)
     p.add_argument("--inner", type=int, default=1)

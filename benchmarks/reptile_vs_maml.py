@@ -9,14 +9,14 @@ set up. Prints one JSON line per (method, K) and one per K with the MAML / Repti
 
 from __future__ import annotations
 
-import argparse
 import json
 
 from train.cost import compare
+from adaptcert.plumbing import Parser
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = Parser(description=__doc__.split("\n")[0])
     p.add_argument("--system", default="pendulum")
     p.add_argument("--K", type=int, nargs="+", default=[1, 2, 5, 10])
     p.add_argument("--samples", type=int, default=2000)

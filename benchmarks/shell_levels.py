@@ -1,21 +1,21 @@
 """The shell proof's certified level per LQR checkpoint, with a Monte Carlo audit; one JSON line each.
 
-For the car, UAV and PVTOL LQR checkpoints (docs/results/certificates/{car,uav,pvtol}_lqr.pt), in
-continuous time: the bisection of :func:`certify.roa.certified_level` (the face condition and, for
-the decrease on {rho0 <= V <= rho}, the shell proof of :mod:`certify.shell`, no fallback to
+For the car, UAV and PVTOL LQR checkpoints (results/certificates/{car,uav,pvtol}_lqr.pt), in
+continuous time: the bisection of :func:`certify.search.roa.certified_level` (the face condition and, for
+the decrease on {rho0 <= V <= rho}, the shell proof of :mod:`certify.search.shell`, no fallback to
 branch-and-bound over x-boxes) between the committed certificate's rho0 (a verified figure: the
 proven core's level) and its upper limit. Each line: the verified level, its ratio to the sampled
 level and to the upper limit, the boxes and seconds of the last proven level, the bisection log,
 and the audit: ``--audit`` states drawn uniformly from the certified set S = {x in box : V <= rho}
 (uniform in the ellipsoid, kept in the box), simulated with RK4 on the true plant
-(:func:`certify.roa.converges`); the fraction that stays in the box and converges.
+(:func:`certify.search.roa.converges`); the fraction that stays in the box and converges.
 
   python benchmarks/shell_levels.py [--plants car uav pvtol] [--budget 300] [--level-limit 120] [--audit 300]
 
 ``--levels RHO ...`` proves each level on its own instead (face condition, then the shell proof over the
 whole shell {rho0 <= V <= rho}, as a stack of shells of ratio <= ``--stack``; inf: one shell); ``--no-split`` turns off the saturation split of the shell bound
-(certify.shell_sat), ``--no-centred`` the centred jets (certify.jets.centred) and ``--no-cubic`` the cubic curvature
-bound (certify.cubic), for the figures before them.
+(certify.search.shell.sat), ``--no-centred`` the centred jets (certify.bounds.jets.centred) and ``--no-cubic`` the cubic curvature
+bound (certify.search.cubic), for the figures before them.
 """
 
 from __future__ import annotations
@@ -33,15 +33,15 @@ import torch
 
 from adaptcert.plumbing import set_threads
 from certify.api import closed_loop
-from certify.bab import BaBSettings
-from certify.decrease import Decrease
-from certify.intervals import DTYPE
-from certify.quadratic import quadratic_form
-from certify.roa import RoASettings, certified_level, converges, region_boundary
-from certify.shell import ShellProblem, ShellSettings, prove_stacked
+from certify.search.bab import BaBSettings
+from certify.search.decrease import Decrease
+from certify.bounds.intervals import DTYPE
+from certify.bounds.quadratic import quadratic_form
+from certify.search.roa import RoASettings, certified_level, converges, region_boundary
+from certify.search.shell import ShellProblem, ShellSettings, prove_stacked
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-DOCS = ROOT / "docs" / "results" / "certificates"
+DOCS = ROOT / "results" / "certificates"
 
 
 def plant(name: str):
@@ -98,7 +98,7 @@ def run(name: str, args) -> dict:
 
 
 def levels(name: str, args) -> list[dict]:
-    """``--levels``: each level on its own (no bisection): the face condition (certify.roa.region_boundary)
+    """``--levels``: each level on its own (no bisection): the face condition (certify.search.roa.region_boundary)
     and the shell proof of the decrease on the whole shell {rho0 <= V <= rho} (no fallback), with the
     audit where both are verified."""
     cl, figs = plant(name)
@@ -151,10 +151,10 @@ def main() -> None:
     p.add_argument("--no-centred", action="store_true", help="the shell's jets without the centred values (as before)")
     p.add_argument("--no-cubic", action="store_true", help="the shell bound without the cubic curvature bound (as before)")
     p.add_argument("--stack", type=float, default=ShellSettings().stack,
-                   help="the largest ratio of one shell of the stack (certify.shell.prove_stacked; inf: one shell, as before)")
+                   help="the largest ratio of one shell of the stack (certify.search.shell.prove_stacked; inf: one shell, as before)")
     p.add_argument("--centred-probe", action="store_true", help="decide the centred jets once by a probe of the first open boxes (as before)")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", default=str(ROOT / "docs" / "results" / f"shell_levels_{datetime.date.today():%Y-%m-%d}.jsonl"))
+    p.add_argument("--out", default=str(ROOT / "results" / f"shell_levels_{datetime.date.today():%Y-%m-%d}.jsonl"))
     args = p.parse_args()
     set_threads(args.threads)
     lines = []

@@ -1,6 +1,6 @@
 """certify.sweep: wall time with 1 and 2 workers, and a kill -9 mid-sweep followed by the same command.
 
-Runs ``python -m certify.sweep`` on the committed quick meta checkpoint of docs/results/sweep_pendulum
+Runs ``python -m certify.sweep`` on the committed quick meta checkpoint of results/sweep_pendulum
 (the pendulum grid of the docs' map unless --grid says otherwise) in fresh temporary folders, once
 per --jobs value, and prints one JSON line each (wall seconds, tasks, their verdicts). With
 --kill-after N it then starts the sweep again in a fresh folder, kills it and its workers with
@@ -23,7 +23,7 @@ import tempfile
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-CKPT = ROOT / "docs" / "results" / "sweep_pendulum" / "meta.pt"
+CKPT = ROOT / "results" / "sweep_pendulum" / "meta.pt"
 
 
 def command(out: pathlib.Path, args: argparse.Namespace, jobs: int) -> list[str]:

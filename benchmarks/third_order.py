@@ -1,15 +1,15 @@
-"""The shell proof with and without the third-order model (v) (certify.shell, ShellSettings.third) on the
+"""The shell proof with and without the third-order model (v) (certify.search.shell, ShellSettings.third) on the
 Reptile-adapted UAV (tanh pi, V from its certificate's P) or an LQR checkpoint (``--plant uav``, ``car``,
-``pvtol``: docs/results/certificates/{plant}_lqr.pt with its own V): boxes, seconds and status per shell,
+``pvtol``: results/certificates/{plant}_lqr.pt with its own V): boxes, seconds and status per shell,
 one JSON line each.
 
   python benchmarks/third_order.py [--plant uav-reptile] [--shells 0.0013,0.0015 0.0016644,0.0022627] [--time-limit 200] [--out F.jsonl]
   python benchmarks/third_order.py --plant uav --shells 0.0729127,0.0876647 0.0876647,0.1054013
 
 The model (v) keeps f's Hessian at each box's centre as a quadratic form in dz and bounds only the
-third-order remainder over the box (full third-derivative tensors; certify.jets third-order jets), where
+third-order remainder over the box (full third-derivative tensors; certify.bounds.jets third-order jets), where
 the models (iii)/(iv) bound the Hessian over the whole box. By default on only for a curved pi
-(certify.shell.pi_is_curved; ``certify.run --shell-third`` / ``--no-shell-third`` force it; certify.check
+(certify.search.shell.pi_is_curved; ``certify.run --shell-third`` / ``--no-shell-third`` force it; certify.check
 replays it); this script measures what it buys, and what it costs for an affine pi.
 """
 
@@ -24,12 +24,12 @@ import torch
 
 from adaptcert.plumbing import code_version, set_threads
 from certify.api import closed_loop
-from certify.decrease import Decrease
-from certify.lyapunov import P_of_record
-from certify.shell import ShellSettings, prove_shell
+from certify.search.decrease import Decrease
+from certify.kernels.quadform import P_of_record
+from certify.search.shell import ShellSettings, prove_shell
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-DOCS = ROOT / "docs" / "results" / "certificates"
+DOCS = ROOT / "results" / "certificates"
 
 
 def reptile_uav():

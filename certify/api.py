@@ -1,8 +1,8 @@
 """``certify.certify``: the whole certificate of one closed loop, as a :class:`Certificate`.
 
-Pipeline (each step in its own module): Proposition 2 margins (:mod:`certify.margins`), then the
-region of attraction (:mod:`certify.roa`: LMI -> rho0 -> IPOPT upper limit -> bisection with
-branch-and-bound -> volumes), then the document (:mod:`certify.certificate`).
+Pipeline (each step in its own module): Proposition 2 margins (:mod:`certify.search.margins`), then the
+region of attraction (:mod:`certify.search.roa`: LMI -> rho0 -> IPOPT upper limit -> bisection with
+branch-and-bound -> volumes), then the document (:mod:`certify.certificate.document`).
 """
 
 from __future__ import annotations
@@ -20,17 +20,17 @@ from torch import nn
 
 import systems
 from adaptcert.plumbing import code_version
-from certify.bab import BaBResult
-from certify.certificate import Certificate, Evidence, Figure, Name
-from certify.closedloop import TIMES, ClosedLoop, model_error
-from certify.intervals import DTYPE
-from certify.margins import CertifiedSet, MarginSettings, Margins, proposition2
-from certify.progress import NO_LIMIT, BoxBudget, Meter, metered, stage
-from certify.proof import proof_of
-from certify.reach import ReachResult, ReachSettings, reach_boxes, target_of
-from certify.roa import (CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult, RoASettings, bab_summary, check_consistent,
+from certify.search.bab import BaBResult
+from certify.certificate.document import Certificate, Evidence, Figure, Name
+from certify.bounds.closedloop import TIMES, ClosedLoop, model_error
+from certify.bounds.intervals import DTYPE
+from certify.search.margins import CertifiedSet, MarginSettings, Margins, proposition2
+from certify.search.progress import NO_LIMIT, BoxBudget, Meter, metered, stage
+from certify.search.proof import proof_of
+from certify.search.reach import ReachResult, ReachSettings, reach_boxes, target_of
+from certify.search.roa import (CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult, RoASettings, bab_summary, check_consistent,
                          clopper_pearson, region_of_attraction)
-from certify.shell import METHOD as SHELL_METHOD
+from certify.search.shell import METHOD as SHELL_METHOD
 
 
 @dataclass(frozen=True)
@@ -39,15 +39,15 @@ class CertifySettings:
 
     roa: RoASettings = RoASettings()
     margins: MarginSettings | None = MarginSettings()
-    #: reach, then Lyapunov (certify.reach; None: off)
+    #: reach, then Lyapunov (certify.search.reach; None: off)
     reach: ReachSettings | None = None
-    #: the box budget of the whole certificate (certify.progress; default: none, the stages' own caps)
+    #: the box budget of the whole certificate (certify.search.progress; default: none, the stages' own caps)
     budget: BoxBudget = BoxBudget()
 
 
 def time_limited(settings: CertifySettings) -> bool:
     """Whether any wall-clock limit of ``settings`` can stop a stage (limits at or above
-    :data:`certify.progress.NO_LIMIT` are none; the reach step's 0 is none)."""
+    :data:`certify.search.progress.NO_LIMIT` are none; the reach step's 0 is none)."""
     r = settings.roa
     limits = [r.time_budget, r.bab.time_limit]
     limits += [] if r.core is None else [r.core.time_budget]
@@ -121,7 +121,7 @@ def certify(
     bounds, ``dt`` to its step; ``time`` is "continuous" (Vdot = grad V . f) or "discrete" (the
     Euler step of the training data). V and pi may be any torch modules the tracer supports.
     ``checkpoint`` (path, sha256, method, ...) goes into the identity as given. ``settings.budget``
-    bounds the boxes of all proofs together (certify.progress); ``bar`` draws a progress bar on
+    bounds the boxes of all proofs together (certify.search.progress); ``bar`` draws a progress bar on
     stderr (when it is a TTY).
     """
     cl = closed_loop(V, pi, system, xi, box, u_bounds, time, dt)
@@ -134,7 +134,7 @@ def certify_loop(cl: ClosedLoop, D: nn.Module | None = None, settings: CertifySe
     """The certificate of a :class:`ClosedLoop` (see :func:`certify`): margins, then the region of
     attraction, then the typed figures; every box the proofs bound is counted against
     ``settings.budget`` and the count goes into ``identity.budget``. ``margins_loop``: the loop whose
-    V goes with D in Proposition 2 when ``cl``'s V is not the learned one (certify.lyapunov, whose
+    V goes with D in Proposition 2 when ``cl``'s V is not the learned one (certify.search.lyapunov, whose
     record ``lyapunov`` goes into identity.lyapunov)."""
     meter = Meter(settings.budget, bar=bar)
     try:
@@ -168,7 +168,7 @@ def _certify_loop(cl: ClosedLoop, D: nn.Module | None, settings: CertifySettings
     if settings.reach is not None:
         target = target_of(roa)
         if target is None:
-            reach = ReachResult("skipped", f"no certified invariant set to reach ({roa.reason})", "")
+            reach = ReachResult(Evidence.UNDECIDED, f"not tried: no certified invariant set to reach ({roa.reason})", "")
         else:
             say(f"reach: boxes whose trajectories enter {target.description} within {settings.reach.horizon:g} s")
             with stage("reach"):
@@ -182,7 +182,7 @@ def _certify_loop(cl: ClosedLoop, D: nn.Module | None, settings: CertifySettings
         "u_bounds": [sysm.u_low.tolist(), sysm.u_high.tolist()],
         "checkpoint": checkpoint,
         "settings": dataclasses.asdict(settings),
-        # the mode V and pi were traced and evaluated in (certify.closedloop), and which of them compute
+        # the mode V and pi were traced and evaluated in (certify.bounds.closedloop), and which of them compute
         # another function in training mode
         "module_mode": getattr(cl, "module_mode", None),
         # a plant of the user's own: its spec and the sha256 of its source (certify.check runs that code
@@ -292,7 +292,7 @@ def _fraction(frac, method: str, beta: float) -> Figure:
     return Figure.sampled(frac.value, method, frac.n, beta, ci=[frac.low, frac.high], confidence=1.0 - frac.beta)
 
 
-#: what the certified level's proof checked, per region definition and time setting (certify.roa's docstring)
+#: what the certified level's proof checked, per region definition and time setting (certify.search.roa's docstring)
 REGION_TEXT = {
     ("invariant", "discrete"): "V(x+) - V(x) <= -kappa V(x) and x+ in the box on {rho0 <= V <= rho} (no face condition: "
                                "S is invariant)",
@@ -308,11 +308,11 @@ REGION_TEXT = {
 def _decrease_how(bab: BaBResult | None) -> str:
     """How the decrease at the certified level was proven (the shell proof or boxes in x)."""
     if bab is not None and bab.method == SHELL_METHOD:
-        return ("the decrease by the shell-ratio proof (certify.shell: whitened coordinates x = W z with V = z^T G z, "
+        return ("the decrease by the shell-ratio proof (certify.search.shell: whitened coordinates x = W z with V = z^T G z, "
                 "|G - I| <= delta; z-boxes covering the shell, each with the quadratic part of the decrease bounded "
                 "exactly per coordinate and the remainder f - A x by mean-value or second-order forms (for pi = clamp(affine) "
-                "also with the saturation split f = f_u + G (sat(v) - v) of certify.shell_sat; in continuous time the "
-                "cubic of the Hessian at 0 bounded once for the ball by a verified SOS certificate, certify.cubic), sound float64 "
+                "also with the saturation split f = f_u + G (sat(v) - v) of certify.search.shell.sat; in continuous time the "
+                "cubic of the Hessian at 0 bounded once for the ball by a verified SOS certificate, certify.search.cubic), sound float64 "
                 "bounds and zero undecided volume), the face condition by branch-and-bound")
     return "by branch-and-bound with sound float64 bounds and zero undecided volume"
 
@@ -399,7 +399,7 @@ def _core_figures(core) -> dict[str, Figure]:
     """The proven core: its ellipsoid level (verified, or undecided with the reason) and ultimate set."""
     method = ("Jacobian enclosures of the closed loop over boxes covering E = {x^T P x <= c}, the matrix condition "
               "(continuous: lambda_max(A^T P + P A) < 0; discrete: lambda_max(A_d^T P A_d - P) < 0) proven for every "
-              "enclosed Jacobian with rounding margins; E invariant and attractive (certify.core; P in details.core)")
+              "enclosed Jacobian with rounding margins; E invariant and attractive (certify.search.core; P in details.core)")
     if core.status != Evidence.VERIFIED:
         return {Name.CORE_C: Figure(None, Evidence.UNDECIDED, method, extra={"reason": core.reason})}
     if core.clipped:

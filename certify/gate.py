@@ -13,7 +13,7 @@ named) unless accepted: --accept-xi, --accept-box, --accept-time, --accept-setti
 differences are then named in the output). Not refused: seeds (``seed`` fields: another seed draws
 other samples of the same tests, which the interval comparison below allows for; named in a note);
 settings fields only one certificate records (another code version: named, not compared); time
-limits at or above certify.progress.NO_LIMIT (and the reach step's 0) all count as "no limit".
+limits at or above certify.search.progress.NO_LIMIT (and the reach step's 0) all count as "no limit".
 Ignored, as no certified figure depends on them (:data:`IGNORED_SETTINGS`): settings.roa.record_max_dim
 (how many proven boxes the report's margin map keeps).
 
@@ -78,8 +78,9 @@ from typing import Any
 
 import numpy as np
 
+from adaptcert.structure import structure
 from adaptcert.plumbing import UsageError, add_common_arguments, first_line, make_parser, run_main, sha256
-from certify.certificate import Certificate, CertificateError, Evidence, Figure, Name, load_certificate
+from certify.certificate.document import Certificate, CertificateError, Evidence, Figure, Name, load_certificate
 
 #: figures whose value must not shrink (larger is better); roa.rho only between certificates of the same V
 GUARDED = Name.GUARDED
@@ -139,7 +140,7 @@ def _number(v: object) -> bool:
 
 def _stated_interval(f):
     """The Clopper-Pearson interval of a stated fraction (value, n, beta); None when it is not one."""
-    from certify.roa import clopper_pearson
+    from certify.search.roa import clopper_pearson
 
     n, beta = f.n, f.beta
     if not (isinstance(n, int) and not isinstance(n, bool) and n > 0 and _number(f.value) and 0.0 <= f.value <= 1.0
@@ -256,7 +257,7 @@ def _show(v: Any) -> str:
 
 def _no_limit(path: str, v: Any) -> Any:
     """A time limit that limits nothing (at or above NO_LIMIT; the reach step's 0) as "none"."""
-    from certify.progress import NO_LIMIT
+    from certify.search.progress import NO_LIMIT
 
     key = path.rsplit(".", 1)[-1]
     if key in ("time_limit", "time_budget") and _number(v) and (v >= NO_LIMIT or (v == 0 and path.startswith("reach."))):
@@ -546,7 +547,7 @@ def level_sampler(cert: Certificate, cert_path: str | pathlib.Path, ckpt: str | 
     ``identity.lyapunov`` where it holds one), as a function of states (N, n) to upper bounds of V
     (the checker's outward-rounded arithmetic); UsageError when it cannot be rebuilt."""
     from certify.check import load_loop
-    from certify.check_arith import Iv, Jet
+    from certify.kernels.arith import Iv, Jet
 
     loop = load_loop(cert, pathlib.Path(cert_path), ckpt)
 
@@ -562,9 +563,9 @@ def level_sampler(cert: Certificate, cert_path: str | pathlib.Path, ckpt: str | 
 
 def resample(V, box, rho: float, n: int, beta: float, seed: int):
     """The fraction of n uniform states of ``box`` (the gate's generator at ``seed``) with V <= rho,
-    with its Clopper-Pearson interval at confidence 1 - beta (:class:`certify.roa.Fraction`). The
+    with its Clopper-Pearson interval at confidence 1 - beta (:class:`certify.search.roa.Fraction`). The
     same seed, n and dimension give the same states (scaled to each box)."""
-    from certify.roa import clopper_pearson
+    from certify.search.roa import clopper_pearson
 
     lo, hi = (np.asarray(b, dtype=np.float64).reshape(-1) for b in box)
     u = np.random.default_rng(seed).random((n, lo.size))
@@ -836,30 +837,18 @@ def replay(args: argparse.Namespace, ckpt, cert: Certificate, proof: dict | None
 
 
 def settings_of(cls: type, data: dict):
-    """A settings dataclass from its ``dataclasses.asdict`` (nested settings rebuilt, lists as tuples)."""
-    values = {}
-    for f in dataclasses.fields(cls):
-        if f.name not in data:
-            continue
-        v, default = data[f.name], getattr(cls(), f.name)
-        if isinstance(v, dict) and dataclasses.is_dataclass(default):
-            v = settings_of(type(default), v)
-        elif isinstance(v, list):
-            v = tuple(v)
-        values[f.name] = v
-    return cls(**values)
+    """A settings dataclass from its recorded dict (:func:`adaptcert.structure.structure`: nested and
+    optional nested settings rebuilt from the fields' types). A setting this code no longer has is
+    left out (the certificate's other settings still apply)."""
+    return structure(cls, data, "identity.settings", ignore_unknown=True)
 
 
 def recertify(ckpt, cert: Certificate) -> Certificate:
     """The checkpoint's closed loop certified afresh with the certificate's recorded settings."""
     from certify.api import CertifySettings, certify
-    from certify.margins import MarginSettings
 
     ident = cert.identity
-    recorded = dict(ident.get("settings") or {})
-    margins = recorded.pop("margins", None)
-    settings = settings_of(CertifySettings, recorded)
-    settings = dataclasses.replace(settings, margins=None if margins is None else settings_of(MarginSettings, margins))
+    settings = settings_of(CertifySettings, dict(ident.get("settings") or {}))
     return certify(ckpt.V, ckpt.pi, ckpt.system, ident["xi"], box=ident.get("box"), time=ident.get("time", "continuous"),
                    dt=ident.get("dt"), D=ckpt.D, settings=settings)
 

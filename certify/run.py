@@ -22,19 +22,20 @@ import time as _time
 import torch
 
 import systems
-from adaptcert.plumbing import UsageError, add_common_arguments, check_number, check_output, make_parser, parse_assignments, run_main
+from adaptcert.plumbing import (UsageError, add_common_arguments, check_number, check_output, make_parser, parse_assignments, run_main,
+                                warn_out_of_distribution)
 from certify.api import CertifySettings, certify_loop, closed_loop
-from certify.certificate import Name
-from certify.bab import BaBSettings
-from certify import progress
-from certify.bounds import METHODS
-from certify.device import DEVICES, resolve_device
-from certify.graph import UnsupportedOperation
-from certify.lyapunov import NotHurwitz, linearised_P, record_of
-from certify.margins import MarginSettings
-from certify.reach import ReachSettings
-from certify.roa import RoASettings
-from certify.shell import ShellSettings
+from certify.certificate.document import Name
+from certify.search.bab import BaBSettings
+from certify.search import progress
+from certify.bounds.network import METHODS
+from certify.bounds.device import DEVICES, resolve_device
+from certify.bounds.graph import UnsupportedOperation
+from certify.search.lyapunov import NotHurwitz, linearised_P, record_of
+from certify.search.margins import MarginSettings
+from certify.search.reach import ReachSettings
+from certify.search.roa import RoASettings
+from certify.search.shell import ShellSettings
 
 #: stands in for "no time limit": the box and step budgets alone bound the work (deterministic)
 NO_LIMIT = progress.NO_LIMIT
@@ -99,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lyapunov", choices=("checkpoint", "linearised"), default="checkpoint",
                    help="the Lyapunov candidate of the region-of-attraction proofs: the checkpoint's V (default), or "
                         "linearised: V = x^T P x with P pi's linearised cost-to-go (A^T P + P A = -(Q + K^T R K), "
-                        "certify.lyapunov), for a learned V the 7-12-state proofs cannot use; P is stored in the "
+                        "certify.search.lyapunov), for a learned V the 7-12-state proofs cannot use; P is stored in the "
                         "certificate, Proposition 2 keeps the checkpoint's V and D")
     p.add_argument("--no-core", action="store_true", help="rho0 from the LMI ellipsoid only, not the proven core")
     p.add_argument("--bounds", choices=METHODS, default=BaBSettings.method,
@@ -225,9 +226,9 @@ def settings_from_args(args: argparse.Namespace) -> CertifySettings:
 
 
 def deployed(settings: CertifySettings, cl, pi) -> CertifySettings:
-    """The settings for pi deployed in float32: its error bound (certify.float32) over the box in
+    """The settings for pi deployed in float32: its error bound (certify.kernels.float32) over the box in
     the decrease and face proofs and in the LMI offset; no core (its argument has no such slack)."""
-    from certify.float32 import deployed_error, pi_error
+    from certify.kernels.float32 import deployed_error, pi_error
 
     if cl.time != "continuous":
         raise UsageError("--deploy-dtype float32 is supported in continuous time only")
@@ -262,11 +263,12 @@ def _run(args: argparse.Namespace) -> int:
     expected = systems.get(args.system).name if args.system is not None else None
     ckpt = load(args.ckpt, system=expected)
     sysm = ckpt.system
-    if ckpt.xi is None and not args.xi:
+    if ckpt.xi is None and args.xi is None:
         raise UsageError(f"{args.ckpt} is a meta checkpoint (no task xi): give --xi, e.g. --xi "
                          + ",".join(f"{n}={float(v):g}" for n, v in zip(sysm.params.names, sysm.params.nominal)))
     xi = (ckpt.xi if ckpt.xi is not None else sysm.params.nominal).clone().to(torch.float64)
-    if args.xi:
+    values = {}
+    if args.xi is not None:  # (an empty --xi is refused)
         values = parse_xi_arg(args.xi)
         unknown = sorted(set(values) - set(sysm.params.names))
         if unknown:
@@ -303,6 +305,7 @@ def _run(args: argparse.Namespace) -> int:
         say(f"V = x^T P x from pi's linearisation (eigenvalues of P in [{lyapunov['eig_P'][0]:.3g}, {lyapunov['eig_P'][1]:.3g}])")
     if args.deploy_dtype == "float32":
         settings = deployed(settings, cl, ckpt.pi)
+    warn_out_of_distribution(sysm.params, values, sysm.name)  # every input checked: the work starts
     cert = certify_loop(cl, D=ckpt.D, settings=settings, checkpoint=ident, progress=say, bar=not args.no_progress,
                         margins_loop=learned, lyapunov=lyapunov)
     cert.save(out)

@@ -41,8 +41,8 @@ from adaptcert.plumbing import (UsageError, add_common_arguments, add_jobs_argum
                                 make_parser, progress_printer, run_main, sha256, write_text)
 from certify import run as certify_run
 from certify.api import CertifySettings, certify_loop, closed_loop
-from certify.certificate import Name
-from certify.graph import UnsupportedOperation
+from certify.certificate.document import Name
+from certify.bounds.graph import UnsupportedOperation
 
 #: certify.run's options that set the certification (its parser defines them once)
 CERTIFY_OPTIONS = ("time", "dt", "seed", "budget", "no_margins", "margins_domain", "margins_scale", "quick", "no_time_limits", "no_core", "bounds",

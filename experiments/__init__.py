@@ -1,4 +1,4 @@
 """adaptcert experiments: the layer above systems, train and certify that runs the paper's
 experiments (``experiments.paper``: one function per cached unit) and schedules them
 (``experiments.schedule``: the unit, its cache entry, the source fingerprint, the process pool).
-``python -m reports.paper`` runs them and renders the report."""
+``python -m experiments.run`` runs them and renders the report."""

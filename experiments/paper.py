@@ -14,9 +14,9 @@
   uav_sweep        difficulty sweeps of the UAV (mass/inertia factor, box of initial states)
   cost             Reptile vs MAML: peak memory and time of one meta-gradient vs K (``train.cost``)
 
-Each ``run_*(unit, cache)`` computes one unit (``experiments.schedule.Unit``) and returns its
+Each ``run_*(unit, cache)`` computes one unit (:class:`Unit`) and returns its
 result as JSON-able data, writing its checkpoints and certificates into ``cache``;
-``experiments.schedule`` caches and schedules them, ``reports.paper`` renders them.
+``experiments.schedule`` caches and schedules them, ``experiments.run`` runs them and ``reports.paper`` renders them.
 """
 
 from __future__ import annotations
@@ -25,10 +25,19 @@ import dataclasses
 import json
 import pathlib
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-if TYPE_CHECKING:
-    from experiments.schedule import Unit
+@dataclasses.dataclass(frozen=True)
+class Unit:
+    """One cached piece of the paper's experiments: a system (or an experiment on it) and a seed."""
+
+    system: str  # pendulum | pendulum_roa | pendulum_growth | pendulum_sweep | car | uav | uav_sweep | cost
+    seed: int | None
+    quick: bool
+
+    @property
+    def name(self) -> str:
+        return self.system if self.seed is None else f"{self.system}_s{self.seed}"
 
 SYSTEMS = ("pendulum", "car", "uav")
 #: measured seconds per unit at one torch thread on the 2-core project machine (for the ETA)
@@ -77,8 +86,8 @@ def _certify(ckpt, xi, quick: bool, seed: int, path: pathlib.Path) -> dict:
     """The RoA part of a certificate (Proposition 2 is in certify.run's reports, not in this table)."""
     import certify
     from certify.api import CertifySettings
-    from certify.bab import BaBSettings
-    from certify.roa import RoASettings
+    from certify.search.bab import BaBSettings
+    from certify.search.roa import RoASettings
 
     bab = BaBSettings(time_limit=10.0, batch_size=4096, n_samples=2048, seed=seed)
     roa = RoASettings(bab=bab, time_budget=45.0, seed=seed)
@@ -251,7 +260,7 @@ def _sweep_settings(unit: Unit):
     from train.difficulty import SweepSettings
 
     # --quick: k = 0, 1, 2 only (the evaluations, not the learning, dominate a quick sweep); the fused
-    # kernels (train/fast.py, equal to autograd's up to rounding) as in docs/results/difficulty's protocol runs
+    # kernels (train/fast.py, equal to autograd's up to rounding) as in results/difficulty's protocol runs
     return SweepSettings(system=SWEEPS[unit.system], quick=unit.quick, overrides=SWEEP_OVERRIDES,
                          **({"steps": (0, 1, 2)} if unit.quick else {}))
 

@@ -22,23 +22,12 @@ import time
 
 import adaptcert.executors as executors
 from adaptcert.plumbing import sha256, write_text
-from experiments.paper import EXPECTED, NEEDS, RUNNERS, SYSTEMS, unit_settings
+from experiments.paper import EXPECTED, NEEDS, RUNNERS, SYSTEMS, Unit, unit_settings
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 FINGERPRINT_DIRS = ("systems", "train", "certify")
 
 
-@dataclasses.dataclass(frozen=True)
-class Unit:
-    """One cached piece of the paper's experiments: a system (or an experiment on it) and a seed."""
-
-    system: str  # pendulum | pendulum_roa | pendulum_growth | pendulum_sweep | car | uav | uav_sweep | cost
-    seed: int | None
-    quick: bool
-
-    @property
-    def name(self) -> str:
-        return self.system if self.seed is None else f"{self.system}_s{self.seed}"
 
 
 def _file_hash(rel: str) -> str | None:

@@ -1,1 +1,1 @@
-"""adaptcert reports: HTML certificate reports (reports.certificate), comparisons (reports.compare) and the report of the paper's experiments (reports.paper, which runs the units of ``experiments``)."""
+"""adaptcert reports: HTML certificate reports (reports.certificate), comparisons (reports.compare) and the report of the paper's experiments (reports.paper, rendered from the units that ``python -m experiments.run`` computes)."""

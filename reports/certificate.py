@@ -36,10 +36,10 @@ import numpy as np
 import torch
 
 from adaptcert.plumbing import UsageError, add_common_arguments, check_output, make_parser
-from certify.certificate import KIND, Certificate, Evidence, Figure, Name, load_certificate
-from certify.closedloop import ClosedLoop
-from certify.lyapunov import P_of_record
-from certify.roa import converges
+from certify.certificate.document import KIND, Certificate, Evidence, Figure, Name, load_certificate
+from certify.bounds.closedloop import ClosedLoop
+from certify.kernels.quadform import P_of_record
+from certify.search.roa import converges
 from reports.html import png_base64, pyplot, render_template, run_cli, write
 
 #: grid points per axis of the slice pictures, and of the simulated empirical RoA
@@ -378,7 +378,7 @@ def figures_rows(cert: Certificate) -> list[list[list[Part]]]:
         if f.get("n_boxes") is not None:
             extra.append(f"{f['n_boxes']} boxes")
         if f.get("state") is not None:
-            extra.append(f"at x = {_vec(f['state'])}")
+            extra.append(f"at x = {as_vector(f['state'])}")
         if f.get("claim"):
             extra.append(f"claim: {f['claim']}")
         if f.get("reason"):
@@ -394,7 +394,7 @@ def _g(v, digits: int = 4) -> str:
     return fmt(v, digits)
 
 
-def _vec(x) -> str:
+def as_vector(x) -> str:
     try:
         return "(" + ", ".join(f"{float(v):.4g}" for v in x) + ")"
     except (TypeError, ValueError):
@@ -441,7 +441,7 @@ def counterexamples_table(cert: Certificate, names: list[str] | None) -> dict | 
     rows = []
     for c in cx:
         x = c.get("x") or c.get("state")
-        rows.append([[T(str(c.get("role", "") or ""))], [T(str(c.get("claim", "") or ""))], [T(_vec(x) if x is not None else "–")],
+        rows.append([[T(str(c.get("role", "") or ""))], [T(str(c.get("claim", "") or ""))], [T(as_vector(x) if x is not None else "–")],
                      [N(c.get("V"))], [N(c.get("g"))]])
     head = "state" + (f" ({', '.join(names)})" if names else "")
     return {"header": ["role", "claim", head, "V(x)", "g(x)"], "rows": rows}

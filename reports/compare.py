@@ -21,7 +21,7 @@ import sys
 import torch
 
 from adaptcert.plumbing import UsageError, add_common_arguments, check_output, make_parser
-from certify.certificate import Certificate, Figure, as_certificate, load_certificate
+from certify.certificate.document import Certificate, Figure, as_certificate, load_certificate
 from reports.certificate import model_from_checkpoint
 from train.checkpoint import CheckpointError
 from reports.html import esc, evidence, figure_png, num, page, pyplot, run_cli, table, write

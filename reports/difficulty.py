@@ -5,7 +5,7 @@ paper's sweep units): per axis, success rate and mean settle step against the le
 adaptation count k, mean +- sample sd over seeds, with LQR (nominal and true xi) beside and the
 level the rule picked (computed from LQR alone) marked; and Reptile vs D-learning vs LQR at each k
 at that level. Computes nothing. Example:
-  python -m reports.difficulty docs/results/difficulty/sweep_pendulum.json --out docs/results/difficulty
+  python -m reports.difficulty results/difficulty/sweep_pendulum.json --out results/difficulty
 """
 
 from __future__ import annotations

@@ -25,7 +25,7 @@ CONVERGENCE_RADII = (2.0, 1.0, 0.3)
 Dynamics = Callable[[list, list, list, Ops], list]
 
 
-def _vec(values: Sequence[float]) -> torch.Tensor:
+def as_vector(values: Sequence[float]) -> torch.Tensor:
     return torch.tensor([float(v) for v in values], dtype=DTYPE)
 
 

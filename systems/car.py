@@ -29,7 +29,7 @@ from __future__ import annotations
 import torch
 from vehiclemodels.parameters_vehicle2 import parameters_vehicle2
 
-from systems._base import ParamSpace, System, _vec
+from systems._base import ParamSpace, System, as_vector
 
 G = 9.81
 #: Reference speed of the path point (m/s); see README, Protocol.
@@ -98,7 +98,7 @@ def _trim(xi: torch.Tensor) -> torch.Tensor:
 
 def make() -> System:
     names = ("a", "b", "m", "I_z", "p_dy1")
-    nominal = _vec([NOMINAL[n] for n in names])
+    nominal = as_vector([NOMINAL[n] for n in names])
     params = ParamSpace(
         names=names,
         units=("m", "m", "kg", "kg m^2", "1"),
@@ -117,9 +117,9 @@ def make() -> System:
         input_names=("v_delta", "a_x"),
         input_units=("rad/s", "m/s^2"),
         params=params,
-        box=(_vec([-2.0, -2.0, -0.4, -2.0, -0.6, -1.0, -0.3]), _vec([2.0, 2.0, 0.4, 2.0, 0.6, 1.0, 0.3])),
-        u_low=_vec([sv.v_min, -A_MAX]),
-        u_high=_vec([sv.v_max, A_MAX]),
+        box=(as_vector([-2.0, -2.0, -0.4, -2.0, -0.6, -1.0, -0.3]), as_vector([2.0, 2.0, 0.4, 2.0, 0.6, 1.0, 0.3])),
+        u_low=as_vector([sv.v_min, -A_MAX]),
+        u_high=as_vector([sv.v_max, A_MAX]),
         dt=0.01,
         horizon=1000,
         dynamics=dynamics,

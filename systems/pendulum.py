@@ -13,7 +13,7 @@ import math
 
 import torch
 
-from systems._base import DTYPE, ParamSpace, System, _vec
+from systems._base import DTYPE, ParamSpace, System, as_vector
 
 G = 9.81
 #: Torque limit |u| <= U_MAX (N m); see README, Protocol.
@@ -39,11 +39,11 @@ def make() -> System:
     params = ParamSpace(
         names=("m", "L", "b"),
         units=("kg", "m", "N m s/rad"),
-        nominal=_vec([1.0, 1.0, 0.5]),
-        low=_vec([0.5, 0.5, 0.2]),
-        high=_vec([2.0, 2.0, 0.8]),
-        in_range={"m2": _vec([2.0, 1.0, 0.5]), "L2": _vec([1.0, 2.0, 0.5]), "b0.8": _vec([1.0, 1.0, 0.8])},
-        ood={"ood": _vec([3.0, 1.0, 1.0])},
+        nominal=as_vector([1.0, 1.0, 0.5]),
+        low=as_vector([0.5, 0.5, 0.2]),
+        high=as_vector([2.0, 2.0, 0.8]),
+        in_range={"m2": as_vector([2.0, 1.0, 0.5]), "L2": as_vector([1.0, 2.0, 0.5]), "b0.8": as_vector([1.0, 1.0, 0.8])},
+        ood={"ood": as_vector([3.0, 1.0, 1.0])},
         positive=frozenset({"m", "L"}),
         nonnegative=frozenset({"b"}),
     )
@@ -55,9 +55,9 @@ def make() -> System:
         input_names=("torque",),
         input_units=("N m",),
         params=params,
-        box=(_vec([-math.pi, -8.0]), _vec([math.pi, 8.0])),
-        u_low=_vec([-U_MAX]),
-        u_high=_vec([U_MAX]),
+        box=(as_vector([-math.pi, -8.0]), as_vector([math.pi, 8.0])),
+        u_low=as_vector([-U_MAX]),
+        u_high=as_vector([U_MAX]),
         dt=0.01,
         horizon=1000,
         dynamics=dynamics,

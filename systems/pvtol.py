@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import torch
 
-from systems._base import ParamSpace, System, _vec
+from systems._base import ParamSpace, System, as_vector
 
 G = 9.8
 #: Rotor thrust limit (N): 0 <= u_i <= U_MAX = m g at nominal mass, twice the hover thrust.
@@ -68,14 +68,14 @@ def _trim(xi: torch.Tensor) -> torch.Tensor:
 
 def make() -> System:
     names = ("m", "I", "arm")
-    nominal = _vec([4.0, 0.0475, 0.25])
+    nominal = as_vector([4.0, 0.0475, 0.25])
     params = ParamSpace(
         names=names,
         units=("kg", "kg m^2", "m"),
         nominal=nominal,
         low=(1.0 - SPREAD) * nominal,
         high=(1.0 + SPREAD) * nominal,
-        ood={"m1.5": _vec([6.0, 0.0475, 0.25])},
+        ood={"m1.5": as_vector([6.0, 0.0475, 0.25])},
         positive=frozenset(names),
     )
     return System(
@@ -86,9 +86,9 @@ def make() -> System:
         input_names=("u1", "u2"),
         input_units=("N", "N"),
         params=params,
-        box=(_vec([-1.0] * 6), _vec([1.0] * 6)),
-        u_low=_vec([0.0, 0.0]),
-        u_high=_vec([U_MAX, U_MAX]),
+        box=(as_vector([-1.0] * 6), as_vector([1.0] * 6)),
+        u_low=as_vector([0.0, 0.0]),
+        u_high=as_vector([U_MAX, U_MAX]),
         dt=0.01,
         horizon=500,
         dynamics=dynamics,

@@ -24,7 +24,7 @@ import math
 
 import torch
 
-from systems._base import ParamSpace, System, _vec
+from systems._base import ParamSpace, System, as_vector
 
 G = 9.81
 ARM = 0.046
@@ -92,7 +92,7 @@ def _trim(xi: torch.Tensor) -> torch.Tensor:
 
 
 def make() -> System:
-    nominal = _vec([0.027, 16.571710e-6, 16.655602e-6, 29.261652e-6])
+    nominal = as_vector([0.027, 16.571710e-6, 16.655602e-6, 29.261652e-6])
     names = ("m", "I_xx", "I_yy", "I_zz")
     params = ParamSpace(
         names=names,
@@ -113,11 +113,11 @@ def make() -> System:
         input_units=("N",) * 4,
         params=params,
         box=(
-            _vec([-1.0] * 3 + [-ang] * 3 + [-1.0] * 3 + [-rate] * 3),
-            _vec([1.0] * 3 + [ang] * 3 + [1.0] * 3 + [rate] * 3),
+            as_vector([-1.0] * 3 + [-ang] * 3 + [-1.0] * 3 + [-rate] * 3),
+            as_vector([1.0] * 3 + [ang] * 3 + [1.0] * 3 + [rate] * 3),
         ),
-        u_low=_vec([0.0] * 4),
-        u_high=_vec([F_MAX] * 4),
+        u_low=as_vector([0.0] * 4),
+        u_high=as_vector([F_MAX] * 4),
         dt=0.01,
         horizon=500,
         dynamics=dynamics,

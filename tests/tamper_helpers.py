@@ -18,12 +18,12 @@ import torch
 from adaptcert.plumbing import UsageError, sha256
 from certify import check
 from certify.api import CertifySettings, certify_loop, closed_loop
-from certify.certificate import proof_path
+from certify.certificate.document import proof_path
 from tests.test_check import CKPT, CORE_SETTINGS, SETTINGS, certificate, edit_json
 from train.checkpoint import Checkpoint, load
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-DOCS = ROOT / "docs" / "results" / "certificates"
+DOCS = ROOT / "results" / "certificates"
 
 
 # ---- the honest certificates ----------------------------------------------------------------------
@@ -48,7 +48,7 @@ def _certify(ckpt: pathlib.Path, out: pathlib.Path, settings: CertifySettings, b
     cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi, box=box, time=time)
     record, learned = None, cl
     if lyapunov:  # certify.run --lyapunov linearised: V = x^T P x from pi's linearisation, P in identity.lyapunov
-        from certify.lyapunov import linearised_P, record_of
+        from certify.search.lyapunov import linearised_P, record_of
         from train.lqr import weights
         from train.nets import QuadraticV
 
@@ -63,7 +63,7 @@ def _certify(ckpt: pathlib.Path, out: pathlib.Path, settings: CertifySettings, b
 
 def clipped_certificate(d: pathlib.Path) -> pathlib.Path:
     """tests/test_check.py's clipped core: pendulum LQR on |theta_dot| <= 0.3, the core clipped to the box."""
-    from certify.lmi import LMISettings
+    from certify.search.lmi import LMISettings
 
     ckpt = lqr_checkpoint(d / "lqr.pt", {"m": 1, "L": 1, "b": 1})
     settings = dataclasses.replace(CORE_SETTINGS, roa=dataclasses.replace(CORE_SETTINGS.roa, lmi=LMISettings(max_halvings=0)))
@@ -88,9 +88,9 @@ def lyapunov_certificate(d: pathlib.Path) -> pathlib.Path:
 
 def reach_certificate(d: pathlib.Path) -> pathlib.Path:
     """tests/test_reach.py's certificate: pendulum LQR with reach boxes (details.reach, target V <= rho)."""
-    from certify.bab import BaBSettings
-    from certify.reach import ReachSettings
-    from certify.roa import RoASettings
+    from certify.search.bab import BaBSettings
+    from certify.search.reach import ReachSettings
+    from certify.search.roa import RoASettings
 
     ckpt = lqr_checkpoint(d / "lqr.pt", {"m": 1.0, "L": 1.0, "b": 0.5})
     roa = RoASettings(bab=BaBSettings(time_limit=20.0, n_samples=512), time_budget=20.0, n_samples=1024, n_starts=3,
@@ -113,9 +113,9 @@ def continuous_certificate(d: pathlib.Path) -> pathlib.Path:
 
 def forged_kappa_certificate(out: pathlib.Path, kappa: float) -> pathlib.Path:
     """The CI pendulum checkpoint certified in discrete time with a decay rate kappa the search refuses
-    (its ``kappa >= 0`` guard in certify.decrease.Decrease bypassed, as a tamperer who runs their own copy
+    (its ``kappa >= 0`` guard in certify.search.decrease.Decrease bypassed, as a tamperer who runs their own copy
     of the search can): a stored proof of V(x+) < (1 - kappa) V(x), written to ``out``."""
-    from certify import decrease
+    from certify.search import decrease
     from tests.test_check import DISCRETE_SETTINGS
 
     honest = decrease.Decrease.__init__

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 import systems
-from certify.closedloop import ClosedLoop
+from certify.bounds.closedloop import ClosedLoop
 from certify import BaBSettings, Decrease, Positivity, branch_and_bound, verify_decrease
 
 D64 = torch.float64

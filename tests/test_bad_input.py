@@ -188,15 +188,15 @@ def test_output_folder_without_write_permission(files, tmp_path, capsys, monkeyp
 USER_PLANT = '''
 import numpy as np
 import torch
-from systems._base import ParamSpace, System, _vec
+from systems._base import ParamSpace, System, as_vector
 
 
 def _make(dynamics):
-    params = ParamSpace(names=("m", "c"), units=("kg", "N s/m"), nominal=_vec([1.0, 0.5]), low=_vec([0.5, 0.2]),
-                        high=_vec([2.0, 1.0]), positive=frozenset({"m"}), nonnegative=frozenset({"c"}))
+    params = ParamSpace(names=("m", "c"), units=("kg", "N s/m"), nominal=as_vector([1.0, 0.5]), low=as_vector([0.5, 0.2]),
+                        high=as_vector([2.0, 1.0]), positive=frozenset({"m"}), nonnegative=frozenset({"c"}))
     return System(name="user_plant", description="a user's plant", state_names=("p", "v"), state_units=("m", "m/s"),
-                  input_names=("force",), input_units=("N",), params=params, box=(_vec([-2.0, -2.0]), _vec([2.0, 2.0])),
-                  u_low=_vec([-10.0]), u_high=_vec([10.0]), dt=0.01, horizon=300, dynamics=dynamics,
+                  input_names=("force",), input_units=("N",), params=params, box=(as_vector([-2.0, -2.0]), as_vector([2.0, 2.0])),
+                  u_low=as_vector([-10.0]), u_high=as_vector([10.0]), dt=0.01, horizon=300, dynamics=dynamics,
                   trim=lambda xi: torch.zeros(*xi.shape[:-1], 1, dtype=xi.dtype))
 
 

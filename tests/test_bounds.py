@@ -21,9 +21,9 @@ from torch import nn
 import certify  # noqa: F401  (registers the dynamics backend)
 import systems
 from certify import Interval, IntervalError, Jet, UnsupportedOperation
-from certify.bounds import bounds, grad_bounds, interval_bounds
-from certify.closedloop import ClosedLoop
-from certify.decrease import Decrease
+from certify.bounds.network import bounds, grad_bounds, interval_bounds
+from certify.bounds.closedloop import ClosedLoop
+from certify.search.decrease import Decrease
 from train.nets import DerivativeNet, LyapunovNet, PolicyNet
 
 D64 = torch.float64
@@ -176,10 +176,10 @@ def test_products_equal_the_four_product_rule_bitwise(seed):
                                        ("mk,bkij->bmij", (3, 4), (6, 4, 2, 2)), ("bij,bj->bi", (6, 3, 8), (6, 8))])
 @pytest.mark.parametrize("seed", range(3))
 def test_interval_einsum_encloses_exact_contractions(eq, sa, sb, seed):
-    """certify.intervals.einsum: the exact (rational) contraction of sampled end points and of random
+    """certify.bounds.intervals.einsum: the exact (rational) contraction of sampled end points and of random
     points inside lies in the enclosure; it is at most 1.5 x as wide as the elementwise interval
     products' sum (up to rounding), and as wide with a point factor; unbounded operands give [-inf, inf]."""
-    from certify.intervals import einsum
+    from certify.bounds.intervals import einsum
 
     g = torch.Generator().manual_seed(seed)
 

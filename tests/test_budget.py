@@ -1,4 +1,4 @@
-"""Budgets by boxes (certify.progress): respected exactly, deterministic, recorded in the
+"""Budgets by boxes (certify.search.progress): respected exactly, deterministic, recorded in the
 certificate, never a wrong proof when spent; bad values are one-line errors (exit 2)."""
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ import torch
 
 import systems
 from certify import BaBSettings, Decrease, branch_and_bound, run
-from certify import progress
-from certify.closedloop import ClosedLoop
-from certify.progress import BoxBudget, Meter, metered
+from certify.search import progress
+from certify.bounds.closedloop import ClosedLoop
+from certify.search.progress import BoxBudget, Meter, metered
 from train import lqr as lqr_design
 from train.checkpoint import Checkpoint
 from tests.test_bab import Linear, Quadratic, ellipse_box
@@ -85,10 +85,10 @@ def test_spent_budget_never_verifies_a_false_claim(loop):
 def test_core_margins_and_reach_respect_the_budget_and_stay_sound(n):
     """Each stage that counts boxes elsewhere (core, Proposition 2's sups, reach) stops within the
     budget; a sup stopped early is still an upper bound of the true one (or none at all)."""
-    from certify.core import CoreSettings, core_certificate
-    from certify.lmi import local_certificate
-    from certify.margins import proposition2
-    from certify.reach import ReachSettings, Target, reach_boxes
+    from certify.search.core import CoreSettings, core_certificate
+    from certify.search.lmi import local_certificate
+    from certify.search.margins import proposition2
+    from certify.search.reach import ReachSettings, Target, reach_boxes
     from tests.test_margins import SETTINGS as MS, Gain, K, closed_form, linear_family
     from tests.test_margins import Quadratic as QuadraticM
 

@@ -12,10 +12,10 @@ import torch
 from torch import nn
 
 import systems
-from certify.closedloop import ClosedLoop
+from certify.bounds.closedloop import ClosedLoop
 from certify import UnsupportedOperation, certify
-from certify.intervals import as_box
-from certify.roa import converges
+from certify.bounds.intervals import as_box
+from certify.search.roa import converges
 from tests.test_certificate import BOX, SMALL, U_BOUNDS
 from train import lqr
 

@@ -21,12 +21,12 @@ from torch import nn
 
 import systems
 from certify import UnsupportedOperation, certify
-from certify.bounds import bounds
-from certify.closedloop import ClosedLoop, TracedV, float64_copy
-from certify.graph import BoundGraph
-from certify.intervals import Interval, as_box
-from certify.jets import Jet, NotSmooth
-from certify.roa import converges
+from certify.bounds.network import bounds
+from certify.bounds.closedloop import ClosedLoop, TracedV, float64_copy
+from certify.bounds.graph import BoundGraph
+from certify.bounds.intervals import Interval, as_box
+from certify.bounds.jets import Jet, NotSmooth
+from certify.search.roa import converges
 from tests.test_bounds import inside, random_boxes, samples_in
 from tests.test_certificate import BOX, SMALL, U_BOUNDS
 from train import lqr

@@ -1,4 +1,4 @@
-"""Soundness of the centred jets (certify.jets.centred and the checker's check_arith.centred).
+"""Soundness of the centred jets (certify.bounds.jets.centred and the checker's check_arith.centred).
 
 Inside ``centred`` every node's value over a box is intersected with its mean-value form about a
 point of the box. A wrong pairing of rows or a wrong centre would give enclosures that miss true
@@ -16,12 +16,13 @@ import pytest
 import torch
 
 import systems
-from certify import check, check_arith
-from certify import jets as jets_mod
+from certify import check
+from certify.kernels import arith as check_arith
+from certify.bounds import jets as jets_mod
 from certify.api import closed_loop
-from certify.check_arith import Iv
-from certify.intervals import Interval
-from certify.jets import Jet, NotSmooth, centred
+from certify.kernels.arith import Iv
+from certify.bounds.intervals import Interval
+from certify.bounds.jets import Jet, NotSmooth, centred
 from train import lqr
 
 D64 = torch.float64

@@ -11,10 +11,10 @@ import torch
 from torch import nn
 
 import systems
-from certify.closedloop import ClosedLoop
+from certify.bounds.closedloop import ClosedLoop
 from certify import (BaBSettings, Certificate, CertificateError, CertifySettings, Decrease, MarginSettings, RoASettings,
                      certify, load_certificate)
-from certify.certificate import EVIDENCE, SCHEMA_VERSION
+from certify.certificate.document import EVIDENCE, SCHEMA_VERSION
 from train import lqr
 
 D64 = torch.float64
@@ -114,7 +114,7 @@ def test_counterexamples_recheck(case):
 def test_states_in_the_verified_roa_converge(case):
     import dataclasses
 
-    from certify.roa import converges
+    from certify.search.roa import converges
 
     s, xi, V, pi, cert = case
     s40 = dataclasses.replace(s, u_low=torch.tensor([-40.0], dtype=D64), u_high=torch.tensor([40.0], dtype=D64))
@@ -128,7 +128,7 @@ def test_states_in_the_verified_roa_converge(case):
 
 
 def cert_box(lo, hi):
-    from certify.intervals import as_box
+    from certify.bounds.intervals import as_box
 
     return as_box(lo, hi)
 
@@ -183,7 +183,7 @@ def test_unstable_loop_never_certified():
         pi.K.mul_(-1.0)
     cert = certify(V, pi, "pendulum", xi, settings=CertifySettings(roa=SMALL.roa, margins=None))
     assert cert.evidence("roa.rho") != "verified" and cert.value("roa.rho") is None
-    # the instability is proven (certify.instability), not left undecided: an equilibrium x* within
+    # the instability is proven (certify.search.instability), not left undecided: an equilibrium x* within
     # the stored box and a Lyapunov inequality over its Jacobian enclosure
     assert cert.evidence("lmi.ellipsoid_c") == "falsified" and cert.evidence("roa.rho") == "falsified"
     inst = cert.details["instability"]
@@ -213,7 +213,7 @@ def test_bad_arguments_are_refused():
 
 # ---- the typed certificate, schema 2 and the migration of schema 1 ----------------------------
 def test_evidence_enum_and_names():
-    from certify.certificate import RANK, Evidence, Name
+    from certify.certificate.document import RANK, Evidence, Name
 
     assert [e.value for e in Evidence] == list(EVIDENCE) == ["verified", "sampled", "undecided", "falsified"]
     assert [e.rank for e in Evidence] == [3, 2, 1, 0] and RANK["sampled"] == Evidence.SAMPLED.rank
@@ -225,7 +225,7 @@ def test_evidence_enum_and_names():
 
 
 def test_figure_round_trip_keeps_every_key():
-    from certify.certificate import Evidence, Figure
+    from certify.certificate.document import Evidence, Figure
 
     d = {"value": 0.25, "evidence": "sampled", "method": "m", "n": 400, "beta": 1e-3, "scenario_bound": 0.0173,
          "state": [0.1, -0.2], "ci": [0.2, 0.3], "confidence": 0.999}
@@ -239,7 +239,7 @@ def test_figure_round_trip_keeps_every_key():
 
 
 def test_a_fresh_certificate_is_schema_2_with_typed_figures(case):
-    from certify.certificate import Evidence, Figure, Name
+    from certify.certificate.document import Evidence, Figure, Name
 
     *_, cert = case
     assert cert.schema_version == SCHEMA_VERSION == 2 and cert.document["schema_version"] == 2
@@ -263,7 +263,7 @@ def _schema1(tmp_path):
 
 
 def test_schema_1_files_are_read_and_migrated(tmp_path):
-    from certify.certificate import Evidence, migrate
+    from certify.certificate.document import Evidence, migrate
 
     base, doc, failed = _schema1(tmp_path)
     cert = load_certificate(base)
@@ -287,7 +287,7 @@ def test_every_committed_certificate_still_loads():
     import pathlib
 
     root = pathlib.Path(__file__).resolve().parent.parent
-    files = [p for p in (root / "docs").rglob("*.json") if '"adaptcert-certificate"' in p.read_text()[:200]]
+    files = [p for p in (root / "results").rglob("*.json") if '"adaptcert-certificate"' in p.read_text()[:200]]
     assert len(files) >= 10
     for p in files:
         cert = load_certificate(p)
@@ -302,7 +302,7 @@ def test_the_gate_compares_a_schema_2_candidate_with_the_schema_1_baseline(case,
     same.save(tmp_path / "cand.json")
     assert gate.main(["--baseline", str(base), "--candidate", str(tmp_path / "cand.json")]) == 0
     worse = load_certificate(base)
-    from certify.certificate import Figure, Name
+    from certify.certificate.document import Figure, Name
 
     f = worse.figure(Name.RHO)
     worse.figures[Name.RHO] = Figure(f.value * 0.5, f.evidence, f.method, extra=f.extra)

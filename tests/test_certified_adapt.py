@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from certify import gate
-from certify.certificate import Name
+from certify.certificate.document import Name
 import importlib
 from train import learn
 from train.certified import CertifiedSettings, Verdict, certified_adapt, extra_batch

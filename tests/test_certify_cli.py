@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import systems
-from certify.closedloop import ClosedLoop
+from certify.bounds.closedloop import ClosedLoop
 from certify import gate, run
 from train import lqr
 from train.checkpoint import Checkpoint
@@ -90,7 +90,7 @@ def test_certificate_is_written(produced, ckpts):
     assert doc["identity"]["xi"] == {"m": 3.0, "L": 1.0, "b": 1.0}
     assert doc["figures"]["roa.rho"]["evidence"] == "verified"
     # states inside the verified RoA converge in RK4 simulations of the true plant
-    from certify.roa import converges
+    from certify.search.roa import converges
 
     s = systems.get("pendulum")
     xi = s.xi(m=3, L=1, b=1)

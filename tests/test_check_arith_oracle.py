@@ -1,4 +1,4 @@
-"""An independent oracle for the checker's own arithmetic (:mod:`certify.check_arith`): arb balls
+"""An independent oracle for the checker's own arithmetic (:mod:`certify.kernels.arith`): arb balls
 (python-flint) and exact rationals (:class:`fractions.Fraction`).
 
 What a passing test proves, and why the oracle can only err towards reporting a bug:
@@ -39,8 +39,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import certify.check_arith as ca
-from certify.check_arith import Iv, Jet, Kink, centred, dot, mean_value, stack
+import certify.kernels.arith as ca
+from certify.kernels.arith import Iv, Jet, Kink, centred, dot, mean_value, stack
 
 flint = pytest.importorskip("flint")
 arb, arb_series = flint.arb, flint.arb_series
@@ -903,15 +903,15 @@ def test_sin_cos_extrema_at_large_arguments():
 
 # ---- planted bugs: the oracle has teeth ---------------------------------------------------------
 def test_planted_no_outward_rounding_is_caught(monkeypatch):
-    """Without the one-ulp outward moves (_dn, _up the identity), + and * are merely correctly
+    """Without the one-ulp outward moves (round_down, round_up the identity), + and * are merely correctly
     rounded, and the oracle reports a bound on the wrong side (0.1 + 0.2 among them)."""
     rng = np.random.default_rng(1)
     X, Y = _random_batch(rng, 64), _random_batch(rng, 64)
     X = (np.append(X[0], 0.1), np.append(X[1], 0.1))
     Y = (np.append(Y[0], 0.2), np.append(Y[1], 0.2))
     assert not _binary_failures("+", X, Y) and not _binary_failures("*", X, Y)  # control
-    monkeypatch.setattr(ca, "_dn", lambda a: a)
-    monkeypatch.setattr(ca, "_up", lambda a: a)
+    monkeypatch.setattr(ca, "round_down", lambda a: a)
+    monkeypatch.setattr(ca, "round_up", lambda a: a)
     assert any("0.1" in m for m in _binary_failures("+", X, Y))
     assert _binary_failures("*", X, Y)
 

@@ -1,4 +1,4 @@
-"""certify.check_shell: the shell proof's and the face slices' z-partitions are stored, replayed
+"""certify.check.claims.shell: the shell proof's and the face slices' z-partitions are stored, replayed
 `valid` by certify.check on a 3-state quadratic-V loop, and tampered or falsely proven ones are
 rejected."""
 
@@ -15,16 +15,18 @@ import pytest
 import torch
 
 import systems
-from certify import check, check_sat, check_shell
+from certify import check
+from certify.check.claims import sat as check_sat
+from certify.check.claims import shell as check_shell
 from certify.api import CertifySettings, certify_loop, closed_loop
-from certify.bab import BaBSettings
-from certify.certificate import Name, proof_path
-from certify.check_arith import Iv
-from certify.decrease import Decrease
-from certify.faces import FaceProblem, FaceSettings, prove_face
-from certify.quadratic import quadratic_form
-from certify.roa import RoASettings
-from certify.shell import ShellProblem, ShellSettings, prove_shell
+from certify.search.bab import BaBSettings
+from certify.certificate.document import Name, proof_path
+from certify.kernels.arith import Iv
+from certify.search.decrease import Decrease
+from certify.search.faces import FaceProblem, FaceSettings, prove_face
+from certify.bounds.quadratic import quadratic_form
+from certify.search.roa import RoASettings
+from certify.search.shell import ShellProblem, ShellSettings, prove_shell
 from tests.test_check import edit_json, edit_proof
 from train import lqr
 from train.checkpoint import Checkpoint, load
@@ -33,7 +35,7 @@ from train.nets import QuadraticV
 #: a third-order chain with a sine, its box narrow in x_2 so that {V <= rho} meets those faces
 PLANT = textwrap.dedent('''
     import torch
-    from systems._base import ParamSpace, System, _vec
+    from systems._base import ParamSpace, System, as_vector
 
 
     def dynamics(x, u, xi, ops):
@@ -44,12 +46,12 @@ PLANT = textwrap.dedent('''
 
 
     def make():
-        params = ParamSpace(names=("k", "g"), units=("1/s", "1/s^3"), nominal=_vec([0.5, 0.5]),
-                            low=_vec([0.2, 0.2]), high=_vec([1.0, 1.0]), ood={"strong": _vec([0.5, 1.5])},
+        params = ParamSpace(names=("k", "g"), units=("1/s", "1/s^3"), nominal=as_vector([0.5, 0.5]),
+                            low=as_vector([0.2, 0.2]), high=as_vector([1.0, 1.0]), ood={"strong": as_vector([0.5, 1.5])},
                             positive=frozenset({"k"}), nonnegative=frozenset({"g"}))
         return System(name="chain3", description="a third-order chain with a sine", state_names=("a", "b", "c"),
                       state_units=("1", "1/s", "1/s^2"), input_names=("f",), input_units=("1",), params=params,
-                      box=(_vec([-1.0, -1.0, -0.6]), _vec([1.0, 1.0, 0.6])), u_low=_vec([-20.0]), u_high=_vec([20.0]),
+                      box=(as_vector([-1.0, -1.0, -0.6]), as_vector([1.0, 1.0, 0.6])), u_low=as_vector([-20.0]), u_high=as_vector([20.0]),
                       dt=0.01, horizon=300, dynamics=dynamics,
                       trim=lambda xi: torch.zeros(*xi.shape[:-1], 1, dtype=xi.dtype))
 ''')
@@ -169,7 +171,7 @@ def test_a_changed_face_rule_is_rejected(cert_file, tmp_path):
 
 
 def test_a_changed_or_missing_cubic_bound_is_rejected(cert_file, tmp_path):
-    """The shell proof's cubic curvature bound (certify.cubic): stored with its SOS certificate and
+    """The shell proof's cubic curvature bound (certify.search.cubic): stored with its SOS certificate and
     re-verified by the checker; d lowered below m, a Gram matrix shifted, or the arrays removed: invalid."""
     meta = _claims(cert_file)["decrease"]
     assert "cubic" in meta and meta["cubic"]["s1"] > 0
@@ -228,7 +230,7 @@ def test_a_dropped_face_tree_is_rejected(cert_file, tmp_path):
 
 
 def test_a_stack_of_shells_is_checked_shell_by_shell_and_must_chain(cert_file, tmp_path):
-    """The fixture's decrease is a stack (certify.shell.prove_stacked, ShellSettings.stack): its inner
+    """The fixture's decrease is a stack (certify.search.shell.prove_stacked, ShellSettings.stack): its inner
     shells stored as decrease.partK, each checked on its own [a, b]; a gap between two shells (a part's
     rho0 raised above the previous rho), a part dropped from the list, or the first shell starting above
     rho0: invalid, as is a part's W changed."""
@@ -466,7 +468,7 @@ def test_checker_shell_bound_encloses_the_true_decrease(name, time):
     """The checker's own bound of the decrease over random z-boxes (of 0.02 to 0.5 of sqrt(r1) per
     side, near and across the box's faces) is at least the float64 decrease at every sampled state
     of the box in B and in the shell; and it proves some boxes (the test is not vacuous)."""
-    ck = load(pathlib.Path(__file__).resolve().parent.parent / "docs" / "results" / "certificates" / f"{name}_lqr.pt")
+    ck = load(pathlib.Path(__file__).resolve().parent.parent / "results" / "certificates" / f"{name}_lqr.pt")
     cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi, time=time)
     prop = Decrease(cl)
     sp = ShellProblem(prop)
@@ -476,7 +478,7 @@ def test_checker_shell_bound_encloses_the_true_decrease(name, time):
     sc = check_shell.ShellCheck(loop, loop.V.S, sp.W, rho, rho0, 0.0, blo, bhi)
     assert sc.why is None
     models = (None, 0, 1, 2)
-    if time == "continuous":  # the cubic curvature bound (certify.cubic) for the checker's shell: the model (iv)
+    if time == "continuous":  # the cubic curvature bound (certify.search.cubic) for the checker's shell: the model (iv)
         cb = sp.use_cubic(sc.r1)
         assert cb is not None
         assert sc.use_cubic(cb.d, cb.s1, cb.G, cb.lam, cb.t) is None
@@ -524,7 +526,7 @@ def test_checker_shell_bound_encloses_the_true_decrease(name, time):
 def test_checker_face_bound_encloses_the_true_flow():
     """The checker's bound of s f_d over random z-boxes of a PVTOL face slice is at least the flow at
     every sampled state of the face in B."""
-    ck = load(pathlib.Path(__file__).resolve().parent.parent / "docs" / "results" / "certificates" / "pvtol_lqr.pt")
+    ck = load(pathlib.Path(__file__).resolve().parent.parent / "results" / "certificates" / "pvtol_lqr.pt")
     cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
     loop = _checker_loop_of(ck, "continuous")
     lo, hi = (b.double().reshape(-1) for b in ck.system.box)
@@ -550,7 +552,7 @@ def test_checker_face_bound_encloses_the_true_flow():
     assert np.all(ub >= worst)
 
 
-# ---- the saturation rule (certify.check_sat) ------------------------------------------------------------
+# ---- the saturation rule (certify.check.claims.sat) ------------------------------------------------------------
 #: the pendulum's LQR gain with its output clamped to +-U_SAT (the plant's own bound is 50): the
 #: torque saturates inside the shell {rho / 2 <= V <= rho} at RHO_SAT (2 x the level where |v| reaches U_SAT)
 U_SAT = 6.0
@@ -627,7 +629,7 @@ def test_a_changed_policy_limit_fails_the_saturation_leaves(sat_proof):
     Z = Iv(dlo[sel], dhi[sel])
     for lp, want in ((loop, False), (_sat_checker_loop(*sat_proof[3:]), True)):
         sc = check_shell.ShellCheck(lp, lp.V.S, arrays["decrease.W"], rho, rho0, 0.0, blo, bhi)
-        got = check._by_parts(check_shell._family(sc.judge, check_shell.SHELL_RULES, code), Z, check_shell.DEPTH)
+        got = check.by_parts(check_shell._family(sc.judge, check_shell.SHELL_RULES, code), Z, check_shell.DEPTH)
         assert (got.all() if want else (~got).sum() >= got.size // 2), (want, got)
 
 
@@ -706,13 +708,13 @@ def test_checker_saturation_bound_encloses_the_true_decrease(sat_proof, monkeypa
 
 
 def test_the_checkers_interval_dot_encloses_exact_products():
-    """certify.check_arith.dot (the checker's K H products): every exact sum_k x_k a_mk (Fractions) of
+    """certify.kernels.arith.dot (the checker's K H products): every exact sum_k x_k a_mk (Fractions) of
     sampled x in X, a in A lies in it, at ordinary, tiny (subnormal partial products) and huge
     magnitudes; for a nearly point A (as K is) it is as tight as the elementwise broadcast it replaced;
     an infinite bound gives the whole line, never a NaN."""
     from fractions import Fraction
 
-    from certify.check_arith import Iv, dot
+    from certify.kernels.arith import Iv, dot
 
     rng = np.random.default_rng(0)
     for scale, arel in ((1.0, 1e-3), (1e-300, 1e-3), (1e150, 1e-3), (1.0, 1e-15)):
@@ -740,10 +742,10 @@ def test_the_checkers_interval_dot_encloses_exact_products():
 
 def _reptile_uav():
     """(the search's loop, the checker's loop, the shell problem) of the committed Reptile-adapted UAV
-    (a 32-unit tanh pi) with V from pi's linearisation (certify.lyapunov)."""
-    from certify.lyapunov import linearised_P
+    (a 32-unit tanh pi) with V from pi's linearisation (certify.search.lyapunov)."""
+    from certify.search.lyapunov import linearised_P
 
-    ck = load(pathlib.Path(__file__).resolve().parent.parent / "docs" / "results" / "certificates" / "uav_reptile.pt")
+    ck = load(pathlib.Path(__file__).resolve().parent.parent / "results" / "certificates" / "uav_reptile.pt")
     V = QuadraticV(torch.as_tensor(linearised_P(closed_loop(ck.V, ck.pi, ck.system, ck.xi), *lqr.weights(ck.system))))
     ck = dataclasses.replace(ck, V=V)
     cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
@@ -784,8 +786,8 @@ def test_checker_bound_with_a_tanh_network_pi_encloses_the_true_decrease_and_its
 
 
 def test_the_checker_replays_the_third_order_model_on_a_thin_shell_of_the_reptile_uav(monkeypatch):
-    """The search's model (v) (certify.shell ``third``) proves the Reptile UAV's shell [0.0015, 0.0017] in a
-    few boxes; the checker's own model (v) (certify.check_shell._third_order, its numpy order-3 jets)
+    """The search's model (v) (certify.search.shell ``third``) proves the Reptile UAV's shell [0.0015, 0.0017] in a
+    few boxes; the checker's own model (v) (certify.check.claims.shell._third_order, its numpy order-3 jets)
     closes every leaf of that partition; without it the checker closes none of the large ones; the same
     leaves claimed for a shell reaching 0.004 (the search leaves [0.002, 0.0022] open) are not closed."""
     ck, cl, loop, sp = _reptile_uav()

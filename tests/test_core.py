@@ -1,4 +1,4 @@
-"""The proven core (certify.core): every per-box rate is a lower bound of the true pointwise
+"""The proven core (certify.search.core): every per-box rate is a lower bound of the true pointwise
 margin of the matrix condition, a verified ellipsoid holds that condition at every sampled state
 of it, its trajectories stay in it and converge, and an unstable loop is never given a core."""
 
@@ -11,12 +11,12 @@ import pytest
 import torch
 
 import systems
-from certify.certificate import Evidence
-from certify.closedloop import ClosedLoop
-from certify.core import CoreSettings, _exact_symmetric, _gamma_continuous, _gamma_discrete, core_certificate
-from certify.intervals import Interval
-from certify.jets import Jet
-from certify.lmi import local_certificate
+from certify.certificate.document import Evidence
+from certify.bounds.closedloop import ClosedLoop
+from certify.search.core import CoreSettings, _exact_symmetric, _gamma_continuous, _gamma_discrete, core_certificate
+from certify.bounds.intervals import Interval
+from certify.bounds.jets import Jet
+from certify.search.lmi import local_certificate
 from train import lqr
 from train.nets import LinearPolicy
 
@@ -114,9 +114,9 @@ def test_one_box_levels_below_the_halvings_are_kept_when_splitting_proves_none(l
 
 def test_without_an_lmi_ellipsoid_the_core_is_tried_in_a_quadratic_Vs_own_matrix(loop, monkeypatch):
     """The LMI finds no ellipsoid and its P gives no core (an offset loop, e.g. the Reptile-adapted UAV
-    with V from certify.lyapunov): the core in V's own S gives rho0."""
-    from certify import roa
-    from certify.lmi import LocalCertificate
+    with V from certify.search.lyapunov): the core in V's own S gives rho0."""
+    from certify.search import roa
+    from certify.search.lmi import LocalCertificate
     from tests.test_roa import SMALL
 
     real = roa.local_certificate
@@ -141,11 +141,11 @@ def test_the_root_box_holds_E_c_by_a_margin_the_checker_proves():
     import pathlib
 
     from certify.check import above_on_hyperplane
-    from certify.core import root_half_widths
-    from certify.lyapunov import linearised_P
+    from certify.search.core import root_half_widths
+    from certify.search.lyapunov import linearised_P
     from train.checkpoint import load
 
-    ck = load(pathlib.Path(__file__).resolve().parent.parent / "docs" / "results" / "certificates" / "uav_reptile.pt")
+    ck = load(pathlib.Path(__file__).resolve().parent.parent / "results" / "certificates" / "uav_reptile.pt")
     P = _exact_symmetric(linearised_P(ClosedLoop(ck.system, ck.V, ck.pi, ck.xi), *lqr.weights(ck.system)))
     for c in (1e-4, 0.0012243177604903495, 0.02):
         half = root_half_widths(P, c)
@@ -158,7 +158,7 @@ def test_the_root_box_holds_E_c_by_a_margin_the_checker_proves():
 
 
 def test_the_pipeline_uses_the_core_when_it_beats_the_lmi(loop):
-    from certify.roa import CORE, RoASettings, region_of_attraction
+    from certify.search.roa import CORE, RoASettings, region_of_attraction
     from tests.test_roa import SMALL
 
     s, xi, pi, V = loop
@@ -180,8 +180,8 @@ def _saturation_level(pi: LinearPolicy, P: np.ndarray) -> float:
 def test_ellipsoid_refinement_encloses_the_jacobian_at_every_state_of_the_ellipsoid(system):
     """pi's affine nodes clipped to their range over E_c: the Jacobian enclosure of a box stays
     sound at the box's states inside E_c, even where the box itself reaches a saturation."""
-    from certify.core import ellipsoid_refinement
-    from certify.quadratic import affine_nodes
+    from certify.search.core import ellipsoid_refinement
+    from certify.bounds.quadratic import affine_nodes
 
     s = systems.get(system)
     xi = s.params.nominal
@@ -214,10 +214,10 @@ def test_ellipsoid_refinement_encloses_the_jacobian_at_every_state_of_the_ellips
 
 @pytest.mark.parametrize("system", ["pendulum", "uav"])
 def test_the_taylor_rate_is_below_the_pointwise_margin_at_the_states_of_box_and_ellipsoid(system):
-    """The first-order Jacobian model (certify.core._gamma_continuous_taylor) is a lower bound of
+    """The first-order Jacobian model (certify.search.core._gamma_continuous_taylor) is a lower bound of
     -lambda_max(A^T P + P A) at every sampled state of each box inside E_c, with pi's saturation
     reachable in the boxes (the refinement then keeps only E_c's states), and it is not vacuous."""
-    from certify.core import _gamma_continuous_taylor, ellipsoid_factor, ellipsoid_refinement
+    from certify.search.core import _gamma_continuous_taylor, ellipsoid_factor, ellipsoid_refinement
 
     s = systems.get(system)
     xi = s.params.nominal
@@ -252,8 +252,8 @@ def test_a_core_clipped_to_the_box_holds_on_its_states_and_its_faces():
     sampled states, the flow enters the box at sampled face points of K, trajectories from K stay in
     K and converge; a face check that fails keeps the core inside the box."""
     from certify.api import closed_loop
-    from certify.quadratic import quadratic_form
-    from certify.roa import RoASettings, own_faces
+    from certify.bounds.quadratic import quadratic_form
+    from certify.search.roa import RoASettings, own_faces
 
     s = systems.get("pendulum")
     xi = s.params.nominal

@@ -1,4 +1,4 @@
-"""The cubic curvature bound (certify.cubic, verified by certify.check_cubic): what it claims holds at
+"""The cubic curvature bound (certify.search.cubic, verified by certify.kernels.cubic): what it claims holds at
 sampled points, and certificates of false or altered claims are refused."""
 
 import math
@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from certify.check_cubic import margin, tables
-from certify.cubic import solve
+from certify.kernels.cubic import margin, tables
+from certify.search.cubic import solve
 
 
 def _instance(n: int, seed: int, scale: float = 1.0):

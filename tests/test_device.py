@@ -1,8 +1,8 @@
-"""--device (certify.device): the plumbing, checked on the CPU (CUDA is never required).
+"""--device (certify.bounds.device): the plumbing, checked on the CPU (CUDA is never required).
 
-- every tensor certify.bab creates names its device (or is made *_like / by an op on its inputs),
+- every tensor certify.search.bab creates names its device (or is made *_like / by an op on its inputs),
   so a search follows the device of its domain;
-- the device path of certify.roa (the searches on a copy of the closed loop) proves exactly what
+- the device path of certify.search.roa (the searches on a copy of the closed loop) proves exactly what
   the CPU path proves, with results on the CPU;
 - ``--device cuda`` without CUDA is a one-line error, exit 2.
 """
@@ -21,11 +21,11 @@ from torch.overrides import TorchFunctionMode
 
 import systems
 from certify import BaBSettings, Decrease, branch_and_bound, run
-from certify import roa
-from certify.closedloop import ClosedLoop
-from certify.device import copy_loop, loop_on, resolve_device
-from certify.progress import BoxBudget, Meter, metered
-from certify.roa import RoASettings
+from certify.search import roa
+from certify.bounds.closedloop import ClosedLoop
+from certify.bounds.device import copy_loop, loop_on, resolve_device
+from certify.search.progress import BoxBudget, Meter, metered
+from certify.search.roa import RoASettings
 from train import lqr as lqr_design
 from tests.test_budget import one_thread, task_checkpoint  # noqa: F401  (one_thread: a fixture)
 
@@ -71,7 +71,7 @@ def test_every_tensor_the_search_creates_names_its_device(lqr_loop, claim):
     dom = (-half, half) if claim == "true" else (-30 * half, 30 * half)
     prop = Decrease(cl, domain=dom)
     settings = BaBSettings(time_limit=math.inf, batch_size=128, n_samples=64, attack_boxes=8, attack_steps=2)
-    watch = FactoryWatch(("certify/bab.py", "certify/progress.py"))
+    watch = FactoryWatch(("certify/search/bab.py", "certify/search/progress.py"))
     with metered(Meter(BoxBudget(boxes=100_000))), watch:
         r = branch_and_bound(prop, rho, 0.01, settings, record=True)
     assert r.status == ("verified" if claim == "true" else "falsified")

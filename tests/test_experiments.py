@@ -1,4 +1,4 @@
-"""The paper's experiments live in ``experiments``; ``reports.paper`` only renders them."""
+"""The paper's experiments live in ``experiments`` (``python -m experiments.run``); ``reports.paper`` only renders them."""
 
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ def test_the_cost_measurement_is_train_cost():
 
 def test_cache_keys_of_the_committed_run_are_unchanged():
     """unit_key is the same function of the same inputs (units whose settings are constants here)."""
-    cache = ROOT / "docs" / "paper" / "cache"
+    cache = ROOT / "results" / "paper" / "cache"
     for name, unit in (("cost", schedule.Unit("cost", None, False)), ("pendulum_roa_s0", schedule.Unit("pendulum_roa", 0, False))):
         assert schedule.unit_key(unit) == json.loads((cache / f"{name}.json").read_text())["key"], name
 

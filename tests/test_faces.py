@@ -1,4 +1,4 @@
-"""The face proof on the ellipsoid slice (certify.faces): every box's bounds (V from below, s f_d
+"""The face proof on the ellipsoid slice (certify.search.faces): every box's bounds (V from below, s f_d
 from above) hold at dense samples of the box's states (PVTOL, car and UAV LQR loops), a mean-value
 form with its offset term dropped is caught by that comparison, a level at which the flow leaves
 the box inside the ellipsoid is never proven (and its witness is real), a PVTOL level is proven
@@ -10,16 +10,16 @@ import numpy as np
 import pytest
 import torch
 
-import certify.faces as faces
+import certify.search.faces as faces
 import systems
-from certify.bab import BaBSettings
-from certify.closedloop import ClosedLoop
-from certify.faces import FaceProblem, FaceSettings, prove_face
-from certify.intervals import DTYPE, Interval
-from certify.jets import Jet
-from certify.shell import ShellProblem
-from certify.quadratic import quadratic_above_on_hyperplane, quadratic_form
-from certify.roa import faces_hold
+from certify.search.bab import BaBSettings
+from certify.bounds.closedloop import ClosedLoop
+from certify.search.faces import FaceProblem, FaceSettings, prove_face
+from certify.bounds.intervals import DTYPE, Interval
+from certify.bounds.jets import Jet
+from certify.search.shell import ShellProblem
+from certify.bounds.quadratic import quadratic_above_on_hyperplane, quadratic_form
+from certify.search.roa import faces_hold
 from train import lqr
 
 PLANTS = ("pvtol", "car", "uav")

@@ -26,8 +26,8 @@ import torch
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from certify.intervals import Interval, IntervalError
-from certify.jets import Jet
+from certify.bounds.intervals import Interval, IntervalError
+from certify.bounds.jets import Jet
 
 flint = pytest.importorskip("flint")
 arb = flint.arb

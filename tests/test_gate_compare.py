@@ -19,8 +19,8 @@ import torch
 
 from certify import gate
 from certify.api import certify_loop, closed_loop
-from certify.certificate import Name
-from certify.roa import clopper_pearson
+from certify.certificate.document import Name
+from certify.search.roa import clopper_pearson
 from tests.test_check import CKPT, SETTINGS, certificate, copy, edit_json
 from train.checkpoint import load
 
@@ -154,7 +154,7 @@ def test_another_V_whose_volume_shrank_fails_on_the_volume(files, tmp_path, caps
 
 def test_a_quadratic_V_is_another_V(files, tmp_path, capsys):
     """identity.lyapunov: V = x^T P x, not the checkpoint's network (as certify.check rebuilds it)."""
-    from certify.lyapunov import record_of
+    from certify.search.lyapunov import record_of
 
     cand = variant(files["base"], tmp_path, lambda d: d["identity"].update(lyapunov=record_of([[2.0, 0.5], [0.5, 1.0]], "continuous")))
     code, out = run_gate(capsys, files["base"], cand)
@@ -262,7 +262,7 @@ def test_fields_that_cannot_change_a_figure_are_not_refused(files, tmp_path, cap
     def edit(d):
         roa = d["identity"]["settings"]["roa"]
         roa["record_max_dim"] = 3
-        roa["time_budget"] = 1e12  # as 1e9 (certify.progress.NO_LIMIT): no limit
+        roa["time_budget"] = 1e12  # as 1e9 (certify.search.progress.NO_LIMIT): no limit
         roa["future_option"] = True
 
     cand = variant(files["base"], tmp_path, edit)

@@ -18,8 +18,8 @@ import torch
 
 from adaptcert.plumbing import UsageError
 from certify import gate
-from certify.certificate import Evidence, Name, load_certificate
-from certify.roa import clopper_pearson
+from certify.certificate.document import Evidence, Name, load_certificate
+from certify.search.roa import clopper_pearson
 from tests.test_check import certificate, copy, edit_json
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -109,8 +109,8 @@ def test_the_same_checkpoint_sampled_with_another_seed_passes(cert_file, tmp_pat
                          "--sample-seed", "7")
     assert code == 0 and fail_line(out) == "gate: pass" and "(seed 7)" in out, out
     from certify.api import closed_loop
-    from certify.intervals import Interval
-    from certify.roa import volume_fraction
+    from certify.bounds.intervals import Interval
+    from certify.search.roa import volume_fraction
     from train.checkpoint import load
 
     cert = load_certificate(cert_file)
@@ -181,7 +181,7 @@ def test_a_candidate_whose_V_cannot_be_rebuilt_leaves_the_fraction_unguarded(cer
 def test_the_sampler_evaluates_the_certificates_own_V(cert_file, tmp_path):
     """A certificate of the quadratic V = x^T P x (identity.lyapunov) is re-sampled with that V, not the
     checkpoint's network; the network's V otherwise."""
-    from certify.lyapunov import record_of
+    from certify.search.lyapunov import record_of
     from train.checkpoint import load
 
     P = np.array([[2.0, 0.5], [0.5, 1.0]])

@@ -19,17 +19,17 @@ from torch import nn
 
 import systems
 from certify.api import closed_loop
-from certify.closedloop import ClosedLoop
-from certify.instability import candidate_P, positive_direction, prove_unstable, sym_lambda_min_lower
-from certify.intervals import Interval
-from systems._base import ParamSpace, System, _vec
+from certify.bounds.closedloop import ClosedLoop
+from certify.search.instability import candidate_P, positive_direction, prove_unstable, sym_lambda_min_lower
+from certify.bounds.intervals import Interval
+from systems._base import ParamSpace, System, as_vector
 from train import checkpoint, lqr
 
 D64 = torch.float64
 TIMES = ("continuous", "discrete")
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-CAR_REPTILE = ROOT / "docs/results/certificates/car_reptile.pt"
-CAR_LQR = ROOT / "docs/results/certificates/car_lqr.pt"
+CAR_REPTILE = ROOT / "results/certificates/car_reptile.pt"
+CAR_LQR = ROOT / "results/certificates/car_lqr.pt"
 
 
 class Zero(nn.Module):
@@ -49,10 +49,10 @@ def linear_system(A: np.ndarray, dt: float = 0.01, b: float = 0.0) -> System:
         rows = [sum(A[i][j] * x[j] for j in range(n)) + b for i in range(n)]
         return [rows[0] + v, *rows[1:]]
 
-    params = ParamSpace(names=("p",), units=("",), nominal=_vec([0.0]), low=_vec([-1.0]), high=_vec([1.0]))
+    params = ParamSpace(names=("p",), units=("",), nominal=as_vector([0.0]), low=as_vector([-1.0]), high=as_vector([1.0]))
     return System(name=f"linear{n}", description="linear test plant", state_names=tuple(f"x{i}" for i in range(n)),
                   state_units=("",) * n, input_names=("v",), input_units=("",), params=params,
-                  box=(_vec([-1.0] * n), _vec([1.0] * n)), u_low=_vec([-1e6]), u_high=_vec([1e6]), dt=dt, horizon=100,
+                  box=(as_vector([-1.0] * n), as_vector([1.0] * n)), u_low=as_vector([-1e6]), u_high=as_vector([1e6]), dt=dt, horizon=100,
                   dynamics=dynamics, trim=lambda xi: torch.zeros(*xi.shape[:-1], 1, dtype=xi.dtype))
 
 

@@ -19,9 +19,9 @@ from adaptcert import cli, plumbing
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 #: every command-line module (the dispatcher's commands and the two it leaves to ``python -m``)
 CLIS = ("train.run", "train.adapt", "train.experiments", "certify.run", "certify.gate", "reports.certificate",
-        "reports.compare", "reports.paper", "systems.__main__")
-LONG = ("train.run", "train.adapt", "train.experiments", "certify.run", "reports.paper")
-QUICK = ("train.run", "train.experiments", "certify.run", "reports.paper")
+        "reports.compare", "experiments.run", "systems.__main__")
+LONG = ("train.run", "train.adapt", "train.experiments", "certify.run", "experiments.run")
+QUICK = ("train.run", "train.experiments", "certify.run", "experiments.run")
 
 
 pytestmark = pytest.mark.usefixtures("keep_threads")
@@ -67,7 +67,7 @@ def test_jobs_zero_is_every_core():
     assert plumbing.jobs(0) == (os.cpu_count() or 1) and plumbing.jobs(3) == 3 and plumbing.jobs(None) == 1
     with pytest.raises(plumbing.UsageError, match="--jobs"):
         plumbing.jobs(-1)
-    assert _parser("reports.paper").parse_args(["--jobs", "0", "--out", "p"]).jobs == 0
+    assert _parser("experiments.run").parse_args(["--jobs", "0", "--out", "p"]).jobs == 0
 
 
 def test_bad_thread_count_is_one_line(capsys):

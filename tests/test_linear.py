@@ -1,4 +1,4 @@
-"""Soundness of the linear-relaxation bounds (certify.linear), as hard as the interval tests.
+"""Soundness of the linear-relaxation bounds (certify.bounds.linear), as hard as the interval tests.
 
 Each Affine result is checked two ways at sampled states x of each box:
 - concretised: the float64 value lies in the Affine's interval (as in tests/test_bounds.py);
@@ -24,16 +24,17 @@ from hypothesis import strategies as st
 from torch import nn
 
 import certify  # noqa: F401  (registers the dynamics backend)
-import certify.linear as lin
+import certify.bounds.linear as lin
 import systems
-from certify.bab import LEAF_BASE, LEAF_RULES, BaBSettings, branch_and_bound
-from certify.bounds import bounds, grad_bounds
-from certify.closedloop import ClosedLoop
-from certify.decrease import Decrease
-from certify.graph import BoundGraph
-from certify.intervals import Interval
-from certify.linear import Affine, affine_bounds, linear_bounds
-from certify.ops import REGISTRY
+from certify.search.bab import LEAF_BASE, LEAF_RULES, BaBSettings, branch_and_bound
+from certify.bounds.network import bounds, grad_bounds
+from certify.bounds.closedloop import ClosedLoop
+from certify.search.decrease import Decrease
+from certify.bounds.graph import BoundGraph
+from certify.bounds.intervals import Interval
+from certify.bounds.linear import Affine
+from certify.bounds.network import affine_bounds, linear_bounds
+from certify.bounds.ops import REGISTRY
 from test_ops_registry import EXAMPLES
 from train.nets import LyapunovNet, PolicyNet
 
@@ -494,24 +495,24 @@ def test_branch_and_bound_with_linear_bounds_records_linear_leaves():
 def test_checker_reproves_linear_leaves_its_own_way():
     """certify.check has no linear relaxations: a 'linear' leaf passes only when the checker's own rules
     close it, on the leaf or on its bisected parts."""
-    from certify.check import LINEAR, RULE_TEXT, _with_linear
-    from certify.check_arith import Iv
+    from certify.check import LINEAR, RULE_TEXT, with_linear
+    from certify.kernels.arith import Iv
 
     def narrow(X, rule):  # a judge that closes only boxes narrower than 0.1 (with any rule)
         return (X.hi - X.lo).max(-1) < 0.1
 
-    judge = _with_linear(narrow, RULE_TEXT)
+    judge = with_linear(narrow, RULE_TEXT)
     X = Iv(np.array([[0.0, 0.0], [0.0, 0.0]]), np.array([[0.05, 0.05], [0.5, 0.5]]))
     assert judge(X, np.array([LINEAR, LINEAR])).all()  # the wide leaf is bisected until it closes
     assert not judge(X, np.array([LINEAR, 2])).all()  # a non-linear rule is judged as recorded: no bisection
-    never = _with_linear(lambda X, rule: np.zeros(X.lo.shape[0], dtype=bool), RULE_TEXT)
+    never = with_linear(lambda X, rule: np.zeros(X.lo.shape[0], dtype=bool), RULE_TEXT)
     assert not never(X, np.array([LINEAR, LINEAR])).any()
 
 
 def test_certify_check_accepts_a_certificate_proven_by_linear_bounds(tmp_path):
     from certify.api import CertifySettings, certify_loop
     from certify.check import check
-    from certify.roa import RoASettings
+    from certify.search.roa import RoASettings
     from train import learn
     from train.checkpoint import load
     from train.settings import TrainSettings

@@ -1,4 +1,4 @@
-"""certify.lyapunov: V = x^T P x from pi's linearisation, certified by certify.run --lyapunov linearised
+"""certify.search.lyapunov: V = x^T P x from pi's linearisation, certified by certify.run --lyapunov linearised
 and rebuilt by certify.check from the certificate's P."""
 
 from __future__ import annotations
@@ -14,8 +14,9 @@ import torch
 import systems
 from certify import check, run
 from certify.api import closed_loop
-from certify.certificate import proof_path
-from certify.lyapunov import NotHurwitz, P_of_record, linearised_P, record_of
+from certify.certificate.document import proof_path
+from certify.kernels.quadform import P_of_record, record_of
+from certify.search.lyapunov import NotHurwitz, linearised_P
 from train import lqr
 from train.nets import LinearPolicy, QuadraticV
 

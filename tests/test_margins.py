@@ -12,10 +12,10 @@ from torch import nn
 
 import systems
 from certify.api import margin_figures
-from certify.certificate import Name
-from certify.closedloop import ClosedLoop
-from certify.margins import MarginSettings, d_fit, mean_nodes, proposition2
-from systems._base import ParamSpace, System, _vec
+from certify.certificate.document import Name
+from certify.bounds.closedloop import ClosedLoop
+from certify.search.margins import MarginSettings, d_fit, mean_nodes, proposition2
+from systems._base import ParamSpace, System, as_vector
 
 D64 = torch.float64
 K = np.array([[6.0, 3.0]])
@@ -33,11 +33,11 @@ def linear_family() -> System:
         a, b = xi
         return [x2, a * x1 - b * x2 + v]
 
-    params = ParamSpace(names=("a", "b"), units=("1/s^2", "1/s"), nominal=_vec([A_MEAN, B_MEAN]),
-                        low=_vec([1.0, 0.2]), high=_vec([3.0, 1.0]))
+    params = ParamSpace(names=("a", "b"), units=("1/s^2", "1/s"), nominal=as_vector([A_MEAN, B_MEAN]),
+                        low=as_vector([1.0, 0.2]), high=as_vector([3.0, 1.0]))
     return System(name="linear2", description="linear test family", state_names=("x1", "x2"), state_units=("", ""),
-                  input_names=("v",), input_units=("",), params=params, box=(_vec([-2.0, -3.0]), _vec([2.0, 3.0])),
-                  u_low=_vec([-1e6]), u_high=_vec([1e6]), dt=0.01, horizon=100, dynamics=dynamics,
+                  input_names=("v",), input_units=("",), params=params, box=(as_vector([-2.0, -3.0]), as_vector([2.0, 3.0])),
+                  u_low=as_vector([-1e6]), u_high=as_vector([1e6]), dt=0.01, horizon=100, dynamics=dynamics,
                   trim=lambda xi: torch.zeros(*xi.shape[:-1], 1, dtype=xi.dtype))
 
 
@@ -165,8 +165,8 @@ def test_d_fit_error():
 def test_lockstep_sups_equal_lone_runs_and_shared_nodes():
     """The four sups run in lockstep make the decisions of lone runs (same figures), and fbar from
     one broadcast call over the quadrature nodes equals the per-node sum."""
-    from certify.intervals import Interval, as_box
-    from certify.margins import SUPS, Terms, _box_uppers, _point_values, _region_samples, sup_over_region
+    from certify.bounds.intervals import Interval, as_box
+    from certify.search.margins import SUPS, Terms, _box_uppers, _point_values, _region_samples, sup_over_region
 
     s = linear_family()
     P, _ = closed_form((2.4, 0.5))

@@ -12,8 +12,8 @@ import torch
 
 from certify import check
 from certify.api import certified_set, closed_loop
-from certify.certificate import Name
-from certify.margins import SUP_RULES, MarginSettings, proposition2
+from certify.certificate.document import Name
+from certify.search.margins import SUP_RULES, MarginSettings, proposition2
 from tests.test_check import CKPT, SETTINGS, certificate, copy as copy_cert, edit_json, edit_proof
 from train.checkpoint import load
 
@@ -38,7 +38,7 @@ def test_the_default_domain_is_the_certified_set_minus_E(cert_file):
 
 def test_the_samples_and_witnesses_lie_in_the_domain():
     ck = load(CKPT)
-    from certify.roa import region_of_attraction
+    from certify.search.roa import region_of_attraction
 
     cl = closed_loop(ck.V, ck.pi, ck.system, ck.xi)
     roa = region_of_attraction(cl, SETTINGS.roa)

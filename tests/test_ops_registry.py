@@ -1,4 +1,4 @@
-"""The operation registry (certify.ops): every operation the tracer accepts has a sound rule of every kind.
+"""The operation registry (certify.bounds.ops): every operation the tracer accepts has a sound rule of every kind.
 
 An operation that the tracer maps but that lacks an interval or a jet rule, a plant elementary
 function without an entry, or an entry without an example here fails a test. Each example is
@@ -17,11 +17,11 @@ import torch.nn.functional as F
 from torch import nn
 
 import certify
-from certify.bounds import bounds
-from certify.graph import BoundGraph
-from certify.intervals import Interval
-from certify.jets import Jet, NotSmooth
-from certify.ops import KINDS, REGISTRY, Refusal, UnsupportedOperation, register_op
+from certify.bounds.network import bounds
+from certify.bounds.graph import BoundGraph
+from certify.bounds.intervals import Interval
+from certify.bounds.jets import Jet, NotSmooth
+from certify.bounds.ops import KINDS, REGISTRY, Refusal, UnsupportedOperation, register_op
 from systems._backend import ELEMENTARY, CasadiOps, TorchOps
 
 D64 = torch.float64
@@ -130,18 +130,18 @@ def test_plant_elementary_functions_have_entries_and_backends():
     assert {"sin", "cos", "tan"} <= set(ELEMENTARY)
     for name in ELEMENTARY:
         assert name in REGISTRY
-        for ops in (TorchOps, CasadiOps, type(certify.backend.OPS)):
+        for ops in (TorchOps, CasadiOps, type(certify.bounds.backend.OPS)):
             assert callable(getattr(ops, name)), f"{ops.__name__}.{name}"
     box = _boxes(0)
     for name in ELEMENTARY:
-        f = getattr(certify.backend.OPS, name)
+        f = getattr(certify.bounds.backend.OPS, name)
         assert _inside(f(box), getattr(torch, name)(_points(box, 50, 1)))
         assert _inside(f(Jet.seed(box, 1)).val, getattr(torch, name)(_points(box, 50, 2)))
 
 
 def test_a_plant_function_without_an_entry_fails_loudly():
     with pytest.raises(ImportError, match="no bound operation"):
-        certify.backend._fn("sinh")
+        certify.bounds.backend._fn("sinh")
 
 
 @pytest.mark.parametrize("name", sorted(EXAMPLES))

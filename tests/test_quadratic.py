@@ -15,12 +15,12 @@ from hypothesis import strategies as st
 from torch import nn
 
 import systems
-from certify.bab import BaBSettings
-from certify.closedloop import ClosedLoop
-from certify.intervals import as_box
-from certify.quadratic import (proven_positive_definite, quadratic_above_on_hyperplane, quadratic_form,
+from certify.search.bab import BaBSettings
+from certify.bounds.closedloop import ClosedLoop
+from certify.bounds.intervals import as_box
+from certify.bounds.quadratic import (proven_positive_definite, quadratic_above_on_hyperplane, quadratic_form,
                                quadratic_inner_level, quadratic_matrix, quadratic_region_box)
-from certify.roa import CLOSED_FORM, CORE, OWN_ELLIPSOID, Quadratic, RoASettings, region_of_attraction
+from certify.search.roa import CLOSED_FORM, CORE, OWN_ELLIPSOID, Quadratic, RoASettings, region_of_attraction
 from train import lqr
 from train.nets import QuadraticV
 
@@ -141,7 +141,7 @@ def test_tampered_subclass_is_refused():
 
 
 def test_a_buffer_changed_in_place_is_a_new_form():
-    from certify.graph import BoundGraph
+    from certify.bounds.graph import BoundGraph
 
     V = Quadratic(M.clone())
     g = BoundGraph(V)

@@ -1,4 +1,4 @@
-"""Reach, then Lyapunov (certify.reach): the reach-set enclosures contain the true trajectories,
+"""Reach, then Lyapunov (certify.search.reach): the reach-set enclosures contain the true trajectories,
 a deliberately broken rule is caught, and proven boxes really enter the certified set."""
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from certify import reach as reach_mod
+from certify.search import reach as reach_mod
 from certify.api import closed_loop
-from certify.intervals import DTYPE, Interval
-from certify.reach import ReachSettings, Target, enclosures, reach_boxes
+from certify.bounds.intervals import DTYPE, Interval
+from certify.search.reach import ReachSettings, Target, enclosures, reach_boxes
 from train import lqr
 import systems
 
@@ -166,8 +166,8 @@ def test_cli_refuses_bad_reach_options(tmp_path, capsys, extra):
 def reach_certificate(tmp_path_factory):
     """A pendulum LQR checkpoint and its certificate with reach boxes, saved (closed forms keep it fast)."""
     from certify.api import CertifySettings, certify_loop
-    from certify.bab import BaBSettings
-    from certify.roa import RoASettings
+    from certify.search.bab import BaBSettings
+    from certify.search.roa import RoASettings
     from train import learn
     from train.checkpoint import load
     from train.settings import TrainSettings

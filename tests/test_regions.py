@@ -19,8 +19,8 @@ from benchmarks.discrete_pendulum import BOX as DBOX
 from benchmarks.discrete_pendulum import DT, U_BOUNDS as DU
 from benchmarks.discrete_pendulum import design
 from certify import BaBSettings, Decrease, RoASettings, branch_and_bound
-from certify.closedloop import ClosedLoop
-from certify.roa import DECREASE_CLAIM, FACE_CLAIM, InflowOrAbove, converges, region_of_attraction
+from certify.bounds.closedloop import ClosedLoop
+from certify.search.roa import DECREASE_CLAIM, FACE_CLAIM, InflowOrAbove, converges, region_of_attraction
 from train import lqr
 
 D64 = torch.float64

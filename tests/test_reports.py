@@ -173,8 +173,8 @@ def test_certificate_report_from_the_json_alone(certified, tmp_path):
 def test_margin_map_is_drawn_from_the_recorded_proof_not_recomputed(certified, tmp_path, monkeypatch):
     """The report only renders: the map comes from details.roa.decrease_boxes, and no branch-and-bound
     runs while rendering (it would raise here); without the checkpoint the map is still there."""
-    import certify.bab
-    from certify.certificate import load_certificate
+    import certify.search.bab
+    from certify.certificate.document import load_certificate
     from reports.certificate import render
 
     d, doc = certified
@@ -185,14 +185,14 @@ def test_margin_map_is_drawn_from_the_recorded_proof_not_recomputed(certified, t
     def forbidden(*a, **k):
         raise AssertionError("the report reran branch-and-bound")
 
-    monkeypatch.setattr(certify.bab, "branch_and_bound", forbidden)
+    monkeypatch.setattr(certify.search.bab, "branch_and_bound", forbidden)
     html = render(load_certificate(d / "cert.json"), None, "no checkpoint")
     assert 'data-figure="bab-margin-map"' in html
 
 
 # ----------------------------------------------------------------------------- what the report says (fast: no certification)
 
-CERTS = ROOT / "docs" / "results" / "certificates"
+CERTS = ROOT / "results" / "certificates"
 P2 = [[0.36, 0.078], [0.078, 0.039]]  # near the pendulum CI checkpoint's LMI matrix
 
 
@@ -232,7 +232,7 @@ def _pendulum_doc() -> dict:
 
 
 def _render(doc: dict, model=None) -> str:
-    from certify.certificate import Certificate
+    from certify.certificate.document import Certificate
     from reports.certificate import render
 
     return render(Certificate.from_document(doc), model, "no checkpoint")
@@ -315,7 +315,7 @@ def test_certificate_strings_are_escaped():
 
 
 def test_slice_pictures_draw_every_verified_set_with_a_legend():
-    from certify.certificate import Certificate
+    from certify.certificate.document import Certificate
     from reports.certificate import ellipse_slice, model_from_checkpoint, proven_sets, roa_figures, slice_boxes, slice_figure
     from reports.html import pyplot
 
@@ -403,11 +403,11 @@ def test_compare_page(certified, tmp_path):
 def test_paper_bad_input(tmp_path):
     f = tmp_path / "file"
     f.write_text("x")
-    r = _cli("reports.paper", "--quick", "--out", str(f))
+    r = _cli("experiments.run", "--quick", "--out", str(f))
     assert r.returncode == 2 and "is a file" in r.stderr
-    r = _cli("reports.paper", "--quick", "--jobs", "-1", "--out", str(tmp_path / "p"))
+    r = _cli("experiments.run", "--quick", "--jobs", "-1", "--out", str(tmp_path / "p"))
     assert r.returncode == 2 and "--jobs" in r.stderr
-    r = _cli("reports.paper", "--quick", "--render-only", "--out", str(tmp_path / "p"))
+    r = _cli("experiments.run", "--quick", "--render-only", "--out", str(tmp_path / "p"))
     assert r.returncode == 2 and "nothing cached" in r.stderr and not (tmp_path / "p" / "report.html").exists()
 
 
@@ -415,7 +415,7 @@ def test_paper_bad_input(tmp_path):
 def paper_quick(tmp_path_factory):
     """The pendulum part of the paper report at --quick sizes (learning, RoA after it, RoA growth)."""
     d = tmp_path_factory.mktemp("paper")
-    r = _cli("reports.paper", "--system", "pendulum", "--quick", "--jobs", "2", "--out", str(d))
+    r = _cli("experiments.run", "--system", "pendulum", "--quick", "--jobs", "2", "--out", str(d))
     assert r.returncode == 0, r.stderr
     return d, r
 
@@ -435,7 +435,7 @@ def test_paper_quick_report_and_rerun_is_cached(paper_quick):
     vols = [res["curves"]["certified"][str(k)]["volume_fraction"] for k in res["steps"]]
     assert res["steps"] == [0, 1] and vols == sorted(vols)
     assert res["curves"]["certified"]["0"] == res["curves"]["plain"]["0"]  # the same start, certified alike
-    again = _cli("reports.paper", "--system", "pendulum", "--quick", "--out", str(d))
+    again = _cli("experiments.run", "--system", "pendulum", "--quick", "--out", str(d))
     assert again.returncode == 0 and "5 cached, 0 to compute" in again.stderr
 
 

@@ -35,7 +35,7 @@ LAYERS = {
 #: renders reports, the report commands load checkpoints), so they may import across
 CLIS = {"certify.run", "certify.gate", "certify.check", "certify.sweep", "train.run", "train.adapt", "train.experiments",
         "reports.certificate",
-        "reports.compare", "reports.paper", "systems.__main__", "adaptcert.cli", "adaptcert.__main__"}
+        "reports.compare", "experiments.run", "systems.__main__", "adaptcert.cli", "adaptcert.__main__"}
 OURS = {"adaptcert", "systems", "train", "certify", "reports", "experiments", "benchmarks"}
 
 

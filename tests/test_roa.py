@@ -11,11 +11,11 @@ import torch
 from torch import nn
 
 import systems
-from certify.closedloop import ClosedLoop
+from certify.bounds.closedloop import ClosedLoop
 from certify import BaBSettings, Decrease, verify_decrease
-from certify.intervals import as_box
-from certify.lmi import LMISettings, _solve_lmi, local_certificate
-from certify.roa import (RoASettings, boundary_inside, clopper_pearson, converges, region_of_attraction,
+from certify.bounds.intervals import as_box
+from certify.search.lmi import LMISettings, _solve_lmi, local_certificate
+from certify.search.roa import (RoASettings, boundary_inside, clopper_pearson, converges, region_of_attraction,
                          upper_level, volume_fraction)
 from train import lqr
 
@@ -68,7 +68,7 @@ def test_lqr_roa_is_verified_bounded_by_upper_and_converges(pendulum, time):
     x0 = sample_in_sublevel(V, r.rho, s.box, 64, seed=1)
     assert bool(converges(ClosedLoop(s, None, pi, xi), x0, horizon=800, radius=0.05).all())
     # and so do states of the inner level (inside the ellipsoid it was proven in: the LMI's or the core's)
-    from certify.roa import CORE
+    from certify.search.roa import CORE
 
     ell = r.core if r.inner.method == CORE else r.local
     half = torch.as_tensor(np.sqrt(ell.c * np.diag(np.linalg.inv(ell.P))), dtype=D64)
@@ -192,7 +192,7 @@ def _on_ellipsoid(S, rho, n_pts, gen):
 
 @pytest.mark.parametrize("n", [2, 4, 7])
 def test_quadratic_inner_level_is_an_inclusion_and_nearly_tight(n):
-    from certify.roa import quadratic_inner_level
+    from certify.search.roa import quadratic_inner_level
 
     gen = torch.Generator().manual_seed(n)
     S, P = _random_spd(n, gen), _random_spd(n, gen, cond=200.0)
@@ -210,8 +210,8 @@ def test_quadratic_inner_level_is_an_inclusion_and_nearly_tight(n):
 
 
 def test_quadratic_hyperplane_and_region_box():
-    from certify.intervals import as_box
-    from certify.roa import quadratic_above_on_hyperplane, quadratic_region_box
+    from certify.bounds.intervals import as_box
+    from certify.search.roa import quadratic_above_on_hyperplane, quadratic_region_box
 
     gen = torch.Generator().manual_seed(3)
     S = _random_spd(5, gen)
@@ -230,7 +230,7 @@ def test_quadratic_hyperplane_and_region_box():
 
 
 def test_quadratic_shortcuts_only_for_the_known_modules():
-    from certify.roa import Quadratic, quadratic_matrix
+    from certify.search.roa import Quadratic, quadratic_matrix
     from train.nets import QuadraticV
 
     P = torch.eye(2, dtype=D64)
@@ -249,7 +249,7 @@ def test_recorded_bab_boxes_bound_the_decrease():
     xi = s.xi(m=3.0, L=1.0, b=1.0)
     pi, V = lqr.controller(s, xi, design_xi=xi)
     prop = Decrease(ClosedLoop(s, V, pi, xi))
-    from certify.bab import branch_and_bound
+    from certify.search.bab import branch_and_bound
 
     r = branch_and_bound(prop, 0.01, 1e-4, BaBSettings(time_limit=math.inf, max_boxes=200_000, seed=0), record=True)
     assert r.status == "verified" and r.proven is not None and r.proven_g.shape[0] == r.proven.lo.shape[0] > 10
@@ -263,7 +263,7 @@ def test_recorded_bab_boxes_bound_the_decrease():
 
 
 def test_sampled_level_lies_between_the_verified_and_the_upper_level(pendulum):
-    from certify.roa import sampled_level
+    from certify.search.roa import sampled_level
 
     s = pendulum
     xi = s.xi(m=3, L=1, b=1)
@@ -287,7 +287,7 @@ def test_uav_local_certificate_with_a_float32_trim_has_a_sound_ultimate_bound(ow
     s = systems.get("uav")
     xi = s.params.nominal.to(D64)
     pi, V = lqr.controller(s, xi, design_xi=xi)
-    from certify.roa import quadratic_matrix
+    from certify.search.roa import quadratic_matrix
 
     loc = local_certificate(ClosedLoop(s, None, pi, xi), P_x=quadratic_matrix(V) if own else None)
     assert loc.status == "verified" and loc.offset > 0 and 0 < loc.ultimate_c <= 0.25 * loc.c
@@ -306,7 +306,7 @@ def test_uav_local_certificate_with_a_float32_trim_has_a_sound_ultimate_bound(ow
 
 def test_positive_definite_check_covers_the_rounding_of_the_terms():
     """A difference that is positive only within the rounding of its terms is not 'proven'."""
-    from certify.roa import proven_positive_definite
+    from certify.search.roa import proven_positive_definite
 
     big = 1e8 * np.eye(3)
     tiny = 1e-9 * np.eye(3)  # far below eps * 1e8

@@ -1,4 +1,4 @@
-"""The shell proof (certify.shell): every box's proven bound is above the true decrease at dense
+"""The shell proof (certify.search.shell): every box's proven bound is above the true decrease at dense
 samples of the box's part of the shell (pendulum, PVTOL, car and UAV LQR loops, both times), a
 rule with the remainder dropped is caught by that comparison, planted non-Lyapunov candidates are
 never proven, and the certifier's hook uses it and says so."""
@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 import torch
 
-import certify.shell as shell
+import certify.search.shell as shell
 import systems
-from certify.bab import BaBResult
-from certify.closedloop import ClosedLoop
-from certify.decrease import Decrease
-from certify.intervals import DTYPE, Interval
-from certify.shell import ShellProblem, ShellSettings, parabola_sup, prove_shell, prove_stacked, stack_levels
+from certify.search.bab import BaBResult
+from certify.bounds.closedloop import ClosedLoop
+from certify.search.decrease import Decrease
+from certify.bounds.intervals import DTYPE, Interval
+from certify.search.shell import ShellProblem, ShellSettings, parabola_sup, prove_shell, prove_stacked, stack_levels
 from train import lqr
 from train.nets import LinearPolicy, QuadraticV
 
@@ -251,11 +251,11 @@ def test_increasing_candidate_is_never_proven():
 
 def test_certifier_uses_the_shell_proof():
     """The certifier's bisection on the car's LQR loop (7 states) between rho0 = 0.004 and an upper
-    limit 0.012: each level's decrease goes through the shell proof (certify.roa.decrease_proof),
+    limit 0.012: each level's decrease goes through the shell proof (certify.search.roa.decrease_proof),
     a level above rho0 is certified with method shell-ratio, and the certificate's text says so."""
     from certify.api import _decrease_how
-    from certify.bab import BaBSettings
-    from certify.roa import RoASettings, certified_level, shell_problem
+    from certify.search.bab import BaBSettings
+    from certify.search.roa import RoASettings, certified_level, shell_problem
 
     cl = _loop("car", "continuous")
     prop = Decrease(cl)
@@ -274,8 +274,8 @@ def test_the_bisection_climbs_from_rho0_with_the_shell(monkeypatch):
     climbs by that factor while levels are proven, takes its root on each failure, and ends within the
     gap of the true threshold; every level it reports proven is below the threshold (a stand-in for the
     faces and the decrease: proven iff rho <= 0.03)."""
-    from certify import roa
-    from certify.bab import BaBSettings
+    from certify.search import roa
+    from certify.search.bab import BaBSettings
 
     cl = _loop("car", "continuous")
     prop = Decrease(cl)
@@ -306,8 +306,8 @@ def test_a_failed_levels_verified_inner_shells_are_certified(monkeypatch):
     """A level whose stack stops at a shell it cannot prove (a stand-in: every shell reaching above
     0.6 L is undecided) still certifies the outer level of the shells it verified below it, once that
     level's boundary holds: the search ends above that prefix, with a chained stack from rho0."""
-    from certify import roa
-    from certify.bab import BaBSettings
+    from certify.search import roa
+    from certify.search.bab import BaBSettings
 
     cl = _loop("pvtol", "continuous")
     prop = Decrease(cl)
@@ -331,7 +331,7 @@ def test_a_failed_levels_verified_inner_shells_are_certified(monkeypatch):
     assert levels[0] == rho0 and all(q.rho == b for q, b in zip(dec.parts, levels[1:]))
 
 
-# ---- the saturation split (certify.shell_sat) -------------------------------------------------
+# ---- the saturation split (certify.search.shell.sat) -------------------------------------------------
 
 def _saturated_states(sp: ShellProblem, rho: float, n: int, gen: torch.Generator) -> torch.Tensor:
     """States of the shell {0.5 rho <= V <= rho} inside the box where some input saturates."""
@@ -389,7 +389,7 @@ def test_v_range_on_the_ball_encloses_samples_and_a_break_is_caught(monkeypatch)
     """v's range over Z cap {|z|^2 <= r1} (weak duality) contains v at dense samples of every box's
     part of the ball, and is narrower than the box's range on boxes that leave the ball; the
     duality bound with the lambda r1 term dropped is caught by the samples."""
-    import certify.shell_sat as shell_sat
+    import certify.search.shell.sat as shell_sat
 
     _, _, sp = _sat_loop()
     gen = torch.Generator().manual_seed(4)
@@ -411,7 +411,7 @@ def test_split_bounds_enclose_the_true_decrease_where_inputs_saturate(monkeypatc
     """Boxes around saturated states of the car's shell at rho = 0.5: every box's bound (the split,
     or the plain bound where smaller) is >= the true decrease at samples of its part of the shell,
     the split is chosen on some saturated boxes, and the split with d dropped (G d = 0) is caught."""
-    import certify.shell_sat as shell_sat
+    import certify.search.shell.sat as shell_sat
 
     cl, prop, sp = _sat_loop()
     gen = torch.Generator().manual_seed(5)
@@ -421,7 +421,7 @@ def test_split_bounds_enclose_the_true_decrease_where_inputs_saturate(monkeypatc
     zs = torch.linalg.solve(sp.Wt, xs.T).T
     w = 0.02 * math.sqrt(rho)
     Z = Interval(zs - w, zs + w)
-    assert sp.cubic_u and sp.use_cubic(r1) is not None  # the model (iv) on f_u too (certify.cubic)
+    assert sp.cubic_u and sp.use_cubic(r1) is not None  # the model (iv) on f_u too (certify.search.cubic)
 
     def worst_excess():
         ub, _, rule = sp.bound_rules(Z, r0, r1)
@@ -482,7 +482,7 @@ def _cubic_violations(sp: ShellProblem, prop: Decrease, rho: float, rho0: float,
 @pytest.mark.parametrize("name", PLANTS[1:3])
 def test_the_cubic_model_encloses_the_true_decrease_and_a_false_curvature_is_caught(name):
     """The model (iv) alone (z^T diag(d) z + 2 z.K r3, r3 = r - H0[x, x] / 2, with the verified cubic
-    bound of certify.cubic) is >= the true Vdot at every sample of each box's part of the shell, and
+    bound of certify.search.cubic) is >= the true Vdot at every sample of each box's part of the shell, and
     finite on many boxes; with the concavity claimed twice as strong (d = 2 m, no SOS behind it) some
     box's bound falls below a sampled Vdot."""
     cl = _loop(name, "continuous")
@@ -504,10 +504,10 @@ def _reptile_uav_loop() -> ClosedLoop:
     import json
     import pathlib
 
-    from certify.lyapunov import P_of_record
+    from certify.kernels.quadform import P_of_record
     from train.checkpoint import load
 
-    d = pathlib.Path(__file__).resolve().parent.parent / "docs" / "results" / "certificates"
+    d = pathlib.Path(__file__).resolve().parent.parent / "results" / "certificates"
     ck = load(d / "uav_reptile.pt")
     P = P_of_record(json.loads((d / "uav_reptile_lin.cert.json").read_text())["identity"]["lyapunov"], 12)
     return ClosedLoop(ck.system, QuadraticV(torch.as_tensor(P, dtype=DTYPE)), ck.pi, ck.xi)
@@ -589,13 +589,13 @@ def test_the_per_coordinate_forms_with_a_base_bound_their_expression():
 
 def _reptile_uav() -> tuple[ClosedLoop, Decrease, ShellProblem]:
     """The committed Reptile-adapted UAV's closed loop (a 32-unit tanh pi) with V from pi's
-    linearisation (certify.lyapunov)."""
+    linearisation (certify.search.lyapunov)."""
     import pathlib
 
-    from certify.lyapunov import linearised_P
+    from certify.search.lyapunov import linearised_P
     from train.checkpoint import load
 
-    ck = load(pathlib.Path(__file__).resolve().parent.parent / "docs" / "results" / "certificates" / "uav_reptile.pt")
+    ck = load(pathlib.Path(__file__).resolve().parent.parent / "results" / "certificates" / "uav_reptile.pt")
     cl0 = ClosedLoop(ck.system, ck.V, ck.pi, ck.xi)
     V = QuadraticV(torch.as_tensor(linearised_P(cl0, *lqr.weights(ck.system))))
     cl = ClosedLoop(ck.system, V, ck.pi, ck.xi)
@@ -605,7 +605,7 @@ def _reptile_uav() -> tuple[ClosedLoop, Decrease, ShellProblem]:
 
 def test_box_bounds_with_a_tanh_network_pi_enclose_the_true_decrease():
     """The bounds of the previous test for a network pi (its affine nodes clipped to their range on the
-    segments from z_2 into the ball, certify.shell.ShellProblem.refinement), at a level the search
+    segments from z_2 into the ball, certify.search.shell.ShellProblem.refinement), at a level the search
     proves: no sample above its box's bound, and some boxes proven."""
     _, prop, sp = _reptile_uav()
     rho = 0.0015
@@ -654,12 +654,12 @@ def test_the_refinement_holds_on_the_segments_into_the_ball_and_a_break_is_caugh
 
 
 def test_the_shell_third_option_reaches_the_shell_problem():
-    """certify.run --shell-third / --no-shell-third set RoASettings.shell.third, and certify.roa's shell
+    """certify.run --shell-third / --no-shell-third set RoASettings.shell.third, and certify.search.roa's shell
     problem (and a stack's) is built with the model (v) on or off; without either it is decided by pi's
     curvature: off for the PVTOL's LQR gain (affine), on for the Reptile UAV's tanh network."""
-    from certify import roa
+    from certify.search import roa
     from certify.run import build_parser, settings_from_args
-    from certify.shell import pi_is_curved
+    from certify.search.shell import pi_is_curved
 
     lqr_prop = Decrease(_loop("pvtol", "continuous"))
     tanh_prop = Decrease(_reptile_uav_loop())

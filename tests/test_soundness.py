@@ -20,9 +20,9 @@ import torch
 
 from adaptcert.plumbing import UsageError, sha256
 from certify import check
-from certify.certificate import Name
-from certify.check_arith import Iv, Jet
-from certify.check_reach import check_reach
+from certify.certificate.document import Name
+from certify.kernels.arith import Iv, Jet
+from certify.check.claims.reach import check_reach
 from tests.test_check import (CKPT, DISCRETE_SETTINGS, MARGIN_SETTINGS, certificate, copy as copy_cert, edit_json,
                               edit_proof)
 from train.checkpoint import load
@@ -71,7 +71,7 @@ def test_discrete_level_below_E_is_not_valid(disc_file, tmp_path):
 
 def test_search_refuses_a_discrete_level_whose_E_is_not_inside_S(monkeypatch):
     """The search side: a level whose E is not proven inside {V <= rho} is not certified (rho0 only)."""
-    from certify import roa
+    from certify.search import roa
     from types import SimpleNamespace
 
     def never(*a, **k):  # (the planted result: the inclusion not proven)
@@ -181,12 +181,12 @@ def test_checker_reads_the_zero_buffer_as_the_module_does():
 
     def old_reading(module, what):  # the reading before the fix: g(zero * inv)
         f = check.network(module, what)
-        g, inv = check._layers(module.g), check._np(module.inv_scale)
-        zero = check._np(module.zero)
-        g0 = check._run(g, check._const(zero * inv))
-        trim, scale = check._np(module.u_trim), check._np(module.u_scale)
-        return lambda x, bounds=None: (trim + scale * (check._run(g, x * inv) - g0)).clamp(
-            check._np(module.u_low), check._np(module.u_high)) if f is not None else None
+        g, inv = check.layers_of(module.g), check.as_array(module.inv_scale)
+        zero = check.as_array(module.zero)
+        g0 = check.run_layers(g, check.constant_jet(zero * inv))
+        trim, scale = check.as_array(module.u_trim), check.as_array(module.u_scale)
+        return lambda x, bounds=None: (trim + scale * (check.run_layers(g, x * inv) - g0)).clamp(
+            check.as_array(module.u_low), check.as_array(module.u_high)) if f is not None else None
 
     with pytest.raises(UsageError, match="differs from the checkpoint's module"):
         check.agree(pi, old_reading(pi, "pi"), lo, hi, "pi")
@@ -241,7 +241,7 @@ def test_ultimate_level_zero_with_an_offset_equilibrium_is_not_valid(cont_file, 
         loop.f = lambda x, bounds=None: f(x, bounds) + np.array([0.0, 1e-9])
         return loop
 
-    monkeypatch.setattr(check, "load_loop", offset_loop)
+    monkeypatch.setattr("certify.check.verdict.load_loop", offset_loop)
     rep = check.check(path)
     assert rep.status != "valid" and Name.LMI_ULTIMATE in rep.text()
 
@@ -299,7 +299,7 @@ def test_a_quantised_controller_is_refused_not_bounded_as_unquantised():
     """torch.div(..., rounding_mode='floor') is a step function: the rule once dropped the rounding and
     certified a bang-bang loop as the linear one."""
     from certify.api import closed_loop
-    from certify.ops import UnsupportedOperation
+    from certify.bounds.ops import UnsupportedOperation
 
     ck = load(CKPT)
 
@@ -313,7 +313,7 @@ def test_a_quantised_controller_is_refused_not_bounded_as_unquantised():
 
 
 def test_an_integer_accumulation_dtype_is_refused():
-    from certify.ops import UnsupportedOperation, _float_dtype
+    from certify.bounds.ops import UnsupportedOperation, _float_dtype
 
     with pytest.raises(UnsupportedOperation, match="dtype"):
         _float_dtype(torch.int64, "sum")
@@ -387,7 +387,7 @@ class _Counting(torch.nn.Module):
 @pytest.mark.parametrize("wrap", [_Trojan, _GradModeQuantised, _Counting])
 def test_a_forward_other_than_its_traced_graph_is_refused(wrap):
     from certify.api import closed_loop
-    from certify.ops import UnsupportedOperation
+    from certify.bounds.ops import UnsupportedOperation
 
     ck = load(CKPT)
     with pytest.raises((UnsupportedOperation, UsageError)):
@@ -429,7 +429,7 @@ def test_a_box_margin_domain_restated_as_the_certified_one_is_invalid(margins_fi
 
 
 def test_a_truncated_proof_file_is_one_line_not_a_traceback(cont_file, tmp_path, capsys):
-    from certify.certificate import proof_path
+    from certify.certificate.document import proof_path
 
     path = copy_cert(cont_file, tmp_path)
     npz = proof_path(path)

@@ -41,11 +41,11 @@ def test_a_malformed_grid_is_one_line_and_writes_nothing(tmp_path, capsys, grid,
 
 def test_ray_without_the_extra_says_how_to_install_it(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
-    from reports import paper
+    from experiments import run as paper_run
     from train import experiments
 
     runs = {"certify.sweep": (sweep.main, ["--ckpt", str(CKPT), "--grid", "m=1:2:2", "--out", str(tmp_path / "s")]),
-            "reports.paper": (paper.main, ["--quick", "--out", str(tmp_path / "p")]),
+            "experiments.run": (paper_run.main, ["--quick", "--out", str(tmp_path / "p")]),
             "train.experiments": (experiments.main, ["table2", "--quick", "--out", str(tmp_path / "t.json")])}
     for name, (main, argv) in runs.items():
         assert main([*argv, "--executor", "ray"]) == 2, name

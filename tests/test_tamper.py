@@ -2,7 +2,7 @@
 parameters, broken cross-references, edited proof files, swapped checkpoints and edited JSON.
 
 Every case takes an honest certificate (built once per module, :mod:`tests.tamper_helpers`, or a
-committed one under docs/results/certificates), forges one thing, and requires the checker to answer
+committed one under results/certificates), forges one thing, and requires the checker to answer
 ``invalid`` or ``incomplete`` (exit 1), or to refuse the input (UsageError, exit 2). The tamperer
 recomputes the proof file's sha256 after editing its arrays (``edit_proof``) and, after swapping a
 checkpoint, records the new file's sha256 in identity.checkpoint (``swap_checkpoint``): then only the
@@ -21,7 +21,7 @@ import torch
 
 from adaptcert.plumbing import sha256
 from certify import check
-from certify.certificate import Name, proof_path
+from certify.certificate.document import Name, proof_path
 from tests import tamper_helpers as th
 from tests.test_check import CKPT, CORE_SETTINGS, DISCRETE_SETTINGS, MARGIN_SETTINGS, certificate, edit_json, edit_proof
 from train.checkpoint import load

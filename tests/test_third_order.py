@@ -1,4 +1,4 @@
-"""Soundness of the third-order jets (certify.jets: ``Jet.third``, the mean-value form of the Hessian).
+"""Soundness of the third-order jets (certify.bounds.jets: ``Jet.third``, the mean-value form of the Hessian).
 
 Every rule that builds a third derivative (sums, products, the chain rule of each smooth function,
 linear maps, indexing and reshaping) is checked against torch's own third derivatives at sampled
@@ -19,14 +19,14 @@ import torch
 
 import systems
 from certify.api import closed_loop
-from certify.closedloop import ClosedLoop
-from certify.decrease import Decrease
-from certify.graph import BoundGraph
-from certify.intervals import Interval
-from certify.jets import Jet, NotSmooth, centred
-from certify.lyapunov import P_of_record
-from certify.ops import REGISTRY
-from certify.shell import ShellProblem
+from certify.bounds.closedloop import ClosedLoop
+from certify.search.decrease import Decrease
+from certify.bounds.graph import BoundGraph
+from certify.bounds.intervals import Interval
+from certify.bounds.jets import Jet, NotSmooth, centred
+from certify.kernels.quadform import P_of_record
+from certify.bounds.ops import REGISTRY
+from certify.search.shell import ShellProblem
 from train import lqr
 from train.nets import QuadraticV
 
@@ -146,7 +146,7 @@ def _lqr_loop(name: str, time: str = "continuous") -> ClosedLoop:
 def _reptile_uav(V: torch.nn.Module | None = None) -> ClosedLoop:
     from train.checkpoint import load
 
-    ck = load(ROOT / "docs" / "results" / "certificates" / "uav_reptile.pt")
+    ck = load(ROOT / "results" / "certificates" / "uav_reptile.pt")
     return ClosedLoop(ck.system, ck.V if V is None else V, ck.pi, ck.xi)
 
 
@@ -192,7 +192,7 @@ def test_a_wrong_tanh_rule_is_caught(monkeypatch):
         return self._chain(t, lambda: d1, lambda: -2.0 * t * d1, lambda: -2.0 * d1)
 
     assert _encloses(g(Jet.seed(X, 3)), lambda x: net(x.unsqueeze(0)).squeeze(0), X)
-    # the graph takes its rules from the registry (bound when certify.ops was imported)
+    # the graph takes its rules from the registry (bound when certify.bounds.ops was imported)
     monkeypatch.setitem(REGISTRY["tanh"].rules, "jet", bad_tanh)
     assert not _encloses(g(Jet.seed(X, 3)), lambda x: net(x.unsqueeze(0)).squeeze(0), X)
 
@@ -205,7 +205,7 @@ def _remainder_loop(case: str) -> ClosedLoop:
     certificate's P (the linearised Lyapunov equation's)."""
     name, time = case.rsplit("-", 1)
     if name == "uav-reptile":
-        cert = json.loads((ROOT / "docs" / "results" / "certificates" / "uav_reptile_lin.cert.json").read_text())
+        cert = json.loads((ROOT / "results" / "certificates" / "uav_reptile_lin.cert.json").read_text())
         return _reptile_uav(QuadraticV(torch.as_tensor(P_of_record(cert["identity"]["lyapunov"], 12), dtype=D64)))
     return _lqr_loop(name, time)
 
@@ -266,7 +266,7 @@ def _remainder_violations(sp, rho: float, seed: int, per_box: int = 24, scale: f
 
 @pytest.mark.parametrize("case", REMAINDER_CASES)
 def test_third_order_remainder_bound_of_the_shell_model(case):
-    """The model (v)'s remainder bound (certify.shell: |K R3| <= sum |K T| h^3 / 6) holds at sampled
+    """The model (v)'s remainder bound (certify.search.shell: |K R3| <= sum |K T| h^3 / 6) holds at sampled
     states of random boxes of each plant's shell, both times, and of the Reptile-adapted UAV's; and
     it is not vacuous: a tenth of it is exceeded somewhere (so sampling would catch a factor lost)."""
     sp = ShellProblem(Decrease(_remainder_loop(case)))
@@ -282,7 +282,7 @@ def test_third_order_remainder_bound_of_the_shell_model(case):
         assert bad10 > 0
 
 
-# ---- the checker's own third-order jets (certify.check_arith) ------------------------------------------------
+# ---- the checker's own third-order jets (certify.kernels.arith) ------------------------------------------------
 
 
 def _checker_loop(name: str):
@@ -293,7 +293,7 @@ def _checker_loop(name: str):
     if name == "uav-reptile":
         from train.checkpoint import load
 
-        ck = load(ROOT / "docs" / "results" / "certificates" / "uav_reptile.pt")
+        ck = load(ROOT / "results" / "certificates" / "uav_reptile.pt")
         s, V, pi, xi = ck.system, ck.V, ck.pi, ck.xi
     else:
         s = systems.get(name)
@@ -306,10 +306,10 @@ def _checker_loop(name: str):
 
 @pytest.mark.parametrize("name", ["pendulum", "pvtol", "car", "uav", "uav-reptile"])
 def test_checker_third_derivatives_enclose_autograd(name):
-    """certify.check_arith's order-3 jets (its own product and chain rules) of each closed loop contain
+    """certify.kernels.arith's order-3 jets (its own product and chain rules) of each closed loop contain
     forward-mode autograd's third derivatives at sampled points of boxes near 0; a planted wrong tanh
     rule in the checker is caught on the Reptile UAV's tanh pi."""
-    from certify import check_arith as ca
+    from certify.kernels import arith as ca
 
     loop, cl = _checker_loop(name)
     X = _near_zero_boxes(cl, 6, 0.03, seed=4)
@@ -352,7 +352,7 @@ def _layer(seed: int, n: int = 4, H: int = 16, k: int = 3):
 def test_a_constant_factor_keeps_a_zero_hessian_exactly_zero():
     """x * c (pi's input scaling) on a seed: its Hessian and third derivative stay the point 0, so the
     tanh layer after it takes the flat chain rule and the factored third derivative."""
-    from certify.jets import _is_zero, _ScaledCube
+    from certify.bounds.jets import _is_zero, _ScaledCube
 
     X = _random_boxes(4, 8, seed=5)
     x = Jet.seed(X, 3) * torch.tensor([2.0, -0.5, 3.0, 1e-3], dtype=D64)
@@ -378,7 +378,7 @@ def test_factored_tanh_layer_third_derivative_encloses_autograd(shared):
         x = (zj.unsqueeze(-2) * A).sum(-1)  # x_b = A_b z (per-box constant factors)
         return x.linear(W1, b1).tanh().linear(W2)
 
-    from certify.jets import _ScaledCube
+    from certify.bounds.jets import _ScaledCube
 
     F = net_jet(Jet.seed(Z, 3))
     t = (Jet.seed(Z, 3).unsqueeze(-2) * A).sum(-1).linear(W1, b1).tanh()
@@ -397,7 +397,7 @@ def test_factored_tanh_layer_third_derivative_encloses_autograd(shared):
 def test_a_wrong_factored_linear_map_is_caught(monkeypatch):
     """The factored map with |W| for W (a sign slip in the contraction) misses sampled third
     derivatives of a tanh network."""
-    from certify.jets import _ScaledCube
+    from certify.bounds.jets import _ScaledCube
 
     torch.manual_seed(0)
     net = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh(), torch.nn.Linear(16, 3)).to(D64)
@@ -413,10 +413,10 @@ def test_a_wrong_factored_linear_map_is_caught(monkeypatch):
 
 @pytest.mark.parametrize("shared", [True, False])
 def test_checker_factored_tanh_layer_encloses_autograd(shared, monkeypatch):
-    """The checker's own factored tanh layer (certify.check_arith._Cube): W2 tanh(W1 A_b z + b1) with one A
+    """The checker's own factored tanh layer (certify.kernels.arith._Cube): W2 tanh(W1 A_b z + b1) with one A
     for all boxes (the contraction by dot) or one per box (the full tensor) contains autograd's third
     derivatives at sampled z; the contraction with |W| for W (a sign slip) is caught."""
-    from certify import check_arith as ca
+    from certify.kernels import arith as ca
 
     n, B = 4, 12
     W1, b1, W2 = (t.numpy() for t in _layer(1))

@@ -15,15 +15,15 @@ from torch import nn
 
 import systems
 from adaptcert.plumbing import UsageError
-from certify import roa
+from certify.search import roa
 from certify.api import CertifySettings, certify_loop, closed_loop, roa_figures
-from certify.certificate import Evidence
-from certify.closedloop import ClosedLoop, ModelError, TracedV
-from certify.intervals import DomainError, Interval, as_box
-from certify.jets import Jet
-from certify.lmi import LocalCertificate
-from certify.ops import UnsupportedOperation, register_op
-from systems._base import ParamSpace, System, _vec
+from certify.certificate.document import Evidence
+from certify.bounds.closedloop import ClosedLoop, ModelError, TracedV
+from certify.bounds.intervals import DomainError, Interval, as_box
+from certify.bounds.jets import Jet
+from certify.search.lmi import LocalCertificate
+from certify.bounds.ops import UnsupportedOperation, register_op
+from systems._base import ParamSpace, System, as_vector
 from tests.test_certificate import SMALL
 from train import lqr
 
@@ -178,11 +178,11 @@ def test_a_planted_contradiction_in_the_level_search_is_an_error(monkeypatch, lo
 
 # ---- 4. the dynamics as users write them -------------------------------------------------------------------
 def _plant(name, dynamics):
-    params = ParamSpace(names=("m", "c"), units=("kg", "N s/m"), nominal=_vec([1.0, 0.5]), low=_vec([0.5, 0.2]),
-                        high=_vec([2.0, 1.0]), positive=frozenset({"m"}), nonnegative=frozenset({"c"}))
+    params = ParamSpace(names=("m", "c"), units=("kg", "N s/m"), nominal=as_vector([1.0, 0.5]), low=as_vector([0.5, 0.2]),
+                        high=as_vector([2.0, 1.0]), positive=frozenset({"m"}), nonnegative=frozenset({"c"}))
     return System(name=name, description="a user's plant", state_names=("p", "v"), state_units=("m", "m/s"),
                   input_names=("force",), input_units=("N",), params=params,
-                  box=(_vec([-2.0, -2.0]), _vec([2.0, 2.0])), u_low=_vec([-10.0]), u_high=_vec([10.0]), dt=0.01,
+                  box=(as_vector([-2.0, -2.0]), as_vector([2.0, 2.0])), u_low=as_vector([-10.0]), u_high=as_vector([10.0]), dt=0.01,
                   horizon=300, dynamics=dynamics, trim=lambda xi: torch.zeros(*xi.shape[:-1], 1, dtype=xi.dtype))
 
 

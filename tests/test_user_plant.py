@@ -22,7 +22,7 @@ from train.settings import TrainSettings, for_system, from_dict, to_dict
 #: A damped double integrator with a small spring nonlinearity, written the way systems/pendulum.py is.
 PLANT = textwrap.dedent('''
     import torch
-    from systems._base import ParamSpace, System, _vec
+    from systems._base import ParamSpace, System, as_vector
 
 
     def dynamics(x, u, xi, ops):
@@ -33,12 +33,12 @@ PLANT = textwrap.dedent('''
 
 
     def make():
-        params = ParamSpace(names=("m", "c"), units=("kg", "N s/m"), nominal=_vec([1.0, 0.5]),
-                            low=_vec([0.5, 0.2]), high=_vec([2.0, 1.0]), ood={"heavy": _vec([3.0, 0.5])},
+        params = ParamSpace(names=("m", "c"), units=("kg", "N s/m"), nominal=as_vector([1.0, 0.5]),
+                            low=as_vector([0.5, 0.2]), high=as_vector([2.0, 1.0]), ood={"heavy": as_vector([3.0, 0.5])},
                             positive=frozenset({"m"}), nonnegative=frozenset({"c"}))
         return System(name="double_integrator", description="damped double integrator", state_names=("p", "v"),
                       state_units=("m", "m/s"), input_names=("force",), input_units=("N",), params=params,
-                      box=(_vec([-2.0, -2.0]), _vec([2.0, 2.0])), u_low=_vec([-10.0]), u_high=_vec([10.0]),
+                      box=(as_vector([-2.0, -2.0]), as_vector([2.0, 2.0])), u_low=as_vector([-10.0]), u_high=as_vector([10.0]),
                       dt=0.01, horizon=300, dynamics=dynamics,
                       trim=lambda xi: torch.zeros(*xi.shape[:-1], 1, dtype=xi.dtype))
 

@@ -22,7 +22,7 @@ from train import learn
 from train.certified import CANDIDATES, CertifiedSettings, Certifier, Verdict, certified_adapt
 from train.checkpoint import Checkpoint, embedded_certificate, load, model_sha256
 from adaptcert.plumbing import UsageError, add_common_arguments, check_number, check_output, make_parser, sha256
-from train.cli import main_guard, parse_xi, write_record
+from train.cli import main_guard, parse_xi, warn_xi, write_record
 from train.settings import apply_overrides, to_dict
 
 
@@ -40,7 +40,7 @@ def certify_settings(seed: int = 0, quick: bool = True, budget: float = 45.0, no
 
 def verdict_of(cert) -> Verdict:
     """What certified adaptation reads from a :class:`certify.Certificate`."""
-    from certify.certificate import Name
+    from certify.certificate.document import Name
 
     vol = cert.value(Name.VOLUME)
     states = []
@@ -122,10 +122,12 @@ def _run(args: argparse.Namespace) -> int:
     check_number("--iterations", args.iterations, 0)
     check_number("--seed", args.seed, 0)
     options = certified_options(args)
+    given_xi = parse_xi(args.xi)  # its form before the file; its names and values against the plant after
     ckpt = load(args.ckpt)
-    xi = ckpt.system.xi(**parse_xi(args.xi))
+    xi = ckpt.system.xi(**given_xi)
     _, base = learn.family_of(ckpt)
     settings = apply_overrides(dataclasses.replace(base, seed=args.seed), args.overrides)
+    warn_xi(ckpt.system, given_xi)
     t0 = time.perf_counter()
     if args.certify:
         cs = certify_settings(args.seed, quick=not args.certify_full, budget=args.certify_budget, no_core=args.certify_no_core,
@@ -157,7 +159,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def write_certificate(adapted, path, ckpt_path) -> None:
     """The embedded certificate as a file (with its proof file), naming the written checkpoint."""
-    from certify.certificate import Certificate
+    from certify.certificate.document import Certificate
 
     saved = load(ckpt_path)
     document, proof = embedded_certificate(saved)

@@ -81,7 +81,7 @@ AXES: dict[str, tuple[Axis, ...]] = {
         Axis("uav", "box", "initial-state box fraction (at 1.5x)", _grid(0.25, 1.0, 0.25), (0.25, 0.5, 0.75, 1.0), (0.0, 1.0)),
     ),
 }
-#: --quick: a few levels, so that a smoke test (and reports.paper --quick) takes seconds
+#: --quick: a few levels, so that a smoke test (and experiments.run --quick) takes seconds
 QUICK_AXES = {
     "pendulum": {"torque": ((50.0, 30.0, 25.0), (50.0,)), "mass": ((3.0, 6.0), (6.0,))},
     "uav": {"factor": ((1.5, 2.4), (1.5,)), "box": ((0.5, 1.0), (1.0,))},

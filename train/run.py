@@ -20,7 +20,7 @@ import torch
 import systems
 from train import learn
 from adaptcert.plumbing import atomic_write, check_output, make_parser
-from train.cli import add_settings_arguments, main_guard, parse_xi, settings_from_args, write_record
+from train.cli import add_settings_arguments, main_guard, parse_xi, settings_from_args, warn_xi, write_record
 from train.settings import METHODS, SettingsError, from_dict, to_dict
 
 RESUME_KIND = "adaptcert-resume"
@@ -47,8 +47,9 @@ def _run(args: argparse.Namespace) -> int:
     out = check_output(args.out)
     resume_path = out.with_name(out.name + ".resume")
     settings = settings_from_args(args, system=args.system, method=args.method)
-    if args.xi:
-        settings.xi = parse_xi(args.xi)
+    given_xi = parse_xi(args.xi)  # ({} when not given; an empty --xi is refused)
+    if args.xi is not None:
+        settings.xi = given_xi
     sysm = systems.get(settings.system)
     settings.system = sysm.source or sysm.name  # a spec made absolute, so the run can be resumed from anywhere
     sysm.xi(**settings.xi)  # validate names and physical sense before any work
@@ -69,6 +70,7 @@ def _run(args: argparse.Namespace) -> int:
             payload = {"kind": RESUME_KIND, "settings": to_dict(settings), "state": st.to_payload()}
             atomic_write(resume_path, lambda tmp: torch.save(payload, tmp))
 
+    warn_xi(sysm, given_xi)
     t0 = time.perf_counter()
     progress = not args.no_progress
     if settings.method == "reptile":
