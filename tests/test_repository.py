@@ -28,7 +28,7 @@ LAYERS = {
     "systems": {"systems", "adaptcert.plumbing"},
     "train": {"train", "systems", "adaptcert.plumbing"},
     "certify": {"certify", "systems", "adaptcert.plumbing"},
-    "reports": {"reports", "certify", "systems", "adaptcert.plumbing"},
+    "reports": {"reports", "certify", "train", "systems", "adaptcert.plumbing"},
     "experiments": {"experiments", "reports", "train", "certify", "systems", "adaptcert.plumbing", "adaptcert.executors"},
 }
 #: command-line entry points: they wire the layers together (certify.run reads checkpoints and

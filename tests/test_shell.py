@@ -113,7 +113,7 @@ def test_dropping_the_remainder_is_caught(monkeypatch):
     bad, _, _ = _violations(sp, prop, rho, 0.3 * rho)
     assert bad == 0
     real = shell.parabola_sup
-    monkeypatch.setattr(shell, "parabola_sup", lambda a, lo, hi, p_lo, p_hi: real(a, lo, hi, 0 * p_lo, 0 * p_hi))
+    monkeypatch.setattr(shell.problem, "parabola_sup", lambda a, lo, hi, p_lo, p_hi: real(a, lo, hi, 0 * p_lo, 0 * p_hi))
     monkeypatch.setattr(ShellProblem, "_linear_models", lambda self, *a: [])
     monkeypatch.setattr(ShellProblem, "_second_order", lambda self, *a: [])
     bad, _, _ = _violations(sp, prop, rho, 0.3 * rho)
@@ -318,7 +318,7 @@ def test_a_failed_levels_verified_inner_shells_are_certified(monkeypatch):
         r = real(prop, rho, rho0, settings, record, problem)
         return r if rho <= 0.6 * top else replace(r, status="undecided")
 
-    monkeypatch.setattr(shell, "prove_shell", capped)
+    monkeypatch.setattr(shell.drivers, "prove_shell", capped)  # (prove_stacked's calls)
     settings = roa.RoASettings(bab=BaBSettings(time_limit=20.0, batch_size=4096, n_samples=512), max_bisections=6,
                                gap_tol=0.02, time_budget=600.0, shell=ShellSettings(fallback=False, stack=1.3))
     rho0 = 0.02 * top

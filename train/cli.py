@@ -7,8 +7,8 @@ import json
 import pathlib
 from typing import Callable
 
-from adaptcert import plumbing
 from adaptcert.plumbing import add_common_arguments, atomic_write, code_version, run_main
+from adaptcert.plumbing import parse_xi as _parse_xi, warn_out_of_distribution
 from train.settings import TrainSettings, merge_into, apply_overrides, for_system, load_toml, quick
 
 
@@ -35,14 +35,14 @@ def settings_from_args(args: argparse.Namespace, **fixed) -> TrainSettings:
 
 def parse_xi(text: str | None) -> dict[str, float]:
     """--xi 'm=3,L=1' as {name: value} ({} when not given; UsageError when empty or malformed)."""
-    return plumbing.parse_xi(text)
+    return _parse_xi(text)
 
 
 def warn_xi(system, values: dict[str, float]) -> str | None:
     """A one-line warning on stderr for a --xi value outside ``system``'s training box (the plant is
     out of distribution; the command goes on): the line, or None. Commands call it once every input
     is checked, just before the work, so that a refused command line still prints one line only."""
-    return plumbing.warn_out_of_distribution(system.params, values, system.name)
+    return warn_out_of_distribution(system.params, values, system.name)
 
 
 def write_record(out: pathlib.Path, record: dict) -> None:
