@@ -9,7 +9,7 @@ The package is four groups and the commands beside them (docs/architecture.md):
 - :mod:`certify.search`: the proof search (LMI step, core, level search, shell, faces, margins, reach);
 - :mod:`certify.certificate`: the certificate document and the proof file's format, as data;
 - :mod:`certify.check`: the independent checker, which imports none of the search or the bounds
-  (tests/test_architecture.py); :mod:`certify.kernels` holds the trusted kernels both use.
+  (tests/repository/test_architecture.py); :mod:`certify.kernels` holds the trusted kernels both use.
 
 Importing ``certify`` loads nothing of them: each name below is imported on first use.
 """

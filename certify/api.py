@@ -33,6 +33,11 @@ from certify.search.roa import (CLOSED_FORM, CORE, OWN_ELLIPSOID, RoAResult, RoA
 from certify.search.shell import METHOD as SHELL_METHOD
 
 
+#: why a discrete-time certificate has no Proposition-2 figures (never a continuous-time figure on it)
+MARGINS_DISCRETE = ("Proposition 2 is stated for continuous time (Vdot = grad V . f and its sups over |x|^2); this "
+                    "loop is discrete-time, for which no discrete form of it is implemented: no margin figures")
+
+
 @dataclass(frozen=True)
 class CertifySettings:
     """Settings of every step; ``margins=None`` skips Proposition 2."""
@@ -159,8 +164,11 @@ def _certify_loop(cl: ClosedLoop, D: nn.Module | None, settings: CertifySettings
 
     say("roa: region of attraction")
     roa = region_of_attraction(cl, settings.roa, say)
-    margins = None
-    if settings.margins is not None:
+    margins, margins_off = None, None
+    if settings.margins is not None and time == "discrete":
+        margins_off = MARGINS_DISCRETE
+        say(f"margins: off: {margins_off}")
+    elif settings.margins is not None:
         say("margins: Proposition 2 (sampling and bound propagation)")
         with stage("margins"):
             margins = proposition2(margins_loop, D, settings.margins, certified_set(cl, roa))
@@ -200,7 +208,7 @@ def _certify_loop(cl: ClosedLoop, D: nn.Module | None, settings: CertifySettings
         counterexamples=_counterexamples(roa, margins),
         details={"lmi": roa.local.to_dict(), "core": None if roa.core is None else roa.core.to_dict(),
                  "instability": None if roa.instability is None else roa.instability.to_dict(), "roa": _roa_details(roa),
-                 "margins": None if margins is None else {
+                 "margins": {"skipped": margins_off} if margins_off else None if margins is None else {
                      "mean_dynamics": margins.mean_dynamics, "ball_radius": margins.radius, "domain": margins.domain,
                      "region": margins.region,
                      "time": "continuous (Proposition 2 is stated for Vdot)", "wall_time": margins.wall_time}},
@@ -266,7 +274,7 @@ def arithmetic(settings: CertifySettings) -> dict:
 
 def _roa_details(roa: RoAResult) -> dict:
     bnd = roa.boundary
-    return {"status": roa.status, "reason": roa.reason, "bisection": roa.bisection,
+    return {"status": roa.status, "reason": roa.reason, "bisection": roa.bisection, "stop": roa.stop, "gap": roa.gap,
             "inner": bab_summary(roa.inner), "decrease": bab_summary(roa.decrease),
             "boundary": None if bnd is None else {"status": bnd.status, "rho": bnd.rho, "n_boxes": bnd.n_boxes,
                                                   "wall_time": bnd.wall_time},
@@ -359,6 +367,7 @@ def roa_figures(r: RoAResult) -> dict[str, Figure]:
             "E is clipped to the box where core.ellipsoid_c says so), so every "
             f"state of S = {{x in box : V(x) <= rho}} {stays} and ends in the ultimate set {{x^T P x <= {ultimate}}} of E",
             extra={"margin": None if bab is None else bab.margin, "bab_method": None if bab is None else bab.method,
+                   "gap": r.gap, "stop": r.stop,
                    "region": "S = {x in box : V(x) <= rho}", "conditions": REGION_TEXT[(r.region, r.time)],
                    "ultimate": ultimate})
         how = r.inner.method if r.inner is not None else None
@@ -376,6 +385,12 @@ def roa_figures(r: RoAResult) -> dict[str, Figure]:
         ev = Evidence.FALSIFIED if r.status == "falsified" else Evidence.UNDECIDED
         figs[Name.RHO] = Figure(None, ev, r.reason, state=r.witnesses[0].x if r.witnesses else None)
         figs[Name.VOLUME] = Figure(0.0, ev, f"no certified level: {r.reason}")
+    if r.level_query is not None:
+        q = r.level_query
+        figs[Name.LEVEL] = Figure(
+            q.level, q.status, f"the level asked for (--level): {q.reason}",
+            state=None if q.witness is None else q.witness.x,
+            extra={} if q.witness is None else {"claim": q.witness.claim, "V": q.witness.V, "g": q.witness.g})
     if r.rho_upper is not None and r.upper_witness is not None:
         w = r.upper_witness
         figs[Name.RHO_UPPER] = Figure(

@@ -57,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of every random step, >= 0 (default 0)")
     p.add_argument("--budget", type=float, help=f"seconds for the rho bisection, > 0 (default {DEFAULT_BUDGET:g}; with "
                    "--box-budget: none unless given)")
+    p.add_argument("--level", type=float, metavar="RHO",
+                   help="answer for this one level of V instead of searching for the largest: is {V <= RHO} certified? "
+                        "(figure roa.level: verified, falsified with a witness state, or undecided)")
     p.add_argument("--level-limit", type=float, metavar="SECONDS",
                    help="seconds of the shell proof per level of the bisection, > 0 (default "
                         f"{ShellSettings().time_limit:g}; within --budget)")
@@ -125,6 +128,8 @@ def check_numbers(args: argparse.Namespace) -> None:
         check_number("--budget", args.budget, 0, strict=True)
     if getattr(args, "level_limit", None) is not None:
         check_number("--level-limit", args.level_limit, 0, strict=True)
+    if getattr(args, "level", None) is not None:
+        check_number("--level", args.level, 0, strict=True)
     if getattr(args, "shell_stack", None) is not None and args.shell_stack != math.inf:  # (inf: one shell)
         check_number("--shell-stack", args.shell_stack, 1, strict=True)
     if args.device not in DEVICES:
@@ -222,6 +227,8 @@ def settings_from_args(args: argparse.Namespace) -> CertifySettings:
         reach = ReachSettings(horizon=args.reach, max_boxes=args.reach_boxes,
                               time_limit=0.0 if no_time else ReachSettings.time_limit)
     roa = dataclasses.replace(roa, device=resolve_device(args.device))
+    if getattr(args, "level", None) is not None:
+        roa = dataclasses.replace(roa, level=args.level)
     return CertifySettings(roa=roa, margins=None if args.no_margins else margins, reach=reach, budget=budget)
 
 
@@ -255,6 +262,7 @@ def parse_xi_arg(text: str) -> dict[str, float]:
 def _run(args: argparse.Namespace) -> int:
     from train.checkpoint import load  # a CLI may read checkpoints; certify's library code never does
 
+    start = _time.perf_counter()  # the command's wall time: loading, certifying, saving and the report
     check_numbers(args)
     out = check_output(args.out)
     html = check_output(args.html) if args.html else None
@@ -311,7 +319,7 @@ def _run(args: argparse.Namespace) -> int:
     cert.save(out)
     rho, vol = cert.figure(Name.RHO), cert.figure(Name.VOLUME)
     print(f"wrote {out}: rho = {rho.value} ({rho.evidence}), certified volume fraction {vol.value:.4g} "
-          f"({vol.evidence}), {cert.identity['wall_time']:.1f} s")
+          f"({vol.evidence}), certified in {cert.identity['wall_time']:.1f} s")
     b = cert.identity["budget"]
     print(f"boxes bounded: {b['used']}" + (f" of the box budget {b['boxes']}" if b["boxes"] is not None else "")
           + (f" (spent in {', '.join(b['spent_in'])})" if b["spent_in"] else ""))
@@ -325,6 +333,7 @@ def _run(args: argparse.Namespace) -> int:
         say("writing the HTML report")
         write_report(cert, html, cl)
         print(f"wrote {html}: open {html.resolve().as_uri()} in a browser")
+    print(f"done in {_time.perf_counter() - start:.1f} s (wall time of the command)")
     return 0
 
 

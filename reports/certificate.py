@@ -761,6 +761,7 @@ def render(cert: Certificate, model: ClosedLoop | None = None, note: str | None 
         roa_figures=roa_figures(cert, model, plt, summ["sets"]) if model is not None else [],
         roa_note=note or "No checkpoint: the level-set pictures need the checkpoint (--ckpt).",
         margin_map=margin_map(cert, names, plt), margins=margins_figure(cert, plt),
+        margins_skipped=(cert.details.get("margins") or {}).get("skipped"),
         figures_rows=figures_rows(cert), counterexamples=counterexamples_table(cert, names),
         identity_rows=identity_rows(cert), settings=json.dumps(ident.get("settings"), indent=1))
 

@@ -22,9 +22,9 @@ from typing import Callable
 
 from adaptcert.plumbing import UsageError, first_line
 from systems._backend import register as register_backend
-from systems._base import CONVERGENCE_RADII, ParamSpace, Rollout, System
+from systems._base import CONVERGENCE_RADII, ParamSpace, Rollout, System, as_vector, plant
 
-__all__ = ["get", "names", "register", "PlantError", "System", "ParamSpace", "Rollout", "CONVERGENCE_RADII",
+__all__ = ["get", "names", "register", "plant", "as_vector", "PlantError", "System", "ParamSpace", "Rollout", "CONVERGENCE_RADII",
            "register_backend"]
 
 #: Plants added at run time with :func:`register`: name -> make (the only mutable state here).

@@ -279,3 +279,56 @@ class System:
 
     def __repr__(self) -> str:
         return f"System({self.name!r}, n_x={self.n_x}, n_u={self.n_u}, params={self.params.names})"
+
+
+def plant(name: str, dynamics: Dynamics, box: Sequence[Sequence[float]], u_bounds: Sequence[Sequence[float]], *,
+          params: Mapping[str, float | Sequence[float]] | None = None, state_names: Sequence[str] | None = None,
+          input_names: Sequence[str] | None = None, u_eq: Callable[[torch.Tensor], Sequence[float]] | Sequence[float] | None = None,
+          dt: float = 0.01, horizon: int = 1000, description: str = "", **more: Any) -> System:
+    """A :class:`System` in a few lines: the dynamics ``f(x, u, xi, ops) -> list`` (written as the
+    built-in plants write theirs: ``ops.sin`` etc., so that they evaluate on tensors, CasADi symbols
+    and bound objects), the state box ``[lo, hi]`` and the input bounds ``[u_low, u_high]``.
+
+    ``params``: name -> a fixed value (a fixed plant), ``(low, high)`` (a family, nominal at the
+    midpoint) or ``(low, nominal, high)``; none for a plant without parameters (a parameter ``_``
+    pinned at 0 is added: every System has one). ``u_eq``: the trim input holding x = 0 (constants,
+    or a function of xi); zero by default. Names default to x0.. and u0..; units to "". Any other
+    field of System (``lqr_r``, ``report_slices``, ``train_defaults``, ...) passes through ``more``.
+    """
+    lo, hi = (as_vector(b) for b in box)
+    u_low, u_high = (as_vector(b) for b in u_bounds)
+    if lo.shape != hi.shape or lo.ndim != 1 or u_low.shape != u_high.shape or u_low.ndim != 1:
+        raise ValueError("box and u_bounds must each be two equal-length lists [low, high]")
+    if not bool((lo < 0).all() and (hi > 0).all()):
+        raise ValueError("the state box must hold x = 0 strictly inside (the equilibrium is at the origin)")
+    if not bool((u_low < u_high).all()):
+        raise ValueError("u_bounds: each lower bound must be below its upper bound")
+    n_x, n_u = lo.numel(), u_low.numel()
+    params = dict(params or {"_": 0.0})
+    names, low, nominal, high = [], [], [], []
+    for k, v in params.items():
+        v = (float(v),) * 3 if isinstance(v, (int, float)) else tuple(float(t) for t in v)
+        if len(v) == 2:
+            v = (v[0], 0.5 * (v[0] + v[1]), v[1])
+        if len(v) != 3 or not v[0] <= v[1] <= v[2]:
+            raise ValueError(f"params[{k!r}] must be a value, (low, high) or (low, nominal, high) in order; got {params[k]!r}")
+        names.append(k)
+        low.append(v[0])
+        nominal.append(v[1])
+        high.append(v[2])
+    space = ParamSpace(names=tuple(names), units=("",) * len(names), nominal=as_vector(nominal), low=as_vector(low),
+                       high=as_vector(high))
+
+    def trim(xi: torch.Tensor) -> torch.Tensor:
+        if u_eq is None:
+            return torch.zeros(*xi.shape[:-1], n_u, dtype=xi.dtype)
+        value = u_eq(xi) if callable(u_eq) else u_eq
+        return torch.as_tensor(value, dtype=xi.dtype).expand(*xi.shape[:-1], n_u).clone()
+
+    state_names = tuple(state_names or (f"x{i}" for i in range(n_x)))
+    input_names = tuple(input_names or (f"u{i}" for i in range(n_u)))
+    if len(state_names) != n_x or len(input_names) != n_u:
+        raise ValueError(f"{len(state_names)} state names for {n_x} states or {len(input_names)} input names for {n_u} inputs")
+    return System(name=name, description=description or name, state_names=state_names, state_units=("",) * n_x,
+                  input_names=input_names, input_units=("",) * n_u, params=space, box=(lo, hi), u_low=u_low,
+                  u_high=u_high, dt=float(dt), horizon=int(horizon), dynamics=dynamics, trim=trim, **more)

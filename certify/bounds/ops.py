@@ -24,7 +24,7 @@ bound value has no truth value (``if x > 0`` on a state value raises instead of 
 
 Adding an operation is one :func:`register_op` call. Adding a kind of bound (e.g. a linear
 relaxation) is one more key in :data:`KINDS` and one more rule per entry; the test
-``tests/test_ops_registry.py`` fails for any entry that lacks a rule of some kind.
+``tests/bounds/test_ops_registry.py`` fails for any entry that lacks a rule of some kind.
 """
 
 from __future__ import annotations
@@ -529,6 +529,8 @@ REGISTRY.add(BoundOp("stack", {"interval": _joiner(Interval.stack), "jet": _join
                                "linear": _joiner(Affine.stack)},
                      functions=(torch.stack,), exact=torch.stack))
 _bound_op("T", Refusal("transpose of a bounded value"), attributes=("T", "mT"), exact=_transpose_exact)
+_bound_op("transpose", Refusal("transpose of a bounded value"), functions=(torch.transpose, torch.t), methods=("transpose", "t"),
+          exact=lambda x, *dims: x.transpose(*dims) if dims else x.t())
 
 
 def _elementwise(name: str, functions: tuple = (), modules: tuple[type, ...] = (), exact: Callable | None = None) -> None:

@@ -540,7 +540,9 @@ METHODS.update({
     "reshape_as": lambda x, o: _reshape(x, _poly(o).shape), "__rtruediv__": _rdiv,
 })
 ATTRIBUTES: dict[str, Callable] = {"T": _attr_T, "mT": lambda x: _transpose(x, -1, -2), "shape": _size,
-                                   "ndim": lambda x: _poly(x).ndim}
+                                   "ndim": lambda x: _poly(x).ndim,
+                                   # (the certifier evaluates V in float64 on the CPU: what x.dtype reads there)
+                                   "dtype": lambda x: torch.float64, "device": lambda x: torch.device("cpu")}
 #: functions that may run on plain (non-symbolic) values: shape arithmetic and exact constructors
 PLAIN = {getattr(operator, n) for n in ("add", "sub", "mul", "floordiv", "neg", "getitem")} | {
     torch.zeros, torch.ones, torch.eye, builtins.len}
@@ -584,7 +586,7 @@ def _call(node: fx.Node, gm: fx.GraphModule, args: tuple, kwargs: dict) -> Any:
     else:
         rule = FUNCTIONS.get(node.target)
     if rule is None:
-        raise NotQuadratic(f"operation {node.target!r}")
+        raise NotQuadratic(f"operation {getattr(node.target, '__name__', node.target)}")
     try:
         return rule(*args, **kwargs)
     except (TypeError, ValueError, IndexError) as e:  # shapes numpy (hence torch) rejects
@@ -721,9 +723,27 @@ def form_of_graph(gm: fx.GraphModule, n: int) -> QuadraticForm | None:
             if any(not np.array_equal(forms[0], f) for f in forms[1:]):
                 raise NotQuadratic("the form depends on the batch size")
             memo[key] = _rounded(forms[0])
-        except Exception:  # NotQuadratic, or anything the replay did not foresee: no closed forms (sound)
+        except Exception as e:  # NotQuadratic, or anything the replay did not foresee: no closed forms (sound)
             memo[key] = None
+            _WHY[gm] = str(e) if isinstance(e, NotQuadratic) else f"{type(e).__name__} in the exact replay: {e}"
     return memo[key]
+
+
+#: why the last recognition of a graph found no quadratic form (for the progress log)
+_WHY: "weakref.WeakKeyDictionary[fx.GraphModule, str]" = weakref.WeakKeyDictionary()
+
+
+def why_not_quadratic(V: Any, n: int | None = None) -> str | None:
+    """None when V is a quadratic form (:func:`quadratic_form`), else the reason, in a few words
+    (the operation or the term that is not exact on quadratic polynomials)."""
+    if n is None:
+        n = getattr(V, "n_x", None) or _infer_n(V)
+    gm = _graph_module(V)
+    if n is None or gm is None:
+        return "V could not be traced at one input width"
+    if form_of_graph(gm, int(n)) is not None:
+        return None
+    return _WHY.get(gm, "not a quadratic form of the state")
 
 
 def quadratic_form(V: Any, n: int | None = None) -> QuadraticForm | None:

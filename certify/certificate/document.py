@@ -79,6 +79,8 @@ class Name:
     VOLUME = "roa.volume_fraction"
     EMPIRICAL = "roa.empirical_fraction"
     RATIO = "roa.ratio"  # derived: RHO / RHO_UPPER
+    #: the answer for a given level (certify.run --level RHO): its value the level, its evidence the answer
+    LEVEL = "roa.level"
     #: reach, then Lyapunov (certify.search.reach): boxes proven to enter the certified invariant set
     REACH_BOXES = "reach.boxes"
     REACH_VOLUME = "reach.volume_fraction"

@@ -48,7 +48,7 @@ The checker's modules (this one, :mod:`certify.check_arith`, :mod:`certify.check
 :mod:`certify.check_shell`, :mod:`certify.float32`) import none
 of the search modules (roa, bab, bounds, graph, ops, intervals, jets, core, ...); importing the
 package ``certify`` still loads them (``certify/__init__.py``), but none of their code runs in a
-check (tests/test_check.py: both). It uses systems/ for the plant's dynamics (through its own
+check (tests/check/test_check.py: both). It uses systems/ for the plant's dynamics (through its own
 interval backend), the checkpoint loader for the weights, and re-implements V and pi for the
 network types of train.nets (another module type is refused, naming it).
 

@@ -185,6 +185,15 @@ def _check(cert: Certificate, meta: dict, arrays: dict, loop: Loop, rep: Report,
             (rep.ok if passed else rep.fail)(f"{Name.REACH_BOXES} = {rb.value}", text)
             if passed:
                 rep.rederived[Name.REACH_BOXES] = rb.value
+    # ---- a given level (certify.run --level): {V <= level} inside the certified S
+    lv = cert.figure(Name.LEVEL)
+    if lv is not None and lv.evidence.value == "verified" and Name.RHO in rep.rederived:
+        value = lv.value
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and 0 <= value <= rho:
+            rep.ok(f"{Name.LEVEL} = {value!r}", f"{{V <= {value!r}}} lies in the certified S = {{V <= {rho!r}}}")
+            rep.rederived[Name.LEVEL] = value
+        else:
+            rep.fail(Name.LEVEL, f"the level {value!r} is marked verified, but the certified rho = {rho!r} does not reach it")
     _unknown(cert, claims, rep)
     missing = [k for k, f in cert.figures.items() if f.evidence.value == "verified" and k not in rep.rederived]
     rep.unchecked += [f"{k}: verified in the certificate, not re-derived by this check" for k in missing]
@@ -199,7 +208,7 @@ KNOWN_CLAIMS = frozenset({"lmi", "core", "inner", "faces", "faces_unrecorded", "
 
 
 KNOWN_FIGURES = frozenset({Name.LMI_C, Name.LMI_ULTIMATE, Name.CORE_C, Name.CORE_ULTIMATE, Name.RHO, Name.RHO0, Name.VERDICT,
-                           Name.REACH_BOXES,
+                           Name.REACH_BOXES, Name.LEVEL,
                            Name.C_DELTA_COARSE, *(Name.margin(q, "verified") for q, _ in SUP_FIGURES.values())})
 
 

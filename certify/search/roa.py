@@ -64,6 +64,7 @@ from certify.certificate import Evidence
 from certify.certificate.format import CLOSED_FORM, CORE, OWN_ELLIPSOID
 from certify.search.shell import METHOD as SHELL_METHOD, ShellProblem, ShellResult, ShellSettings, prove_stacked, verified_prefix
 from certify.bounds.quadratic import (QuadraticForm, proven_positive_definite, quadratic_above_on_hyperplane,  # noqa: F401
+                                     why_not_quadratic,
                                quadratic_form, quadratic_inner_level, quadratic_matrix, quadratic_region_box)
 
 Progress = Callable[[str], None]
@@ -88,10 +89,13 @@ class RoASettings:
     n_starts: int = 12
     ipopt_iter: int = 80
     face_samples: int = 512
-    #: bisection stops when (hi - lo) <= gap_tol * hi, after max_bisections, or past time_budget s
+    #: bisection stops when (hi - lo) <= gap_tol * hi, after max_bisections, or past time_budget s;
+    #: past gap_tol it goes on towards fine_gap_tol (within max_bisections) while the dearest level
+    #: tried so far still fits in the time left: a cheap proof gets its last 1%
     gap_tol: float = 0.01
     max_bisections: int = 12
     time_budget: float = 45.0
+    fine_gap_tol: float = 1e-4
     #: rho0 starts at rho0_fraction * min V on the ellipsoid's surface, halved on failure
     rho0_fraction: float = 0.5
     rho0_tries: int = 6
@@ -120,6 +124,10 @@ class RoASettings:
     shell: ShellSettings | None = ShellSettings()
     #: where the branch-and-bound searches run (certify.bounds.device: "cpu" or "cuda"); the rest stays on the CPU
     device: str = "cpu"
+
+    #: a given level to answer for (``certify.run --level RHO``): one proof attempt at it instead of the
+    #: bisection; the answer is verified, falsified (with a witness) or undecided (RoAResult.level_query)
+    level: float | None = None
 
     def __post_init__(self) -> None:
         if self.region not in REGIONS:
@@ -357,6 +365,23 @@ class BoundaryCheck:
 
 
 @dataclass
+class LevelQuery:
+    """The answer for a given level (RoASettings.level): is {x in box : V(x) <= level} inside a
+    certified region of attraction? ``verified``: the certificate's rho >= level; ``falsified``: a
+    state with V <= level at which the certificate's conditions fail (``witness``: the decrease or a
+    face's inflow; no certificate of this V can reach the level); ``undecided``: neither within the
+    budget (``reason``)."""
+
+    level: float
+    status: Evidence
+    reason: str
+    witness: Witness | None = None
+
+    def __post_init__(self) -> None:
+        self.status = Evidence(self.status)
+
+
+@dataclass
 class RoAResult:
     """The certified level rho (None when none), its upper limit, the local step and volumes."""
 
@@ -386,6 +411,11 @@ class RoAResult:
     core: LocalCertificate | None = None
     #: the proof that the loop is unstable next to 0, when its linearisation is (certify.search.instability)
     instability: InstabilityProof | None = None
+    #: with RoASettings.level: the answer for that level (:class:`LevelQuery`)
+    level_query: "LevelQuery | None" = None
+    #: why the bisection stopped, and its final relative gap (hi - lo) / hi (None: no bisection ran)
+    stop: str | None = None
+    gap: float | None = None
 
     @property
     def inner_ellipsoid(self) -> Any:
@@ -736,13 +766,23 @@ def decrease_proof(prop: Decrease, rho: float, rho0: float, bab: BaBSettings, sh
 
 def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoASettings,
                     progress: Progress = _quiet,
-                    on: ClosedLoop | None = None) -> tuple[float, BaBResult | None, BoundaryCheck | None, list, list]:
+                    on: ClosedLoop | None = None,
+                    first: float | None = None,
+                    outcome: dict | None = None) -> tuple[float, BaBResult | None, BoundaryCheck | None, list, list]:
     """Bisection: the largest rho in [rho0, rho_upper) found with both checks verified (with the shell
-    proof and a wide bracket, climbing from rho0 first: see the comment below)."""
+    proof and a wide bracket, climbing from rho0 first: see the comment below). ``first``: the level
+    tried first (a given level: with ``max_bisections = 1`` the only one). ``outcome`` (a dict) receives
+    why the search stopped (``stop``) and its final relative gap (hi - lo) / hi (``gap``), hi the lowest
+    level not proven or the upper limit."""
     t0 = perf_counter()
     lo, hi = rho0, rho_upper
     best_dec, best_bnd, log, witnesses = None, None, [], []
     shell = shell_problem(prop, settings)
+    if shell is None and settings.shell is not None and prop.n_x > 2:
+        why = why_not_quadratic(prop.cl)
+        progress("  the shell proof (7-12 states) is not used: " + (f"V is not recognised as quadratic ({why})" if why else
+                 "pi is deployed with an error bound, xi is an interval, or V's matrix is not positive definite")
+                 + "; branch-and-bound over x-boxes")
     if shell is not None and settings.shell.cubic and shell.C0 is not None and rho_upper > rho0:
         # the cubic bound once, for the upper limit's ball: as tight on every lower level's shells
         # (certify.search.shell.ShellProblem.use_cubic), where each level solving its own costs 25-40 s (UAV)
@@ -757,13 +797,24 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
     climb = shell is not None and rho_upper > 4 * rho0 > 0
     growth = (rho_upper / rho0) ** 0.25 if climb else 1.0
     rho = rho0 * growth if climb else rho_upper * (1.0 - 0.5 * settings.gap_tol)
+    if first is not None:
+        rho = first
+    stop = "the level asked for was tried" if first is not None else None
     for step in range(settings.max_bisections):
-        if hi - lo <= settings.gap_tol * hi:
+        if first is None and hi - lo <= settings.fine_gap_tol * hi:
+            stop = f"gap <= fine_gap_tol = {settings.fine_gap_tol:g}"
             break
+        if first is None and hi - lo <= settings.gap_tol * hi:
+            dearest = max((e["wall_time"] for e in log), default=math.inf)
+            if dearest > settings.time_budget - (perf_counter() - t0):
+                stop = f"gap <= gap_tol = {settings.gap_tol:g} (a finer gap would not fit the time left)"
+                break
         if perf_counter() - t0 > settings.time_budget:
             meter.time_stop("bisection")
+            stop = "time_budget"
             break
         if meter.left() == 0:  # the box budget is spent: no further level can be proven
+            stop = "box budget"
             break
         budget = max(1.0, min(settings.bab.time_limit, settings.time_budget - (perf_counter() - t0)))
         bs = replace(settings.bab, time_limit=budget, seed=settings.bab.seed + step)
@@ -812,6 +863,10 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
         rho = math.sqrt(lo * hi) if shell is not None and hi > 4 * lo > 0 else 0.5 * (lo + hi)
         if climb:
             rho = min(rho, lo * growth)
+    if outcome is not None:
+        if stop is None:
+            stop = "max_bisections"
+        outcome.update(stop=stop, gap=(hi - lo) / hi if hi > 0 else None)
     return lo, best_dec, best_bnd, log, witnesses
 
 
@@ -933,6 +988,24 @@ def _core_level(cl: ClosedLoop, local: LocalCertificate, Q: QuadraticForm | None
     return best
 
 
+def level_answer(asked: float, res: RoAResult) -> LevelQuery:
+    """The answer for the level ``asked`` from a finished level search (:class:`LevelQuery`): verified
+    when the certified rho reaches it, falsified by the lowest witness with V <= asked (the upper
+    limit's or the bisection's), else undecided."""
+    if res.status == Evidence.VERIFIED and res.rho is not None and res.rho >= asked:
+        how = "inside {V <= rho0}" if asked <= (res.rho0 or 0.0) and res.rho == res.rho0 else "proven at that level"
+        return LevelQuery(asked, Evidence.VERIFIED, f"certified: {{V <= {asked:.6g}}} is {how} (rho = {res.rho:.6g})")
+    found = [w for w in ([res.upper_witness] if res.upper_witness is not None else []) + list(res.witnesses)
+             if w is not None and w.V is not None and w.V <= asked]
+    if found:
+        w = min(found, key=lambda w: w.V)
+        return LevelQuery(asked, Evidence.FALSIFIED, f"a state with V = {w.V:.6g} <= {asked:.6g} refutes the claim "
+                          f"'{w.claim}' (no level of this V at or above {w.V:.6g} can be certified)", w)
+    rho = "none" if res.rho is None else f"{res.rho:.6g}"
+    return LevelQuery(asked, Evidence.UNDECIDED, f"not proven within the budget (certified rho = {rho}), and no state "
+                      "with V below the level refutes it")
+
+
 def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), progress: Progress = _quiet) -> RoAResult:
     """Steps 1-5 of the module docstring, for the closed loop ``cl`` about its box."""
     t0 = perf_counter()
@@ -1018,11 +1091,22 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
     rho_upper, upper_w = upper_level(prop, rho0, settings, gen)
     res.rho_upper, res.upper_witness = rho_upper, upper_w
     progress(f"roa: upper rho = {rho_upper:.6g}; bisection with branch-and-bound")
-    if rho_upper <= rho0:
+    asked = settings.level
+    # a given level needs no proof attempt when {V <= asked} lies in the certified {V <= rho0}, or when the
+    # upper-limit search found a state with V <= asked where the conditions fail
+    settled = asked is not None and (asked <= rho0 or rho_upper <= asked)
+    if rho_upper <= rho0 or settled:
         # rho0 alone is certified by steps 1-2 ({V <= rho0} inside E, E inside the box)
-        res.rho, res.status, res.reason = rho0, Evidence.VERIFIED, "certified at rho0 only (the upper limit is at rho0)"
+        res.rho, res.status = rho0, Evidence.VERIFIED
+        res.reason = ("certified at rho0 only (the upper limit is at rho0)" if rho_upper <= rho0 else
+                      "certified at rho0 (the level asked for is below it, or at or above the upper limit)")
     else:
-        rho, dec, bnd, log, wits = certified_level(prop, rho0, rho_upper, settings, progress, on)
+        one = {} if asked is None else {"first": asked}
+        outcome: dict = {}
+        rho, dec, bnd, log, wits = certified_level(prop, rho0, rho_upper if asked is None else asked * (1 + 1e-9),
+                                                   settings if asked is None else replace(settings, max_bisections=1),
+                                                   progress, on, outcome=outcome, **one)
+        res.stop, res.gap = outcome.get("stop"), outcome.get("gap")
         res.bisection, res.decrease, res.boundary = log, dec, bnd
         res.witnesses += wits
         for w in wits:  # a failure found by the verifier below the IPOPT one lowers the upper limit
@@ -1041,6 +1125,9 @@ def region_of_attraction(cl: ClosedLoop, settings: RoASettings = RoASettings(), 
                 res.rho, res.decrease, res.boundary = rho0, None, None
                 res.reason = ("certified at rho0 only (discrete time: the invariant ellipsoid E that holds {V <= rho0} "
                               "is not proven inside {V <= rho}, so a step from it may leave S)")
+    if asked is not None:
+        res.level_query = level_answer(asked, res)
+        progress(f"roa: the level {asked:.6g}: {res.level_query.status} ({res.level_query.reason})")
     res.rho_sampled, res.sampled_n = sampled_level(prop, rho0, res.rho_upper, settings.volume_samples, gen)
     progress(f"roa: certified rho = {res.rho:.6g} (sampled level {res.rho_sampled:.6g}); volumes (Monte Carlo, RK4 simulation)")
     check_consistent(res)
