@@ -1,7 +1,7 @@
 """Shared plumbing: one user-error type, atomic writes, hashes, the code version, CLI helpers.
 
 Imports none of the project's packages (``systems``, ``train``, ``certify``, ``reports``), so any
-of them may import it; ``tests/test_repository.py`` enforces that.
+of them may import it; ``tests/repository/test_repository.py`` enforces that.
 
 Atomic write: the content goes to a hidden temporary file in the target folder, is flushed and
 fsync'ed, then renamed onto the target (``os.replace``, atomic on POSIX), and the folder is

@@ -3,7 +3,7 @@ JSON-ready dict a certificate or a run record stores) and :func:`structure` (tha
 dataclass, nested settings rebuilt from the field's type, an optional nested setting included).
 
 ``structure(cls, unstructure(s)) == s`` for every settings dataclass of the project
-(tests/test_settings_roundtrip.py). A key the dataclass does not have is refused (a ValueError
+(tests/cli/test_settings_roundtrip.py). A key the dataclass does not have is refused (a ValueError
 naming it), unless ``ignore_unknown``; a missing key takes the field's default.
 """
 

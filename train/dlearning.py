@@ -269,9 +269,9 @@ def iteration(
     ``times``, if given, receives the wall seconds of each phase ("data", "V", "D", "pi",
     "safeguard") and the process's CPU seconds in it ("data cpu", ...).
     ``reference=True`` runs the earlier path (vmap at N = 1 too, ``torch.optim.Adam``); the
-    default path gives bitwise the same parameters (tests/test_train.py checks it).
+    default path gives bitwise the same parameters (tests/train/test_train.py checks it).
     ``s.kernels == "fused"`` (and not ``reference``): the three Adam phases take their losses and
-    gradients from train/fast.py (tests/test_fast.py compares them with autograd's).
+    gradients from train/fast.py (tests/train/test_fast.py compares them with autograd's).
     ``extra_states`` (N, k, n_x), if given, is appended to both sampled batches (the evaluation's
     x_i and the improvement's states): the hook through which certified adaptation
     (train/certified.py) trains on the certifier's counterexamples. None leaves the iteration as is.

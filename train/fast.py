@@ -23,7 +23,7 @@ The computation equals the autograd path's up to float rounding (different summa
 phi's and g's output bias, which cancels in phi(z) - phi(0) and g(z) - g(0), is left out of the
 forward pass and its gradient is its exact value 0 (autograd's is rounding noise, which Adam turns
 into steps of about lr on a weight without effect).
-tests/test_fast.py compares losses and gradients with autograd's in float64 and short float32
+tests/train/test_fast.py compares losses and gradients with autograd's in float64 and short float32
 iterations; benchmarks/dlearning_kernels_outcomes.py compares training outcomes over seeds.
 Shapes: a leading task dimension N on everything; inside :class:`_MLP`, N = 1 runs 2-D
 ``addmm``/``mm``/``mv`` on the task's views, N > 1 ``baddbmm``/``bmm``.

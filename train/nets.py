@@ -19,7 +19,7 @@ from train.settings import D_FORMS, V_FORMS
 
 def train_dtype() -> torch.dtype:
     """The dtype networks are made, trained and run in: torch's default, float32 unless a caller
-    changes it (tests/test_fast.py runs whole D-learning iterations in float64)."""
+    changes it (tests/train/test_fast.py runs whole D-learning iterations in float64)."""
     return torch.get_default_dtype()
 
 
