@@ -202,7 +202,7 @@ def settings_from_args(args: argparse.Namespace) -> CertifySettings:
     if args.quick:
         bab = dataclasses.replace(bab, max_boxes=200_000, n_samples=1024)
         roa = dataclasses.replace(roa, bab=bab, n_samples=2048, n_starts=6, face_samples=128, max_bisections=6,
-                                  gap_tol=0.02, volume_samples=10000, sim_samples=200, surface_samples=512)
+                                  gap_tol=0.02, fine_gap_tol=0.02, volume_samples=10000, sim_samples=200, surface_samples=512)
         margins = dataclasses.replace(margins, n_samples=1024, max_boxes=20_000, rel_tol=0.05)
     # a box budget alone bounds the work (deterministic) unless --budget asks for a time limit too
     budget = box_budget(args)

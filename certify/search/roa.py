@@ -91,11 +91,14 @@ class RoASettings:
     face_samples: int = 512
     #: bisection stops when (hi - lo) <= gap_tol * hi, after max_bisections, or past time_budget s;
     #: past gap_tol it goes on towards fine_gap_tol (within max_bisections) while the dearest level
-    #: tried so far still fits in the time left: a cheap proof gets its last 1%
+    #: tried so far still fits in the time left and the refinement's boxes stay within fine_share of
+    #: all the certification bounded until gap_tol (a count, so a box-budgeted certificate stays
+    #: deterministic): a cheap proof gets its last 1%
     gap_tol: float = 0.01
     max_bisections: int = 12
     time_budget: float = 45.0
     fine_gap_tol: float = 1e-4
+    fine_share: float = 0.5
     #: rho0 starts at rho0_fraction * min V on the ellipsoid's surface, halved on failure
     rho0_fraction: float = 0.5
     rho0_tries: int = 6
@@ -800,14 +803,24 @@ def certified_level(prop: Decrease, rho0: float, rho_upper: float, settings: RoA
     if first is not None:
         rho = first
     stop = "the level asked for was tried" if first is not None else None
+    coarse_boxes = fine_start = None  # the boxes spent until the gap reached gap_tol; the levels' then
     for step in range(settings.max_bisections):
         if first is None and hi - lo <= settings.fine_gap_tol * hi:
             stop = f"gap <= fine_gap_tol = {settings.fine_gap_tol:g}"
             break
         if first is None and hi - lo <= settings.gap_tol * hi:
-            dearest = max((e["wall_time"] for e in log), default=math.inf)
-            if dearest > settings.time_budget - (perf_counter() - t0):
+            if coarse_boxes is None:  # every box the certification bounded so far (the meter's count), else the levels'
+                m = meter.current()
+                coarse_boxes = m.total if m is not None and m.total else sum(e["n_boxes"] for e in log)
+                fine_start = sum(e["n_boxes"] for e in log)
+            dearest = max(log, key=lambda e: e["wall_time"], default=None)
+            fine_boxes = sum(e["n_boxes"] for e in log) - fine_start
+            if dearest is None or dearest["wall_time"] > settings.time_budget - (perf_counter() - t0):
                 stop = f"gap <= gap_tol = {settings.gap_tol:g} (a finer gap would not fit the time left)"
+                break
+            if fine_boxes + max(e["n_boxes"] for e in log) > settings.fine_share * coarse_boxes:
+                stop = (f"gap <= gap_tol = {settings.gap_tol:g} (a finer gap would cost more than fine_share = "
+                        f"{settings.fine_share:g} of the boxes the certification spent to reach it)")
                 break
         if perf_counter() - t0 > settings.time_budget:
             meter.time_stop("bisection")

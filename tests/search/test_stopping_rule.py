@@ -44,7 +44,7 @@ def _search(monkeypatch, seconds_per_level: float, **settings):
 
 
 def test_a_cheap_search_goes_on_to_the_fine_gap(monkeypatch):
-    rho, log, out = _search(monkeypatch, 0.0, time_budget=60.0, max_bisections=20)
+    rho, log, out = _search(monkeypatch, 0.0, time_budget=60.0, max_bisections=20, fine_share=100.0)
     assert out["gap"] <= 1e-4 and "fine_gap_tol" in out["stop"]
     assert THRESHOLD * (1 - 1e-4) <= rho <= THRESHOLD
     assert all((e["decrease"] == "verified") == (e["rho"] <= THRESHOLD) for e in log)
@@ -58,8 +58,21 @@ def test_a_dear_search_stops_at_gap_tol_and_says_why(monkeypatch):
     assert rho <= THRESHOLD
 
 
+def test_the_refinement_spends_at_most_fine_share_of_the_boxes_before_it(monkeypatch):
+    """Each stand-in level bounds 1 box: past gap_tol, at most fine_share times the boxes spent so far."""
+    rho, log, out = _search(monkeypatch, 0.0, time_budget=60.0, max_bisections=20, fine_share=0.5)
+    gaps = []
+    lo, hi = 0.01, 1.0
+    for i, e in enumerate(log):
+        gaps.append((hi - lo) / hi)
+        lo, hi = (e["rho"], hi) if e["decrease"] == "verified" else (lo, e["rho"])
+    reached = next(i for i, g in enumerate(gaps) if g <= 0.01)  # levels tried before the gap reached gap_tol
+    assert len(log) - reached <= 0.5 * reached and "fine_share" in out["stop"]
+    assert out["gap"] <= 0.01
+
+
 def test_max_bisections_caps_the_fine_phase(monkeypatch):
-    rho, log, out = _search(monkeypatch, 0.0, time_budget=60.0, max_bisections=4)
+    rho, log, out = _search(monkeypatch, 0.0, time_budget=60.0, max_bisections=4, fine_share=100.0)
     assert len(log) == 4 and out["stop"] == "max_bisections"
 
 
